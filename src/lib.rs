@@ -1,0 +1,26 @@
+//! # neuropilot
+//!
+//! Motion control and path planning with the integrated neural architecture of Szepesvári &
+//! Lőrincz, "An Integrated Architecture for Motion-Control and Path-Planning" (J. Robotic Systems
+//! 15(1), 1998).
+//!
+//! ## Layout
+//!
+//! The tree follows the paper's layers:
+//!
+//! - [`model`]: the pure numerics, with no async runtime, RPC or shared-memory imports.
+//!   - [`model::grid`]: discretizing neurons (centres, neighbour graph; lattice and general graph);
+//!   - [`model::coding`]: coarse coding by truncated Gaussian receptive fields;
+//!   - [`model::obstacles`], [`model::freespace`]: obstacles, maps, inactive neurons, the free space F;
+//!   - [`model::field`], [`model::relax`]: the external flow and spreading activation to equilibrium;
+//!   - [`model::interneuron`]: interneurons on neighbour connections, activity flows, planned speed;
+//!   - [`model::control`]: control neurons and command connections (prewired or stored);
+//!   - [`model::learning`]: the Hebbian rule from random motor babbling;
+//!   - [`model::plant`]: plants `q̇ = g(q) + f(q) u`, RK4;
+//!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
+//! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
+//! - [`plot`]: small PNG plotting helpers on top of `plotters`.
+
+pub mod model;
+pub mod plot;
+pub mod reproduce;

@@ -1,0 +1,505 @@
+//! The controller and the closed loop (Sec. 3.3, Steps 1–4): code the state, relax, read the
+//! interneurons, sum the control neurons, apply the control, integrate, repeat.
+//!
+//! **Tracked speed** (READING-NOTES question 4): the raw control of Eq. 16 yields a speed whose size
+//! follows the field's gradient, large near the plant's own source and tiny far from it. The
+//! controller tracks a shaped field instead: the direction of the planned speed d times a speed
+//! profile, `v = speed · clamp(distance / slow_radius, min_fraction, 1)`, i.e. the control is scaled
+//! by `v / |d|` (a state-dependent κ in Eq. 10). Far from the target the plant moves at `speed`;
+//! within `slow_radius` it slows linearly, which removes the overshoot a constant speed would give.
+
+use super::coding::CoarseCoder;
+use super::control::{control_vector, CommandConnections};
+use super::error::{check_vector, ModelError};
+use super::field::{equilibrium, ExternalFlow};
+use super::freespace::FreeSpace;
+use super::grid::Discretization;
+use super::interneuron::{InterneuronOutputs, Rectification};
+use super::obstacles::Obstacles;
+use super::plant::{rk4_step, Plant};
+use super::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The tracked speed profile.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpeedProfile {
+    /// Cruise speed (state units per second).
+    pub speed: f64,
+    /// Distance to the target below which the speed falls linearly.
+    pub slow_radius: f64,
+    /// Smallest fraction of the cruise speed (keeps the plant from creeping forever).
+    pub min_fraction: f64,
+}
+
+impl SpeedProfile {
+    /// The desired speed at `distance` from the target.
+    pub fn at(&self, distance: f64) -> f64 {
+        self.speed * (distance / self.slow_radius).clamp(self.min_fraction, 1.0)
+    }
+}
+
+/// Settings of a controller.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ControllerConfig {
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// Interneuron rectification.
+    pub rectification: Rectification,
+    /// Obstacle activity above which a neuron is inactive.
+    pub obstacle_threshold: f64,
+    /// Relaxation residual and budget.
+    pub relax: RelaxOptions,
+    /// Solver name (see [`super::relax::SOLVER_NAMES`]).
+    pub solver: String,
+    /// Tracked speed; `None` = defaults from the lattice spacing.
+    pub speed: Option<SpeedProfile>,
+    /// Distance at which the target counts as reached; `None` = half the smallest spacing.
+    pub tolerance: Option<f64>,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig {
+            coder: CoarseCoder::default(),
+            rectification: Rectification::Signed,
+            obstacle_threshold: 0.0,
+            relax: RelaxOptions::default(),
+            solver: "auto".into(),
+            speed: None,
+            tolerance: None,
+        }
+    }
+}
+
+/// What one tick produced.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Tick {
+    /// The control vector to apply (Eq. 16 scaled to the tracked speed).
+    pub control: Vec<f64>,
+    /// Eq. 16 as it is, unscaled.
+    pub raw_control: Vec<f64>,
+    /// Planned speed vector d (Eq. 8) scaled like the control: the velocity the plant should get.
+    pub planned_velocity: Vec<f64>,
+    /// Distance from the state to the target.
+    pub distance: f64,
+    /// True within the tolerance.
+    pub reached: bool,
+    /// Relaxation statistics.
+    pub solve: Option<SolveStats>,
+    /// Time spent in the discretizing layer (coding + relaxation).
+    pub discretizing: Duration,
+    /// Time spent in the interneuron layer.
+    pub interneuron: Duration,
+    /// Time spent in the control layer.
+    pub control_time: Duration,
+}
+
+/// A controller: discretizing layer, interneurons and control neurons for one world.
+pub struct Controller {
+    disc: Arc<dyn Discretization>,
+    obstacles: Obstacles,
+    space: Arc<FreeSpace>,
+    solver: Box<dyn Relaxation>,
+    commands: Arc<dyn CommandConnections>,
+    config: ControllerConfig,
+    speed: SpeedProfile,
+    tolerance: f64,
+    flow: ExternalFlow,
+    sigma: Vec<f64>,
+    inter: InterneuronOutputs,
+    target: Option<Vec<f64>>,
+}
+
+impl Controller {
+    /// A controller on `disc` among `obstacles` with the given command connections.
+    pub fn new(
+        disc: Arc<dyn Discretization>,
+        obstacles: Obstacles,
+        commands: Arc<dyn CommandConnections>,
+        config: ControllerConfig,
+    ) -> Result<Self, ModelError> {
+        let mask = obstacles.active_mask(disc.as_ref(), config.obstacle_threshold);
+        let space = Arc::new(FreeSpace::new(disc.as_ref(), &mask)?);
+        let solver = solver_by_name(&config.solver, &space, disc.dim())?;
+        let h_min = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
+        let h_max = disc.spacing().iter().cloned().fold(0.0, f64::max);
+        let speed = config.speed.unwrap_or(SpeedProfile {
+            speed: 1.0,
+            slow_radius: 2.0 * h_max,
+            min_fraction: 0.1,
+        });
+        if !(speed.speed.is_finite() && speed.speed > 0.0)
+            || !(speed.slow_radius.is_finite() && speed.slow_radius > 0.0)
+            || !(speed.min_fraction > 0.0 && speed.min_fraction <= 1.0)
+        {
+            return Err(ModelError::invalid(
+                "speed profile",
+                format!("{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"),
+            ));
+        }
+        let tolerance = config.tolerance.unwrap_or(0.5 * h_min);
+        if !(tolerance.is_finite() && tolerance > 0.0) {
+            return Err(ModelError::invalid("tolerance", format!("{tolerance}")));
+        }
+        Ok(Controller {
+            disc,
+            obstacles,
+            space,
+            solver,
+            commands,
+            config,
+            speed,
+            tolerance,
+            flow: ExternalFlow::default(),
+            sigma: Vec::new(),
+            inter: InterneuronOutputs::default(),
+            target: None,
+        })
+    }
+
+    /// The discretization.
+    pub fn discretization(&self) -> &Arc<dyn Discretization> {
+        &self.disc
+    }
+    /// The free space.
+    pub fn free_space(&self) -> &Arc<FreeSpace> {
+        &self.space
+    }
+    /// The obstacles.
+    pub fn obstacles(&self) -> &Obstacles {
+        &self.obstacles
+    }
+    /// The configuration.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.config
+    }
+    /// The tracked speed profile.
+    pub fn speed(&self) -> SpeedProfile {
+        self.speed
+    }
+    /// Reach tolerance.
+    pub fn tolerance(&self) -> f64 {
+        self.tolerance
+    }
+    /// The command connections.
+    pub fn commands(&self) -> &Arc<dyn CommandConnections> {
+        &self.commands
+    }
+    /// Replaces the command connections (e.g. after learning).
+    pub fn set_commands(&mut self, commands: Arc<dyn CommandConnections>) -> Result<(), ModelError> {
+        if commands.controls() != self.commands.controls() {
+            return Err(ModelError::WeightsMismatch(format!(
+                "{} controls, the controller has {}",
+                commands.controls(),
+                self.commands.controls()
+            )));
+        }
+        self.commands = commands;
+        Ok(())
+    }
+    /// The last equilibrium, over the active slots.
+    pub fn sigma(&self) -> &[f64] {
+        &self.sigma
+    }
+    /// The last interneuron outputs.
+    pub fn interneurons(&self) -> &InterneuronOutputs {
+        &self.inter
+    }
+    /// The current target.
+    pub fn target(&self) -> Option<&[f64]> {
+        self.target.as_deref()
+    }
+
+    /// Replaces the obstacles (nonstationary environments): the next tick uses the new layout.
+    pub fn set_obstacles(&mut self, obstacles: Obstacles) -> Result<(), ModelError> {
+        let mask = obstacles.active_mask(self.disc.as_ref(), self.config.obstacle_threshold);
+        let space = Arc::new(FreeSpace::new(self.disc.as_ref(), &mask)?);
+        self.space = space;
+        self.obstacles = obstacles;
+        self.sigma.clear(); // the old warm start lives on other slots
+        Ok(())
+    }
+
+    /// Checks a state or target: dimension, finiteness, inside the box, not inside an obstacle.
+    pub fn check_point(&self, what: &str, q: &[f64]) -> Result<(), ModelError> {
+        self.disc.check_point(what, q)?;
+        if self.obstacles.contains(q) {
+            return Err(ModelError::InObstacle {
+                what: what.into(),
+                point: q.to_vec(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Sets the target (checked).
+    pub fn set_target(&mut self, target: &[f64]) -> Result<(), ModelError> {
+        self.check_point("target", target)?;
+        self.target = Some(target.to_vec());
+        Ok(())
+    }
+
+    /// One tick at `state` (Steps 1–4 of Sec. 3.3). `target` replaces the current one when given.
+    pub fn tick(&mut self, state: &[f64], target: Option<&[f64]>) -> Result<Tick, ModelError> {
+        let t0 = Instant::now();
+        self.check_point("state", state)?;
+        if let Some(t) = target {
+            self.set_target(t)?;
+        }
+        let Some(tgt) = self.target.clone() else {
+            return Err(ModelError::invalid("target", "no target has been set"));
+        };
+        self.flow.update(
+            self.disc.as_ref(),
+            &self.space,
+            &self.config.coder,
+            state,
+            Some(&tgt),
+        )?;
+        let stats = equilibrium(
+            self.solver.as_mut(),
+            &self.space,
+            &self.flow,
+            &mut self.sigma,
+            &self.config.relax,
+        )?;
+        let t1 = Instant::now();
+        self.inter.compute(
+            self.disc.as_ref(),
+            &self.space,
+            &self.sigma,
+            &self.flow.start,
+            self.config.rectification,
+        );
+        let t2 = Instant::now();
+        let mut raw = Vec::new();
+        control_vector(self.disc.as_ref(), &self.inter, self.commands.as_ref(), &mut raw);
+        let distance = dist(state, &tgt);
+        let dnorm = norm(&self.inter.planned);
+        let gain = if dnorm > 0.0 {
+            self.speed.at(distance) / dnorm
+        } else {
+            0.0
+        };
+        let control = raw.iter().map(|u| u * gain).collect();
+        let planned_velocity = self.inter.planned.iter().map(|d| d * gain).collect();
+        let t3 = Instant::now();
+        Ok(Tick {
+            control,
+            raw_control: raw,
+            planned_velocity,
+            distance,
+            reached: distance <= self.tolerance,
+            solve: Some(stats),
+            discretizing: t1 - t0,
+            interneuron: t2 - t1,
+            control_time: t3 - t2,
+        })
+    }
+}
+
+/// Euclidean distance.
+pub fn dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
+/// Euclidean norm.
+pub fn norm(a: &[f64]) -> f64 {
+    a.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+/// Options of a closed-loop run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DriveOptions {
+    /// Integration step (seconds); 0 = a quarter of the smallest spacing at cruise speed.
+    pub dt: f64,
+    /// Step budget.
+    pub max_steps: usize,
+    /// Steps without progress before the run counts as stalled.
+    pub stall_window: usize,
+}
+
+impl Default for DriveOptions {
+    fn default() -> Self {
+        DriveOptions {
+            dt: 0.0,
+            max_steps: 20_000,
+            stall_window: 400,
+        }
+    }
+}
+
+/// How a closed-loop run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Within the tolerance of the target.
+    Reached,
+    /// No progress over the stall window, barely moving.
+    Stalled,
+    /// No progress over the stall window while moving back and forth.
+    Oscillating,
+    /// The step budget ran out while still making progress.
+    OutOfSteps,
+    /// The plant entered an obstacle or left the box.
+    Collision,
+}
+
+/// Watches a run for stalls and oscillation.
+#[derive(Debug, Clone)]
+pub struct LoopMonitor {
+    window: usize,
+    min_progress: f64,
+    best: f64,
+    since_best: usize,
+    moved_since_best: f64,
+    anchor: Vec<f64>,
+}
+
+impl LoopMonitor {
+    /// A monitor that wants `min_progress` (distance) within every `window` steps.
+    pub fn new(window: usize, min_progress: f64) -> Self {
+        LoopMonitor {
+            window: window.max(1),
+            min_progress,
+            best: f64::INFINITY,
+            since_best: 0,
+            moved_since_best: 0.0,
+            anchor: vec![],
+        }
+    }
+
+    /// Records a step from `prev` to `state` at `distance` from the target; returns the verdict when
+    /// the run should stop for lack of progress.
+    pub fn observe(&mut self, prev: &[f64], state: &[f64], distance: f64) -> Option<Outcome> {
+        if distance < self.best - self.min_progress {
+            self.best = distance;
+            self.since_best = 0;
+            self.moved_since_best = 0.0;
+            self.anchor = state.to_vec();
+            return None;
+        }
+        self.since_best += 1;
+        self.moved_since_best += dist(prev, state);
+        if self.since_best < self.window {
+            return None;
+        }
+        let net = dist(&self.anchor, state);
+        // moving a lot while going nowhere is oscillation; barely moving is a stall
+        if self.moved_since_best > 4.0 * net.max(self.min_progress) {
+            Some(Outcome::Oscillating)
+        } else {
+            Some(Outcome::Stalled)
+        }
+    }
+}
+
+/// A closed-loop run's record.
+#[derive(Debug, Clone, Default)]
+pub struct Trajectory {
+    /// Times of the states.
+    pub times: Vec<f64>,
+    /// States, starting with the start.
+    pub states: Vec<Vec<f64>>,
+    /// Control applied after each state (one fewer than states when the run ended by reaching).
+    pub controls: Vec<Vec<f64>>,
+    /// Planned velocities after each state.
+    pub planned: Vec<Vec<f64>>,
+    /// Distances to the target at each state.
+    pub distances: Vec<f64>,
+    /// Relaxation iterations per tick.
+    pub iterations: Vec<usize>,
+    /// How it ended.
+    pub outcome: Option<Outcome>,
+    /// Total time in the discretizing, interneuron and control layers.
+    pub layer_time: [Duration; 3],
+}
+
+impl Trajectory {
+    /// Length of the path travelled.
+    pub fn path_length(&self) -> f64 {
+        self.states.windows(2).map(|w| dist(&w[0], &w[1])).sum()
+    }
+    /// Number of control steps taken.
+    pub fn steps(&self) -> usize {
+        self.states.len().saturating_sub(1)
+    }
+    /// True when the target was reached.
+    pub fn reached(&self) -> bool {
+        self.outcome == Some(Outcome::Reached)
+    }
+}
+
+/// Drives `plant` from `start` to `target` with `controller` (zero-order hold, RK4 with step dt).
+pub fn drive(
+    controller: &mut Controller,
+    plant: &dyn Plant,
+    start: &[f64],
+    target: &[f64],
+    opts: &DriveOptions,
+) -> Result<Trajectory, ModelError> {
+    let n = controller.discretization().dim();
+    check_vector("start", start, n)?;
+    if plant.dim() != n || plant.controls() != controller.commands().controls() {
+        return Err(ModelError::Dimension {
+            what: "plant".into(),
+            expected: n,
+            got: plant.dim(),
+        });
+    }
+    controller.check_point("start", start)?;
+    controller.set_target(target)?;
+    let h_min = controller
+        .discretization()
+        .spacing()
+        .iter()
+        .cloned()
+        .fold(f64::INFINITY, f64::min);
+    let dt = if opts.dt > 0.0 && opts.dt.is_finite() {
+        opts.dt
+    } else {
+        0.25 * h_min / controller.speed().speed
+    };
+    let mut monitor = LoopMonitor::new(opts.stall_window, 0.01 * h_min);
+    let mut traj = Trajectory::default();
+    let mut q = start.to_vec();
+    let mut next = vec![0.0; n];
+    let mut t = 0.0;
+    traj.times.push(t);
+    traj.states.push(q.clone());
+    for _ in 0..opts.max_steps {
+        let tick = controller.tick(&q, None)?;
+        traj.distances.push(tick.distance);
+        traj.layer_time[0] += tick.discretizing;
+        traj.layer_time[1] += tick.interneuron;
+        traj.layer_time[2] += tick.control_time;
+        if tick.reached {
+            traj.outcome = Some(Outcome::Reached);
+            return Ok(traj);
+        }
+        traj.iterations.push(tick.solve.map_or(0, |s| s.iterations));
+        rk4_step(plant, &q, &tick.control, dt, &mut next);
+        t += dt;
+        traj.controls.push(tick.control);
+        traj.planned.push(tick.planned_velocity);
+        traj.times.push(t);
+        traj.states.push(next.clone());
+        let inside = controller.discretization().check_point("state", &next).is_ok();
+        if !inside || controller.obstacles().contains(&next) {
+            traj.outcome = Some(Outcome::Collision);
+            return Ok(traj);
+        }
+        if let Some(verdict) = monitor.observe(&q, &next, dist(&next, target)) {
+            traj.outcome = Some(verdict);
+            return Ok(traj);
+        }
+        std::mem::swap(&mut q, &mut next);
+    }
+    traj.outcome = Some(Outcome::OutOfSteps);
+    Ok(traj)
+}

@@ -1,0 +1,97 @@
+//! The discretizing layer's state for one path-planning problem: start and target coded on the free
+//! space, the external flow `I_i = s_i/s − t_i/t` (Sec. 3.1) and its equilibrium.
+//!
+//! **Sign convention** (READING-NOTES, "Sign convention"): the source (+) is at the plant and the sink
+//! (−) at the target, as Sec. 2 and the issue state Eq. 4; the equilibrium is highest at the plant,
+//! activity flows from the plant to the target, and the interneuron on connection (i, j) reads the
+//! flow from i to j, `I_ij = w_ij (σ_i − σ_j)`, positive when j lies downstream, i.e. towards the
+//! target. The planned speed `d_i = Σ_j I_ij g_ij` (Eq. 5) therefore points at the target.
+
+use super::coding::{Blob, CoarseCoder};
+use super::error::ModelError;
+use super::freespace::FreeSpace;
+use super::grid::Discretization;
+use super::relax::{RelaxOptions, Relaxation, SolveStats};
+
+/// Start and target coded on one free space, and the external flow between them.
+#[derive(Debug, Clone, Default)]
+pub struct ExternalFlow {
+    /// The plant's blob {s_i}.
+    pub start: Blob,
+    /// The target's blob {t_i}.
+    pub target: Blob,
+    /// `I` over the active slots.
+    pub rhs: Vec<f64>,
+}
+
+impl ExternalFlow {
+    /// Codes `state` and `target` and builds I. Fails with [`ModelError::NoPath`] when they lie in
+    /// different components of free space.
+    pub fn build(
+        disc: &dyn Discretization,
+        space: &FreeSpace,
+        coder: &CoarseCoder,
+        state: &[f64],
+        target: &[f64],
+    ) -> Result<Self, ModelError> {
+        let mut f = ExternalFlow::default();
+        f.update(disc, space, coder, state, Some(target))?;
+        Ok(f)
+    }
+
+    /// Re-codes the state (and the target when given), reusing buffers.
+    pub fn update(
+        &mut self,
+        disc: &dyn Discretization,
+        space: &FreeSpace,
+        coder: &CoarseCoder,
+        state: &[f64],
+        target: Option<&[f64]>,
+    ) -> Result<(), ModelError> {
+        if let Some(t) = target {
+            coder.code(disc, space, "target", t, &mut self.target)?;
+        }
+        coder.code(disc, space, "state", state, &mut self.start)?;
+        if self.start.component != self.target.component {
+            return Err(ModelError::NoPath {
+                start_what: "state".into(),
+                start_component: self.start.component,
+                target_component: self.target.component,
+            });
+        }
+        self.rhs.clear();
+        self.rhs.resize(space.len(), 0.0);
+        let (s, t) = (self.start.total(), self.target.total());
+        for (a, v) in self.start.slots.iter().zip(&self.start.activity) {
+            self.rhs[*a as usize] += v / s;
+        }
+        for (a, v) in self.target.slots.iter().zip(&self.target.activity) {
+            self.rhs[*a as usize] -= v / t;
+        }
+        Ok(())
+    }
+}
+
+/// Relaxes `flow` with `solver` into `sigma` (warm start on entry).
+pub fn equilibrium(
+    solver: &mut dyn Relaxation,
+    space: &FreeSpace,
+    flow: &ExternalFlow,
+    sigma: &mut Vec<f64>,
+    opts: &RelaxOptions,
+) -> Result<SolveStats, ModelError> {
+    if sigma.len() != space.len() {
+        sigma.clear();
+        sigma.resize(space.len(), 0.0);
+    }
+    solver.relax(space, &flow.rhs, sigma, opts)
+}
+
+/// The equilibrium over all neurons, NaN at inactive ones (for pictures and the `GetField` RPC).
+pub fn full_field(space: &FreeSpace, sigma: &[f64]) -> Vec<f64> {
+    let mut out = vec![f64::NAN; space.neurons()];
+    for (a, v) in sigma.iter().enumerate() {
+        out[space.neuron(a)] = *v;
+    }
+    out
+}

@@ -1,0 +1,450 @@
+//! Learning command connections from random motor babbling (Sec. 3.4).
+//!
+//! One sample: code the plant's state (start activities), apply a random control u for a short
+//! time, code the resulting state (target activities), relax, and associate u with the interneurons
+//! by their outputs. Two rules:
+//!
+//! - [`Rule::Printed`]: the rule as printed, `Δu_ij = α (s_i I_ij u − u_ij)` for every interneuron.
+//!   It pulls every command towards `s_i I_ij u`, including those whose interneuron is silent, so
+//!   commands shrink towards zero away from recent samples and their scale follows the field's
+//!   arbitrary scale (READING-NOTES question 2). Kept for comparison; `reproduce` measures it.
+//! - [`Rule::Gated`] (the default): an activity-gated running average. The gate of interneuron
+//!   (i, j) is its rectified output `(s_i/s)·max(I_ij, 0)`, normalised by the sample's largest one;
+//!   the command moves towards the control u, `Δu_ij = η a_ij (u − u_ij)`, and the observed velocity
+//!   `v_ij` is averaged alongside it. With symmetric babbling the flow-weighted mean control
+//!   `ū_ij` moves the plant, through f, along `g_ij` (READING-NOTES), so the command of Eq. 14 is
+//!   recovered by *scale normalisation*: `u_ij = ū_ij · |g_ij| / (v̄_ij · ĝ_ij)`, which makes
+//!   `f u_ij ≈ g_ij` without knowing f. With the Robbins–Monro schedule `η = 1/Σa` the average is
+//!   exact; with a constant rate it keeps a noise floor ∝ √α and stays adaptive.
+
+use super::coding::CoarseCoder;
+use super::control::{CommandConnections, CommandTable};
+use super::error::ModelError;
+use super::field::{equilibrium, ExternalFlow};
+use super::freespace::FreeSpace;
+use super::grid::Discretization;
+use super::interneuron::{InterneuronOutputs, Rectification};
+use super::obstacles::Obstacles;
+use super::plant::{rk4_step, Plant};
+use super::relax::{RelaxOptions, Relaxation};
+use super::rng::Rng;
+use nalgebra::DMatrix;
+
+/// The learning-rate schedule.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Schedule {
+    /// A constant rate α ∈ (0, 1).
+    Constant {
+        /// The rate.
+        alpha: f64,
+    },
+    /// Robbins–Monro: `η_n = 1 / (n0 + Σ gates)` per interneuron, the exact running average.
+    RobbinsMonro {
+        /// Prior weight (0 = pure average).
+        n0: f64,
+    },
+}
+
+/// The Hebbian rule variant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rule {
+    /// `Δu_ij = α (s_i I_ij u − u_ij)` for every interneuron, as printed.
+    Printed,
+    /// Activity-gated running average with scale normalisation.
+    Gated,
+}
+
+/// Settings of a babbling run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearnConfig {
+    /// The rule.
+    pub rule: Rule,
+    /// The schedule.
+    pub schedule: Schedule,
+    /// Amplitude of the random controls (uniform in [−a, a] per component: symmetric).
+    pub amplitude: f64,
+    /// Duration a random control is applied; 0 = one smallest spacing (state units per unit control).
+    pub babble_dt: f64,
+    /// Seed.
+    pub seed: u64,
+}
+
+impl Default for LearnConfig {
+    fn default() -> Self {
+        LearnConfig {
+            rule: Rule::Gated,
+            schedule: Schedule::RobbinsMonro { n0: 0.0 },
+            amplitude: 1.0,
+            babble_dt: 0.0,
+            seed: 1,
+        }
+    }
+}
+
+/// Learned command connections and the statistics behind them.
+#[derive(Debug, Clone)]
+pub struct Learner {
+    rule: Rule,
+    schedule: Schedule,
+    dim: usize,
+    controls: usize,
+    /// Running mean control (Gated) or the command itself (Printed), per connection id.
+    mean_control: Vec<f64>,
+    /// Running mean observed velocity per connection id (Gated).
+    mean_velocity: Vec<f64>,
+    /// Accumulated gate per connection id.
+    mass: Vec<f64>,
+    samples: u64,
+}
+
+impl Learner {
+    /// A learner with all commands zero.
+    pub fn new(
+        disc: &dyn Discretization,
+        controls: usize,
+        rule: Rule,
+        schedule: Schedule,
+    ) -> Result<Self, ModelError> {
+        match schedule {
+            Schedule::Constant { alpha } if !(alpha > 0.0 && alpha < 1.0) => {
+                return Err(ModelError::invalid(
+                    "learning rate",
+                    format!("{alpha} (must be in (0, 1))"),
+                ))
+            }
+            Schedule::RobbinsMonro { n0 } if !(n0.is_finite() && n0 >= 0.0) => {
+                return Err(ModelError::invalid("Robbins-Monro n0", format!("{n0}")))
+            }
+            _ => {}
+        }
+        if controls == 0 {
+            return Err(ModelError::invalid("controls", "0"));
+        }
+        let ids = disc.connection_ids();
+        Ok(Learner {
+            rule,
+            schedule,
+            dim: disc.dim(),
+            controls,
+            mean_control: vec![0.0; ids * controls],
+            mean_velocity: vec![0.0; ids * disc.dim()],
+            mass: vec![0.0; ids],
+            samples: 0,
+        })
+    }
+
+    /// Samples seen.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+    /// The rule.
+    pub fn rule(&self) -> Rule {
+        self.rule
+    }
+    /// The schedule.
+    pub fn schedule(&self) -> Schedule {
+        self.schedule
+    }
+    /// Accumulated gate per connection id.
+    pub fn mass(&self) -> &[f64] {
+        &self.mass
+    }
+
+    /// One Hebbian update from a movement: the interneurons read on the equilibrium between the
+    /// coded states before and after, the control `u` that was applied and the observed velocity.
+    pub fn observe(&mut self, inter: &InterneuronOutputs, u: &[f64], velocity: &[f64]) {
+        self.samples += 1;
+        let m = self.controls;
+        let n = self.dim;
+        match self.rule {
+            Rule::Printed => {
+                let alpha = match self.schedule {
+                    Schedule::Constant { alpha } => alpha,
+                    Schedule::RobbinsMonro { n0 } => 1.0 / (n0 + self.samples as f64),
+                };
+                // every command decays, the active ones are pulled towards s_i I_ij u
+                for v in &mut self.mean_control {
+                    *v *= 1.0 - alpha;
+                }
+                for unit in &inter.units {
+                    let out = unit.weight * unit.flow;
+                    let id = unit.connection as usize;
+                    for k in 0..m {
+                        self.mean_control[id * m + k] += alpha * out * u[k];
+                    }
+                    self.mass[id] += out.abs();
+                }
+            }
+            Rule::Gated => {
+                let top = inter
+                    .units
+                    .iter()
+                    .map(|x| x.weight * x.flow.max(0.0))
+                    .fold(0.0, f64::max);
+                if top <= 0.0 {
+                    return;
+                }
+                for unit in &inter.units {
+                    let a = unit.weight * unit.flow.max(0.0) / top;
+                    if a <= 0.0 {
+                        continue;
+                    }
+                    let id = unit.connection as usize;
+                    self.mass[id] += a;
+                    let eta = match self.schedule {
+                        Schedule::Constant { alpha } => alpha * a,
+                        Schedule::RobbinsMonro { n0 } => a / (n0 + self.mass[id]),
+                    };
+                    for k in 0..m {
+                        let c = &mut self.mean_control[id * m + k];
+                        *c += eta * (u[k] - *c);
+                    }
+                    for k in 0..n {
+                        let v = &mut self.mean_velocity[id * n + k];
+                        *v += eta * (velocity[k] - *v);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The learned command connections on `disc` (scale-normalised for [`Rule::Gated`]; a
+    /// connection never trained, or whose mean movement does not go its way, gets zero).
+    pub fn commands(&self, disc: &dyn Discretization) -> CommandTable {
+        let m = self.controls;
+        let n = self.dim;
+        let mut t = CommandTable::zeros(disc.connection_ids(), m);
+        if self.rule == Rule::Printed {
+            t.values.copy_from_slice(&self.mean_control);
+            return t;
+        }
+        let mut ci = vec![0.0; n];
+        let mut cj = vec![0.0; n];
+        for i in 0..disc.len() {
+            disc.centre(i, &mut ci);
+            disc.for_each_connection(i, &mut |j, id| {
+                if self.mass[id] <= 0.0 {
+                    return;
+                }
+                disc.centre(j, &mut cj);
+                let g: Vec<f64> = (0..n).map(|k| cj[k] - ci[k]).collect();
+                let len = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+                let along: f64 = (0..n)
+                    .map(|k| self.mean_velocity[id * n + k] * g[k] / len)
+                    .sum();
+                if along <= 1e-12 {
+                    return;
+                }
+                let scale = len / along;
+                for k in 0..m {
+                    t.values[id * m + k] = self.mean_control[id * m + k] * scale;
+                }
+            });
+        }
+        t
+    }
+}
+
+/// Accuracy of command connections against the plant: for every connection between active
+/// neurons, the speed its command produces at `c_i`, `v_ij = g(c_i) + f(c_i) u_ij`, against the
+/// geometry vector `g_ij` (Eq. 14).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct CommandError {
+    /// Largest relative deviation `|v_ij − g_ij| / |g_ij|` (the paper's Fig. 8 "maximum deviation").
+    pub max: f64,
+    /// Mean relative deviation (Fig. 9's "average error").
+    pub mean: f64,
+    /// 90th percentile of the relative deviation.
+    pub p90: f64,
+    /// Mean angle between v_ij and g_ij, degrees.
+    pub mean_angle_deg: f64,
+    /// Connections compared.
+    pub connections: usize,
+}
+
+/// Compares `commands` with the plant's true inverse dynamics over the connections of `space`.
+pub fn command_error(
+    disc: &dyn Discretization,
+    space: &FreeSpace,
+    plant: &dyn Plant,
+    commands: &dyn CommandConnections,
+) -> CommandError {
+    let n = disc.dim();
+    let m = plant.controls();
+    let mut f = DMatrix::zeros(n, m);
+    let mut g0 = vec![0.0; n];
+    let mut ci = vec![0.0; n];
+    let mut cj = vec![0.0; n];
+    let mut u = vec![0.0; m];
+    let mut errs = Vec::new();
+    let mut angle_sum = 0.0;
+    for a in 0..space.len() {
+        let i = space.neuron(a);
+        disc.centre(i, &mut ci);
+        plant.gain(&ci, &mut f);
+        plant.drift(&ci, &mut g0);
+        disc.for_each_connection(i, &mut |j, id| {
+            if space.slot(j).is_none() {
+                return;
+            }
+            disc.centre(j, &mut cj);
+            commands.command(disc, i, j, id, &mut u);
+            let mut e2 = 0.0;
+            let mut g2 = 0.0;
+            let (mut dot, mut v2) = (0.0, 0.0);
+            for r in 0..n {
+                let v = g0[r] + (0..m).map(|c| f[(r, c)] * u[c]).sum::<f64>();
+                let g = cj[r] - ci[r];
+                e2 += (v - g).powi(2);
+                g2 += g * g;
+                dot += v * g;
+                v2 += v * v;
+            }
+            errs.push((e2 / g2).sqrt());
+            let cos = if v2 > 0.0 { dot / (v2 * g2).sqrt() } else { 0.0 };
+            angle_sum += cos.clamp(-1.0, 1.0).acos().to_degrees();
+        });
+    }
+    if errs.is_empty() {
+        return CommandError::default();
+    }
+    let count = errs.len();
+    let mean = errs.iter().sum::<f64>() / count as f64;
+    errs.sort_by(f64::total_cmp);
+    CommandError {
+        max: errs[count - 1],
+        mean,
+        p90: errs[(count * 9 / 10).min(count - 1)],
+        mean_angle_deg: angle_sum / count as f64,
+        connections: count,
+    }
+}
+
+/// Everything a babbling run needs besides the learner.
+pub struct Babbler<'a> {
+    /// The discretization.
+    pub disc: &'a dyn Discretization,
+    /// Its free space.
+    pub space: &'a FreeSpace,
+    /// Obstacles (samples inside them are rejected).
+    pub obstacles: &'a Obstacles,
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// The plant babbled against.
+    pub plant: &'a dyn Plant,
+    /// Relaxation.
+    pub solver: &'a mut dyn Relaxation,
+    /// Relaxation residual.
+    pub relax: RelaxOptions,
+}
+
+/// One babbling sample's movement.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Movement {
+    /// State before.
+    pub before: Vec<f64>,
+    /// Control applied.
+    pub control: Vec<f64>,
+    /// State after.
+    pub after: Vec<f64>,
+    /// Time the control was applied.
+    pub dt: f64,
+}
+
+impl Babbler<'_> {
+    /// Draws a random movement of the model plant from a random free state.
+    pub fn random_movement(&self, rng: &mut Rng, cfg: &LearnConfig) -> Movement {
+        let n = self.disc.dim();
+        let m = self.plant.controls();
+        let h = self.disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
+        let dt = if cfg.babble_dt > 0.0 { cfg.babble_dt } else { h };
+        let (lo, up) = (self.disc.lower(), self.disc.upper());
+        let mut after = vec![0.0; n];
+        loop {
+            let before: Vec<f64> = (0..n).map(|a| rng.range(lo[a], up[a])).collect();
+            let control: Vec<f64> = (0..m)
+                .map(|_| rng.range(-cfg.amplitude, cfg.amplitude))
+                .collect();
+            if self.obstacles.contains(&before) {
+                continue;
+            }
+            rk4_step(self.plant, &before, &control, dt, &mut after);
+            if self.disc.check_point("after", &after).is_err() || self.obstacles.contains(&after) {
+                continue;
+            }
+            return Movement {
+                before,
+                control,
+                after: after.clone(),
+                dt,
+            };
+        }
+    }
+
+    /// Learns from one observed movement (which may come from a real plant). Returns false when the
+    /// movement could not be used (e.g. it crossed into another component).
+    pub fn learn_from(
+        &mut self,
+        learner: &mut Learner,
+        mv: &Movement,
+        flow: &mut ExternalFlow,
+        sigma: &mut Vec<f64>,
+        inter: &mut InterneuronOutputs,
+    ) -> Result<bool, ModelError> {
+        match flow.update(
+            self.disc,
+            self.space,
+            &self.coder,
+            &mv.before,
+            Some(&mv.after),
+        ) {
+            Ok(()) => {}
+            Err(ModelError::NoPath { .. } | ModelError::InObstacle { .. }) => return Ok(false),
+            Err(e) => return Err(e),
+        }
+        sigma.clear();
+        equilibrium(self.solver, self.space, flow, sigma, &self.relax)?;
+        inter.compute(
+            self.disc,
+            self.space,
+            sigma,
+            &flow.start,
+            Rectification::Signed,
+        );
+        let velocity: Vec<f64> = mv
+            .after
+            .iter()
+            .zip(&mv.before)
+            .map(|(a, b)| (a - b) / mv.dt)
+            .collect();
+        learner.observe(inter, &mv.control, &velocity);
+        Ok(true)
+    }
+
+    /// Babbles `samples` times against the model plant, calling `progress(done)` every so often.
+    pub fn babble(
+        &mut self,
+        learner: &mut Learner,
+        samples: usize,
+        cfg: &LearnConfig,
+        rng: &mut Rng,
+        progress: &mut dyn FnMut(usize),
+    ) -> Result<(), ModelError> {
+        let mut flow = ExternalFlow::default();
+        let mut sigma = Vec::new();
+        let mut inter = InterneuronOutputs::default();
+        let mut done = 0;
+        while done < samples {
+            let mv = self.random_movement(rng, cfg);
+            if self.learn_from(learner, &mv, &mut flow, &mut sigma, &mut inter)? {
+                done += 1;
+                if done % 256 == 0 || done == samples {
+                    progress(done);
+                }
+            }
+        }
+        Ok(())
+    }
+}

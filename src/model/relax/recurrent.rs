@@ -1,0 +1,100 @@
+//! The paper's recurrent dynamics (Eq. 4), integrated with forward Euler: the reference solver.
+
+use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
+use crate::model::error::ModelError;
+use crate::model::freespace::FreeSpace;
+
+/// `σ_i ← σ_i + h (I_i + Σ_{k ∈ N_i ∩ F} (σ_k − σ_i))`, repeated until the residual is reached.
+///
+/// The step is `h = 0.9 / max_degree`: the Laplacian's largest eigenvalue is at most twice the
+/// largest degree, so every mode decays (`|1 − hλ| ≤ 0.8` for the fastest), while the slowest decays
+/// like `1 − hλ_min`: the number of sweeps grows with the grid, which is why the fast solvers exist.
+#[derive(Debug, Clone, Default)]
+pub struct Recurrent {
+    scratch: Vec<f64>,
+}
+
+/// Sweeps between residual checks (a check costs about one sweep).
+const CHECK_EVERY: usize = 32;
+
+impl Relaxation for Recurrent {
+    fn name(&self) -> &'static str {
+        "recurrent"
+    }
+
+    fn relax(
+        &mut self,
+        space: &FreeSpace,
+        rhs: &[f64],
+        sigma: &mut [f64],
+        opts: &RelaxOptions,
+    ) -> Result<SolveStats, ModelError> {
+        let bnorm = check_rhs(space, rhs, sigma)?;
+        let n = space.len();
+        if bnorm == 0.0 {
+            sigma.fill(0.0);
+            return Ok(SolveStats {
+                solver: self.name(),
+                iterations: 0,
+                residual: 0.0,
+            });
+        }
+        let h = 0.9 / space.max_degree().max(1) as f64;
+        self.scratch.resize(n, 0.0);
+        let offsets = space.offsets();
+        let adj = space.adjacency();
+        let mut sweeps = 0;
+        loop {
+            // residual r = rhs - Lσ, then σ += h r
+            let mut rnorm2 = 0.0;
+            for a in 0..n {
+                let lo = offsets[a] as usize;
+                let hi = offsets[a + 1] as usize;
+                let mut lap = (hi - lo) as f64 * sigma[a];
+                for &b in &adj[lo..hi] {
+                    lap -= sigma[b as usize];
+                }
+                let r = rhs[a] - lap;
+                rnorm2 += r * r;
+                self.scratch[a] = r;
+            }
+            let res = rnorm2.sqrt() / bnorm;
+            if res <= opts.tolerance {
+                space.zero_mean(sigma);
+                return Ok(SolveStats {
+                    solver: self.name(),
+                    iterations: sweeps,
+                    residual: res,
+                });
+            }
+            if sweeps >= opts.max_iterations {
+                return Err(ModelError::NotConverged {
+                    solver: self.name().into(),
+                    iterations: sweeps,
+                    residual: res,
+                    tolerance: opts.tolerance,
+                });
+            }
+            for (s, r) in sigma.iter_mut().zip(&self.scratch) {
+                *s += h * r;
+            }
+            sweeps += 1;
+            // the remaining sweeps of this block skip the residual norm
+            for _ in 1..CHECK_EVERY.min(opts.max_iterations - sweeps + 1) {
+                for a in 0..n {
+                    let lo = offsets[a] as usize;
+                    let hi = offsets[a + 1] as usize;
+                    let mut lap = (hi - lo) as f64 * sigma[a];
+                    for &b in &adj[lo..hi] {
+                        lap -= sigma[b as usize];
+                    }
+                    self.scratch[a] = rhs[a] - lap;
+                }
+                for (s, r) in sigma.iter_mut().zip(&self.scratch) {
+                    *s += h * r;
+                }
+                sweeps += 1;
+            }
+        }
+    }
+}

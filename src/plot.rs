@@ -1,0 +1,1 @@
+//! PNG plotting helpers (placeholder until the reproduce module lands).

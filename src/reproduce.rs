@@ -1,0 +1,1 @@
+//! The experiments of Sec. 4 (placeholder until written).
