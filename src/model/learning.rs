@@ -16,6 +16,19 @@
 //!   recovered by *scale normalisation*: `u_ij = ū_ij · |g_ij| / (v̄_ij · ĝ_ij)`, which makes
 //!   `f u_ij ≈ g_ij` without knowing f. With the Robbins–Monro schedule `η = 1/Σa` the average is
 //!   exact; with a constant rate it keeps a noise floor ∝ √α and stays adaptive.
+//! - [`Rule::Regression`] (the default): the same gate, but each interneuron accumulates the
+//!   Hebbian correlations of the control with the observed movement, `C_uv += a u vᵀ` and
+//!   `C_vv += a v vᵀ`, and its command is the local least-squares inverse `u_ij = C_uv C_vv⁻¹ g_ij`. Regressing u on the movement is unbiased where the average is
+//!   not: near walls and obstacles, movements that would leave free space are rejected, which skews
+//!   the mean control inwards (Fig. 7 showed it as crooked commands along the border), but not the
+//!   control *given* the movement. For isotropic babbling on a linear plant it recovers exactly the
+//!   minimum-norm right inverse of Eq. 14 (measured: relative error 1e-7); on the rotation plant
+//!   the inverse varies across a receptive field and the fit averages it. An affine fit
+//!   `(v, 1)` would absorb a drift g(q), but measured on the rotation plant its intercept
+//!   extrapolates badly from the gated half-space of movements (mean error 0.93 against 0.04), so
+//!   the fit is linear: like Eq. 15 itself, it assumes g = 0 (READING-NOTES question 3). The
+//!   Robbins–Monro schedule sums (exact weighted least squares); a constant rate forgets
+//!   exponentially, which keeps the commands adaptive.
 
 use super::coding::CoarseCoder;
 use super::control::{CommandConnections, CommandTable};
@@ -54,6 +67,9 @@ pub enum Rule {
     Printed,
     /// Activity-gated running average with scale normalisation.
     Gated,
+    /// Activity-gated correlation of controls with observed movements (a local least-squares
+    /// inverse, see the module docs).
+    Regression,
 }
 
 /// Settings of a babbling run.
@@ -74,7 +90,7 @@ pub struct LearnConfig {
 impl Default for LearnConfig {
     fn default() -> Self {
         LearnConfig {
-            rule: Rule::Gated,
+            rule: Rule::Regression,
             schedule: Schedule::RobbinsMonro { n0: 0.0 },
             amplitude: 1.0,
             babble_dt: 0.0,
@@ -96,6 +112,8 @@ pub struct Learner {
     mean_velocity: Vec<f64>,
     /// Accumulated gate per connection id.
     mass: Vec<f64>,
+    /// Regression moments per connection id: C_uv (m × n) then C_vv (n × n), row-major.
+    moments: Vec<f64>,
     samples: u64,
 }
 
@@ -131,8 +149,17 @@ impl Learner {
             mean_control: vec![0.0; ids * controls],
             mean_velocity: vec![0.0; ids * disc.dim()],
             mass: vec![0.0; ids],
+            moments: if rule == Rule::Regression {
+                vec![0.0; ids * Self::moment_len(disc.dim(), controls)]
+            } else {
+                vec![]
+            },
             samples: 0,
         })
+    }
+
+    fn moment_len(n: usize, m: usize) -> usize {
+        m * n + n * n
     }
 
     /// Samples seen.
@@ -175,6 +202,43 @@ impl Learner {
                         self.mean_control[id * m + k] += alpha * out * u[k];
                     }
                     self.mass[id] += out.abs();
+                }
+            }
+            Rule::Regression => {
+                let top = inter
+                    .units
+                    .iter()
+                    .map(|x| x.weight * x.flow.max(0.0))
+                    .fold(0.0, f64::max);
+                if top <= 0.0 {
+                    return;
+                }
+                let len = Self::moment_len(n, m);
+                for unit in &inter.units {
+                    let a = unit.weight * unit.flow.max(0.0) / top;
+                    if a <= 0.0 {
+                        continue;
+                    }
+                    let id = unit.connection as usize;
+                    self.mass[id] += a;
+                    let (keep, add) = match self.schedule {
+                        Schedule::Constant { alpha } => (1.0 - alpha * a, alpha * a),
+                        Schedule::RobbinsMonro { .. } => (1.0, a),
+                    };
+                    let mom = &mut self.moments[id * len..(id + 1) * len];
+                    let (cuv, cvv) = mom.split_at_mut(m * n);
+                    for r in 0..m {
+                        for c in 0..n {
+                            let x = &mut cuv[r * n + c];
+                            *x = keep * *x + add * u[r] * velocity[c];
+                        }
+                    }
+                    for r in 0..n {
+                        for c in 0..n {
+                            let x = &mut cvv[r * n + c];
+                            *x = keep * *x + add * velocity[r] * velocity[c];
+                        }
+                    }
                 }
             }
             Rule::Gated => {
@@ -220,6 +284,10 @@ impl Learner {
             t.values.copy_from_slice(&self.mean_control);
             return t;
         }
+        if self.rule == Rule::Regression {
+            self.regression_commands(disc, &mut t);
+            return t;
+        }
         let mut ci = vec![0.0; n];
         let mut cj = vec![0.0; n];
         for i in 0..disc.len() {
@@ -244,6 +312,36 @@ impl Learner {
             });
         }
         t
+    }
+}
+
+impl Learner {
+    fn regression_commands(&self, disc: &dyn Discretization, t: &mut CommandTable) {
+        let (n, m) = (self.dim, self.controls);
+        let len = Self::moment_len(n, m);
+        let mut ci = vec![0.0; n];
+        let mut cj = vec![0.0; n];
+        for i in 0..disc.len() {
+            disc.centre(i, &mut ci);
+            disc.for_each_connection(i, &mut |j, id| {
+                if self.mass[id] <= 0.0 {
+                    return;
+                }
+                disc.centre(j, &mut cj);
+                let mom = &self.moments[id * len..(id + 1) * len];
+                let cuv = DMatrix::from_row_slice(m, n, &mom[..m * n]);
+                let cvv = DMatrix::from_row_slice(n, n, &mom[m * n..]);
+                // a ridge of 1e-9 of the trace keeps a barely-trained connection finite
+                let ridge = 1e-9 * cvv.trace().max(1e-300);
+                let reg = cvv + DMatrix::identity(n, n) * ridge;
+                let Some(inv) = reg.try_inverse() else { return };
+                let g = nalgebra::DVector::from_iterator(n, (0..n).map(|k| cj[k] - ci[k]));
+                let u = cuv * inv * g;
+                if u.iter().all(|x| x.is_finite()) {
+                    t.values[id * m..(id + 1) * m].copy_from_slice(u.as_slice());
+                }
+            });
+        }
     }
 }
 
