@@ -19,8 +19,10 @@
 //!   - [`model::plant`]: plants `q̇ = g(q) + f(q) u`, RK4;
 //!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
+//! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 
 pub mod model;
 pub mod plot;
 pub mod reproduce;
+pub mod scenarios;

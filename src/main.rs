@@ -1,6 +1,6 @@
 //! The `neuropilot` command line: thin dispatch to the library.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
@@ -25,6 +25,41 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Drive the plant through Moving AI scenarios on a map and compare with the grid optimum.
+    Scenarios {
+        /// The `.map` file.
+        #[arg(long)]
+        map: PathBuf,
+        /// The `.scen` file (default: the map's path with `.scen` appended).
+        #[arg(long)]
+        scen: Option<PathBuf>,
+        /// Run this many scenarios, spread evenly over the file (0 = all).
+        #[arg(long, default_value_t = 20)]
+        limit: usize,
+        /// Plant: `linear` (the paper's f0) or `rotation` (Eq. 17).
+        #[arg(long, default_value = "linear")]
+        plant: String,
+        /// alpha_max of the rotation plant.
+        #[arg(long, default_value_t = std::f64::consts::FRAC_PI_2)]
+        alpha_max: f64,
+        /// Relaxation solver.
+        #[arg(long, default_value = "auto")]
+        solver: String,
+        /// Discretizing neurons per map cell and axis (3 keeps one-cell corridors open while
+        /// the plant keeps clear of walls).
+        #[arg(long, default_value_t = 3)]
+        refine: usize,
+        /// Field the plant follows: `target` (the target's part of the equilibrium, relaxed once)
+        /// or `dipole` (the paper's I = s/s - t/t, relaxed every tick).
+        #[arg(long, default_value = "target")]
+        field: String,
+        /// Receptive-field width in lattice spacings (narrow fields follow corridors closely).
+        #[arg(long, default_value_t = 0.6)]
+        width: f64,
+        /// Write a picture of each run into this directory.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -39,6 +74,40 @@ fn main() -> Result<()> {
             let summary = neuropilot::reproduce::run(&out, &cfg, true)
                 .map_err(|e| anyhow::anyhow!(e))
                 .map_err(|e| e.context(format!("reproducing into {}", out.display())))?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
+        Command::Scenarios { map, scen, limit, plant, alpha_max, solver, refine, field, width, plot } => {
+            use neuropilot::scenarios;
+            let world = scenarios::MapWorld::load(&map, refine)
+                .with_context(|| format!("loading map {}", map.display()))?;
+            let scen_path = scen.unwrap_or_else(|| {
+                let mut p = map.clone().into_os_string();
+                p.push(".scen");
+                PathBuf::from(p)
+            });
+            let text = std::fs::read_to_string(&scen_path)
+                .with_context(|| format!("reading scenarios {}", scen_path.display()))?;
+            let list = scenarios::parse_scen(&scen_path.display().to_string(), &text)?;
+            let list = scenarios::spread(list, limit);
+            let plant: std::sync::Arc<dyn neuropilot::model::plant::Plant> = match plant.as_str() {
+                "linear" => std::sync::Arc::new(neuropilot::model::plant::LinearPlant::paper()),
+                "rotation" => std::sync::Arc::new(neuropilot::model::plant::RotationPlant::new(alpha_max)?),
+                other => anyhow::bail!("unknown plant {other:?} (linear or rotation)"),
+            };
+            let field = match field.as_str() {
+                "target" => neuropilot::model::closed_loop::FieldMode::Target,
+                "dipole" => neuropilot::model::closed_loop::FieldMode::Dipole,
+                other => anyhow::bail!("unknown field {other:?} (target or dipole)"),
+            };
+            let bar = indicatif::ProgressBar::new(list.len() as u64);
+            let results =
+                scenarios::run_scenarios(&world, &list, plant, &solver, field, width, &mut |_| bar.inc(1))?;
+            bar.finish_and_clear();
+            if let Some(dir) = plot {
+                scenarios::plot_results(&world, &results, &dir)?;
+            }
+            let summary = scenarios::summary(&map.display().to_string(), &results);
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(())
         }

@@ -14,7 +14,7 @@ use super::error::{check_vector, ModelError};
 use super::field::{equilibrium, ExternalFlow};
 use super::freespace::FreeSpace;
 use super::grid::Discretization;
-use super::interneuron::{InterneuronOutputs, Rectification};
+use super::interneuron::{Guard, InterneuronOutputs, Rectification};
 use super::obstacles::Obstacles;
 use super::plant::{rk4_step, Plant};
 use super::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
@@ -39,6 +39,43 @@ impl SpeedProfile {
     }
 }
 
+/// Which equilibrium the controller follows.
+///
+/// The equilibrium is linear in I, so the paper's field splits exactly into the plant's own part
+/// and the target's part: `σ = L⁺(s/s) − L⁺(t/t)`. Near a wall the plant's own part pushes the
+/// plant away from the wall (its Neumann image); this is the edge effect of the paper's Fig. 4, and
+/// far from the target it outweighs the target's pull (which falls like 1/distance in 2-D), so on
+/// large maps the plant can come to rest in open space short of the target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldMode {
+    /// The paper: `I = s/s − t/t`, relaxed again at every tick as the plant moves.
+    #[default]
+    Dipole,
+    /// The target's part alone: `I = c − t/t` with the compensating source `c` spread uniformly
+    /// over the target's component. Away from the target its field is superharmonic with zero
+    /// normal derivative at the walls, so its only minimum is the target: no spurious rest points.
+    /// Relaxed once per target and layout; a tick only reads the interneurons.
+    Target,
+}
+
+/// The right-hand side of [`FieldMode::Target`]: −t/t plus a uniform source on its component.
+pub fn target_rhs(space: &FreeSpace, flow: &ExternalFlow) -> Vec<f64> {
+    let mut rhs = vec![0.0; space.len()];
+    let comp = flow.target.component;
+    let size = space.component_sizes()[comp] as f64;
+    for (a, r) in rhs.iter_mut().enumerate() {
+        if space.component(a) == comp {
+            *r = 1.0 / size;
+        }
+    }
+    let t = flow.target.total();
+    for (a, v) in flow.target.slots.iter().zip(&flow.target.activity) {
+        rhs[*a as usize] -= v / t;
+    }
+    rhs
+}
+
 /// Settings of a controller.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ControllerConfig {
@@ -48,10 +85,20 @@ pub struct ControllerConfig {
     pub rectification: Rectification,
     /// Obstacle activity above which a neuron is inactive.
     pub obstacle_threshold: f64,
+    /// Widening of each neuron's obstacle window, in spacings (0 = its own cell).
+    pub obstacle_margin: f64,
     /// Relaxation residual and budget.
     pub relax: RelaxOptions,
     /// Solver name (see [`super::relax::SOLVER_NAMES`]).
     pub solver: String,
+    /// Which external flow the control reads.
+    pub field: FieldMode,
+    /// Silence interneurons that push the plant out of free space when it touches its edge
+    /// (see [`Guard`]).
+    pub wall_guard: bool,
+    /// Normalise each blob neuron's interneuron outputs to one unit of activity (the paper's
+    /// footnote to Eq. 15).
+    pub normalise_flows: bool,
     /// Tracked speed; `None` = defaults from the lattice spacing.
     pub speed: Option<SpeedProfile>,
     /// Distance at which the target counts as reached; `None` = half the smallest spacing.
@@ -64,8 +111,12 @@ impl Default for ControllerConfig {
             coder: CoarseCoder::default(),
             rectification: Rectification::Signed,
             obstacle_threshold: 0.0,
+            obstacle_margin: 0.0,
             relax: RelaxOptions::default(),
             solver: "auto".into(),
+            field: FieldMode::Dipole,
+            wall_guard: true,
+            normalise_flows: false,
             speed: None,
             tolerance: None,
         }
@@ -83,6 +134,10 @@ pub struct Tick {
     pub planned_velocity: Vec<f64>,
     /// Distance from the state to the target.
     pub distance: f64,
+    /// Distance to go through free space (shortest path on the neighbour graph from the plant's
+    /// blob to the target's nearest neuron): the progress measure of stall detection, which a
+    /// straight-line distance is not in a maze.
+    pub distance_to_go: f64,
     /// True within the tolerance.
     pub reached: bool,
     /// Relaxation statistics.
@@ -109,6 +164,11 @@ pub struct Controller {
     sigma: Vec<f64>,
     inter: InterneuronOutputs,
     target: Option<Vec<f64>>,
+    /// Free-space path distance of every active slot to the target (computed per target/layout).
+    geodesic: Option<Vec<f64>>,
+    /// In [`FieldMode::Target`], whether `sigma` holds the current target's field.
+    target_field_ready: bool,
+    target_stats: SolveStats,
 }
 
 impl Controller {
@@ -119,7 +179,19 @@ impl Controller {
         commands: Arc<dyn CommandConnections>,
         config: ControllerConfig,
     ) -> Result<Self, ModelError> {
-        let mask = obstacles.active_mask(disc.as_ref(), config.obstacle_threshold);
+        if !(config.obstacle_threshold.is_finite() && (0.0..1.0).contains(&config.obstacle_threshold)) {
+            return Err(ModelError::invalid(
+                "obstacle threshold",
+                format!("{} (must be in [0, 1))", config.obstacle_threshold),
+            ));
+        }
+        if !(config.obstacle_margin.is_finite() && (0.0..=8.0).contains(&config.obstacle_margin)) {
+            return Err(ModelError::invalid(
+                "obstacle margin",
+                format!("{} (must be in [0, 8] spacings)", config.obstacle_margin),
+            ));
+        }
+        let mask = obstacles.active_mask(disc.as_ref(), config.obstacle_threshold, config.obstacle_margin);
         let space = Arc::new(FreeSpace::new(disc.as_ref(), &mask)?);
         let solver = solver_by_name(&config.solver, &space, disc.dim())?;
         let h_min = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
@@ -155,6 +227,13 @@ impl Controller {
             sigma: Vec::new(),
             inter: InterneuronOutputs::default(),
             target: None,
+            geodesic: None,
+            target_field_ready: false,
+            target_stats: SolveStats {
+                solver: "none",
+                iterations: 0,
+                residual: 0.0,
+            },
         })
     }
 
@@ -213,11 +292,17 @@ impl Controller {
 
     /// Replaces the obstacles (nonstationary environments): the next tick uses the new layout.
     pub fn set_obstacles(&mut self, obstacles: Obstacles) -> Result<(), ModelError> {
-        let mask = obstacles.active_mask(self.disc.as_ref(), self.config.obstacle_threshold);
+        let mask = obstacles.active_mask(
+            self.disc.as_ref(),
+            self.config.obstacle_threshold,
+            self.config.obstacle_margin,
+        );
         let space = Arc::new(FreeSpace::new(self.disc.as_ref(), &mask)?);
         self.space = space;
         self.obstacles = obstacles;
         self.sigma.clear(); // the old warm start lives on other slots
+        self.geodesic = None;
+        self.target_field_ready = false;
         Ok(())
     }
 
@@ -236,6 +321,10 @@ impl Controller {
     /// Sets the target (checked).
     pub fn set_target(&mut self, target: &[f64]) -> Result<(), ModelError> {
         self.check_point("target", target)?;
+        if self.target.as_deref() != Some(target) {
+            self.geodesic = None;
+            self.target_field_ready = false;
+        }
         self.target = Some(target.to_vec());
         Ok(())
     }
@@ -257,25 +346,51 @@ impl Controller {
             state,
             Some(&tgt),
         )?;
-        let stats = equilibrium(
-            self.solver.as_mut(),
-            &self.space,
-            &self.flow,
-            &mut self.sigma,
-            &self.config.relax,
-        )?;
+        let stats = match self.config.field {
+            FieldMode::Dipole => equilibrium(
+                self.solver.as_mut(),
+                &self.space,
+                &self.flow,
+                &mut self.sigma,
+                &self.config.relax,
+            )?,
+            FieldMode::Target => {
+                if !self.target_field_ready {
+                    let rhs = target_rhs(&self.space, &self.flow);
+                    self.sigma.clear();
+                    self.sigma.resize(self.space.len(), 0.0);
+                    let stats =
+                        self.solver
+                            .relax(&self.space, &rhs, &mut self.sigma, &self.config.relax)?;
+                    self.target_field_ready = true;
+                    self.target_stats = stats;
+                }
+                SolveStats {
+                    iterations: 0,
+                    ..self.target_stats
+                }
+            }
+        };
         let t1 = Instant::now();
-        self.inter.compute(
+        let guard = if self.config.wall_guard {
+            Guard::at(self.disc.as_ref(), &self.space, state)
+        } else {
+            Guard::default()
+        };
+        self.inter.compute_guarded(
             self.disc.as_ref(),
             &self.space,
             &self.sigma,
             &self.flow.start,
             self.config.rectification,
+            self.config.normalise_flows,
+            &guard,
         );
         let t2 = Instant::now();
         let mut raw = Vec::new();
         control_vector(self.disc.as_ref(), &self.inter, self.commands.as_ref(), &mut raw);
         let distance = dist(state, &tgt);
+        let distance_to_go = self.distance_to_go(state, &tgt);
         let dnorm = norm(&self.inter.planned);
         let gain = if dnorm > 0.0 {
             self.speed.at(distance) / dnorm
@@ -290,6 +405,7 @@ impl Controller {
             raw_control: raw,
             planned_velocity,
             distance,
+            distance_to_go,
             reached: distance <= self.tolerance,
             solve: Some(stats),
             discretizing: t1 - t0,
@@ -297,6 +413,98 @@ impl Controller {
             control_time: t3 - t2,
         })
     }
+}
+
+impl Controller {
+    /// Shortest free-space path length from `state` (through its blob) to the target.
+    fn distance_to_go(&mut self, state: &[f64], target: &[f64]) -> f64 {
+        if self.geodesic.is_none() {
+            self.geodesic = Some(geodesic(
+                self.disc.as_ref(),
+                &self.space,
+                &self.flow.target.slots,
+                target,
+            ));
+        }
+        let geo = self.geodesic.as_ref().expect("just computed");
+        let mut c = vec![0.0; state.len()];
+        self.flow
+            .start
+            .slots
+            .iter()
+            .map(|&a| {
+                self.disc.centre(self.space.neuron(a as usize), &mut c);
+                geo[a as usize] + dist(&c, state)
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// Dijkstra over the free space from the `sources` slots (distance = that of their centre to
+/// `point`), with connection lengths |c_j − c_i|.
+pub fn geodesic(
+    disc: &dyn Discretization,
+    space: &FreeSpace,
+    sources: &[u32],
+    point: &[f64],
+) -> Vec<f64> {
+    use std::cmp::{Ordering, Reverse};
+    use std::collections::BinaryHeap;
+    #[derive(PartialEq)]
+    struct Key(f64);
+    impl Eq for Key {}
+    impl PartialOrd for Key {
+        fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+            Some(self.cmp(o))
+        }
+    }
+    impl Ord for Key {
+        fn cmp(&self, o: &Self) -> Ordering {
+            self.0.total_cmp(&o.0)
+        }
+    }
+    let mut d = vec![f64::INFINITY; space.len()];
+    let mut heap = BinaryHeap::new();
+    let key = |x: f64| Reverse(Key(x));
+    let n = disc.dim();
+    let mut ci = vec![0.0; n];
+    let mut cj = vec![0.0; n];
+    for &a in sources {
+        disc.centre(space.neuron(a as usize), &mut ci);
+        let x = dist(&ci, point);
+        if x < d[a as usize] {
+            d[a as usize] = x;
+            heap.push((key(x), a));
+        }
+    }
+    while let Some((Reverse(Key(k)), a)) = heap.pop() {
+        let a = a as usize;
+        if k > d[a] {
+            continue; // a stale entry
+        }
+        disc.centre(space.neuron(a), &mut ci);
+        for &b in space.neighbours(a) {
+            disc.centre(space.neuron(b as usize), &mut cj);
+            let nd = d[a] + dist(&ci, &cj);
+            if nd < d[b as usize] {
+                d[b as usize] = nd;
+                heap.push((key(nd), b));
+            }
+        }
+    }
+    d
+}
+
+/// True when the straight segment from `a` to `b` enters an obstacle (checked at its end and at
+/// three interior points: steps are a fraction of a cell, so a corner cannot hide between them).
+pub fn segment_hits(obstacles: &Obstacles, a: &[f64], b: &[f64]) -> bool {
+    let mut p = vec![0.0; a.len()];
+    [0.25, 0.5, 0.75, 1.0].iter().any(|t| {
+        for k in 0..a.len() {
+            p[k] = a[k] + t * (b[k] - a[k]);
+        }
+        obstacles.contains(&p)
+    })
 }
 
 /// Euclidean distance.
@@ -490,11 +698,11 @@ pub fn drive(
         traj.times.push(t);
         traj.states.push(next.clone());
         let inside = controller.discretization().check_point("state", &next).is_ok();
-        if !inside || controller.obstacles().contains(&next) {
+        if !inside || segment_hits(controller.obstacles(), &q, &next) {
             traj.outcome = Some(Outcome::Collision);
             return Ok(traj);
         }
-        if let Some(verdict) = monitor.observe(&q, &next, dist(&next, target)) {
+        if let Some(verdict) = monitor.observe(&q, &next, tick.distance_to_go) {
             traj.outcome = Some(verdict);
             return Ok(traj);
         }

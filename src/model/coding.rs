@@ -113,9 +113,12 @@ impl CoarseCoder {
         }
     }
 
-    /// Codes `q` on the free space: the responses of active neurons, restricted to one connected
-    /// component (that of the most responsive active neuron), so that source and sink of the
-    /// external flow always balance on a component. `what` names the point in errors.
+    /// Codes `q` on the free space: the responses of the active neurons that are connected to the
+    /// most responsive active neuron *within the receptive-field support* (a flood fill over
+    /// neighbour connections inside the ball). So source and sink of the external flow always
+    /// balance on one component, and a neuron behind a thin wall, whose flow has nothing to do
+    /// with the plant's side, does not steer the plant into the wall. `what` names the point in
+    /// errors.
     pub fn code(
         &self,
         disc: &dyn Discretization,
@@ -141,12 +144,31 @@ impl CoarseCoder {
             });
         };
         let comp = space.component(best_slot);
-        for (i, s) in all {
-            if let Some(a) = space.slot(i) {
-                if space.component(a) == comp {
-                    out.slots.push(a as u32);
-                    out.activity.push(s);
+        // flood fill from the best neuron through active candidates
+        let cand: Vec<(usize, f64)> = all
+            .iter()
+            .filter_map(|&(i, s)| space.slot(i).map(|a| (a, s)))
+            .collect();
+        let mut taken = vec![false; cand.len()];
+        let pos = |a: usize| cand.iter().position(|c| c.0 == a);
+        let mut stack = vec![best_slot];
+        if let Some(p) = pos(best_slot) {
+            taken[p] = true;
+        }
+        while let Some(a) = stack.pop() {
+            for &b in space.neighbours(a) {
+                if let Some(p) = pos(b as usize) {
+                    if !taken[p] {
+                        taken[p] = true;
+                        stack.push(b as usize);
+                    }
                 }
+            }
+        }
+        for (k, &(a, s)) in cand.iter().enumerate() {
+            if taken[k] {
+                out.slots.push(a as u32);
+                out.activity.push(s);
             }
         }
         out.component = comp;

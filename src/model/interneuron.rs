@@ -32,6 +32,57 @@ pub struct InterneuronOutputs {
     pub planned: Vec<f64>,
 }
 
+/// Directions in which the plant touches the edge of free space (the wall guard).
+///
+/// The blob average of Eq. 8 mixes the gradients of neurons a few spacings away, so next to the
+/// boundary of free space it can point out of it, and nothing in the field stops a plant that has
+/// drifted to the last active neuron's edge. The guard is a contact reflex on the interneuron
+/// layer: an interneuron whose output would move the plant along a blocked direction is silenced,
+/// so the planned speed (and, through the command connections, the control) has no component
+/// into the wall. It acts only within half a spacing of an inactive neuron or the box, and works
+/// the same for prewired and learned commands.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Guard {
+    /// Blocked unit directions.
+    pub blocked: Vec<Vec<f64>>,
+}
+
+impl Guard {
+    /// The blocked axis directions at `q`: ±e_a is blocked when the point half a spacing away
+    /// along it lies outside the box or nearest to an inactive neuron.
+    pub fn at(disc: &dyn Discretization, space: &FreeSpace, q: &[f64]) -> Guard {
+        let n = disc.dim();
+        let mut blocked = Vec::new();
+        let mut p = q.to_vec();
+        for a in 0..n {
+            for sign in [-1.0, 1.0] {
+                p[a] = q[a] + sign * 0.5 * disc.spacing()[a];
+                let outside = p[a] < disc.lower()[a] || p[a] > disc.upper()[a];
+                if outside || space.slot(disc.nearest(&p)).is_none() {
+                    let mut e = vec![0.0; n];
+                    e[a] = sign;
+                    blocked.push(e);
+                }
+                p[a] = q[a];
+            }
+        }
+        Guard { blocked }
+    }
+
+    /// True when a flow on connection ci → cj moves the plant along a blocked direction.
+    pub fn blocks(&self, flow: f64, ci: &[f64], cj: &[f64]) -> bool {
+        flow != 0.0
+            && self.blocked.iter().any(|b| {
+                let along: f64 = b
+                    .iter()
+                    .zip(ci.iter().zip(cj))
+                    .map(|(b, (x, y))| b * (y - x))
+                    .sum();
+                flow * along > 1e-15
+            })
+    }
+}
+
 /// Whether interneurons pass negative flows (the paper is silent; READING-NOTES question 1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Rectification {
@@ -52,6 +103,21 @@ impl InterneuronOutputs {
         blob: &Blob,
         rect: Rectification,
     ) {
+        self.compute_guarded(disc, space, sigma, blob, rect, false, &Guard::default());
+    }
+
+    /// As [`compute`](Self::compute), with the interneurons that would push the plant along a
+    /// blocked direction of `guard` silenced.
+    pub fn compute_guarded(
+        &mut self,
+        disc: &dyn Discretization,
+        space: &FreeSpace,
+        sigma: &[f64],
+        blob: &Blob,
+        rect: Rectification,
+        normalise: bool,
+        guard: &Guard,
+    ) {
         let n = disc.dim();
         self.units.clear();
         self.planned.clear();
@@ -67,6 +133,8 @@ impl InterneuronOutputs {
             disc.centre(i, &mut ci);
             let sigma_i = sigma[a as usize];
             let weight = s / total;
+            let first = self.units.len();
+            let mut activity = 0.0;
             disc.for_each_connection(i, &mut |j, id| {
                 let Some(b) = space.slot(j) else { return };
                 disc.centre(j, &mut cj);
@@ -80,8 +148,9 @@ impl InterneuronOutputs {
                 if rect == Rectification::Rectified {
                     flow = flow.max(0.0);
                 }
-                for k in 0..n {
-                    self.planned[k] += weight * flow * (cj[k] - ci[k]);
+                activity += flow.abs() * len;
+                if guard.blocks(flow, &ci, &cj) {
+                    flow = 0.0;
                 }
                 self.units.push(Interneuron {
                     from: i as u32,
@@ -91,6 +160,17 @@ impl InterneuronOutputs {
                     weight,
                 });
             });
+            // Divisive normalisation (the paper's footnote to Eq. 15): each neuron's interneurons
+            // share one unit of output, so every blob neuron votes a direction with its coding
+            // weight, and a neighbourhood with a steep field cannot drown a shallow one.
+            let scale = if normalise && activity > 0.0 { 1.0 / activity } else { 1.0 };
+            for u in &mut self.units[first..] {
+                u.flow *= scale;
+                disc.centre(u.to as usize, &mut cj);
+                for k in 0..n {
+                    self.planned[k] += weight * u.flow * (cj[k] - ci[k]);
+                }
+            }
         }
     }
 }

@@ -481,11 +481,18 @@ impl Obstacles {
         })
     }
 
-    /// Obstacle activity of each neuron: the largest fraction of its cell covered by one obstacle
-    /// (for a grid: by its occupied cells together).
-    pub fn activity(&self, disc: &dyn Discretization) -> Vec<f64> {
+    /// Obstacle activity of each neuron: the largest fraction of its window covered by one obstacle
+    /// (for a grid: by its occupied cells together). The window is the neuron's cell widened by
+    /// `margin` spacings on every side: with a margin, neurons near an obstacle fall silent too,
+    /// which keeps the plant that far from it (the paper's "prudence").
+    pub fn activity(&self, disc: &dyn Discretization, margin: f64) -> Vec<f64> {
         let n = disc.dim();
-        let h = disc.spacing();
+        let h: Vec<f64> = disc
+            .spacing()
+            .iter()
+            .map(|x| x * (1.0 + 2.0 * margin.max(0.0)))
+            .collect();
+        let h = h.as_slice();
         let mut c = vec![0.0; n];
         (0..disc.len())
             .map(|i| {
@@ -498,9 +505,12 @@ impl Obstacles {
             .collect()
     }
 
-    /// The active (free-space) mask: obstacle activity not above `threshold`.
-    pub fn active_mask(&self, disc: &dyn Discretization, threshold: f64) -> Vec<bool> {
-        self.activity(disc).iter().map(|a| *a <= threshold).collect()
+    /// The active (free-space) mask: obstacle activity (with `margin`) not above `threshold`.
+    pub fn active_mask(&self, disc: &dyn Discretization, threshold: f64, margin: f64) -> Vec<bool> {
+        self.activity(disc, margin)
+            .iter()
+            .map(|a| *a <= threshold)
+            .collect()
     }
 
     fn coverage(&self, o: &Obstacle, c: &[f64], h: &[f64]) -> f64 {
@@ -591,7 +601,7 @@ mod tests {
         let l = Lattice::new(&[0.0, 0.0], &[3.0, 2.0], &[3, 2], false).unwrap();
         let obs = Obstacles::new(l.lower(), l.upper(), vec![Obstacle::Grid(g)]).unwrap();
         assert_eq!(
-            obs.active_mask(&l, 0.0),
+            obs.active_mask(&l, 0.0, 0.0),
             vec![true, false, true, true, true, false]
         );
         assert!(obs.contains(&[1.5, 0.5]));
@@ -654,7 +664,7 @@ mod tests {
             ],
         )
         .unwrap();
-        let m = obs.active_mask(&l, 0.0);
+        let m = obs.active_mask(&l, 0.0, 0.0);
         assert_eq!(m.iter().filter(|a| !**a).count(), 5);
         assert!(!m[l.nearest(&[0.45, 0.45])]);
         assert!(!m[l.nearest(&[0.15, 0.85])]);
