@@ -134,6 +134,16 @@ impl MapWorld {
     }
 }
 
+/// The obstacle margin for a refinement: with 3 or more neurons per cell, half a spacing keeps
+/// one-cell corridors open; with fewer it would close them, so there is none.
+pub fn margin_for(refine: usize) -> f64 {
+    if refine >= 3 {
+        0.5
+    } else {
+        0.0
+    }
+}
+
 /// Runs `scenarios` on `world` with `plant` and prewired commands; one controller reused (its
 /// solver caches per layout survive across scenarios).
 pub fn run_scenarios(
@@ -151,7 +161,7 @@ pub fn run_scenarios(
     // stay open (refine 3: the corridor's middle neuron line).
     let config = ControllerConfig {
         solver: solver.to_string(),
-        obstacle_margin: if world.refine >= 3 { 0.5 } else { 0.0 },
+        obstacle_margin: margin_for(world.refine),
         coder: crate::model::coding::CoarseCoder::new(width, crate::model::coding::DEFAULT_CUTOFF)?,
         tolerance: Some(0.5 * world.cell),
         field,
@@ -259,13 +269,12 @@ pub fn plot_results(
     results: &[ScenarioResult],
     dir: &Path,
 ) -> Result<(), crate::plot::PlotError> {
-    use crate::model::closed_loop::ControllerConfig;
     use crate::model::grid::Discretization;
     std::fs::create_dir_all(dir).map_err(|e| crate::plot::PlotError {
         path: dir.display().to_string(),
         why: e.to_string(),
     })?;
-    let margin = if world.refine >= 3 { 0.5 } else { ControllerConfig::default().obstacle_margin };
+    let margin = margin_for(world.refine);
     let mask = world.obstacles.active_mask(&world.lattice, 0.0, margin);
     let occupied: Vec<f64> = (0..world.lattice.len())
         .map(|i| {

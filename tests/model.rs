@@ -1,89 +1,412 @@
-//! The paper's claims, checked on the library (no service): reaching, field direction, learning.
+//! The paper's claims, checked on the library alone (no service): the plant reaches the target from
+//! everywhere and around obstacles, the field points at the target, learned commands match the
+//! prewired ones, the Fig. 8/9 trends, the no-path case, and every bad input gets a typed error.
 
-use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions, Outcome};
-use neuropilot::model::control::PrewiredCommands;
+use neuropilot::model::closed_loop::{
+    drive, Controller, ControllerConfig, DriveOptions, FieldMode, Outcome,
+};
+use neuropilot::model::coding::CoarseCoder;
+use neuropilot::model::control::{CommandConnections, CommandTable, PrewiredCommands};
+use neuropilot::model::freespace::FreeSpace;
 use neuropilot::model::grid::{Discretization, Lattice};
-use neuropilot::model::obstacles::{Obstacle, Obstacles};
+use neuropilot::model::learning::{
+    command_error, Babbler, CommandError, LearnConfig, Learner, Rule, Schedule,
+};
+use neuropilot::model::obstacles::{Obstacle, Obstacles, OccupancyGrid};
 use neuropilot::model::plant::{LinearPlant, Plant, RotationPlant};
+use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
+use neuropilot::model::rng::Rng;
+use neuropilot::model::ModelError;
 use std::f64::consts::FRAC_PI_2;
+use std::path::Path;
 use std::sync::Arc;
 
-fn controller(k: usize, plant: Arc<dyn Plant>, obstacles: Vec<Obstacle>) -> Controller {
-    let l: Arc<dyn Discretization> = Arc::new(Lattice::unit(2, k).unwrap());
+fn lattice(k: usize) -> Arc<Lattice> {
+    Arc::new(Lattice::unit(2, k).unwrap())
+}
+
+fn controller_with(
+    l: &Arc<Lattice>,
+    commands: Arc<dyn CommandConnections>,
+    obstacles: Vec<Obstacle>,
+    config: ControllerConfig,
+) -> Controller {
     let obs = Obstacles::new(l.lower(), l.upper(), obstacles).unwrap();
-    Controller::new(
+    Controller::new(l.clone(), obs, commands, config).unwrap()
+}
+
+fn prewired(l: &Arc<Lattice>, plant: &Arc<dyn Plant>, obstacles: Vec<Obstacle>) -> Controller {
+    controller_with(
         l,
-        obs,
-        Arc::new(PrewiredCommands::new(plant)),
+        Arc::new(PrewiredCommands::new(plant.clone())),
+        obstacles,
         ControllerConfig::default(),
     )
-    .unwrap()
+}
+
+fn plants() -> Vec<Arc<dyn Plant>> {
+    vec![
+        Arc::new(LinearPlant::paper()),
+        Arc::new(RotationPlant::new(FRAC_PI_2).unwrap()),
+    ]
+}
+
+fn angle_deg(a: &[f64], b: &[f64]) -> f64 {
+    let dot = a[0] * b[0] + a[1] * b[1];
+    let na = (a[0] * a[0] + a[1] * a[1]).sqrt();
+    let nb = (b[0] * b[0] + b[1] * b[1]).sqrt();
+    (dot / (na * nb)).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
 #[test]
-fn scratch_corner_to_corner() {
-    for plant in [
-        Arc::new(LinearPlant::paper()) as Arc<dyn Plant>,
-        Arc::new(RotationPlant::new(FRAC_PI_2).unwrap()),
-    ] {
-        let mut c = controller(20, plant.clone(), vec![]);
-        let t = drive(
-            &mut c,
-            plant.as_ref(),
-            &[0.95, 0.95],
-            &[0.05, 0.05],
-            &DriveOptions::default(),
+fn reaches_the_target_from_everywhere_in_the_free_square() {
+    let l = lattice(16);
+    for plant in plants() {
+        let mut c = prewired(&l, &plant, vec![]);
+        for target in [[0.05, 0.05], [0.5, 0.5], [0.93, 0.2]] {
+            for sx in 0..5 {
+                for sy in 0..5 {
+                    let start = [0.03 + 0.235 * sx as f64, 0.03 + 0.235 * sy as f64];
+                    if ((start[0] - target[0]).powi(2) + (start[1] - target[1]).powi(2)).sqrt()
+                        < 0.05
+                    {
+                        continue;
+                    }
+                    let t = drive(&mut c, plant.as_ref(), &start, &target, &DriveOptions::default())
+                        .unwrap();
+                    assert_eq!(
+                        t.outcome,
+                        Some(Outcome::Reached),
+                        "{} from {start:?} to {target:?}",
+                        plant.describe()
+                    );
+                    // nearly straight in the free square: no detours
+                    let straight = ((start[0] - target[0]).powi(2)
+                        + (start[1] - target[1]).powi(2))
+                    .sqrt();
+                    assert!(t.path_length() < 1.6 * straight + 0.05, "{start:?}: {}", t.path_length());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn goes_around_obstacles_and_out_of_a_u_shaped_trap() {
+    let l = lattice(24);
+    // a U open to the left, the plant inside it, the target behind it to the right: a potential
+    // field with local minima would trap it, the harmonic equilibrium has none
+    let u = vec![
+        Obstacle::Box { lower: vec![0.35, 0.25], upper: vec![0.65, 0.32] },
+        Obstacle::Box { lower: vec![0.35, 0.68], upper: vec![0.65, 0.75] },
+        Obstacle::Box { lower: vec![0.58, 0.25], upper: vec![0.65, 0.75] },
+        Obstacle::Ball { center: vec![0.2, 0.85], radius: 0.07 },
+    ];
+    for plant in plants() {
+        for field in [FieldMode::Dipole, FieldMode::Target] {
+            let config = ControllerConfig { field, ..ControllerConfig::default() };
+            let mut c = controller_with(&l, Arc::new(PrewiredCommands::new(plant.clone())), u.clone(), config);
+            let t = drive(&mut c, plant.as_ref(), &[0.5, 0.5], &[0.9, 0.5], &DriveOptions::default())
+                .unwrap();
+            assert_eq!(t.outcome, Some(Outcome::Reached), "{} {field:?}", plant.describe());
+            let obs = c.obstacles();
+            assert!(t.states.iter().all(|q| !obs.contains(q)));
+            // it had to leave the U through its opening on the left
+            assert!(t.states.iter().any(|q| q[0] < 0.35));
+        }
+    }
+}
+
+#[test]
+fn completeness_on_random_box_maps() {
+    let l = lattice(20);
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    let mut rng = Rng::new(11);
+    let mut runs = 0;
+    while runs < 8 {
+        let boxes: Vec<Obstacle> = (0..3 + rng.below(3))
+            .map(|_| {
+                let (w, h) = (rng.range(0.1, 0.3), rng.range(0.1, 0.3));
+                let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - h));
+                Obstacle::Box { lower: vec![x, y], upper: vec![x + w, y + h] }
+            })
+            .collect();
+        let mut c = prewired(&l, &plant, boxes);
+        let mut free = || loop {
+            let q = [rng.range(0.03, 0.97), rng.range(0.03, 0.97)];
+            if !c.obstacles().contains(&q) && c.free_space().slot(l.nearest(&q)).is_some() {
+                return q;
+            }
+        };
+        let (s, t) = (free(), free());
+        match drive(&mut c, plant.as_ref(), &s, &t, &DriveOptions::default()) {
+            Err(ModelError::NoPath { .. }) => continue,
+            Ok(traj) => {
+                runs += 1;
+                assert_eq!(traj.outcome, Some(Outcome::Reached), "{s:?} -> {t:?}");
+                assert!(traj.states.iter().all(|q| !c.obstacles().contains(q)));
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+}
+
+#[test]
+fn moving_ai_scenarios_are_reached_without_entering_blocked_cells() {
+    use neuropilot::model::closed_loop::FieldMode;
+    use neuropilot::scenarios::{parse_scen, run_scenarios, spread, summary, MapWorld};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/maps");
+    for name in ["room-32-32-4", "maze-32-32-2", "random-32-32-20"] {
+        let world = MapWorld::load(&dir.join(format!("{name}.map")), 3).unwrap();
+        let text = std::fs::read_to_string(dir.join(format!("{name}-random-1.scen"))).unwrap();
+        let list = spread(parse_scen(name, &text).unwrap(), 6);
+        let results = run_scenarios(
+            &world,
+            &list,
+            Arc::new(LinearPlant::paper()),
+            "auto",
+            FieldMode::Target,
+            0.6,
+            &mut |_| {},
         )
         .unwrap();
-        println!(
-            "{}: {:?} steps {} len {:.3}",
-            plant.describe(),
-            t.outcome,
-            t.steps(),
-            t.path_length()
-        );
+        for r in &results {
+            assert_eq!(r.outcome, Some(Outcome::Reached), "{name}: {:?}", r.scenario);
+            // continuous paths may cut the 8-connected optimum, but not by much, and no detours
+            assert!(r.ratio > 0.85 && r.ratio < 1.8, "{name}: ratio {}", r.ratio);
+            for q in &r.path {
+                assert!(!world.obstacles.contains(q), "{name}: {q:?} is in a blocked cell");
+            }
+        }
+        let s = summary(name, &results);
+        assert_eq!(s["collisions"], 0);
+    }
+}
+
+#[test]
+fn the_field_points_at_the_target_away_from_the_edges() {
+    // Fig. 4's claim, measured: the planned speed at points at least 3 spacings from the border,
+    // with the target in the middle of the square (so the Neumann edge effect is small there).
+    let l = lattice(24);
+    let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    let mut c = prewired(&l, &plant, vec![]);
+    let target = [0.5, 0.5];
+    let mut worst: f64 = 0.0;
+    let mut sum = 0.0;
+    let mut n = 0;
+    for k in 0..100 {
+        let q = [0.14 + 0.72 * (k % 10) as f64 / 9.0, 0.14 + 0.72 * (k / 10) as f64 / 9.0];
+        let d = ((q[0] - 0.5f64).powi(2) + (q[1] - 0.5f64).powi(2)).sqrt();
+        if d < 0.1 {
+            continue;
+        }
+        let tick = c.tick(&q, Some(&target)).unwrap();
+        let a = angle_deg(&tick.planned_velocity, &[target[0] - q[0], target[1] - q[1]]);
+        worst = worst.max(a);
+        sum += a;
+        n += 1;
+    }
+    let mean = sum / n as f64;
+    assert!(mean < 6.0, "mean angle {mean}");
+    assert!(worst < 25.0, "worst angle {worst}");
+}
+
+/// Babbles `samples` times on `plant` with the given rule on a k×k lattice.
+fn learn(k: usize, plant: &dyn Plant, samples: usize, rule: Rule, schedule: Schedule, seed: u64) -> (CommandTable, CommandError) {
+    let l = Lattice::unit(2, k).unwrap();
+    let space = FreeSpace::all(&l).unwrap();
+    let obstacles = Obstacles::none(&l);
+    let mut solver = ConjugateGradient::default();
+    let mut b = Babbler {
+        disc: &l,
+        space: &space,
+        obstacles: &obstacles,
+        coder: CoarseCoder::default(),
+        plant,
+        solver: &mut solver,
+        relax: RelaxOptions { tolerance: 1e-6, max_iterations: 10_000 },
+    };
+    let cfg = LearnConfig { rule, schedule, seed, ..LearnConfig::default() };
+    let mut learner = Learner::new(&l, plant.controls(), rule, schedule).unwrap();
+    b.babble(&mut learner, samples, &cfg, &mut Rng::new(seed), &mut |_| {}).unwrap();
+    let table = learner.commands(&l);
+    let e = command_error(&l, &space, plant, &table);
+    (table, e)
+}
+
+#[test]
+fn learned_commands_match_the_prewired_ones() {
+    let k = 12;
+    let l = lattice(k);
+    for (plant, tol_mean, tol_angle) in [
+        (Arc::new(LinearPlant::paper()) as Arc<dyn Plant>, 1e-4, 0.5),
+        (Arc::new(RotationPlant::new(FRAC_PI_2).unwrap()), 0.15, 6.0),
+    ] {
+        let (table, err) = learn(k, plant.as_ref(), 2500, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 5);
+        assert!(err.mean < tol_mean, "{}: {err:?}", plant.describe());
+        // the speed fields of learned and prewired controllers agree
+        let mut learned = controller_with(&l, Arc::new(table), vec![], ControllerConfig::default());
+        let mut wired = prewired(&l, &plant, vec![]);
+        let target = [0.05, 0.05];
+        let mut diffs = vec![];
+        let mut v1 = [0.0; 2];
+        let mut v2 = [0.0; 2];
+        for p in 0..64 {
+            let q = [0.2 + 0.6 * (p % 8) as f64 / 7.0, 0.2 + 0.6 * (p / 8) as f64 / 7.0];
+            let a = learned.tick(&q, Some(&target)).unwrap();
+            let b = wired.tick(&q, Some(&target)).unwrap();
+            plant.velocity(&q, &a.control, &mut v1);
+            plant.velocity(&q, &b.control, &mut v2);
+            diffs.push(angle_deg(&v1, &v2));
+        }
+        let mean = diffs.iter().sum::<f64>() / diffs.len() as f64;
+        assert!(mean < tol_angle, "{}: mean speed-field difference {mean} deg", plant.describe());
+        // and the learned controller drives the plant home
+        let t = drive(&mut learned, plant.as_ref(), &[0.95, 0.95], &target, &DriveOptions::default()).unwrap();
         assert_eq!(t.outcome, Some(Outcome::Reached));
     }
 }
 
 #[test]
-fn scratch_learning() {
-    use neuropilot::model::coding::CoarseCoder;
-    use neuropilot::model::control::CommandTable;
-    use neuropilot::model::freespace::FreeSpace;
-    use neuropilot::model::learning::*;
-    use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
-    use neuropilot::model::rng::Rng;
-    let l = Lattice::unit(2, 20).unwrap();
-    let space = FreeSpace::all(&l).unwrap();
-    let obs = Obstacles::none(&l);
-    for alpha in [FRAC_PI_2] {
-        let plant = RotationPlant::new(alpha).unwrap();
-        for (rule, sched) in [
-            (Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }),
-            (Rule::Regression, Schedule::Constant { alpha: 0.01 }),
-            (Rule::Gated, Schedule::RobbinsMonro { n0: 0.0 }),
-            (Rule::Printed, Schedule::Constant { alpha: 0.01 }),
-        ] {
-            let mut solver = ConjugateGradient::default();
-            let mut b = Babbler {
-                disc: &l,
-                space: &space,
-                obstacles: &obs,
-                coder: CoarseCoder::default(),
-                plant: &plant,
-                solver: &mut solver,
-                relax: RelaxOptions { tolerance: 1e-6, max_iterations: 10000 },
-            };
-            let cfg = LearnConfig { rule, schedule: sched, ..Default::default() };
-            let mut learner = Learner::new(&l, 4, rule, sched).unwrap();
-            let mut rng = Rng::new(3);
-            let t0 = std::time::Instant::now();
-            b.babble(&mut learner, 10000, &cfg, &mut rng, &mut |_| {}).unwrap();
-            let dt = t0.elapsed();
-            let cmds: CommandTable = learner.commands(&l);
-            let e = command_error(&l, &space, &plant, &cmds);
-            println!("alpha {alpha} {rule:?} {sched:?}: {e:?} in {dt:?}");
+fn the_printed_rule_shrinks_commands_and_the_gated_rules_do_not() {
+    let plant = LinearPlant::paper();
+    let (_, printed) = learn(10, &plant, 1500, Rule::Printed, Schedule::Constant { alpha: 0.01 }, 2);
+    let (_, gated) = learn(10, &plant, 1500, Rule::Gated, Schedule::RobbinsMonro { n0: 0.0 }, 2);
+    let (_, regression) = learn(10, &plant, 1500, Rule::Regression, Schedule::Constant { alpha: 0.02 }, 2);
+    // as printed, commands are pulled towards s_i I_ij u: their speed is a fraction of |g_ij|
+    assert!(printed.mean > 0.8, "{printed:?}");
+    assert!(gated.mean < 0.3 && gated.mean_angle_deg < 15.0, "{gated:?}");
+    assert!(regression.mean < 1e-3, "{regression:?}");
+}
+
+#[test]
+fn learning_curves_fall_and_error_grows_with_nonlinearity() {
+    // Fig. 8: more samples, less error; Fig. 9: after identical training the error grows with
+    // alpha_max, close to linearly.
+    let rotation = |a: f64| RotationPlant::new(a).unwrap();
+    let (_, early) = learn(10, &rotation(FRAC_PI_2), 150, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 3);
+    let (_, late) = learn(10, &rotation(FRAC_PI_2), 2000, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 3);
+    assert!(late.max < early.max && late.mean < early.mean, "{early:?} -> {late:?}");
+    let alphas = [0.0, FRAC_PI_2 / 2.0, FRAC_PI_2, 1.5 * FRAC_PI_2];
+    let errors: Vec<f64> = alphas
+        .iter()
+        .map(|a| learn(10, &rotation(*a), 1200, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 4).1.mean)
+        .collect();
+    assert!(errors.windows(2).all(|w| w[1] > w[0]), "{errors:?}");
+    let (_, slope, r2) = neuropilot::reproduce::linear_fit(&alphas, &errors);
+    assert!(slope > 0.0 && r2 > 0.95, "slope {slope} r2 {r2}");
+}
+
+#[test]
+fn no_path_is_an_error_not_a_hang() {
+    let l = lattice(16);
+    let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    let wall = vec![Obstacle::Box { lower: vec![0.45, 0.0], upper: vec![0.55, 1.0] }];
+    for field in [FieldMode::Dipole, FieldMode::Target] {
+        let config = ControllerConfig { field, ..ControllerConfig::default() };
+        let mut c = controller_with(&l, Arc::new(PrewiredCommands::new(plant.clone())), wall.clone(), config);
+        let e = c.tick(&[0.2, 0.5], Some(&[0.8, 0.5])).unwrap_err();
+        assert!(matches!(e, ModelError::NoPath { .. }), "{e}");
+        assert!(e.to_string().contains("no path"));
+    }
+}
+
+#[test]
+fn obstacles_replaced_at_run_time_are_used_from_the_next_tick() {
+    let l = lattice(16);
+    let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    let mut c = prewired(&l, &plant, vec![]);
+    assert!(c.tick(&[0.2, 0.5], Some(&[0.8, 0.5])).is_ok());
+    let wall = Obstacles::new(l.lower(), l.upper(), vec![Obstacle::Box { lower: vec![0.45, 0.0], upper: vec![0.55, 1.0] }]).unwrap();
+    c.set_obstacles(wall).unwrap();
+    assert!(matches!(c.tick(&[0.2, 0.5], None), Err(ModelError::NoPath { .. })));
+    // a gap opens: the plant must go through it (up to y ≈ 0.85)
+    let gap = Obstacles::new(
+        l.lower(),
+        l.upper(),
+        vec![Obstacle::Box { lower: vec![0.45, 0.0], upper: vec![0.55, 0.75] }],
+    )
+    .unwrap();
+    c.set_obstacles(gap).unwrap();
+    let t = drive(&mut c, plant.as_ref(), &[0.2, 0.3], &[0.8, 0.3], &DriveOptions::default()).unwrap();
+    assert_eq!(t.outcome, Some(Outcome::Reached));
+    assert!(t.states.iter().any(|q| q[1] > 0.75));
+}
+
+#[test]
+fn a_controller_without_commands_is_reported_stalled() {
+    let l = lattice(12);
+    let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    let zero = CommandTable::zeros(l.connection_ids(), 4);
+    let mut c = controller_with(&l, Arc::new(zero), vec![], ControllerConfig::default());
+    let t = drive(&mut c, plant.as_ref(), &[0.9, 0.9], &[0.1, 0.1], &DriveOptions::default()).unwrap();
+    assert_eq!(t.outcome, Some(Outcome::Stalled));
+    assert!(t.steps() < 1000, "stall noticed after {} steps", t.steps());
+}
+
+#[test]
+fn bad_input_gets_a_typed_error() {
+    let l = lattice(8);
+    let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    let ball = vec![Obstacle::Ball { center: vec![0.5, 0.5], radius: 0.15 }];
+    let mut c = prewired(&l, &plant, ball);
+    let cases: Vec<(&str, Vec<f64>, Vec<f64>)> = vec![
+        ("nan", vec![f64::NAN, 0.2], vec![0.8, 0.8]),
+        ("inf target", vec![0.2, 0.2], vec![f64::INFINITY, 0.8]),
+        ("dimension", vec![0.2, 0.2, 0.2], vec![0.8, 0.8]),
+        ("outside", vec![1.2, 0.2], vec![0.8, 0.8]),
+        ("inside obstacle", vec![0.5, 0.52], vec![0.8, 0.8]),
+        ("target inside obstacle", vec![0.2, 0.2], vec![0.5, 0.5]),
+    ];
+    for (what, s, t) in cases {
+        let e = c.tick(&s, Some(&t)).unwrap_err();
+        let ok = match what {
+            "nan" | "inf target" => matches!(e, ModelError::NotFinite { .. }),
+            "dimension" => matches!(e, ModelError::Dimension { .. }),
+            "outside" => matches!(e, ModelError::OutsideBox { .. }),
+            _ => matches!(e, ModelError::InObstacle { .. }),
+        };
+        assert!(ok, "{what}: {e}");
+    }
+    assert!(Lattice::new(&[0.0], &[1.0], &[0], false).is_err());
+    assert!(Lattice::new(&[0.0; 2], &[1.0; 2], &[1 << 20, 1 << 20], false).is_err());
+    assert!(CoarseCoder::new(-0.5, 2.0).is_err());
+    assert!(RotationPlant::new(f64::NAN).is_err());
+    let bad = ControllerConfig { obstacle_threshold: f64::NAN, ..ControllerConfig::default() };
+    let obs = Obstacles::none(l.as_ref());
+    assert!(Controller::new(l.clone(), obs, Arc::new(PrewiredCommands::new(plant)), bad).is_err());
+    let e = OccupancyGrid::parse_movingai("broken.map", "type octile\nheight 2\nwidth 2\nmap\n..\n.").unwrap_err();
+    assert!(matches!(e, ModelError::Map { .. }) && e.to_string().contains("broken.map"), "{e}");
+    assert!(OccupancyGrid::read_movingai(Path::new("/nonexistent.map")).is_err());
+    assert!(neuropilot::scenarios::parse_scen("x.scen", "version 1\n1\tm\t32\t32\t1\t2\n").is_err());
+}
+
+#[test]
+fn reproduce_quick_writes_every_figure_and_the_summary() {
+    let out = std::env::temp_dir().join(format!("neuropilot-reproduce-test-{}", std::process::id()));
+    let summary = neuropilot::reproduce::run(&out, &neuropilot::reproduce::ReproduceConfig::quick(1), false).unwrap();
+    for k in 2..=9 {
+        for ext in ["png", "csv"] {
+            let f = out.join(format!("fig{k}.{ext}"));
+            assert!(std::fs::metadata(&f).map(|m| m.len() > 100).unwrap_or(false), "{}", f.display());
         }
     }
+    let text = std::fs::read_to_string(out.join("summary.json")).unwrap();
+    let s: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(s["fig5"]["steps"], summary["fig5"]["steps"]);
+    for key in ["linear_prewired", "linear_learned", "nonlinear_prewired", "nonlinear_learned"] {
+        assert!(s["fig4"][key]["mean_angle_deg"].as_f64().unwrap() < 30.0, "{key}");
+        assert!(s["fig4"][key]["p90_angle_deg"].is_number());
+    }
+    assert!(s["fig4"]["linear_learned_vs_prewired_deg"].as_f64().unwrap() < 1.0);
+    assert!(s["fig4"]["nonlinear_learned_vs_prewired_deg"].as_f64().unwrap() < 6.0);
+    assert_eq!(s["fig5"]["reached"], true);
+    for key in ["steps", "path_length", "straight_line", "max_control_jump"] {
+        assert!(s["fig5"][key].is_number(), "{key}");
+    }
+    assert_eq!(s["fig8"]["alpha_max"].as_array().unwrap().len(), s["fig8"]["final_error"].as_array().unwrap().len());
+    assert!(s["fig9"]["linear_fit_r2"].as_f64().unwrap() > 0.9);
+    assert_eq!(s["completeness"]["collisions"], 0);
+    assert_eq!(s["completeness"]["reached"], s["completeness"]["trials"]);
+    let _ = std::fs::remove_dir_all(out);
 }

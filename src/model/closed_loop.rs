@@ -85,7 +85,9 @@ pub struct ControllerConfig {
     pub rectification: Rectification,
     /// Obstacle activity above which a neuron is inactive.
     pub obstacle_threshold: f64,
-    /// Widening of each neuron's obstacle window, in spacings (0 = its own cell).
+    /// Widening of each neuron's obstacle window, in spacings (0 = its own cell). The default,
+    /// half a spacing, silences the neurons whose centre is within one spacing of an obstacle: a
+    /// buffer of silent cells that the plant may graze without touching the obstacle.
     pub obstacle_margin: f64,
     /// Relaxation residual and budget.
     pub relax: RelaxOptions,
@@ -111,7 +113,7 @@ impl Default for ControllerConfig {
             coder: CoarseCoder::default(),
             rectification: Rectification::Signed,
             obstacle_threshold: 0.0,
-            obstacle_margin: 0.0,
+            obstacle_margin: 0.5,
             relax: RelaxOptions::default(),
             solver: "auto".into(),
             field: FieldMode::Dipole,

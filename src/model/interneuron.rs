@@ -39,17 +39,21 @@ pub struct InterneuronOutputs {
 /// drifted to the last active neuron's edge. The guard is a contact reflex on the interneuron
 /// layer: an interneuron whose output would move the plant along a blocked direction is silenced,
 /// so the planned speed (and, through the command connections, the control) has no component
-/// into the wall. It acts only within half a spacing of an inactive neuron or the box, and works
-/// the same for prewired and learned commands.
+/// into the wall. It acts only within half a spacing of an inactive neuron's cell or of the box,
+/// along the axes, and works the same for prewired and learned commands. It does not see a
+/// convex corner approached diagonally; the default obstacle margin (half a spacing of silent
+/// neurons around every obstacle) is what keeps such a plant out of the obstacle itself.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Guard {
-    /// Blocked unit directions.
+    /// Unit normals of the blocked half-spaces: a motion v is blocked when `v · b > 0`.
     pub blocked: Vec<Vec<f64>>,
 }
 
 impl Guard {
     /// The blocked axis directions at `q`: ±e_a is blocked when the point half a spacing away
-    /// along it lies outside the box or nearest to an inactive neuron.
+    /// along it lies outside the box or nearest to an inactive neuron. (Blocking the direction to
+    /// every nearby silent neuron instead was measured to stall plants in one-neuron corridors: a
+    /// slightly oblique normal silences the interneurons along the corridor too.)
     pub fn at(disc: &dyn Discretization, space: &FreeSpace, q: &[f64]) -> Guard {
         let n = disc.dim();
         let mut blocked = Vec::new();
@@ -71,15 +75,24 @@ impl Guard {
 
     /// True when a flow on connection ci → cj moves the plant along a blocked direction.
     pub fn blocks(&self, flow: f64, ci: &[f64], cj: &[f64]) -> bool {
-        flow != 0.0
-            && self.blocked.iter().any(|b| {
-                let along: f64 = b
-                    .iter()
-                    .zip(ci.iter().zip(cj))
-                    .map(|(b, (x, y))| b * (y - x))
-                    .sum();
-                flow * along > 1e-15
-            })
+        if flow == 0.0 || self.blocked.is_empty() {
+            return false;
+        }
+        let glen = ci
+            .iter()
+            .zip(cj)
+            .map(|(x, y)| (y - x).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        self.blocked.iter().any(|b| {
+            let along: f64 = b
+                .iter()
+                .zip(ci.iter().zip(cj))
+                .map(|(b, (x, y))| b * (y - x))
+                .sum();
+            // connections perpendicular to the normal (up to rounding) are never blocked
+            along.abs() > 1e-9 * glen && flow * along > 0.0
+        })
     }
 }
 
