@@ -22,6 +22,10 @@
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 
+#![warn(missing_docs)]
+// Numerical kernels index several arrays in lockstep; index loops say that more plainly.
+#![allow(clippy::needless_range_loop)]
+
 pub mod model;
 pub mod plot;
 pub mod reproduce;

@@ -5,7 +5,11 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "neuropilot", version, about = "Neural motion control and path planning (Szepesvári & Lőrincz 1998)")]
+#[command(
+    name = "neuropilot",
+    version,
+    about = "Neural motion control and path planning (Szepesvári & Lőrincz 1998)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -77,7 +81,18 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(())
         }
-        Command::Scenarios { map, scen, limit, plant, alpha_max, solver, refine, field, width, plot } => {
+        Command::Scenarios {
+            map,
+            scen,
+            limit,
+            plant,
+            alpha_max,
+            solver,
+            refine,
+            field,
+            width,
+            plot,
+        } => {
             use neuropilot::scenarios;
             let world = scenarios::MapWorld::load(&map, refine)
                 .with_context(|| format!("loading map {}", map.display()))?;
@@ -92,7 +107,9 @@ fn main() -> Result<()> {
             let list = scenarios::spread(list, limit);
             let plant: std::sync::Arc<dyn neuropilot::model::plant::Plant> = match plant.as_str() {
                 "linear" => std::sync::Arc::new(neuropilot::model::plant::LinearPlant::paper()),
-                "rotation" => std::sync::Arc::new(neuropilot::model::plant::RotationPlant::new(alpha_max)?),
+                "rotation" => {
+                    std::sync::Arc::new(neuropilot::model::plant::RotationPlant::new(alpha_max)?)
+                }
                 other => anyhow::bail!("unknown plant {other:?} (linear or rotation)"),
             };
             let field = match field.as_str() {
@@ -102,7 +119,9 @@ fn main() -> Result<()> {
             };
             let bar = indicatif::ProgressBar::new(list.len() as u64);
             let results =
-                scenarios::run_scenarios(&world, &list, plant, &solver, field, width, &mut |_| bar.inc(1))?;
+                scenarios::run_scenarios(&world, &list, plant, &solver, field, width, &mut |_| {
+                    bar.inc(1)
+                })?;
             bar.finish_and_clear();
             if let Some(dir) = plot {
                 scenarios::plot_results(&world, &results, &dir)?;

@@ -113,7 +113,10 @@ impl MapWorld {
     /// From an occupancy grid.
     pub fn from_grid(grid: OccupancyGrid, refine: usize) -> Result<Self, ModelError> {
         if !(1..=8).contains(&refine) {
-            return Err(ModelError::invalid("refine", format!("{refine} (must be 1..=8)")));
+            return Err(ModelError::invalid(
+                "refine",
+                format!("{refine} (must be 1..=8)"),
+            ));
         }
         let (w, h) = (grid.shape()[0], grid.shape()[1]);
         let s = w.max(h) as f64;
@@ -130,7 +133,10 @@ impl MapWorld {
 
     /// Centre of cell (x, y) in box units.
     pub fn cell_centre(&self, c: [usize; 2]) -> [f64; 2] {
-        [(c[0] as f64 + 0.5) * self.cell, (c[1] as f64 + 0.5) * self.cell]
+        [
+            (c[0] as f64 + 0.5) * self.cell,
+            (c[1] as f64 + 0.5) * self.cell,
+        ]
     }
 }
 
@@ -191,7 +197,11 @@ pub fn run_scenarios(
                     scenario: sc.clone(),
                     outcome: traj.outcome,
                     path_cells,
-                    ratio: if sc.optimal > 0.0 { path_cells / sc.optimal } else { 1.0 },
+                    ratio: if sc.optimal > 0.0 {
+                        path_cells / sc.optimal
+                    } else {
+                        1.0
+                    },
                     steps: traj.steps(),
                     ms_per_tick: t0.elapsed().as_secs_f64() * 1e3 / (traj.steps() + 1) as f64,
                     error: None,
@@ -247,7 +257,10 @@ pub fn summary(map: &str, results: &[ScenarioResult]) -> serde_json::Value {
         .filter(|r| r.outcome == Some(Outcome::Collision))
         .count();
     let ticks: usize = results.iter().map(|r| r.steps + 1).sum();
-    let ms: f64 = results.iter().map(|r| r.ms_per_tick * (r.steps + 1) as f64).sum();
+    let ms: f64 = results
+        .iter()
+        .map(|r| r.ms_per_tick * (r.steps + 1) as f64)
+        .sum();
     serde_json::json!({
         "map": map,
         "scenarios": results.len(),

@@ -72,8 +72,14 @@ fn reaches_the_target_from_everywhere_in_the_free_square() {
                     {
                         continue;
                     }
-                    let t = drive(&mut c, plant.as_ref(), &start, &target, &DriveOptions::default())
-                        .unwrap();
+                    let t = drive(
+                        &mut c,
+                        plant.as_ref(),
+                        &start,
+                        &target,
+                        &DriveOptions::default(),
+                    )
+                    .unwrap();
                     assert_eq!(
                         t.outcome,
                         Some(Outcome::Reached),
@@ -81,10 +87,13 @@ fn reaches_the_target_from_everywhere_in_the_free_square() {
                         plant.describe()
                     );
                     // nearly straight in the free square: no detours
-                    let straight = ((start[0] - target[0]).powi(2)
-                        + (start[1] - target[1]).powi(2))
-                    .sqrt();
-                    assert!(t.path_length() < 1.6 * straight + 0.05, "{start:?}: {}", t.path_length());
+                    let straight =
+                        ((start[0] - target[0]).powi(2) + (start[1] - target[1]).powi(2)).sqrt();
+                    assert!(
+                        t.path_length() < 1.6 * straight + 0.05,
+                        "{start:?}: {}",
+                        t.path_length()
+                    );
                 }
             }
         }
@@ -97,18 +106,49 @@ fn goes_around_obstacles_and_out_of_a_u_shaped_trap() {
     // a U open to the left, the plant inside it, the target behind it to the right: a potential
     // field with local minima would trap it, the harmonic equilibrium has none
     let u = vec![
-        Obstacle::Box { lower: vec![0.35, 0.25], upper: vec![0.65, 0.32] },
-        Obstacle::Box { lower: vec![0.35, 0.68], upper: vec![0.65, 0.75] },
-        Obstacle::Box { lower: vec![0.58, 0.25], upper: vec![0.65, 0.75] },
-        Obstacle::Ball { center: vec![0.2, 0.85], radius: 0.07 },
+        Obstacle::Box {
+            lower: vec![0.35, 0.25],
+            upper: vec![0.65, 0.32],
+        },
+        Obstacle::Box {
+            lower: vec![0.35, 0.68],
+            upper: vec![0.65, 0.75],
+        },
+        Obstacle::Box {
+            lower: vec![0.58, 0.25],
+            upper: vec![0.65, 0.75],
+        },
+        Obstacle::Ball {
+            center: vec![0.2, 0.85],
+            radius: 0.07,
+        },
     ];
     for plant in plants() {
         for field in [FieldMode::Dipole, FieldMode::Target] {
-            let config = ControllerConfig { field, ..ControllerConfig::default() };
-            let mut c = controller_with(&l, Arc::new(PrewiredCommands::new(plant.clone())), u.clone(), config);
-            let t = drive(&mut c, plant.as_ref(), &[0.5, 0.5], &[0.9, 0.5], &DriveOptions::default())
-                .unwrap();
-            assert_eq!(t.outcome, Some(Outcome::Reached), "{} {field:?}", plant.describe());
+            let config = ControllerConfig {
+                field,
+                ..ControllerConfig::default()
+            };
+            let mut c = controller_with(
+                &l,
+                Arc::new(PrewiredCommands::new(plant.clone())),
+                u.clone(),
+                config,
+            );
+            let t = drive(
+                &mut c,
+                plant.as_ref(),
+                &[0.5, 0.5],
+                &[0.9, 0.5],
+                &DriveOptions::default(),
+            )
+            .unwrap();
+            assert_eq!(
+                t.outcome,
+                Some(Outcome::Reached),
+                "{} {field:?}",
+                plant.describe()
+            );
             let obs = c.obstacles();
             assert!(t.states.iter().all(|q| !obs.contains(q)));
             // it had to leave the U through its opening on the left
@@ -128,7 +168,10 @@ fn completeness_on_random_box_maps() {
             .map(|_| {
                 let (w, h) = (rng.range(0.1, 0.3), rng.range(0.1, 0.3));
                 let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - h));
-                Obstacle::Box { lower: vec![x, y], upper: vec![x + w, y + h] }
+                Obstacle::Box {
+                    lower: vec![x, y],
+                    upper: vec![x + w, y + h],
+                }
             })
             .collect();
         let mut c = prewired(&l, &plant, boxes);
@@ -171,11 +214,19 @@ fn moving_ai_scenarios_are_reached_without_entering_blocked_cells() {
         )
         .unwrap();
         for r in &results {
-            assert_eq!(r.outcome, Some(Outcome::Reached), "{name}: {:?}", r.scenario);
+            assert_eq!(
+                r.outcome,
+                Some(Outcome::Reached),
+                "{name}: {:?}",
+                r.scenario
+            );
             // continuous paths may cut the 8-connected optimum, but not by much, and no detours
             assert!(r.ratio > 0.85 && r.ratio < 1.8, "{name}: ratio {}", r.ratio);
             for q in &r.path {
-                assert!(!world.obstacles.contains(q), "{name}: {q:?} is in a blocked cell");
+                assert!(
+                    !world.obstacles.contains(q),
+                    "{name}: {q:?} is in a blocked cell"
+                );
             }
         }
         let s = summary(name, &results);
@@ -195,13 +246,19 @@ fn the_field_points_at_the_target_away_from_the_edges() {
     let mut sum = 0.0;
     let mut n = 0;
     for k in 0..100 {
-        let q = [0.14 + 0.72 * (k % 10) as f64 / 9.0, 0.14 + 0.72 * (k / 10) as f64 / 9.0];
+        let q = [
+            0.14 + 0.72 * (k % 10) as f64 / 9.0,
+            0.14 + 0.72 * (k / 10) as f64 / 9.0,
+        ];
         let d = ((q[0] - 0.5f64).powi(2) + (q[1] - 0.5f64).powi(2)).sqrt();
         if d < 0.1 {
             continue;
         }
         let tick = c.tick(&q, Some(&target)).unwrap();
-        let a = angle_deg(&tick.planned_velocity, &[target[0] - q[0], target[1] - q[1]]);
+        let a = angle_deg(
+            &tick.planned_velocity,
+            &[target[0] - q[0], target[1] - q[1]],
+        );
         worst = worst.max(a);
         sum += a;
         n += 1;
@@ -212,7 +269,14 @@ fn the_field_points_at_the_target_away_from_the_edges() {
 }
 
 /// Babbles `samples` times on `plant` with the given rule on a k×k lattice.
-fn learn(k: usize, plant: &dyn Plant, samples: usize, rule: Rule, schedule: Schedule, seed: u64) -> (CommandTable, CommandError) {
+fn learn(
+    k: usize,
+    plant: &dyn Plant,
+    samples: usize,
+    rule: Rule,
+    schedule: Schedule,
+    seed: u64,
+) -> (CommandTable, CommandError) {
     let l = Lattice::unit(2, k).unwrap();
     let space = FreeSpace::all(&l).unwrap();
     let obstacles = Obstacles::none(&l);
@@ -224,11 +288,26 @@ fn learn(k: usize, plant: &dyn Plant, samples: usize, rule: Rule, schedule: Sche
         coder: CoarseCoder::default(),
         plant,
         solver: &mut solver,
-        relax: RelaxOptions { tolerance: 1e-6, max_iterations: 10_000 },
+        relax: RelaxOptions {
+            tolerance: 1e-6,
+            max_iterations: 10_000,
+        },
     };
-    let cfg = LearnConfig { rule, schedule, seed, ..LearnConfig::default() };
+    let cfg = LearnConfig {
+        rule,
+        schedule,
+        seed,
+        ..LearnConfig::default()
+    };
     let mut learner = Learner::new(&l, plant.controls(), rule, schedule).unwrap();
-    b.babble(&mut learner, samples, &cfg, &mut Rng::new(seed), &mut |_| {}).unwrap();
+    b.babble(
+        &mut learner,
+        samples,
+        &cfg,
+        &mut Rng::new(seed),
+        &mut |_| {},
+    )
+    .unwrap();
     let table = learner.commands(&l);
     let e = command_error(&l, &space, plant, &table);
     (table, e)
@@ -242,7 +321,14 @@ fn learned_commands_match_the_prewired_ones() {
         (Arc::new(LinearPlant::paper()) as Arc<dyn Plant>, 1e-4, 0.5),
         (Arc::new(RotationPlant::new(FRAC_PI_2).unwrap()), 0.15, 6.0),
     ] {
-        let (table, err) = learn(k, plant.as_ref(), 2500, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 5);
+        let (table, err) = learn(
+            k,
+            plant.as_ref(),
+            2500,
+            Rule::Regression,
+            Schedule::RobbinsMonro { n0: 0.0 },
+            5,
+        );
         assert!(err.mean < tol_mean, "{}: {err:?}", plant.describe());
         // the speed fields of learned and prewired controllers agree
         let mut learned = controller_with(&l, Arc::new(table), vec![], ControllerConfig::default());
@@ -252,7 +338,10 @@ fn learned_commands_match_the_prewired_ones() {
         let mut v1 = [0.0; 2];
         let mut v2 = [0.0; 2];
         for p in 0..64 {
-            let q = [0.2 + 0.6 * (p % 8) as f64 / 7.0, 0.2 + 0.6 * (p / 8) as f64 / 7.0];
+            let q = [
+                0.2 + 0.6 * (p % 8) as f64 / 7.0,
+                0.2 + 0.6 * (p / 8) as f64 / 7.0,
+            ];
             let a = learned.tick(&q, Some(&target)).unwrap();
             let b = wired.tick(&q, Some(&target)).unwrap();
             plant.velocity(&q, &a.control, &mut v1);
@@ -260,9 +349,20 @@ fn learned_commands_match_the_prewired_ones() {
             diffs.push(angle_deg(&v1, &v2));
         }
         let mean = diffs.iter().sum::<f64>() / diffs.len() as f64;
-        assert!(mean < tol_angle, "{}: mean speed-field difference {mean} deg", plant.describe());
+        assert!(
+            mean < tol_angle,
+            "{}: mean speed-field difference {mean} deg",
+            plant.describe()
+        );
         // and the learned controller drives the plant home
-        let t = drive(&mut learned, plant.as_ref(), &[0.95, 0.95], &target, &DriveOptions::default()).unwrap();
+        let t = drive(
+            &mut learned,
+            plant.as_ref(),
+            &[0.95, 0.95],
+            &target,
+            &DriveOptions::default(),
+        )
+        .unwrap();
         assert_eq!(t.outcome, Some(Outcome::Reached));
     }
 }
@@ -270,9 +370,30 @@ fn learned_commands_match_the_prewired_ones() {
 #[test]
 fn the_printed_rule_shrinks_commands_and_the_gated_rules_do_not() {
     let plant = LinearPlant::paper();
-    let (_, printed) = learn(10, &plant, 1500, Rule::Printed, Schedule::Constant { alpha: 0.01 }, 2);
-    let (_, gated) = learn(10, &plant, 1500, Rule::Gated, Schedule::RobbinsMonro { n0: 0.0 }, 2);
-    let (_, regression) = learn(10, &plant, 1500, Rule::Regression, Schedule::Constant { alpha: 0.02 }, 2);
+    let (_, printed) = learn(
+        10,
+        &plant,
+        1500,
+        Rule::Printed,
+        Schedule::Constant { alpha: 0.01 },
+        2,
+    );
+    let (_, gated) = learn(
+        10,
+        &plant,
+        1500,
+        Rule::Gated,
+        Schedule::RobbinsMonro { n0: 0.0 },
+        2,
+    );
+    let (_, regression) = learn(
+        10,
+        &plant,
+        1500,
+        Rule::Regression,
+        Schedule::Constant { alpha: 0.02 },
+        2,
+    );
     // as printed, commands are pulled towards s_i I_ij u: their speed is a fraction of |g_ij|
     assert!(printed.mean > 0.8, "{printed:?}");
     assert!(gated.mean < 0.3 && gated.mean_angle_deg < 15.0, "{gated:?}");
@@ -284,13 +405,41 @@ fn learning_curves_fall_and_error_grows_with_nonlinearity() {
     // Fig. 8: more samples, less error; Fig. 9: after identical training the error grows with
     // alpha_max, close to linearly.
     let rotation = |a: f64| RotationPlant::new(a).unwrap();
-    let (_, early) = learn(10, &rotation(FRAC_PI_2), 150, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 3);
-    let (_, late) = learn(10, &rotation(FRAC_PI_2), 2000, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 3);
-    assert!(late.max < early.max && late.mean < early.mean, "{early:?} -> {late:?}");
+    let (_, early) = learn(
+        10,
+        &rotation(FRAC_PI_2),
+        150,
+        Rule::Regression,
+        Schedule::RobbinsMonro { n0: 0.0 },
+        3,
+    );
+    let (_, late) = learn(
+        10,
+        &rotation(FRAC_PI_2),
+        2000,
+        Rule::Regression,
+        Schedule::RobbinsMonro { n0: 0.0 },
+        3,
+    );
+    assert!(
+        late.max < early.max && late.mean < early.mean,
+        "{early:?} -> {late:?}"
+    );
     let alphas = [0.0, FRAC_PI_2 / 2.0, FRAC_PI_2, 1.5 * FRAC_PI_2];
     let errors: Vec<f64> = alphas
         .iter()
-        .map(|a| learn(10, &rotation(*a), 1200, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }, 4).1.mean)
+        .map(|a| {
+            learn(
+                10,
+                &rotation(*a),
+                1200,
+                Rule::Regression,
+                Schedule::RobbinsMonro { n0: 0.0 },
+                4,
+            )
+            .1
+            .mean
+        })
         .collect();
     assert!(errors.windows(2).all(|w| w[1] > w[0]), "{errors:?}");
     let (_, slope, r2) = neuropilot::reproduce::linear_fit(&alphas, &errors);
@@ -301,10 +450,21 @@ fn learning_curves_fall_and_error_grows_with_nonlinearity() {
 fn no_path_is_an_error_not_a_hang() {
     let l = lattice(16);
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
-    let wall = vec![Obstacle::Box { lower: vec![0.45, 0.0], upper: vec![0.55, 1.0] }];
+    let wall = vec![Obstacle::Box {
+        lower: vec![0.45, 0.0],
+        upper: vec![0.55, 1.0],
+    }];
     for field in [FieldMode::Dipole, FieldMode::Target] {
-        let config = ControllerConfig { field, ..ControllerConfig::default() };
-        let mut c = controller_with(&l, Arc::new(PrewiredCommands::new(plant.clone())), wall.clone(), config);
+        let config = ControllerConfig {
+            field,
+            ..ControllerConfig::default()
+        };
+        let mut c = controller_with(
+            &l,
+            Arc::new(PrewiredCommands::new(plant.clone())),
+            wall.clone(),
+            config,
+        );
         let e = c.tick(&[0.2, 0.5], Some(&[0.8, 0.5])).unwrap_err();
         assert!(matches!(e, ModelError::NoPath { .. }), "{e}");
         assert!(e.to_string().contains("no path"));
@@ -317,18 +477,39 @@ fn obstacles_replaced_at_run_time_are_used_from_the_next_tick() {
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
     let mut c = prewired(&l, &plant, vec![]);
     assert!(c.tick(&[0.2, 0.5], Some(&[0.8, 0.5])).is_ok());
-    let wall = Obstacles::new(l.lower(), l.upper(), vec![Obstacle::Box { lower: vec![0.45, 0.0], upper: vec![0.55, 1.0] }]).unwrap();
+    let wall = Obstacles::new(
+        l.lower(),
+        l.upper(),
+        vec![Obstacle::Box {
+            lower: vec![0.45, 0.0],
+            upper: vec![0.55, 1.0],
+        }],
+    )
+    .unwrap();
     c.set_obstacles(wall).unwrap();
-    assert!(matches!(c.tick(&[0.2, 0.5], None), Err(ModelError::NoPath { .. })));
+    assert!(matches!(
+        c.tick(&[0.2, 0.5], None),
+        Err(ModelError::NoPath { .. })
+    ));
     // a gap opens: the plant must go through it (up to y ≈ 0.85)
     let gap = Obstacles::new(
         l.lower(),
         l.upper(),
-        vec![Obstacle::Box { lower: vec![0.45, 0.0], upper: vec![0.55, 0.75] }],
+        vec![Obstacle::Box {
+            lower: vec![0.45, 0.0],
+            upper: vec![0.55, 0.75],
+        }],
     )
     .unwrap();
     c.set_obstacles(gap).unwrap();
-    let t = drive(&mut c, plant.as_ref(), &[0.2, 0.3], &[0.8, 0.3], &DriveOptions::default()).unwrap();
+    let t = drive(
+        &mut c,
+        plant.as_ref(),
+        &[0.2, 0.3],
+        &[0.8, 0.3],
+        &DriveOptions::default(),
+    )
+    .unwrap();
     assert_eq!(t.outcome, Some(Outcome::Reached));
     assert!(t.states.iter().any(|q| q[1] > 0.75));
 }
@@ -339,7 +520,14 @@ fn a_controller_without_commands_is_reported_stalled() {
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
     let zero = CommandTable::zeros(l.connection_ids(), 4);
     let mut c = controller_with(&l, Arc::new(zero), vec![], ControllerConfig::default());
-    let t = drive(&mut c, plant.as_ref(), &[0.9, 0.9], &[0.1, 0.1], &DriveOptions::default()).unwrap();
+    let t = drive(
+        &mut c,
+        plant.as_ref(),
+        &[0.9, 0.9],
+        &[0.1, 0.1],
+        &DriveOptions::default(),
+    )
+    .unwrap();
     assert_eq!(t.outcome, Some(Outcome::Stalled));
     assert!(t.steps() < 1000, "stall noticed after {} steps", t.steps());
 }
@@ -348,7 +536,10 @@ fn a_controller_without_commands_is_reported_stalled() {
 fn bad_input_gets_a_typed_error() {
     let l = lattice(8);
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
-    let ball = vec![Obstacle::Ball { center: vec![0.5, 0.5], radius: 0.15 }];
+    let ball = vec![Obstacle::Ball {
+        center: vec![0.5, 0.5],
+        radius: 0.15,
+    }];
     let mut c = prewired(&l, &plant, ball);
     let cases: Vec<(&str, Vec<f64>, Vec<f64>)> = vec![
         ("nan", vec![f64::NAN, 0.2], vec![0.8, 0.8]),
@@ -372,39 +563,82 @@ fn bad_input_gets_a_typed_error() {
     assert!(Lattice::new(&[0.0; 2], &[1.0; 2], &[1 << 20, 1 << 20], false).is_err());
     assert!(CoarseCoder::new(-0.5, 2.0).is_err());
     assert!(RotationPlant::new(f64::NAN).is_err());
-    let bad = ControllerConfig { obstacle_threshold: f64::NAN, ..ControllerConfig::default() };
+    let bad = ControllerConfig {
+        obstacle_threshold: f64::NAN,
+        ..ControllerConfig::default()
+    };
     let obs = Obstacles::none(l.as_ref());
     assert!(Controller::new(l.clone(), obs, Arc::new(PrewiredCommands::new(plant)), bad).is_err());
-    let e = OccupancyGrid::parse_movingai("broken.map", "type octile\nheight 2\nwidth 2\nmap\n..\n.").unwrap_err();
-    assert!(matches!(e, ModelError::Map { .. }) && e.to_string().contains("broken.map"), "{e}");
+    let e =
+        OccupancyGrid::parse_movingai("broken.map", "type octile\nheight 2\nwidth 2\nmap\n..\n.")
+            .unwrap_err();
+    assert!(
+        matches!(e, ModelError::Map { .. }) && e.to_string().contains("broken.map"),
+        "{e}"
+    );
     assert!(OccupancyGrid::read_movingai(Path::new("/nonexistent.map")).is_err());
-    assert!(neuropilot::scenarios::parse_scen("x.scen", "version 1\n1\tm\t32\t32\t1\t2\n").is_err());
+    assert!(
+        neuropilot::scenarios::parse_scen("x.scen", "version 1\n1\tm\t32\t32\t1\t2\n").is_err()
+    );
 }
 
 #[test]
 fn reproduce_quick_writes_every_figure_and_the_summary() {
-    let out = std::env::temp_dir().join(format!("neuropilot-reproduce-test-{}", std::process::id()));
-    let summary = neuropilot::reproduce::run(&out, &neuropilot::reproduce::ReproduceConfig::quick(1), false).unwrap();
+    let out =
+        std::env::temp_dir().join(format!("neuropilot-reproduce-test-{}", std::process::id()));
+    let summary = neuropilot::reproduce::run(
+        &out,
+        &neuropilot::reproduce::ReproduceConfig::quick(1),
+        false,
+    )
+    .unwrap();
     for k in 2..=9 {
         for ext in ["png", "csv"] {
             let f = out.join(format!("fig{k}.{ext}"));
-            assert!(std::fs::metadata(&f).map(|m| m.len() > 100).unwrap_or(false), "{}", f.display());
+            assert!(
+                std::fs::metadata(&f)
+                    .map(|m| m.len() > 100)
+                    .unwrap_or(false),
+                "{}",
+                f.display()
+            );
         }
     }
     let text = std::fs::read_to_string(out.join("summary.json")).unwrap();
     let s: serde_json::Value = serde_json::from_str(&text).unwrap();
     assert_eq!(s["fig5"]["steps"], summary["fig5"]["steps"]);
-    for key in ["linear_prewired", "linear_learned", "nonlinear_prewired", "nonlinear_learned"] {
-        assert!(s["fig4"][key]["mean_angle_deg"].as_f64().unwrap() < 30.0, "{key}");
+    for key in [
+        "linear_prewired",
+        "linear_learned",
+        "nonlinear_prewired",
+        "nonlinear_learned",
+    ] {
+        assert!(
+            s["fig4"][key]["mean_angle_deg"].as_f64().unwrap() < 30.0,
+            "{key}"
+        );
         assert!(s["fig4"][key]["p90_angle_deg"].is_number());
     }
-    assert!(s["fig4"]["linear_learned_vs_prewired_deg"].as_f64().unwrap() < 1.0);
-    assert!(s["fig4"]["nonlinear_learned_vs_prewired_deg"].as_f64().unwrap() < 6.0);
+    assert!(
+        s["fig4"]["linear_learned_vs_prewired_deg"]
+            .as_f64()
+            .unwrap()
+            < 1.0
+    );
+    assert!(
+        s["fig4"]["nonlinear_learned_vs_prewired_deg"]
+            .as_f64()
+            .unwrap()
+            < 6.0
+    );
     assert_eq!(s["fig5"]["reached"], true);
     for key in ["steps", "path_length", "straight_line", "max_control_jump"] {
         assert!(s["fig5"][key].is_number(), "{key}");
     }
-    assert_eq!(s["fig8"]["alpha_max"].as_array().unwrap().len(), s["fig8"]["final_error"].as_array().unwrap().len());
+    assert_eq!(
+        s["fig8"]["alpha_max"].as_array().unwrap().len(),
+        s["fig8"]["final_error"].as_array().unwrap().len()
+    );
     assert!(s["fig9"]["linear_fit_r2"].as_f64().unwrap() > 0.9);
     assert_eq!(s["completeness"]["collisions"], 0);
     assert_eq!(s["completeness"]["reached"], s["completeness"]["trials"]);

@@ -14,7 +14,7 @@ use super::error::{check_vector, ModelError};
 use super::field::{equilibrium, ExternalFlow};
 use super::freespace::FreeSpace;
 use super::grid::Discretization;
-use super::interneuron::{Guard, InterneuronOutputs, Rectification};
+use super::interneuron::{Guard, InterneuronOutputs, ReadSettings, Rectification};
 use super::obstacles::Obstacles;
 use super::plant::{rk4_step, Plant};
 use super::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
@@ -181,7 +181,9 @@ impl Controller {
         commands: Arc<dyn CommandConnections>,
         config: ControllerConfig,
     ) -> Result<Self, ModelError> {
-        if !(config.obstacle_threshold.is_finite() && (0.0..1.0).contains(&config.obstacle_threshold)) {
+        if !(config.obstacle_threshold.is_finite()
+            && (0.0..1.0).contains(&config.obstacle_threshold))
+        {
             return Err(ModelError::invalid(
                 "obstacle threshold",
                 format!("{} (must be in [0, 1))", config.obstacle_threshold),
@@ -193,7 +195,11 @@ impl Controller {
                 format!("{} (must be in [0, 8] spacings)", config.obstacle_margin),
             ));
         }
-        let mask = obstacles.active_mask(disc.as_ref(), config.obstacle_threshold, config.obstacle_margin);
+        let mask = obstacles.active_mask(
+            disc.as_ref(),
+            config.obstacle_threshold,
+            config.obstacle_margin,
+        );
         let space = Arc::new(FreeSpace::new(disc.as_ref(), &mask)?);
         let solver = solver_by_name(&config.solver, &space, disc.dim())?;
         let h_min = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
@@ -203,13 +209,17 @@ impl Controller {
             slow_radius: 2.0 * h_max,
             min_fraction: 0.1,
         });
-        if !(speed.speed.is_finite() && speed.speed > 0.0)
-            || !(speed.slow_radius.is_finite() && speed.slow_radius > 0.0)
-            || !(speed.min_fraction > 0.0 && speed.min_fraction <= 1.0)
-        {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        let valid = positive(speed.speed)
+            && positive(speed.slow_radius)
+            && speed.min_fraction > 0.0
+            && speed.min_fraction <= 1.0;
+        if !valid {
             return Err(ModelError::invalid(
                 "speed profile",
-                format!("{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"),
+                format!(
+                    "{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"
+                ),
             ));
         }
         let tolerance = config.tolerance.unwrap_or(0.5 * h_min);
@@ -268,7 +278,10 @@ impl Controller {
         &self.commands
     }
     /// Replaces the command connections (e.g. after learning).
-    pub fn set_commands(&mut self, commands: Arc<dyn CommandConnections>) -> Result<(), ModelError> {
+    pub fn set_commands(
+        &mut self,
+        commands: Arc<dyn CommandConnections>,
+    ) -> Result<(), ModelError> {
         if commands.controls() != self.commands.controls() {
             return Err(ModelError::WeightsMismatch(format!(
                 "{} controls, the controller has {}",
@@ -361,9 +374,12 @@ impl Controller {
                     let rhs = target_rhs(&self.space, &self.flow);
                     self.sigma.clear();
                     self.sigma.resize(self.space.len(), 0.0);
-                    let stats =
-                        self.solver
-                            .relax(&self.space, &rhs, &mut self.sigma, &self.config.relax)?;
+                    let stats = self.solver.relax(
+                        &self.space,
+                        &rhs,
+                        &mut self.sigma,
+                        &self.config.relax,
+                    )?;
                     self.target_field_ready = true;
                     self.target_stats = stats;
                 }
@@ -384,13 +400,20 @@ impl Controller {
             &self.space,
             &self.sigma,
             &self.flow.start,
-            self.config.rectification,
-            self.config.normalise_flows,
-            &guard,
+            &ReadSettings {
+                rectification: self.config.rectification,
+                normalise: self.config.normalise_flows,
+                guard: &guard,
+            },
         );
         let t2 = Instant::now();
         let mut raw = Vec::new();
-        control_vector(self.disc.as_ref(), &self.inter, self.commands.as_ref(), &mut raw);
+        control_vector(
+            self.disc.as_ref(),
+            &self.inter,
+            self.commands.as_ref(),
+            &mut raw,
+        );
         let distance = dist(state, &tgt);
         let distance_to_go = self.distance_to_go(state, &tgt);
         let dnorm = norm(&self.inter.planned);
@@ -699,7 +722,10 @@ pub fn drive(
         traj.planned.push(tick.planned_velocity);
         traj.times.push(t);
         traj.states.push(next.clone());
-        let inside = controller.discretization().check_point("state", &next).is_ok();
+        let inside = controller
+            .discretization()
+            .check_point("state", &next)
+            .is_ok();
         if !inside || segment_hits(controller.obstacles(), &q, &next) {
             traj.outcome = Some(Outcome::Collision);
             return Ok(traj);

@@ -66,7 +66,7 @@ impl CoarseCoder {
                 format!("{width} (must be in (0, 64] lattice spacings)"),
             ));
         }
-        if !(cutoff.is_finite() && cutoff >= 0.5 && cutoff <= 8.0) {
+        if !(cutoff.is_finite() && (0.5..=8.0).contains(&cutoff)) {
             return Err(ModelError::invalid(
                 "receptive field cutoff",
                 format!("{cutoff} (must be in [0.5, 8] widths)"),
@@ -220,7 +220,10 @@ mod tests {
         CoarseCoder::default()
             .code(&l, &f, "state", &[0.42], &mut b)
             .unwrap();
-        assert!(b.slots.iter().all(|a| f.component(*a as usize) == b.component));
+        assert!(b
+            .slots
+            .iter()
+            .all(|a| f.component(*a as usize) == b.component));
         assert!(b.slots.iter().all(|a| f.neuron(*a as usize) < 5));
     }
 }

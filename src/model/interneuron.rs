@@ -32,6 +32,17 @@ pub struct InterneuronOutputs {
     pub planned: Vec<f64>,
 }
 
+/// How the interneuron layer reads the flows.
+#[derive(Debug, Clone, Copy)]
+pub struct ReadSettings<'a> {
+    /// Rectification of the flows.
+    pub rectification: Rectification,
+    /// Divisive normalisation per neuron.
+    pub normalise: bool,
+    /// The wall guard.
+    pub guard: &'a Guard,
+}
+
 /// Directions in which the plant touches the edge of free space (the wall guard).
 ///
 /// The blob average of Eq. 8 mixes the gradients of neurons a few spacings away, so next to the
@@ -116,7 +127,13 @@ impl InterneuronOutputs {
         blob: &Blob,
         rect: Rectification,
     ) {
-        self.compute_guarded(disc, space, sigma, blob, rect, false, &Guard::default());
+        let guard = Guard::default();
+        let settings = ReadSettings {
+            rectification: rect,
+            normalise: false,
+            guard: &guard,
+        };
+        self.compute_guarded(disc, space, sigma, blob, &settings);
     }
 
     /// As [`compute`](Self::compute), with the interneurons that would push the plant along a
@@ -127,10 +144,9 @@ impl InterneuronOutputs {
         space: &FreeSpace,
         sigma: &[f64],
         blob: &Blob,
-        rect: Rectification,
-        normalise: bool,
-        guard: &Guard,
+        settings: &ReadSettings,
     ) {
+        let (rect, normalise, guard) = (settings.rectification, settings.normalise, settings.guard);
         let n = disc.dim();
         self.units.clear();
         self.planned.clear();
@@ -176,7 +192,11 @@ impl InterneuronOutputs {
             // Divisive normalisation (the paper's footnote to Eq. 15): each neuron's interneurons
             // share one unit of output, so every blob neuron votes a direction with its coding
             // weight, and a neighbourhood with a steep field cannot drown a shallow one.
-            let scale = if normalise && activity > 0.0 { 1.0 / activity } else { 1.0 };
+            let scale = if normalise && activity > 0.0 {
+                1.0 / activity
+            } else {
+                1.0
+            };
             for u in &mut self.units[first..] {
                 u.flow *= scale;
                 disc.centre(u.to as usize, &mut cj);

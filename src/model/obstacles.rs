@@ -232,7 +232,9 @@ impl RosMeta {
         }
         let origin = origin.ok_or_else(|| bad("missing origin".into()))?;
         if origin[2] != 0.0 {
-            return Err(bad("rotated maps (origin yaw != 0) are not supported".into()));
+            return Err(bad(
+                "rotated maps (origin yaw != 0) are not supported".into()
+            ));
         }
         Ok(RosMeta {
             image: image.ok_or_else(|| bad("missing image".into()))?,

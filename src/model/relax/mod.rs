@@ -180,7 +180,11 @@ pub(crate) mod tests {
             assert!(sa.residual <= 1e-10 && sb.residual <= 1e-10);
             let range = b.iter().cloned().fold(f64::MIN, f64::max)
                 - b.iter().cloned().fold(f64::MAX, f64::min);
-            let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            let diff = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
             assert!(diff < 1e-6 * range, "dim {dim}: diff {diff} range {range}");
             assert!(sa.iterations > 10 * sb.iterations);
         }
