@@ -714,15 +714,23 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     // --- completeness on random obstacle maps ---------------------------------------------------
     bar.set_message("completeness");
     let (comp_pre, comp_paths) = completeness(&lattice, cfg, nonlinear.as_ref(), &prewired_non)?;
-    let (comp_learned, _) = completeness(&lattice, cfg, nonlinear.as_ref(), &nonlinear_learned)?;
-    plot::panels(
-        &out.join("completeness.png"),
-        "Completeness: random maps, nonlinear plant, prewired commands",
-        2,
-        2,
-        420,
-        &comp_paths.into_iter().take(4).collect::<Vec<_>>(),
-    )?;
+    let (comp_learned, learned_paths) =
+        completeness(&lattice, cfg, nonlinear.as_ref(), &nonlinear_learned)?;
+    for (file, what, paths) in [
+        ("completeness.png", "prewired", comp_paths),
+        ("completeness_learned.png", "learned", learned_paths),
+    ] {
+        plot::panels(
+            &out.join(file),
+            &format!(
+                "Completeness: random maps, nonlinear plant, {what} commands (failures first)"
+            ),
+            2,
+            2,
+            420,
+            &failures_first(paths, 4),
+        )?;
+    }
     bar.finish_and_clear();
 
     let fig8_json = json!({
@@ -808,6 +816,16 @@ fn trajectory_figures(
         "time": traj.times.last().copied().unwrap_or(0.0),
     });
     (csv5, csv6, summary)
+}
+
+/// Up to `k` panels, those whose run did not reach the target first.
+fn failures_first(panels: Vec<Panel>, k: usize) -> Vec<Panel> {
+    let (mut bad, good): (Vec<Panel>, Vec<Panel>) = panels
+        .into_iter()
+        .partition(|p| !p.title.ends_with("Reached"));
+    bad.extend(good);
+    bad.truncate(k);
+    bad
 }
 
 /// Random box maps on which start and target are connected; drives each and counts.
