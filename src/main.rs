@@ -5,7 +5,11 @@ use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 
 #[derive(Parser)]
-#[command(name = "neuropilot", version, about = "Neural motion control and path planning (Szepesvári & Lőrincz 1998)")]
+#[command(
+    name = "neuropilot",
+    version,
+    about = "Neural motion control and path planning (Szepesvári & Lőrincz 1998)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -135,7 +135,9 @@ impl Controller {
         {
             return Err(ModelError::invalid(
                 "speed profile",
-                format!("{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"),
+                format!(
+                    "{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"
+                ),
             ));
         }
         let tolerance = config.tolerance.unwrap_or(0.5 * h_min);
@@ -187,7 +189,10 @@ impl Controller {
         &self.commands
     }
     /// Replaces the command connections (e.g. after learning).
-    pub fn set_commands(&mut self, commands: Arc<dyn CommandConnections>) -> Result<(), ModelError> {
+    pub fn set_commands(
+        &mut self,
+        commands: Arc<dyn CommandConnections>,
+    ) -> Result<(), ModelError> {
         if commands.controls() != self.commands.controls() {
             return Err(ModelError::WeightsMismatch(format!(
                 "{} controls, the controller has {}",
@@ -274,7 +279,12 @@ impl Controller {
         );
         let t2 = Instant::now();
         let mut raw = Vec::new();
-        control_vector(self.disc.as_ref(), &self.inter, self.commands.as_ref(), &mut raw);
+        control_vector(
+            self.disc.as_ref(),
+            &self.inter,
+            self.commands.as_ref(),
+            &mut raw,
+        );
         let distance = dist(state, &tgt);
         let dnorm = norm(&self.inter.planned);
         let gain = if dnorm > 0.0 {
@@ -489,7 +499,10 @@ pub fn drive(
         traj.planned.push(tick.planned_velocity);
         traj.times.push(t);
         traj.states.push(next.clone());
-        let inside = controller.discretization().check_point("state", &next).is_ok();
+        let inside = controller
+            .discretization()
+            .check_point("state", &next)
+            .is_ok();
         if !inside || controller.obstacles().contains(&next) {
             traj.outcome = Some(Outcome::Collision);
             return Ok(traj);

@@ -198,7 +198,10 @@ mod tests {
         CoarseCoder::default()
             .code(&l, &f, "state", &[0.42], &mut b)
             .unwrap();
-        assert!(b.slots.iter().all(|a| f.component(*a as usize) == b.component));
+        assert!(b
+            .slots
+            .iter()
+            .all(|a| f.component(*a as usize) == b.component));
         assert!(b.slots.iter().all(|a| f.neuron(*a as usize) < 5));
     }
 }

@@ -19,10 +19,23 @@ pub trait CommandConnections: Send + Sync {
 
     /// Adds `Σ_units coeff · u_ij` into `out` for the interneurons `units`, which all start at
     /// neuron `from` (`coeff = weight · flow`).
-    fn accumulate(&self, disc: &dyn Discretization, from: usize, units: &[Interneuron], out: &mut [f64]);
+    fn accumulate(
+        &self,
+        disc: &dyn Discretization,
+        from: usize,
+        units: &[Interneuron],
+        out: &mut [f64],
+    );
 
     /// The command vector u_ij of one connection into `out`.
-    fn command(&self, disc: &dyn Discretization, from: usize, to: usize, id: usize, out: &mut [f64]) {
+    fn command(
+        &self,
+        disc: &dyn Discretization,
+        from: usize,
+        to: usize,
+        id: usize,
+        out: &mut [f64],
+    ) {
         out.fill(0.0);
         let unit = Interneuron {
             from: from as u32,
@@ -90,7 +103,13 @@ impl CommandConnections for PrewiredCommands {
         self.plant.controls()
     }
 
-    fn accumulate(&self, disc: &dyn Discretization, from: usize, units: &[Interneuron], out: &mut [f64]) {
+    fn accumulate(
+        &self,
+        disc: &dyn Discretization,
+        from: usize,
+        units: &[Interneuron],
+        out: &mut [f64],
+    ) {
         let n = disc.dim();
         let ci = disc.centre_vec(from);
         let mut cj = vec![0.0; n];
@@ -178,7 +197,13 @@ impl CommandConnections for CommandTable {
         self.controls
     }
 
-    fn accumulate(&self, _disc: &dyn Discretization, _from: usize, units: &[Interneuron], out: &mut [f64]) {
+    fn accumulate(
+        &self,
+        _disc: &dyn Discretization,
+        _from: usize,
+        units: &[Interneuron],
+        out: &mut [f64],
+    ) {
         for u in units {
             let c = u.weight * u.flow;
             for (o, v) in out.iter_mut().zip(self.get(u.connection as usize)) {

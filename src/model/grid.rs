@@ -126,7 +126,10 @@ impl Lattice {
             if upper[a] <= lower[a] {
                 return Err(ModelError::invalid(
                     "box",
-                    format!("upper[{a}] = {} is not above lower[{a}] = {}", upper[a], lower[a]),
+                    format!(
+                        "upper[{a}] = {} is not above lower[{a}] = {}",
+                        upper[a], lower[a]
+                    ),
                 ));
             }
         }
@@ -184,11 +187,7 @@ impl Lattice {
 
     /// Neuron index of lattice coordinates.
     pub fn index(&self, coords: &[usize]) -> usize {
-        coords
-            .iter()
-            .zip(&self.strides)
-            .map(|(c, s)| c * s)
-            .sum()
+        coords.iter().zip(&self.strides).map(|(c, s)| c * s).sum()
     }
 
     /// Continuous lattice coordinate of `x` along axis `a` (neuron centres at integers).
@@ -346,7 +345,10 @@ impl GraphDiscretization {
         if dim == 0 || centres.len() % dim != 0 {
             return Err(ModelError::invalid(
                 "centres",
-                format!("{} numbers do not make centres of dimension {dim}", centres.len()),
+                format!(
+                    "{} numbers do not make centres of dimension {dim}",
+                    centres.len()
+                ),
             ));
         }
         let len = centres.len() / dim;

@@ -303,7 +303,11 @@ pub fn command_error(
                 v2 += v * v;
             }
             errs.push((e2 / g2).sqrt());
-            let cos = if v2 > 0.0 { dot / (v2 * g2).sqrt() } else { 0.0 };
+            let cos = if v2 > 0.0 {
+                dot / (v2 * g2).sqrt()
+            } else {
+                0.0
+            };
             angle_sum += cos.clamp(-1.0, 1.0).acos().to_degrees();
         });
     }
@@ -358,8 +362,17 @@ impl Babbler<'_> {
     pub fn random_movement(&self, rng: &mut Rng, cfg: &LearnConfig) -> Movement {
         let n = self.disc.dim();
         let m = self.plant.controls();
-        let h = self.disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
-        let dt = if cfg.babble_dt > 0.0 { cfg.babble_dt } else { h };
+        let h = self
+            .disc
+            .spacing()
+            .iter()
+            .cloned()
+            .fold(f64::INFINITY, f64::min);
+        let dt = if cfg.babble_dt > 0.0 {
+            cfg.babble_dt
+        } else {
+            h
+        };
         let (lo, up) = (self.disc.lower(), self.disc.upper());
         let mut after = vec![0.0; n];
         loop {

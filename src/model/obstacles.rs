@@ -232,7 +232,9 @@ impl RosMeta {
         }
         let origin = origin.ok_or_else(|| bad("missing origin".into()))?;
         if origin[2] != 0.0 {
-            return Err(bad("rotated maps (origin yaw != 0) are not supported".into()));
+            return Err(bad(
+                "rotated maps (origin yaw != 0) are not supported".into()
+            ));
         }
         Ok(RosMeta {
             image: image.ok_or_else(|| bad("missing image".into()))?,
@@ -500,7 +502,10 @@ impl Obstacles {
 
     /// The active (free-space) mask: obstacle activity not above `threshold`.
     pub fn active_mask(&self, disc: &dyn Discretization, threshold: f64) -> Vec<bool> {
-        self.activity(disc).iter().map(|a| *a <= threshold).collect()
+        self.activity(disc)
+            .iter()
+            .map(|a| *a <= threshold)
+            .collect()
     }
 
     fn coverage(&self, o: &Obstacle, c: &[f64], h: &[f64]) -> f64 {

@@ -7,9 +7,14 @@
 //! [`FreeSpace::generation`], so the same solver object should be reused tick after tick.
 
 mod cg;
+mod direct;
+mod graph;
+mod multigrid;
 mod recurrent;
 
 pub use cg::ConjugateGradient;
+pub use direct::Direct;
+pub use multigrid::{Multigrid, DEFAULT_COARSEST};
 pub use recurrent::Recurrent;
 
 use super::error::ModelError;
@@ -60,6 +65,11 @@ pub trait Relaxation: Send {
         sigma: &mut [f64],
         opts: &RelaxOptions,
     ) -> Result<SolveStats, ModelError>;
+
+    /// Heap bytes the solver holds (factor, hierarchy, work vectors), for the memory figures.
+    fn heap_bytes(&self) -> usize {
+        0
+    }
 }
 
 /// Checks lengths and that `rhs` sums to zero on every component (else there is no equilibrium:
@@ -112,7 +122,7 @@ pub fn relative_residual(space: &FreeSpace, rhs: &[f64], sigma: &[f64]) -> f64 {
 }
 
 /// The names [`solver_by_name`] knows.
-pub const SOLVER_NAMES: &[&str] = &["auto", "recurrent", "cg"];
+pub const SOLVER_NAMES: &[&str] = &["auto", "recurrent", "cg", "direct", "multigrid"];
 
 /// A solver by name; `auto` picks by the free space's size and dimension.
 pub fn solver_by_name(
@@ -124,6 +134,8 @@ pub fn solver_by_name(
         "auto" => Ok(auto_solver(space, dim)),
         "recurrent" => Ok(Box::new(Recurrent::default())),
         "cg" => Ok(Box::new(ConjugateGradient::default())),
+        "direct" => Ok(Box::new(Direct::default())),
+        "multigrid" => Ok(Box::new(Multigrid::default())),
         other => Err(ModelError::invalid(
             "solver",
             format!("unknown solver {other:?}; known: {SOLVER_NAMES:?}"),
@@ -131,9 +143,41 @@ pub fn solver_by_name(
     }
 }
 
-/// The fastest exact solver available for this size.
-pub fn auto_solver(_space: &FreeSpace, _dim: usize) -> Box<dyn Relaxation> {
-    Box::new(ConjugateGradient::default())
+/// The name of the solver [`auto_solver`] picks for `active` free-space neurons in `dim`
+/// dimensions.
+///
+/// The rule (measured on a 2-core machine, see README "Fast equilibrium"): a sparse factorization
+/// costs `O(n^{3/2})` to make and `O(n log n)` to apply on 2-D grids, `O(n²)` and `O(n^{4/3})` on
+/// 3-D grids, and its fill explodes beyond; the per-tick solve with the factor beats multigrid
+/// while the factor fits. So `direct` for 1-D and 2-D up to [`AUTO_DIRECT_2D`] active neurons,
+/// 3-D up to [`AUTO_DIRECT_3D`], and any dimension up to [`AUTO_DIRECT_SMALL`]; `multigrid`
+/// beyond.
+pub fn auto_solver_name(active: usize, dim: usize) -> &'static str {
+    let direct = match dim {
+        0..=2 => active <= AUTO_DIRECT_2D,
+        3 => active <= AUTO_DIRECT_3D,
+        _ => active <= AUTO_DIRECT_SMALL,
+    };
+    if direct {
+        "direct"
+    } else {
+        "multigrid"
+    }
+}
+
+/// Largest 1-D/2-D free space `auto` factors (about 1500² cells).
+pub const AUTO_DIRECT_2D: usize = 2_500_000;
+/// Largest 3-D free space `auto` factors (about 40³ cells).
+pub const AUTO_DIRECT_3D: usize = 64_000;
+/// Largest free space of any dimension `auto` factors.
+pub const AUTO_DIRECT_SMALL: usize = 4_000;
+
+/// The fastest exact solver for this size and dimension (see [`auto_solver_name`]).
+pub fn auto_solver(space: &FreeSpace, dim: usize) -> Box<dyn Relaxation> {
+    match auto_solver_name(space.len(), dim) {
+        "direct" => Box::new(Direct::default()),
+        _ => Box::new(Multigrid::default()),
+    }
 }
 
 #[cfg(test)]
@@ -180,10 +224,153 @@ pub(crate) mod tests {
             assert!(sa.residual <= 1e-10 && sb.residual <= 1e-10);
             let range = b.iter().cloned().fold(f64::MIN, f64::max)
                 - b.iter().cloned().fold(f64::MAX, f64::min);
-            let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            let diff = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
             assert!(diff < 1e-6 * range, "dim {dim}: diff {diff} range {range}");
             assert!(sa.iterations > 10 * sb.iterations);
         }
+    }
+
+    fn range(v: &[f64]) -> f64 {
+        v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+    }
+
+    fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    }
+
+    /// Property: on random obstacle maps in 1–6 dimensions every solver returns the same
+    /// zero-mean equilibrium as the recurrent reference, at a 1e-10 residual.
+    #[test]
+    fn all_solvers_agree_in_1_to_6_dimensions() {
+        let opts = RelaxOptions {
+            tolerance: 1e-10,
+            max_iterations: 3_000_000,
+        };
+        let cases = [(1, 60), (2, 24), (3, 9), (4, 5), (5, 4), (6, 3)];
+        for (dim, k) in cases {
+            for seed in 0..2u64 {
+                let (f, rhs) = random_problem(100 * dim as u64 + seed, dim, k);
+                let mut reference = vec![0.0; f.len()];
+                let st = Recurrent::default()
+                    .relax(&f, &rhs, &mut reference, &opts)
+                    .unwrap();
+                assert!(st.residual <= 1e-10);
+                let scale = range(&reference);
+                let mut deep = Multigrid::default();
+                deep.coarsest = 8;
+                let mut solvers: Vec<Box<dyn Relaxation>> = vec![
+                    Box::new(ConjugateGradient::default()),
+                    Box::new(Direct::default()),
+                    Box::new(Multigrid::default()),
+                ];
+                let check = |s: &mut dyn Relaxation| {
+                    let mut x = vec![0.0; f.len()];
+                    let st = s.relax(&f, &rhs, &mut x, &opts).unwrap();
+                    assert!(st.residual <= 1e-10, "{} dim {dim}: {st:?}", s.name());
+                    let true_res = relative_residual(&f, &rhs, &x);
+                    assert!(
+                        true_res <= 1e-10,
+                        "{} dim {dim}: true residual {true_res}",
+                        s.name()
+                    );
+                    let d = max_diff(&x, &reference);
+                    assert!(
+                        d < 1e-6 * scale,
+                        "{} dim {dim} seed {seed}: diff {d} range {scale}",
+                        s.name()
+                    );
+                    // zero mean per component
+                    let mut sums = vec![0.0; f.component_count()];
+                    for (a, v) in x.iter().enumerate() {
+                        sums[f.component(a)] += v;
+                    }
+                    assert!(sums
+                        .iter()
+                        .all(|s| s.abs() < 1e-9 * scale.max(1e-300) * f.len() as f64));
+                };
+                for s in solvers.iter_mut() {
+                    check(s.as_mut());
+                }
+                check(&mut deep);
+                assert!(
+                    deep.level_sizes(&f).len() > 2 || f.len() <= 8,
+                    "dim {dim}: {:?}",
+                    deep.level_sizes(&f)
+                );
+            }
+        }
+    }
+
+    /// Property: a source and a sink in different components (no path) is refused by every solver.
+    #[test]
+    fn no_path_is_refused_by_every_solver() {
+        for (seed, dim, k) in [(7, 1, 20), (8, 2, 8), (9, 3, 5), (10, 6, 3)] {
+            let (f, _) = random_problem(seed, dim, k);
+            if f.component_count() < 2 {
+                continue;
+            }
+            let a = (0..f.len()).find(|&a| f.component(a) == 0).unwrap();
+            let b = (0..f.len()).find(|&a| f.component(a) == 1).unwrap();
+            let mut rhs = vec![0.0; f.len()];
+            rhs[a] = 1.0;
+            rhs[b] = -1.0;
+            for name in SOLVER_NAMES {
+                let mut s = solver_by_name(name, &f, dim).unwrap();
+                let mut x = vec![0.0; f.len()];
+                let e = s
+                    .relax(&f, &rhs, &mut x, &RelaxOptions::default())
+                    .unwrap_err();
+                assert!(e.to_string().contains("component"), "{name}: {e}");
+            }
+        }
+    }
+
+    /// The per-layout work is redone only when the layout changes.
+    #[test]
+    fn factor_and_hierarchy_are_rebuilt_only_on_a_new_layout() {
+        let (f, rhs) = random_problem(3, 2, 30);
+        let (g, rhs2) = random_problem(4, 2, 30);
+        let opts = RelaxOptions::default();
+        let mut d = Direct::default();
+        let mut m = Multigrid::default();
+        let mut x = vec![0.0; f.len()];
+        for _ in 0..3 {
+            d.relax(&f, &rhs, &mut x, &opts).unwrap();
+            m.relax(&f, &rhs, &mut x, &opts).unwrap();
+        }
+        assert_eq!((d.factorizations(), m.setups()), (1, 1));
+        let mut y = vec![0.0; g.len()];
+        d.relax(&g, &rhs2, &mut y, &opts).unwrap();
+        m.relax(&g, &rhs2, &mut y, &opts).unwrap();
+        assert_eq!((d.factorizations(), m.setups()), (2, 2));
+        // a clone of a layout is the same layout
+        let f2 = f.clone();
+        d.relax(&f2, &rhs, &mut x, &opts).unwrap();
+        assert_eq!(d.factorizations(), 3, "a different generation is rebuilt");
+        assert!(d.heap_bytes() > 0 && m.heap_bytes() > 0);
+    }
+
+    /// A warm start from the previous tick's field saves multigrid iterations.
+    #[test]
+    fn multigrid_warm_start_helps() {
+        let (f, rhs) = random_problem(11, 2, 40);
+        let opts = RelaxOptions::default();
+        let mut m = Multigrid::default();
+        let mut x = vec![0.0; f.len()];
+        let cold = m.relax(&f, &rhs, &mut x, &opts).unwrap();
+        let mut rhs2 = rhs.clone();
+        for v in rhs2.iter_mut() {
+            *v *= 1.0 + 1e-4;
+        }
+        let warm = m.relax(&f, &rhs2, &mut x, &opts).unwrap();
+        assert!(warm.iterations < cold.iterations, "{warm:?} vs {cold:?}");
     }
 
     #[test]
@@ -196,6 +383,8 @@ pub(crate) mod tests {
         for solver in [
             &mut Recurrent::default() as &mut dyn Relaxation,
             &mut ConjugateGradient::default(),
+            &mut Direct::default(),
+            &mut Multigrid::default(),
         ] {
             let e = solver
                 .relax(&f, &rhs, &mut s, &RelaxOptions::default())

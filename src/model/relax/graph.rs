@@ -1,0 +1,144 @@
+//! Graph Laplacians the fast solvers work on: the free space itself (unit weights, nothing stored
+//! beyond its CSR adjacency) and the weighted quotient graphs of the multigrid hierarchy.
+//!
+//! A graph Laplacian is `L = D − W` with `W` the symmetric non-negative edge weights and
+//! `D = diag(Σ_j w_ij)`; it is singular with one constant null vector per connected component.
+
+use crate::model::freespace::FreeSpace;
+
+/// A symmetric graph Laplacian `D − W` in CSR form (internal to the solvers).
+pub(crate) trait Laplacian {
+    /// Number of nodes.
+    fn n(&self) -> usize;
+    /// `d_i = Σ_j w_ij`.
+    fn diag(&self, i: usize) -> f64;
+    /// `Σ_j w_ij x_j`.
+    fn offdiag_dot(&self, i: usize, x: &[f64]) -> f64;
+    /// Calls `f(j, w_ij)` for every neighbour j of i.
+    fn for_each(&self, i: usize, f: impl FnMut(usize, f64));
+    /// Number of stored off-diagonal entries.
+    fn nnz(&self) -> usize;
+}
+
+impl Laplacian for FreeSpace {
+    #[inline]
+    fn n(&self) -> usize {
+        self.len()
+    }
+    #[inline]
+    fn diag(&self, i: usize) -> f64 {
+        self.degree(i) as f64
+    }
+    #[inline]
+    fn offdiag_dot(&self, i: usize, x: &[f64]) -> f64 {
+        let mut s = 0.0;
+        for &j in self.neighbours(i) {
+            s += x[j as usize];
+        }
+        s
+    }
+    #[inline]
+    fn for_each(&self, i: usize, mut f: impl FnMut(usize, f64)) {
+        for &j in self.neighbours(i) {
+            f(j as usize, 1.0);
+        }
+    }
+    fn nnz(&self) -> usize {
+        self.connections()
+    }
+}
+
+/// A weighted graph Laplacian (weights stored as `f32`: the multigrid's quotient graphs have
+/// integer edge counts as weights, exact in `f32` up to 2^24).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct WeightedGraph {
+    pub offsets: Vec<u32>,
+    pub cols: Vec<u32>,
+    pub weights: Vec<f32>,
+    pub diag: Vec<f64>,
+}
+
+impl WeightedGraph {
+    /// Bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        4 * (self.offsets.capacity() + self.cols.capacity() + self.weights.capacity())
+            + 8 * self.diag.capacity()
+    }
+}
+
+impl Laplacian for WeightedGraph {
+    #[inline]
+    fn n(&self) -> usize {
+        self.diag.len()
+    }
+    #[inline]
+    fn diag(&self, i: usize) -> f64 {
+        self.diag[i]
+    }
+    #[inline]
+    fn offdiag_dot(&self, i: usize, x: &[f64]) -> f64 {
+        let lo = self.offsets[i] as usize;
+        let hi = self.offsets[i + 1] as usize;
+        let mut s = 0.0;
+        for (&j, &w) in self.cols[lo..hi].iter().zip(&self.weights[lo..hi]) {
+            s += w as f64 * x[j as usize];
+        }
+        s
+    }
+    #[inline]
+    fn for_each(&self, i: usize, mut f: impl FnMut(usize, f64)) {
+        let lo = self.offsets[i] as usize;
+        let hi = self.offsets[i + 1] as usize;
+        for (&j, &w) in self.cols[lo..hi].iter().zip(&self.weights[lo..hi]) {
+            f(j as usize, w as f64);
+        }
+    }
+    fn nnz(&self) -> usize {
+        self.cols.len()
+    }
+}
+
+/// Connected components of a Laplacian's graph: (label per node, number of components).
+pub(crate) fn components<A: Laplacian>(a: &A) -> (Vec<u32>, usize) {
+    let n = a.n();
+    let mut comp = vec![u32::MAX; n];
+    let mut stack = Vec::new();
+    let mut count = 0u32;
+    for s in 0..n {
+        if comp[s] != u32::MAX {
+            continue;
+        }
+        comp[s] = count;
+        stack.push(s);
+        while let Some(v) = stack.pop() {
+            a.for_each(v, |w, _| {
+                if comp[w] == u32::MAX {
+                    comp[w] = count;
+                    stack.push(w);
+                }
+            });
+        }
+        count += 1;
+    }
+    (comp, count as usize)
+}
+
+/// `y = b − A x`, returning `‖y‖₂²`.
+#[inline]
+pub(crate) fn residual<A: Laplacian>(a: &A, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+    let mut s = 0.0;
+    for i in 0..a.n() {
+        let r = b[i] - (a.diag(i) * x[i] - a.offdiag_dot(i, x));
+        y[i] = r;
+        s += r * r;
+    }
+    s
+}
+
+/// `y = A x`.
+#[inline]
+pub(crate) fn apply<A: Laplacian>(a: &A, x: &[f64], y: &mut [f64]) {
+    for (i, yi) in y.iter_mut().enumerate() {
+        *yi = a.diag(i) * x[i] - a.offdiag_dot(i, x);
+    }
+}
