@@ -29,6 +29,66 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Measurements (JSON on stdout).
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+    /// Export the numerics for other tools.
+    Export {
+        #[command(subcommand)]
+        what: ExportWhat,
+    },
+}
+
+/// A random-obstacle lattice problem (shared by `bench solve` and `export laplacian`).
+#[derive(clap::Args)]
+struct ProblemArgs {
+    /// Cells per axis, comma separated (e.g. 256,256 or 10,10,10,10,10,10).
+    #[arg(long, value_delimiter = ',', required = true)]
+    cells: Vec<usize>,
+    /// Probability that a cell is an obstacle.
+    #[arg(long, default_value_t = 0.2)]
+    obstacles: f64,
+    /// Seed of the obstacles, start and target.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+#[derive(Subcommand)]
+enum BenchWhat {
+    /// Relax the field tick after tick as the plant moves one lattice step per tick.
+    Solve {
+        #[command(flatten)]
+        problem: ProblemArgs,
+        /// Solver: auto, recurrent, cg, direct, multigrid.
+        #[arg(long, default_value = "auto")]
+        solver: String,
+        /// Ticks measured after the cold solve.
+        #[arg(long, default_value_t = 200)]
+        ticks: usize,
+        /// Relative residual ‖I − Lσ‖/‖I‖ of every solve.
+        #[arg(long, default_value_t = 1e-8)]
+        tolerance: f64,
+        /// Iteration (sweep) budget per solve.
+        #[arg(long, default_value_t = 100_000_000)]
+        max_iterations: usize,
+    },
+}
+
+#[derive(Subcommand)]
+enum ExportWhat {
+    /// Write the free-space Laplacian (MatrixMarket) and the right-hand sides (FILE.rhs.mtx).
+    Laplacian {
+        #[command(flatten)]
+        problem: ProblemArgs,
+        /// Output file (.mtx).
+        #[arg(long)]
+        out: PathBuf,
+        /// Right-hand sides to write, one per tick.
+        #[arg(long, default_value_t = 10)]
+        ticks: usize,
+    },
 }
 
 fn main() -> Result<()> {
@@ -44,6 +104,54 @@ fn main() -> Result<()> {
                 .map_err(|e| anyhow::anyhow!(e))
                 .map_err(|e| e.context(format!("reproducing into {}", out.display())))?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
+        Command::Bench {
+            what:
+                BenchWhat::Solve {
+                    problem,
+                    solver,
+                    ticks,
+                    tolerance,
+                    max_iterations,
+                },
+        } => {
+            let report = neuropilot::bench::run_solve(&neuropilot::bench::SolveBench {
+                cells: problem.cells,
+                obstacles: problem.obstacles,
+                seed: problem.seed,
+                solver,
+                ticks,
+                tolerance,
+                max_iterations,
+            })
+            .map_err(|e| anyhow::anyhow!(e))?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Command::Export {
+            what:
+                ExportWhat::Laplacian {
+                    problem,
+                    out,
+                    ticks,
+                },
+        } => {
+            let p =
+                neuropilot::bench::Problem::random(&problem.cells, problem.obstacles, problem.seed)
+                    .map_err(|e| anyhow::anyhow!(e))?;
+            let (n, nnz) = neuropilot::bench::export_laplacian(&p, ticks, &out)
+                .map_err(|e| anyhow::anyhow!(e))?;
+            println!(
+                "{}",
+                serde_json::json!({
+                    "matrix": out.display().to_string(),
+                    "rhs": neuropilot::bench::rhs_path(&out).display().to_string(),
+                    "active": n,
+                    "nnz_lower": nnz,
+                    "ticks": ticks.max(1),
+                })
+            );
             Ok(())
         }
     }

@@ -72,7 +72,11 @@ pub fn colour(t: f64) -> RGBColor {
         (0.75, (94.0, 201.0, 98.0)),
         (1.0, (253.0, 231.0, 37.0)),
     ];
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     for w in STOPS.windows(2) {
         let (t0, c0) = w[0];
         let (t1, c1) = w[1];
@@ -109,19 +113,21 @@ fn draw_panel(area: &DrawingArea<BitMapBackend, Shift>, p: &Panel) -> Result<(),
         let dx = (p.upper[0] - p.lower[0]) / h.cells[0] as f64;
         let dy = (p.upper[1] - p.lower[1]) / h.cells[1] as f64;
         chart
-            .draw_series((0..h.cells[1]).flat_map(|y| {
-                (0..h.cells[0]).map(move |x| (x, y))
-            }).map(|(x, y)| {
-                let v = h.values[y * h.cells[0] + x];
-                let c = if v.is_finite() {
-                    colour((v - lo) / span)
-                } else {
-                    RGBColor(60, 60, 60)
-                };
-                let x0 = p.lower[0] + x as f64 * dx;
-                let y0 = p.lower[1] + y as f64 * dy;
-                Rectangle::new([(x0, y0), (x0 + dx, y0 + dy)], c.filled())
-            }))
+            .draw_series(
+                (0..h.cells[1])
+                    .flat_map(|y| (0..h.cells[0]).map(move |x| (x, y)))
+                    .map(|(x, y)| {
+                        let v = h.values[y * h.cells[0] + x];
+                        let c = if v.is_finite() {
+                            colour((v - lo) / span)
+                        } else {
+                            RGBColor(60, 60, 60)
+                        };
+                        let x0 = p.lower[0] + x as f64 * dx;
+                        let y0 = p.lower[1] + y as f64 * dy;
+                        Rectangle::new([(x0, y0), (x0 + dx, y0 + dy)], c.filled())
+                    }),
+            )
             .map_err(|e| e.to_string())?;
     }
     for path in &p.paths {
@@ -274,9 +280,8 @@ pub fn line_chart(
                 .draw_series(LineSeries::new(pts, c.stroke_width(2)))
                 .map_err(err(path))?
         };
-        anno.label(s.name.clone()).legend(move |(x, y)| {
-            PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-        });
+        anno.label(s.name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
     chart
         .configure_series_labels()

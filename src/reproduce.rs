@@ -22,13 +22,17 @@
 //! - **completeness**: seeded random box-obstacle maps on which a path exists; the nonlinear plant
 //!   with prewired and with learned commands must reach the target without entering an obstacle.
 
-use crate::model::closed_loop::{dist, drive, Controller, ControllerConfig, DriveOptions, Outcome, Trajectory};
+use crate::model::closed_loop::{
+    dist, drive, Controller, ControllerConfig, DriveOptions, Outcome, Trajectory,
+};
 use crate::model::coding::CoarseCoder;
 use crate::model::control::{CommandConnections, CommandTable, PrewiredCommands};
 use crate::model::field::{equilibrium, full_field, ExternalFlow};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
-use crate::model::learning::{command_error, Babbler, CommandError, LearnConfig, Learner, Rule, Schedule};
+use crate::model::learning::{
+    command_error, Babbler, CommandError, LearnConfig, Learner, Rule, Schedule,
+};
 use crate::model::obstacles::{Obstacle, Obstacles};
 use crate::model::plant::{LinearPlant, Plant, RotationPlant};
 use crate::model::relax::{ConjugateGradient, RelaxOptions};
@@ -265,7 +269,8 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let corner_hi = [1.0 - h / 2.0, 1.0 - h / 2.0];
     let corner_lo = [h / 2.0, h / 2.0];
 
-    let total = (cfg.samples * cfg.fig8_alphas.len() + cfg.fig9_samples * (cfg.fig9_alphas.len() + 5)) as u64;
+    let total = (cfg.samples * cfg.fig8_alphas.len()
+        + cfg.fig9_samples * (cfg.fig9_alphas.len() + 5)) as u64;
     let bar = if progress {
         let b = ProgressBar::new(total);
         b.set_style(
@@ -285,15 +290,24 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         seed,
         ..LearnConfig::default()
     };
-    let fig8: Vec<(f64, Learner, Vec<(usize, CommandError)>)> = parallel_map(&cfg.fig8_alphas, |&a| {
-        let plant: Box<dyn Plant> = if a == 0.0 {
-            Box::new(LinearPlant::paper())
-        } else {
-            Box::new(RotationPlant::new(a)?)
-        };
-        let (l, c) = train(&lattice, &space, plant.as_ref(), cfg.samples, cfg.checkpoints, learn, &bar)?;
-        Ok((a, l, c))
-    })?;
+    let fig8: Vec<(f64, Learner, Vec<(usize, CommandError)>)> =
+        parallel_map(&cfg.fig8_alphas, |&a| {
+            let plant: Box<dyn Plant> = if a == 0.0 {
+                Box::new(LinearPlant::paper())
+            } else {
+                Box::new(RotationPlant::new(a)?)
+            };
+            let (l, c) = train(
+                &lattice,
+                &space,
+                plant.as_ref(),
+                cfg.samples,
+                cfg.checkpoints,
+                learn,
+                &bar,
+            )?;
+            Ok((a, l, c))
+        })?;
     let fig9: Vec<(f64, CommandError)> = parallel_map(&cfg.fig9_alphas, |&a| {
         let plant = RotationPlant::new(a)?;
         let (_, c) = train(&lattice, &space, &plant, cfg.fig9_samples, 1, learn, &bar)?;
@@ -301,15 +315,47 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     })?;
     // the rule as printed against the gated variants, identical samples, on the nonlinear plant
     let rules = [
-        ("printed_constant_0.01", Rule::Printed, Schedule::Constant { alpha: 0.01 }),
-        ("gated_constant_0.05", Rule::Gated, Schedule::Constant { alpha: 0.05 }),
-        ("gated_robbins_monro", Rule::Gated, Schedule::RobbinsMonro { n0: 0.0 }),
-        ("regression_constant_0.01", Rule::Regression, Schedule::Constant { alpha: 0.01 }),
-        ("regression_robbins_monro", Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }),
+        (
+            "printed_constant_0.01",
+            Rule::Printed,
+            Schedule::Constant { alpha: 0.01 },
+        ),
+        (
+            "gated_constant_0.05",
+            Rule::Gated,
+            Schedule::Constant { alpha: 0.05 },
+        ),
+        (
+            "gated_robbins_monro",
+            Rule::Gated,
+            Schedule::RobbinsMonro { n0: 0.0 },
+        ),
+        (
+            "regression_constant_0.01",
+            Rule::Regression,
+            Schedule::Constant { alpha: 0.01 },
+        ),
+        (
+            "regression_robbins_monro",
+            Rule::Regression,
+            Schedule::RobbinsMonro { n0: 0.0 },
+        ),
     ];
     let rule_errors = parallel_map(&rules, |(_, rule, schedule)| {
-        let c = LearnConfig { rule: *rule, schedule: *schedule, ..learn };
-        let (_, curve) = train(&lattice, &space, nonlinear.as_ref(), cfg.fig9_samples, 1, c, &bar)?;
+        let c = LearnConfig {
+            rule: *rule,
+            schedule: *schedule,
+            ..learn
+        };
+        let (_, curve) = train(
+            &lattice,
+            &space,
+            nonlinear.as_ref(),
+            cfg.fig9_samples,
+            1,
+            c,
+            &bar,
+        )?;
         Ok(curve.last().map(|x| x.1).unwrap_or_default())
     })?;
     let learned_of = |alpha: f64| -> Result<CommandTable, ModelError> {
@@ -326,7 +372,13 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let coder = CoarseCoder::default();
     let flow = ExternalFlow::build(&lattice, &space, &coder, &corner_hi, &corner_lo)?;
     let mut sigma = Vec::new();
-    let stats = equilibrium(&mut ConjugateGradient::default(), &space, &flow, &mut sigma, &relax_opts())?;
+    let stats = equilibrium(
+        &mut ConjugateGradient::default(),
+        &space,
+        &flow,
+        &mut sigma,
+        &relax_opts(),
+    )?;
     let ext = full_field(&space, &flow.rhs);
     let field = full_field(&space, &sigma);
     let mut csv2 = String::from("x,y,start_activity,target_activity,external_flow\n");
@@ -341,7 +393,11 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let mut csv3 = String::from("x,y,equilibrium\n");
     for i in 0..lattice.len() {
         let c = lattice.centre_vec(i);
-        let _ = writeln!(csv2, "{},{},{},{},{}", c[0], c[1], start_full[i], target_full[i], ext[i]);
+        let _ = writeln!(
+            csv2,
+            "{},{},{},{},{}",
+            c[0], c[1], start_full[i], target_full[i], ext[i]
+        );
         let _ = writeln!(csv3, "{},{},{}", c[0], c[1], field[i]);
     }
     write(&out.join("fig2.csv"), &csv2)?;
@@ -359,7 +415,10 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         1,
         640,
         &[Panel {
-            heat: Some(Heat { cells: [k, k], values: ext.clone() }),
+            heat: Some(Heat {
+                cells: [k, k],
+                values: ext.clone(),
+            }),
             points: vec![(corner_hi, "plant".into()), (corner_lo, "target".into())],
             ..unit_panel("external flow")
         }],
@@ -374,7 +433,10 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         1,
         640,
         &[Panel {
-            heat: Some(Heat { cells: [k, k], values: field }),
+            heat: Some(Heat {
+                cells: [k, k],
+                values: field,
+            }),
             points: vec![(corner_hi, "plant".into()), (corner_lo, "target".into())],
             ..unit_panel("equilibrium activity")
         }],
@@ -390,7 +452,8 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         })
         .collect();
     let prewired_lin: Arc<dyn CommandConnections> = Arc::new(PrewiredCommands::new(linear.clone()));
-    let prewired_non: Arc<dyn CommandConnections> = Arc::new(PrewiredCommands::new(nonlinear.clone()));
+    let prewired_non: Arc<dyn CommandConnections> =
+        Arc::new(PrewiredCommands::new(nonlinear.clone()));
     let cases: [(&str, &Arc<dyn Plant>, &Arc<dyn CommandConnections>); 4] = [
         ("linear_prewired", &linear, &prewired_lin),
         ("linear_learned", &linear, &linear_learned),
@@ -419,7 +482,12 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         fields.push((name, v));
     }
     let vs = |a: usize, b: usize| {
-        let d: Vec<f64> = fields[a].1.iter().zip(&fields[b].1).map(|(x, y)| angle(x, y)).collect();
+        let d: Vec<f64> = fields[a]
+            .1
+            .iter()
+            .zip(&fields[b].1)
+            .map(|(x, y)| angle(x, y))
+            .collect();
         mean(&d)
     };
     fig4.insert("linear_learned_vs_prewired_deg".into(), json!(vs(1, 0)));
@@ -451,12 +519,23 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         2,
         2,
         520,
-        &[fig4_panels[0].clone(), fig4_panels[1].clone(), fig4_panels[2].clone(), fig4_panels[3].clone()],
+        &[
+            fig4_panels[0].clone(),
+            fig4_panels[1].clone(),
+            fig4_panels[2].clone(),
+            fig4_panels[3].clone(),
+        ],
     )?;
 
     // --- Fig. 5 and 6: the learned controller on the nonlinear plant, corner to corner ----------
     let mut ctl = controller(&lattice, vec![], nonlinear_learned.clone())?;
-    let traj = drive(&mut ctl, nonlinear.as_ref(), &corner_hi, &corner_lo, &DriveOptions::default())?;
+    let traj = drive(
+        &mut ctl,
+        nonlinear.as_ref(),
+        &corner_hi,
+        &corner_lo,
+        &DriveOptions::default(),
+    )?;
     let (csv5, csv6, fig5) = trajectory_figures(&traj, nonlinear.as_ref(), &corner_hi, &corner_lo);
     write(&out.join("fig5.csv"), &csv5)?;
     write(&out.join("fig6.csv"), &csv6)?;
@@ -471,23 +550,48 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         vx.push(vel[0]);
         vy.push(vel[1]);
     }
-    let dist_series: Vec<(f64, f64)> = traj.states.iter().zip(&tcol).map(|(q, t)| (*t, 10.0 * dist(q, &corner_lo))).collect();
+    let dist_series: Vec<(f64, f64)> = traj
+        .states
+        .iter()
+        .zip(&tcol)
+        .map(|(q, t)| (*t, 10.0 * dist(q, &corner_lo)))
+        .collect();
     plot::line_chart(
         &out.join("fig5.png"),
         "Fig. 5: distance to go (x10) and speed vector, learned controller, nonlinear plant",
         "time (s)",
         "value",
         &[
-            Series { name: "distance to go x10".into(), points: dist_series, markers: false },
-            Series { name: "speed".into(), points: tcol.iter().zip(&speed).map(|(t, s)| (*t, s.0)).collect(), markers: false },
-            Series { name: "v1".into(), points: tcol.iter().cloned().zip(vx).collect(), markers: false },
-            Series { name: "v2".into(), points: tcol.iter().cloned().zip(vy).collect(), markers: false },
+            Series {
+                name: "distance to go x10".into(),
+                points: dist_series,
+                markers: false,
+            },
+            Series {
+                name: "speed".into(),
+                points: tcol.iter().zip(&speed).map(|(t, s)| (*t, s.0)).collect(),
+                markers: false,
+            },
+            Series {
+                name: "v1".into(),
+                points: tcol.iter().cloned().zip(vx).collect(),
+                markers: false,
+            },
+            Series {
+                name: "v2".into(),
+                points: tcol.iter().cloned().zip(vy).collect(),
+                markers: false,
+            },
         ],
     )?;
     let controls_series: Vec<Series> = (0..4)
         .map(|c| Series {
             name: format!("control neuron {}", c + 1),
-            points: tcol.iter().zip(&traj.controls).map(|(t, u)| (*t, u[c])).collect(),
+            points: tcol
+                .iter()
+                .zip(&traj.controls)
+                .map(|(t, u)| (*t, u[c]))
+                .collect(),
             markers: false,
         })
         .collect();
@@ -502,7 +606,10 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     // --- Fig. 7: speed vectors of individual learned commands -----------------------------------
     let mut csv7 = String::from("plant,from_x,from_y,to_x,to_y,vx,vy\n");
     let mut fig7_panels = Vec::new();
-    for (name, plant, cmds) in [("linear", &linear, &linear_learned), ("nonlinear", &nonlinear, &nonlinear_learned)] {
+    for (name, plant, cmds) in [
+        ("linear", &linear, &linear_learned),
+        ("nonlinear", &nonlinear, &nonlinear_learned),
+    ] {
         let mut arrows = Vec::new();
         let mut f = DMatrix::zeros(2, 4);
         let mut u = vec![0.0; 4];
@@ -516,13 +623,23 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
                     (0..4).map(|c| f[(0, c)] * u[c]).sum::<f64>(),
                     (0..4).map(|c| f[(1, c)] * u[c]).sum::<f64>(),
                 ];
-                let _ = writeln!(csv7, "{name},{},{},{},{},{},{}", ci[0], ci[1], cj[0], cj[1], v[0], v[1]);
+                let _ = writeln!(
+                    csv7,
+                    "{name},{},{},{},{},{},{}",
+                    ci[0], ci[1], cj[0], cj[1], v[0], v[1]
+                );
                 // drawn from a point a quarter of the way along the connection, at 40% length
-                let from = [ci[0] + 0.25 * (cj[0] - ci[0]), ci[1] + 0.25 * (cj[1] - ci[1])];
+                let from = [
+                    ci[0] + 0.25 * (cj[0] - ci[0]),
+                    ci[1] + 0.25 * (cj[1] - ci[1]),
+                ];
                 arrows.push((from, [0.4 * v[0], 0.4 * v[1]]));
             });
         }
-        fig7_panels.push(Panel { arrows, ..unit_panel(&format!("learned {name}")) });
+        fig7_panels.push(Panel {
+            arrows,
+            ..unit_panel(&format!("learned {name}"))
+        });
     }
     write(&out.join("fig7.csv"), &csv7)?;
     plot::panels(
@@ -535,11 +652,16 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     )?;
 
     // --- Fig. 8 and 9 ---------------------------------------------------------------------------
-    let mut csv8 = String::from("alpha_max,samples,max_error,mean_error,p90_error,mean_angle_deg\n");
+    let mut csv8 =
+        String::from("alpha_max,samples,max_error,mean_error,p90_error,mean_angle_deg\n");
     let mut series8 = Vec::new();
     for (a, _, curve) in &fig8 {
         for (s, e) in curve {
-            let _ = writeln!(csv8, "{a},{s},{},{},{},{}", e.max, e.mean, e.p90, e.mean_angle_deg);
+            let _ = writeln!(
+                csv8,
+                "{a},{s},{},{},{},{}",
+                e.max, e.mean, e.p90, e.mean_angle_deg
+            );
         }
         series8.push(Series {
             name: format!("alpha_max = {:.3}", a),
@@ -560,7 +682,11 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let (fa, fb, r2) = linear_fit(&xs, &ys);
     let mut csv9 = String::from("alpha_max,mean_error,max_error,p90_error,mean_angle_deg\n");
     for (a, e) in &fig9 {
-        let _ = writeln!(csv9, "{a},{},{},{},{}", e.mean, e.max, e.p90, e.mean_angle_deg);
+        let _ = writeln!(
+            csv9,
+            "{a},{},{},{},{}",
+            e.mean, e.max, e.p90, e.mean_angle_deg
+        );
     }
     write(&out.join("fig9.csv"), &csv9)?;
     plot::line_chart(
@@ -569,7 +695,11 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         "alpha_max (rad)",
         "mean relative deviation",
         &[
-            Series { name: "measured".into(), points: xs.iter().cloned().zip(ys.iter().cloned()).collect(), markers: true },
+            Series {
+                name: "measured".into(),
+                points: xs.iter().cloned().zip(ys.iter().cloned()).collect(),
+                markers: true,
+            },
             Series {
                 name: format!("fit {fa:.4} + {fb:.4} alpha"),
                 points: xs.iter().map(|x| (*x, fa + fb * x)).collect(),
@@ -645,7 +775,11 @@ fn trajectory_figures(
             dist(q, target)
         );
         if let Some(u) = traj.controls.get(k) {
-            let _ = writeln!(csv6, "{},{},{},{},{}", traj.times[k], u[0], u[1], u[2], u[3]);
+            let _ = writeln!(
+                csv6,
+                "{},{},{},{},{}",
+                traj.times[k], u[0], u[1], u[2], u[3]
+            );
         }
     }
     let max_jump = traj
@@ -653,7 +787,13 @@ fn trajectory_figures(
         .windows(2)
         .map(|w| dist(&w[0], &w[1]))
         .fold(0.0, f64::max);
-    let mean_control = mean(&traj.controls.iter().map(|u| u.iter().map(|x| x * x).sum::<f64>().sqrt()).collect::<Vec<_>>());
+    let mean_control = mean(
+        &traj
+            .controls
+            .iter()
+            .map(|u| u.iter().map(|x| x * x).sum::<f64>().sqrt())
+            .collect::<Vec<_>>(),
+    );
     let summary = json!({
         "reached": traj.reached(),
         "outcome": traj.outcome,
@@ -685,7 +825,10 @@ fn completeness(
             .map(|_| {
                 let (w, hgt) = (rng.range(0.08, 0.35), rng.range(0.08, 0.35));
                 let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - hgt));
-                Obstacle::Box { lower: vec![x, y], upper: vec![x + w, y + hgt] }
+                Obstacle::Box {
+                    lower: vec![x, y],
+                    upper: vec![x + w, y + hgt],
+                }
             })
             .collect();
         let mut ctl = controller(lattice, obstacles.clone(), commands.clone())?;
@@ -722,10 +865,16 @@ fn completeness(
             }
         }
         panels.push(Panel {
-            title: format!("trial {trials}: {:?}", traj.outcome.unwrap_or(Outcome::OutOfSteps)),
+            title: format!(
+                "trial {trials}: {:?}",
+                traj.outcome.unwrap_or(Outcome::OutOfSteps)
+            ),
             lower: [0.0, 0.0],
             upper: [1.0, 1.0],
-            heat: Some(Heat { cells: [lattice.cells()[0], lattice.cells()[1]], values: mask_field }),
+            heat: Some(Heat {
+                cells: [lattice.cells()[0], lattice.cells()[1]],
+                values: mask_field,
+            }),
             paths: vec![traj.states.iter().map(|q| [q[0], q[1]]).collect()],
             points: vec![(start, "S".into()), (target, "T".into())],
             arrows: vec![],
@@ -743,10 +892,14 @@ fn parallel_map<T: Sync, R: Send>(
     items: &[T],
     f: impl Fn(&T) -> Result<R, ModelError> + Sync,
 ) -> Result<Vec<R>, ModelError> {
-    let threads = std::thread::available_parallelism().map_or(2, |n| n.get()).clamp(1, 4);
+    let threads = std::thread::available_parallelism()
+        .map_or(2, |n| n.get())
+        .clamp(1, 4);
     let mut slots: Vec<Option<Result<R, ModelError>>> = (0..items.len()).map(|_| None).collect();
     std::thread::scope(|s| {
-        let chunks: Vec<_> = slots.chunks_mut(items.len().div_ceil(threads).max(1)).collect();
+        let chunks: Vec<_> = slots
+            .chunks_mut(items.len().div_ceil(threads).max(1))
+            .collect();
         let mut start = 0;
         for chunk in chunks {
             let begin = start;
@@ -759,5 +912,8 @@ fn parallel_map<T: Sync, R: Send>(
             });
         }
     });
-    slots.into_iter().map(|s| s.expect("every slot is filled")).collect()
+    slots
+        .into_iter()
+        .map(|s| s.expect("every slot is filled"))
+        .collect()
 }

@@ -73,13 +73,21 @@ fn scratch_learning() {
                 coder: CoarseCoder::default(),
                 plant: &plant,
                 solver: &mut solver,
-                relax: RelaxOptions { tolerance: 1e-6, max_iterations: 10000 },
+                relax: RelaxOptions {
+                    tolerance: 1e-6,
+                    max_iterations: 10000,
+                },
             };
-            let cfg = LearnConfig { rule, schedule: sched, ..Default::default() };
+            let cfg = LearnConfig {
+                rule,
+                schedule: sched,
+                ..Default::default()
+            };
             let mut learner = Learner::new(&l, 4, rule, sched).unwrap();
             let mut rng = Rng::new(3);
             let t0 = std::time::Instant::now();
-            b.babble(&mut learner, 10000, &cfg, &mut rng, &mut |_| {}).unwrap();
+            b.babble(&mut learner, 10000, &cfg, &mut rng, &mut |_| {})
+                .unwrap();
             let dt = t0.elapsed();
             let cmds: CommandTable = learner.commands(&l);
             let e = command_error(&l, &space, &plant, &cmds);

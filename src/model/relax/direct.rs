@@ -219,8 +219,8 @@ pub struct Direct {
 const MAX_REFINEMENTS: usize = 3;
 
 impl Direct {
-    /// Factors `space` now (otherwise the first [`relax`](Relaxation::relax) on a new layout does).
-    pub fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
+    /// Builds the per-layout work for `space` unless it is already built for its generation.
+    fn prepare_layout(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
         if self.factor.is_none() || self.generation != space.generation() {
             self.factor = None; // free the old factor before making the new one
             self.factor = Some(GroundedCholesky::new(space)?);
@@ -262,7 +262,7 @@ impl Relaxation for Direct {
                 residual: 0.0,
             });
         }
-        self.prepare(space)?;
+        self.prepare_layout(space)?;
         let factor = self.factor.as_mut().expect("prepared");
         let n = space.len();
         self.r.resize(n, 0.0);
@@ -295,6 +295,10 @@ impl Relaxation for Direct {
             }
             it += 1;
         }
+    }
+
+    fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
+        self.prepare_layout(space)
     }
 
     fn heap_bytes(&self) -> usize {

@@ -66,6 +66,13 @@ pub trait Relaxation: Send {
         opts: &RelaxOptions,
     ) -> Result<SolveStats, ModelError>;
 
+    /// Does the per-layout work (factorization, hierarchy) for `space` now, so that it can be
+    /// timed apart; otherwise the first [`relax`](Self::relax) on a new layout does it. Solvers
+    /// without such work do nothing.
+    fn prepare(&mut self, _space: &FreeSpace) -> Result<(), ModelError> {
+        Ok(())
+    }
+
     /// Heap bytes the solver holds (factor, hierarchy, work vectors), for the memory figures.
     fn heap_bytes(&self) -> usize {
         0

@@ -341,8 +341,8 @@ impl Default for Multigrid {
 }
 
 impl Multigrid {
-    /// Builds the hierarchy for `space` now (otherwise the first solve on a new layout does).
-    pub fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
+    /// Builds the per-layout work for `space` unless it is already built for its generation.
+    fn prepare_layout(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
         if self
             .hierarchy
             .as_ref()
@@ -391,7 +391,7 @@ impl Relaxation for Multigrid {
                 residual: 0.0,
             });
         }
-        self.prepare(space)?;
+        self.prepare_layout(space)?;
         let cyc = Cycle {
             sweeps: self.sweeps.max(1),
             alpha: self.over_correction,
@@ -479,6 +479,10 @@ impl Relaxation for Multigrid {
                 }
             }
         }
+    }
+
+    fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
+        self.prepare_layout(space)
     }
 
     fn heap_bytes(&self) -> usize {
