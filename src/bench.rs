@@ -175,6 +175,9 @@ pub struct SolveReport {
     pub per_tick_s: f64,
     /// 90th percentile of the per-tick solve time, seconds.
     pub p90_tick_s: f64,
+    /// CPU time over wall time during the ticks (below 1 when other processes took the core; only
+    /// when the ticks lasted long enough to measure).
+    pub cpu_share: Option<f64>,
     /// Median of the per-tick coarse-coding time (state only; the target's code is kept), seconds.
     pub code_per_tick_s: f64,
     /// Median iterations per tick.
@@ -189,6 +192,8 @@ pub struct SolveReport {
     pub peak_rss_bytes_per_neuron: Option<f64>,
     /// Plant path length in lattice steps.
     pub path_steps: usize,
+    /// The solver's own description of its per-layout structure.
+    pub solver_info: String,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -215,6 +220,15 @@ pub fn peak_rss_bytes() -> Option<usize> {
     Some(kb * 1024)
 }
 
+/// CPU time (user + system) of this process so far in seconds (Linux only; 10 ms resolution).
+pub fn cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let rest = &s[s.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
 /// Runs the benchmark.
 pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
     let problem = Problem::random(&cfg.cells, cfg.obstacles, cfg.seed)?;
@@ -239,6 +253,8 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
     let mut codes = Vec::with_capacity(cfg.ticks);
     let mut iters = Vec::with_capacity(cfg.ticks);
     let mut residual = cold.residual;
+    let cpu0 = cpu_seconds();
+    let wall0 = Instant::now();
     for k in 1..=cfg.ticks {
         let t = Instant::now();
         problem.flow_at(&coder, k, &mut flow, false)?;
@@ -249,6 +265,11 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         iters.push(st.iterations as f64);
         residual = residual.max(st.residual);
     }
+    let wall = wall0.elapsed().as_secs_f64();
+    let cpu_share = cpu0
+        .zip(cpu_seconds())
+        .map(|(a, b)| (b - a) / wall.max(1e-9))
+        .filter(|_| wall > 0.5);
     let vectors = 8 * (sigma.capacity() + flow.rhs.capacity())
         + 12 * (flow.start.slots.capacity() + flow.target.slots.capacity());
     let bytes = space.heap_bytes() + solver.heap_bytes() + vectors;
@@ -268,6 +289,7 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         ticks: cfg.ticks,
         per_tick_s: median(&mut times.clone()),
         p90_tick_s: quantile(&mut times, 0.9),
+        cpu_share,
         code_per_tick_s: median(&mut codes),
         iterations: median(&mut iters.clone()) as usize,
         max_iterations: iters.iter().cloned().fold(0.0, f64::max) as usize,
@@ -275,6 +297,7 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         bytes_per_neuron: bytes as f64 / neurons as f64,
         peak_rss_bytes_per_neuron: peak_rss_bytes().map(|b| b as f64 / neurons as f64),
         path_steps: problem.path.len() - 1,
+        solver_info: solver.describe(),
     })
 }
 

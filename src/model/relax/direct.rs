@@ -301,6 +301,10 @@ impl Relaxation for Direct {
         self.prepare_layout(space)
     }
 
+    fn describe(&self) -> String {
+        format!("Cholesky factor nnz {}", self.factor_nnz())
+    }
+
     fn heap_bytes(&self) -> usize {
         self.factor.as_ref().map_or(0, |f| f.heap_bytes())
             + 8 * (self.r.capacity() + self.d.capacity())

@@ -18,6 +18,17 @@ pub(crate) trait Laplacian {
     fn for_each(&self, i: usize, f: impl FnMut(usize, f64));
     /// Number of stored off-diagonal entries.
     fn nnz(&self) -> usize;
+    /// `Σ_{j > i} w_ij x_j`.
+    #[inline]
+    fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
+        let mut s = 0.0;
+        self.for_each(i, |j, w| {
+            if j > i {
+                s += w * x[j];
+            }
+        });
+        s
+    }
 }
 
 impl Laplacian for FreeSpace {
@@ -31,11 +42,7 @@ impl Laplacian for FreeSpace {
     }
     #[inline]
     fn offdiag_dot(&self, i: usize, x: &[f64]) -> f64 {
-        let mut s = 0.0;
-        for &j in self.neighbours(i) {
-            s += x[j as usize];
-        }
-        s
+        gather_sum(self.neighbours(i), x)
     }
     #[inline]
     fn for_each(&self, i: usize, mut f: impl FnMut(usize, f64)) {
@@ -46,6 +53,34 @@ impl Laplacian for FreeSpace {
     fn nnz(&self) -> usize {
         self.connections()
     }
+    #[inline]
+    fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
+        // lattice neighbour lists are not sorted; filter without a branch
+        let mut s = 0.0;
+        for &j in self.neighbours(i) {
+            let j = j as usize;
+            s += if j > i { x[j] } else { 0.0 };
+        }
+        s
+    }
+}
+
+/// `Σ_k x[idx[k]]` with four independent partial sums (the additions of one long chain would
+/// otherwise wait on each other).
+#[inline]
+fn gather_sum(idx: &[u32], x: &[f64]) -> f64 {
+    let (mut s0, mut s1, mut s2, mut s3) = (0.0, 0.0, 0.0, 0.0);
+    let mut chunks = idx.chunks_exact(4);
+    for c in &mut chunks {
+        s0 += x[c[0] as usize];
+        s1 += x[c[1] as usize];
+        s2 += x[c[2] as usize];
+        s3 += x[c[3] as usize];
+    }
+    for &j in chunks.remainder() {
+        s0 += x[j as usize];
+    }
+    (s0 + s1) + (s2 + s3)
 }
 
 /// A weighted graph Laplacian (weights stored as `f32`: the multigrid's quotient graphs have
@@ -79,11 +114,18 @@ impl Laplacian for WeightedGraph {
     fn offdiag_dot(&self, i: usize, x: &[f64]) -> f64 {
         let lo = self.offsets[i] as usize;
         let hi = self.offsets[i + 1] as usize;
-        let mut s = 0.0;
-        for (&j, &w) in self.cols[lo..hi].iter().zip(&self.weights[lo..hi]) {
-            s += w as f64 * x[j as usize];
+        let (cols, ws) = (&self.cols[lo..hi], &self.weights[lo..hi]);
+        let (mut s0, mut s1) = (0.0, 0.0);
+        let mut k = 0;
+        while k + 1 < cols.len() {
+            s0 += ws[k] as f64 * x[cols[k] as usize];
+            s1 += ws[k + 1] as f64 * x[cols[k + 1] as usize];
+            k += 2;
         }
-        s
+        if k < cols.len() {
+            s0 += ws[k] as f64 * x[cols[k] as usize];
+        }
+        s0 + s1
     }
     #[inline]
     fn for_each(&self, i: usize, mut f: impl FnMut(usize, f64)) {

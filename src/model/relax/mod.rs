@@ -73,6 +73,11 @@ pub trait Relaxation: Send {
         Ok(())
     }
 
+    /// A one-line description of the per-layout structure (factor size, levels), for reports.
+    fn describe(&self) -> String {
+        String::new()
+    }
+
     /// Heap bytes the solver holds (factor, hierarchy, work vectors), for the memory figures.
     fn heap_bytes(&self) -> usize {
         0

@@ -36,26 +36,38 @@ const MIN_RATIO: f64 = 1.3;
 /// Upper bound on the number of levels.
 const MAX_LEVELS: usize = 25;
 
-/// Greedy aggregation of `a`'s nodes; returns (aggregate of every node, number of aggregates).
-fn aggregate<A: Laplacian>(a: &A) -> (Vec<u32>, usize) {
+/// Greedy aggregation of `a`'s nodes over its strong connections (`w_ij ≥ θ · max_k w_ik`);
+/// returns (aggregate of every node, number of aggregates).
+fn aggregate<A: Laplacian>(a: &A, theta: f64) -> (Vec<u32>, usize) {
     let n = a.n();
     let mut agg = vec![FREE; n];
     let mut count = 0u32;
-    // phase 1: a free node all of whose neighbours are free becomes a root, with its neighbours
+    let threshold = |i: usize| {
+        let mut m = 0.0f64;
+        a.for_each(i, |_, w| m = m.max(w));
+        theta * m
+    };
+    // phase 1: a free node all of whose strong neighbours are free becomes a root, with them
     for i in 0..n {
         if agg[i] != FREE {
             continue;
         }
+        let t = threshold(i);
         let mut all_free = true;
-        a.for_each(i, |j, _| all_free &= agg[j] == FREE);
+        a.for_each(i, |j, w| all_free &= w < t || agg[j] == FREE);
         if !all_free {
             continue;
         }
         agg[i] = count;
-        a.for_each(i, |j, _| agg[j] = count);
+        a.for_each(i, |j, w| {
+            if w >= t {
+                agg[j] = count
+            }
+        });
         count += 1;
     }
-    // phase 2: every other node has an aggregated neighbour (or none at all: isolated)
+    // phase 2: every other node joins the aggregate it is most strongly tied to (a node with no
+    // aggregated neighbour at all is isolated, or weakly tied only: an aggregate of its own)
     for i in 0..n {
         if agg[i] != FREE {
             continue;
@@ -67,7 +79,7 @@ fn aggregate<A: Laplacian>(a: &A) -> (Vec<u32>, usize) {
             }
         });
         if best.0 == FREE {
-            agg[i] = count; // isolated node: an aggregate of its own
+            agg[i] = count;
             count += 1;
         } else {
             agg[i] = best.0;
@@ -176,6 +188,15 @@ struct Cycle {
     alpha: f64,
 }
 
+/// `r = U x`, the strictly upper (j > i) part of the off-diagonal weights: the residual
+/// `b − A x` after one forward Gauss–Seidel sweep from zero, at half the cost of a matvec.
+#[inline]
+fn upper_apply<A: Laplacian>(a: &A, x: &[f64], r: &mut [f64]) {
+    for (i, ri) in r.iter_mut().enumerate() {
+        *ri = a.upper_dot(i, x);
+    }
+}
+
 /// One V-cycle on `a` for `b` into `x` (x is overwritten), `r` scratch.
 #[allow(clippy::too_many_arguments)]
 fn vcycle<A: Laplacian>(
@@ -192,7 +213,11 @@ fn vcycle<A: Laplacian>(
     for _ in 0..cyc.sweeps {
         gs_forward(a, b, x);
     }
-    residual(a, b, x, r);
+    if cyc.sweeps == 1 {
+        upper_apply(a, x, r);
+    } else {
+        residual(a, b, x, r);
+    }
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
     let CoarseLevel {
         a: ca,
@@ -219,7 +244,7 @@ fn vcycle<A: Laplacian>(
 }
 
 impl Hierarchy {
-    fn build(space: &FreeSpace, coarsest: usize) -> Result<Self, ModelError> {
+    fn build(space: &FreeSpace, coarsest: usize, theta: f64) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
                 generation: space.generation(),
@@ -228,7 +253,7 @@ impl Hierarchy {
                 bottom: GroundedCholesky::new(space)?,
             });
         }
-        let (fine_agg, nc) = aggregate(space);
+        let (fine_agg, nc) = aggregate(space, theta);
         let mut coarse = vec![CoarseLevel {
             a: coarsen(space, &fine_agg, nc),
             agg: Vec::new(),
@@ -244,7 +269,7 @@ impl Hierarchy {
             if n <= coarsest || (prev_n as f64) < MIN_RATIO * n as f64 || levels >= MAX_LEVELS {
                 break;
             }
-            let (agg, nc) = aggregate(&last.a);
+            let (agg, nc) = aggregate(&last.a, theta);
             if (n as f64) < MIN_RATIO * nc as f64 {
                 break;
             }
@@ -317,6 +342,9 @@ pub struct Multigrid {
     pub over_correction: f64,
     /// Coarsening stops at or below this many nodes (the coarsest level is factored).
     pub coarsest: usize,
+    /// Strength threshold θ of aggregation: j is a strong neighbour of i when
+    /// `w_ij ≥ θ · max_k w_ik` (on the unit-weight free space every neighbour is strong).
+    pub strength: f64,
     r: Vec<f64>,
     z: Vec<f64>,
     p: Vec<f64>,
@@ -324,13 +352,21 @@ pub struct Multigrid {
     setups: usize,
 }
 
+fn env_f64(name: &str, default: f64) -> f64 {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 impl Default for Multigrid {
     fn default() -> Self {
         Multigrid {
             hierarchy: None,
-            sweeps: 1,
-            over_correction: 1.5,
+            sweeps: env_f64("NEUROPILOT_MG_SWEEPS", 1.0) as usize,
+            over_correction: env_f64("NEUROPILOT_MG_ALPHA", 1.5),
             coarsest: DEFAULT_COARSEST,
+            strength: env_f64("NEUROPILOT_MG_STRENGTH", 0.25),
             r: Vec::new(),
             z: Vec::new(),
             p: Vec::new(),
@@ -349,7 +385,7 @@ impl Multigrid {
             .is_none_or(|h| h.generation != space.generation())
         {
             self.hierarchy = None;
-            self.hierarchy = Some(Hierarchy::build(space, self.coarsest.max(1))?);
+            self.hierarchy = Some(Hierarchy::build(space, self.coarsest.max(1), self.strength)?);
             self.setups += 1;
         }
         Ok(())
@@ -485,8 +521,68 @@ impl Relaxation for Multigrid {
         self.prepare_layout(space)
     }
 
+    fn describe(&self) -> String {
+        let Some(h) = &self.hierarchy else {
+            return String::new();
+        };
+        let levels: Vec<String> = h
+            .coarse
+            .iter()
+            .map(|l| format!("{}n/{}nnz", l.a.n(), l.a.nnz()))
+            .collect();
+        format!(
+            "levels [fine, {}], bottom factor nnz {}, sweeps {}, over-correction {}",
+            levels.join(", "),
+            h.bottom.factor_nnz(),
+            self.sweeps,
+            self.over_correction
+        )
+    }
+
     fn heap_bytes(&self) -> usize {
         self.hierarchy.as_ref().map_or(0, |h| h.heap_bytes())
             + 8 * (self.r.capacity() + self.z.capacity() + self.p.capacity() + self.q.capacity())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    #[ignore = "timing probe: cargo test --release -- --ignored --nocapture"]
+    fn kernel_timing_6d() {
+        let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
+        let f = &p.space;
+        let n = f.len();
+        let x: Vec<f64> = (0..n).map(|i| (i % 7) as f64).collect();
+        let mut y = vec![0.0; n];
+        let b = y.clone();
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            apply(f, &x, &mut y);
+        }
+        eprintln!("apply {:?}", t.elapsed() / 10);
+        let mut z = x.clone();
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            gs_forward(f, &b, &mut z);
+        }
+        eprintln!("gs {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            upper_apply(f, &x, &mut y);
+        }
+        eprintln!("upper {:?}", t.elapsed() / 10);
+        let mut m = Multigrid::default();
+        m.prepare_layout(f).unwrap();
+        let h = m.hierarchy.as_mut().unwrap();
+        let mut t2 = vec![0.0; n];
+        let c = Cycle { sweeps: 1, alpha: 1.5 };
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            h.precondition(f, &x, &mut z, &mut t2, c);
+        }
+        eprintln!("vcycle {:?}", t.elapsed() / 10);
     }
 }
