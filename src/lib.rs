@@ -21,11 +21,13 @@
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
+//! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
 #![allow(clippy::needless_range_loop)]
 
+pub mod bench;
 pub mod model;
 pub mod plot;
 pub mod reproduce;
