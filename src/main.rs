@@ -25,6 +25,19 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Run a plant simulator process over shared memory (iceoryx2) until stopped.
+    Plant(neuropilot::shm::plant_process::PlantArgs),
+    /// Benchmarks, printing JSON.
+    Bench {
+        #[command(subcommand)]
+        what: BenchWhat,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchWhat {
+    /// Plant in the loop over shared memory: bridge round trip next to a raw iceoryx2 ping-pong.
+    Shm(neuropilot::shm::bench::BenchArgs),
 }
 
 fn main() -> Result<()> {
@@ -42,5 +55,9 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(())
         }
+        Command::Plant(args) => neuropilot::shm::plant_process::main(&args),
+        Command::Bench {
+            what: BenchWhat::Shm(args),
+        } => neuropilot::shm::bench::main(&args),
     }
 }

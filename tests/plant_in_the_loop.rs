@@ -1,0 +1,384 @@
+//! Plant in the loop over shared memory: the real `neuropilot plant` process on one side, the
+//! bridge and a prewired controller on the other. Service names are unique per test (pid and a
+//! counter), so the tests run in parallel. Nothing here sleeps to synchronise: every wait is on an
+//! event with a deadline.
+
+use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions, Outcome};
+use neuropilot::model::control::PrewiredCommands;
+use neuropilot::model::grid::{Discretization, Lattice};
+use neuropilot::model::obstacles::Obstacles;
+use neuropilot::model::plant::{Plant, RotationPlant};
+use neuropilot::shm::wire::{self, status, NodeLiveness};
+use neuropilot::shm::{BridgeConfig, ControllerHandler, LinkEvent, PlantLink, ShmError};
+use std::f64::consts::FRAC_PI_2;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+const START: [f64; 2] = [0.9, 0.9];
+const TARGET: [f64; 2] = [0.1, 0.1];
+const DT: f64 = 0.01;
+
+fn unique(tag: &str) -> String {
+    static N: AtomicUsize = AtomicUsize::new(0);
+    format!(
+        "test-{}-{}-{tag}",
+        std::process::id(),
+        N.fetch_add(1, Ordering::Relaxed)
+    )
+}
+
+/// A plant process, killed when dropped.
+struct PlantProc(Option<Child>);
+
+impl PlantProc {
+    fn spawn(name: &str, start: &[f64], extra: &[&str]) -> PlantProc {
+        let start = format!("{},{}", start[0], start[1]);
+        let child = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+            .args([
+                "plant", "--name", name, "--model", "rotation", "--start", &start,
+            ])
+            .args(["--dt", &DT.to_string()])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawning neuropilot plant");
+        PlantProc(Some(child))
+    }
+
+    fn kill(&mut self) {
+        if let Some(c) = self.0.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// Waits (bounded) for the process to exit and returns its JSON report.
+    fn report(mut self, within: Duration) -> serde_json::Value {
+        let child = self.0.take().unwrap();
+        let pid = child.id();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(child.wait_with_output());
+        });
+        let Ok(out) = rx.recv_timeout(within) else {
+            let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+            panic!("plant did not exit within {within:?}");
+        };
+        let out = out.unwrap();
+        assert!(out.status.success(), "plant exited with {}", out.status);
+        let text = String::from_utf8_lossy(&out.stdout);
+        serde_json::from_str(text.trim()).unwrap_or_else(|e| panic!("report {text:?}: {e}"))
+    }
+}
+
+impl Drop for PlantProc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn plant() -> Arc<dyn Plant> {
+    Arc::new(RotationPlant::new(FRAC_PI_2).unwrap())
+}
+
+fn controller() -> Controller {
+    let l: Arc<dyn Discretization> = Arc::new(Lattice::unit(2, 20).unwrap());
+    let obs = Obstacles::none(l.as_ref());
+    Controller::new(
+        l,
+        obs,
+        Arc::new(PrewiredCommands::new(plant())),
+        ControllerConfig::default(),
+    )
+    .unwrap()
+}
+
+fn cfg() -> BridgeConfig {
+    BridgeConfig {
+        fault_timeout: Duration::from_millis(400),
+        liveness_interval: Duration::from_millis(40),
+        attach_timeout: Duration::from_secs(10),
+        channel_capacity: 4096,
+    }
+}
+
+/// Reads events until the link finishes; returns the steps seen and the last state.
+fn run_to_finish(link: &mut PlantLink, within: Duration) -> (u64, Vec<f64>, bool) {
+    let deadline = Instant::now() + within;
+    let mut last = vec![];
+    let mut reached = false;
+    loop {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match link.blocking_recv_timeout(left) {
+            Ok(Some(LinkEvent::Step(s))) => {
+                last = s.state.state().to_vec();
+                reached |= s.reached;
+            }
+            Ok(Some(LinkEvent::Finished { steps })) => return (steps, last, reached),
+            Ok(Some(other)) => panic!("unexpected {other:?}"),
+            Ok(None) => panic!("link closed without finishing"),
+            Err(_) => panic!("no finish within {within:?}"),
+        }
+    }
+}
+
+#[test]
+fn the_bridge_drives_the_plant_process_to_the_target_reproducibly() {
+    let name = unique("reach");
+    let proc = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+    let handler = ControllerHandler::new(controller(), &TARGET).unwrap();
+    let mut link = PlantLink::attach_with_handler(&name, cfg(), handler).unwrap();
+    assert_eq!((link.info().dim, link.info().controls), (2, 4));
+    let (steps, _, reached) = run_to_finish(&mut link, Duration::from_secs(60));
+    assert!(reached);
+    let report = proc.report(Duration::from_secs(10));
+    assert_eq!(report["exit"], "reached");
+    let fin: Vec<f64> = serde_json::from_value(report["state"].clone()).unwrap();
+    assert!(
+        ((fin[0] - 0.1).powi(2) + (fin[1] - 0.1).powi(2)).sqrt() < 0.05,
+        "{fin:?}"
+    );
+
+    // lock-step over shared memory is the library's closed loop, step for step
+    let mut c = controller();
+    let opts = DriveOptions {
+        dt: DT,
+        ..DriveOptions::default()
+    };
+    let t = drive(&mut c, plant().as_ref(), &START, &TARGET, &opts).unwrap();
+    assert_eq!(t.outcome, Some(Outcome::Reached));
+    assert_eq!(
+        steps as usize,
+        t.steps() + 1,
+        "one tick per state, the last one says reached"
+    );
+    let lib_final = t.states.last().unwrap();
+    assert!((lib_final[0] - fin[0]).abs() < 1e-12 && (lib_final[1] - fin[1]).abs() < 1e-12);
+    assert_eq!(report["steps"].as_u64().unwrap() as usize, t.steps());
+}
+
+#[test]
+fn a_killed_plant_is_noticed_within_the_bound_and_a_restarted_one_finishes() {
+    let name = unique("kill");
+    let mut proc = PlantProc::spawn(&name, &START, &[]);
+    let handler = ControllerHandler::new(controller(), &TARGET).unwrap();
+    let bridge = cfg();
+    let mut link = PlantLink::attach_with_handler(&name, bridge, handler).unwrap();
+    let first_pid = link.info().pid;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut last = vec![];
+    let mut seen = 0;
+    while seen < 40 {
+        match link.blocking_recv_timeout(deadline - Instant::now()) {
+            Ok(Some(LinkEvent::Step(s))) => {
+                seen += 1;
+                last = s.state.state().to_vec();
+            }
+            other => panic!("expected steps, got {other:?}"),
+        }
+    }
+    proc.kill();
+    let killed = Instant::now();
+    let fault = loop {
+        match link.blocking_recv_timeout(Duration::from_secs(5)) {
+            Ok(Some(LinkEvent::Step(s))) => last = s.state.state().to_vec(),
+            Ok(Some(LinkEvent::Fault(f))) => break f,
+            other => panic!("expected a fault, got {other:?}"),
+        }
+    };
+    let noticed = killed.elapsed();
+    println!("fault after {noticed:?}: {fault}");
+    assert!(fault.is_unavailable());
+    assert!(
+        matches!(fault, ShmError::PlantDied { pid, .. } if pid == first_pid),
+        "{fault:?}"
+    );
+    assert!(
+        noticed <= bridge.fault_timeout + Duration::from_millis(200),
+        "noticed after {noticed:?}"
+    );
+    assert!(link.is_closed());
+    let sent = link.controls_sent();
+    assert!(matches!(
+        link.blocking_recv_timeout(Duration::from_secs(5)),
+        Ok(None)
+    ));
+    assert_eq!(link.controls_sent(), sent, "no command after the fault");
+    drop(link);
+
+    // the plant comes back where it was
+    let proc = PlantProc::spawn(&name, &last, &["--exit-when-reached"]);
+    let handler = ControllerHandler::new(controller(), &TARGET).unwrap();
+    let mut link = PlantLink::attach_with_handler(&name, bridge, handler).unwrap();
+    assert_ne!(link.info().pid, first_pid);
+    assert_eq!(link.info().first.state(), last.as_slice());
+    let (_, _, reached) = run_to_finish(&mut link, Duration::from_secs(60));
+    assert!(reached);
+    let report = proc.report(Duration::from_secs(10));
+    assert_eq!(report["exit"], "reached");
+}
+
+#[test]
+fn the_plant_holds_still_when_the_controller_goes_silent() {
+    let name = unique("hold");
+    let _proc = PlantProc::spawn(
+        &name,
+        &START,
+        &["--rate", "200", "--controller-timeout", "0.1"],
+    );
+    let mut watch = PlantLink::observe(&name, cfg()).unwrap();
+    let handler = ControllerHandler::new(controller(), &TARGET)
+        .unwrap()
+        .keep_going();
+    let mut link = PlantLink::attach_with_handler(&name, cfg(), handler).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut steps = 0;
+    while steps < 30 {
+        match link.blocking_recv_timeout(deadline - Instant::now()) {
+            Ok(Some(LinkEvent::Step(_))) => steps += 1,
+            other => panic!("expected steps, got {other:?}"),
+        }
+    }
+    // the watcher saw the plant move under control…
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        match watch.blocking_recv_timeout(deadline - Instant::now()) {
+            Ok(Some(LinkEvent::State(s))) if !s.has(status::HOLDING) && s.state() != START => break,
+            Ok(Some(LinkEvent::State(_))) => {}
+            other => panic!("expected states, got {other:?}"),
+        }
+    }
+    drop(link); // …then the controller goes silent
+    let held = loop {
+        match watch.blocking_recv_timeout(deadline - Instant::now()) {
+            Ok(Some(LinkEvent::State(s)))
+                if s.has(status::HOLDING) && !s.has(status::HEARTBEAT) =>
+            {
+                break s
+            }
+            Ok(Some(LinkEvent::State(_))) => {}
+            other => panic!("expected states, got {other:?}"),
+        }
+    };
+    let mut more = 0;
+    while more < 20 {
+        match watch.blocking_recv_timeout(Duration::from_secs(5)) {
+            Ok(Some(LinkEvent::State(s))) => {
+                assert!(s.has(status::HOLDING), "{s:?}");
+                assert_eq!(s.state(), held.state(), "holding still");
+                if s.seq > held.seq {
+                    more += 1; // real time: the plant keeps stepping, with zero control
+                }
+            }
+            other => panic!("expected states, got {other:?}"),
+        }
+    }
+}
+
+#[tokio::test]
+async fn async_code_drives_the_plant_through_channels() {
+    let name = unique("async");
+    let proc = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+    let n2 = name.clone();
+    let mut link = tokio::task::spawn_blocking(move || PlantLink::attach(&n2, cfg()))
+        .await
+        .unwrap()
+        .unwrap();
+    let tx = link.control_sender().unwrap();
+    let mut c = controller();
+    c.set_target(&TARGET).unwrap();
+    let mut steps = 0;
+    loop {
+        let ev = tokio::time::timeout(Duration::from_secs(10), link.recv())
+            .await
+            .expect("a state within 10 s")
+            .expect("link open");
+        let LinkEvent::State(s) = ev else {
+            panic!("unexpected {ev:?}")
+        };
+        let tick = c.tick(s.state(), None).unwrap();
+        if tick.reached {
+            tx.send_flagged(s.seq, &[0.0; 4], neuropilot::shm::wire::flags::REACHED, 0)
+                .unwrap();
+            break;
+        }
+        tx.send(s.seq, &tick.control).unwrap();
+        steps += 1;
+        assert!(steps < 5000);
+    }
+    let report = tokio::task::spawn_blocking(move || proc.report(Duration::from_secs(10)))
+        .await
+        .unwrap();
+    assert_eq!(report["exit"], "reached");
+    assert_eq!(report["steps"].as_u64().unwrap(), steps);
+    // the plant's exit notice closes the link with a typed fault
+    let ev = tokio::time::timeout(Duration::from_secs(5), link.recv())
+        .await
+        .unwrap();
+    assert!(
+        matches!(ev, Some(LinkEvent::Fault(ShmError::PlantStopped { .. }))),
+        "{ev:?}"
+    );
+    assert!(tx.send(0, &[0.0; 4]).is_err(), "no commands after a fault");
+}
+
+#[test]
+fn bad_names_missing_and_duplicate_plants_are_typed_errors() {
+    assert!(matches!(
+        PlantLink::attach("no/slashes", cfg()),
+        Err(ShmError::InvalidName { .. })
+    ));
+    let quick = BridgeConfig {
+        attach_timeout: Duration::from_millis(200),
+        ..cfg()
+    };
+    let err = PlantLink::attach(&unique("nobody"), quick).err().unwrap();
+    assert!(matches!(err, ShmError::PlantNotFound { .. }), "{err:?}");
+    assert!(err.is_unavailable());
+
+    let out = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+        .args(["plant", "--name", "a b", "--start", "0.5,0.5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("invalid plant name"));
+
+    let name = unique("dup");
+    let _first = PlantProc::spawn(&name, &START, &[]);
+    let link = PlantLink::observe(&name, cfg()).unwrap(); // the first one is up
+    let out = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+        .args(["plant", "--name", &name, "--start", "0.5,0.5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("already running"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    drop(link);
+}
+
+#[test]
+fn stale_resources_of_a_killed_plant_are_removed_when_a_plant_starts() {
+    let name = unique("stale");
+    let node = format!("neuropilot-plant/{name}");
+    let mut first = PlantProc::spawn(&name, &START, &[]);
+    let pid = PlantLink::observe(&name, cfg()).unwrap().info().pid;
+    first.kill(); // SIGKILL: the node's resources stay behind
+    let state = wire::node_liveness(&node, pid, false).unwrap();
+    // (another test's plant may already have cleaned it up: both are fine here)
+    assert!(
+        matches!(state, NodeLiveness::Dead | NodeLiveness::Gone),
+        "{state:?}"
+    );
+    let _second = PlantProc::spawn(&name, &START, &[]);
+    let _up = PlantLink::observe(&name, cfg()).unwrap();
+    assert_eq!(
+        wire::node_liveness(&node, pid, false).unwrap(),
+        NodeLiveness::Gone
+    );
+}
