@@ -1,10 +1,326 @@
-//! `neuropilot bench shm` (coming).
+//! `neuropilot bench shm`: the round trip "plant publishes its state → the control vector arrives
+//! at the plant" through the bridge, next to a raw iceoryx2 ping-pong between the same two
+//! processes in the same run.
+//!
+//! One plant process (`neuropilot plant`, lock-step, the rotation plant) serves three phases:
+//!
+//! 1. **raw**: this process publishes a 112-byte payload on `…/ping` and wakes the plant with an
+//!    event; the plant echoes it on `…/pong` and wakes us. Measured here, per ping.
+//! 2. **bridge, handler**: [`PlantLink::attach_with_handler`] with a prewired [`Controller`] on a
+//!    k×k world ticking on the bridge's thread (no async hop in the loop).
+//! 3. **bridge, channels**: [`PlantLink::attach`]; a tokio task receives each state from the
+//!    bounded channel, ticks, and sends the control back through the [`ControlSender`] (the path
+//!    the service's layer actors take).
+//!
+//! In phases 2 and 3 the plant measures each round trip itself (from publishing state k to
+//! receiving the control answering k; reported in state k+1) and the controller side measures the
+//! tick; "bridge overhead" is the round trip's median minus the tick's median. The target moves
+//! between two corners so the loop runs for as many steps as asked.
+
+use super::bridge::{BridgeConfig, ControlHandler, LinkEvent, PlantLink, Reply};
+use super::error::ShmError;
+use super::stats::LatencyStats;
+use super::wire::{self, PlantState, ServiceNames};
+use crate::model::closed_loop::Controller;
+use crate::model::closed_loop::ControllerConfig;
+use crate::model::control::PrewiredCommands;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::obstacles::Obstacles;
+use crate::model::plant::{Plant, RotationPlant};
+use serde::Serialize;
+use serde_json::json;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 /// Arguments of `neuropilot bench shm`.
 #[derive(Debug, Clone, clap::Args)]
-pub struct BenchArgs {}
+pub struct BenchArgs {
+    /// Neurons per axis of the square world.
+    #[arg(long, default_value_t = 32)]
+    pub cells: usize,
+    /// Control steps measured per bridge phase.
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    /// Raw pings measured.
+    #[arg(long, default_value_t = 10000)]
+    pub pings: usize,
+    /// Unmeasured warm-up iterations before each phase.
+    #[arg(long, default_value_t = 300)]
+    pub warmup: usize,
+}
 
-/// Runs the bench.
-pub fn main(_args: &BenchArgs) -> anyhow::Result<()> {
+const CORNERS: [[f64; 2]; 2] = [[0.1, 0.1], [0.9, 0.9]];
+
+fn plant() -> Arc<dyn Plant> {
+    Arc::new(RotationPlant::new(std::f64::consts::FRAC_PI_2).expect("alpha_max"))
+}
+
+fn controller(cells: usize) -> Result<Controller, ShmError> {
+    let l: Arc<dyn Discretization> = Arc::new(Lattice::unit(2, cells)?);
+    let obs = Obstacles::none(l.as_ref());
+    Ok(Controller::new(
+        l,
+        obs,
+        Arc::new(PrewiredCommands::new(plant())),
+        ControllerConfig::default(),
+    )?)
+}
+
+/// Ticks towards alternating corners; records tick times and the plant's round trips.
+struct Recorder {
+    controller: Controller,
+    corner: usize,
+    warmup: usize,
+    limit: usize,
+    seen: usize,
+    ticks: Arc<Mutex<Vec<u64>>>,
+    rtts: Arc<Mutex<Vec<u64>>>,
+    started: Arc<Mutex<Option<Instant>>>,
+}
+
+impl Recorder {
+    fn tick(&mut self, s: &PlantState) -> Result<(Vec<f64>, u64), String> {
+        let t0 = Instant::now();
+        let mut tick = self
+            .controller
+            .tick(s.state(), None)
+            .map_err(|e| e.to_string())?;
+        if tick.reached {
+            self.corner ^= 1;
+            tick = self
+                .controller
+                .tick(s.state(), Some(&CORNERS[self.corner]))
+                .map_err(|e| e.to_string())?;
+        }
+        let ns = t0.elapsed().as_nanos() as u64;
+        // state k+1 carries the round trip of state k, whose tick was recorded one call earlier
+        if self.seen > self.warmup {
+            self.rtts.lock().expect("lock").push(s.round_trip_ns);
+        }
+        self.seen += 1;
+        if self.seen == self.warmup + 1 {
+            *self.started.lock().expect("lock") = Some(Instant::now());
+        }
+        if self.seen > self.warmup && self.seen <= self.limit {
+            self.ticks.lock().expect("lock").push(ns);
+        }
+        Ok((tick.control, ns))
+    }
+}
+
+impl ControlHandler for Recorder {
+    fn on_state(&mut self, s: &PlantState) -> Result<Reply, String> {
+        let (control, _) = self.tick(s)?;
+        Ok(Reply {
+            control,
+            finish: self.seen > self.limit,
+            ..Reply::default()
+        })
+    }
+}
+
+fn recorder(cells: usize, warmup: usize, steps: usize) -> Result<Recorder, ShmError> {
+    let mut controller = controller(cells)?;
+    controller.set_target(&CORNERS[0])?;
+    Ok(Recorder {
+        controller,
+        corner: 0,
+        warmup,
+        limit: warmup + steps,
+        seen: 0,
+        ticks: Arc::default(),
+        rtts: Arc::default(),
+        started: Arc::default(),
+    })
+}
+
+/// The plant process, stopped (SIGTERM) when dropped.
+struct PlantChild(Child);
+
+impl Drop for PlantChild {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGTERM) };
+        let _ = self.0.wait();
+    }
+}
+
+fn raw_ping_pong(names: &ServiceNames, warmup: usize, pings: usize) -> Result<Vec<u64>, ShmError> {
+    let node = wire::create_node("neuropilot-bench", false)?;
+    let ping = wire::publisher::<PlantState>(&node, &names.ping)?;
+    let wake_plant = wire::notifier(&node, &names.to_plant)?;
+    let pong = wire::subscriber::<PlantState>(&node, &names.pong)?;
+    let listener = wire::listener(&node, &names.from_plant)?;
+    let mut out = Vec::with_capacity(pings);
+    for i in 0..(warmup + pings) as u64 {
+        let msg = PlantState {
+            seq: i,
+            ..PlantState::ZERO
+        };
+        let t0 = Instant::now();
+        wire::send(&ping, &wake_plant, wire::EVENT_PING, msg)?;
+        let deadline = t0 + Duration::from_secs(2);
+        'wait: loop {
+            while let Some(p) = pong.receive().map_err(|e| wire::ipc_err("pong", e))? {
+                if p.seq == i {
+                    break 'wait;
+                }
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(ShmError::PlantSilent {
+                    name: names.plant.clone(),
+                    pid: 0,
+                    silent: Duration::from_secs(2),
+                    bound: Duration::from_secs(2),
+                });
+            }
+            listener
+                .timed_wait(|_| {}, left)
+                .map_err(|e| wire::ipc_err("waiting for a pong", e))?;
+        }
+        if i as usize >= warmup {
+            out.push(t0.elapsed().as_nanos() as u64);
+        }
+    }
+    Ok(out)
+}
+
+#[derive(Serialize)]
+struct Phase {
+    round_trip: LatencyStats,
+    tick: LatencyStats,
+    bridge_overhead_p50_us: f64,
+    loop_hz: f64,
+    steps: usize,
+}
+
+fn phase(rtts: &[u64], ticks: &[u64], seconds: f64) -> Phase {
+    let round_trip = LatencyStats::from_ns(rtts);
+    let tick = LatencyStats::from_ns(ticks);
+    Phase {
+        bridge_overhead_p50_us: round_trip.p50_us - tick.p50_us,
+        loop_hz: ticks.len() as f64 / seconds,
+        steps: ticks.len(),
+        round_trip,
+        tick,
+    }
+}
+
+fn handler_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phase, ShmError> {
+    let rec = recorder(args.cells, args.warmup, args.steps)?;
+    let (ticks, rtts, started) = (rec.ticks.clone(), rec.rtts.clone(), rec.started.clone());
+    let mut link = PlantLink::attach_with_handler(name, cfg, rec)?;
+    let ended = loop {
+        match link.blocking_recv_timeout(Duration::from_secs(120)) {
+            Ok(Some(LinkEvent::Finished { .. })) => break Instant::now(),
+            Ok(Some(LinkEvent::Fault(e))) => return Err(e),
+            Ok(Some(_)) => {}
+            Ok(None) | Err(_) => {
+                return Err(ShmError::LinkClosed {
+                    name: name.to_string(),
+                })
+            }
+        }
+    };
+    let t0 = started.lock().expect("lock").unwrap_or(ended);
+    let ticks = ticks.lock().expect("lock").clone();
+    let rtts = rtts.lock().expect("lock").clone();
+    Ok(phase(&rtts, &ticks, (ended - t0).as_secs_f64()))
+}
+
+fn channel_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phase, ShmError> {
+    let mut link = PlantLink::attach(name, cfg)?;
+    let tx = link.control_sender().expect("a forwarding link has a sender");
+    let mut rec = recorder(args.cells, args.warmup, args.steps)?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+        .map_err(|e| wire::ipc_err("tokio runtime", e))?;
+    let name = name.to_string();
+    let ended = rt.block_on(async {
+        loop {
+            let ev = tokio::time::timeout(Duration::from_secs(10), link.recv()).await;
+            let s = match ev {
+                Ok(Some(LinkEvent::State(s))) => s,
+                Ok(Some(LinkEvent::Fault(e))) => return Err(e),
+                Ok(Some(_)) => continue,
+                Ok(None) | Err(_) => return Err(ShmError::LinkClosed { name: name.clone() }),
+            };
+            let (control, ns) = rec.tick(&s).map_err(ShmError::Controller)?;
+            if rec.seen > rec.limit {
+                return Ok(Instant::now());
+            }
+            tx.send_flagged(s.seq, &control, 0, ns)?;
+        }
+    })?;
+    let t0 = rec.started.lock().expect("lock").unwrap_or(ended);
+    let ticks = rec.ticks.lock().expect("lock").clone();
+    let rtts = rec.rtts.lock().expect("lock").clone();
+    Ok(phase(&rtts, &ticks, (ended - t0).as_secs_f64()))
+}
+
+fn machine() -> serde_json::Value {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let model = cpuinfo
+        .lines()
+        .find(|l| l.starts_with("model name"))
+        .and_then(|l| l.split(':').nth(1))
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default();
+    json!({
+        "cpu": model,
+        "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+        "profile": if cfg!(debug_assertions) { "debug" } else { "release" },
+    })
+}
+
+/// Runs the bench and returns its JSON.
+pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
+    let name = format!("bench-{}", std::process::id());
+    let names = ServiceNames::new(&name)?;
+    let exe = std::env::current_exe().map_err(|e| wire::ipc_err("current exe", e))?;
+    let child = Command::new(exe)
+        .args(["plant", "--name", &name, "--model", "rotation"])
+        .args(["--start", "0.9,0.9", "--dt", "0.002"])
+        .args(["--controller-timeout", "1", "--heartbeat", "0.05"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .map_err(|e| wire::ipc_err("spawning the plant process", e))?;
+    let _child = PlantChild(child);
+    let cfg = BridgeConfig {
+        channel_capacity: 1 << 14,
+        ..BridgeConfig::default()
+    };
+    // wait for the plant to be up
+    drop(PlantLink::observe(&name, cfg)?);
+    let raw = LatencyStats::from_ns(&raw_ping_pong(&names, args.warmup, args.pings)?);
+    let handler = handler_phase(&name, args, cfg)?;
+    let channels = channel_phase(&name, args, cfg)?;
+    let pass = |p: &Phase| p.bridge_overhead_p50_us < 20.0 && p.loop_hz >= 5000.0;
+    Ok(json!({
+        "bench": "shm",
+        "machine": machine(),
+        "world": format!("{0}x{0} unit square, no obstacles", args.cells),
+        "plant": "rotation, alpha_max = pi/2, lock-step, separate process",
+        "payload_bytes": { "state": std::mem::size_of::<PlantState>(), "control": std::mem::size_of::<wire::ControlMsg>() },
+        "raw_ping_pong": { "round_trip": raw, "rate_hz": 1e6 / raw.mean_us },
+        "bridge_handler": handler,
+        "bridge_channels": channels,
+        "targets": {
+            "bridge_overhead_p50_us_below": 20.0,
+            "loop_hz_at_least": 5000.0,
+            "handler_meets": pass(&handler),
+            "channels_meets": pass(&channels),
+        },
+    }))
+}
+
+/// `neuropilot bench shm`: prints the JSON.
+pub fn main(args: &BenchArgs) -> anyhow::Result<()> {
+    let v = run(args)?;
+    println!("{}", serde_json::to_string_pretty(&v)?);
     Ok(())
 }

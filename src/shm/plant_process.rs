@@ -308,8 +308,12 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
         }
         let now = Instant::now();
         if let Some(c) = fresh {
-            if c.seq == msg.seq && cfg.record_latency {
-                rtt.push((now - published_at).as_nanos() as u64);
+            if c.seq == msg.seq {
+                let ns = (now - published_at).as_nanos() as u64;
+                msg.round_trip_ns = ns;
+                if cfg.record_latency {
+                    rtt.push(ns);
+                }
             }
             last_heard = now;
             first_control.get_or_insert(now);

@@ -43,7 +43,7 @@ pub mod flags {
     pub const REACHED: u32 = 1;
 }
 
-/// The plant's state as published by the plant process (104 bytes).
+/// The plant's state as published by the plant process (112 bytes).
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("neuropilot.shm.PlantState.v1")]
 #[repr(C)]
@@ -54,6 +54,9 @@ pub struct PlantState {
     pub timestamp_ns: u64,
     /// Simulated time (seconds) of the state.
     pub time: f64,
+    /// The plant's own measure of the previous step's round trip: from publishing state `seq - 1`
+    /// to receiving the control that answered it, nanoseconds (0 when there was none).
+    pub round_trip_ns: u64,
     /// Process id of the plant process.
     pub pid: u32,
     /// State dimension n (≤ [`MAX_DIM`]).
@@ -72,6 +75,7 @@ impl PlantState {
         seq: 0,
         timestamp_ns: 0,
         time: 0.0,
+        round_trip_ns: 0,
         pid: 0,
         dim: 0,
         controls: 0,
@@ -448,7 +452,7 @@ mod tests {
 
     #[test]
     fn payloads_have_fixed_sizes_and_checked_controls() {
-        assert_eq!(std::mem::size_of::<PlantState>(), 104);
+        assert_eq!(std::mem::size_of::<PlantState>(), 112);
         assert_eq!(std::mem::size_of::<ControlMsg>(), 160);
         assert!(ControlMsg::new(0, &[0.0; 17], 0, 0).is_err());
         assert!(ControlMsg::new(0, &[f64::NAN], 0, 0).is_err());
