@@ -74,9 +74,17 @@ struct Recorder {
     warmup: usize,
     limit: usize,
     seen: usize,
-    ticks: Arc<Mutex<Vec<u64>>>,
-    rtts: Arc<Mutex<Vec<u64>>>,
-    started: Arc<Mutex<Option<Instant>>>,
+    prev_tick: Option<u64>,
+    samples: Arc<Mutex<Samples>>,
+}
+
+/// What a phase measured (shared with the bench's thread when the recorder runs on the bridge's).
+#[derive(Default)]
+struct Samples {
+    ticks: Vec<u64>,
+    rtts: Vec<u64>,
+    overheads: Vec<u64>,
+    started: Option<Instant>,
 }
 
 impl Recorder {
@@ -94,17 +102,20 @@ impl Recorder {
                 .map_err(|e| e.to_string())?;
         }
         let ns = t0.elapsed().as_nanos() as u64;
-        // state k+1 carries the round trip of state k, whose tick was recorded one call earlier
-        if self.seen > self.warmup {
-            self.rtts.lock().expect("lock").push(s.round_trip_ns);
-        }
-        self.seen += 1;
+        // state k+1 carries the plant's round trip of state k: pair it with k's tick
+        let mut samples = self.samples.lock().expect("lock");
         if self.seen == self.warmup + 1 {
-            *self.started.lock().expect("lock") = Some(Instant::now());
+            samples.started = Some(Instant::now());
         }
         if self.seen > self.warmup && self.seen <= self.limit {
-            self.ticks.lock().expect("lock").push(ns);
+            if let (Some(prev), true) = (self.prev_tick, s.round_trip_ns > 0) {
+                samples.rtts.push(s.round_trip_ns);
+                samples.ticks.push(prev);
+                samples.overheads.push(s.round_trip_ns.saturating_sub(prev));
+            }
         }
+        self.prev_tick = Some(ns);
+        self.seen += 1;
         Ok((tick.control, ns))
     }
 }
@@ -129,9 +140,8 @@ fn recorder(cells: usize, warmup: usize, steps: usize) -> Result<Recorder, ShmEr
         warmup,
         limit: warmup + steps,
         seen: 0,
-        ticks: Arc::default(),
-        rtts: Arc::default(),
-        started: Arc::default(),
+        prev_tick: None,
+        samples: Arc::default(),
     })
 }
 
@@ -189,20 +199,28 @@ fn raw_ping_pong(names: &ServiceNames, warmup: usize, pings: usize) -> Result<Ve
 
 #[derive(Serialize)]
 struct Phase {
+    /// The plant's round trip per step (tick included).
     round_trip: LatencyStats,
+    /// The controller's tick per step.
     tick: LatencyStats,
+    /// Per step: round trip minus that step's tick (transport, wake-ups, channels).
+    overhead: LatencyStats,
     bridge_overhead_p50_us: f64,
     loop_hz: f64,
     steps: usize,
 }
 
-fn phase(rtts: &[u64], ticks: &[u64], seconds: f64) -> Phase {
-    let round_trip = LatencyStats::from_ns(rtts);
-    let tick = LatencyStats::from_ns(ticks);
+fn phase(samples: &Mutex<Samples>, steps: usize, ended: Instant) -> Phase {
+    let samples = samples.lock().expect("lock");
+    let seconds = (ended - samples.started.unwrap_or(ended)).as_secs_f64();
+    let round_trip = LatencyStats::from_ns(&samples.rtts);
+    let overhead = LatencyStats::from_ns(&samples.overheads);
+    let tick = LatencyStats::from_ns(&samples.ticks);
     Phase {
-        bridge_overhead_p50_us: round_trip.p50_us - tick.p50_us,
-        loop_hz: ticks.len() as f64 / seconds,
-        steps: ticks.len(),
+        bridge_overhead_p50_us: overhead.p50_us,
+        loop_hz: steps as f64 / seconds,
+        steps,
+        overhead,
         round_trip,
         tick,
     }
@@ -210,7 +228,7 @@ fn phase(rtts: &[u64], ticks: &[u64], seconds: f64) -> Phase {
 
 fn handler_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phase, ShmError> {
     let rec = recorder(args.cells, args.warmup, args.steps)?;
-    let (ticks, rtts, started) = (rec.ticks.clone(), rec.rtts.clone(), rec.started.clone());
+    let samples = rec.samples.clone();
     let mut link = PlantLink::attach_with_handler(name, cfg, rec)?;
     let ended = loop {
         match link.blocking_recv_timeout(Duration::from_secs(120)) {
@@ -224,10 +242,7 @@ fn handler_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phas
             }
         }
     };
-    let t0 = started.lock().expect("lock").unwrap_or(ended);
-    let ticks = ticks.lock().expect("lock").clone();
-    let rtts = rtts.lock().expect("lock").clone();
-    Ok(phase(&rtts, &ticks, (ended - t0).as_secs_f64()))
+    Ok(phase(&samples, args.steps, ended))
 }
 
 fn channel_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phase, ShmError> {
@@ -255,10 +270,7 @@ fn channel_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phas
             tx.send_flagged(s.seq, &control, 0, ns)?;
         }
     })?;
-    let t0 = rec.started.lock().expect("lock").unwrap_or(ended);
-    let ticks = rec.ticks.lock().expect("lock").clone();
-    let rtts = rec.rtts.lock().expect("lock").clone();
-    Ok(phase(&rtts, &ticks, (ended - t0).as_secs_f64()))
+    Ok(phase(&rec.samples, args.steps, ended))
 }
 
 fn machine() -> serde_json::Value {
@@ -273,6 +285,7 @@ fn machine() -> serde_json::Value {
         "cpu": model,
         "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
         "profile": if cfg!(debug_assertions) { "debug" } else { "release" },
+        "loadavg": std::fs::read_to_string("/proc/loadavg").unwrap_or_default().trim(),
     })
 }
 
