@@ -20,9 +20,11 @@
 //!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
+//! - [`demo`]: `neuropilot demo`, the shared-memory plant driven around an obstacle.
 //! - [`shm`]: plant in the loop over shared memory (iceoryx2): the plant simulator process and
 //!   the bridge.
 
+pub mod demo;
 pub mod model;
 pub mod plot;
 pub mod reproduce;

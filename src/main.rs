@@ -25,6 +25,9 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Drive the paper's rotation plant, simulated in a separate process, over shared memory
+    /// around an obstacle; writes trajectory.csv, demo.png and summary.json.
+    Demo(neuropilot::demo::DemoArgs),
     /// Run a plant simulator process over shared memory (iceoryx2) until stopped.
     Plant(neuropilot::shm::plant_process::PlantArgs),
     /// Benchmarks, printing JSON.
@@ -55,6 +58,7 @@ fn main() -> Result<()> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(())
         }
+        Command::Demo(args) => neuropilot::demo::main(&args),
         Command::Plant(args) => neuropilot::shm::plant_process::main(&args),
         Command::Bench {
             what: BenchWhat::Shm(args),
