@@ -19,13 +19,19 @@
 //!   - [`model::plant`]: plants `q̇ = g(q) + f(q) u`, RK4;
 //!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
+//! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 //! - [`demo`]: `neuropilot demo`, the shared-memory plant driven around an obstacle.
 //! - [`shm`]: plant in the loop over shared memory (iceoryx2): the plant simulator process and
 //!   the bridge.
 
+#![warn(missing_docs)]
+// Numerical kernels index several arrays in lockstep; index loops say that more plainly.
+#![allow(clippy::needless_range_loop)]
+
 pub mod demo;
 pub mod model;
 pub mod plot;
 pub mod reproduce;
+pub mod scenarios;
 pub mod shm;

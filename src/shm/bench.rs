@@ -2,17 +2,19 @@
 //! at the plant" through the bridge, next to a raw iceoryx2 ping-pong between the same two
 //! processes in the same run.
 //!
-//! One plant process (`neuropilot plant`, lock-step, the rotation plant) serves three phases:
+//! One plant process (`neuropilot plant`, lock-step, the rotation plant) serves four phases:
 //!
 //! 1. **raw**: this process publishes a 112-byte payload on `…/ping` and wakes the plant with an
 //!    event; the plant echoes it on `…/pong` and wakes us. Measured here, per ping.
-//! 2. **bridge, handler**: [`PlantLink::attach_with_handler`] with a prewired [`Controller`] on a
+//! 2. **bridge, no-op handler**: as 3 with a handler that answers zeros at once: the bridge's
+//!    own transport cost, without the tick.
+//! 3. **bridge, handler**: [`PlantLink::attach_with_handler`] with a prewired [`Controller`] on a
 //!    k×k world ticking on the bridge's thread (no async hop in the loop).
-//! 3. **bridge, channels**: [`PlantLink::attach`]; a tokio task receives each state from the
+//! 4. **bridge, channels**: [`PlantLink::attach`]; a tokio task receives each state from the
 //!    bounded channel, ticks, and sends the control back through the [`ControlSender`] (the path
 //!    the service's layer actors take).
 //!
-//! In phases 2 and 3 the plant measures each round trip itself (from publishing state k to
+//! In phases 2–4 the plant measures each round trip itself (from publishing state k to
 //! receiving the control answering k; reported in state k+1) and the controller side measures the
 //! tick; "bridge overhead" is the round trip's median minus the tick's median. The target moves
 //! between two corners so the loop runs for as many steps as asked.
@@ -71,6 +73,7 @@ fn controller(cells: usize) -> Result<Controller, ShmError> {
 struct Recorder {
     controller: Controller,
     corner: usize,
+    noop: bool,
     warmup: usize,
     limit: usize,
     seen: usize,
@@ -90,17 +93,22 @@ struct Samples {
 impl Recorder {
     fn tick(&mut self, s: &PlantState) -> Result<(Vec<f64>, u64), String> {
         let t0 = Instant::now();
-        let mut tick = self
-            .controller
-            .tick(s.state(), None)
-            .map_err(|e| e.to_string())?;
-        if tick.reached {
-            self.corner ^= 1;
-            tick = self
+        let control = if self.noop {
+            vec![0.0; 4]
+        } else {
+            let mut tick = self
                 .controller
-                .tick(s.state(), Some(&CORNERS[self.corner]))
+                .tick(s.state(), None)
                 .map_err(|e| e.to_string())?;
-        }
+            if tick.reached {
+                self.corner ^= 1;
+                tick = self
+                    .controller
+                    .tick(s.state(), Some(&CORNERS[self.corner]))
+                    .map_err(|e| e.to_string())?;
+            }
+            tick.control
+        };
         let ns = t0.elapsed().as_nanos() as u64;
         // state k+1 carries the plant's round trip of state k: pair it with k's tick
         let mut samples = self.samples.lock().expect("lock");
@@ -116,7 +124,7 @@ impl Recorder {
         }
         self.prev_tick = Some(ns);
         self.seen += 1;
-        Ok((tick.control, ns))
+        Ok((control, ns))
     }
 }
 
@@ -131,12 +139,13 @@ impl ControlHandler for Recorder {
     }
 }
 
-fn recorder(cells: usize, warmup: usize, steps: usize) -> Result<Recorder, ShmError> {
+fn recorder(cells: usize, warmup: usize, steps: usize, noop: bool) -> Result<Recorder, ShmError> {
     let mut controller = controller(cells)?;
     controller.set_target(&CORNERS[0])?;
     Ok(Recorder {
         controller,
         corner: 0,
+        noop,
         warmup,
         limit: warmup + steps,
         seen: 0,
@@ -226,8 +235,13 @@ fn phase(samples: &Mutex<Samples>, steps: usize, ended: Instant) -> Phase {
     }
 }
 
-fn handler_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phase, ShmError> {
-    let rec = recorder(args.cells, args.warmup, args.steps)?;
+fn handler_phase(
+    name: &str,
+    args: &BenchArgs,
+    cfg: BridgeConfig,
+    noop: bool,
+) -> Result<Phase, ShmError> {
+    let rec = recorder(args.cells, args.warmup, args.steps, noop)?;
     let samples = rec.samples.clone();
     let mut link = PlantLink::attach_with_handler(name, cfg, rec)?;
     let ended = loop {
@@ -247,8 +261,10 @@ fn handler_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phas
 
 fn channel_phase(name: &str, args: &BenchArgs, cfg: BridgeConfig) -> Result<Phase, ShmError> {
     let mut link = PlantLink::attach(name, cfg)?;
-    let tx = link.control_sender().expect("a forwarding link has a sender");
-    let mut rec = recorder(args.cells, args.warmup, args.steps)?;
+    let tx = link
+        .control_sender()
+        .expect("a forwarding link has a sender");
+    let mut rec = recorder(args.cells, args.warmup, args.steps, false)?;
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .build()
@@ -310,7 +326,8 @@ pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
     // wait for the plant to be up
     drop(PlantLink::observe(&name, cfg)?);
     let raw = LatencyStats::from_ns(&raw_ping_pong(&names, args.warmup, args.pings)?);
-    let handler = handler_phase(&name, args, cfg)?;
+    let noop = handler_phase(&name, args, cfg, true)?;
+    let handler = handler_phase(&name, args, cfg, false)?;
     let channels = channel_phase(&name, args, cfg)?;
     let pass = |p: &Phase| p.bridge_overhead_p50_us < 20.0 && p.loop_hz >= 5000.0;
     Ok(json!({
@@ -320,6 +337,7 @@ pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
         "plant": "rotation, alpha_max = pi/2, lock-step, separate process",
         "payload_bytes": { "state": std::mem::size_of::<PlantState>(), "control": std::mem::size_of::<wire::ControlMsg>() },
         "raw_ping_pong": { "round_trip": raw, "rate_hz": 1e6 / raw.mean_us },
+        "bridge_noop_handler": noop,
         "bridge_handler": handler,
         "bridge_channels": channels,
         "targets": {
