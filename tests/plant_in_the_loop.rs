@@ -349,6 +349,11 @@ fn bad_names_missing_and_duplicate_plants_are_typed_errors() {
     let name = unique("dup");
     let _first = PlantProc::spawn(&name, &START, &[]);
     let link = PlantLink::observe(&name, cfg()).unwrap(); // the first one is up
+    let handler = ControllerHandler::new(controller(), &TARGET).unwrap();
+    let commanding = PlantLink::attach_with_handler(&name, cfg(), handler).unwrap();
+    let busy = PlantLink::attach(&name, cfg()).err().unwrap();
+    assert!(matches!(busy, ShmError::PlantBusy { .. }), "{busy:?}");
+    drop(commanding);
     let out = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
         .args(["plant", "--name", &name, "--start", "0.5,0.5"])
         .output()

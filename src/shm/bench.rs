@@ -50,6 +50,10 @@ pub struct BenchArgs {
     /// Unmeasured warm-up iterations before each phase.
     #[arg(long, default_value_t = 300)]
     pub warmup: usize,
+    /// CPU time (µs) the no-op handler burns per state: a stand-in for a tick that touches no
+    /// memory, to tell the transport's cost from effects of a long tick on wake-ups.
+    #[arg(long, default_value_t = 0)]
+    pub noop_busy_us: u64,
 }
 
 const CORNERS: [[f64; 2]; 2] = [[0.1, 0.1], [0.9, 0.9]];
@@ -74,6 +78,7 @@ struct Recorder {
     controller: Controller,
     corner: usize,
     noop: bool,
+    busy_us: u64,
     warmup: usize,
     limit: usize,
     seen: usize,
@@ -94,6 +99,10 @@ impl Recorder {
     fn tick(&mut self, s: &PlantState) -> Result<(Vec<f64>, u64), String> {
         let t0 = Instant::now();
         let control = if self.noop {
+            let spin = Duration::from_micros(self.busy_us);
+            while t0.elapsed() < spin {
+                std::hint::spin_loop();
+            }
             vec![0.0; 4]
         } else {
             let mut tick = self
@@ -146,6 +155,7 @@ fn recorder(cells: usize, warmup: usize, steps: usize, noop: bool) -> Result<Rec
         controller,
         corner: 0,
         noop,
+        busy_us: 0,
         warmup,
         limit: warmup + steps,
         seen: 0,
@@ -241,7 +251,8 @@ fn handler_phase(
     cfg: BridgeConfig,
     noop: bool,
 ) -> Result<Phase, ShmError> {
-    let rec = recorder(args.cells, args.warmup, args.steps, noop)?;
+    let mut rec = recorder(args.cells, args.warmup, args.steps, noop)?;
+    rec.busy_us = args.noop_busy_us;
     let samples = rec.samples.clone();
     let mut link = PlantLink::attach_with_handler(name, cfg, rec)?;
     let ended = loop {
@@ -338,6 +349,7 @@ pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
         "payload_bytes": { "state": std::mem::size_of::<PlantState>(), "control": std::mem::size_of::<wire::ControlMsg>() },
         "raw_ping_pong": { "round_trip": raw, "rate_hz": 1e6 / raw.mean_us },
         "bridge_noop_handler": noop,
+        "noop_busy_us": args.noop_busy_us,
         "bridge_handler": handler,
         "bridge_channels": channels,
         "targets": {

@@ -16,6 +16,11 @@
 //!   when the watcher lags, so a slow watcher never slows the loop).
 //! - [`PlantLink::observe`]: watch only, never command.
 //!
+//! One commanding link per plant ([`ShmError::PlantBusy`] otherwise); observers need none. A
+//! handler runs on a plain thread, not a runtime worker, so it may block on channels to async
+//! actors (`blocking_send` / `blocking_recv`). Dropping a link joins its threads, which takes up
+//! to one liveness interval.
+//!
 //! **Faults.** When no state (not even a heartbeat) has arrived for [`BridgeConfig::liveness_interval`],
 //! the link asks iceoryx2 whether the plant's node is still alive (dead-node detection, by node
 //! name and process id); a dead or vanished node ends the link with
@@ -32,6 +37,7 @@ use super::wire::{
 };
 use crate::model::closed_loop::Controller;
 use iceoryx2::port::listener::ListenerWaitError;
+use iceoryx2::prelude::PortFactory;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc as std_mpsc, Arc};
 use std::thread::JoinHandle;
@@ -442,6 +448,7 @@ fn rx_thread(
     handler: Option<Box<dyn ControlHandler>>,
     observe: bool,
 ) {
+    let commanding = !observe;
     let end = |e: Option<LinkEvent>| {
         shared.closed.store(true, Ordering::Release);
         if let Some(e) = e {
@@ -451,6 +458,16 @@ fn rx_thread(
     let mut ready = Some(ready);
     let setup = (|| {
         let node = wire::create_node(&format!("neuropilot-link/{}", names.plant), false)?;
+        if commanding {
+            // one commanding link per plant; a killed server's stale publisher does not count
+            node.try_cleanup_dead_nodes();
+            let control = wire::pubsub::<ControlMsg>(&node, &names.control)?;
+            if control.dynamic_config().number_of_publishers() > 0 {
+                return Err(ShmError::PlantBusy {
+                    name: names.plant.clone(),
+                });
+            }
+        }
         let sub = wire::subscriber::<PlantState>(&node, &names.state)?;
         let listener = wire::listener(&node, &names.from_plant)?;
         let ports = match handler.is_some() {

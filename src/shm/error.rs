@@ -56,6 +56,12 @@ pub enum ShmError {
         /// The running process.
         pid: u32,
     },
+    /// Another link already commands the plant.
+    #[error("plant {name:?} is already commanded by another link")]
+    PlantBusy {
+        /// The plant's name.
+        name: String,
+    },
     /// The plant process died (iceoryx2 found its node dead or gone).
     #[error("plant {name:?} (pid {pid}) died; noticed {after:?} after its last state")]
     PlantDied {
@@ -117,6 +123,7 @@ impl ShmError {
         matches!(
             self,
             ShmError::PlantNotFound { .. }
+                | ShmError::PlantBusy { .. }
                 | ShmError::PlantDied { .. }
                 | ShmError::PlantSilent { .. }
                 | ShmError::PlantStopped { .. }
