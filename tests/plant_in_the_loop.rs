@@ -349,7 +349,9 @@ fn bad_names_missing_and_duplicate_plants_are_typed_errors() {
     let name = unique("dup");
     let _first = PlantProc::spawn(&name, &START, &[]);
     let link = PlantLink::observe(&name, cfg()).unwrap(); // the first one is up
-    let handler = ControllerHandler::new(controller(), &TARGET).unwrap();
+    let handler = ControllerHandler::new(controller(), &TARGET)
+        .unwrap()
+        .keep_going();
     let commanding = PlantLink::attach_with_handler(&name, cfg(), handler).unwrap();
     let busy = PlantLink::attach(&name, cfg()).err().unwrap();
     assert!(matches!(busy, ShmError::PlantBusy { .. }), "{busy:?}");
@@ -386,4 +388,28 @@ fn stale_resources_of_a_killed_plant_are_removed_when_a_plant_starts() {
         wire::node_liveness(&node, pid, false).unwrap(),
         NodeLiveness::Gone
     );
+}
+
+#[test]
+fn the_demo_reaches_the_target_around_the_obstacle_and_writes_its_files() {
+    let out = std::env::temp_dir().join(unique("demo"));
+    let run = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+        .args(["demo", "--quiet", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for f in ["trajectory.csv", "demo.png", "summary.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["reached"], true);
+    assert_eq!(s["entered_obstacle"], false);
+    assert!(s["path_length"].as_f64().unwrap() > s["straight_line"].as_f64().unwrap());
+    let _ = std::fs::remove_dir_all(&out);
 }
