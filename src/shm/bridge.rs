@@ -495,7 +495,7 @@ fn rx_thread(
     let mut last_seen = Instant::now();
     let mut last_check = Instant::now();
     let mut last_answered: Option<u64> = None;
-    let mut last_forwarded: Option<(u64, u32)> = None;
+    let mut last_forwarded: Option<u64> = None;
     let mut steps = 0u64;
     let fault = |f: ShmError| Some(LinkEvent::Fault(f));
     loop {
@@ -555,6 +555,17 @@ fn rx_thread(
                     name: names.plant.clone(),
                     pid: i.pid,
                 }));
+            }
+            if observe {
+                // watchers get every sample, not just the latest of a batch
+                match events.try_send(LinkEvent::State(s)) {
+                    Ok(()) => {}
+                    Err(mpsc::error::TrySendError::Full(_)) => {
+                        shared.dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(mpsc::error::TrySendError::Closed(_)) => return end(None),
+                }
+                continue;
             }
             pending = Some(s);
         }
@@ -616,13 +627,11 @@ fn rx_thread(
                     }
                 }
             } else {
-                // forward new sequence numbers; heartbeats only to watchers, or to re-offer a
-                // state the async side has not seen
-                let key = (s.seq, s.status);
-                let new_seq = last_forwarded.is_none_or(|(q, _)| q != s.seq);
-                if new_seq || observe {
+                // forward each sequence number once (the first state of an observer, too); a
+                // state the channel had no room for is offered again with the next heartbeat
+                if last_forwarded != Some(s.seq) || observe {
                     match events.try_send(LinkEvent::State(s)) {
-                        Ok(()) => last_forwarded = Some(key),
+                        Ok(()) => last_forwarded = Some(s.seq),
                         Err(mpsc::error::TrySendError::Full(_)) => {
                             shared.dropped.fetch_add(1, Ordering::Relaxed);
                         }

@@ -7,7 +7,7 @@
 //! In both modes a heartbeat repeats the current state (flag [`status::HEARTBEAT`]) while nothing
 //! else is published, so the controller side can tell a waiting plant from a dead one; when no
 //! control has arrived for `controller_timeout` the plant holds still (zero control, flag
-//! [`status::HOLDING`]). All waiting is on an iceoryx2 event (`…/to_plant`) with a timeout: no
+//! [`status::HOLDING`]; in real time it also holds until the first control arrives). All waiting is on an iceoryx2 event (`…/to_plant`) with a timeout: no
 //! busy polling.
 //!
 //! At start the process removes the stale resources of dead iceoryx2 nodes (a plant or server
