@@ -22,13 +22,18 @@
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 //! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
+//! - [`demo`]: `neuropilot demo`, the shared-memory plant driven around an obstacle.
+//! - [`shm`]: plant in the loop over shared memory (iceoryx2): the plant simulator process and
+//!   the bridge.
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
 #![allow(clippy::needless_range_loop)]
 
 pub mod bench;
+pub mod demo;
 pub mod model;
 pub mod plot;
 pub mod reproduce;
 pub mod scenarios;
+pub mod shm;

@@ -64,7 +64,12 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
-    /// Measurements (JSON on stdout).
+    /// Drive the paper's rotation plant, simulated in a separate process, over shared memory
+    /// around an obstacle; writes trajectory.csv, demo.png and summary.json.
+    Demo(neuropilot::demo::DemoArgs),
+    /// Run a plant simulator process over shared memory (iceoryx2) until stopped.
+    Plant(neuropilot::shm::plant_process::PlantArgs),
+    /// Benchmarks, printing JSON.
     Bench {
         #[command(subcommand)]
         what: BenchWhat,
@@ -109,6 +114,8 @@ enum BenchWhat {
         #[arg(long, default_value_t = 100_000_000)]
         max_iterations: usize,
     },
+    /// Plant in the loop over shared memory: bridge round trip next to a raw iceoryx2 ping-pong.
+    Shm(neuropilot::shm::bench::BenchArgs),
 }
 
 #[derive(Subcommand)]
@@ -238,5 +245,10 @@ fn main() -> Result<()> {
             );
             Ok(())
         }
+        Command::Demo(args) => neuropilot::demo::main(&args),
+        Command::Plant(args) => neuropilot::shm::plant_process::main(&args),
+        Command::Bench {
+            what: BenchWhat::Shm(args),
+        } => neuropilot::shm::bench::main(&args),
     }
 }
