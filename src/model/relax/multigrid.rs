@@ -352,21 +352,14 @@ pub struct Multigrid {
     setups: usize,
 }
 
-fn env_f64(name: &str, default: f64) -> f64 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
-
 impl Default for Multigrid {
     fn default() -> Self {
         Multigrid {
             hierarchy: None,
-            sweeps: env_f64("NEUROPILOT_MG_SWEEPS", 1.0) as usize,
-            over_correction: env_f64("NEUROPILOT_MG_ALPHA", 1.5),
+            sweeps: 1,
+            over_correction: 1.5,
             coarsest: DEFAULT_COARSEST,
-            strength: env_f64("NEUROPILOT_MG_STRENGTH", 0.25),
+            strength: 0.5,
             r: Vec::new(),
             z: Vec::new(),
             p: Vec::new(),
@@ -385,7 +378,11 @@ impl Multigrid {
             .is_none_or(|h| h.generation != space.generation())
         {
             self.hierarchy = None;
-            self.hierarchy = Some(Hierarchy::build(space, self.coarsest.max(1), self.strength)?);
+            self.hierarchy = Some(Hierarchy::build(
+                space,
+                self.coarsest.max(1),
+                self.strength,
+            )?);
             self.setups += 1;
         }
         Ok(())
@@ -456,7 +453,10 @@ impl Relaxation for Multigrid {
             p.copy_from_slice(z);
             let mut rz: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
             loop {
-                if it >= opts.max_iterations || !(rz > 0.0) {
+                // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
+                if it >= opts.max_iterations
+                    || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                {
                     return Err(ModelError::NotConverged {
                         solver: "multigrid".into(),
                         iterations: it,
@@ -466,7 +466,7 @@ impl Relaxation for Multigrid {
                 }
                 apply(space, p, q);
                 let pq: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
-                if !(pq > 0.0) {
+                if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                     return Err(ModelError::NotConverged {
                         solver: "multigrid".into(),
                         iterations: it,
@@ -578,7 +578,10 @@ mod tests {
         m.prepare_layout(f).unwrap();
         let h = m.hierarchy.as_mut().unwrap();
         let mut t2 = vec![0.0; n];
-        let c = Cycle { sweeps: 1, alpha: 1.5 };
+        let c = Cycle {
+            sweeps: 1,
+            alpha: 1.5,
+        };
         let t = std::time::Instant::now();
         for _ in 0..10 {
             h.precondition(f, &x, &mut z, &mut t2, c);
