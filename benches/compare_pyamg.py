@@ -61,20 +61,22 @@ def bench_amg(name, build, A, B, tol):
         if true_res(A, B[:, 0], x) <= tol:
             break
         ptol /= 4
-    cold, warm, res, res_warm, iters = [], [], 0.0, 0.0, []
+    cold, warm, cold_cpu, warm_cpu, res, res_warm, iters = [], [], [], [], 0.0, 0.0, []
     x_prev = None
     for k in range(B.shape[1]):
         b = np.ascontiguousarray(B[:, k])
         r = []
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         x = ml.solve(b, tol=ptol, accel="cg", maxiter=2000, residuals=r)
         cold.append(time.perf_counter() - t)
+        cold_cpu.append(time.thread_time() - c)
         iters.append(len(r) - 1)
         res = max(res, true_res(A, b, x))
         if x_prev is not None:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             xw = ml.solve(b, x0=x_prev, tol=ptol, accel="cg", maxiter=2000)
             warm.append(time.perf_counter() - t)
+            warm_cpu.append(time.thread_time() - c)
             res_warm = max(res_warm, true_res(A, b, xw))
         x_prev = x
     return {
@@ -82,6 +84,8 @@ def bench_amg(name, build, A, B, tol):
         "setup_s": setup,
         "per_solve_s": median(cold),
         "per_solve_warm_s": median(warm),
+        "per_solve_cpu_s": median(cold_cpu),
+        "per_solve_warm_cpu_s": median(warm_cpu),
         "iterations": int(statistics.median(iters)),
         "residual": res,
         "residual_warm": res_warm,
@@ -104,12 +108,14 @@ def bench_lu(A, B, tol):
     t = time.perf_counter()
     lu = sla.splu(Ar)
     setup = time.perf_counter() - t
-    times, res = [], 0.0
+    times, cpu, res = [], [], 0.0
     for k in range(B.shape[1]):
         b = B[:, k]
-        t = time.perf_counter()
-        xr = lu.solve(b[idx])
+        bi = np.ascontiguousarray(b[idx])
+        t, c = time.perf_counter(), time.thread_time()
+        xr = lu.solve(bi)
         times.append(time.perf_counter() - t)
+        cpu.append(time.thread_time() - c)
         x = np.zeros(n)
         x[idx] = xr
         res = max(res, true_res(A, b, x))
@@ -117,6 +123,7 @@ def bench_lu(A, B, tol):
         "name": "scipy splu (reused)",
         "setup_s": setup,
         "per_solve_s": median(times),
+        "per_solve_cpu_s": median(cpu),
         "residual": res,
         "factor_nnz": int(lu.L.nnz + lu.U.nnz),
     }
@@ -181,15 +188,22 @@ def main():
     }
     if "scipy_lu" in results:
         ratios["scipy_lu_over_neuropilot"] = results["scipy_lu"]["per_solve_s"] / tick
+    tick_cpu = npr.get("per_tick_cpu_s")
+    if tick_cpu:
+        for k in ("pyamg_rs", "pyamg_sa", "scipy_lu"):
+            if k in results:
+                ratios[f"{k}_over_neuropilot_cpu"] = results[k]["per_solve_cpu_s"] / tick_cpu
     results["ratios"] = ratios
     print(json.dumps(results, indent=1))
 
-    rows = [(results[k]["name"], results[k]["setup_s"], results[k]["per_solve_s"], results[k]["residual"])
-            for k in ("pyamg_rs", "pyamg_sa", "scipy_lu") if k in results]
-    rows.append((f"neuropilot {npr['solver']}", npr["setup_s"], tick, npr["residual"]))
-    print(f"\n{'solver':36} {'setup s':>10} {'per tick s':>12} {'residual':>10} {'ratio':>9}", file=sys.stderr)
-    for name, s, t, r in rows:
-        print(f"{name:36} {s:10.4f} {t:12.6f} {r:10.1e} {t / tick:9.1f}x", file=sys.stderr)
+    rows = [(results[k]["name"], results[k]["setup_s"], results[k]["per_solve_s"], results[k]["per_solve_cpu_s"],
+             results[k]["residual"]) for k in ("pyamg_rs", "pyamg_sa", "scipy_lu") if k in results]
+    rows.append((f"neuropilot {npr['solver']}", npr["setup_s"], tick, tick_cpu or float("nan"), npr["residual"]))
+    tc = tick_cpu or float("nan")
+    print(f"\n{'solver':36} {'setup s':>9} {'tick wall s':>12} {'tick cpu s':>11} {'residual':>9} {'wall x':>8} {'cpu x':>8}",
+          file=sys.stderr)
+    for name, s, t, c, r in rows:
+        print(f"{name:36} {s:9.4f} {t:12.6f} {c:11.6f} {r:9.1e} {t / tick:8.1f} {c / tc:8.1f}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -171,8 +171,15 @@ pub struct SolveReport {
     pub cold_iterations: usize,
     /// Ticks measured after the cold solve.
     pub ticks: usize,
+    /// CPU time of the set-up, seconds (this thread; `None` off Linux).
+    pub setup_cpu_s: Option<f64>,
+    /// CPU time of the cold solve, seconds.
+    pub cold_solve_cpu_s: Option<f64>,
     /// Median solve time per tick (source moved one lattice step, warm start), seconds.
     pub per_tick_s: f64,
+    /// Median CPU time per tick, seconds: the cost on an idle core (the wall time also counts the
+    /// time other processes held the core).
+    pub per_tick_cpu_s: Option<f64>,
     /// 90th percentile of the per-tick solve time, seconds.
     pub p90_tick_s: f64,
     /// CPU time over wall time during the ticks (below 1 when other processes took the core; only
@@ -229,6 +236,18 @@ pub fn cpu_seconds() -> Option<f64> {
     Some(ticks / 100.0)
 }
 
+/// CPU time this thread has run, in seconds (Linux `/proc/thread-self/schedstat`, nanosecond
+/// resolution). On a shared machine this, not the wall clock, is the cost of a solve.
+pub fn thread_cpu_seconds() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-9)
+}
+
+fn cpu_since(t0: Option<f64>) -> Option<f64> {
+    t0.zip(thread_cpu_seconds()).map(|(a, b)| b - a)
+}
+
 /// Runs the benchmark.
 pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
     let problem = Problem::random(&cfg.cells, cfg.obstacles, cfg.seed)?;
@@ -242,13 +261,18 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
     let coder = CoarseCoder::default();
     let mut flow = ExternalFlow::default();
     let t = Instant::now();
+    let c = thread_cpu_seconds();
     solver.prepare(space)?;
     let setup_s = t.elapsed().as_secs_f64();
+    let setup_cpu_s = cpu_since(c);
     problem.flow_at(&coder, 0, &mut flow, true)?;
     let mut sigma = vec![0.0; space.len()];
     let t = Instant::now();
+    let c = thread_cpu_seconds();
     let cold = solver.relax(space, &flow.rhs, &mut sigma, &opts)?;
     let cold_solve_s = t.elapsed().as_secs_f64();
+    let cold_solve_cpu_s = cpu_since(c);
+    let mut cpu_times = Vec::with_capacity(cfg.ticks);
     let mut times = Vec::with_capacity(cfg.ticks);
     let mut codes = Vec::with_capacity(cfg.ticks);
     let mut iters = Vec::with_capacity(cfg.ticks);
@@ -260,8 +284,12 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         problem.flow_at(&coder, k, &mut flow, false)?;
         codes.push(t.elapsed().as_secs_f64());
         let t = Instant::now();
+        let c = thread_cpu_seconds();
         let st = solver.relax(space, &flow.rhs, &mut sigma, &opts)?;
         times.push(t.elapsed().as_secs_f64());
+        if let Some(dc) = cpu_since(c) {
+            cpu_times.push(dc);
+        }
         iters.push(st.iterations as f64);
         residual = residual.max(st.residual);
     }
@@ -287,7 +315,10 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         cold_solve_s,
         cold_iterations: cold.iterations,
         ticks: cfg.ticks,
+        setup_cpu_s,
+        cold_solve_cpu_s,
         per_tick_s: median(&mut times.clone()),
+        per_tick_cpu_s: (!cpu_times.is_empty()).then(|| median(&mut cpu_times)),
         p90_tick_s: quantile(&mut times, 0.9),
         cpu_share,
         code_per_tick_s: median(&mut codes),
