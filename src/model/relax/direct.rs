@@ -33,6 +33,8 @@ pub(crate) struct GroundedCholesky {
     n: usize,
     /// Reduced index of each node, or `GROUNDED`.
     reduced: Vec<u32>,
+    /// Node at each position of the factor's (fill-reducing) order.
+    order: Vec<u32>,
     m: usize,
     symbolic: SymbolicCholesky<u32>,
     values: Vec<f64>,
@@ -141,9 +143,25 @@ impl GroundedCholesky {
         drop(fbuf);
         let buf = MemBuffer::try_new(symbolic.solve_in_place_scratch::<f64>(1, par))
             .map_err(|_| ModelError::invalid("direct solver", "out of memory for the scratch"))?;
+        let mut node_of_reduced = vec![0u32; m];
+        for (i, &r) in reduced.iter().enumerate() {
+            if r != GROUNDED {
+                node_of_reduced[r as usize] = i as u32;
+            }
+        }
+        let order = match symbolic.perm() {
+            Some(p) => p
+                .arrays()
+                .0
+                .iter()
+                .map(|&f| node_of_reduced[f as usize])
+                .collect(),
+            None => node_of_reduced,
+        };
         Ok(GroundedCholesky {
             n,
             reduced,
+            order,
             m,
             symbolic,
             values,
@@ -152,14 +170,114 @@ impl GroundedCholesky {
         })
     }
 
+    /// True when faer chose a supernodal factor (then [`solve`](Self::solve) uses its own loops).
+    pub fn is_supernodal(&self) -> bool {
+        matches!(
+            self.symbolic.raw(),
+            faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(_)
+        )
+    }
+
     /// Nonzeros of the Cholesky factor.
     pub fn factor_nnz(&self) -> usize {
         self.values.len()
     }
 
     /// `x = A⁺ b` up to a constant per component (zero at the grounded nodes).
+    ///
+    /// With a supernodal factor the two triangular solves are done here, supernode by supernode,
+    /// in plain loops (faster than a general dense kernel on the many small supernodes of a grid
+    /// Laplacian), and the forward solve skips every supernode whose part of the right-hand side
+    /// is still zero: the external flow is two small blobs, so most of the elimination tree
+    /// below the separators is never touched on the way down.
     pub fn solve(&mut self, b: &[f64], x: &mut [f64]) {
         debug_assert_eq!(b.len(), self.n);
+        let faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(sym) =
+            self.symbolic.raw()
+        else {
+            return self.solve_faer(b, x);
+        };
+        let xp = &mut self.x;
+        for (v, &i) in xp.iter_mut().zip(&self.order) {
+            *v = b[i as usize];
+        }
+        let llt = faer::sparse::linalg::cholesky::supernodal::SupernodalLltRef::<u32, f64>::new(
+            sym,
+            &self.values,
+        );
+        let ns = sym.n_supernodes();
+        // forward: C y = b
+        for s in 0..ns {
+            let sn = llt.supernode(s);
+            let start = sn.start();
+            let pattern = sn.pattern();
+            let val = sn.val();
+            let nc = val.ncols();
+            if xp[start..start + nc].iter().all(|&v| v == 0.0) {
+                continue;
+            }
+            for j in 0..nc {
+                let col = val
+                    .col(j)
+                    .try_as_col_major()
+                    .expect("column-major")
+                    .as_slice();
+                let xj = xp[start + j] / col[j];
+                xp[start + j] = xj;
+                if xj == 0.0 {
+                    continue;
+                }
+                for i in j + 1..nc {
+                    xp[start + i] -= col[i] * xj;
+                }
+                for (&p, &l) in pattern.iter().zip(&col[nc..]) {
+                    xp[p as usize] -= l * xj;
+                }
+            }
+        }
+        // backward: Cᵀ x = y
+        for s in (0..ns).rev() {
+            let sn = llt.supernode(s);
+            let start = sn.start();
+            let pattern = sn.pattern();
+            let val = sn.val();
+            let nc = val.ncols();
+            for j in (0..nc).rev() {
+                let col = val
+                    .col(j)
+                    .try_as_col_major()
+                    .expect("column-major")
+                    .as_slice();
+                let mut acc = xp[start + j];
+                for i in j + 1..nc {
+                    acc -= col[i] * xp[start + i];
+                }
+                let (mut a0, mut a1) = (0.0, 0.0);
+                let below = &col[nc..];
+                let mut k = 0;
+                while k + 1 < pattern.len() {
+                    a0 += below[k] * xp[pattern[k] as usize];
+                    a1 += below[k + 1] * xp[pattern[k + 1] as usize];
+                    k += 2;
+                }
+                if k < pattern.len() {
+                    a0 += below[k] * xp[pattern[k] as usize];
+                }
+                xp[start + j] = (acc - (a0 + a1)) / col[j];
+            }
+        }
+        for (i, &r) in self.reduced.iter().enumerate() {
+            if r == GROUNDED {
+                x[i] = 0.0;
+            }
+        }
+        for (v, &i) in xp.iter().zip(&self.order) {
+            x[i as usize] = *v;
+        }
+    }
+
+    /// The same solve through faer's own kernels (simplicial factors: small systems).
+    fn solve_faer(&mut self, b: &[f64], x: &mut [f64]) {
         for (i, &r) in self.reduced.iter().enumerate() {
             if r != GROUNDED {
                 self.x[r as usize] = b[i];
@@ -199,7 +317,7 @@ impl GroundedCholesky {
         8 * self.values.capacity()
             + idx
             + 8 * self.m // permutation
-            + 4 * self.reduced.capacity()
+            + 4 * (self.reduced.capacity() + self.order.capacity())
             + 8 * self.x.capacity()
             + self.symbolic.solve_in_place_scratch::<f64>(1, Par::Seq).size_bytes()
     }
@@ -233,6 +351,11 @@ impl Direct {
     /// How many factorizations this solver has made (one per layout it has seen).
     pub fn factorizations(&self) -> usize {
         self.factorizations
+    }
+
+    /// True when the current factor is supernodal.
+    pub fn is_supernodal(&self) -> bool {
+        self.factor.as_ref().is_some_and(|f| f.is_supernodal())
     }
 
     /// Nonzeros of the current Cholesky factor (0 before the first solve).
@@ -308,5 +431,45 @@ impl Relaxation for Direct {
     fn heap_bytes(&self) -> usize {
         self.factor.as_ref().map_or(0, |f| f.heap_bytes())
             + 8 * (self.r.capacity() + self.d.capacity())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::relax::tests::random_problem;
+    use crate::model::relax::ConjugateGradient;
+
+    /// Grids large enough for a supernodal factor: the hand-written triangular solves agree with
+    /// conjugate gradients, and a second solve with the same factor does too.
+    #[test]
+    fn supernodal_solves_agree_with_cg() {
+        let opts = RelaxOptions {
+            tolerance: 1e-11,
+            max_iterations: 100_000,
+        };
+        let mut supernodal = 0;
+        for (seed, dim, k) in [(21, 2, 90), (22, 3, 16), (23, 4, 9)] {
+            let (f, rhs) = random_problem(seed, dim, k);
+            let mut d = Direct::default();
+            let mut a = vec![0.0; f.len()];
+            let mut b = vec![0.0; f.len()];
+            d.relax(&f, &rhs, &mut a, &opts).unwrap();
+            supernodal += d.is_supernodal() as usize;
+            ConjugateGradient::default()
+                .relax(&f, &rhs, &mut b, &opts)
+                .unwrap();
+            let range = b.iter().cloned().fold(f64::MIN, f64::max)
+                - b.iter().cloned().fold(f64::MAX, f64::min);
+            let diff = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            assert!(diff < 1e-8 * range, "dim {dim}: {diff} vs {range}");
+            let st = d.relax(&f, &rhs, &mut a, &opts).unwrap();
+            assert_eq!(st.iterations, 1);
+        }
+        assert!(supernodal > 0, "no case took the supernodal path");
     }
 }
