@@ -173,12 +173,14 @@ pub struct SolveReport {
     pub ticks: usize,
     /// CPU time of the set-up, seconds (this thread; `None` off Linux).
     pub setup_cpu_s: Option<f64>,
-    /// CPU time of the cold solve, seconds.
+    /// CPU time of the cold solve, seconds (scheduler-tick resolution).
     pub cold_solve_cpu_s: Option<f64>,
     /// Median solve time per tick (source moved one lattice step, warm start), seconds.
     pub per_tick_s: f64,
-    /// Median CPU time per tick, seconds: the cost on an idle core (the wall time also counts the
-    /// time other processes held the core).
+    /// Mean CPU time per tick's solve, seconds: the cost on an idle core (the wall time also
+    /// counts the time other processes held the core). A mean, not a median: the kernel accounts
+    /// a thread's run time in scheduler ticks (a few ms), so single short solves read as 0 or one
+    /// tick while their sum over many ticks is right.
     pub per_tick_cpu_s: Option<f64>,
     /// 90th percentile of the per-tick solve time, seconds.
     pub p90_tick_s: f64,
@@ -318,7 +320,8 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         setup_cpu_s,
         cold_solve_cpu_s,
         per_tick_s: median(&mut times.clone()),
-        per_tick_cpu_s: (!cpu_times.is_empty()).then(|| median(&mut cpu_times)),
+        per_tick_cpu_s: (!cpu_times.is_empty())
+            .then(|| cpu_times.iter().sum::<f64>() / cpu_times.len() as f64),
         p90_tick_s: quantile(&mut times, 0.9),
         cpu_share,
         code_per_tick_s: median(&mut codes),
