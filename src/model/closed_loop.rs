@@ -219,6 +219,16 @@ impl Controller {
     /// Replaces the obstacles (nonstationary environments): the next tick uses the new layout.
     pub fn set_obstacles(&mut self, obstacles: Obstacles) -> Result<(), ModelError> {
         let mask = obstacles.active_mask(self.disc.as_ref(), self.config.obstacle_threshold);
+        let same = mask
+            .iter()
+            .enumerate()
+            .all(|(i, &m)| m == self.space.slot(i).is_some());
+        if same {
+            // the same free space: keep it, its generation, and so the solver's factor or
+            // hierarchy and the warm start
+            self.obstacles = obstacles;
+            return Ok(());
+        }
         let space = Arc::new(FreeSpace::new(self.disc.as_ref(), &mask)?);
         self.space = space;
         self.obstacles = obstacles;

@@ -2,9 +2,28 @@
 //!
 //! Every solver implements [`Relaxation`] and returns the same thing: the zero-mean (per connected
 //! component) solution of `L σ = I` on the free space, to a stated relative residual
-//! `‖I − Lσ‖₂ / ‖I‖₂`. [`Recurrent`] is the paper's dynamics, the reference; [`ConjugateGradient`] is
-//! an exact Krylov solver for small grids. Solvers may cache per-layout work keyed on
-//! [`FreeSpace::generation`], so the same solver object should be reused tick after tick.
+//! `‖I − Lσ‖₂ / ‖I‖₂`, with the iterations spent and the residual reached ([`SolveStats`]):
+//!
+//! - [`Recurrent`]: the paper's dynamics, the reference (number of sweeps grows with the grid);
+//! - [`ConjugateGradient`]: plain CG, no set-up;
+//! - [`Direct`]: a grounded sparse Cholesky factorization (faer, AMD ordering), made once per
+//!   layout and reused every tick;
+//! - [`Multigrid`]: CG preconditioned by an aggregation-AMG V-cycle built from the CSR graph,
+//!   warm-started; for 3-D..6-D where a factor's fill explodes.
+//!
+//! [`auto_solver`] picks by size and dimension ([`auto_solver_name`] states the rule).
+//!
+//! **What is exploited, exactly.** Solvers cache per-layout work keyed on
+//! [`FreeSpace::generation`] (a factor, a hierarchy), so the same solver object should be reused
+//! tick after tick and only a new obstacle layout rebuilds it. The field is linear in I and only
+//! the plant's part of I moves: the target's coarse code is kept while the target stays
+//! ([`crate::model::field::ExternalFlow::update`] with no target), the direct solver's forward
+//! substitution skips the parts of the elimination tree the two blobs do not reach, and the
+//! iterative solvers start from the previous tick's field. Splitting σ into a cached target part
+//! and a per-tick plant part (superposition) was considered and not done: with the residual
+//! measured against ‖I‖ it leaves the per-tick work of every solver unchanged (one triangular
+//! solve pair, or the same number of CG iterations, since the warm start's residual is the same
+//! change of the plant's blob either way).
 
 mod cg;
 mod direct;
