@@ -20,7 +20,7 @@
 //!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
-//! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
+//! - [`bench`](mod@bench): solver benchmarks and the export of the free-space system (MatrixMarket).
 
 pub mod bench;
 pub mod model;

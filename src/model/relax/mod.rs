@@ -342,13 +342,33 @@ pub(crate) mod tests {
     /// Property: a source and a sink in different components (no path) is refused by every solver.
     #[test]
     fn no_path_is_refused_by_every_solver() {
-        for (seed, dim, k) in [(7, 1, 20), (8, 2, 8), (9, 3, 5), (10, 6, 3)] {
-            let (f, _) = random_problem(seed, dim, k);
-            if f.component_count() < 2 {
-                continue;
-            }
-            let a = (0..f.len()).find(|&a| f.component(a) == 0).unwrap();
-            let b = (0..f.len()).find(|&a| f.component(a) == 1).unwrap();
+        for (seed, dim, k) in [
+            (7, 1, 20),
+            (8, 2, 12),
+            (9, 3, 7),
+            (10, 4, 5),
+            (11, 5, 4),
+            (12, 6, 4),
+        ] {
+            // random obstacles plus a wall across axis 0: the two sides are different components
+            let l = Lattice::unit(dim, k).unwrap();
+            let mut rng = Rng::new(seed);
+            let mut c = vec![0usize; dim];
+            let mask: Vec<bool> = (0..l.len())
+                .map(|i| {
+                    l.coords(i, &mut c);
+                    c[0] != k / 2 && rng.uniform() > 0.1
+                })
+                .collect();
+            let f = FreeSpace::new(&l, &mask).unwrap();
+            let side = |a: usize| {
+                let mut c = vec![0usize; dim];
+                l.coords(f.neuron(a), &mut c);
+                c[0] < k / 2
+            };
+            let a = (0..f.len()).find(|&a| side(a)).unwrap();
+            let b = (0..f.len()).rev().find(|&b| !side(b)).unwrap();
+            assert_ne!(f.component(a), f.component(b));
             let mut rhs = vec![0.0; f.len()];
             rhs[a] = 1.0;
             rhs[b] = -1.0;
