@@ -588,4 +588,38 @@ mod tests {
         }
         eprintln!("vcycle {:?}", t.elapsed() / 10);
     }
+
+    #[test]
+    #[ignore = "tuning probe: cargo test --release -- --ignored --nocapture"]
+    #[allow(clippy::field_reassign_with_default)]
+    fn tuning_probe_6d() {
+        use crate::model::coding::CoarseCoder;
+        use crate::model::field::ExternalFlow;
+        let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
+        let coder = CoarseCoder::default();
+        let mut flows = [ExternalFlow::default(), ExternalFlow::default()];
+        p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
+        p.flow_at(&coder, 1, &mut flows[1], true).unwrap();
+        let opts = RelaxOptions::default();
+        for (sweeps, alpha, strength) in [
+            (1, 1.5, 0.5),
+            (1, 1.9, 0.5),
+            (2, 1.5, 0.5),
+            (2, 1.8, 0.5),
+            (1, 1.5, 0.0),
+            (3, 1.8, 0.5),
+        ] {
+            let mut m = Multigrid::default();
+            m.sweeps = sweeps;
+            m.over_correction = alpha;
+            m.strength = strength;
+            let mut x = vec![0.0; p.space.len()];
+            m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
+            let c0 = crate::bench::thread_cpu_seconds().unwrap();
+            let st = m.relax(&p.space, &flows[1].rhs, &mut x, &opts).unwrap();
+            let st2 = m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
+            let c1 = crate::bench::thread_cpu_seconds().unwrap();
+            eprintln!("sweeps {sweeps} alpha {alpha} strength {strength}: warm its {} {}, cpu per tick {:.3}", st.iterations, st2.iterations, (c1 - c0) / 2.0);
+        }
+    }
 }
