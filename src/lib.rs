@@ -21,7 +21,7 @@
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
-//! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
+//! - [`bench`](mod@bench): solver benchmarks and the export of the free-space system (MatrixMarket).
 //! - [`demo`]: `neuropilot demo`, the shared-memory plant driven around an obstacle.
 //! - [`shm`]: plant in the loop over shared memory (iceoryx2): the plant simulator process and
 //!   the bridge.

@@ -312,6 +312,16 @@ impl Controller {
             self.config.obstacle_threshold,
             self.config.obstacle_margin,
         );
+        let same = mask
+            .iter()
+            .enumerate()
+            .all(|(i, &m)| m == self.space.slot(i).is_some());
+        if same {
+            // the same free space: keep it, its generation, and so the solver's factor or
+            // hierarchy and the warm start
+            self.obstacles = obstacles;
+            return Ok(());
+        }
         let space = Arc::new(FreeSpace::new(self.disc.as_ref(), &mask)?);
         self.space = space;
         self.obstacles = obstacles;

@@ -352,21 +352,14 @@ pub struct Multigrid {
     setups: usize,
 }
 
-fn env_f64(name: &str, default: f64) -> f64 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
-
 impl Default for Multigrid {
     fn default() -> Self {
         Multigrid {
             hierarchy: None,
-            sweeps: env_f64("NEUROPILOT_MG_SWEEPS", 1.0) as usize,
-            over_correction: env_f64("NEUROPILOT_MG_ALPHA", 1.5),
+            sweeps: 1,
+            over_correction: 1.5,
             coarsest: DEFAULT_COARSEST,
-            strength: env_f64("NEUROPILOT_MG_STRENGTH", 0.25),
+            strength: 0.5,
             r: Vec::new(),
             z: Vec::new(),
             p: Vec::new(),
@@ -460,7 +453,10 @@ impl Relaxation for Multigrid {
             p.copy_from_slice(z);
             let mut rz: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
             loop {
-                if it >= opts.max_iterations || !(rz > 0.0) {
+                // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
+                if it >= opts.max_iterations
+                    || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                {
                     return Err(ModelError::NotConverged {
                         solver: "multigrid".into(),
                         iterations: it,
@@ -470,7 +466,7 @@ impl Relaxation for Multigrid {
                 }
                 apply(space, p, q);
                 let pq: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
-                if !(pq > 0.0) {
+                if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                     return Err(ModelError::NotConverged {
                         solver: "multigrid".into(),
                         iterations: it,
@@ -591,5 +587,39 @@ mod tests {
             h.precondition(f, &x, &mut z, &mut t2, c);
         }
         eprintln!("vcycle {:?}", t.elapsed() / 10);
+    }
+
+    #[test]
+    #[ignore = "tuning probe: cargo test --release -- --ignored --nocapture"]
+    #[allow(clippy::field_reassign_with_default)]
+    fn tuning_probe_6d() {
+        use crate::model::coding::CoarseCoder;
+        use crate::model::field::ExternalFlow;
+        let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
+        let coder = CoarseCoder::default();
+        let mut flows = [ExternalFlow::default(), ExternalFlow::default()];
+        p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
+        p.flow_at(&coder, 1, &mut flows[1], true).unwrap();
+        let opts = RelaxOptions::default();
+        for (sweeps, alpha, strength) in [
+            (1, 1.5, 0.5),
+            (1, 1.9, 0.5),
+            (2, 1.5, 0.5),
+            (2, 1.8, 0.5),
+            (1, 1.5, 0.0),
+            (3, 1.8, 0.5),
+        ] {
+            let mut m = Multigrid::default();
+            m.sweeps = sweeps;
+            m.over_correction = alpha;
+            m.strength = strength;
+            let mut x = vec![0.0; p.space.len()];
+            m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
+            let c0 = crate::bench::thread_cpu_seconds().unwrap();
+            let st = m.relax(&p.space, &flows[1].rhs, &mut x, &opts).unwrap();
+            let st2 = m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
+            let c1 = crate::bench::thread_cpu_seconds().unwrap();
+            eprintln!("sweeps {sweeps} alpha {alpha} strength {strength}: warm its {} {}, cpu per tick {:.3}", st.iterations, st2.iterations, (c1 - c0) / 2.0);
+        }
     }
 }
