@@ -18,15 +18,20 @@
 //!   - [`model::learning`]: the Hebbian rule from random motor babbling;
 //!   - [`model::plant`]: plants `q̇ = g(q) + f(q) u`, RK4;
 //!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
+//! - [`learn`]: babbling into weights files, the learning-curve bench, online adaptation.
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
+//! - [`weights`]: learned weights on disk (safetensors, atomic saves, checked loads) and a
+//!   directory of named weights shared between sessions.
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
 #![allow(clippy::needless_range_loop)]
 
+pub mod learn;
 pub mod model;
 pub mod plot;
 pub mod reproduce;
 pub mod scenarios;
+pub mod weights;

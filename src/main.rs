@@ -64,6 +64,125 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
+    /// Learn command connections by babbling against a model plant; save them (safetensors).
+    Learn(LearnArgs),
+    /// Benchmarks; prints JSON.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Babbling speed and learning curves (error vs samples) for alpha_max in {0, pi/4, pi/2}.
+    Learn {
+        /// Lattice cells per axis (unit square).
+        #[arg(long, default_value_t = 20)]
+        cells: usize,
+        /// Samples per curve.
+        #[arg(long, default_value_t = 6000)]
+        samples: usize,
+        /// Points per curve.
+        #[arg(long, default_value_t = 12)]
+        checkpoints: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+#[derive(clap::Args)]
+struct LearnArgs {
+    /// Plant: `linear` (the paper's f0) or `rotation` (Eq. 17).
+    #[arg(long)]
+    plant: String,
+    /// alpha_max of the rotation plant.
+    #[arg(long, default_value_t = std::f64::consts::FRAC_PI_2)]
+    alpha_max: f64,
+    /// Neurons per axis, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "20,20")]
+    cells: Vec<usize>,
+    /// Lower corner of the box (default all 0).
+    #[arg(long, value_delimiter = ',')]
+    lower: Option<Vec<f64>>,
+    /// Upper corner of the box (default all 1).
+    #[arg(long, value_delimiter = ',')]
+    upper: Option<Vec<f64>>,
+    /// Diagonal neighbours.
+    #[arg(long)]
+    diagonal: bool,
+    /// Receptive-field width in lattice spacings.
+    #[arg(long, default_value_t = neuropilot::model::coding::DEFAULT_WIDTH)]
+    width: f64,
+    /// Receptive-field cutoff in widths.
+    #[arg(long, default_value_t = neuropilot::model::coding::DEFAULT_CUTOFF)]
+    cutoff: f64,
+    /// Babbling samples.
+    #[arg(long, default_value_t = 10_000)]
+    samples: usize,
+    /// Output weights file (.safetensors).
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Rule: regression, gated or printed.
+    #[arg(long, default_value = "regression")]
+    rule: String,
+    /// Schedule: robbins-monro or constant.
+    #[arg(long, default_value = "robbins-monro")]
+    schedule: String,
+    /// Rate of the constant schedule.
+    #[arg(long, default_value_t = 0.02)]
+    alpha: f64,
+    /// Prior weight of the Robbins-Monro schedule.
+    #[arg(long, default_value_t = 0.0)]
+    n0: f64,
+    /// Save atomically every this many samples as well (0 = only at the end).
+    #[arg(long, default_value_t = 0)]
+    checkpoint_every: usize,
+    /// Testing aid: abort the process after writing the final temporary file, before the rename.
+    #[arg(long, hide = true)]
+    abort_before_commit: bool,
+}
+
+fn learn(a: LearnArgs) -> Result<()> {
+    use neuropilot::learn as l;
+    let n = a.cells.len();
+    let coder = neuropilot::model::coding::CoarseCoder::new(a.width, a.cutoff)?;
+    let opts = l::LearnOptions {
+        plant: l::PlantChoice::parse(&a.plant, a.alpha_max)?,
+        lattice: neuropilot::weights::LatticeSpec {
+            lower: a.lower.unwrap_or_else(|| vec![0.0; n]),
+            upper: a.upper.unwrap_or_else(|| vec![1.0; n]),
+            cells: a.cells,
+            diagonal: a.diagonal,
+        },
+        coder,
+        samples: a.samples,
+        learn: neuropilot::model::learning::LearnConfig {
+            rule: l::parse_rule(&a.rule)?,
+            schedule: l::parse_schedule(&a.schedule, a.alpha, a.n0)?,
+            seed: a.seed,
+            ..Default::default()
+        },
+        out: a.out.clone(),
+        checkpoint_every: a.checkpoint_every,
+        abort_before_commit: a.abort_before_commit,
+    };
+    let bar = indicatif::ProgressBar::new(a.samples as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "babbling [{bar:40}] {pos}/{len} samples ({per_sec}, {eta})",
+        )?
+        .progress_chars("=> "),
+    );
+    let summary = l::learn_to_file(&opts, &mut |k| bar.set_position(k as u64))
+        .with_context(|| format!("learning into {}", a.out.display()))?;
+    bar.finish_and_clear();
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }
 
 fn main() -> Result<()> {
@@ -128,6 +247,20 @@ fn main() -> Result<()> {
             }
             let summary = scenarios::summary(&map.display().to_string(), &results);
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
+        Command::Learn(args) => learn(args),
+        Command::Bench {
+            what:
+                BenchCommand::Learn {
+                    cells,
+                    samples,
+                    checkpoints,
+                    seed,
+                },
+        } => {
+            let v = neuropilot::learn::bench_learn(cells, samples, checkpoints, seed)?;
+            println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(())
         }
     }

@@ -1,0 +1,888 @@
+//! Learned command connections on disk: safetensors files with metadata, atomic saves, checked
+//! loads, and a directory of named weights shared between sessions (issue 7).
+//!
+//! ## File format
+//!
+//! A weights file is a [safetensors](https://huggingface.co/docs/safetensors) file, readable with
+//! `safetensors.numpy.load_file(path)`: an 8-byte little-endian header length, a JSON header, then
+//! the raw tensor bytes. Tensors:
+//!
+//! - `commands`: `F64 [connection_ids, m]`, row-major, the command vector `u_ij` of every directed
+//!   connection id of the lattice (zero where a connection was never trained);
+//! - `mass` (optional): `F64 [connection_ids]`, the accumulated gate per connection.
+//!
+//! The header's `__metadata__` string map holds (all values strings; lists and objects as JSON):
+//! `format` (`neuropilot-weights`), `format_version` (`1`), `lower`, `upper`, `cells`, `diagonal`,
+//! `rf_width`, `rf_cutoff`, `dim`, `controls`, `connection_ids`, `plant`, `samples`, `rule`,
+//! `schedule`, `seed`, `created_unix`, and `checksum`.
+//!
+//! The checksum is CRC-32 (IEEE, as in zlib/PNG), written `crc32:xxxxxxxx`, over the canonical
+//! JSON of every other metadata entry (keys sorted), then the canonical JSON of the tensor table
+//! (names, dtypes, shapes, offsets), then the tensor bytes. CRC-32 detects every single-byte and
+//! every burst error up to 32 bits; it guards against corruption, not against tampering.
+//!
+//! The format is written and read here directly (it is tiny); no `safetensors` crate is needed.
+//!
+//! ## Atomic saves
+//!
+//! [`save`] writes a temporary file in the destination's directory (`.NAME.tmp-PID-N`), fsyncs it,
+//! renames it over the destination and fsyncs the directory. A crash at any point leaves either
+//! the previous file or the new one, never a mix; leftover temporaries start with `.` and are
+//! ignored by [`WeightsDir`]. [`PendingSave`] exposes the two halves (write, commit) so that tests
+//! can stop between them.
+
+use crate::model::coding::CoarseCoder;
+use crate::model::control::CommandTable;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::learning::{Learner, Rule, Schedule};
+use crate::model::ModelError;
+use serde_json::{json, Value};
+use std::collections::{BTreeMap, HashMap};
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, RwLock};
+
+/// The `format` metadata value.
+pub const FORMAT: &str = "neuropilot-weights";
+/// The current format version (the `format_version` metadata value).
+pub const FORMAT_VERSION: u32 = 1;
+/// File extension of weights files.
+pub const EXTENSION: &str = "safetensors";
+/// Largest JSON header accepted (bytes).
+const MAX_HEADER: u64 = 16 << 20;
+
+/// What can go wrong saving or loading weights; every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum WeightsError {
+    /// Reading, writing, renaming or syncing failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or directory.
+        path: String,
+        /// The system error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not a (supported) neuropilot safetensors weights file.
+    #[error("{path}: not a valid weights file: {why}")]
+    Format {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        why: String,
+    },
+    /// The stored CRC-32 checksum does not match the contents: the file is corrupt.
+    #[error("{path}: checksum mismatch (CRC-32 stored {stored}, computed {computed}): the file is corrupt")]
+    Checksum {
+        /// The file.
+        path: String,
+        /// The checksum in the metadata.
+        stored: String,
+        /// The checksum of the contents.
+        computed: String,
+    },
+    /// The weights were learned for another lattice, receptive field or plant.
+    #[error("{path}: weights do not fit this session: {field} is {found} in the file, the session needs {expected}")]
+    Mismatch {
+        /// The file.
+        path: String,
+        /// The field that differs (`cells`, `lower`, `controls`, `rf_width`, ...).
+        field: String,
+        /// The session's value.
+        expected: String,
+        /// The file's value.
+        found: String,
+    },
+    /// No weights of that name in the directory.
+    #[error("no weights called {name:?} in {dir} (known: {known:?})")]
+    NotFound {
+        /// The name asked for.
+        name: String,
+        /// The directory.
+        dir: String,
+        /// The names present.
+        known: Vec<String>,
+    },
+    /// A weights name that is not a plain file stem.
+    #[error("invalid weights name {name:?}: use letters, digits, '_', '-' and '.', not starting with '.'")]
+    BadName {
+        /// The name.
+        name: String,
+    },
+    /// The model rejected the contents (e.g. a non-finite command).
+    #[error("{path}: {source}")]
+    Model {
+        /// The file.
+        path: String,
+        /// The model's error.
+        #[source]
+        source: ModelError,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> WeightsError + '_ {
+    move |source| WeightsError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// The lattice the weights belong to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LatticeSpec {
+    /// Lower corner of the box.
+    pub lower: Vec<f64>,
+    /// Upper corner of the box.
+    pub upper: Vec<f64>,
+    /// Neurons per axis.
+    pub cells: Vec<usize>,
+    /// Diagonal neighbours.
+    pub diagonal: bool,
+}
+
+impl LatticeSpec {
+    /// The spec of a lattice.
+    pub fn of(lattice: &Lattice) -> Self {
+        LatticeSpec {
+            lower: lattice.lower().to_vec(),
+            upper: lattice.upper().to_vec(),
+            cells: lattice.cells().to_vec(),
+            diagonal: lattice.diagonal(),
+        }
+    }
+
+    /// The spec recovered from any regular discretization through the [`Discretization`] trait:
+    /// cells from box size over spacing, diagonal from the neighbour count (`3^n − 1` vs `2n`).
+    /// This is what a server holding only `&dyn Discretization` can check against.
+    pub fn from_discretization(disc: &dyn Discretization) -> Self {
+        let n = disc.dim();
+        let (lo, up, h) = (disc.lower(), disc.upper(), disc.spacing());
+        LatticeSpec {
+            lower: lo.to_vec(),
+            upper: up.to_vec(),
+            cells: (0..n)
+                .map(|a| ((up[a] - lo[a]) / h[a]).round() as usize)
+                .collect(),
+            diagonal: n > 1 && disc.max_neighbours() > 2 * n,
+        }
+    }
+
+    /// The lattice itself.
+    pub fn lattice(&self) -> Result<Lattice, ModelError> {
+        Lattice::new(&self.lower, &self.upper, &self.cells, self.diagonal)
+    }
+}
+
+/// What a session requires of weights: checked on load, each field named when it differs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionSpec {
+    /// The session's lattice.
+    pub lattice: LatticeSpec,
+    /// Control neurons m of the session's plant.
+    pub controls: usize,
+    /// Receptive field (width, cutoff); `None` = not checked (the caller does not know it).
+    pub receptive_field: Option<(f64, f64)>,
+}
+
+impl SessionSpec {
+    /// The spec of a session on `lattice` with `coder` and `controls` control neurons.
+    pub fn new(lattice: &Lattice, coder: &CoarseCoder, controls: usize) -> Self {
+        SessionSpec {
+            lattice: LatticeSpec::of(lattice),
+            controls,
+            receptive_field: Some(receptive_field(coder)),
+        }
+    }
+}
+
+/// (width, cutoff) of a coarse coder.
+pub fn receptive_field(coder: &CoarseCoder) -> (f64, f64) {
+    (coder.width(), coder.radius() / coder.width())
+}
+
+/// Everything stored besides the tensors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WeightsMeta {
+    /// The lattice.
+    pub lattice: LatticeSpec,
+    /// Receptive-field width (lattice spacings).
+    pub rf_width: f64,
+    /// Receptive-field cutoff (widths).
+    pub rf_cutoff: f64,
+    /// Control neurons m.
+    pub controls: usize,
+    /// The plant learned against ([`crate::model::plant::Plant::describe`]).
+    pub plant: String,
+    /// Babbling samples seen.
+    pub samples: u64,
+    /// The learning rule (`regression`, `gated`, `printed`).
+    pub rule: String,
+    /// The schedule as JSON (e.g. `{"kind":"robbins_monro","n0":0.0}`).
+    pub schedule: String,
+    /// Seed of the babbling.
+    pub seed: u64,
+    /// Seconds since the Unix epoch when saved (0 = unknown).
+    pub created_unix: u64,
+}
+
+impl WeightsMeta {
+    /// Metadata for weights learned by `learner` on `lattice` with `coder` against `plant`.
+    pub fn for_learner(
+        lattice: &Lattice,
+        coder: &CoarseCoder,
+        learner: &Learner,
+        controls: usize,
+        plant: &str,
+        seed: u64,
+    ) -> Self {
+        let (rf_width, rf_cutoff) = receptive_field(coder);
+        WeightsMeta {
+            lattice: LatticeSpec::of(lattice),
+            rf_width,
+            rf_cutoff,
+            controls,
+            plant: plant.to_string(),
+            samples: learner.samples(),
+            rule: rule_name(learner.rule()).to_string(),
+            schedule: serde_json::to_string(&learner.schedule()).unwrap_or_default(),
+            seed,
+            created_unix: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs())
+                .unwrap_or(0),
+        }
+    }
+
+    /// Checks that these weights fit `spec`; the first field that differs is named.
+    pub fn check(&self, path: &str, spec: &SessionSpec) -> Result<(), WeightsError> {
+        let mismatch = |field: &str, expected: String, found: String| WeightsError::Mismatch {
+            path: path.to_string(),
+            field: field.to_string(),
+            expected,
+            found,
+        };
+        let (a, b) = (&spec.lattice, &self.lattice);
+        if a.cells != b.cells {
+            return Err(mismatch(
+                "cells",
+                format!("{:?}", a.cells),
+                format!("{:?}", b.cells),
+            ));
+        }
+        if !close(&a.lower, &b.lower) {
+            return Err(mismatch(
+                "lower",
+                format!("{:?}", a.lower),
+                format!("{:?}", b.lower),
+            ));
+        }
+        if !close(&a.upper, &b.upper) {
+            return Err(mismatch(
+                "upper",
+                format!("{:?}", a.upper),
+                format!("{:?}", b.upper),
+            ));
+        }
+        if a.diagonal != b.diagonal {
+            return Err(mismatch(
+                "diagonal",
+                a.diagonal.to_string(),
+                b.diagonal.to_string(),
+            ));
+        }
+        if spec.controls != self.controls {
+            return Err(mismatch(
+                "controls",
+                spec.controls.to_string(),
+                self.controls.to_string(),
+            ));
+        }
+        if let Some((w, c)) = spec.receptive_field {
+            if !close(&[w], &[self.rf_width]) {
+                return Err(mismatch("rf_width", w.to_string(), self.rf_width.to_string()));
+            }
+            if !close(&[c], &[self.rf_cutoff]) {
+                return Err(mismatch(
+                    "rf_cutoff",
+                    c.to_string(),
+                    self.rf_cutoff.to_string(),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn to_map(&self, ids: usize) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        let mut put = |k: &str, v: String| {
+            m.insert(k.to_string(), v);
+        };
+        put("format", FORMAT.into());
+        put("format_version", FORMAT_VERSION.to_string());
+        put("lower", json!(self.lattice.lower).to_string());
+        put("upper", json!(self.lattice.upper).to_string());
+        put("cells", json!(self.lattice.cells).to_string());
+        put("diagonal", self.lattice.diagonal.to_string());
+        put("dim", self.lattice.cells.len().to_string());
+        put("rf_width", json!(self.rf_width).to_string());
+        put("rf_cutoff", json!(self.rf_cutoff).to_string());
+        put("controls", self.controls.to_string());
+        put("connection_ids", ids.to_string());
+        put("plant", self.plant.clone());
+        put("samples", self.samples.to_string());
+        put("rule", self.rule.clone());
+        put("schedule", self.schedule.clone());
+        put("seed", self.seed.to_string());
+        put("created_unix", self.created_unix.to_string());
+        m
+    }
+
+    fn from_map(path: &str, m: &BTreeMap<String, String>) -> Result<Self, WeightsError> {
+        let fmt = |why: String| WeightsError::Format {
+            path: path.to_string(),
+            why,
+        };
+        let get = |k: &str| {
+            m.get(k)
+                .ok_or_else(|| fmt(format!("metadata has no {k:?}")))
+        };
+        fn parse<T: serde::de::DeserializeOwned>(
+            k: &str,
+            v: &str,
+            fmt: &dyn Fn(String) -> WeightsError,
+        ) -> Result<T, WeightsError> {
+            serde_json::from_str(v).map_err(|e| fmt(format!("metadata {k:?} = {v:?}: {e}")))
+        }
+        let p = |k: &str| -> Result<Value, WeightsError> { parse(k, get(k)?, &fmt) };
+        if get("format")? != FORMAT {
+            return Err(fmt(format!(
+                "format is {:?}, expected {FORMAT:?}",
+                get("format")?
+            )));
+        }
+        let version: u32 = parse("format_version", get("format_version")?, &fmt)?;
+        if version != FORMAT_VERSION {
+            return Err(fmt(format!(
+                "format version {version}; this build reads version {FORMAT_VERSION}"
+            )));
+        }
+        let lower: Vec<f64> =
+            serde_json::from_value(p("lower")?).map_err(|e| fmt(format!("lower: {e}")))?;
+        let upper: Vec<f64> =
+            serde_json::from_value(p("upper")?).map_err(|e| fmt(format!("upper: {e}")))?;
+        let cells: Vec<usize> =
+            serde_json::from_value(p("cells")?).map_err(|e| fmt(format!("cells: {e}")))?;
+        Ok(WeightsMeta {
+            lattice: LatticeSpec {
+                lower,
+                upper,
+                cells,
+                diagonal: parse("diagonal", get("diagonal")?, &fmt)?,
+            },
+            rf_width: parse("rf_width", get("rf_width")?, &fmt)?,
+            rf_cutoff: parse("rf_cutoff", get("rf_cutoff")?, &fmt)?,
+            controls: parse("controls", get("controls")?, &fmt)?,
+            plant: get("plant")?.clone(),
+            samples: parse("samples", get("samples")?, &fmt)?,
+            rule: get("rule")?.clone(),
+            schedule: get("schedule")?.clone(),
+            seed: parse("seed", get("seed")?, &fmt)?,
+            created_unix: parse("created_unix", get("created_unix")?, &fmt)?,
+        })
+    }
+}
+
+fn close(a: &[f64], b: &[f64]) -> bool {
+    a.len() == b.len()
+        && a
+            .iter()
+            .zip(b)
+            .all(|(x, y)| (x - y).abs() <= 1e-9 * x.abs().max(y.abs()).max(1.0))
+}
+
+/// The name of a rule as stored.
+pub fn rule_name(rule: Rule) -> &'static str {
+    match rule {
+        Rule::Printed => "printed",
+        Rule::Gated => "gated",
+        Rule::Regression => "regression",
+    }
+}
+
+/// The schedule stored in metadata, parsed back.
+pub fn parse_schedule(s: &str) -> Option<Schedule> {
+    serde_json::from_str(s).ok()
+}
+
+/// Learned command connections with their metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Weights {
+    /// Metadata.
+    pub meta: WeightsMeta,
+    /// The command connections (shared: sessions hold clones of the `Arc`, never copies).
+    pub commands: Arc<CommandTable>,
+    /// Accumulated gate per connection id, when stored.
+    pub mass: Option<Vec<f64>>,
+}
+
+impl Weights {
+    /// Checks the shapes against the metadata (connection ids of the lattice, controls).
+    pub fn validate(&self, path: &str) -> Result<(), WeightsError> {
+        let fmt = |why: String| WeightsError::Format {
+            path: path.to_string(),
+            why,
+        };
+        let lattice = self.meta.lattice.lattice().map_err(|source| WeightsError::Model {
+            path: path.to_string(),
+            source,
+        })?;
+        let ids = lattice.connection_ids();
+        if self.commands.ids() != ids || self.commands_controls() != self.meta.controls {
+            return Err(fmt(format!(
+                "commands are [{}, {}], the lattice {:?} with {} controls needs [{ids}, {}]",
+                self.commands.ids(),
+                self.commands_controls(),
+                self.meta.lattice.cells,
+                self.meta.controls,
+                self.meta.controls
+            )));
+        }
+        if let Some(mass) = &self.mass {
+            if mass.len() != ids {
+                return Err(fmt(format!("mass has {} entries, expected {ids}", mass.len())));
+            }
+        }
+        Ok(())
+    }
+
+    fn commands_controls(&self) -> usize {
+        use crate::model::control::CommandConnections;
+        self.commands.controls()
+    }
+}
+
+/// Serialises weights to safetensors bytes (with the checksum filled in).
+pub fn to_bytes(w: &Weights) -> Vec<u8> {
+    let ids = w.commands.ids();
+    let m = w.commands.values.len() / ids.max(1);
+    let mut data: Vec<u8> = Vec::with_capacity((w.commands.values.len() + ids) * 8);
+    for v in &w.commands.values {
+        data.extend_from_slice(&v.to_le_bytes());
+    }
+    let mut tensors = BTreeMap::new();
+    tensors.insert(
+        "commands".to_string(),
+        json!({"dtype": "F64", "shape": [ids, m], "data_offsets": [0, data.len()]}),
+    );
+    if let Some(mass) = &w.mass {
+        let begin = data.len();
+        for v in mass {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        tensors.insert(
+            "mass".to_string(),
+            json!({"dtype": "F64", "shape": [mass.len()], "data_offsets": [begin, data.len()]}),
+        );
+    }
+    let mut meta = w.meta.to_map(ids);
+    let sum = checksum(&meta, &tensors, &data);
+    meta.insert("checksum".into(), sum);
+    let mut header = serde_json::Map::new();
+    header.insert("__metadata__".into(), json!(meta));
+    for (k, v) in tensors {
+        header.insert(k, v);
+    }
+    let mut text = Value::Object(header).to_string().into_bytes();
+    // pad the header with spaces so that the tensor data starts 8-byte aligned
+    while (8 + text.len()) % 8 != 0 {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + text.len() + data.len());
+    out.extend_from_slice(&(text.len() as u64).to_le_bytes());
+    out.extend_from_slice(&text);
+    out.extend_from_slice(&data);
+    out
+}
+
+fn checksum(
+    meta: &BTreeMap<String, String>,
+    tensors: &BTreeMap<String, Value>,
+    data: &[u8],
+) -> String {
+    let mut h = crc32fast::Hasher::new();
+    h.update(json!(meta).to_string().as_bytes());
+    h.update(json!(tensors).to_string().as_bytes());
+    h.update(data);
+    format!("crc32:{:08x}", h.finalize())
+}
+
+/// Parses safetensors bytes (the `path` only names the source in errors).
+pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
+    let fmt = |why: String| WeightsError::Format {
+        path: path.to_string(),
+        why,
+    };
+    if bytes.len() < 8 {
+        return Err(fmt(format!("{} bytes is too short", bytes.len())));
+    }
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
+    if n > MAX_HEADER || n > (bytes.len() - 8) as u64 {
+        return Err(fmt(format!(
+            "header length {n} does not fit a {}-byte file",
+            bytes.len()
+        )));
+    }
+    let header: Value = serde_json::from_slice(&bytes[8..8 + n as usize])
+        .map_err(|e| fmt(format!("header is not JSON: {e}")))?;
+    let Value::Object(mut header) = header else {
+        return Err(fmt("header is not a JSON object".into()));
+    };
+    let data = &bytes[8 + n as usize..];
+    let meta: BTreeMap<String, String> = match header.remove("__metadata__") {
+        Some(v) => serde_json::from_value(v)
+            .map_err(|e| fmt(format!("__metadata__ is not a string map: {e}")))?,
+        None => return Err(fmt("no __metadata__ (not a neuropilot weights file)".into())),
+    };
+    let tensors: BTreeMap<String, Value> = header.into_iter().collect();
+    let mut unsigned = meta.clone();
+    let stored = unsigned
+        .remove("checksum")
+        .ok_or_else(|| fmt("metadata has no checksum".into()))?;
+    let computed = checksum(&unsigned, &tensors, data);
+    if stored != computed {
+        return Err(WeightsError::Checksum {
+            path: path.to_string(),
+            stored,
+            computed,
+        });
+    }
+    let meta = WeightsMeta::from_map(path, &meta)?;
+    let tensor = |name: &str| -> Result<Option<(Vec<usize>, Vec<f64>)>, WeightsError> {
+        let Some(t) = tensors.get(name) else {
+            return Ok(None);
+        };
+        if t["dtype"] != "F64" {
+            return Err(fmt(format!("{name} has dtype {}, expected F64", t["dtype"])));
+        }
+        let shape: Vec<usize> = serde_json::from_value(t["shape"].clone())
+            .map_err(|e| fmt(format!("{name} shape: {e}")))?;
+        let off: [usize; 2] = serde_json::from_value(t["data_offsets"].clone())
+            .map_err(|e| fmt(format!("{name} data_offsets: {e}")))?;
+        let count: usize = shape.iter().product();
+        if off[0] > off[1] || off[1] > data.len() || off[1] - off[0] != count * 8 {
+            return Err(fmt(format!(
+                "{name}: offsets {off:?} do not hold {shape:?} f64 in {} data bytes",
+                data.len()
+            )));
+        }
+        let values = data[off[0]..off[1]]
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
+        Ok(Some((shape, values)))
+    };
+    let (shape, values) = tensor("commands")?.ok_or_else(|| fmt("no commands tensor".into()))?;
+    if shape.len() != 2 {
+        return Err(fmt(format!("commands has shape {shape:?}, expected 2 axes")));
+    }
+    let commands = CommandTable::from_values(shape[0], shape[1], values).map_err(|source| {
+        WeightsError::Model {
+            path: path.to_string(),
+            source,
+        }
+    })?;
+    let mass = tensor("mass")?.map(|(_, v)| v);
+    let w = Weights {
+        meta,
+        commands: Arc::new(commands),
+        mass,
+    };
+    w.validate(path)?;
+    Ok(w)
+}
+
+/// Reads and verifies a weights file (checksum, format, shapes); does not check a session spec.
+pub fn read(path: &Path) -> Result<Weights, WeightsError> {
+    let bytes = std::fs::read(path).map_err(io(path))?;
+    from_bytes(&path.display().to_string(), &bytes)
+}
+
+/// Reads a weights file and checks that it fits `spec` (see [`WeightsMeta::check`]).
+pub fn load(path: &Path, spec: &SessionSpec) -> Result<Weights, WeightsError> {
+    let w = read(path)?;
+    w.meta.check(&path.display().to_string(), spec)?;
+    Ok(w)
+}
+
+/// A weights file written to its temporary path and fsynced, not yet renamed into place.
+/// Dropping it without [`commit`](Self::commit) removes the temporary file.
+#[derive(Debug)]
+pub struct PendingSave {
+    tmp: PathBuf,
+    dest: PathBuf,
+    done: bool,
+}
+
+static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+impl PendingSave {
+    /// Writes `w` to a temporary file next to `dest` and fsyncs it.
+    pub fn write(dest: &Path, w: &Weights) -> Result<Self, WeightsError> {
+        w.validate(&dest.display().to_string())?;
+        let bytes = to_bytes(w);
+        let dir = parent(dest);
+        let name = dest
+            .file_name()
+            .ok_or_else(|| WeightsError::Format {
+                path: dest.display().to_string(),
+                why: "not a file path".into(),
+            })?
+            .to_string_lossy();
+        let tmp = dir.join(format!(
+            ".{name}.tmp-{}-{}",
+            std::process::id(),
+            TMP_COUNTER.fetch_add(1, Ordering::Relaxed)
+        ));
+        let pending = PendingSave {
+            tmp,
+            dest: dest.to_path_buf(),
+            done: false,
+        };
+        let mut f = OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&pending.tmp)
+            .map_err(io(&pending.tmp))?;
+        f.write_all(&bytes).map_err(io(&pending.tmp))?;
+        f.sync_all().map_err(io(&pending.tmp))?;
+        Ok(pending)
+    }
+
+    /// The temporary file's path.
+    pub fn temp_path(&self) -> &Path {
+        &self.tmp
+    }
+
+    /// Renames the temporary file over the destination and fsyncs the directory.
+    pub fn commit(mut self) -> Result<(), WeightsError> {
+        std::fs::rename(&self.tmp, &self.dest).map_err(io(&self.dest))?;
+        self.done = true;
+        let dir = parent(&self.dest);
+        // directories cannot be opened for syncing everywhere; where they can, a failure is real
+        if let Ok(d) = File::open(&dir) {
+            d.sync_all().map_err(io(&dir))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for PendingSave {
+    fn drop(&mut self) {
+        if !self.done {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+fn parent(p: &Path) -> PathBuf {
+    match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
+/// Saves `w` to `dest` atomically (temporary file, fsync, rename, fsync of the directory).
+pub fn save(dest: &Path, w: &Weights) -> Result<(), WeightsError> {
+    PendingSave::write(dest, w)?.commit()
+}
+
+/// Checks a weights name: a plain file stem.
+pub fn check_name(name: &str) -> Result<(), WeightsError> {
+    let ok = !name.is_empty()
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'));
+    if ok {
+        Ok(())
+    } else {
+        Err(WeightsError::BadName {
+            name: name.to_string(),
+        })
+    }
+}
+
+/// One name's current weights, swappable: readers take a snapshot `Arc`, writers replace it.
+#[derive(Debug)]
+pub struct WeightsSlot {
+    current: RwLock<(u64, Arc<Weights>)>,
+}
+
+impl WeightsSlot {
+    fn new(w: Weights) -> Self {
+        WeightsSlot {
+            current: RwLock::new((1, Arc::new(w))),
+        }
+    }
+
+    /// The current weights and their version (starting at 1, +1 per publish). A session checks
+    /// the version each tick (one uncontended read lock) and swaps its commands when it changed.
+    pub fn current(&self) -> (u64, Arc<Weights>) {
+        let g = self.current.read().unwrap_or_else(|e| e.into_inner());
+        (g.0, g.1.clone())
+    }
+
+    fn replace(&self, w: Weights) -> u64 {
+        let mut g = self.current.write().unwrap_or_else(|e| e.into_inner());
+        g.0 += 1;
+        g.1 = Arc::new(w);
+        g.0
+    }
+}
+
+/// The weights files of one directory, served by name (the file stem), for
+/// `neuropilot serve --weights DIR`.
+///
+/// Files are read lazily on first use and kept; every session asking for a name gets the same
+/// `Arc<CommandTable>` (no copies). [`publish`](Self::publish) saves new weights atomically and
+/// then swaps them in under a write lock, so a reader sees either the old or the new weights,
+/// whole. A `std` `RwLock<Arc<_>>` is used rather than `arc-swap`: readers take it once per
+/// session or per tick, not per neuron, so the lock is never hot, and no dependency is added.
+///
+/// To plug it into the service's `WeightsStore` trait (service branch, `src/service/weights.rs`),
+/// an adapter maps errors to `ServiceError::NoWeights` (FAILED_PRECONDITION):
+///
+/// ```ignore
+/// impl WeightsStore for WeightsDir {
+///     fn load(&self, name: &str, disc: &dyn Discretization, controls: usize)
+///         -> Result<Arc<dyn CommandConnections>, ServiceError> {
+///         let spec = SessionSpec { lattice: LatticeSpec::from_discretization(disc), controls,
+///                                  receptive_field: None };
+///         self.commands(name, &spec).map(|t| t as Arc<dyn CommandConnections>)
+///             .map_err(|e| ServiceError::NoWeights(e.to_string()))
+///     }
+///     fn names(&self) -> Vec<String> { WeightsDir::names(self) }
+/// }
+/// ```
+#[derive(Debug)]
+pub struct WeightsDir {
+    dir: PathBuf,
+    slots: RwLock<HashMap<String, Arc<WeightsSlot>>>,
+}
+
+impl WeightsDir {
+    /// Serves the files of `dir` (which must exist).
+    pub fn open(dir: impl Into<PathBuf>) -> Result<Self, WeightsError> {
+        let dir = dir.into();
+        let md = std::fs::metadata(&dir).map_err(io(&dir))?;
+        if !md.is_dir() {
+            return Err(WeightsError::Io {
+                path: dir.display().to_string(),
+                source: std::io::Error::new(std::io::ErrorKind::NotADirectory, "not a directory"),
+            });
+        }
+        Ok(WeightsDir {
+            dir,
+            slots: RwLock::new(HashMap::new()),
+        })
+    }
+
+    /// The directory.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The file holding `name`.
+    pub fn path_of(&self, name: &str) -> PathBuf {
+        self.dir.join(format!("{name}.{EXTENSION}"))
+    }
+
+    /// The names present: stems of `*.safetensors` files (temporaries and hidden files skipped)
+    /// and weights published but not yet on disk, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut out: Vec<String> = std::fs::read_dir(&self.dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| {
+                let p = e.path();
+                (p.extension()? == EXTENSION)
+                    .then(|| p.file_stem()?.to_str().map(str::to_string))
+                    .flatten()
+            })
+            .filter(|n| check_name(n).is_ok())
+            .collect();
+        let slots = self.slots.read().unwrap_or_else(|e| e.into_inner());
+        out.extend(slots.keys().cloned());
+        out.sort();
+        out.dedup();
+        out
+    }
+
+    /// The slot of `name`, reading its file on first use.
+    pub fn slot(&self, name: &str) -> Result<Arc<WeightsSlot>, WeightsError> {
+        check_name(name)?;
+        if let Some(s) = self
+            .slots
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(name)
+        {
+            return Ok(s.clone());
+        }
+        let path = self.path_of(name);
+        let w = match read(&path) {
+            Ok(w) => w,
+            Err(WeightsError::Io { source, .. })
+                if source.kind() == std::io::ErrorKind::NotFound =>
+            {
+                return Err(WeightsError::NotFound {
+                    name: name.to_string(),
+                    dir: self.dir.display().to_string(),
+                    known: self.names(),
+                })
+            }
+            Err(e) => return Err(e),
+        };
+        // read outside the lock; if another reader won the race, keep its slot
+        let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
+        Ok(slots
+            .entry(name.to_string())
+            .or_insert_with(|| Arc::new(WeightsSlot::new(w)))
+            .clone())
+    }
+
+    /// The weights called `name`, checked against `spec`.
+    pub fn get(&self, name: &str, spec: &SessionSpec) -> Result<Arc<Weights>, WeightsError> {
+        let (_, w) = self.slot(name)?.current();
+        w.meta
+            .check(&self.path_of(name).display().to_string(), spec)?;
+        Ok(w)
+    }
+
+    /// The command connections called `name`, checked against `spec` (shared, not copied).
+    pub fn commands(
+        &self,
+        name: &str,
+        spec: &SessionSpec,
+    ) -> Result<Arc<CommandTable>, WeightsError> {
+        Ok(self.get(name, spec)?.commands.clone())
+    }
+
+    /// Saves `w` as `name` atomically, then publishes it to every reader of the name; returns
+    /// the new version. If the save fails, nothing is published and the old file stays.
+    pub fn publish(&self, name: &str, w: Weights) -> Result<u64, WeightsError> {
+        check_name(name)?;
+        save(&self.path_of(name), &w)?;
+        let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
+        match slots.get(name) {
+            Some(s) => Ok(s.replace(w)),
+            None => {
+                slots.insert(name.to_string(), Arc::new(WeightsSlot::new(w)));
+                Ok(1)
+            }
+        }
+    }
+}
