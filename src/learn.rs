@@ -274,8 +274,10 @@ pub fn bench_learn(
             seconds += t0.elapsed().as_secs_f64();
             done += n;
             let e = command_error(&lattice, &space, &plant, &learner.commands(&lattice));
-            curve.push(json!({"samples": done, "mean": e.mean, "max": e.max, "p90": e.p90,
-                              "mean_angle_deg": e.mean_angle_deg}));
+            curve.push(
+                json!({"samples": done, "mean": e.mean, "max": e.max, "p90": e.p90,
+                              "mean_angle_deg": e.mean_angle_deg}),
+            );
         }
         runs.push(json!({
             "alpha_max": label,
@@ -295,6 +297,27 @@ pub fn bench_learn(
         "seed": seed,
         "error": "relative deviation |v_ij - g_ij| / |g_ij| over all connections (Fig. 8)",
         "runs": runs,
+        "online_adaptation": adaptation_json(&AdaptOptions { seed, ..AdaptOptions::default() })?,
+    }))
+}
+
+/// The online-adaptation experiment as JSON (for the bench).
+pub fn adaptation_json(opts: &AdaptOptions) -> Result<Value, LearnError> {
+    let t0 = Instant::now();
+    let r = adapt_linear_to_rotation(opts)?;
+    Ok(json!({
+        "what": "learn on the linear plant f0 (constant rate), switch to the rotation plant, keep learning from the movements observed while driving between random targets",
+        "cells": [opts.cells, opts.cells],
+        "pre_samples": opts.pre_samples,
+        "ticks": opts.ticks,
+        "alpha": opts.alpha,
+        "exploration": opts.exploration,
+        "alpha_max": opts.alpha_max,
+        "linear_error_mean": r.linear_error.mean,
+        "curve": r.curve.iter().map(|(t, e)| json!({"ticks": t, "mean": e.mean, "max": e.max})).collect::<Vec<_>>(),
+        "targets_reached": r.targets_reached,
+        "targets_abandoned": r.targets_abandoned,
+        "seconds": t0.elapsed().as_secs_f64(),
     }))
 }
 
@@ -380,8 +403,8 @@ impl Default for AdaptOptions {
         AdaptOptions {
             cells: 12,
             pre_samples: 2000,
-            ticks: 3000,
-            alpha: 0.05,
+            ticks: 6000,
+            alpha: 0.1,
             exploration: 0.5,
             refresh_every: 250,
             patience: 400,
@@ -416,7 +439,12 @@ pub fn adapt_linear_to_rotation(opts: &AdaptOptions) -> Result<AdaptReport, Lear
     let linear = LinearPlant::paper();
     let rotation = RotationPlant::new(opts.alpha_max)?;
     let schedule = Schedule::Constant { alpha: opts.alpha };
-    let mut learner = Learner::new(lattice.as_ref(), linear.controls(), Rule::Regression, schedule)?;
+    let mut learner = Learner::new(
+        lattice.as_ref(),
+        linear.controls(),
+        Rule::Regression,
+        schedule,
+    )?;
     let cfg = LearnConfig {
         schedule,
         seed: opts.seed,

@@ -301,7 +301,11 @@ impl WeightsMeta {
         }
         if let Some((w, c)) = spec.receptive_field {
             if !close(&[w], &[self.rf_width]) {
-                return Err(mismatch("rf_width", w.to_string(), self.rf_width.to_string()));
+                return Err(mismatch(
+                    "rf_width",
+                    w.to_string(),
+                    self.rf_width.to_string(),
+                ));
             }
             if !close(&[c], &[self.rf_cutoff]) {
                 return Err(mismatch(
@@ -396,8 +400,7 @@ impl WeightsMeta {
 
 fn close(a: &[f64], b: &[f64]) -> bool {
     a.len() == b.len()
-        && a
-            .iter()
+        && a.iter()
             .zip(b)
             .all(|(x, y)| (x - y).abs() <= 1e-9 * x.abs().max(y.abs()).max(1.0))
 }
@@ -434,10 +437,14 @@ impl Weights {
             path: path.to_string(),
             why,
         };
-        let lattice = self.meta.lattice.lattice().map_err(|source| WeightsError::Model {
-            path: path.to_string(),
-            source,
-        })?;
+        let lattice = self
+            .meta
+            .lattice
+            .lattice()
+            .map_err(|source| WeightsError::Model {
+                path: path.to_string(),
+                source,
+            })?;
         let ids = lattice.connection_ids();
         if self.commands.ids() != ids || self.commands_controls() != self.meta.controls {
             return Err(fmt(format!(
@@ -451,7 +458,10 @@ impl Weights {
         }
         if let Some(mass) = &self.mass {
             if mass.len() != ids {
-                return Err(fmt(format!("mass has {} entries, expected {ids}", mass.len())));
+                return Err(fmt(format!(
+                    "mass has {} entries, expected {ids}",
+                    mass.len()
+                )));
             }
         }
         Ok(())
@@ -518,6 +528,9 @@ fn checksum(
     format!("crc32:{:08x}", h.finalize())
 }
 
+/// A tensor read back: shape and values.
+type Tensor = (Vec<usize>, Vec<f64>);
+
 /// Parses safetensors bytes (the `path` only names the source in errors).
 pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
     let fmt = |why: String| WeightsError::Format {
@@ -559,12 +572,15 @@ pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
         });
     }
     let meta = WeightsMeta::from_map(path, &meta)?;
-    let tensor = |name: &str| -> Result<Option<(Vec<usize>, Vec<f64>)>, WeightsError> {
+    let tensor = |name: &str| -> Result<Option<Tensor>, WeightsError> {
         let Some(t) = tensors.get(name) else {
             return Ok(None);
         };
         if t["dtype"] != "F64" {
-            return Err(fmt(format!("{name} has dtype {}, expected F64", t["dtype"])));
+            return Err(fmt(format!(
+                "{name} has dtype {}, expected F64",
+                t["dtype"]
+            )));
         }
         let shape: Vec<usize> = serde_json::from_value(t["shape"].clone())
             .map_err(|e| fmt(format!("{name} shape: {e}")))?;
@@ -585,7 +601,9 @@ pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
     };
     let (shape, values) = tensor("commands")?.ok_or_else(|| fmt("no commands tensor".into()))?;
     if shape.len() != 2 {
-        return Err(fmt(format!("commands has shape {shape:?}, expected 2 axes")));
+        return Err(fmt(format!(
+            "commands has shape {shape:?}, expected 2 axes"
+        )));
     }
     let commands = CommandTable::from_values(shape[0], shape[1], values).map_err(|source| {
         WeightsError::Model {
