@@ -16,9 +16,11 @@
 //! `rf_width`, `rf_cutoff`, `dim`, `controls`, `connection_ids`, `plant`, `samples`, `rule`,
 //! `schedule`, `seed`, `created_unix`, and `checksum`.
 //!
-//! The checksum is CRC-32 (IEEE, as in zlib/PNG), written `crc32:xxxxxxxx`, over the canonical
-//! JSON of every other metadata entry (keys sorted), then the canonical JSON of the tensor table
-//! (names, dtypes, shapes, offsets), then the tensor bytes. CRC-32 detects every single-byte and
+//! The checksum is CRC-32 (IEEE, as in zlib/PNG), written `crc32:xxxxxxxx`, over: every other
+//! metadata entry in key order, key then value, each as a netstring `LEN:BYTES,`; then every
+//! tensor in name order, its name, then the compact JSON of its `dtype`, `shape` and
+//! `data_offsets` (e.g. `"F64"`, `[1600,4]`, `[0,51200]`), each as a netstring; then the tensor
+//! bytes. (`clients/python/tests/test_weights.py` recomputes it with `zlib.crc32`.) CRC-32 detects every single-byte and
 //! every burst error up to 32 bits; it guards against corruption, not against tampering.
 //!
 //! The format is written and read here directly (it is tiny); no `safetensors` crate is needed.
@@ -521,9 +523,24 @@ fn checksum(
     tensors: &BTreeMap<String, Value>,
     data: &[u8],
 ) -> String {
+    // netstrings (`LEN:BYTES,`) of sorted keys and values; JSON only for strings and arrays,
+    // whose text does not depend on serde_json's map ordering features
     let mut h = crc32fast::Hasher::new();
-    h.update(json!(meta).to_string().as_bytes());
-    h.update(json!(tensors).to_string().as_bytes());
+    let mut put = |b: &[u8]| {
+        h.update(format!("{}:", b.len()).as_bytes());
+        h.update(b);
+        h.update(b",");
+    };
+    for (k, v) in meta {
+        put(k.as_bytes());
+        put(v.as_bytes());
+    }
+    for (name, t) in tensors {
+        put(name.as_bytes());
+        for field in ["dtype", "shape", "data_offsets"] {
+            put(t.get(field).unwrap_or(&Value::Null).to_string().as_bytes());
+        }
+    }
     h.update(data);
     format!("crc32:{:08x}", h.finalize())
 }
