@@ -543,3 +543,53 @@ pub fn adapt_linear_to_rotation(opts: &AdaptOptions) -> Result<AdaptReport, Lear
         targets_abandoned: abandoned,
     })
 }
+
+/// Draws the learning curves of a [`bench_learn`] result (mean relative error vs samples, one
+/// line per α_max, and the online-adaptation curve against ticks) into a PNG.
+pub fn plot_bench(bench: &Value, path: &std::path::Path) -> Result<(), crate::plot::PlotError> {
+    let mut series: Vec<crate::plot::Series> = bench["runs"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|r| crate::plot::Series {
+            name: format!(
+                "babbling, alpha_max = {}",
+                r["alpha_max"].as_str().unwrap_or("?")
+            ),
+            points: r["curve"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .map(|c| {
+                    (
+                        c["samples"].as_f64().unwrap_or(0.0),
+                        c["mean"].as_f64().unwrap_or(0.0),
+                    )
+                })
+                .collect(),
+            markers: false,
+        })
+        .collect();
+    series.push(crate::plot::Series {
+        name: "online adaptation f0 -> pi/2 (x = ticks driven)".into(),
+        points: bench["online_adaptation"]["curve"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|c| {
+                (
+                    c["ticks"].as_f64().unwrap_or(0.0),
+                    c["mean"].as_f64().unwrap_or(0.0),
+                )
+            })
+            .collect(),
+        markers: true,
+    });
+    crate::plot::line_chart(
+        path,
+        "Learned inverse dynamics: mean relative error",
+        "samples (babbling) / ticks (adaptation)",
+        "mean |f u_ij - g_ij| / |g_ij|",
+        &series,
+    )
+}

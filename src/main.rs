@@ -89,6 +89,9 @@ enum BenchCommand {
         /// Seed.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Also draw the curves into this PNG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
 }
 
@@ -257,9 +260,13 @@ fn main() -> Result<()> {
                     samples,
                     checkpoints,
                     seed,
+                    plot,
                 },
         } => {
             let v = neuropilot::learn::bench_learn(cells, samples, checkpoints, seed)?;
+            if let Some(p) = plot {
+                neuropilot::learn::plot_bench(&v, &p)?;
+            }
             println!("{}", serde_json::to_string_pretty(&v)?);
             Ok(())
         }
