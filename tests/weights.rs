@@ -253,3 +253,66 @@ fn online_adaptation_follows_a_plant_switch() {
     assert!(last < 0.5 * first, "error {first} -> {last}");
     assert!(r.targets_reached > 0, "{r:?}");
 }
+
+#[test]
+fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
+    use neuropilot::learn::{babble_reporting, Truth};
+    use neuropilot::model::freespace::FreeSpace;
+    use neuropilot::model::learning::{Babbler, Learner};
+    use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
+    use neuropilot::model::rng::Rng;
+    use std::ops::ControlFlow;
+    let k = 10;
+    let lattice = Arc::new(Lattice::unit(2, k).unwrap());
+    let space = Arc::new(FreeSpace::all(lattice.as_ref()).unwrap());
+    let obstacles = Obstacles::none(lattice.as_ref());
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    let mut solver = ConjugateGradient::default();
+    let mut b = Babbler {
+        disc: lattice.as_ref(),
+        space: &space,
+        obstacles: &obstacles,
+        coder: CoarseCoder::default(),
+        plant: plant.as_ref(),
+        solver: &mut solver,
+        relax: RelaxOptions::default(),
+    };
+    let cfg = LearnConfig::default();
+    let mut learner = Learner::new(lattice.as_ref(), 4, cfg.rule, cfg.schedule).unwrap();
+    let truth = Truth {
+        disc: lattice.clone(),
+        space: space.clone(),
+        plant: plant.clone(),
+        speed_field: true,
+    };
+    let mut reports = vec![];
+    let finished = babble_reporting(
+        &mut b,
+        &mut learner,
+        10_000,
+        400,
+        &cfg,
+        &mut Rng::new(2),
+        Some(&truth),
+        &mut |p| {
+            reports.push(p.clone());
+            if reports.len() == 3 {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )
+    .unwrap();
+    assert!(!finished);
+    assert_eq!(reports.len(), 3);
+    assert_eq!(learner.samples(), 1200);
+    let errs: Vec<f64> = reports
+        .iter()
+        .map(|p| p.command_error.unwrap().mean)
+        .collect();
+    assert!(errs[2] < errs[0], "{errs:?}");
+    let deg = reports[2].speed_field_deg.unwrap();
+    assert!(deg < 10.0, "speed field differs by {deg} deg");
+    assert!(reports[2].samples_per_second > 0.0);
+}
