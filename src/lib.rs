@@ -24,3 +24,4 @@
 pub mod model;
 pub mod plot;
 pub mod reproduce;
+pub mod service;

@@ -1,0 +1,97 @@
+//! The control layer's actor (Eq. 14–16): sums the interneuron outputs through the command
+//! connections into the control vector, scales it to the tracked speed and answers the tick.
+//! (Hebbian updates of learned command connections will live here.)
+
+use super::{elapsed_ns, TickMeta, TickReply};
+use crate::model::closed_loop::{norm, SpeedProfile};
+use crate::model::control::{control_vector, CommandConnections};
+use crate::model::grid::Lattice;
+use crate::model::interneuron::InterneuronOutputs;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::mpsc;
+
+/// The interneuron layer's message: the outputs of the interneurons around the plant.
+#[derive(Debug)]
+pub struct InterneuronActivity {
+    /// What travels with the tick.
+    pub meta: TickMeta,
+    /// Interneuron outputs and the planned speed.
+    pub outputs: InterneuronOutputs,
+}
+
+/// Handle to a session's control actor.
+#[derive(Debug, Clone)]
+pub struct ControlHandle {
+    tx: mpsc::Sender<InterneuronActivity>,
+}
+
+/// What the control actor works with.
+pub struct ControlInit {
+    /// Session id (for logs).
+    pub session: String,
+    /// The lattice.
+    pub disc: Arc<Lattice>,
+    /// Command connections.
+    pub commands: Arc<dyn CommandConnections>,
+    /// Tracked speed.
+    pub speed: SpeedProfile,
+    /// Reach tolerance.
+    pub tolerance: f64,
+    /// Channel capacity.
+    pub capacity: usize,
+}
+
+impl ControlHandle {
+    /// Starts the actor as a tokio task.
+    pub fn spawn(init: ControlInit) -> Self {
+        let (tx, mut rx) = mpsc::channel::<InterneuronActivity>(init.capacity);
+        tokio::spawn(async move {
+            let mut raw = Vec::new();
+            while let Some(msg) = rx.recv().await {
+                let span = tracing::trace_span!("control", session = %init.session, seq = msg.meta.seq);
+                let _enter = span.enter();
+                let t0 = Instant::now();
+                control_vector(init.disc.as_ref(), &msg.outputs, init.commands.as_ref(), &mut raw);
+                let TickMeta {
+                    seq,
+                    distance,
+                    solve,
+                    mut timings_ns,
+                    entered,
+                    reply,
+                } = msg.meta;
+                let dnorm = norm(&msg.outputs.planned);
+                let gain = if dnorm > 0.0 {
+                    init.speed.at(distance) / dnorm
+                } else {
+                    0.0
+                };
+                let control = raw.iter().map(|u| u * gain).collect();
+                let planned_velocity = msg.outputs.planned.iter().map(|d| d * gain).collect();
+                timings_ns[2] = elapsed_ns(t0);
+                tracing::trace!(
+                    distance,
+                    pipeline_ns = elapsed_ns(entered),
+                    "control vector"
+                );
+                let _ = reply.send(Ok(TickReply {
+                    seq,
+                    control,
+                    planned_velocity,
+                    distance,
+                    reached: distance <= init.tolerance,
+                    timings_ns,
+                    solve,
+                }));
+            }
+            tracing::debug!(session = %init.session, "control layer stopped");
+        });
+        ControlHandle { tx }
+    }
+
+    /// Sends a message (waits while the queue is full). Fails when the actor is gone.
+    pub async fn send(&self, msg: InterneuronActivity) -> Result<(), ()> {
+        self.tx.send(msg).await.map_err(|_| ())
+    }
+}

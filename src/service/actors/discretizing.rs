@@ -1,0 +1,256 @@
+//! The discretizing layer's actor: coarse-codes state and target, relaxes the field (Eq. 4), and
+//! passes on only the neurons around the plant's blob (their σ and their neighbours' σ).
+//!
+//! Relaxation is CPU-heavy, so this actor runs on its own OS thread (blocking receive), never on
+//! the async worker threads.
+
+use super::interneuron::{BlobActivity, BlobUnit, InterneuronHandle};
+use super::{elapsed_ns, ReplyTx, TickMeta};
+use crate::model::coding::CoarseCoder;
+use crate::model::field::{equilibrium, ExternalFlow};
+use crate::model::freespace::FreeSpace;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::obstacles::Obstacles;
+use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation};
+use crate::model::ModelError;
+use crate::service::status::ServiceError;
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::{mpsc, oneshot};
+
+/// A message to the discretizing layer.
+#[derive(Debug)]
+pub enum DiscretizingMsg {
+    /// One closed-loop tick.
+    Tick {
+        /// Sequence number.
+        seq: u64,
+        /// Plant state.
+        state: Vec<f64>,
+        /// Target (the stream's current one).
+        target: Vec<f64>,
+        /// Where the answer goes.
+        reply: ReplyTx,
+    },
+    /// New obstacles and free space on the same lattice, from the next tick on.
+    SetWorld {
+        /// The free space.
+        space: Arc<FreeSpace>,
+        /// The obstacles.
+        obstacles: Arc<Obstacles>,
+        /// Acknowledged once in force.
+        done: oneshot::Sender<()>,
+    },
+}
+
+/// Handle to a session's discretizing actor.
+#[derive(Debug, Clone)]
+pub struct DiscretizingHandle {
+    tx: mpsc::Sender<DiscretizingMsg>,
+}
+
+/// What the discretizing actor starts with.
+pub struct DiscretizingInit {
+    /// Session id (for logs).
+    pub session: String,
+    /// The lattice.
+    pub disc: Arc<Lattice>,
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// Free space.
+    pub space: Arc<FreeSpace>,
+    /// Obstacles.
+    pub obstacles: Arc<Obstacles>,
+    /// Solver name.
+    pub solver: String,
+    /// Relaxation options.
+    pub relax: RelaxOptions,
+    /// Channel capacity.
+    pub capacity: usize,
+}
+
+impl DiscretizingHandle {
+    /// Starts the actor on its own thread, feeding `next`.
+    pub fn spawn(init: DiscretizingInit, next: InterneuronHandle) -> Result<Self, ServiceError> {
+        let solver = solver_by_name(&init.solver, &init.space, init.disc.dim())?;
+        let (tx, rx) = mpsc::channel(init.capacity);
+        let name = format!("discretizing-{}", init.session);
+        let actor = Discretizing {
+            session: init.session,
+            disc: init.disc,
+            coder: init.coder,
+            space: init.space,
+            obstacles: init.obstacles,
+            solver,
+            solver_name: init.solver,
+            relax: init.relax,
+            flow: ExternalFlow::default(),
+            sigma: Vec::new(),
+            coded_target: None,
+            next,
+        };
+        std::thread::Builder::new()
+            .name(name)
+            .stack_size(1 << 20)
+            .spawn(move || actor.run(rx))
+            .map_err(|e| ServiceError::Internal(format!("cannot start a discretizing thread: {e}")))?;
+        Ok(DiscretizingHandle { tx })
+    }
+
+    /// Sends a message (waits while the layer's queue is full). Fails when the actor is gone.
+    pub async fn send(&self, msg: DiscretizingMsg) -> Result<(), ServiceError> {
+        self.tx
+            .send(msg)
+            .await
+            .map_err(|_| ServiceError::Internal("the discretizing layer has stopped".into()))
+    }
+}
+
+struct Discretizing {
+    session: String,
+    disc: Arc<Lattice>,
+    coder: CoarseCoder,
+    space: Arc<FreeSpace>,
+    obstacles: Arc<Obstacles>,
+    solver: Box<dyn Relaxation>,
+    solver_name: String,
+    relax: RelaxOptions,
+    flow: ExternalFlow,
+    sigma: Vec<f64>,
+    coded_target: Option<Vec<f64>>,
+    next: InterneuronHandle,
+}
+
+impl Discretizing {
+    fn run(mut self, mut rx: mpsc::Receiver<DiscretizingMsg>) {
+        tracing::debug!(session = %self.session, "discretizing layer started");
+        while let Some(msg) = rx.blocking_recv() {
+            match msg {
+                DiscretizingMsg::Tick {
+                    seq,
+                    state,
+                    target,
+                    reply,
+                } => {
+                    let span = tracing::trace_span!(
+                        "discretizing",
+                        session = %self.session,
+                        seq,
+                        solver = tracing::field::Empty,
+                        iterations = tracing::field::Empty,
+                        residual = tracing::field::Empty
+                    );
+                    let _enter = span.enter();
+                    let t0 = Instant::now();
+                    match self.tick(&state, &target) {
+                        Ok((units, neighbours, solve)) => {
+                            span.record("solver", solve.solver);
+                            span.record("iterations", solve.iterations);
+                            span.record("residual", solve.residual);
+                            tracing::trace!("relaxed");
+                            let meta = TickMeta {
+                                seq,
+                                distance: crate::model::closed_loop::dist(&state, &target),
+                                solve,
+                                timings_ns: [elapsed_ns(t0), 0, 0],
+                                entered: t0,
+                                reply,
+                            };
+                            let msg = BlobActivity {
+                                meta,
+                                units,
+                                neighbours,
+                            };
+                            if self.next.blocking_send(msg).is_err() {
+                                break; // the pipeline is shutting down
+                            }
+                        }
+                        Err(e) => {
+                            tracing::trace!(error = %e, "tick refused");
+                            let _ = reply.send(Err(e.into()));
+                        }
+                    }
+                }
+                DiscretizingMsg::SetWorld {
+                    space,
+                    obstacles,
+                    done,
+                } => {
+                    match solver_by_name(&self.solver_name, &space, self.disc.dim()) {
+                        Ok(s) => self.solver = s,
+                        Err(e) => tracing::warn!(error = %e, "keeping the old solver"),
+                    }
+                    self.space = space;
+                    self.obstacles = obstacles;
+                    self.sigma.clear(); // the warm start lives on other slots
+                    self.coded_target = None;
+                    tracing::debug!(session = %self.session, active = self.space.len(), "world updated");
+                    let _ = done.send(());
+                }
+            }
+        }
+        tracing::debug!(session = %self.session, "discretizing layer stopped");
+    }
+
+    fn check(&self, what: &str, q: &[f64]) -> Result<(), ModelError> {
+        self.disc.check_point(what, q)?;
+        if self.obstacles.contains(q) {
+            return Err(ModelError::InObstacle {
+                what: what.into(),
+                point: q.to_vec(),
+            });
+        }
+        Ok(())
+    }
+
+    #[allow(clippy::type_complexity)]
+    fn tick(
+        &mut self,
+        state: &[f64],
+        target: &[f64],
+    ) -> Result<(Vec<BlobUnit>, Vec<(u32, f64)>, crate::model::relax::SolveStats), ModelError> {
+        self.check("state", state)?;
+        let new_target = self.coded_target.as_deref() != Some(target);
+        if new_target {
+            self.coded_target = None;
+            self.check("target", target)?;
+        }
+        self.flow.update(
+            self.disc.as_ref(),
+            &self.space,
+            &self.coder,
+            state,
+            new_target.then_some(target),
+        )?;
+        if new_target {
+            self.coded_target = Some(target.to_vec());
+        }
+        let stats = equilibrium(
+            self.solver.as_mut(),
+            &self.space,
+            &self.flow,
+            &mut self.sigma,
+            &self.relax,
+        )?;
+        // only what the interneurons around the plant read: the blob and its active neighbours
+        let blob = &self.flow.start;
+        let total = blob.total();
+        let mut units = Vec::with_capacity(blob.len());
+        let mut neighbours = Vec::with_capacity(blob.len() * 4);
+        for (&a, &s) in blob.slots.iter().zip(&blob.activity) {
+            let a = a as usize;
+            units.push(BlobUnit {
+                neuron: self.space.neuron(a) as u32,
+                weight: if total > 0.0 { s / total } else { 0.0 },
+                sigma: self.sigma[a],
+            });
+            neighbours.push((self.space.neuron(a) as u32, self.sigma[a]));
+            for &b in self.space.neighbours(a) {
+                neighbours.push((self.space.neuron(b as usize) as u32, self.sigma[b as usize]));
+            }
+        }
+        neighbours.sort_unstable_by_key(|p| p.0);
+        neighbours.dedup_by_key(|p| p.0);
+        Ok((units, neighbours, stats))
+    }
+}

@@ -1,0 +1,66 @@
+//! The three layer actors of one session, named after the paper's layers, and the messages between
+//! them. Each actor is a handle (owning a bounded `mpsc::Sender`) and a task or thread (owning the
+//! layer's state and the `Receiver`). The pipeline is forward-only:
+//!
+//! ```text
+//! stream ──Tick──▶ discretizing ──BlobActivity──▶ interneuron ──InterneuronActivity──▶ control
+//!    ▲                (thread)                       (task)                            (task)
+//!    └──────────────────────────── oneshot reply ◀─────────────────────────────────────┘
+//! ```
+//!
+//! Replies travel on a oneshot channel carried by each message, so there is no cycle of bounded
+//! channels; a layer that fails answers on the oneshot itself. When every handle to the
+//! discretizing actor is dropped its thread ends, which drops the interneuron handle, which ends
+//! that task, and so on down the pipeline.
+
+pub mod control;
+pub mod discretizing;
+pub mod interneuron;
+
+use super::status::ServiceError;
+use crate::model::relax::SolveStats;
+use std::time::Instant;
+use tokio::sync::oneshot;
+
+/// The answer to one tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TickReply {
+    /// The request's sequence number.
+    pub seq: u64,
+    /// Control vector (Eq. 16 scaled to the tracked speed).
+    pub control: Vec<f64>,
+    /// Planned velocity, scaled like the control.
+    pub planned_velocity: Vec<f64>,
+    /// Distance from the state to the target.
+    pub distance: f64,
+    /// Within the tolerance.
+    pub reached: bool,
+    /// Nanoseconds of compute in the discretizing, interneuron and control layers.
+    pub timings_ns: [u64; 3],
+    /// The relaxation's statistics.
+    pub solve: SolveStats,
+}
+
+/// Where a tick's answer goes.
+pub type ReplyTx = oneshot::Sender<Result<TickReply, ServiceError>>;
+
+/// What travels with a tick through every layer.
+#[derive(Debug)]
+pub struct TickMeta {
+    /// Sequence number.
+    pub seq: u64,
+    /// Distance from the state to the target.
+    pub distance: f64,
+    /// Relaxation statistics.
+    pub solve: SolveStats,
+    /// Layer compute times so far (ns).
+    pub timings_ns: [u64; 3],
+    /// When the tick entered the pipeline.
+    pub entered: Instant,
+    /// The reply channel.
+    pub reply: ReplyTx,
+}
+
+fn elapsed_ns(since: Instant) -> u64 {
+    since.elapsed().as_nanos().min(u64::MAX as u128) as u64
+}

@@ -1,0 +1,1 @@
+//! The closed-loop bench over gRPC (filled below).

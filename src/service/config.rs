@@ -1,0 +1,168 @@
+//! Service configuration: limits and defaults, read from an optional TOML file.
+//!
+//! ```toml
+//! [limits]
+//! max_sessions = 256
+//! max_neurons_per_session = 4194304
+//! max_total_memory_bytes = 4294967296
+//! max_streams_per_session = 64
+//! max_field_samples = 4096
+//! max_drive_steps = 1000000
+//!
+//! [defaults]
+//! solver = "auto"
+//! drive_max_steps = 20000
+//! stall_window = 400
+//! relax_tolerance = 1e-8
+//! relax_max_iterations = 100000
+//!
+//! [runtime]
+//! channel_capacity = 8
+//! idle_timeout_secs = 600
+//! ```
+
+use serde::Deserialize;
+use std::path::Path;
+
+/// Limits past which requests get RESOURCE_EXHAUSTED.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Limits {
+    /// Open sessions at once.
+    pub max_sessions: usize,
+    /// Discretizing neurons in one session.
+    pub max_neurons_per_session: usize,
+    /// Estimated memory of all sessions together, in bytes.
+    pub max_total_memory_bytes: u64,
+    /// StreamControl and Drive streams running on one session at once.
+    pub max_streams_per_session: usize,
+    /// Sample points of one GetField request (`samples_per_axis^n`).
+    pub max_field_samples: usize,
+    /// Largest `max_steps` of a Drive request.
+    pub max_drive_steps: u32,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits {
+            max_sessions: 256,
+            max_neurons_per_session: 1 << 22,
+            max_total_memory_bytes: 4 << 30,
+            max_streams_per_session: 64,
+            max_field_samples: 4096,
+            max_drive_steps: 1_000_000,
+        }
+    }
+}
+
+/// Defaults for what requests leave at 0 or empty.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Defaults {
+    /// Relaxation solver when `ControllerSpec.solver` is empty.
+    pub solver: String,
+    /// Drive step budget when `DriveRequest.max_steps` is 0.
+    pub drive_max_steps: u32,
+    /// Drive steps without progress before a drive counts as stalled (ABORTED).
+    pub stall_window: usize,
+    /// Relative residual of every relaxation.
+    pub relax_tolerance: f64,
+    /// Iteration budget of every relaxation.
+    pub relax_max_iterations: usize,
+}
+
+impl Default for Defaults {
+    fn default() -> Self {
+        Defaults {
+            solver: "auto".into(),
+            drive_max_steps: 20_000,
+            stall_window: 400,
+            relax_tolerance: 1e-8,
+            relax_max_iterations: 100_000,
+        }
+    }
+}
+
+/// Runtime knobs.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Runtime {
+    /// Capacity of every bounded channel between layers and towards a stream.
+    pub channel_capacity: usize,
+    /// Sessions with no stream and no request for this long are closed (0 = never).
+    pub idle_timeout_secs: u64,
+}
+
+impl Default for Runtime {
+    fn default() -> Self {
+        Runtime {
+            channel_capacity: 8,
+            idle_timeout_secs: 600,
+        }
+    }
+}
+
+/// The whole configuration.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// Resource limits.
+    pub limits: Limits,
+    /// Request defaults.
+    pub defaults: Defaults,
+    /// Runtime knobs.
+    pub runtime: Runtime,
+}
+
+impl ServiceConfig {
+    /// Parses TOML text (missing keys take their defaults; unknown keys are errors).
+    pub fn from_toml(text: &str) -> Result<Self, String> {
+        let cfg: ServiceConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Reads a TOML file.
+    pub fn from_file(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        Self::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Checks that the numbers make sense.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.runtime.channel_capacity == 0 {
+            return Err("runtime.channel_capacity must be at least 1".into());
+        }
+        if !(self.defaults.relax_tolerance.is_finite() && self.defaults.relax_tolerance > 0.0) {
+            return Err("defaults.relax_tolerance must be a positive number".into());
+        }
+        if self.defaults.relax_max_iterations == 0 || self.defaults.drive_max_steps == 0 {
+            return Err("defaults.relax_max_iterations and drive_max_steps must be positive".into());
+        }
+        crate::model::relax::SOLVER_NAMES
+            .iter()
+            .any(|s| *s == self.defaults.solver)
+            .then_some(())
+            .ok_or_else(|| {
+                format!(
+                    "defaults.solver {:?} is not one of {:?}",
+                    self.defaults.solver,
+                    crate::model::relax::SOLVER_NAMES
+                )
+            })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn toml_overrides_and_rejects() {
+        let c = ServiceConfig::from_toml("[limits]\nmax_sessions = 3\n").unwrap();
+        assert_eq!(c.limits.max_sessions, 3);
+        assert_eq!(c.defaults, Defaults::default());
+        assert!(ServiceConfig::from_toml("[limits]\nbogus = 1\n").is_err());
+        assert!(ServiceConfig::from_toml("[runtime]\nchannel_capacity = 0\n").is_err());
+    }
+}

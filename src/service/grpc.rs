@@ -1,0 +1,387 @@
+//! The `neuropilot.v1.Controller` gRPC service on top of the session registry.
+
+use super::actors::TickReply;
+use super::proto;
+use super::proto::controller_server::Controller;
+use super::session::{Registry, Session, StreamGuard, World};
+use super::spec;
+use super::status::ServiceError;
+use crate::model::closed_loop::{dist, norm, LoopMonitor};
+use crate::model::error::check_vector;
+use crate::model::field::{equilibrium, full_field, ExternalFlow};
+use crate::model::grid::Discretization;
+use crate::model::interneuron::{InterneuronOutputs, Rectification};
+use crate::model::plant::rk4_step;
+use crate::model::relax::solver_by_name;
+use std::sync::Arc;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+/// The gRPC service: a thin layer that checks requests and talks to sessions.
+#[derive(Clone)]
+pub struct ControllerService {
+    registry: Arc<Registry>,
+}
+
+impl ControllerService {
+    /// The service over `registry`.
+    pub fn new(registry: Arc<Registry>) -> Self {
+        ControllerService { registry }
+    }
+
+    /// The registry.
+    pub fn registry(&self) -> &Arc<Registry> {
+        &self.registry
+    }
+
+    /// A session-closed error becomes "shutting down" when the whole server is stopping.
+    fn finish(&self, e: ServiceError) -> Status {
+        match e {
+            ServiceError::SessionClosed(_) if self.registry.shutdown.is_cancelled() => {
+                ServiceError::ShuttingDown.into()
+            }
+            e => e.into(),
+        }
+    }
+}
+
+/// The wire form of a tick's answer.
+pub fn reply_to_proto(r: TickReply) -> proto::ControlReply {
+    proto::ControlReply {
+        seq: r.seq,
+        control: r.control,
+        planned_velocity: r.planned_velocity,
+        distance_to_target: r.distance,
+        reached: r.reached,
+        timings: Some(proto::LayerTimings {
+            discretizing_ns: r.timings_ns[0],
+            interneuron_ns: r.timings_ns[1],
+            control_ns: r.timings_ns[2],
+        }),
+        solve: Some(proto::SolveStats {
+            solver: r.solve.solver.to_string(),
+            iterations: r.solve.iterations.min(u32::MAX as usize) as u32,
+            residual: r.solve.residual,
+        }),
+    }
+}
+
+type Reply<T> = Result<Response<T>, Status>;
+
+impl ControllerService {
+    async fn run_stream(
+        &self,
+        mut inbound: Streaming<proto::ControlRequest>,
+        tx: &mpsc::Sender<Result<proto::ControlReply, Status>>,
+    ) -> Result<(), ServiceError> {
+        let shutdown = self.registry.shutdown.clone();
+        let first = tokio::select! {
+            m = inbound.message() => m,
+            _ = shutdown.cancelled() => return Err(ServiceError::ShuttingDown),
+            _ = tx.closed() => return Ok(()),
+        };
+        let Ok(Some(mut msg)) = first else {
+            return Ok(()); // the client went away or sent nothing
+        };
+        let session = self.registry.get(&msg.session_id)?;
+        if msg.target.is_empty() {
+            return Err(ServiceError::invalid(
+                "the first ControlRequest of a stream must carry the target",
+            ));
+        }
+        let _guard: StreamGuard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let mut target = Vec::new();
+        tracing::debug!(session = %session.id, "control stream started");
+        loop {
+            if !msg.session_id.is_empty() && msg.session_id != session.id {
+                return Err(ServiceError::invalid(format!(
+                    "this stream drives session {}, a request names {}",
+                    session.id, msg.session_id
+                )));
+            }
+            if !msg.target.is_empty() {
+                target = std::mem::take(&mut msg.target);
+            }
+            let reply = tokio::select! {
+                r = session.tick(msg.seq, std::mem::take(&mut msg.state), target.clone()) => r?,
+                _ = tx.closed() => return Ok(()),
+            };
+            session.touch();
+            if tx.send(Ok(reply_to_proto(reply))).await.is_err() {
+                return Ok(()); // the client went away
+            }
+            let next = tokio::select! {
+                m = inbound.message() => m,
+                _ = session.cancel.cancelled() => return Err(ServiceError::SessionClosed(session.id.clone())),
+                _ = tx.closed() => return Ok(()),
+            };
+            match next {
+                Ok(Some(m)) => msg = m,
+                Ok(None) => return Ok(()),
+                Err(status) => {
+                    tracing::debug!(session = %session.id, %status, "control stream broken by the client");
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    async fn run_drive(
+        &self,
+        session: Arc<Session>,
+        req: proto::DriveRequest,
+        max_steps: u32,
+        tx: &mpsc::Sender<Result<proto::DriveStep, Status>>,
+    ) -> Result<(), ServiceError> {
+        let disc = session.disc.clone();
+        let h_min = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
+        let dt = if req.dt > 0.0 {
+            req.dt
+        } else {
+            0.25 * h_min / session.speed.speed
+        };
+        let mut monitor = LoopMonitor::new(self.registry.config.defaults.stall_window, 0.01 * h_min);
+        let target = req.target;
+        let mut q = req.start;
+        let mut next = vec![0.0; q.len()];
+        let mut t = 0.0;
+        for step in 0..max_steps as u64 {
+            let reply = tokio::select! {
+                r = session.tick(step, q.clone(), target.clone()) => r?,
+                _ = tx.closed() => return Ok(()),
+            };
+            session.touch();
+            let reached = reply.reached;
+            let control = reply.control.clone();
+            let out = proto::DriveStep {
+                step,
+                time: t,
+                state: q.clone(),
+                reply: Some(reply_to_proto(reply)),
+            };
+            if tx.send(Ok(out)).await.is_err() {
+                return Ok(());
+            }
+            if reached {
+                return Ok(());
+            }
+            rk4_step(session.plant.as_ref(), &q, &control, dt, &mut next);
+            t += dt;
+            let world = session.world();
+            if world.check_point(&disc, "state", &next).is_err() {
+                return Err(ServiceError::DriveAborted(format!(
+                    "collision: after step {step} the plant at {next:?} left free space"
+                )));
+            }
+            if let Some(verdict) = monitor.observe(&q, &next, dist(&next, &target)) {
+                return Err(ServiceError::DriveAborted(format!(
+                    "{verdict:?} after {} steps, {:.4} from the target",
+                    step + 1,
+                    dist(&next, &target)
+                )));
+            }
+            std::mem::swap(&mut q, &mut next);
+        }
+        Err(ServiceError::OutOfSteps(format!(
+            "{max_steps} steps were not enough; {:.4} from the target",
+            dist(&q, &target)
+        )))
+    }
+}
+
+/// The equilibrium for `state`/`target` and planned velocities at sample points (blocking).
+fn compute_field(
+    session: &Session,
+    world: &World,
+    state: &[f64],
+    target: &[f64],
+    k: usize,
+) -> Result<proto::Field, ServiceError> {
+    let disc = session.disc.as_ref();
+    let n = disc.dim();
+    let mut solver = solver_by_name(&session.solver, &world.space, n)?;
+    let mut flow = ExternalFlow::build(disc, &world.space, &session.coder, state, target)?;
+    let mut sigma = Vec::new();
+    equilibrium(solver.as_mut(), &world.space, &flow, &mut sigma, &session.relax)?;
+    let activity = full_field(&world.space, &sigma);
+    let active = activity.iter().map(|a| !a.is_nan()).collect();
+    let samples = if k == 0 { 0 } else { k.pow(n as u32) };
+    let mut points = Vec::with_capacity(samples * n);
+    let mut velocities = Vec::with_capacity(samples * n);
+    let mut p = vec![0.0; n];
+    let mut inter = InterneuronOutputs::default();
+    let (lo, up) = (disc.lower(), disc.upper());
+    for s in 0..samples {
+        let mut rest = s;
+        for a in 0..n {
+            let i = rest % k;
+            rest /= k;
+            p[a] = lo[a] + (i as f64 + 0.5) * (up[a] - lo[a]) / k as f64;
+        }
+        points.extend_from_slice(&p);
+        let ok = world.check_point(disc, "sample", &p).is_ok()
+            && flow
+                .update(disc, &world.space, &session.coder, &p, None)
+                .is_ok()
+            && equilibrium(solver.as_mut(), &world.space, &flow, &mut sigma, &session.relax).is_ok();
+        if !ok {
+            velocities.extend(std::iter::repeat_n(f64::NAN, n));
+            continue;
+        }
+        inter.compute(disc, &world.space, &sigma, &flow.start, Rectification::Signed);
+        let d = norm(&inter.planned);
+        let gain = if d > 0.0 {
+            session.speed.at(dist(&p, target)) / d
+        } else {
+            0.0
+        };
+        velocities.extend(inter.planned.iter().map(|v| v * gain));
+    }
+    Ok(proto::Field {
+        cells: session.disc.cells().iter().map(|&c| c as u32).collect(),
+        activity,
+        active,
+        points,
+        velocities,
+    })
+}
+
+#[tonic::async_trait]
+impl Controller for ControllerService {
+    async fn create_session(&self, request: Request<proto::CreateSessionRequest>) -> Reply<proto::SessionInfo> {
+        let s = self.registry.create(request.into_inner()).await?;
+        Ok(Response::new(s.info()))
+    }
+
+    async fn get_session(&self, request: Request<proto::SessionRef>) -> Reply<proto::SessionInfo> {
+        let s = self.registry.get(&request.into_inner().session_id)?;
+        Ok(Response::new(s.info()))
+    }
+
+    async fn list_sessions(
+        &self,
+        _request: Request<proto::ListSessionsRequest>,
+    ) -> Reply<proto::ListSessionsResponse> {
+        let sessions = self.registry.list().iter().map(|s| s.info()).collect();
+        Ok(Response::new(proto::ListSessionsResponse { sessions }))
+    }
+
+    async fn close_session(&self, request: Request<proto::SessionRef>) -> Reply<proto::SessionInfo> {
+        let s = self.registry.close(&request.into_inner().session_id, "closed by a client")?;
+        Ok(Response::new(s.info()))
+    }
+
+    async fn update_world(&self, request: Request<proto::UpdateWorldRequest>) -> Reply<proto::SessionInfo> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let world = req
+            .world
+            .ok_or_else(|| ServiceError::invalid("world is required"))?;
+        let disc = session.disc.clone();
+        let same = |a: &[f64], b: &[f64]| a.is_empty() || a == b;
+        let cells: Vec<usize> = world.cells.iter().map(|&c| c as usize).collect();
+        if !same(&world.lower, disc.lower())
+            || !same(&world.upper, disc.upper())
+            || !(cells.is_empty() || cells == disc.cells())
+        {
+            return Err(ServiceError::invalid(format!(
+                "UpdateWorld keeps the lattice: lower/upper/cells must be empty or {:?}/{:?}/{:?}",
+                disc.lower(),
+                disc.upper(),
+                disc.cells()
+            ))
+            .into());
+        }
+        let obstacles = spec::obstacles(&world, disc.as_ref())?;
+        let new = tokio::task::spawn_blocking(move || World::build(&disc, obstacles))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))?
+            .map_err(ServiceError::from)?;
+        session.set_world(new).await.map_err(|e| self.finish(e))?;
+        tracing::info!(session = %session.id, active = session.world().space.len(), "world updated");
+        Ok(Response::new(session.info()))
+    }
+
+    type StreamControlStream = ReceiverStream<Result<proto::ControlReply, Status>>;
+
+    async fn stream_control(
+        &self,
+        request: Request<Streaming<proto::ControlRequest>>,
+    ) -> Reply<Self::StreamControlStream> {
+        let inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            if let Err(e) = this.run_stream(inbound, &tx).await {
+                tracing::debug!(error = %e, "control stream ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    type DriveStream = ReceiverStream<Result<proto::DriveStep, Status>>;
+
+    async fn drive(&self, request: Request<proto::DriveRequest>) -> Reply<Self::DriveStream> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let limits = &self.registry.config.limits;
+        let n = session.disc.dim();
+        check_vector("start", &req.start, n).map_err(ServiceError::from)?;
+        check_vector("target", &req.target, n).map_err(ServiceError::from)?;
+        session
+            .world()
+            .check_pair(&session.disc, &session.coder, "start", &req.start, &req.target)
+            .map_err(ServiceError::from)?;
+        if !(req.dt.is_finite() && req.dt >= 0.0) {
+            return Err(ServiceError::invalid(format!("dt = {} (0 = default, or positive)", req.dt)).into());
+        }
+        let max_steps = if req.max_steps == 0 {
+            self.registry.config.defaults.drive_max_steps
+        } else {
+            req.max_steps
+        };
+        if max_steps > limits.max_drive_steps {
+            return Err(ServiceError::Limit(format!(
+                "max_steps = {max_steps} is above this server's limit of {}",
+                limits.max_drive_steps
+            ))
+            .into());
+        }
+        let guard = session.start_stream(limits.max_streams_per_session)?;
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let _guard = guard;
+            tracing::debug!(session = %session.id, max_steps, "drive started");
+            if let Err(e) = this.run_drive(session, req, max_steps, &tx).await {
+                tracing::debug!(error = %e, "drive ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn get_field(&self, request: Request<proto::FieldRequest>) -> Reply<proto::Field> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let world = session.world();
+        world
+            .check_pair(&session.disc, &session.coder, "state", &req.state, &req.target)
+            .map_err(ServiceError::from)?;
+        let k = req.samples_per_axis as usize;
+        let samples = (k as u64).saturating_pow(session.disc.dim() as u32);
+        let max = self.registry.config.limits.max_field_samples as u64;
+        if k > 0 && samples > max {
+            return Err(ServiceError::Limit(format!(
+                "samples_per_axis = {k} is {samples} sample points; this server allows {max}"
+            ))
+            .into());
+        }
+        let field = tokio::task::spawn_blocking(move || compute_field(&session, &world, &req.state, &req.target, k))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("computing the field: {e}")))??;
+        Ok(Response::new(field))
+    }
+}

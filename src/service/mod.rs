@@ -1,0 +1,188 @@
+//! The service (issue 4): the paper's neuron layers as actors behind a gRPC API that streams
+//! control vectors.
+//!
+//! - [`proto`]: the generated `neuropilot.v1` messages, client and server;
+//! - [`actors`]: per session, the **discretizing**, **interneuron** and **control** layer actors;
+//! - [`session`]: sessions and the registry (a `DashMap`), limits and memory accounting;
+//! - [`grpc`]: the `Controller` service;
+//! - [`status`]: the one place where errors become gRPC status codes;
+//! - [`config`]: limits and defaults (TOML);
+//! - [`weights`]: learned weights for LEARNED sessions;
+//! - [`bench`]: the closed loop over gRPC against direct library calls.
+//!
+//! [`serve`] runs the server until its shutdown future resolves; then every stream ends with
+//! UNAVAILABLE, every session closes, and the call returns.
+
+pub mod actors;
+pub mod bench;
+pub mod config;
+pub mod grpc;
+pub mod session;
+pub mod spec;
+pub mod status;
+pub mod weights;
+
+/// The generated `neuropilot.v1` protocol.
+#[allow(missing_docs, clippy::all)]
+pub mod proto {
+    tonic::include_proto!("neuropilot.v1");
+
+    /// The encoded file descriptor set of `neuropilot.v1` (for server reflection).
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/neuropilot_descriptor.bin"));
+}
+
+pub use config::ServiceConfig;
+pub use session::Registry;
+pub use status::ServiceError;
+pub use weights::{MemoryWeights, NoWeights, WeightsStore};
+
+use proto::controller_server::ControllerServer;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+
+/// Failure to run the server at all.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The listener's address could not be read.
+    #[error("listener: {0}")]
+    Listener(#[from] std::io::Error),
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Reflection could not be built from the descriptor set.
+    #[error("reflection: {0}")]
+    Reflection(String),
+    /// The server task panicked or was cancelled.
+    #[error("server task: {0}")]
+    Task(String),
+}
+
+/// Serves `neuropilot.v1.Controller` (plus health and reflection) on `listener` until `shutdown`
+/// resolves, with no learned weights.
+pub async fn serve(
+    listener: TcpListener,
+    config: ServiceConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    serve_with(listener, config, Arc::new(NoWeights), shutdown).await
+}
+
+/// [`serve`] with a store of learned weights.
+pub async fn serve_with(
+    listener: TcpListener,
+    config: ServiceConfig,
+    weights: Arc<dyn WeightsStore>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
+    let addr = listener.local_addr()?;
+    let token = CancellationToken::new();
+    let registry = Arc::new(Registry::new(config, weights, token.clone()));
+    let service = grpc::ControllerService::new(registry.clone());
+
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<ControllerServer<grpc::ControllerService>>()
+        .await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+
+    // the caller's signal cancels the token: streams end with UNAVAILABLE, then tonic drains
+    {
+        let token = token.clone();
+        let health = health.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = shutdown => {}
+                _ = token.cancelled() => {}
+            }
+            health
+                .set_not_serving::<ControllerServer<grpc::ControllerService>>()
+                .await;
+            tracing::info!("shutting down: ending streams and closing sessions");
+            token.cancel();
+        });
+    }
+    // idle sessions are closed now and then
+    {
+        let registry = registry.clone();
+        let token = token.clone();
+        let timeout = registry.config.runtime.idle_timeout_secs;
+        if timeout > 0 {
+            tokio::spawn(async move {
+                let mut every = tokio::time::interval(Duration::from_secs(timeout.div_ceil(4).max(1)));
+                loop {
+                    tokio::select! {
+                        _ = every.tick() => { registry.reap_idle(); }
+                        _ = token.cancelled() => break,
+                    }
+                }
+            });
+        }
+    }
+
+    tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let result = tonic::transport::Server::builder()
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(ControllerServer::new(service))
+        .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned())
+        .await;
+    token.cancel();
+    registry.close_all();
+    tracing::info!(%addr, "server stopped");
+    result.map_err(ServeError::from)
+}
+
+/// A server running in the background (tests, benches, embedding).
+pub struct RunningServer {
+    /// The address it listens on.
+    pub addr: SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    join: tokio::task::JoinHandle<Result<(), ServeError>>,
+}
+
+impl RunningServer {
+    /// Binds `addr` (port 0 = any free port) and serves in a background task.
+    pub async fn start(
+        addr: SocketAddr,
+        config: ServiceConfig,
+        weights: Arc<dyn WeightsStore>,
+    ) -> Result<Self, ServeError> {
+        let listener = TcpListener::bind(addr).await?;
+        let addr = listener.local_addr()?;
+        let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+        let join = tokio::spawn(serve_with(listener, config, weights, async move {
+            let _ = rx.await;
+        }));
+        Ok(RunningServer {
+            addr,
+            stop: Some(stop),
+            join,
+        })
+    }
+
+    /// `http://addr`, for clients.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Signals shutdown and waits until the server has stopped.
+    pub async fn shutdown(mut self) -> Result<(), ServeError> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        match (&mut self.join).await {
+            Ok(r) => r,
+            Err(e) => Err(ServeError::Task(e.to_string())),
+        }
+    }
+}

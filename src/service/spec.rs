@@ -1,0 +1,224 @@
+//! From the wire specs (`WorldSpec`, `PlantSpec`, `ControllerSpec`) to the model's types, with
+//! every check that the model does not do itself.
+
+use super::config::{Limits, ServiceConfig};
+use super::proto;
+use super::status::ServiceError;
+use super::weights::WeightsStore;
+use crate::model::closed_loop::SpeedProfile;
+use crate::model::coding::{CoarseCoder, DEFAULT_CUTOFF};
+use crate::model::control::{CommandConnections, PrewiredCommands};
+use crate::model::error::check_finite;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::obstacles::{Obstacle, Obstacles, OccupancyGrid};
+use crate::model::plant::{LinearPlant, Plant, RotationPlant};
+use crate::model::relax::RelaxOptions;
+use crate::model::ModelError;
+use std::sync::Arc;
+
+/// Estimated bytes a session holds for a lattice of `neurons` with `max_neighbours` each: the free
+/// space (slots, CSR adjacency, components), the field and the solver's vectors, the obstacle mask.
+pub fn estimate_session_bytes(neurons: usize, max_neighbours: usize) -> u64 {
+    const FIXED: u64 = 64 * 1024;
+    let per_neuron = 4 * (4 + max_neighbours as u64) + 8 * 8 + 1;
+    FIXED + per_neuron * neurons as u64
+}
+
+/// Checks the box and lattice of a world and builds the lattice.
+pub fn lattice(world: &proto::WorldSpec, limits: &Limits) -> Result<Lattice, ServiceError> {
+    let n = world.cells.len();
+    if n == 0 {
+        return Err(ServiceError::invalid(
+            "world.cells is empty: give the number of neurons along each axis",
+        ));
+    }
+    if world.lower.len() != n || world.upper.len() != n {
+        return Err(ServiceError::invalid(format!(
+            "world.lower ({}), world.upper ({}) and world.cells ({n}) must have one entry per axis",
+            world.lower.len(),
+            world.upper.len()
+        )));
+    }
+    check_finite("world.lower", &world.lower)?;
+    check_finite("world.upper", &world.upper)?;
+    let mut neurons: u64 = 1;
+    for &k in &world.cells {
+        neurons = neurons.saturating_mul(k as u64);
+    }
+    if neurons > limits.max_neurons_per_session as u64 {
+        return Err(ServiceError::Limit(format!(
+            "world.cells {:?} is {neurons} neurons; this server allows {} per session",
+            world.cells, limits.max_neurons_per_session
+        )));
+    }
+    let cells: Vec<usize> = world.cells.iter().map(|&k| k as usize).collect();
+    Ok(Lattice::new(&world.lower, &world.upper, &cells, false)?)
+}
+
+/// The receptive fields of a world.
+pub fn coder(world: &proto::WorldSpec) -> Result<CoarseCoder, ServiceError> {
+    if world.receptive_field == 0.0 {
+        Ok(CoarseCoder::default())
+    } else {
+        Ok(CoarseCoder::new(world.receptive_field, DEFAULT_CUTOFF)?)
+    }
+}
+
+/// The obstacles of a world on `disc`'s box.
+pub fn obstacles(world: &proto::WorldSpec, disc: &dyn Discretization) -> Result<Obstacles, ServiceError> {
+    let mut items = Vec::with_capacity(world.obstacles.len() + 1);
+    for (i, o) in world.obstacles.iter().enumerate() {
+        match &o.shape {
+            Some(proto::obstacle::Shape::Box(b)) => items.push(Obstacle::Box {
+                lower: b.lower.clone(),
+                upper: b.upper.clone(),
+            }),
+            Some(proto::obstacle::Shape::Ball(b)) => items.push(Obstacle::Ball {
+                center: b.center.clone(),
+                radius: b.radius,
+            }),
+            None => {
+                return Err(ServiceError::invalid(format!(
+                    "world.obstacles[{i}] has no shape (set box or ball)"
+                )))
+            }
+        }
+    }
+    if let Some(g) = &world.occupancy {
+        if !(g.shape.is_empty() && g.occupied.is_empty()) {
+            let shape = g.shape.iter().map(|&k| k as usize).collect();
+            items.push(Obstacle::Grid(OccupancyGrid::from_bytes(shape, &g.occupied)?));
+        }
+    }
+    Ok(Obstacles::new(disc.lower(), disc.upper(), items)?)
+}
+
+/// The plant of a session; its dimension must be the world's.
+pub fn plant(spec: Option<&proto::PlantSpec>, dim: usize) -> Result<Arc<dyn Plant>, ServiceError> {
+    let Some(kind) = spec.and_then(|p| p.kind.as_ref()) else {
+        return Err(ServiceError::invalid(
+            "plant is required (set plant.linear or plant.rotation)",
+        ));
+    };
+    let plant: Arc<dyn Plant> = match kind {
+        proto::plant_spec::Kind::Linear(l) => {
+            if l.f.is_empty() {
+                if l.controls != 0 && l.controls != 4 {
+                    return Err(ServiceError::invalid(format!(
+                        "plant.linear.f is empty (the paper's f0, 4 controls) but controls = {}",
+                        l.controls
+                    )));
+                }
+                Arc::new(LinearPlant::paper())
+            } else {
+                let m = l.controls as usize;
+                if m == 0 || l.f.len() % m != 0 {
+                    return Err(ServiceError::invalid(format!(
+                        "plant.linear.f has {} entries, not a multiple of controls = {m} (row-major n x m)",
+                        l.f.len()
+                    )));
+                }
+                Arc::new(LinearPlant::from_rows(l.f.len() / m, m, &l.f)?)
+            }
+        }
+        proto::plant_spec::Kind::Rotation(r) => Arc::new(RotationPlant::new(r.alpha_max)?),
+    };
+    if plant.dim() != dim {
+        return Err(ModelError::Dimension {
+            what: "plant state".into(),
+            expected: dim,
+            got: plant.dim(),
+        }
+        .into());
+    }
+    Ok(plant)
+}
+
+/// What a session's controller uses.
+pub struct ControllerSettings {
+    /// Command connections.
+    pub commands: Arc<dyn CommandConnections>,
+    /// Tracked speed profile.
+    pub speed: SpeedProfile,
+    /// Reach tolerance.
+    pub tolerance: f64,
+    /// Solver name.
+    pub solver: String,
+    /// Relaxation options.
+    pub relax: RelaxOptions,
+}
+
+/// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`].
+pub fn controller(
+    spec: Option<&proto::ControllerSpec>,
+    disc: &dyn Discretization,
+    plant: &Arc<dyn Plant>,
+    weights: &dyn WeightsStore,
+    config: &ServiceConfig,
+) -> Result<ControllerSettings, ServiceError> {
+    let default = proto::ControllerSpec::default();
+    let spec = spec.unwrap_or(&default);
+    let commands: Arc<dyn CommandConnections> = match proto::CommandSource::try_from(spec.commands) {
+        Ok(proto::CommandSource::Unspecified) | Ok(proto::CommandSource::Prewired) => {
+            Arc::new(PrewiredCommands::new(plant.clone()))
+        }
+        Ok(proto::CommandSource::Learned) => weights.load(&spec.weights, disc, plant.controls())?,
+        Err(_) => {
+            return Err(ServiceError::invalid(format!(
+                "controller.commands = {} is not a CommandSource",
+                spec.commands
+            )))
+        }
+    };
+    if commands.controls() != plant.controls() {
+        return Err(ServiceError::NoWeights(format!(
+            "weights {:?} drive {} controls, the plant has {}",
+            spec.weights,
+            commands.controls(),
+            plant.controls()
+        )));
+    }
+    for (what, v) in [("controller.speed", spec.speed), ("controller.tolerance", spec.tolerance)] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(ModelError::invalid(what, format!("{v} (must be 0 for the default, or positive)")).into());
+        }
+    }
+    let h = disc.spacing();
+    let h_min = h.iter().cloned().fold(f64::INFINITY, f64::min);
+    let h_max = h.iter().cloned().fold(0.0, f64::max);
+    let speed = SpeedProfile {
+        speed: if spec.speed > 0.0 { spec.speed } else { 1.0 },
+        slow_radius: 2.0 * h_max,
+        min_fraction: 0.1,
+    };
+    let tolerance = if spec.tolerance > 0.0 {
+        spec.tolerance
+    } else {
+        0.5 * h_min
+    };
+    let solver = if spec.solver.is_empty() {
+        config.defaults.solver.clone()
+    } else {
+        spec.solver.clone()
+    };
+    if !crate::model::relax::SOLVER_NAMES.contains(&solver.as_str()) {
+        return Err(ModelError::invalid(
+            "controller.solver",
+            format!(
+                "unknown solver {solver:?}; known: {:?}",
+                crate::model::relax::SOLVER_NAMES
+            ),
+        )
+        .into());
+    }
+    Ok(ControllerSettings {
+        commands,
+        speed,
+        tolerance,
+        solver,
+        relax: RelaxOptions {
+            tolerance: config.defaults.relax_tolerance,
+            max_iterations: config.defaults.relax_max_iterations,
+        },
+    })
+}
