@@ -1,0 +1,686 @@
+//! The service end to end: a real server in-process on port 0, real gRPC clients.
+//!
+//! Every RPC, every error code, 64 concurrent streaming sessions, a client that disconnects
+//! mid-stream, a session closed while streaming, shutdown while streaming. Waits are on events
+//! (replies, stream ends, the server task), or bounded polls of server state — never fixed sleeps.
+
+use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions};
+use neuropilot::model::control::{CommandTable, PrewiredCommands};
+use neuropilot::model::grid::Lattice;
+use neuropilot::model::obstacles::Obstacles;
+use neuropilot::model::plant::{rk4_step, Plant, RotationPlant};
+use neuropilot::service::proto::controller_client::ControllerClient;
+use neuropilot::service::proto::{self, plant_spec, ControlRequest};
+use neuropilot::service::{MemoryWeights, NoWeights, RunningServer, ServiceConfig, WeightsStore};
+use std::f64::consts::FRAC_PI_2;
+use std::future::Future;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+use tonic::Code;
+
+type Client = ControllerClient<Channel>;
+
+async fn start(config: ServiceConfig, weights: Arc<dyn WeightsStore>) -> (RunningServer, Client) {
+    let server = RunningServer::start("127.0.0.1:0".parse().unwrap(), config, weights)
+        .await
+        .expect("server starts");
+    let client = ControllerClient::connect(server.url()).await.expect("connects");
+    (server, client)
+}
+
+fn world(cells: u32) -> proto::WorldSpec {
+    proto::WorldSpec {
+        lower: vec![0.0, 0.0],
+        upper: vec![1.0, 1.0],
+        cells: vec![cells, cells],
+        ..Default::default()
+    }
+}
+
+fn rotation() -> proto::PlantSpec {
+    proto::PlantSpec {
+        kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
+            alpha_max: FRAC_PI_2,
+        })),
+    }
+}
+
+fn linear() -> proto::PlantSpec {
+    proto::PlantSpec {
+        kind: Some(plant_spec::Kind::Linear(proto::LinearPlant {
+            controls: 0,
+            f: vec![],
+        })),
+    }
+}
+
+fn create_req(w: proto::WorldSpec, p: proto::PlantSpec) -> proto::CreateSessionRequest {
+    proto::CreateSessionRequest {
+        world: Some(w),
+        plant: Some(p),
+        controller: None,
+    }
+}
+
+fn ball(center: [f64; 2], radius: f64) -> proto::Obstacle {
+    proto::Obstacle {
+        shape: Some(proto::obstacle::Shape::Ball(proto::Ball {
+            center: center.to_vec(),
+            radius,
+        })),
+    }
+}
+
+/// A wall at x in [0.45, 0.55] across the whole square: two components of free space.
+fn wall() -> proto::Obstacle {
+    proto::Obstacle {
+        shape: Some(proto::obstacle::Shape::Box(proto::Box {
+            lower: vec![0.45, -0.1],
+            upper: vec![0.55, 1.1],
+        })),
+    }
+}
+
+fn sref(id: &str) -> proto::SessionRef {
+    proto::SessionRef {
+        session_id: id.into(),
+    }
+}
+
+/// An open StreamControl stream.
+struct Stream {
+    tx: mpsc::Sender<ControlRequest>,
+    rx: tonic::Streaming<proto::ControlReply>,
+}
+
+impl Stream {
+    async fn open(client: &mut Client) -> Stream {
+        let (tx, rx) = mpsc::channel(4);
+        let rx = client
+            .stream_control(ReceiverStream::new(rx))
+            .await
+            .expect("stream opens")
+            .into_inner();
+        Stream { tx, rx }
+    }
+
+    async fn ask(&mut self, req: ControlRequest) -> Result<proto::ControlReply, tonic::Status> {
+        self.tx.send(req).await.expect("request sent");
+        match self.rx.next().await {
+            Some(r) => r,
+            None => Err(tonic::Status::unknown("stream ended without status")),
+        }
+    }
+}
+
+fn req(id: &str, seq: u64, state: &[f64], target: &[f64]) -> ControlRequest {
+    ControlRequest {
+        session_id: id.into(),
+        seq,
+        state: state.to_vec(),
+        target: target.to_vec(),
+    }
+}
+
+/// Polls `check` until true, failing after 20 s (waits on server state, not on time).
+async fn eventually<F, Fut>(mut check: F)
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = bool>,
+{
+    tokio::time::timeout(Duration::from_secs(20), async {
+        while !check().await {
+            tokio::task::yield_now().await;
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+    })
+    .await
+    .expect("condition reached in time");
+}
+
+/// Drives the rotation plant with client-side RK4 over one stream until reached.
+async fn closed_loop(client: &mut Client, id: &str, cells: u32, start: [f64; 2], target: [f64; 2]) -> usize {
+    closed_loop_with(client, id, cells, start, target, None).await
+}
+
+/// [`closed_loop`], waiting at `barrier` after the first reply (so that many streams are open at once).
+async fn closed_loop_with(
+    client: &mut Client,
+    id: &str,
+    cells: u32,
+    start: [f64; 2],
+    target: [f64; 2],
+    barrier: Option<Arc<tokio::sync::Barrier>>,
+) -> usize {
+    let plant = RotationPlant::new(FRAC_PI_2).unwrap();
+    let mut s = Stream::open(client).await;
+    let dt = 0.25 / cells as f64;
+    let mut q = start.to_vec();
+    let mut next = vec![0.0; 2];
+    for seq in 0..2000u64 {
+        let r = s
+            .ask(req(
+                if seq == 0 { id } else { "" },
+                seq,
+                &q,
+                if seq == 0 { &target } else { &[] },
+            ))
+            .await
+            .expect("reply");
+        assert_eq!(r.seq, seq, "replies come in order");
+        if seq == 0 {
+            if let Some(b) = &barrier {
+                b.wait().await;
+            }
+        }
+        if r.reached {
+            return seq as usize;
+        }
+        rk4_step(&plant, &q, &r.control, dt, &mut next);
+        std::mem::swap(&mut q, &mut next);
+    }
+    panic!("closed loop over gRPC did not reach the target");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_rpc_and_the_paper_closed_loop() {
+    let (server, mut c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
+
+    // CreateSession / GetSession / ListSessions
+    let info = c
+        .create_session(create_req(world(32), rotation()))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(info.dimensions, 2);
+    assert_eq!(info.controls, 4);
+    assert_eq!(info.neurons, 1024);
+    assert_eq!(info.active_neurons, 1024);
+    assert_eq!(info.interneurons, 2 * (2 * 32 * 31));
+    let got = c.get_session(sref(&info.session_id)).await.unwrap().into_inner();
+    assert_eq!(got.session_id, info.session_id);
+    let list = c
+        .list_sessions(proto::ListSessionsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(list.sessions.len(), 1);
+
+    // StreamControl: the server's ticks are exactly the library's Controller ticks
+    let disc = Arc::new(Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[32, 32], false).unwrap());
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    let mut lib = Controller::new(
+        disc.clone(),
+        Obstacles::none(disc.as_ref()),
+        Arc::new(PrewiredCommands::new(plant.clone())),
+        ControllerConfig::default(),
+    )
+    .unwrap();
+    let mut s = Stream::open(&mut c).await;
+    for (seq, q) in [[0.9, 0.9], [0.8, 0.85], [0.5, 0.4], [0.12, 0.11]].iter().enumerate() {
+        let first = seq == 0;
+        let r = s
+            .ask(req(&info.session_id, seq as u64, q, if first { &[0.1, 0.1] } else { &[] }))
+            .await
+            .unwrap();
+        let t = lib.tick(q, first.then_some(&[0.1, 0.1][..])).unwrap();
+        assert_eq!(r.seq, seq as u64);
+        for (a, b) in r.control.iter().zip(&t.control) {
+            assert!((a - b).abs() < 1e-6 * (1.0 + b.abs()), "{:?} vs {:?}", r.control, t.control);
+        }
+        for (a, b) in r.planned_velocity.iter().zip(&t.planned_velocity) {
+            assert!((a - b).abs() < 1e-6 * (1.0 + b.abs()));
+        }
+        assert!((r.distance_to_target - t.distance).abs() < 1e-12);
+        assert_eq!(r.reached, t.reached);
+        let solve = r.solve.unwrap();
+        assert!(!solve.solver.is_empty() && solve.residual <= 1e-8);
+        assert!(r.timings.unwrap().discretizing_ns > 0);
+    }
+    drop(s);
+
+    // Drive: the paper's rotation plant, corner to corner, like the library's closed loop
+    let lib_run = drive(&mut lib, plant.as_ref(), &[0.9, 0.9], &[0.1, 0.1], &DriveOptions::default()).unwrap();
+    assert!(lib_run.reached(), "the library reaches the target: {:?}", lib_run.outcome);
+    let mut steps = c
+        .drive(proto::DriveRequest {
+            session_id: info.session_id.clone(),
+            start: vec![0.9, 0.9],
+            target: vec![0.1, 0.1],
+            dt: 0.0,
+            max_steps: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let mut last = None;
+    let mut n = 0;
+    while let Some(step) = steps.next().await {
+        let step = step.expect("no error while driving");
+        assert_eq!(step.step, n);
+        n += 1;
+        last = Some(step);
+    }
+    let last = last.unwrap();
+    assert!(last.reply.as_ref().unwrap().reached);
+    assert!((last.state[0] - 0.1).abs() < 0.05 && (last.state[1] - 0.1).abs() < 0.05);
+    assert_eq!(n as usize, lib_run.steps() + 1, "same number of ticks as the library's drive");
+
+    // the client-side closed loop reaches too
+    closed_loop(&mut c, &info.session_id, 32, [0.9, 0.9], [0.1, 0.1]).await;
+
+    // GetField: equilibrium with NaN at inactive neurons, planned speeds pointing at the target
+    let upd = c
+        .update_world(proto::UpdateWorldRequest {
+            session_id: info.session_id.clone(),
+            world: Some(proto::WorldSpec {
+                obstacles: vec![ball([0.5, 0.5], 0.15)],
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(upd.active_neurons < 1024 && upd.active_neurons > 900);
+    let field = c
+        .get_field(proto::FieldRequest {
+            session_id: info.session_id.clone(),
+            state: vec![0.9, 0.9],
+            target: vec![0.1, 0.1],
+            samples_per_axis: 4,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(field.cells, vec![32, 32]);
+    assert_eq!(field.activity.len(), 1024);
+    let inactive = field.active.iter().filter(|a| !**a).count() as u64;
+    assert_eq!(inactive, 1024 - upd.active_neurons);
+    for (a, act) in field.activity.iter().zip(&field.active) {
+        assert_eq!(a.is_nan(), !act);
+    }
+    assert_eq!(field.points.len(), 16 * 2);
+    assert_eq!(field.velocities.len(), 16 * 2);
+    // the sample at (0.875, 0.875) moves towards the lower left
+    let k = 15;
+    assert!((field.points[2 * k] - 0.875).abs() < 1e-12);
+    assert!(field.velocities[2 * k] < 0.0 && field.velocities[2 * k + 1] < 0.0);
+
+    // UpdateWorld took effect for the stream's next tick: a state inside the new ball is refused
+    let mut s = Stream::open(&mut c).await;
+    let e = s
+        .ask(req(&info.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("obstacle"), "{}", e.message());
+
+    // Health and reflection
+    let channel = Channel::from_shared(server.url()).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "neuropilot.v1.Controller".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(h.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    let mut refl = tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
+    let (rtx, rrx) = mpsc::channel(1);
+    rtx.send(tonic_reflection::pb::v1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            tonic_reflection::pb::v1::server_reflection_request::MessageRequest::ListServices(String::new()),
+        ),
+    })
+    .await
+    .unwrap();
+    let mut rs = refl.server_reflection_info(ReceiverStream::new(rrx)).await.unwrap().into_inner();
+    let listing = format!("{:?}", rs.next().await.unwrap().unwrap());
+    assert!(listing.contains("neuropilot.v1.Controller"), "{listing}");
+    assert!(listing.contains("grpc.health.v1.Health"), "{listing}");
+    drop(rtx);
+
+    // CloseSession
+    let closed = c.close_session(sref(&info.session_id)).await.unwrap().into_inner();
+    assert_eq!(closed.session_id, info.session_id);
+    let e = c.get_session(sref(&info.session_id)).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_error_code() {
+    let mut config = ServiceConfig::default();
+    config.limits.max_sessions = 3;
+    config.limits.max_neurons_per_session = 100 * 100;
+    config.limits.max_total_memory_bytes = 512 << 10;
+    config.defaults.stall_window = 20;
+    let weights = Arc::new(MemoryWeights::new());
+    let disc = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[10, 10], false).unwrap();
+    weights.insert("zeros", CommandTable::zeros(neuropilot::model::grid::Discretization::connection_ids(&disc), 4));
+    let (server, mut c) = start(config, weights).await;
+    let code = |r: Result<tonic::Response<proto::SessionInfo>, tonic::Status>| r.unwrap_err().code();
+
+    // INVALID_ARGUMENT: malformed specs
+    let e = c.create_session(proto::CreateSessionRequest::default()).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("world"), "{}", e.message());
+    let mut w = world(10);
+    w.lower = vec![0.0];
+    assert_eq!(code(c.create_session(create_req(w, rotation())).await), Code::InvalidArgument);
+    let mut w = world(10);
+    w.upper = vec![1.0, f64::NAN];
+    let e = c.create_session(create_req(w, rotation())).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("non-finite"), "{}", e.message());
+    assert_eq!(
+        code(c.create_session(proto::CreateSessionRequest { plant: None, ..create_req(world(10), rotation()) }).await),
+        Code::InvalidArgument
+    );
+    let w3 = proto::WorldSpec {
+        lower: vec![0.0; 3],
+        upper: vec![1.0; 3],
+        cells: vec![5; 3],
+        ..Default::default()
+    };
+    assert_eq!(code(c.create_session(create_req(w3, rotation())).await), Code::InvalidArgument);
+    let mut w = world(10);
+    w.occupancy = Some(proto::OccupancyGrid {
+        shape: vec![4, 4],
+        occupied: vec![0; 15],
+    });
+    assert_eq!(code(c.create_session(create_req(w, linear())).await), Code::InvalidArgument);
+    let bad_ctl = proto::CreateSessionRequest {
+        controller: Some(proto::ControllerSpec {
+            speed: -1.0,
+            ..Default::default()
+        }),
+        ..create_req(world(10), linear())
+    };
+    assert_eq!(code(c.create_session(bad_ctl).await), Code::InvalidArgument);
+
+    // FAILED_PRECONDITION: LEARNED without (fitting) weights
+    for name in ["", "nonexistent"] {
+        let r = proto::CreateSessionRequest {
+            controller: Some(proto::ControllerSpec {
+                commands: proto::CommandSource::Learned as i32,
+                weights: name.into(),
+                ..Default::default()
+            }),
+            ..create_req(world(10), rotation())
+        };
+        let e = c.create_session(r).await.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+    }
+    let wrong_lattice = proto::CreateSessionRequest {
+        controller: Some(proto::ControllerSpec {
+            commands: proto::CommandSource::Learned as i32,
+            weights: "zeros".into(),
+            ..Default::default()
+        }),
+        ..create_req(world(12), rotation())
+    };
+    assert_eq!(code(c.create_session(wrong_lattice).await), Code::FailedPrecondition);
+
+    // RESOURCE_EXHAUSTED: neurons per session, total memory
+    assert_eq!(code(c.create_session(create_req(world(101), linear())).await), Code::ResourceExhausted);
+    let e = c.create_session(create_req(world(100), linear())).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("bytes"), "{}", e.message());
+
+    // a session with a wall, one with zero learned commands
+    let mut w = world(10);
+    w.obstacles = vec![wall()];
+    let walled = c.create_session(create_req(w, linear())).await.unwrap().into_inner();
+    let zeros = c
+        .create_session(proto::CreateSessionRequest {
+            controller: Some(proto::ControllerSpec {
+                commands: proto::CommandSource::Learned as i32,
+                weights: "zeros".into(),
+                ..Default::default()
+            }),
+            ..create_req(world(10), rotation())
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let ok = c.create_session(create_req(world(10), rotation())).await.unwrap().into_inner();
+    // RESOURCE_EXHAUSTED: sessions
+    assert_eq!(code(c.create_session(create_req(world(10), rotation())).await), Code::ResourceExhausted);
+
+    // NOT_FOUND
+    assert_eq!(c.get_session(sref("nope")).await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(c.close_session(sref("nope")).await.unwrap_err().code(), Code::NotFound);
+    let mut s = Stream::open(&mut c).await;
+    assert_eq!(s.ask(req("nope", 0, &[0.5, 0.5], &[0.1, 0.1])).await.unwrap_err().code(), Code::NotFound);
+
+    // stream errors: each ends only its own stream
+    let mut good = Stream::open(&mut c).await;
+    good.ask(req(&ok.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+    let cases: Vec<(ControlRequest, Code)> = vec![
+        (req(&ok.session_id, 0, &[0.5, 0.5], &[]), Code::InvalidArgument), // no target
+        (req(&ok.session_id, 0, &[0.5], &[0.1, 0.1]), Code::InvalidArgument), // dimension
+        (req(&ok.session_id, 0, &[f64::NAN, 0.5], &[0.1, 0.1]), Code::InvalidArgument),
+        (req(&ok.session_id, 0, &[1.5, 0.5], &[0.1, 0.1]), Code::InvalidArgument), // outside
+        (req(&ok.session_id, 0, &[0.5, 0.5], &[0.1, f64::INFINITY]), Code::InvalidArgument),
+        (req(&walled.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]), Code::InvalidArgument), // in obstacle
+        (req(&walled.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]), Code::FailedPrecondition), // no path
+    ];
+    for (r, want) in cases {
+        let mut s = Stream::open(&mut c).await;
+        let e = s.ask(r).await.unwrap_err();
+        assert_eq!(e.code(), want, "{e:?}");
+        assert!(!e.message().is_empty());
+        // the other session's stream goes on
+        good.ask(req("", 1, &[0.85, 0.85], &[])).await.unwrap();
+    }
+
+    // Drive: FAILED_PRECONDITION (no path), INVALID_ARGUMENT (start in obstacle, bad dt),
+    // ABORTED (stall with zero commands), DEADLINE_EXCEEDED (out of steps), RESOURCE_EXHAUSTED
+    let d = |id: &str, start: [f64; 2], dt: f64, max_steps: u32| proto::DriveRequest {
+        session_id: id.into(),
+        start: start.to_vec(),
+        target: vec![0.1, 0.1],
+        dt,
+        max_steps,
+    };
+    let drive_code = |r: Result<tonic::Response<tonic::Streaming<proto::DriveStep>>, tonic::Status>| async move {
+        match r {
+            Err(e) => e.code(),
+            Ok(s) => {
+                let mut s = s.into_inner();
+                loop {
+                    match s.next().await {
+                        Some(Ok(_)) => continue,
+                        Some(Err(e)) => return e.code(),
+                        None => return Code::Ok,
+                    }
+                }
+            }
+        }
+    };
+    assert_eq!(drive_code(c.drive(d(&walled.session_id, [0.9, 0.9], 0.0, 0)).await).await, Code::FailedPrecondition);
+    assert_eq!(drive_code(c.drive(d(&walled.session_id, [0.5, 0.5], 0.0, 0)).await).await, Code::InvalidArgument);
+    assert_eq!(drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], -1.0, 0)).await).await, Code::InvalidArgument);
+    assert_eq!(drive_code(c.drive(d("nope", [0.9, 0.9], 0.0, 0)).await).await, Code::NotFound);
+    assert_eq!(drive_code(c.drive(d(&zeros.session_id, [0.9, 0.9], 0.0, 0)).await).await, Code::Aborted);
+    assert_eq!(drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 5)).await).await, Code::DeadlineExceeded);
+    assert_eq!(
+        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 2_000_000)).await).await,
+        Code::ResourceExhausted
+    );
+    assert_eq!(drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 0)).await).await, Code::Ok);
+
+    // GetField: errors
+    let f = |id: &str, state: Vec<f64>, k: u32| proto::FieldRequest {
+        session_id: id.into(),
+        state,
+        target: vec![0.1, 0.1],
+        samples_per_axis: k,
+    };
+    assert_eq!(c.get_field(f(&ok.session_id, vec![0.5], 0)).await.unwrap_err().code(), Code::InvalidArgument);
+    assert_eq!(c.get_field(f(&walled.session_id, vec![0.9, 0.9], 0)).await.unwrap_err().code(), Code::FailedPrecondition);
+    assert_eq!(c.get_field(f(&ok.session_id, vec![0.9, 0.9], 1000)).await.unwrap_err().code(), Code::ResourceExhausted);
+    assert_eq!(c.get_field(f("nope", vec![0.9, 0.9], 0)).await.unwrap_err().code(), Code::NotFound);
+
+    // UpdateWorld: another lattice, an unknown session, obstacles covering everything
+    let u = |id: &str, w: proto::WorldSpec| proto::UpdateWorldRequest {
+        session_id: id.into(),
+        world: Some(w),
+    };
+    assert_eq!(c.update_world(u(&ok.session_id, world(11))).await.unwrap_err().code(), Code::InvalidArgument);
+    assert_eq!(c.update_world(u("nope", world(10))).await.unwrap_err().code(), Code::NotFound);
+    let all = proto::WorldSpec {
+        obstacles: vec![ball([0.5, 0.5], 2.0)],
+        ..Default::default()
+    };
+    assert_eq!(c.update_world(u(&ok.session_id, all)).await.unwrap_err().code(), Code::InvalidArgument);
+
+    // the server and the good stream survived all of it
+    good.ask(req("", 2, &[0.8, 0.8], &[])).await.unwrap();
+    assert_eq!(c.list_sessions(proto::ListSessionsRequest {}).await.unwrap().into_inner().sessions.len(), 3);
+    drop(good);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sixty_four_concurrent_streaming_sessions() {
+    let (server, c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
+    let mut tasks = Vec::new();
+    let barrier = Arc::new(tokio::sync::Barrier::new(65));
+    for i in 0..64 {
+        let mut c = c.clone();
+        let barrier = barrier.clone();
+        tasks.push(tokio::spawn(async move {
+            let info = c.create_session(create_req(world(12), rotation())).await.unwrap().into_inner();
+            let off = (i % 8) as f64 * 0.01;
+            let steps = closed_loop_with(&mut c, &info.session_id, 12, [0.9 - off, 0.9], [0.1, 0.1 + off], Some(barrier)).await;
+            c.close_session(sref(&info.session_id)).await.unwrap();
+            steps
+        }));
+    }
+    // all 64 streams have had their first reply and are open at once
+    barrier.wait().await;
+    let mut c1 = c.clone();
+    let open = c1.list_sessions(proto::ListSessionsRequest {}).await.unwrap().into_inner().sessions;
+    assert_eq!(open.len(), 64);
+    assert!(open.iter().all(|s| s.active_streams == 1));
+    for t in tasks {
+        assert!(t.await.unwrap() > 10);
+    }
+    let mut c2 = c.clone();
+    assert!(c2.list_sessions(proto::ListSessionsRequest {}).await.unwrap().into_inner().sessions.is_empty());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn disconnect_close_and_shutdown_while_streaming() {
+    let (server, mut c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
+    let a = c.create_session(create_req(world(16), rotation())).await.unwrap().into_inner();
+    let b = c.create_session(create_req(world(16), rotation())).await.unwrap().into_inner();
+
+    // a client that disconnects mid-stream: its own connection, dropped after two replies
+    {
+        let mut other = ControllerClient::connect(server.url()).await.unwrap();
+        let mut s = Stream::open(&mut other).await;
+        s.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+        s.ask(req("", 1, &[0.88, 0.88], &[])).await.unwrap();
+        assert_eq!(c.get_session(sref(&a.session_id)).await.unwrap().into_inner().active_streams, 1);
+        drop(s);
+        drop(other);
+    }
+    let mut cc = c.clone();
+    let id = a.session_id.clone();
+    eventually(move || {
+        let mut cc = cc.clone();
+        let id = id.clone();
+        async move { cc.get_session(sref(&id)).await.unwrap().into_inner().active_streams == 0 }
+    })
+    .await;
+    // the session still works after its client went away
+    closed_loop(&mut c, &a.session_id, 16, [0.9, 0.9], [0.1, 0.1]).await;
+
+    // a session closed while streaming: the stream ends with ABORTED, the other session goes on
+    let mut sa = Stream::open(&mut c).await;
+    sa.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+    let mut sb = Stream::open(&mut c).await;
+    sb.ask(req(&b.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+    c.close_session(sref(&a.session_id)).await.unwrap();
+    let end = sa.rx.next().await.expect("a final status").unwrap_err();
+    assert_eq!(end.code(), Code::Aborted, "{end:?}");
+    assert!(end.message().contains("closed"));
+    sb.ask(req("", 1, &[0.85, 0.85], &[])).await.unwrap();
+    // a server-side drive on the other session runs meanwhile
+    cc = c.clone();
+    let mut drive = cc
+        .drive(proto::DriveRequest {
+            session_id: b.session_id.clone(),
+            start: vec![0.9, 0.9],
+            target: vec![0.1, 0.1],
+            dt: 0.0,
+            max_steps: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    drive.next().await.unwrap().unwrap();
+
+    // shutdown while streaming: both streams get a final status, nothing hangs
+    let stop = tokio::spawn(server.shutdown());
+    let end = sb.rx.next().await;
+    match end {
+        Some(Err(e)) => assert_eq!(e.code(), Code::Unavailable, "{e:?}"),
+        other => panic!("expected UNAVAILABLE, got {other:?}"),
+    }
+    let mut last = None;
+    while let Some(m) = drive.next().await {
+        if let Err(e) = m {
+            last = Some(e);
+            break;
+        }
+    }
+    // the drive either finished before the signal or got UNAVAILABLE
+    if let Some(e) = last {
+        assert_eq!(e.code(), Code::Unavailable, "{e:?}");
+    }
+    tokio::time::timeout(Duration::from_secs(30), stop)
+        .await
+        .expect("shutdown completes")
+        .unwrap()
+        .unwrap();
+    // and the server is gone
+    let e = c.get_session(sref(&b.session_id)).await.unwrap_err();
+    assert_ne!(e.code(), Code::Ok);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn learned_weights_drive_like_prewired() {
+    let weights = Arc::new(MemoryWeights::new());
+    let disc = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[20, 20], false).unwrap();
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    weights.insert(
+        "prewired-table",
+        CommandTable::materialize(&disc, &PrewiredCommands::new(plant)),
+    );
+    let (server, mut c) = start(ServiceConfig::default(), weights).await;
+    let info = c
+        .create_session(proto::CreateSessionRequest {
+            controller: Some(proto::ControllerSpec {
+                commands: proto::CommandSource::Learned as i32,
+                weights: "prewired-table".into(),
+                ..Default::default()
+            }),
+            ..create_req(world(20), rotation())
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    closed_loop(&mut c, &info.session_id, 20, [0.9, 0.9], [0.1, 0.1]).await;
+    server.shutdown().await.unwrap();
+}
