@@ -28,7 +28,9 @@ async fn start(config: ServiceConfig, weights: Arc<dyn WeightsStore>) -> (Runnin
     let server = RunningServer::start("127.0.0.1:0".parse().unwrap(), config, weights)
         .await
         .expect("server starts");
-    let client = ControllerClient::connect(server.url()).await.expect("connects");
+    let client = ControllerClient::connect(server.url())
+        .await
+        .expect("connects");
     (server, client)
 }
 
@@ -143,7 +145,13 @@ where
 }
 
 /// Drives the rotation plant with client-side RK4 over one stream until reached.
-async fn closed_loop(client: &mut Client, id: &str, cells: u32, start: [f64; 2], target: [f64; 2]) -> usize {
+async fn closed_loop(
+    client: &mut Client,
+    id: &str,
+    cells: u32,
+    start: [f64; 2],
+    target: [f64; 2],
+) -> usize {
     closed_loop_with(client, id, cells, start, target, None).await
 }
 
@@ -201,7 +209,11 @@ async fn every_rpc_and_the_paper_closed_loop() {
     assert_eq!(info.neurons, 1024);
     assert_eq!(info.active_neurons, 1024);
     assert_eq!(info.interneurons, 2 * (2 * 32 * 31));
-    let got = c.get_session(sref(&info.session_id)).await.unwrap().into_inner();
+    let got = c
+        .get_session(sref(&info.session_id))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(got.session_id, info.session_id);
     let list = c
         .list_sessions(proto::ListSessionsRequest {})
@@ -221,16 +233,29 @@ async fn every_rpc_and_the_paper_closed_loop() {
     )
     .unwrap();
     let mut s = Stream::open(&mut c).await;
-    for (seq, q) in [[0.9, 0.9], [0.8, 0.85], [0.5, 0.4], [0.12, 0.11]].iter().enumerate() {
+    for (seq, q) in [[0.9, 0.9], [0.8, 0.85], [0.5, 0.4], [0.12, 0.11]]
+        .iter()
+        .enumerate()
+    {
         let first = seq == 0;
         let r = s
-            .ask(req(&info.session_id, seq as u64, q, if first { &[0.1, 0.1] } else { &[] }))
+            .ask(req(
+                &info.session_id,
+                seq as u64,
+                q,
+                if first { &[0.1, 0.1] } else { &[] },
+            ))
             .await
             .unwrap();
         let t = lib.tick(q, first.then_some(&[0.1, 0.1][..])).unwrap();
         assert_eq!(r.seq, seq as u64);
         for (a, b) in r.control.iter().zip(&t.control) {
-            assert!((a - b).abs() < 1e-6 * (1.0 + b.abs()), "{:?} vs {:?}", r.control, t.control);
+            assert!(
+                (a - b).abs() < 1e-6 * (1.0 + b.abs()),
+                "{:?} vs {:?}",
+                r.control,
+                t.control
+            );
         }
         for (a, b) in r.planned_velocity.iter().zip(&t.planned_velocity) {
             assert!((a - b).abs() < 1e-6 * (1.0 + b.abs()));
@@ -244,8 +269,19 @@ async fn every_rpc_and_the_paper_closed_loop() {
     drop(s);
 
     // Drive: the paper's rotation plant, corner to corner, like the library's closed loop
-    let lib_run = drive(&mut lib, plant.as_ref(), &[0.9, 0.9], &[0.1, 0.1], &DriveOptions::default()).unwrap();
-    assert!(lib_run.reached(), "the library reaches the target: {:?}", lib_run.outcome);
+    let lib_run = drive(
+        &mut lib,
+        plant.as_ref(),
+        &[0.9, 0.9],
+        &[0.1, 0.1],
+        &DriveOptions::default(),
+    )
+    .unwrap();
+    assert!(
+        lib_run.reached(),
+        "the library reaches the target: {:?}",
+        lib_run.outcome
+    );
     let mut steps = c
         .drive(proto::DriveRequest {
             session_id: info.session_id.clone(),
@@ -268,7 +304,11 @@ async fn every_rpc_and_the_paper_closed_loop() {
     let last = last.unwrap();
     assert!(last.reply.as_ref().unwrap().reached);
     assert!((last.state[0] - 0.1).abs() < 0.05 && (last.state[1] - 0.1).abs() < 0.05);
-    assert_eq!(n as usize, lib_run.steps() + 1, "same number of ticks as the library's drive");
+    assert_eq!(
+        n as usize,
+        lib_run.steps() + 1,
+        "same number of ticks as the library's drive"
+    );
 
     // the client-side closed loop reaches too
     closed_loop(&mut c, &info.session_id, 32, [0.9, 0.9], [0.1, 0.1]).await;
@@ -320,7 +360,11 @@ async fn every_rpc_and_the_paper_closed_loop() {
     assert!(e.message().contains("obstacle"), "{}", e.message());
 
     // Health and reflection
-    let channel = Channel::from_shared(server.url()).unwrap().connect().await.unwrap();
+    let channel = Channel::from_shared(server.url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
     let h = health
         .check(tonic_health::pb::HealthCheckRequest {
@@ -329,25 +373,39 @@ async fn every_rpc_and_the_paper_closed_loop() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(h.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
-    let mut refl = tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    let mut refl =
+        tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
     let (rtx, rrx) = mpsc::channel(1);
     rtx.send(tonic_reflection::pb::v1::ServerReflectionRequest {
         host: String::new(),
         message_request: Some(
-            tonic_reflection::pb::v1::server_reflection_request::MessageRequest::ListServices(String::new()),
+            tonic_reflection::pb::v1::server_reflection_request::MessageRequest::ListServices(
+                String::new(),
+            ),
         ),
     })
     .await
     .unwrap();
-    let mut rs = refl.server_reflection_info(ReceiverStream::new(rrx)).await.unwrap().into_inner();
+    let mut rs = refl
+        .server_reflection_info(ReceiverStream::new(rrx))
+        .await
+        .unwrap()
+        .into_inner();
     let listing = format!("{:?}", rs.next().await.unwrap().unwrap());
     assert!(listing.contains("neuropilot.v1.Controller"), "{listing}");
     assert!(listing.contains("grpc.health.v1.Health"), "{listing}");
     drop(rtx);
 
     // CloseSession
-    let closed = c.close_session(sref(&info.session_id)).await.unwrap().into_inner();
+    let closed = c
+        .close_session(sref(&info.session_id))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(closed.session_id, info.session_id);
     let e = c.get_session(sref(&info.session_id)).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound);
@@ -363,24 +421,46 @@ async fn every_error_code() {
     config.defaults.stall_window = 20;
     let weights = Arc::new(MemoryWeights::new());
     let disc = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[10, 10], false).unwrap();
-    weights.insert("zeros", CommandTable::zeros(neuropilot::model::grid::Discretization::connection_ids(&disc), 4));
+    weights.insert(
+        "zeros",
+        CommandTable::zeros(
+            neuropilot::model::grid::Discretization::connection_ids(&disc),
+            4,
+        ),
+    );
     let (server, mut c) = start(config, weights).await;
-    let code = |r: Result<tonic::Response<proto::SessionInfo>, tonic::Status>| r.unwrap_err().code();
+    let code =
+        |r: Result<tonic::Response<proto::SessionInfo>, tonic::Status>| r.unwrap_err().code();
 
     // INVALID_ARGUMENT: malformed specs
-    let e = c.create_session(proto::CreateSessionRequest::default()).await.unwrap_err();
+    let e = c
+        .create_session(proto::CreateSessionRequest::default())
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("world"), "{}", e.message());
     let mut w = world(10);
     w.lower = vec![0.0];
-    assert_eq!(code(c.create_session(create_req(w, rotation())).await), Code::InvalidArgument);
+    assert_eq!(
+        code(c.create_session(create_req(w, rotation())).await),
+        Code::InvalidArgument
+    );
     let mut w = world(10);
     w.upper = vec![1.0, f64::NAN];
-    let e = c.create_session(create_req(w, rotation())).await.unwrap_err();
+    let e = c
+        .create_session(create_req(w, rotation()))
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
     assert!(e.message().contains("non-finite"), "{}", e.message());
     assert_eq!(
-        code(c.create_session(proto::CreateSessionRequest { plant: None, ..create_req(world(10), rotation()) }).await),
+        code(
+            c.create_session(proto::CreateSessionRequest {
+                plant: None,
+                ..create_req(world(10), rotation())
+            })
+            .await
+        ),
         Code::InvalidArgument
     );
     let w3 = proto::WorldSpec {
@@ -389,13 +469,19 @@ async fn every_error_code() {
         cells: vec![5; 3],
         ..Default::default()
     };
-    assert_eq!(code(c.create_session(create_req(w3, rotation())).await), Code::InvalidArgument);
+    assert_eq!(
+        code(c.create_session(create_req(w3, rotation())).await),
+        Code::InvalidArgument
+    );
     let mut w = world(10);
     w.occupancy = Some(proto::OccupancyGrid {
         shape: vec![4, 4],
         occupied: vec![0; 15],
     });
-    assert_eq!(code(c.create_session(create_req(w, linear())).await), Code::InvalidArgument);
+    assert_eq!(
+        code(c.create_session(create_req(w, linear())).await),
+        Code::InvalidArgument
+    );
     let bad_ctl = proto::CreateSessionRequest {
         controller: Some(proto::ControllerSpec {
             speed: -1.0,
@@ -426,18 +512,31 @@ async fn every_error_code() {
         }),
         ..create_req(world(12), rotation())
     };
-    assert_eq!(code(c.create_session(wrong_lattice).await), Code::FailedPrecondition);
+    assert_eq!(
+        code(c.create_session(wrong_lattice).await),
+        Code::FailedPrecondition
+    );
 
     // RESOURCE_EXHAUSTED: neurons per session, total memory
-    assert_eq!(code(c.create_session(create_req(world(101), linear())).await), Code::ResourceExhausted);
-    let e = c.create_session(create_req(world(100), linear())).await.unwrap_err();
+    assert_eq!(
+        code(c.create_session(create_req(world(101), linear())).await),
+        Code::ResourceExhausted
+    );
+    let e = c
+        .create_session(create_req(world(100), linear()))
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
     assert!(e.message().contains("bytes"), "{}", e.message());
 
     // a session with a wall, one with zero learned commands
     let mut w = world(10);
     w.obstacles = vec![wall()];
-    let walled = c.create_session(create_req(w, linear())).await.unwrap().into_inner();
+    let walled = c
+        .create_session(create_req(w, linear()))
+        .await
+        .unwrap()
+        .into_inner();
     let zeros = c
         .create_session(proto::CreateSessionRequest {
             controller: Some(proto::ControllerSpec {
@@ -450,27 +549,69 @@ async fn every_error_code() {
         .await
         .unwrap()
         .into_inner();
-    let ok = c.create_session(create_req(world(10), rotation())).await.unwrap().into_inner();
+    let ok = c
+        .create_session(create_req(world(10), rotation()))
+        .await
+        .unwrap()
+        .into_inner();
     // RESOURCE_EXHAUSTED: sessions
-    assert_eq!(code(c.create_session(create_req(world(10), rotation())).await), Code::ResourceExhausted);
+    assert_eq!(
+        code(c.create_session(create_req(world(10), rotation())).await),
+        Code::ResourceExhausted
+    );
 
     // NOT_FOUND
-    assert_eq!(c.get_session(sref("nope")).await.unwrap_err().code(), Code::NotFound);
-    assert_eq!(c.close_session(sref("nope")).await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(
+        c.get_session(sref("nope")).await.unwrap_err().code(),
+        Code::NotFound
+    );
+    assert_eq!(
+        c.close_session(sref("nope")).await.unwrap_err().code(),
+        Code::NotFound
+    );
     let mut s = Stream::open(&mut c).await;
-    assert_eq!(s.ask(req("nope", 0, &[0.5, 0.5], &[0.1, 0.1])).await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(
+        s.ask(req("nope", 0, &[0.5, 0.5], &[0.1, 0.1]))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::NotFound
+    );
 
     // stream errors: each ends only its own stream
     let mut good = Stream::open(&mut c).await;
-    good.ask(req(&ok.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+    good.ask(req(&ok.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+        .await
+        .unwrap();
     let cases: Vec<(ControlRequest, Code)> = vec![
-        (req(&ok.session_id, 0, &[0.5, 0.5], &[]), Code::InvalidArgument), // no target
-        (req(&ok.session_id, 0, &[0.5], &[0.1, 0.1]), Code::InvalidArgument), // dimension
-        (req(&ok.session_id, 0, &[f64::NAN, 0.5], &[0.1, 0.1]), Code::InvalidArgument),
-        (req(&ok.session_id, 0, &[1.5, 0.5], &[0.1, 0.1]), Code::InvalidArgument), // outside
-        (req(&ok.session_id, 0, &[0.5, 0.5], &[0.1, f64::INFINITY]), Code::InvalidArgument),
-        (req(&walled.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]), Code::InvalidArgument), // in obstacle
-        (req(&walled.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]), Code::FailedPrecondition), // no path
+        (
+            req(&ok.session_id, 0, &[0.5, 0.5], &[]),
+            Code::InvalidArgument,
+        ), // no target
+        (
+            req(&ok.session_id, 0, &[0.5], &[0.1, 0.1]),
+            Code::InvalidArgument,
+        ), // dimension
+        (
+            req(&ok.session_id, 0, &[f64::NAN, 0.5], &[0.1, 0.1]),
+            Code::InvalidArgument,
+        ),
+        (
+            req(&ok.session_id, 0, &[1.5, 0.5], &[0.1, 0.1]),
+            Code::InvalidArgument,
+        ), // outside
+        (
+            req(&ok.session_id, 0, &[0.5, 0.5], &[0.1, f64::INFINITY]),
+            Code::InvalidArgument,
+        ),
+        (
+            req(&walled.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]),
+            Code::InvalidArgument,
+        ), // in obstacle
+        (
+            req(&walled.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]),
+            Code::FailedPrecondition,
+        ), // no path
     ];
     for (r, want) in cases {
         let mut s = Stream::open(&mut c).await;
@@ -490,7 +631,10 @@ async fn every_error_code() {
         dt,
         max_steps,
     };
-    let drive_code = |r: Result<tonic::Response<tonic::Streaming<proto::DriveStep>>, tonic::Status>| async move {
+    let drive_code = |r: Result<
+        tonic::Response<tonic::Streaming<proto::DriveStep>>,
+        tonic::Status,
+    >| async move {
         match r {
             Err(e) => e.code(),
             Ok(s) => {
@@ -505,17 +649,38 @@ async fn every_error_code() {
             }
         }
     };
-    assert_eq!(drive_code(c.drive(d(&walled.session_id, [0.9, 0.9], 0.0, 0)).await).await, Code::FailedPrecondition);
-    assert_eq!(drive_code(c.drive(d(&walled.session_id, [0.5, 0.5], 0.0, 0)).await).await, Code::InvalidArgument);
-    assert_eq!(drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], -1.0, 0)).await).await, Code::InvalidArgument);
-    assert_eq!(drive_code(c.drive(d("nope", [0.9, 0.9], 0.0, 0)).await).await, Code::NotFound);
-    assert_eq!(drive_code(c.drive(d(&zeros.session_id, [0.9, 0.9], 0.0, 0)).await).await, Code::Aborted);
-    assert_eq!(drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 5)).await).await, Code::DeadlineExceeded);
+    assert_eq!(
+        drive_code(c.drive(d(&walled.session_id, [0.9, 0.9], 0.0, 0)).await).await,
+        Code::FailedPrecondition
+    );
+    assert_eq!(
+        drive_code(c.drive(d(&walled.session_id, [0.5, 0.5], 0.0, 0)).await).await,
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], -1.0, 0)).await).await,
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        drive_code(c.drive(d("nope", [0.9, 0.9], 0.0, 0)).await).await,
+        Code::NotFound
+    );
+    assert_eq!(
+        drive_code(c.drive(d(&zeros.session_id, [0.9, 0.9], 0.0, 0)).await).await,
+        Code::Aborted
+    );
+    assert_eq!(
+        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 5)).await).await,
+        Code::DeadlineExceeded
+    );
     assert_eq!(
         drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 2_000_000)).await).await,
         Code::ResourceExhausted
     );
-    assert_eq!(drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 0)).await).await, Code::Ok);
+    assert_eq!(
+        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 0)).await).await,
+        Code::Ok
+    );
 
     // GetField: errors
     let f = |id: &str, state: Vec<f64>, k: u32| proto::FieldRequest {
@@ -524,27 +689,77 @@ async fn every_error_code() {
         target: vec![0.1, 0.1],
         samples_per_axis: k,
     };
-    assert_eq!(c.get_field(f(&ok.session_id, vec![0.5], 0)).await.unwrap_err().code(), Code::InvalidArgument);
-    assert_eq!(c.get_field(f(&walled.session_id, vec![0.9, 0.9], 0)).await.unwrap_err().code(), Code::FailedPrecondition);
-    assert_eq!(c.get_field(f(&ok.session_id, vec![0.9, 0.9], 1000)).await.unwrap_err().code(), Code::ResourceExhausted);
-    assert_eq!(c.get_field(f("nope", vec![0.9, 0.9], 0)).await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(
+        c.get_field(f(&ok.session_id, vec![0.5], 0))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        c.get_field(f(&walled.session_id, vec![0.9, 0.9], 0))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::FailedPrecondition
+    );
+    assert_eq!(
+        c.get_field(f(&ok.session_id, vec![0.9, 0.9], 1000))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::ResourceExhausted
+    );
+    assert_eq!(
+        c.get_field(f("nope", vec![0.9, 0.9], 0))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::NotFound
+    );
 
     // UpdateWorld: another lattice, an unknown session, obstacles covering everything
     let u = |id: &str, w: proto::WorldSpec| proto::UpdateWorldRequest {
         session_id: id.into(),
         world: Some(w),
     };
-    assert_eq!(c.update_world(u(&ok.session_id, world(11))).await.unwrap_err().code(), Code::InvalidArgument);
-    assert_eq!(c.update_world(u("nope", world(10))).await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(
+        c.update_world(u(&ok.session_id, world(11)))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        c.update_world(u("nope", world(10)))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::NotFound
+    );
     let all = proto::WorldSpec {
         obstacles: vec![ball([0.5, 0.5], 2.0)],
         ..Default::default()
     };
-    assert_eq!(c.update_world(u(&ok.session_id, all)).await.unwrap_err().code(), Code::InvalidArgument);
+    assert_eq!(
+        c.update_world(u(&ok.session_id, all))
+            .await
+            .unwrap_err()
+            .code(),
+        Code::InvalidArgument
+    );
 
     // the server and the good stream survived all of it
     good.ask(req("", 2, &[0.8, 0.8], &[])).await.unwrap();
-    assert_eq!(c.list_sessions(proto::ListSessionsRequest {}).await.unwrap().into_inner().sessions.len(), 3);
+    assert_eq!(
+        c.list_sessions(proto::ListSessionsRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .sessions
+            .len(),
+        3
+    );
     drop(good);
     server.shutdown().await.unwrap();
 }
@@ -558,9 +773,21 @@ async fn sixty_four_concurrent_streaming_sessions() {
         let mut c = c.clone();
         let barrier = barrier.clone();
         tasks.push(tokio::spawn(async move {
-            let info = c.create_session(create_req(world(12), rotation())).await.unwrap().into_inner();
+            let info = c
+                .create_session(create_req(world(12), rotation()))
+                .await
+                .unwrap()
+                .into_inner();
             let off = (i % 8) as f64 * 0.01;
-            let steps = closed_loop_with(&mut c, &info.session_id, 12, [0.9 - off, 0.9], [0.1, 0.1 + off], Some(barrier)).await;
+            let steps = closed_loop_with(
+                &mut c,
+                &info.session_id,
+                12,
+                [0.9 - off, 0.9],
+                [0.1, 0.1 + off],
+                Some(barrier),
+            )
+            .await;
             c.close_session(sref(&info.session_id)).await.unwrap();
             steps
         }));
@@ -568,30 +795,58 @@ async fn sixty_four_concurrent_streaming_sessions() {
     // all 64 streams have had their first reply and are open at once
     barrier.wait().await;
     let mut c1 = c.clone();
-    let open = c1.list_sessions(proto::ListSessionsRequest {}).await.unwrap().into_inner().sessions;
+    let open = c1
+        .list_sessions(proto::ListSessionsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions;
     assert_eq!(open.len(), 64);
     assert!(open.iter().all(|s| s.active_streams == 1));
     for t in tasks {
         assert!(t.await.unwrap() > 10);
     }
     let mut c2 = c.clone();
-    assert!(c2.list_sessions(proto::ListSessionsRequest {}).await.unwrap().into_inner().sessions.is_empty());
+    assert!(c2
+        .list_sessions(proto::ListSessionsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .sessions
+        .is_empty());
     server.shutdown().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn disconnect_close_and_shutdown_while_streaming() {
     let (server, mut c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
-    let a = c.create_session(create_req(world(16), rotation())).await.unwrap().into_inner();
-    let b = c.create_session(create_req(world(16), rotation())).await.unwrap().into_inner();
+    let a = c
+        .create_session(create_req(world(16), rotation()))
+        .await
+        .unwrap()
+        .into_inner();
+    let b = c
+        .create_session(create_req(world(16), rotation()))
+        .await
+        .unwrap()
+        .into_inner();
 
     // a client that disconnects mid-stream: its own connection, dropped after two replies
     {
         let mut other = ControllerClient::connect(server.url()).await.unwrap();
         let mut s = Stream::open(&mut other).await;
-        s.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+        s.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+            .await
+            .unwrap();
         s.ask(req("", 1, &[0.88, 0.88], &[])).await.unwrap();
-        assert_eq!(c.get_session(sref(&a.session_id)).await.unwrap().into_inner().active_streams, 1);
+        assert_eq!(
+            c.get_session(sref(&a.session_id))
+                .await
+                .unwrap()
+                .into_inner()
+                .active_streams,
+            1
+        );
         drop(s);
         drop(other);
     }
@@ -600,7 +855,14 @@ async fn disconnect_close_and_shutdown_while_streaming() {
     eventually(move || {
         let mut cc = cc.clone();
         let id = id.clone();
-        async move { cc.get_session(sref(&id)).await.unwrap().into_inner().active_streams == 0 }
+        async move {
+            cc.get_session(sref(&id))
+                .await
+                .unwrap()
+                .into_inner()
+                .active_streams
+                == 0
+        }
     })
     .await;
     // the session still works after its client went away
@@ -608,9 +870,13 @@ async fn disconnect_close_and_shutdown_while_streaming() {
 
     // a session closed while streaming: the stream ends with ABORTED, the other session goes on
     let mut sa = Stream::open(&mut c).await;
-    sa.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+    sa.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+        .await
+        .unwrap();
     let mut sb = Stream::open(&mut c).await;
-    sb.ask(req(&b.session_id, 0, &[0.9, 0.9], &[0.1, 0.1])).await.unwrap();
+    sb.ask(req(&b.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+        .await
+        .unwrap();
     c.close_session(sref(&a.session_id)).await.unwrap();
     let end = sa.rx.next().await.expect("a final status").unwrap_err();
     assert_eq!(end.code(), Code::Aborted, "{end:?}");

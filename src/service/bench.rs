@@ -36,8 +36,11 @@ fn summary(mut us: Vec<f64>) -> Value {
 /// The corner-to-corner loop by direct library calls; returns per-tick latencies (µs).
 fn direct(cells: u32, ticks: usize) -> Result<Vec<f64>, String> {
     let k = cells as usize;
-    let disc = Arc::new(Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[k, k], false).map_err(|e| e.to_string())?);
-    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?);
+    let disc = Arc::new(
+        Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[k, k], false).map_err(|e| e.to_string())?,
+    );
+    let plant: Arc<dyn Plant> =
+        Arc::new(RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?);
     let mut c = Controller::new(
         disc.clone(),
         Obstacles::none(disc.as_ref()),
@@ -73,7 +76,9 @@ struct StreamResult {
 }
 
 async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResult, String> {
-    let mut client = ControllerClient::connect(url).await.map_err(|e| e.to_string())?;
+    let mut client = ControllerClient::connect(url)
+        .await
+        .map_err(|e| e.to_string())?;
     let info = client
         .create_session(proto::CreateSessionRequest {
             world: Some(proto::WorldSpec {
@@ -112,7 +117,11 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
     for seq in 0..ticks as u64 {
         let t0 = Instant::now();
         tx.send(proto::ControlRequest {
-            session_id: if seq == 0 { info.session_id.clone() } else { String::new() },
+            session_id: if seq == 0 {
+                info.session_id.clone()
+            } else {
+                String::new()
+            },
             seq,
             state: q.clone(),
             target: if seq == 0 { TARGET.to_vec() } else { vec![] },
@@ -183,8 +192,14 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, Str
     sorted_direct.sort_by(f64::total_cmp);
     let mut sorted_lat = lat.clone();
     sorted_lat.sort_by(f64::total_cmp);
-    let (g50, d50) = (percentile(&sorted_lat, 0.5), percentile(&sorted_direct, 0.5));
-    let (g99, d99) = (percentile(&sorted_lat, 0.99), percentile(&sorted_direct, 0.99));
+    let (g50, d50) = (
+        percentile(&sorted_lat, 0.5),
+        percentile(&sorted_direct, 0.5),
+    );
+    let (g99, d99) = (
+        percentile(&sorted_lat, 0.99),
+        percentile(&sorted_direct, 0.99),
+    );
     Ok(json!({
         "bench": "grpc closed loop, rotation plant alpha_max=pi/2, (0.9,0.9) -> (0.1,0.1), client-side RK4",
         "world": format!("{cells}x{cells} unit square"),

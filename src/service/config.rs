@@ -137,7 +137,9 @@ impl ServiceConfig {
             return Err("defaults.relax_tolerance must be a positive number".into());
         }
         if self.defaults.relax_max_iterations == 0 || self.defaults.drive_max_steps == 0 {
-            return Err("defaults.relax_max_iterations and drive_max_steps must be positive".into());
+            return Err(
+                "defaults.relax_max_iterations and drive_max_steps must be positive".into(),
+            );
         }
         crate::model::relax::SOLVER_NAMES
             .iter()

@@ -90,7 +90,8 @@ impl ControllerService {
                 "the first ControlRequest of a stream must carry the target",
             ));
         }
-        let _guard: StreamGuard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let _guard: StreamGuard =
+            session.start_stream(self.registry.config.limits.max_streams_per_session)?;
         let mut target = Vec::new();
         tracing::debug!(session = %session.id, "control stream started");
         loop {
@@ -141,7 +142,8 @@ impl ControllerService {
         } else {
             0.25 * h_min / session.speed.speed
         };
-        let mut monitor = LoopMonitor::new(self.registry.config.defaults.stall_window, 0.01 * h_min);
+        let mut monitor =
+            LoopMonitor::new(self.registry.config.defaults.stall_window, 0.01 * h_min);
         let target = req.target;
         let mut q = req.start;
         let mut next = vec![0.0; q.len()];
@@ -203,7 +205,13 @@ fn compute_field(
     let mut solver = solver_by_name(&session.solver, &world.space, n)?;
     let mut flow = ExternalFlow::build(disc, &world.space, &session.coder, state, target)?;
     let mut sigma = Vec::new();
-    equilibrium(solver.as_mut(), &world.space, &flow, &mut sigma, &session.relax)?;
+    equilibrium(
+        solver.as_mut(),
+        &world.space,
+        &flow,
+        &mut sigma,
+        &session.relax,
+    )?;
     let activity = full_field(&world.space, &sigma);
     let active = activity.iter().map(|a| !a.is_nan()).collect();
     let samples = if k == 0 { 0 } else { k.pow(n as u32) };
@@ -224,12 +232,25 @@ fn compute_field(
             && flow
                 .update(disc, &world.space, &session.coder, &p, None)
                 .is_ok()
-            && equilibrium(solver.as_mut(), &world.space, &flow, &mut sigma, &session.relax).is_ok();
+            && equilibrium(
+                solver.as_mut(),
+                &world.space,
+                &flow,
+                &mut sigma,
+                &session.relax,
+            )
+            .is_ok();
         if !ok {
             velocities.extend(std::iter::repeat_n(f64::NAN, n));
             continue;
         }
-        inter.compute(disc, &world.space, &sigma, &flow.start, Rectification::Signed);
+        inter.compute(
+            disc,
+            &world.space,
+            &sigma,
+            &flow.start,
+            Rectification::Signed,
+        );
         let d = norm(&inter.planned);
         let gain = if d > 0.0 {
             session.speed.at(dist(&p, target)) / d
@@ -249,7 +270,10 @@ fn compute_field(
 
 #[tonic::async_trait]
 impl Controller for ControllerService {
-    async fn create_session(&self, request: Request<proto::CreateSessionRequest>) -> Reply<proto::SessionInfo> {
+    async fn create_session(
+        &self,
+        request: Request<proto::CreateSessionRequest>,
+    ) -> Reply<proto::SessionInfo> {
         let s = self.registry.create(request.into_inner()).await?;
         Ok(Response::new(s.info()))
     }
@@ -267,12 +291,20 @@ impl Controller for ControllerService {
         Ok(Response::new(proto::ListSessionsResponse { sessions }))
     }
 
-    async fn close_session(&self, request: Request<proto::SessionRef>) -> Reply<proto::SessionInfo> {
-        let s = self.registry.close(&request.into_inner().session_id, "closed by a client")?;
+    async fn close_session(
+        &self,
+        request: Request<proto::SessionRef>,
+    ) -> Reply<proto::SessionInfo> {
+        let s = self
+            .registry
+            .close(&request.into_inner().session_id, "closed by a client")?;
         Ok(Response::new(s.info()))
     }
 
-    async fn update_world(&self, request: Request<proto::UpdateWorldRequest>) -> Reply<proto::SessionInfo> {
+    async fn update_world(
+        &self,
+        request: Request<proto::UpdateWorldRequest>,
+    ) -> Reply<proto::SessionInfo> {
         let req = request.into_inner();
         let session = self.registry.get(&req.session_id)?;
         let world = req
@@ -332,10 +364,20 @@ impl Controller for ControllerService {
         check_vector("target", &req.target, n).map_err(ServiceError::from)?;
         session
             .world()
-            .check_pair(&session.disc, &session.coder, "start", &req.start, &req.target)
+            .check_pair(
+                &session.disc,
+                &session.coder,
+                "start",
+                &req.start,
+                &req.target,
+            )
             .map_err(ServiceError::from)?;
         if !(req.dt.is_finite() && req.dt >= 0.0) {
-            return Err(ServiceError::invalid(format!("dt = {} (0 = default, or positive)", req.dt)).into());
+            return Err(ServiceError::invalid(format!(
+                "dt = {} (0 = default, or positive)",
+                req.dt
+            ))
+            .into());
         }
         let max_steps = if req.max_steps == 0 {
             self.registry.config.defaults.drive_max_steps
@@ -368,7 +410,13 @@ impl Controller for ControllerService {
         let session = self.registry.get(&req.session_id)?;
         let world = session.world();
         world
-            .check_pair(&session.disc, &session.coder, "state", &req.state, &req.target)
+            .check_pair(
+                &session.disc,
+                &session.coder,
+                "state",
+                &req.state,
+                &req.target,
+            )
             .map_err(ServiceError::from)?;
         let k = req.samples_per_axis as usize;
         let samples = (k as u64).saturating_pow(session.disc.dim() as u32);
@@ -379,9 +427,11 @@ impl Controller for ControllerService {
             ))
             .into());
         }
-        let field = tokio::task::spawn_blocking(move || compute_field(&session, &world, &req.state, &req.target, k))
-            .await
-            .map_err(|e| ServiceError::Internal(format!("computing the field: {e}")))??;
+        let field = tokio::task::spawn_blocking(move || {
+            compute_field(&session, &world, &req.state, &req.target, k)
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(format!("computing the field: {e}")))??;
         Ok(Response::new(field))
     }
 }

@@ -117,7 +117,8 @@ pub async fn serve_with(
         let timeout = registry.config.runtime.idle_timeout_secs;
         if timeout > 0 {
             tokio::spawn(async move {
-                let mut every = tokio::time::interval(Duration::from_secs(timeout.div_ceil(4).max(1)));
+                let mut every =
+                    tokio::time::interval(Duration::from_secs(timeout.div_ceil(4).max(1)));
                 loop {
                     tokio::select! {
                         _ = every.tick() => { registry.reap_idle(); }

@@ -168,7 +168,8 @@ impl Session {
 
     /// Milliseconds since the last activity.
     pub fn idle_ms(&self) -> u64 {
-        (self.born.elapsed().as_millis() as u64).saturating_sub(self.last_used.load(Ordering::Relaxed))
+        (self.born.elapsed().as_millis() as u64)
+            .saturating_sub(self.last_used.load(Ordering::Relaxed))
     }
 
     /// Streams running now.
@@ -275,7 +276,11 @@ fn mix(mut z: u64) -> u64 {
 
 impl Registry {
     /// An empty registry.
-    pub fn new(config: ServiceConfig, weights: Arc<dyn WeightsStore>, shutdown: CancellationToken) -> Self {
+    pub fn new(
+        config: ServiceConfig,
+        weights: Arc<dyn WeightsStore>,
+        shutdown: CancellationToken,
+    ) -> Self {
         let seed = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map(|d| d.as_nanos() as u64)
@@ -316,7 +321,10 @@ impl Registry {
     }
 
     /// Creates a session (CPU-heavy parts on the blocking pool) and registers it.
-    pub async fn create(self: &Arc<Self>, req: proto::CreateSessionRequest) -> Result<Arc<Session>, ServiceError> {
+    pub async fn create(
+        self: &Arc<Self>,
+        req: proto::CreateSessionRequest,
+    ) -> Result<Arc<Session>, ServiceError> {
         if self.shutdown.is_cancelled() {
             return Err(ServiceError::ShuttingDown);
         }
@@ -324,7 +332,10 @@ impl Registry {
             .world
             .ok_or_else(|| ServiceError::invalid("world is required"))?;
         let disc = Arc::new(spec::lattice(&world_spec, &self.config.limits)?);
-        let reservation = self.reserve(spec::estimate_session_bytes(disc.len(), disc.max_neighbours()))?;
+        let reservation = self.reserve(spec::estimate_session_bytes(
+            disc.len(),
+            disc.max_neighbours(),
+        ))?;
         let coder = spec::coder(&world_spec)?;
         let plant = spec::plant(req.plant.as_ref(), disc.dim())?;
         let settings = spec::controller(
@@ -350,7 +361,13 @@ impl Registry {
             tolerance: settings.tolerance,
             capacity: cap,
         });
-        let inter = InterneuronHandle::spawn(id.clone(), disc.clone(), Rectification::Signed, cap, control);
+        let inter = InterneuronHandle::spawn(
+            id.clone(),
+            disc.clone(),
+            Rectification::Signed,
+            cap,
+            control,
+        );
         let pipeline = DiscretizingHandle::spawn(
             DiscretizingInit {
                 session: id.clone(),
@@ -441,7 +458,9 @@ impl Registry {
             .filter(|e| e.streams() == 0 && e.idle_ms() > timeout * 1000)
             .map(|e| e.key().clone())
             .collect();
-        idle.iter().filter(|id| self.close(id, "idle").is_ok()).count()
+        idle.iter()
+            .filter(|id| self.close(id, "idle").is_ok())
+            .count()
     }
 
     /// Closes every session (server shutdown).

@@ -65,7 +65,10 @@ pub fn coder(world: &proto::WorldSpec) -> Result<CoarseCoder, ServiceError> {
 }
 
 /// The obstacles of a world on `disc`'s box.
-pub fn obstacles(world: &proto::WorldSpec, disc: &dyn Discretization) -> Result<Obstacles, ServiceError> {
+pub fn obstacles(
+    world: &proto::WorldSpec,
+    disc: &dyn Discretization,
+) -> Result<Obstacles, ServiceError> {
     let mut items = Vec::with_capacity(world.obstacles.len() + 1);
     for (i, o) in world.obstacles.iter().enumerate() {
         match &o.shape {
@@ -87,7 +90,10 @@ pub fn obstacles(world: &proto::WorldSpec, disc: &dyn Discretization) -> Result<
     if let Some(g) = &world.occupancy {
         if !(g.shape.is_empty() && g.occupied.is_empty()) {
             let shape = g.shape.iter().map(|&k| k as usize).collect();
-            items.push(Obstacle::Grid(OccupancyGrid::from_bytes(shape, &g.occupied)?));
+            items.push(Obstacle::Grid(OccupancyGrid::from_bytes(
+                shape,
+                &g.occupied,
+            )?));
         }
     }
     Ok(Obstacles::new(disc.lower(), disc.upper(), items)?)
@@ -158,7 +164,8 @@ pub fn controller(
 ) -> Result<ControllerSettings, ServiceError> {
     let default = proto::ControllerSpec::default();
     let spec = spec.unwrap_or(&default);
-    let commands: Arc<dyn CommandConnections> = match proto::CommandSource::try_from(spec.commands) {
+    let commands: Arc<dyn CommandConnections> = match proto::CommandSource::try_from(spec.commands)
+    {
         Ok(proto::CommandSource::Unspecified) | Ok(proto::CommandSource::Prewired) => {
             Arc::new(PrewiredCommands::new(plant.clone()))
         }
@@ -178,9 +185,16 @@ pub fn controller(
             plant.controls()
         )));
     }
-    for (what, v) in [("controller.speed", spec.speed), ("controller.tolerance", spec.tolerance)] {
+    for (what, v) in [
+        ("controller.speed", spec.speed),
+        ("controller.tolerance", spec.tolerance),
+    ] {
         if !(v.is_finite() && v >= 0.0) {
-            return Err(ModelError::invalid(what, format!("{v} (must be 0 for the default, or positive)")).into());
+            return Err(ModelError::invalid(
+                what,
+                format!("{v} (must be 0 for the default, or positive)"),
+            )
+            .into());
         }
     }
     let h = disc.spacing();

@@ -2,7 +2,7 @@
 //! connections into the control vector, scales it to the tracked speed and answers the tick.
 //! (Hebbian updates of learned command connections will live here.)
 
-use super::{elapsed_ns, TickMeta, TickReply};
+use super::{elapsed_ns, PipelineClosed, TickMeta, TickReply};
 use crate::model::closed_loop::{norm, SpeedProfile};
 use crate::model::control::{control_vector, CommandConnections};
 use crate::model::grid::Lattice;
@@ -49,10 +49,16 @@ impl ControlHandle {
         tokio::spawn(async move {
             let mut raw = Vec::new();
             while let Some(msg) = rx.recv().await {
-                let span = tracing::trace_span!("control", session = %init.session, seq = msg.meta.seq);
+                let span =
+                    tracing::trace_span!("control", session = %init.session, seq = msg.meta.seq);
                 let _enter = span.enter();
                 let t0 = Instant::now();
-                control_vector(init.disc.as_ref(), &msg.outputs, init.commands.as_ref(), &mut raw);
+                control_vector(
+                    init.disc.as_ref(),
+                    &msg.outputs,
+                    init.commands.as_ref(),
+                    &mut raw,
+                );
                 let TickMeta {
                     seq,
                     distance,
@@ -91,7 +97,7 @@ impl ControlHandle {
     }
 
     /// Sends a message (waits while the queue is full). Fails when the actor is gone.
-    pub async fn send(&self, msg: InterneuronActivity) -> Result<(), ()> {
-        self.tx.send(msg).await.map_err(|_| ())
+    pub async fn send(&self, msg: InterneuronActivity) -> Result<(), PipelineClosed> {
+        self.tx.send(msg).await.map_err(|_| PipelineClosed)
     }
 }

@@ -93,7 +93,9 @@ impl DiscretizingHandle {
             .name(name)
             .stack_size(1 << 20)
             .spawn(move || actor.run(rx))
-            .map_err(|e| ServiceError::Internal(format!("cannot start a discretizing thread: {e}")))?;
+            .map_err(|e| {
+                ServiceError::Internal(format!("cannot start a discretizing thread: {e}"))
+            })?;
         Ok(DiscretizingHandle { tx })
     }
 
@@ -208,7 +210,14 @@ impl Discretizing {
         &mut self,
         state: &[f64],
         target: &[f64],
-    ) -> Result<(Vec<BlobUnit>, Vec<(u32, f64)>, crate::model::relax::SolveStats), ModelError> {
+    ) -> Result<
+        (
+            Vec<BlobUnit>,
+            Vec<(u32, f64)>,
+            crate::model::relax::SolveStats,
+        ),
+        ModelError,
+    > {
         self.check("state", state)?;
         let new_target = self.coded_target.as_deref() != Some(target);
         if new_target {

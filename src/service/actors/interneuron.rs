@@ -5,7 +5,7 @@
 //! exactly what [`InterneuronOutputs::compute`] computes from the whole field.
 
 use super::control::{ControlHandle, InterneuronActivity};
-use super::{elapsed_ns, TickMeta};
+use super::{elapsed_ns, PipelineClosed, TickMeta};
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::interneuron::{Interneuron, InterneuronOutputs, Rectification};
 use std::sync::Arc;
@@ -54,7 +54,8 @@ impl InterneuronHandle {
             let n = disc.dim();
             let (mut ci, mut cj) = (vec![0.0; n], vec![0.0; n]);
             while let Some(msg) = rx.recv().await {
-                let span = tracing::trace_span!("interneuron", session = %session, seq = msg.meta.seq);
+                let span =
+                    tracing::trace_span!("interneuron", session = %session, seq = msg.meta.seq);
                 let _enter = span.enter();
                 let t0 = Instant::now();
                 let outputs = read_flows(disc.as_ref(), &msg, rectification, &mut ci, &mut cj);
@@ -62,7 +63,11 @@ impl InterneuronHandle {
                 meta.timings_ns[1] = elapsed_ns(t0);
                 tracing::trace!(units = outputs.units.len(), "flows read");
                 drop(_enter);
-                if next.send(InterneuronActivity { meta, outputs }).await.is_err() {
+                if next
+                    .send(InterneuronActivity { meta, outputs })
+                    .await
+                    .is_err()
+                {
                     break;
                 }
             }
@@ -72,8 +77,8 @@ impl InterneuronHandle {
     }
 
     /// Sends from a blocking thread (the discretizing actor). Fails when the actor is gone.
-    pub fn blocking_send(&self, msg: BlobActivity) -> Result<(), ()> {
-        self.tx.blocking_send(msg).map_err(|_| ())
+    pub fn blocking_send(&self, msg: BlobActivity) -> Result<(), PipelineClosed> {
+        self.tx.blocking_send(msg).map_err(|_| PipelineClosed)
     }
 }
 

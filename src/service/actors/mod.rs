@@ -61,6 +61,11 @@ pub struct TickMeta {
     pub reply: ReplyTx,
 }
 
+/// The next layer has stopped (the session is closing).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the next layer has stopped")]
+pub struct PipelineClosed;
+
 fn elapsed_ns(since: Instant) -> u64 {
     since.elapsed().as_nanos().min(u64::MAX as u128) as u64
 }
