@@ -1,0 +1,109 @@
+"""Runs the Python client against a real ``neuropilot serve`` process on a free port."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import grpc
+import pytest
+
+HERE = Path(__file__).resolve().parent
+CLIENT = HERE.parent
+REPO = CLIENT.parent.parent
+sys.path.insert(0, str(CLIENT))
+
+from neuropilot_client import stubs  # noqa: E402
+
+import example_drive  # noqa: E402
+
+pb2, pb2_grpc = stubs()
+
+
+def binary() -> Path:
+    env = os.environ.get("NEUROPILOT_BIN")
+    if env:
+        return Path(env)
+    path = REPO / "target" / "debug" / "neuropilot"
+    if not path.exists():
+        subprocess.run(["cargo", "build", "--bin", "neuropilot"], cwd=REPO, check=True)
+    return path
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server():
+    addr = f"127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [str(binary()), "serve", "--listen", addr],
+        env={**os.environ, "RUST_LOG": os.environ.get("RUST_LOG", "info")},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    channel = grpc.insecure_channel(addr)
+    try:
+        grpc.channel_ready_future(channel).result(timeout=60)
+    except grpc.FutureTimeoutError:
+        proc.kill()
+        out, _ = proc.communicate()
+        pytest.fail(f"neuropilot serve did not come up on {addr}:\n{out}")
+    yield addr, proc
+    channel.close()
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+
+
+def test_example_drives_rotation_plant_corner_to_corner(server, tmp_path, capsys):
+    addr, _ = server
+    out = tmp_path / "rotation_path.png"
+    rc = example_drive.main(["--addr", addr, "--out", str(out)])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and summary["reached"], summary
+    assert summary["final_distance"] < 1.0 / 64
+    assert out.exists() and out.stat().st_size > 1000
+
+
+def test_error_codes(server):
+    addr, _ = server
+    with grpc.insecure_channel(addr) as ch:
+        stub = pb2_grpc.ControllerStub(ch)
+        with pytest.raises(grpc.RpcError) as e:
+            stub.GetSession(pb2.SessionRef(session_id="nope"))
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+        with pytest.raises(grpc.RpcError) as e:
+            stub.CreateSession(pb2.CreateSessionRequest())
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "world" in e.value.details()
+        wall = pb2.Obstacle(box=pb2.Box(lower=[0.45, -0.1], upper=[0.55, 1.1]))
+        info = stub.CreateSession(
+            pb2.CreateSessionRequest(
+                world=pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[16, 16], obstacles=[wall]),
+                plant=pb2.PlantSpec(linear=pb2.LinearPlant()),
+            )
+        )
+        with pytest.raises(grpc.RpcError) as e:
+            list(stub.Drive(pb2.DriveRequest(session_id=info.session_id, start=[0.9, 0.9], target=[0.1, 0.1])))
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        steps = list(stub.Drive(pb2.DriveRequest(session_id=info.session_id, start=[0.9, 0.9], target=[0.7, 0.1])))
+        assert steps[-1].reply.reached
+        stub.CloseSession(pb2.SessionRef(session_id=info.session_id))
+
+
+def test_sigterm_shuts_down_gracefully(server):
+    _, proc = server
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert "server stopped" in out
