@@ -32,7 +32,11 @@ struct Args {
 /// The paper's Eq. 17: q' = R(alpha(q)) f0 u, alpha = 2 alpha_max (0.5 - d) inside the circle.
 fn velocity(q: [f64; 2], u: &[f64]) -> [f64; 2] {
     let d = ((q[0] - 0.5).powi(2) + (q[1] - 0.5).powi(2)).sqrt();
-    let alpha = if d < 0.5 { 2.0 * FRAC_PI_2 * (0.5 - d) } else { 0.0 };
+    let alpha = if d < 0.5 {
+        2.0 * FRAC_PI_2 * (0.5 - d)
+    } else {
+        0.0
+    };
     let (x, y) = (u[0] - u[2], u[1] - u[3]); // f0 u
     let (s, c) = alpha.sin_cos();
     [c * x - s * y, s * x + c * y]
@@ -91,7 +95,11 @@ async fn main() -> anyhow::Result<()> {
     for seq in 0..5000u64 {
         let first = seq == 0;
         tx.send(proto::ControlRequest {
-            session_id: if first { info.session_id.clone() } else { String::new() },
+            session_id: if first {
+                info.session_id.clone()
+            } else {
+                String::new()
+            },
             seq,
             state: q.to_vec(),
             target: if first { target.to_vec() } else { vec![] },

@@ -486,3 +486,47 @@ impl Registry {
         self.usage.bytes.load(Ordering::Acquire)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::weights::NoWeights;
+
+    fn request() -> proto::CreateSessionRequest {
+        proto::CreateSessionRequest {
+            world: Some(proto::WorldSpec {
+                lower: vec![0.0, 0.0],
+                upper: vec![1.0, 1.0],
+                cells: vec![8, 8],
+                ..Default::default()
+            }),
+            plant: Some(proto::PlantSpec {
+                kind: Some(proto::plant_spec::Kind::Linear(proto::LinearPlant::default())),
+            }),
+            controller: None,
+        }
+    }
+
+    #[tokio::test]
+    async fn closing_frees_the_session_and_its_memory() {
+        let reg = Arc::new(Registry::new(
+            ServiceConfig::default(),
+            Arc::new(NoWeights),
+            CancellationToken::new(),
+        ));
+        let s = reg.create(request()).await.unwrap();
+        assert!(reg.memory_bytes() > 0);
+        let r = s.tick(0, vec![0.8, 0.8], vec![0.2, 0.2]).await.unwrap();
+        assert_eq!(r.control.len(), 4);
+        let weak = Arc::downgrade(&s);
+        let id = s.id.clone();
+        drop(s);
+        let closed = reg.close(&id, "test").unwrap();
+        assert!(closed.cancel.is_cancelled());
+        assert!(closed.tick(1, vec![0.8, 0.8], vec![0.2, 0.2]).await.is_err());
+        drop(closed);
+        assert!(weak.upgrade().is_none(), "nothing holds the session any more");
+        assert_eq!(reg.memory_bytes(), 0);
+        assert!(reg.is_empty());
+    }
+}
