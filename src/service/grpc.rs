@@ -6,11 +6,11 @@ use super::proto::controller_server::Controller;
 use super::session::{Registry, Session, StreamGuard, World};
 use super::spec;
 use super::status::ServiceError;
-use crate::model::closed_loop::{dist, norm, LoopMonitor};
+use crate::model::closed_loop::{dist, norm, segment_hits, ControllerConfig, LoopMonitor};
 use crate::model::error::check_vector;
 use crate::model::field::{equilibrium, full_field, ExternalFlow};
 use crate::model::grid::Discretization;
-use crate::model::interneuron::{InterneuronOutputs, Rectification};
+use crate::model::interneuron::{Guard, InterneuronOutputs};
 use crate::model::plant::rk4_step;
 use crate::model::relax::solver_by_name;
 use std::sync::Arc;
@@ -155,6 +155,7 @@ impl ControllerService {
             };
             session.touch();
             let reached = reply.reached;
+            let to_go = reply.distance_to_go;
             let control = reply.control.clone();
             let out = proto::DriveStep {
                 step,
@@ -171,12 +172,14 @@ impl ControllerService {
             rk4_step(session.plant.as_ref(), &q, &control, dt, &mut next);
             t += dt;
             let world = session.world();
-            if world.check_point(&disc, "state", &next).is_err() {
+            if disc.check_point("state", &next).is_err()
+                || segment_hits(&world.obstacles, &q, &next)
+            {
                 return Err(ServiceError::DriveAborted(format!(
                     "collision: after step {step} the plant at {next:?} left free space"
                 )));
             }
-            if let Some(verdict) = monitor.observe(&q, &next, dist(&next, &target)) {
+            if let Some(verdict) = monitor.observe(&q, &next, to_go) {
                 return Err(ServiceError::DriveAborted(format!(
                     "{verdict:?} after {} steps, {:.4} from the target",
                     step + 1,
@@ -219,6 +222,7 @@ fn compute_field(
     let mut velocities = Vec::with_capacity(samples * n);
     let mut p = vec![0.0; n];
     let mut inter = InterneuronOutputs::default();
+    let defaults = ControllerConfig::default();
     let (lo, up) = (disc.lower(), disc.upper());
     for s in 0..samples {
         let mut rest = s;
@@ -244,12 +248,19 @@ fn compute_field(
             velocities.extend(std::iter::repeat_n(f64::NAN, n));
             continue;
         }
-        inter.compute(
+        let guard = if defaults.wall_guard {
+            Guard::at(disc, &world.space, &p)
+        } else {
+            Guard::default()
+        };
+        inter.compute_guarded(
             disc,
             &world.space,
             &sigma,
             &flow.start,
-            Rectification::Signed,
+            defaults.rectification,
+            defaults.normalise_flows,
+            &guard,
         );
         let d = norm(&inter.planned);
         let gain = if d > 0.0 {

@@ -8,18 +8,17 @@
 
 use super::actors::control::{ControlHandle, ControlInit};
 use super::actors::discretizing::{DiscretizingHandle, DiscretizingInit, DiscretizingMsg};
-use super::actors::interneuron::InterneuronHandle;
+use super::actors::interneuron::{InterneuronHandle, InterneuronSettings};
 use super::actors::TickReply;
 use super::config::ServiceConfig;
 use super::proto;
 use super::spec;
 use super::status::ServiceError;
 use super::weights::WeightsStore;
-use crate::model::closed_loop::SpeedProfile;
+use crate::model::closed_loop::{ControllerConfig, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
-use crate::model::interneuron::Rectification;
 use crate::model::obstacles::Obstacles;
 use crate::model::plant::Plant;
 use crate::model::relax::RelaxOptions;
@@ -41,9 +40,11 @@ pub struct World {
 }
 
 impl World {
-    /// Builds the free space of `obstacles` on `disc` (CPU: one pass over all neurons).
+    /// Builds the free space of `obstacles` on `disc` (CPU: one pass over all neurons), with the
+    /// library controller's default obstacle threshold and margin.
     pub fn build(disc: &Lattice, obstacles: Obstacles) -> Result<Self, ModelError> {
-        let mask = obstacles.active_mask(disc, 0.0);
+        let c = ControllerConfig::default();
+        let mask = obstacles.active_mask(disc, c.obstacle_threshold, c.obstacle_margin);
         let space = FreeSpace::new(disc, &mask)?;
         Ok(World {
             obstacles: Arc::new(obstacles),
@@ -361,10 +362,14 @@ impl Registry {
             tolerance: settings.tolerance,
             capacity: cap,
         });
+        let defaults = ControllerConfig::default();
         let inter = InterneuronHandle::spawn(
             id.clone(),
             disc.clone(),
-            Rectification::Signed,
+            InterneuronSettings {
+                rectification: defaults.rectification,
+                normalise: defaults.normalise_flows,
+            },
             cap,
             control,
         );
@@ -377,6 +382,7 @@ impl Registry {
                 obstacles: world.obstacles.clone(),
                 solver: settings.solver.clone(),
                 relax: settings.relax,
+                wall_guard: defaults.wall_guard,
                 capacity: cap,
             },
             inter,
@@ -501,7 +507,9 @@ mod tests {
                 ..Default::default()
             }),
             plant: Some(proto::PlantSpec {
-                kind: Some(proto::plant_spec::Kind::Linear(proto::LinearPlant::default())),
+                kind: Some(proto::plant_spec::Kind::Linear(
+                    proto::LinearPlant::default(),
+                )),
             }),
             controller: None,
         }
@@ -523,9 +531,15 @@ mod tests {
         drop(s);
         let closed = reg.close(&id, "test").unwrap();
         assert!(closed.cancel.is_cancelled());
-        assert!(closed.tick(1, vec![0.8, 0.8], vec![0.2, 0.2]).await.is_err());
+        assert!(closed
+            .tick(1, vec![0.8, 0.8], vec![0.2, 0.2])
+            .await
+            .is_err());
         drop(closed);
-        assert!(weak.upgrade().is_none(), "nothing holds the session any more");
+        assert!(
+            weak.upgrade().is_none(),
+            "nothing holds the session any more"
+        );
         assert_eq!(reg.memory_bytes(), 0);
         assert!(reg.is_empty());
     }

@@ -62,6 +62,7 @@ impl ControlHandle {
                 let TickMeta {
                     seq,
                     distance,
+                    distance_to_go,
                     solve,
                     mut timings_ns,
                     entered,
@@ -86,6 +87,7 @@ impl ControlHandle {
                     control,
                     planned_velocity,
                     distance,
+                    distance_to_go,
                     reached: distance <= init.tolerance,
                     timings_ns,
                     solve,

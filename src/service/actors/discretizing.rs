@@ -4,12 +4,14 @@
 //! Relaxation is CPU-heavy, so this actor runs on its own OS thread (blocking receive), never on
 //! the async worker threads.
 
-use super::interneuron::{BlobActivity, BlobUnit, InterneuronHandle};
+use super::interneuron::{BlobActivity, InterneuronHandle};
 use super::{elapsed_ns, ReplyTx, TickMeta};
+use crate::model::closed_loop::{dist, geodesic};
 use crate::model::coding::CoarseCoder;
 use crate::model::field::{equilibrium, ExternalFlow};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
+use crate::model::interneuron::Guard;
 use crate::model::obstacles::Obstacles;
 use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation};
 use crate::model::ModelError;
@@ -65,6 +67,8 @@ pub struct DiscretizingInit {
     pub solver: String,
     /// Relaxation options.
     pub relax: RelaxOptions,
+    /// Whether the wall guard silences interneurons pushing out of free space.
+    pub wall_guard: bool,
     /// Channel capacity.
     pub capacity: usize,
 }
@@ -84,6 +88,8 @@ impl DiscretizingHandle {
             solver,
             solver_name: init.solver,
             relax: init.relax,
+            wall_guard: init.wall_guard,
+            geodesic: None,
             flow: ExternalFlow::default(),
             sigma: Vec::new(),
             coded_target: None,
@@ -117,6 +123,8 @@ struct Discretizing {
     solver: Box<dyn Relaxation>,
     solver_name: String,
     relax: RelaxOptions,
+    wall_guard: bool,
+    geodesic: Option<Vec<f64>>,
     flow: ExternalFlow,
     sigma: Vec<f64>,
     coded_target: Option<Vec<f64>>,
@@ -145,14 +153,15 @@ impl Discretizing {
                     let _enter = span.enter();
                     let t0 = Instant::now();
                     match self.tick(&state, &target) {
-                        Ok((units, neighbours, solve)) => {
+                        Ok((patch, guard, distance_to_go, solve)) => {
                             span.record("solver", solve.solver);
                             span.record("iterations", solve.iterations);
                             span.record("residual", solve.residual);
                             tracing::trace!("relaxed");
                             let meta = TickMeta {
                                 seq,
-                                distance: crate::model::closed_loop::dist(&state, &target),
+                                distance: dist(&state, &target),
+                                distance_to_go,
                                 solve,
                                 timings_ns: [elapsed_ns(t0), 0, 0],
                                 entered: t0,
@@ -160,8 +169,10 @@ impl Discretizing {
                             };
                             let msg = BlobActivity {
                                 meta,
-                                units,
-                                neighbours,
+                                space: self.space.clone(),
+                                blob: self.flow.start.clone(),
+                                patch,
+                                guard,
                             };
                             if self.next.blocking_send(msg).is_err() {
                                 break; // the pipeline is shutting down
@@ -186,6 +197,7 @@ impl Discretizing {
                     self.obstacles = obstacles;
                     self.sigma.clear(); // the warm start lives on other slots
                     self.coded_target = None;
+                    self.geodesic = None;
                     tracing::debug!(session = %self.session, active = self.space.len(), "world updated");
                     let _ = done.send(());
                 }
@@ -210,18 +222,12 @@ impl Discretizing {
         &mut self,
         state: &[f64],
         target: &[f64],
-    ) -> Result<
-        (
-            Vec<BlobUnit>,
-            Vec<(u32, f64)>,
-            crate::model::relax::SolveStats,
-        ),
-        ModelError,
-    > {
+    ) -> Result<(Vec<(u32, f64)>, Guard, f64, crate::model::relax::SolveStats), ModelError> {
         self.check("state", state)?;
         let new_target = self.coded_target.as_deref() != Some(target);
         if new_target {
             self.coded_target = None;
+            self.geodesic = None;
             self.check("target", target)?;
         }
         self.flow.update(
@@ -241,25 +247,38 @@ impl Discretizing {
             &mut self.sigma,
             &self.relax,
         )?;
-        // only what the interneurons around the plant read: the blob and its active neighbours
+        // only what the interneurons around the plant read: σ on the blob and its neighbours
         let blob = &self.flow.start;
-        let total = blob.total();
-        let mut units = Vec::with_capacity(blob.len());
-        let mut neighbours = Vec::with_capacity(blob.len() * 4);
-        for (&a, &s) in blob.slots.iter().zip(&blob.activity) {
-            let a = a as usize;
-            units.push(BlobUnit {
-                neuron: self.space.neuron(a) as u32,
-                weight: if total > 0.0 { s / total } else { 0.0 },
-                sigma: self.sigma[a],
-            });
-            neighbours.push((self.space.neuron(a) as u32, self.sigma[a]));
-            for &b in self.space.neighbours(a) {
-                neighbours.push((self.space.neuron(b as usize) as u32, self.sigma[b as usize]));
+        let mut patch = Vec::with_capacity(blob.len() * (1 + self.disc.max_neighbours()));
+        for &a in &blob.slots {
+            patch.push((a, self.sigma[a as usize]));
+            for &b in self.space.neighbours(a as usize) {
+                patch.push((b, self.sigma[b as usize]));
             }
         }
-        neighbours.sort_unstable_by_key(|p| p.0);
-        neighbours.dedup_by_key(|p| p.0);
-        Ok((units, neighbours, stats))
+        let guard = if self.wall_guard {
+            Guard::at(self.disc.as_ref(), &self.space, state)
+        } else {
+            Guard::default()
+        };
+        // free-space distance to go (the stall measure), as the library's controller has it
+        let geo = self.geodesic.get_or_insert_with(|| {
+            geodesic(
+                self.disc.as_ref(),
+                &self.space,
+                &self.flow.target.slots,
+                target,
+            )
+        });
+        let mut c = vec![0.0; state.len()];
+        let to_go = blob
+            .slots
+            .iter()
+            .map(|&a| {
+                self.disc.centre(self.space.neuron(a as usize), &mut c);
+                geo[a as usize] + dist(&c, state)
+            })
+            .fold(f64::INFINITY, f64::min);
+        Ok((patch, guard, to_go, stats))
     }
 }

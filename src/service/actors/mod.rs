@@ -33,6 +33,8 @@ pub struct TickReply {
     pub planned_velocity: Vec<f64>,
     /// Distance from the state to the target.
     pub distance: f64,
+    /// Distance to go through free space (shortest path on the neighbour graph).
+    pub distance_to_go: f64,
     /// Within the tolerance.
     pub reached: bool,
     /// Nanoseconds of compute in the discretizing, interneuron and control layers.
@@ -51,6 +53,8 @@ pub struct TickMeta {
     pub seq: u64,
     /// Distance from the state to the target.
     pub distance: f64,
+    /// Distance to go through free space.
+    pub distance_to_go: f64,
     /// Relaxation statistics.
     pub solve: SolveStats,
     /// Layer compute times so far (ns).
