@@ -950,3 +950,89 @@ async fn learned_weights_drive_like_prewired() {
     closed_loop(&mut c, &info.session_id, 20, [0.9, 0.9], [0.1, 0.1]).await;
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn target_field_mode_matches_the_library() {
+    use neuropilot::model::closed_loop::FieldMode;
+    use neuropilot::model::obstacles::Obstacle;
+    let (server, mut c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
+    let spec = |field: &str| proto::CreateSessionRequest {
+        controller: Some(proto::ControllerSpec {
+            field: field.into(),
+            ..Default::default()
+        }),
+        ..create_req(
+            proto::WorldSpec {
+                obstacles: vec![ball([0.5, 0.5], 0.12)],
+                ..world(24)
+            },
+            rotation(),
+        )
+    };
+    let e = c.create_session(spec("bogus")).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    let info = c.create_session(spec("target")).await.unwrap().into_inner();
+    assert_eq!(info.field, "target");
+    let disc = Arc::new(Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[24, 24], false).unwrap());
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    let obstacles = Obstacles::new(
+        &[0.0, 0.0],
+        &[1.0, 1.0],
+        vec![Obstacle::Ball {
+            center: vec![0.5, 0.5],
+            radius: 0.12,
+        }],
+    )
+    .unwrap();
+    let mut lib = Controller::new(
+        disc,
+        obstacles,
+        Arc::new(PrewiredCommands::new(plant)),
+        ControllerConfig {
+            field: FieldMode::Target,
+            ..ControllerConfig::default()
+        },
+    )
+    .unwrap();
+    let mut s = Stream::open(&mut c).await;
+    for (seq, q) in [[0.9, 0.9], [0.85, 0.8], [0.3, 0.7]].iter().enumerate() {
+        let first = seq == 0;
+        let r = s
+            .ask(req(
+                &info.session_id,
+                seq as u64,
+                q,
+                if first { &[0.1, 0.1] } else { &[] },
+            ))
+            .await
+            .unwrap();
+        let t = lib.tick(q, first.then_some(&[0.1, 0.1][..])).unwrap();
+        for (a, b) in r.control.iter().zip(&t.control) {
+            assert!(
+                (a - b).abs() < 1e-6 * (1.0 + b.abs()),
+                "{:?} vs {:?}",
+                r.control,
+                t.control
+            );
+        }
+        // relaxed once per target: later ticks do no iterations
+        assert_eq!(r.solve.unwrap().iterations == 0, !first);
+    }
+    drop(s);
+    let steps: Vec<_> = c
+        .drive(proto::DriveRequest {
+            session_id: info.session_id.clone(),
+            start: vec![0.9, 0.9],
+            target: vec![0.1, 0.1],
+            dt: 0.0,
+            max_steps: 0,
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .collect::<Result<Vec<_>, _>>()
+        .await
+        .unwrap();
+    assert!(steps.last().unwrap().reply.as_ref().unwrap().reached);
+    server.shutdown().await.unwrap();
+}

@@ -6,7 +6,9 @@ use super::proto::controller_server::Controller;
 use super::session::{Registry, Session, StreamGuard, World};
 use super::spec;
 use super::status::ServiceError;
-use crate::model::closed_loop::{dist, norm, segment_hits, ControllerConfig, LoopMonitor};
+use crate::model::closed_loop::{
+    dist, norm, segment_hits, target_rhs, ControllerConfig, FieldMode, LoopMonitor,
+};
 use crate::model::error::check_vector;
 use crate::model::field::{equilibrium, full_field, ExternalFlow};
 use crate::model::grid::Discretization;
@@ -208,13 +210,20 @@ fn compute_field(
     let mut solver = solver_by_name(&session.solver, &world.space, n)?;
     let mut flow = ExternalFlow::build(disc, &world.space, &session.coder, state, target)?;
     let mut sigma = Vec::new();
-    equilibrium(
-        solver.as_mut(),
-        &world.space,
-        &flow,
-        &mut sigma,
-        &session.relax,
-    )?;
+    let target_mode = session.field == FieldMode::Target;
+    if target_mode {
+        let rhs = target_rhs(&world.space, &flow);
+        sigma.resize(world.space.len(), 0.0);
+        solver.relax(&world.space, &rhs, &mut sigma, &session.relax)?;
+    } else {
+        equilibrium(
+            solver.as_mut(),
+            &world.space,
+            &flow,
+            &mut sigma,
+            &session.relax,
+        )?;
+    }
     let activity = full_field(&world.space, &sigma);
     let active = activity.iter().map(|a| !a.is_nan()).collect();
     let samples = if k == 0 { 0 } else { k.pow(n as u32) };
@@ -236,14 +245,15 @@ fn compute_field(
             && flow
                 .update(disc, &world.space, &session.coder, &p, None)
                 .is_ok()
-            && equilibrium(
-                solver.as_mut(),
-                &world.space,
-                &flow,
-                &mut sigma,
-                &session.relax,
-            )
-            .is_ok();
+            && (target_mode
+                || equilibrium(
+                    solver.as_mut(),
+                    &world.space,
+                    &flow,
+                    &mut sigma,
+                    &session.relax,
+                )
+                .is_ok());
         if !ok {
             velocities.extend(std::iter::repeat_n(f64::NAN, n));
             continue;

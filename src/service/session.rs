@@ -15,7 +15,7 @@ use super::proto;
 use super::spec;
 use super::status::ServiceError;
 use super::weights::WeightsStore;
-use crate::model::closed_loop::{ControllerConfig, SpeedProfile};
+use crate::model::closed_loop::{ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
@@ -128,6 +128,8 @@ pub struct Session {
     pub solver: String,
     /// Relaxation options.
     pub relax: RelaxOptions,
+    /// Which equilibrium the control follows.
+    pub field: FieldMode,
     world: RwLock<World>,
     pipeline: DiscretizingHandle,
     /// Cancelled when the session closes (a child of the server's token).
@@ -211,6 +213,10 @@ impl Session {
             active_streams: self.streams(),
             memory_bytes: self.reservation.bytes,
             plant: self.plant.describe(),
+            field: match self.field {
+                FieldMode::Dipole => "dipole".into(),
+                FieldMode::Target => "target".into(),
+            },
         }
     }
 
@@ -383,6 +389,7 @@ impl Registry {
                 solver: settings.solver.clone(),
                 relax: settings.relax,
                 wall_guard: defaults.wall_guard,
+                field: settings.field,
                 capacity: cap,
             },
             inter,
@@ -396,6 +403,7 @@ impl Registry {
             tolerance: settings.tolerance,
             solver: settings.solver,
             relax: settings.relax,
+            field: settings.field,
             world: RwLock::new(world),
             pipeline,
             cancel: self.shutdown.child_token(),

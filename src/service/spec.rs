@@ -5,7 +5,7 @@ use super::config::{Limits, ServiceConfig};
 use super::proto;
 use super::status::ServiceError;
 use super::weights::WeightsStore;
-use crate::model::closed_loop::SpeedProfile;
+use crate::model::closed_loop::{FieldMode, SpeedProfile};
 use crate::model::coding::{CoarseCoder, DEFAULT_CUTOFF};
 use crate::model::control::{CommandConnections, PrewiredCommands};
 use crate::model::error::check_finite;
@@ -152,6 +152,8 @@ pub struct ControllerSettings {
     pub solver: String,
     /// Relaxation options.
     pub relax: RelaxOptions,
+    /// Which equilibrium the control follows.
+    pub field: FieldMode,
 }
 
 /// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`].
@@ -225,7 +227,19 @@ pub fn controller(
         )
         .into());
     }
+    let field = match spec.field.as_str() {
+        "" | "dipole" => FieldMode::Dipole,
+        "target" => FieldMode::Target,
+        other => {
+            return Err(ModelError::invalid(
+                "controller.field",
+                format!("{other:?} (\"dipole\" or \"target\")"),
+            )
+            .into())
+        }
+    };
     Ok(ControllerSettings {
+        field,
         commands,
         speed,
         tolerance,

@@ -6,14 +6,14 @@
 
 use super::interneuron::{BlobActivity, InterneuronHandle};
 use super::{elapsed_ns, ReplyTx, TickMeta};
-use crate::model::closed_loop::{dist, geodesic};
+use crate::model::closed_loop::{dist, geodesic, target_rhs, FieldMode};
 use crate::model::coding::CoarseCoder;
 use crate::model::field::{equilibrium, ExternalFlow};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::interneuron::Guard;
 use crate::model::obstacles::Obstacles;
-use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation};
+use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
 use crate::model::ModelError;
 use crate::service::status::ServiceError;
 use std::sync::Arc;
@@ -69,6 +69,8 @@ pub struct DiscretizingInit {
     pub relax: RelaxOptions,
     /// Whether the wall guard silences interneurons pushing out of free space.
     pub wall_guard: bool,
+    /// Which equilibrium the control follows.
+    pub field: FieldMode,
     /// Channel capacity.
     pub capacity: usize,
 }
@@ -89,6 +91,8 @@ impl DiscretizingHandle {
             solver_name: init.solver,
             relax: init.relax,
             wall_guard: init.wall_guard,
+            field: init.field,
+            target_stats: None,
             geodesic: None,
             flow: ExternalFlow::default(),
             sigma: Vec::new(),
@@ -124,6 +128,9 @@ struct Discretizing {
     solver_name: String,
     relax: RelaxOptions,
     wall_guard: bool,
+    field: FieldMode,
+    /// In [`FieldMode::Target`], the solve of the current target's field (None = to do).
+    target_stats: Option<SolveStats>,
     geodesic: Option<Vec<f64>>,
     flow: ExternalFlow,
     sigma: Vec<f64>,
@@ -198,6 +205,7 @@ impl Discretizing {
                     self.sigma.clear(); // the warm start lives on other slots
                     self.coded_target = None;
                     self.geodesic = None;
+                    self.target_stats = None;
                     tracing::debug!(session = %self.session, active = self.space.len(), "world updated");
                     let _ = done.send(());
                 }
@@ -222,12 +230,13 @@ impl Discretizing {
         &mut self,
         state: &[f64],
         target: &[f64],
-    ) -> Result<(Vec<(u32, f64)>, Guard, f64, crate::model::relax::SolveStats), ModelError> {
+    ) -> Result<(Vec<(u32, f64)>, Guard, f64, SolveStats), ModelError> {
         self.check("state", state)?;
         let new_target = self.coded_target.as_deref() != Some(target);
         if new_target {
             self.coded_target = None;
             self.geodesic = None;
+            self.target_stats = None;
             self.check("target", target)?;
         }
         self.flow.update(
@@ -240,13 +249,28 @@ impl Discretizing {
         if new_target {
             self.coded_target = Some(target.to_vec());
         }
-        let stats = equilibrium(
-            self.solver.as_mut(),
-            &self.space,
-            &self.flow,
-            &mut self.sigma,
-            &self.relax,
-        )?;
+        let stats = match self.field {
+            FieldMode::Dipole => equilibrium(
+                self.solver.as_mut(),
+                &self.space,
+                &self.flow,
+                &mut self.sigma,
+                &self.relax,
+            )?,
+            FieldMode::Target => match self.target_stats {
+                Some(s) => SolveStats { iterations: 0, ..s },
+                None => {
+                    let rhs = target_rhs(&self.space, &self.flow);
+                    self.sigma.clear();
+                    self.sigma.resize(self.space.len(), 0.0);
+                    let s = self
+                        .solver
+                        .relax(&self.space, &rhs, &mut self.sigma, &self.relax)?;
+                    self.target_stats = Some(s);
+                    s
+                }
+            },
+        };
         // only what the interneurons around the plant read: σ on the blob and its neighbours
         let blob = &self.flow.start;
         let mut patch = Vec::with_capacity(blob.len() * (1 + self.disc.max_neighbours()));
