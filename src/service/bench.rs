@@ -182,9 +182,11 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, Str
     server.shutdown().await.map_err(|e| e.to_string())?;
     let mut lat = Vec::new();
     let mut compute = Vec::new();
+    let mut per_tick_overhead = Vec::new();
     let mut rates = Vec::new();
     for r in &results {
         lat.extend_from_slice(&r.latency_us);
+        per_tick_overhead.extend(r.latency_us.iter().zip(&r.compute_us).map(|(l, c)| l - c));
         compute.extend_from_slice(&r.compute_us);
         rates.push(r.latency_us.len() as f64 / r.wall.as_secs_f64());
     }
@@ -209,6 +211,7 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, Str
         "grpc_round_trip": summary(lat),
         "server_layer_compute": summary(compute),
         "direct_library_tick": summary(direct_us),
+        "round_trip_minus_layer_compute": summary(per_tick_overhead),
         "replies_per_second_per_stream": rates.iter().sum::<f64>() / rates.len() as f64,
         "direct_ticks_per_second": 1e6 / (sorted_direct.iter().sum::<f64>() / sorted_direct.len() as f64),
         "overhead_p50_us": g50 - d50,
