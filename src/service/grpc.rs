@@ -71,6 +71,19 @@ pub fn reply_to_proto(r: TickReply) -> proto::ControlReply {
 
 type Reply<T> = Result<Response<T>, Status>;
 
+/// Sends one item towards the client, waiting while the client reads slowly but not past the
+/// session's closing (or shutdown). `Ok(false)` = the client went away.
+async fn send_or_cancel<T>(
+    tx: &mpsc::Sender<Result<T, Status>>,
+    item: T,
+    session: &Session,
+) -> Result<bool, ServiceError> {
+    tokio::select! {
+        r = tx.send(Ok(item)) => Ok(r.is_ok()),
+        _ = session.cancel.cancelled() => Err(ServiceError::SessionClosed(session.id.clone())),
+    }
+}
+
 impl ControllerService {
     async fn run_stream(
         &self,
@@ -111,7 +124,7 @@ impl ControllerService {
                 _ = tx.closed() => return Ok(()),
             };
             session.touch();
-            if tx.send(Ok(reply_to_proto(reply))).await.is_err() {
+            if !send_or_cancel(tx, reply_to_proto(reply), &session).await? {
                 return Ok(()); // the client went away
             }
             let next = tokio::select! {
@@ -165,7 +178,7 @@ impl ControllerService {
                 state: q.clone(),
                 reply: Some(reply_to_proto(reply)),
             };
-            if tx.send(Ok(out)).await.is_err() {
+            if !send_or_cancel(tx, out, &session).await? {
                 return Ok(());
             }
             if reached {

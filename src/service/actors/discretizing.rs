@@ -159,7 +159,21 @@ impl Discretizing {
                     );
                     let _enter = span.enter();
                     let t0 = Instant::now();
-                    match self.tick(&state, &target) {
+                    // a panic in the numerics fails this tick, not the session's actor
+                    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        self.tick(&state, &target).map_err(ServiceError::from)
+                    }))
+                    .unwrap_or_else(|_| {
+                        self.sigma.clear();
+                        self.coded_target = None;
+                        self.geodesic = None;
+                        self.target_stats = None;
+                        Err(ServiceError::Internal(
+                            "the discretizing layer failed on this state (a panic in the numerics)"
+                                .into(),
+                        ))
+                    });
+                    match result {
                         Ok((patch, guard, distance_to_go, solve)) => {
                             span.record("solver", solve.solver);
                             span.record("iterations", solve.iterations);
@@ -187,7 +201,7 @@ impl Discretizing {
                         }
                         Err(e) => {
                             tracing::trace!(error = %e, "tick refused");
-                            let _ = reply.send(Err(e.into()));
+                            let _ = reply.send(Err(e));
                         }
                     }
                 }
