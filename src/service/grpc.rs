@@ -12,7 +12,7 @@ use crate::model::closed_loop::{
 use crate::model::error::check_vector;
 use crate::model::field::{equilibrium, full_field, ExternalFlow};
 use crate::model::grid::Discretization;
-use crate::model::interneuron::{Guard, InterneuronOutputs};
+use crate::model::interneuron::{Guard, InterneuronOutputs, ReadSettings};
 use crate::model::plant::rk4_step;
 use crate::model::relax::solver_by_name;
 use std::sync::Arc;
@@ -281,9 +281,11 @@ fn compute_field(
             &world.space,
             &sigma,
             &flow.start,
-            defaults.rectification,
-            defaults.normalise_flows,
-            &guard,
+            &ReadSettings {
+                rectification: defaults.rectification,
+                normalise: defaults.normalise_flows,
+                guard: &guard,
+            },
         );
         let d = norm(&inter.planned);
         let gain = if d > 0.0 {
