@@ -107,3 +107,41 @@ def test_sigterm_shuts_down_gracefully(server):
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0, out
     assert "server stopped" in out
+
+
+def test_config_file_sets_limits(tmp_path):
+    cfg = tmp_path / "serve.toml"
+    cfg.write_text("[limits]\nmax_sessions = 1\n")
+    addr = f"127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [str(binary()), "serve", "--listen", addr, "--config", str(cfg)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        with grpc.insecure_channel(addr) as ch:
+            grpc.channel_ready_future(ch).result(timeout=60)
+            stub = pb2_grpc.ControllerStub(ch)
+            req = pb2.CreateSessionRequest(
+                world=pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[8, 8]),
+                plant=pb2.PlantSpec(linear=pb2.LinearPlant()),
+            )
+            stub.CreateSession(req)
+            with pytest.raises(grpc.RpcError) as e:
+                stub.CreateSession(req)
+            assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert proc.returncode == 0
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[limits]\nno_such_key = 1\n")
+    out = subprocess.run(
+        [str(binary()), "serve", "--listen", f"127.0.0.1:{free_port()}", "--config", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode != 0 and "no_such_key" in out.stderr
