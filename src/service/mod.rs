@@ -8,7 +8,7 @@
 //! - [`status`]: the one place where errors become gRPC status codes;
 //! - [`config`]: limits and defaults (TOML);
 //! - [`weights`]: learned weights for LEARNED sessions;
-//! - [`bench`]: the closed loop over gRPC against direct library calls.
+//! - [`bench`](mod@bench): the closed loop over gRPC against direct library calls.
 //!
 //! [`serve`] runs the server until its shutdown future resolves; then every stream ends with
 //! UNAVAILABLE, every session closes, and the call returns.
