@@ -21,12 +21,14 @@
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
+//! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
 //! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`).
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
 #![allow(clippy::needless_range_loop)]
 
+pub mod bench;
 pub mod model;
 pub mod plot;
 pub mod reproduce;

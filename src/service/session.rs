@@ -21,7 +21,7 @@ use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::obstacles::Obstacles;
 use crate::model::plant::Plant;
-use crate::model::relax::RelaxOptions;
+use crate::model::relax::{solver_by_name, RelaxOptions};
 use crate::model::ModelError;
 use dashmap::DashMap;
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
@@ -327,6 +327,18 @@ impl Registry {
         Ok(r)
     }
 
+    fn grow(&self, r: &mut Reservation, extra: u64) -> Result<(), ServiceError> {
+        let before = self.usage.bytes.fetch_add(extra, Ordering::AcqRel);
+        r.bytes += extra;
+        let max = self.config.limits.max_total_memory_bytes;
+        if before + extra > max {
+            return Err(ServiceError::Limit(format!(
+                "this session's solver needs {extra} more bytes; {before} of {max} are in use"
+            )));
+        }
+        Ok(())
+    }
+
     /// Creates a session (CPU-heavy parts on the blocking pool) and registers it.
     pub async fn create(
         self: &Arc<Self>,
@@ -354,9 +366,18 @@ impl Registry {
         )?;
         let obstacles = spec::obstacles(&world_spec, disc.as_ref())?;
         let d = disc.clone();
-        let world = tokio::task::spawn_blocking(move || World::build(&d, obstacles))
-            .await
-            .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))??;
+        let solver_name = settings.solver.clone();
+        let (world, solver) = tokio::task::spawn_blocking(move || {
+            let world = World::build(&d, obstacles)?;
+            // per-layout work (a factorization, a hierarchy) now, so that its memory is counted
+            let mut solver = solver_by_name(&solver_name, &world.space, d.dim())?;
+            solver.prepare(&world.space)?;
+            Ok::<_, ModelError>((world, solver))
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))??;
+        let mut reservation = reservation;
+        self.grow(&mut reservation, solver.heap_bytes() as u64)?;
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
         let cap = self.config.runtime.channel_capacity;
@@ -387,6 +408,7 @@ impl Registry {
                 space: world.space.clone(),
                 obstacles: world.obstacles.clone(),
                 solver: settings.solver.clone(),
+                prepared: solver,
                 relax: settings.relax,
                 wall_guard: defaults.wall_guard,
                 field: settings.field,

@@ -63,8 +63,10 @@ pub struct DiscretizingInit {
     pub space: Arc<FreeSpace>,
     /// Obstacles.
     pub obstacles: Arc<Obstacles>,
-    /// Solver name.
+    /// Solver name (used again when the world changes).
     pub solver: String,
+    /// The solver, already prepared for `space` (its memory is accounted for).
+    pub prepared: Box<dyn Relaxation>,
     /// Relaxation options.
     pub relax: RelaxOptions,
     /// Whether the wall guard silences interneurons pushing out of free space.
@@ -78,7 +80,7 @@ pub struct DiscretizingInit {
 impl DiscretizingHandle {
     /// Starts the actor on its own thread, feeding `next`.
     pub fn spawn(init: DiscretizingInit, next: InterneuronHandle) -> Result<Self, ServiceError> {
-        let solver = solver_by_name(&init.solver, &init.space, init.disc.dim())?;
+        let solver = init.prepared;
         let (tx, rx) = mpsc::channel(init.capacity);
         let name = format!("discretizing-{}", init.session);
         let actor = Discretizing {
