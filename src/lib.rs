@@ -28,6 +28,8 @@
 //!   the bridge.
 //! - [`weights`]: learned weights on disk (safetensors, atomic saves, checked loads) and a
 //!   directory of named weights shared between sessions.
+//! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
+//! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`).
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
@@ -40,5 +42,6 @@ pub mod model;
 pub mod plot;
 pub mod reproduce;
 pub mod scenarios;
+pub mod service;
 pub mod shm;
 pub mod weights;

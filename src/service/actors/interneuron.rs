@@ -1,0 +1,107 @@
+//! The interneuron layer's actor (Eq. 5–8): reads the activity flows `I_ij = w_ij (σ_i − σ_j)` on
+//! the connections leaving the plant's blob, and the planned speed `d = Σ_i (s_i/s) Σ_j I_ij g_ij`.
+//!
+//! It gets only the blob and the σ of the blob's neurons and their neighbours (a few dozen values),
+//! never the whole field: it scatters them into its own buffer over the free space's slots and
+//! runs the library's [`InterneuronOutputs::compute_guarded`], which reads exactly those slots.
+
+use super::control::{ControlHandle, InterneuronActivity};
+use super::{elapsed_ns, PipelineClosed, TickMeta};
+use crate::model::coding::Blob;
+use crate::model::freespace::FreeSpace;
+use crate::model::grid::Lattice;
+use crate::model::interneuron::{Guard, InterneuronOutputs, ReadSettings, Rectification};
+use std::sync::Arc;
+use std::time::Instant;
+use tokio::sync::mpsc;
+
+/// The discretizing layer's message: the plant's blob and the σ values around it.
+#[derive(Debug)]
+pub struct BlobActivity {
+    /// What travels with the tick.
+    pub meta: TickMeta,
+    /// The free-space layout the slots refer to (shared, not copied).
+    pub space: Arc<FreeSpace>,
+    /// The plant's blob (slots and coding activities).
+    pub blob: Blob,
+    /// `(slot, σ)` of the blob's neurons and their active neighbours.
+    pub patch: Vec<(u32, f64)>,
+    /// Blocked directions at the plant (the wall guard).
+    pub guard: Guard,
+}
+
+/// Interneuron settings.
+#[derive(Debug, Clone, Copy)]
+pub struct InterneuronSettings {
+    /// Rectification of the flows.
+    pub rectification: Rectification,
+    /// Divisive normalisation per blob neuron.
+    pub normalise: bool,
+}
+
+/// Handle to a session's interneuron actor.
+#[derive(Debug, Clone)]
+pub struct InterneuronHandle {
+    tx: mpsc::Sender<BlobActivity>,
+}
+
+impl InterneuronHandle {
+    /// Starts the actor as a tokio task feeding `next`.
+    pub fn spawn(
+        session: String,
+        disc: Arc<Lattice>,
+        settings: InterneuronSettings,
+        capacity: usize,
+        next: ControlHandle,
+    ) -> Self {
+        let (tx, mut rx) = mpsc::channel::<BlobActivity>(capacity);
+        tokio::spawn(async move {
+            let mut sigma: Vec<f64> = Vec::new();
+            let mut generation = 0;
+            while let Some(msg) = rx.recv().await {
+                let span =
+                    tracing::trace_span!("interneuron", session = %session, seq = msg.meta.seq);
+                let _enter = span.enter();
+                let t0 = Instant::now();
+                if generation != msg.space.generation() || sigma.len() != msg.space.len() {
+                    sigma.clear();
+                    sigma.resize(msg.space.len(), 0.0);
+                    generation = msg.space.generation();
+                }
+                for &(a, v) in &msg.patch {
+                    sigma[a as usize] = v;
+                }
+                let mut outputs = InterneuronOutputs::default();
+                outputs.compute_guarded(
+                    disc.as_ref(),
+                    &msg.space,
+                    &sigma,
+                    &msg.blob,
+                    &ReadSettings {
+                        rectification: settings.rectification,
+                        normalise: settings.normalise,
+                        guard: &msg.guard,
+                    },
+                );
+                let mut meta = msg.meta;
+                meta.timings_ns[1] = elapsed_ns(t0);
+                tracing::trace!(units = outputs.units.len(), "flows read");
+                drop(_enter);
+                if next
+                    .send(InterneuronActivity { meta, outputs })
+                    .await
+                    .is_err()
+                {
+                    break;
+                }
+            }
+            tracing::debug!(session = %session, "interneuron layer stopped");
+        });
+        InterneuronHandle { tx }
+    }
+
+    /// Sends from a blocking thread (the discretizing actor). Fails when the actor is gone.
+    pub fn blocking_send(&self, msg: BlobActivity) -> Result<(), PipelineClosed> {
+        self.tx.blocking_send(msg).map_err(|_| PipelineClosed)
+    }
+}
