@@ -23,6 +23,10 @@
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 //! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`).
 
+#![warn(missing_docs)]
+// Numerical kernels index several arrays in lockstep; index loops say that more plainly.
+#![allow(clippy::needless_range_loop)]
+
 pub mod model;
 pub mod plot;
 pub mod reproduce;
