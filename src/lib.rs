@@ -22,6 +22,7 @@
 //! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 //! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`).
+//! - [`telemetry`]: spans, trace file, Prometheus metrics, live dashboard.
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
@@ -32,3 +33,4 @@ pub mod plot;
 pub mod reproduce;
 pub mod scenarios;
 pub mod service;
+pub mod telemetry;

@@ -72,6 +72,20 @@ enum Command {
         /// TOML file with limits and defaults (see `neuropilot::service::config`).
         #[arg(long)]
         config: Option<PathBuf>,
+        #[command(flatten)]
+        telemetry: TelemetryArgs,
+    },
+    /// A server with the live dashboard and a built-in client driving the rotation plant between
+    /// two corners around two obstacles, until Ctrl-C.
+    Demo {
+        /// Lattice cells per axis.
+        #[arg(long, default_value_t = 32)]
+        cells: u32,
+        /// Milliseconds between ticks.
+        #[arg(long, default_value_t = 10)]
+        pace_ms: u64,
+        #[command(flatten)]
+        telemetry: TelemetryArgs,
     },
     /// Benchmarks; prints JSON.
     Bench {
@@ -94,27 +108,88 @@ enum BenchCommand {
         #[arg(long, default_value_t = 1)]
         streams: usize,
     },
+    /// What tracing costs in the gRPC closed loop: no tracing / exporters off / trace file on,
+    /// interleaved in one process.
+    Tracing {
+        /// Lattice cells per axis (unit square).
+        #[arg(long, default_value_t = 32)]
+        cells: u32,
+        /// Ticks per run.
+        #[arg(long, default_value_t = 2000)]
+        ticks: usize,
+        /// Rounds of the three settings.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        /// Where the trace-file phase writes.
+        #[arg(long, default_value = "target/bench-trace.json")]
+        trace_file: PathBuf,
+    },
+}
+
+/// Telemetry flags; each overrides the `[telemetry]` table of `--config`.
+#[derive(clap::Args, Debug, Default)]
+struct TelemetryArgs {
+    /// Log line format on stderr (`RUST_LOG` filters, default `info`).
+    #[arg(long, value_enum)]
+    log_format: Option<neuropilot::telemetry::LogFormat>,
+    /// Write a Chrome/Perfetto trace of every tick to FILE (open it in ui.perfetto.dev).
+    #[arg(long, value_name = "FILE")]
+    trace_file: Option<PathBuf>,
+    /// Serve Prometheus metrics at http://ADDR/metrics.
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<std::net::SocketAddr>,
+    /// Serve the live dashboard at http://ADDR/.
+    #[arg(long, value_name = "ADDR")]
+    dashboard: Option<std::net::SocketAddr>,
+    /// Export spans by OTLP/gRPC to URL (build with `--features otel`).
+    #[arg(long, value_name = "URL")]
+    otlp_endpoint: Option<String>,
+    /// tokio-console instrumentation (build with `--features console`).
+    #[arg(long)]
+    console: bool,
+}
+
+impl TelemetryArgs {
+    fn apply(self, t: &mut neuropilot::telemetry::TelemetryConfig) {
+        if let Some(f) = self.log_format {
+            t.log_format = f;
+        }
+        if self.trace_file.is_some() {
+            t.trace_file = self.trace_file;
+        }
+        if self.metrics.is_some() {
+            t.metrics = self.metrics;
+        }
+        if self.dashboard.is_some() {
+            t.dashboard = self.dashboard;
+        }
+        if self.otlp_endpoint.is_some() {
+            t.otlp_endpoint = self.otlp_endpoint;
+        }
+        t.console |= self.console;
+    }
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Serve { listen, config } => {
-            tracing_subscriber::fmt()
-                .with_env_filter(
-                    tracing_subscriber::EnvFilter::try_from_default_env()
-                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-                )
-                .init();
-            let config = match &config {
+        Command::Serve {
+            listen,
+            config,
+            telemetry,
+        } => {
+            let mut config = match &config {
                 Some(path) => neuropilot::service::ServiceConfig::from_file(path)
                     .map_err(|e| anyhow::anyhow!(e))
                     .context("reading --config")?,
                 None => neuropilot::service::ServiceConfig::default(),
             };
+            telemetry.apply(&mut config.telemetry);
             tokio::runtime::Runtime::new()
                 .context("starting the async runtime")?
                 .block_on(async move {
+                    let _guard = neuropilot::telemetry::init(&config.telemetry)
+                        .context("starting telemetry")?;
                     let listener = tokio::net::TcpListener::bind(listen)
                         .await
                         .with_context(|| format!("listening on {listen}"))?;
@@ -122,6 +197,50 @@ fn main() -> Result<()> {
                         .await
                         .context("serving")
                 })
+        }
+        Command::Demo {
+            cells,
+            pace_ms,
+            telemetry,
+        } => {
+            let mut cfg = neuropilot::telemetry::demo::DemoConfig {
+                cells,
+                pace: std::time::Duration::from_millis(pace_ms),
+                ..Default::default()
+            };
+            telemetry.apply(&mut cfg.telemetry);
+            tokio::runtime::Runtime::new()
+                .context("starting the async runtime")?
+                .block_on(async move {
+                    let _guard = neuropilot::telemetry::init(&cfg.telemetry)
+                        .context("starting telemetry")?;
+                    neuropilot::telemetry::demo::run(cfg, shutdown_signal())
+                        .await
+                        .map_err(|e| anyhow::anyhow!(e))
+                        .context("running the demo")
+                })
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Tracing {
+                    cells,
+                    ticks,
+                    rounds,
+                    trace_file,
+                },
+        } => {
+            let report = tokio::runtime::Runtime::new()
+                .context("starting the async runtime")?
+                .block_on(neuropilot::telemetry::overhead::run(
+                    cells,
+                    ticks,
+                    rounds,
+                    &trace_file,
+                ))
+                .map_err(|e| anyhow::anyhow!(e))
+                .context("running the tracing bench")?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
+            Ok(())
         }
         Command::Bench {
             what: BenchCommand::Grpc { cells, ticks, streams },

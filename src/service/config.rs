@@ -19,6 +19,13 @@
 //! [runtime]
 //! channel_capacity = 8
 //! idle_timeout_secs = 600
+//!
+//! [telemetry]                      # all off by default; see `crate::telemetry`
+//! log_format = "text"              # or "json"
+//! trace_file = "trace.json"        # Chrome/Perfetto trace of every tick
+//! trace_filter = "neuropilot=trace"
+//! metrics = "127.0.0.1:9100"       # Prometheus text at /metrics
+//! dashboard = "127.0.0.1:8080"     # live page
 //! ```
 
 use serde::Deserialize;
@@ -112,6 +119,8 @@ pub struct ServiceConfig {
     pub defaults: Defaults,
     /// Runtime knobs.
     pub runtime: Runtime,
+    /// Logs, trace file, metrics, dashboard (all exporters off by default).
+    pub telemetry: crate::telemetry::TelemetryConfig,
 }
 
 impl ServiceConfig {

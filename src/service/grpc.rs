@@ -17,6 +17,7 @@ use std::sync::Arc;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
+use tracing::Instrument;
 
 /// The gRPC service: a thin layer that checks requests and talks to sessions.
 #[derive(Clone)]
@@ -93,7 +94,7 @@ impl ControllerService {
         let _guard: StreamGuard =
             session.start_stream(self.registry.config.limits.max_streams_per_session)?;
         let mut target = Vec::new();
-        tracing::debug!(session = %session.id, "control stream started");
+        tracing::info!(session = %session.id, "control stream started");
         loop {
             if !msg.session_id.is_empty() && msg.session_id != session.id {
                 return Err(ServiceError::invalid(format!(
@@ -104,8 +105,18 @@ impl ControllerService {
             if !msg.target.is_empty() {
                 target = std::mem::take(&mut msg.target);
             }
+            let span = tracing::trace_span!(
+                parent: &session.span,
+                "grpc",
+                session = %session.id,
+                seq = msg.seq,
+                rpc = "StreamControl"
+            );
+            let tick = session
+                .tick(msg.seq, std::mem::take(&mut msg.state), target.clone())
+                .instrument(span);
             let reply = tokio::select! {
-                r = session.tick(msg.seq, std::mem::take(&mut msg.state), target.clone()) => r?,
+                r = tick => r?,
                 _ = tx.closed() => return Ok(()),
             };
             session.touch();
@@ -149,8 +160,16 @@ impl ControllerService {
         let mut next = vec![0.0; q.len()];
         let mut t = 0.0;
         for step in 0..max_steps as u64 {
+            let span = tracing::trace_span!(
+                parent: &session.span,
+                "grpc",
+                session = %session.id,
+                seq = step,
+                rpc = "Drive"
+            );
+            let tick = session.tick(step, q.clone(), target.clone()).instrument(span);
             let reply = tokio::select! {
-                r = session.tick(step, q.clone(), target.clone()) => r?,
+                r = tick => r?,
                 _ = tx.closed() => return Ok(()),
             };
             session.touch();
@@ -196,7 +215,7 @@ impl ControllerService {
 }
 
 /// The equilibrium for `state`/`target` and planned velocities at sample points (blocking).
-fn compute_field(
+pub(crate) fn compute_field(
     session: &Session,
     world: &World,
     state: &[f64],
@@ -356,9 +375,12 @@ impl Controller for ControllerService {
         let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
         let this = self.clone();
         tokio::spawn(async move {
-            if let Err(e) = this.run_stream(inbound, &tx).await {
-                tracing::debug!(error = %e, "control stream ended with an error");
-                let _ = tx.send(Err(this.finish(e))).await;
+            match this.run_stream(inbound, &tx).await {
+                Ok(()) => tracing::info!("control stream ended"),
+                Err(e) => {
+                    tracing::info!(error = %e, "control stream ended with an error");
+                    let _ = tx.send(Err(this.finish(e))).await;
+                }
             }
         });
         Ok(Response::new(ReceiverStream::new(rx)))
@@ -407,7 +429,7 @@ impl Controller for ControllerService {
         let this = self.clone();
         tokio::spawn(async move {
             let _guard = guard;
-            tracing::debug!(session = %session.id, max_steps, "drive started");
+            tracing::info!(session = %session.id, max_steps, "drive started");
             if let Err(e) = this.run_drive(session, req, max_steps, &tx).await {
                 tracing::debug!(error = %e, "drive ended with an error");
                 let _ = tx.send(Err(this.finish(e))).await;

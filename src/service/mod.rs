@@ -37,6 +37,7 @@ pub use session::Registry;
 pub use status::ServiceError;
 pub use weights::{MemoryWeights, NoWeights, WeightsStore};
 
+use crate::telemetry::dashboard::HttpListeners;
 use proto::controller_server::ControllerServer;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -60,6 +61,9 @@ pub enum ServeError {
     /// The server task panicked or was cancelled.
     #[error("server task: {0}")]
     Task(String),
+    /// A telemetry exporter (metrics, dashboard) could not start.
+    #[error("telemetry: {0}")]
+    Telemetry(String),
 }
 
 /// Serves `neuropilot.v1.Controller` (plus health and reflection) on `listener` until `shutdown`
@@ -79,10 +83,25 @@ pub async fn serve_with(
     weights: Arc<dyn WeightsStore>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let http = HttpListeners::bind(&config.telemetry).await?;
+    serve_bound(listener, http, config, weights, shutdown).await
+}
+
+/// [`serve_with`] with the telemetry listeners (`config.telemetry.metrics` / `dashboard`)
+/// already bound.
+pub async fn serve_bound(
+    listener: TcpListener,
+    http: HttpListeners,
+    config: ServiceConfig,
+    weights: Arc<dyn WeightsStore>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServeError> {
     let addr = listener.local_addr()?;
     let token = CancellationToken::new();
     let registry = Arc::new(Registry::new(config, weights, token.clone()));
     let service = grpc::ControllerService::new(registry.clone());
+    http.spawn(registry.clone(), token.clone())
+        .map_err(ServeError::Telemetry)?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health
@@ -147,6 +166,10 @@ pub async fn serve_with(
 pub struct RunningServer {
     /// The address it listens on.
     pub addr: SocketAddr,
+    /// Where `/metrics` is served, when `config.telemetry.metrics` is set.
+    pub metrics_addr: Option<SocketAddr>,
+    /// Where the dashboard is served, when `config.telemetry.dashboard` is set.
+    pub dashboard_addr: Option<SocketAddr>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     join: tokio::task::JoinHandle<Result<(), ServeError>>,
 }
@@ -160,12 +183,16 @@ impl RunningServer {
     ) -> Result<Self, ServeError> {
         let listener = TcpListener::bind(addr).await?;
         let addr = listener.local_addr()?;
+        let http = HttpListeners::bind(&config.telemetry).await?;
+        let (metrics_addr, dashboard_addr) = (http.metrics_addr(), http.dashboard_addr());
         let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-        let join = tokio::spawn(serve_with(listener, config, weights, async move {
+        let join = tokio::spawn(serve_bound(listener, http, config, weights, async move {
             let _ = rx.await;
         }));
         Ok(RunningServer {
             addr,
+            metrics_addr,
+            dashboard_addr,
             stop: Some(stop),
             join,
         })

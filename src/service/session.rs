@@ -16,6 +16,7 @@ use super::spec;
 use super::status::ServiceError;
 use super::weights::WeightsStore;
 use crate::model::closed_loop::{ControllerConfig, SpeedProfile};
+use crate::telemetry::hub::{Hub, TickRecord};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
@@ -136,6 +137,10 @@ pub struct Session {
     last_used: AtomicU64,
     born: Instant,
     reservation: Reservation,
+    /// The session's root span (telemetry): every tick's spans descend from it, so a trace file
+    /// shows each session on its own track.
+    pub span: tracing::Span,
+    hub: Arc<Hub>,
 }
 
 impl std::fmt::Debug for Session {
@@ -224,16 +229,43 @@ impl Session {
     ) -> Result<TickReply, ServiceError> {
         let (reply, rx) = oneshot::channel();
         let closed = || ServiceError::SessionClosed(self.id.clone());
+        let t0 = Instant::now();
+        // the dashboard keeps the path: copy the (small) vectors only when it is on
+        let seen = self.hub.enabled().then(|| (state.clone(), target.clone()));
+        let span = tracing::Span::current();
         tokio::select! {
             biased;
             _ = self.cancel.cancelled() => return Err(closed()),
-            sent = self.pipeline.send(DiscretizingMsg::Tick { seq, state, target, reply }) => sent?,
+            sent = self.pipeline.send(DiscretizingMsg::Tick { seq, state, target, reply, span }) => sent?,
         }
-        tokio::select! {
+        let r = tokio::select! {
             biased;
             r = rx => r.map_err(|_| ServiceError::Internal("the layer pipeline dropped a tick".into()))?,
             _ = self.cancel.cancelled() => Err(closed()),
+        };
+        if let Ok(reply) = &r {
+            let tick_ns = t0.elapsed().as_nanos().min(u64::MAX as u128) as u64;
+            crate::telemetry::metrics::record_tick(
+                &reply.timings_ns,
+                tick_ns,
+                reply.solve.solver,
+                reply.solve.iterations,
+            );
+            if let Some((state, target)) = &seen {
+                self.hub.record(TickRecord {
+                    session: &self.id,
+                    seq,
+                    state,
+                    target,
+                    layer_ns: reply.timings_ns,
+                    tick_ns,
+                    solver: reply.solve.solver,
+                    iterations: reply.solve.iterations,
+                    distance: reply.distance,
+                });
+            }
         }
+        r
     }
 
     /// Replaces the obstacles (same lattice); ticks sent after this returns use them.
@@ -264,6 +296,8 @@ pub struct Registry {
     pub weights: Arc<dyn WeightsStore>,
     /// Cancelled at server shutdown.
     pub shutdown: CancellationToken,
+    /// What the dashboard shows (disabled unless `telemetry.dashboard` is set).
+    pub hub: Arc<Hub>,
     next_id: AtomicU64,
     seed: u64,
 }
@@ -287,9 +321,14 @@ impl Registry {
             .map(|d| d.as_nanos() as u64)
             .unwrap_or(0)
             ^ (std::process::id() as u64) << 32;
+        let hub = Arc::new(Hub::new(
+            config.telemetry.dashboard.is_some(),
+            config.telemetry.dashboard_path_points,
+        ));
         Registry {
             sessions: DashMap::new(),
             usage: Arc::new(Usage::default()),
+            hub,
             config,
             weights,
             shutdown,
@@ -403,8 +442,11 @@ impl Registry {
             last_used: AtomicU64::new(0),
             born: Instant::now(),
             reservation,
+            span: tracing::info_span!(parent: None, "session", session = %id),
+            hub: self.hub.clone(),
         });
         self.sessions.insert(id.clone(), session.clone());
+        crate::telemetry::metrics::set_sessions(self.sessions.len());
         let info = session.info();
         tracing::info!(
             session = %id,
@@ -448,6 +490,8 @@ impl Registry {
             .remove(id)
             .ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))?;
         s.cancel.cancel();
+        self.hub.remove(id);
+        crate::telemetry::metrics::set_sessions(self.sessions.len());
         tracing::info!(session = %id, reason = why, "session closed");
         Ok(s)
     }

@@ -85,6 +85,7 @@ impl ServiceError {
 
 impl From<ServiceError> for Status {
     fn from(e: ServiceError) -> Status {
+        crate::telemetry::metrics::record_error(e.code());
         Status::new(e.code(), e.to_string())
     }
 }

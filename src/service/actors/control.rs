@@ -49,8 +49,13 @@ impl ControlHandle {
         tokio::spawn(async move {
             let mut raw = Vec::new();
             while let Some(msg) = rx.recv().await {
-                let span =
-                    tracing::trace_span!("control", session = %init.session, seq = msg.meta.seq);
+                let span = tracing::trace_span!(
+                    parent: &msg.meta.span,
+                    "control",
+                    session = %init.session,
+                    seq = msg.meta.seq,
+                    distance = msg.meta.distance
+                );
                 let _enter = span.enter();
                 let t0 = Instant::now();
                 control_vector(
@@ -67,6 +72,7 @@ impl ControlHandle {
                     mut timings_ns,
                     entered,
                     reply,
+                    span: _,
                 } = msg.meta;
                 let dnorm = norm(&msg.outputs.planned);
                 let gain = if dnorm > 0.0 {

@@ -33,6 +33,8 @@ pub enum DiscretizingMsg {
         target: Vec<f64>,
         /// Where the answer goes.
         reply: ReplyTx,
+        /// Parent of the layer spans of this tick (telemetry).
+        span: tracing::Span,
     },
     /// New obstacles and free space on the same lattice, from the next tick on.
     SetWorld {
@@ -141,14 +143,17 @@ impl Discretizing {
                     state,
                     target,
                     reply,
+                    span: parent,
                 } => {
                     let span = tracing::trace_span!(
+                        parent: &parent,
                         "discretizing",
                         session = %self.session,
                         seq,
                         solver = tracing::field::Empty,
                         iterations = tracing::field::Empty,
-                        residual = tracing::field::Empty
+                        residual = tracing::field::Empty,
+                        blob = tracing::field::Empty
                     );
                     let _enter = span.enter();
                     let t0 = Instant::now();
@@ -157,7 +162,13 @@ impl Discretizing {
                             span.record("solver", solve.solver);
                             span.record("iterations", solve.iterations);
                             span.record("residual", solve.residual);
-                            tracing::trace!("relaxed");
+                            span.record("blob", self.flow.start.len());
+                            tracing::trace!(
+                                iterations = solve.iterations,
+                                residual = solve.residual,
+                                blob = self.flow.start.len(),
+                                "relaxed"
+                            );
                             let meta = TickMeta {
                                 seq,
                                 distance: dist(&state, &target),
@@ -166,6 +177,7 @@ impl Discretizing {
                                 timings_ns: [elapsed_ns(t0), 0, 0],
                                 entered: t0,
                                 reply,
+                                span: parent.clone(),
                             };
                             let msg = BlobActivity {
                                 meta,
@@ -179,7 +191,7 @@ impl Discretizing {
                             }
                         }
                         Err(e) => {
-                            tracing::trace!(error = %e, "tick refused");
+                            tracing::trace!(seq, error = %e, "tick refused");
                             let _ = reply.send(Err(e.into()));
                         }
                     }

@@ -59,8 +59,13 @@ impl InterneuronHandle {
             let mut sigma: Vec<f64> = Vec::new();
             let mut generation = 0;
             while let Some(msg) = rx.recv().await {
-                let span =
-                    tracing::trace_span!("interneuron", session = %session, seq = msg.meta.seq);
+                let span = tracing::trace_span!(
+                    parent: &msg.meta.span,
+                    "interneuron",
+                    session = %session,
+                    seq = msg.meta.seq,
+                    units = tracing::field::Empty
+                );
                 let _enter = span.enter();
                 let t0 = Instant::now();
                 if generation != msg.space.generation() || sigma.len() != msg.space.len() {
@@ -83,6 +88,7 @@ impl InterneuronHandle {
                 );
                 let mut meta = msg.meta;
                 meta.timings_ns[1] = elapsed_ns(t0);
+                span.record("units", outputs.units.len());
                 tracing::trace!(units = outputs.units.len(), "flows read");
                 drop(_enter);
                 if next

@@ -63,6 +63,8 @@ pub struct TickMeta {
     pub entered: Instant,
     /// The reply channel.
     pub reply: ReplyTx,
+    /// The tick's span (the `grpc` span of the request): parent of every layer's span.
+    pub span: tracing::Span,
 }
 
 /// The next layer has stopped (the session is closing).

@@ -1,0 +1,254 @@
+//! The HTTP side of telemetry: `--metrics ADDR` (Prometheus text at `/metrics`) and
+//! `--dashboard ADDR` (the live page at `/`, plus the JSON and server-sent-events endpoints it
+//! reads). Both are axum routers on their own listeners, stopped with the server.
+//!
+//! Dashboard endpoints:
+//!
+//! - `GET /` — the page ([`PAGE`], self-contained: no CDN, no external script or font);
+//! - `GET /events?session=ID` — server-sent events, one `snapshot` every 500 ms: the cumulative
+//!   [`Totals`](super::hub::Totals), the open sessions and the chosen session's path and target;
+//! - `GET /api/sessions` — open sessions (JSON);
+//! - `GET /api/field?session=ID` — that session's equilibrium field at its last state and target
+//!   (activity with `null` at inactive neurons = obstacles), box, path and target (JSON);
+//! - `GET /metrics` — also served here when metrics are on.
+
+use crate::service::session::Registry;
+use crate::telemetry::TelemetryConfig;
+use axum::extract::{Query, State};
+use axum::http::{header, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use metrics_exporter_prometheus::PrometheusHandle;
+use serde::Deserialize;
+use serde_json::json;
+use std::convert::Infallible;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_util::sync::CancellationToken;
+
+/// The dashboard page (embedded).
+pub const PAGE: &str = include_str!("dashboard.html");
+
+/// The telemetry listeners of one server, bound before it starts (so that port 0 works and the
+/// addresses are known).
+#[derive(Debug, Default)]
+pub struct HttpListeners {
+    metrics: Option<TcpListener>,
+    dashboard: Option<TcpListener>,
+}
+
+impl HttpListeners {
+    /// Binds what `cfg` asks for (nothing by default).
+    pub async fn bind(cfg: &TelemetryConfig) -> std::io::Result<Self> {
+        let metrics = match cfg.metrics {
+            Some(a) => Some(TcpListener::bind(a).await?),
+            None => None,
+        };
+        let dashboard = match cfg.dashboard {
+            Some(a) => Some(TcpListener::bind(a).await?),
+            None => None,
+        };
+        Ok(HttpListeners { metrics, dashboard })
+    }
+
+    /// The bound metrics address.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics.as_ref().and_then(|l| l.local_addr().ok())
+    }
+
+    /// The bound dashboard address.
+    pub fn dashboard_addr(&self) -> Option<SocketAddr> {
+        self.dashboard.as_ref().and_then(|l| l.local_addr().ok())
+    }
+
+    /// Starts the servers in background tasks; they stop when `token` is cancelled.
+    pub fn spawn(
+        self,
+        registry: Arc<Registry>,
+        token: CancellationToken,
+    ) -> Result<(), String> {
+        let handle = if self.metrics.is_some() || self.dashboard.is_some() {
+            // the dashboard's /metrics works when the recorder can be installed at all
+            match super::metrics::install() {
+                Ok(h) => Some(h),
+                Err(e) if self.metrics.is_some() => return Err(format!("metrics: {e}")),
+                Err(_) => None,
+            }
+        } else {
+            None
+        };
+        if let Some(h) = &handle {
+            let h = h.clone();
+            let token = token.clone();
+            tokio::spawn(async move {
+                let mut every = tokio::time::interval(Duration::from_secs(5));
+                loop {
+                    tokio::select! {
+                        _ = every.tick() => h.run_upkeep(),
+                        _ = token.cancelled() => break,
+                    }
+                }
+            });
+        }
+        let state = DashState {
+            registry,
+            metrics: handle,
+            token: token.clone(),
+        };
+        if let Some(l) = self.metrics {
+            let app = Router::new()
+                .route("/metrics", get(metrics))
+                .route("/", get(|| async { "neuropilot: see /metrics\n" }))
+                .with_state(state.clone());
+            spawn_server("metrics", l, app, token.clone());
+        }
+        if let Some(l) = self.dashboard {
+            let app = Router::new()
+                .route("/", get(|| async { Html(PAGE) }))
+                .route("/events", get(events))
+                .route("/api/sessions", get(sessions))
+                .route("/api/field", get(field))
+                .route("/metrics", get(metrics))
+                .with_state(state);
+            spawn_server("dashboard", l, app, token);
+        }
+        Ok(())
+    }
+}
+
+fn spawn_server(what: &'static str, l: TcpListener, app: Router, token: CancellationToken) {
+    let addr = l.local_addr().ok();
+    tracing::info!(?addr, "{what} listening");
+    tokio::spawn(async move {
+        let r = axum::serve(l, app)
+            .with_graceful_shutdown(token.cancelled_owned())
+            .await;
+        if let Err(e) = r {
+            tracing::warn!(error = %e, "{what} server failed");
+        }
+    });
+}
+
+#[derive(Clone)]
+struct DashState {
+    registry: Arc<Registry>,
+    metrics: Option<PrometheusHandle>,
+    token: CancellationToken,
+}
+
+async fn metrics(State(s): State<DashState>) -> Response {
+    match &s.metrics {
+        Some(h) => (
+            [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+            h.render(),
+        )
+            .into_response(),
+        None => (StatusCode::NOT_FOUND, "metrics are off\n").into_response(),
+    }
+}
+
+#[derive(Deserialize)]
+struct Which {
+    session: Option<String>,
+}
+
+fn session_list(reg: &Registry) -> Vec<serde_json::Value> {
+    reg.list()
+        .iter()
+        .map(|s| {
+            json!({
+                "id": s.id,
+                "dimensions": s.disc.dim(),
+                "neurons": s.disc.len(),
+                "solver": s.solver,
+                "streams": s.streams(),
+            })
+        })
+        .collect()
+}
+
+async fn sessions(State(s): State<DashState>) -> Json<serde_json::Value> {
+    Json(json!({ "sessions": session_list(&s.registry) }))
+}
+
+fn snapshot(s: &DashState, session: Option<&str>) -> serde_json::Value {
+    let hub = &s.registry.hub;
+    let list = session_list(&s.registry);
+    // default: the first session that has ticked
+    let chosen = session
+        .map(str::to_string)
+        .or_else(|| hub.sessions().into_iter().next());
+    let track = chosen.as_deref().and_then(|id| hub.track(id));
+    json!({
+        "totals": hub.totals(),
+        "sessions": list,
+        "session": chosen,
+        "track": track,
+    })
+}
+
+async fn events(
+    State(s): State<DashState>,
+    Query(w): Query<Which>,
+) -> Sse<ReceiverStream<Result<Event, Infallible>>> {
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let token = s.token.clone();
+    tokio::spawn(async move {
+        let mut every = tokio::time::interval(Duration::from_millis(500));
+        loop {
+            tokio::select! {
+                _ = every.tick() => {}
+                _ = token.cancelled() => break,
+            }
+            let data = snapshot(&s, w.session.as_deref()).to_string();
+            let ev = Event::default().event("snapshot").data(data);
+            if tx.send(Ok(ev)).await.is_err() {
+                break; // the page went away
+            }
+        }
+    });
+    Sse::new(ReceiverStream::new(rx)).keep_alive(KeepAlive::default())
+}
+
+async fn field(State(s): State<DashState>, Query(w): Query<Which>) -> Response {
+    let Some(id) = w.session.or_else(|| s.registry.hub.sessions().into_iter().next()) else {
+        return (StatusCode::NOT_FOUND, "no session has ticked yet\n").into_response();
+    };
+    let session = match s.registry.get(&id) {
+        Ok(x) => x,
+        Err(e) => return (StatusCode::NOT_FOUND, format!("{e}\n")).into_response(),
+    };
+    let Some(track) = s.registry.hub.track(&id) else {
+        return (StatusCode::NOT_FOUND, "the session has not ticked yet\n").into_response();
+    };
+    let Some(state) = track.path.back().cloned() else {
+        return (StatusCode::NOT_FOUND, "no state yet\n").into_response();
+    };
+    let target = track.target.clone();
+    let world = session.world();
+    let sess = session.clone();
+    let r = tokio::task::spawn_blocking(move || {
+        crate::service::grpc::compute_field(&sess, &world, &state, &target, 0)
+    })
+    .await;
+    match r {
+        Ok(Ok(f)) => Json(json!({
+            "session": id,
+            "cells": f.cells,
+            "activity": f.activity,
+            "active": f.active,
+            "lower": session.disc.lower(),
+            "upper": session.disc.upper(),
+            "path": track.path,
+            "target": track.target,
+        }))
+        .into_response(),
+        Ok(Err(e)) => (StatusCode::CONFLICT, format!("{e}\n")).into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+    }
+}
