@@ -277,9 +277,11 @@ pub(crate) fn compute_field(
             &world.space,
             &sigma,
             &flow.start,
-            defaults.rectification,
-            defaults.normalise_flows,
-            &guard,
+            &crate::model::interneuron::ReadSettings {
+                rectification: defaults.rectification,
+                normalise: defaults.normalise_flows,
+                guard: &guard,
+            },
         );
         let d = norm(&inter.planned);
         let gain = if d > 0.0 {

@@ -12,6 +12,7 @@
 //!   (activity with `null` at inactive neurons = obstacles), box, path and target (JSON);
 //! - `GET /metrics` — also served here when metrics are on.
 
+use crate::model::grid::Discretization;
 use crate::service::session::Registry;
 use crate::telemetry::TelemetryConfig;
 use axum::extract::{Query, State};
@@ -195,8 +196,8 @@ fn snapshot(s: &DashState, session: Option<&str>) -> serde_json::Value {
 async fn events(
     State(s): State<DashState>,
     Query(w): Query<Which>,
-) -> Sse<ReceiverStream<Result<Event, Infallible>>> {
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
+) -> impl IntoResponse {
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Event, Infallible>>(4);
     let token = s.token.clone();
     tokio::spawn(async move {
         let mut every = tokio::time::interval(Duration::from_millis(500));

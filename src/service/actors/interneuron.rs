@@ -10,7 +10,7 @@ use super::{elapsed_ns, PipelineClosed, TickMeta};
 use crate::model::coding::Blob;
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::Lattice;
-use crate::model::interneuron::{Guard, InterneuronOutputs, Rectification};
+use crate::model::interneuron::{Guard, InterneuronOutputs, ReadSettings, Rectification};
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::mpsc;
@@ -82,9 +82,11 @@ impl InterneuronHandle {
                     &msg.space,
                     &sigma,
                     &msg.blob,
-                    settings.rectification,
-                    settings.normalise,
-                    &msg.guard,
+                    &ReadSettings {
+                        rectification: settings.rectification,
+                        normalise: settings.normalise,
+                        guard: &msg.guard,
+                    },
                 );
                 let mut meta = msg.meta;
                 meta.timings_ns[1] = elapsed_ns(t0);
