@@ -312,6 +312,14 @@ async fn metrics_are_prometheus_text_and_count_the_ticks() {
     server.shutdown().await.unwrap();
 }
 
+async fn run(chrome: &Path, common: &[&str], extra: String, url: &str) -> std::process::Output {
+    let mut cmd = std::process::Command::new(chrome);
+    cmd.args(common).arg(extra).arg(url);
+    tokio::task::spawn_blocking(move || cmd.output().expect("chromium runs"))
+        .await
+        .unwrap()
+}
+
 fn chromium() -> Option<PathBuf> {
     ["/usr/bin/chromium", "/usr/bin/chromium-browser"]
         .iter()
@@ -374,23 +382,11 @@ async fn dashboard_renders_in_headless_chromium() {
         "--hide-scrollbars",
         "--window-size=1100,1000",
         "--run-all-compositor-stages-before-draw",
-        "--virtual-time-budget=4000",
+        "--timeout=10000",
     ];
-    let dom = tokio::process::Command::new(&chrome)
-        .args(common)
-        .arg("--dump-dom")
-        .arg(&url)
-        .output()
-        .await
-        .expect("chromium runs");
+    let dom = run(&chrome, &common, "--dump-dom".into(), &url).await;
     let dom = String::from_utf8_lossy(&dom.stdout).to_string();
-    let shot_out = tokio::process::Command::new(&chrome)
-        .args(common)
-        .arg(format!("--screenshot={}", shot.display()))
-        .arg(&url)
-        .output()
-        .await
-        .expect("chromium runs");
+    let shot_out = run(&chrome, &common, format!("--screenshot={}", shot.display()), &url).await;
     demo.stop().await.unwrap();
     let cell = |id: &str| -> String {
         let key = format!("id=\"{id}\">");

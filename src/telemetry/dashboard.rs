@@ -8,6 +8,8 @@
 //! - `GET /events?session=ID` — server-sent events, one `snapshot` every 500 ms: the cumulative
 //!   [`Totals`](super::hub::Totals), the open sessions and the chosen session's path and target;
 //! - `GET /api/sessions` — open sessions (JSON);
+//! - `GET /api/snapshot?session=ID` — one snapshot, as `/events` sends them (the page reads one
+//!   before its load event, so that a screenshot taken at load shows data);
 //! - `GET /api/field?session=ID` — that session's equilibrium field at its last state and target
 //!   (activity with `null` at inactive neurons = obstacles), box, path and target (JSON);
 //! - `GET /metrics` — also served here when metrics are on.
@@ -113,6 +115,7 @@ impl HttpListeners {
                 .route("/", get(|| async { Html(PAGE) }))
                 .route("/events", get(events))
                 .route("/api/sessions", get(sessions))
+                .route("/api/snapshot", get(snapshot_now))
                 .route("/api/field", get(field))
                 .route("/metrics", get(metrics))
                 .with_state(state);
@@ -191,6 +194,10 @@ fn snapshot(s: &DashState, session: Option<&str>) -> serde_json::Value {
         "session": chosen,
         "track": track,
     })
+}
+
+async fn snapshot_now(State(s): State<DashState>, Query(w): Query<Which>) -> Json<serde_json::Value> {
+    Json(snapshot(&s, w.session.as_deref()))
 }
 
 async fn events(
