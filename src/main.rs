@@ -243,7 +243,12 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Bench {
-            what: BenchCommand::Grpc { cells, ticks, streams },
+            what:
+                BenchCommand::Grpc {
+                    cells,
+                    ticks,
+                    streams,
+                },
         } => {
             let report = tokio::runtime::Runtime::new()
                 .context("starting the async runtime")?

@@ -78,7 +78,11 @@ async fn run_ticks(url: String, ticks: u64) -> String {
     let mut q = vec![0.9, 0.9];
     for seq in 0..ticks {
         tx.send(ControlRequest {
-            session_id: if seq == 0 { info.session_id.clone() } else { String::new() },
+            session_id: if seq == 0 {
+                info.session_id.clone()
+            } else {
+                String::new()
+            },
             seq,
             state: q.clone(),
             target: if seq == 0 { vec![0.1, 0.1] } else { vec![] },
@@ -146,7 +150,10 @@ async fn trace_file_has_every_layer_of_every_tick() {
         if let Ok(v) = serde_json::from_str::<Vec<Value>>(&text) {
             break v;
         }
-        assert!(Instant::now() < deadline, "the trace never became valid JSON");
+        assert!(
+            Instant::now() < deadline,
+            "the trace never became valid JSON"
+        );
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
     let ours: Vec<&Value> = events
@@ -167,7 +174,10 @@ async fn trace_file_has_every_layer_of_every_tick() {
                 .filter(|e| e["ph"] == ph && e["name"] == name)
                 .map(|e| {
                     assert_eq!(e["id"], track, "{name} is on the session's track");
-                    arg(e, "seq").expect("seq").parse().expect("seq is a number")
+                    arg(e, "seq")
+                        .expect("seq")
+                        .parse()
+                        .expect("seq is a number")
                 })
                 .collect();
             assert_eq!(seqs, all, "{name} ({ph}) spans of every tick");
@@ -185,7 +195,9 @@ async fn trace_file_has_every_layer_of_every_tick() {
 }
 
 async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
-    let mut s = tokio::net::TcpStream::connect(addr).await.expect("connects");
+    let mut s = tokio::net::TcpStream::connect(addr)
+        .await
+        .expect("connects");
     let req = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n");
     s.write_all(req.as_bytes()).await.unwrap();
     let mut buf = Vec::new();
@@ -243,7 +255,9 @@ fn parse_prometheus(text: &str) -> BTreeMap<String, f64> {
             "+Inf" => f64::INFINITY,
             "-Inf" => f64::NEG_INFINITY,
             "NaN" => f64::NAN,
-            v => v.parse().unwrap_or_else(|_| panic!("bad value in {line:?}")),
+            v => v
+                .parse()
+                .unwrap_or_else(|_| panic!("bad value in {line:?}")),
         };
         out.insert(series.to_string(), v);
     }
@@ -294,21 +308,38 @@ async fn metrics_are_prometheus_text_and_count_the_ticks() {
             TICKS as f64,
             "{layer} histogram counts the ticks:\n{text}"
         );
-        assert_eq!(get(&after, &inf), get(&after, &count), "{layer}: +Inf bucket = count");
-        assert!(get(&after, &format!("neuropilot_layer_seconds_sum{{layer=\"{layer}\"}}")) > 0.0);
+        assert_eq!(
+            get(&after, &inf),
+            get(&after, &count),
+            "{layer}: +Inf bucket = count"
+        );
+        assert!(
+            get(
+                &after,
+                &format!("neuropilot_layer_seconds_sum{{layer=\"{layer}\"}}")
+            ) > 0.0
+        );
     }
     assert_eq!(
         get(&after, "neuropilot_ticks_total") - get(&before, "neuropilot_ticks_total"),
         TICKS as f64
     );
     assert_eq!(
-        get(&after, "neuropilot_tick_seconds_count") - get(&before, "neuropilot_tick_seconds_count"),
+        get(&after, "neuropilot_tick_seconds_count")
+            - get(&before, "neuropilot_tick_seconds_count"),
         TICKS as f64
     );
     let nf = "neuropilot_errors_total{code=\"NOT_FOUND\"}";
     assert_eq!(get(&after, nf) - get(&before, nf), 1.0, "{text}");
-    assert!(text.contains("neuropilot_solver_iterations_bucket{solver="), "{text}");
-    assert_eq!(get(&after, "neuropilot_active_sessions"), 0.0, "the session was closed");
+    assert!(
+        text.contains("neuropilot_solver_iterations_bucket{solver="),
+        "{text}"
+    );
+    assert_eq!(
+        get(&after, "neuropilot_active_sessions"),
+        0.0,
+        "the session was closed"
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -361,7 +392,14 @@ async fn dashboard_renders_in_headless_chromium() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     assert_eq!(field["cells"], serde_json::json!([24, 24]));
-    assert!(field["active"].as_array().unwrap().iter().any(|a| a == false), "obstacles");
+    assert!(
+        field["active"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|a| a == false),
+        "obstacles"
+    );
     assert!(!field["path"].as_array().unwrap().is_empty());
 
     let Some(chrome) = chromium() else {
@@ -386,11 +424,20 @@ async fn dashboard_renders_in_headless_chromium() {
     ];
     let dom = run(&chrome, &common, "--dump-dom".into(), &url).await;
     let dom = String::from_utf8_lossy(&dom.stdout).to_string();
-    let shot_out = run(&chrome, &common, format!("--screenshot={}", shot.display()), &url).await;
+    let shot_out = run(
+        &chrome,
+        &common,
+        format!("--screenshot={}", shot.display()),
+        &url,
+    )
+    .await;
     demo.stop().await.unwrap();
     let cell = |id: &str| -> String {
         let key = format!("id=\"{id}\">");
-        let at = dom.find(&key).unwrap_or_else(|| panic!("{id} in the DOM:\n{dom}")) + key.len();
+        let at = dom
+            .find(&key)
+            .unwrap_or_else(|| panic!("{id} in the DOM:\n{dom}"))
+            + key.len();
         dom[at..].split('<').next().unwrap().to_string()
     };
     for layer in ["discretizing", "interneuron", "control"] {

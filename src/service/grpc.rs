@@ -167,7 +167,9 @@ impl ControllerService {
                 seq = step,
                 rpc = "Drive"
             );
-            let tick = session.tick(step, q.clone(), target.clone()).instrument(span);
+            let tick = session
+                .tick(step, q.clone(), target.clone())
+                .instrument(span);
             let reply = tokio::select! {
                 r = tick => r?,
                 _ = tx.closed() => return Ok(()),

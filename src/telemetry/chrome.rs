@@ -54,7 +54,10 @@ pub fn layer(
         .include_args(true)
         .category_fn(Box::new(category::<Registry>))
         .build();
-    Ok((layer.with_filter(filter).boxed(), ChromeGuard { inner: guard }))
+    Ok((
+        layer.with_filter(filter).boxed(),
+        ChromeGuard { inner: guard },
+    ))
 }
 
 /// One category for every slice, so that Perfetto keeps a session's slices on one track.

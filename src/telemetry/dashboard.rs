@@ -70,11 +70,7 @@ impl HttpListeners {
     }
 
     /// Starts the servers in background tasks; they stop when `token` is cancelled.
-    pub fn spawn(
-        self,
-        registry: Arc<Registry>,
-        token: CancellationToken,
-    ) -> Result<(), String> {
+    pub fn spawn(self, registry: Arc<Registry>, token: CancellationToken) -> Result<(), String> {
         let handle = if self.metrics.is_some() || self.dashboard.is_some() {
             // the dashboard's /metrics works when the recorder can be installed at all
             match super::metrics::install() {
@@ -148,7 +144,10 @@ struct DashState {
 async fn metrics(State(s): State<DashState>) -> Response {
     match &s.metrics {
         Some(h) => (
-            [(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")],
+            [(
+                header::CONTENT_TYPE,
+                "text/plain; version=0.0.4; charset=utf-8",
+            )],
             h.render(),
         )
             .into_response(),
@@ -196,14 +195,14 @@ fn snapshot(s: &DashState, session: Option<&str>) -> serde_json::Value {
     })
 }
 
-async fn snapshot_now(State(s): State<DashState>, Query(w): Query<Which>) -> Json<serde_json::Value> {
+async fn snapshot_now(
+    State(s): State<DashState>,
+    Query(w): Query<Which>,
+) -> Json<serde_json::Value> {
     Json(snapshot(&s, w.session.as_deref()))
 }
 
-async fn events(
-    State(s): State<DashState>,
-    Query(w): Query<Which>,
-) -> impl IntoResponse {
+async fn events(State(s): State<DashState>, Query(w): Query<Which>) -> impl IntoResponse {
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Event, Infallible>>(4);
     let token = s.token.clone();
     tokio::spawn(async move {
@@ -224,7 +223,10 @@ async fn events(
 }
 
 async fn field(State(s): State<DashState>, Query(w): Query<Which>) -> Response {
-    let Some(id) = w.session.or_else(|| s.registry.hub.sessions().into_iter().next()) else {
+    let Some(id) = w
+        .session
+        .or_else(|| s.registry.hub.sessions().into_iter().next())
+    else {
         return (StatusCode::NOT_FOUND, "no session has ticked yet\n").into_response();
     };
     let session = match s.registry.get(&id) {

@@ -105,7 +105,12 @@ pub async fn run(
     demo.stop().await
 }
 
-async fn drive(url: String, cells: u32, pace: Duration, stop: CancellationToken) -> Result<(), String> {
+async fn drive(
+    url: String,
+    cells: u32,
+    pace: Duration,
+    stop: CancellationToken,
+) -> Result<(), String> {
     let mut client = ControllerClient::connect(url)
         .await
         .map_err(|e| e.to_string())?;
@@ -149,7 +154,11 @@ async fn drive(url: String, cells: u32, pace: Duration, stop: CancellationToken)
         let target = corners[(leg + 1) % 2].to_vec();
         let sent = tx
             .send(proto::ControlRequest {
-                session_id: if seq == 0 { info.session_id.clone() } else { String::new() },
+                session_id: if seq == 0 {
+                    info.session_id.clone()
+                } else {
+                    String::new()
+                },
                 seq,
                 state: q.clone(),
                 target: if new_target { target.clone() } else { vec![] },

@@ -133,7 +133,11 @@ impl Hub {
     /// Forgets a closed session.
     pub fn remove(&self, session: &str) {
         if self.enabled {
-            self.state.lock().expect("hub lock").sessions.remove(session);
+            self.state
+                .lock()
+                .expect("hub lock")
+                .sessions
+                .remove(session);
         }
     }
 

@@ -89,7 +89,12 @@ fn describe() {
 }
 
 /// Records one answered tick.
-pub fn record_tick(timings_ns: &[u64; 3], pipeline_ns: u64, solver: &'static str, iterations: usize) {
+pub fn record_tick(
+    timings_ns: &[u64; 3],
+    pipeline_ns: u64,
+    solver: &'static str,
+    iterations: usize,
+) {
     if !enabled() {
         return;
     }

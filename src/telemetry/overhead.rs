@@ -77,12 +77,22 @@ fn median(mut v: Vec<f64>) -> f64 {
 /// Runs `rounds` × (none, exporters_off, trace_file) closed loops of `ticks` ticks on a
 /// `cells`² world, writing the trace to `trace_file`. Installs the global subscriber, so call it
 /// once per process.
-pub async fn run(cells: u32, ticks: usize, rounds: usize, trace_file: &Path) -> Result<Value, String> {
+pub async fn run(
+    cells: u32,
+    ticks: usize,
+    rounds: usize,
+    trace_file: &Path,
+) -> Result<Value, String> {
     let (chrome, guard) = tracing_chrome::ChromeLayerBuilder::new()
-        .writer(std::fs::File::create(trace_file).map_err(|e| format!("{}: {e}", trace_file.display()))?)
+        .writer(
+            std::fs::File::create(trace_file)
+                .map_err(|e| format!("{}: {e}", trace_file.display()))?,
+        )
         .trace_style(tracing_chrome::TraceStyle::Async)
         .include_args(true)
-        .category_fn(Box::new(super::chrome::category::<tracing_subscriber::Registry>))
+        .category_fn(Box::new(
+            super::chrome::category::<tracing_subscriber::Registry>,
+        ))
         .build();
     let logs = tracing_subscriber::fmt::layer()
         .with_writer(std::io::stderr)
@@ -99,7 +109,11 @@ pub async fn run(cells: u32, ticks: usize, rounds: usize, trace_file: &Path) -> 
         .with(logs)
         .try_init()
         .map_err(|e| e.to_string())?;
-    let phases = [("none", false, false), ("exporters_off", true, false), ("trace_file", true, true)];
+    let phases = [
+        ("none", false, false),
+        ("exporters_off", true, false),
+        ("trace_file", true, true),
+    ];
     let mut mean = vec![Vec::new(); 3];
     let mut p50 = vec![Vec::new(); 3];
     let mut compute = vec![Vec::new(); 3];
