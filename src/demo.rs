@@ -42,6 +42,10 @@ pub struct DemoArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Instead, serve the live dashboard at http://ADDR/ and drive the plant through the
+    /// in-process service until Ctrl-C (the same as `neuropilot watch --dashboard ADDR`).
+    #[arg(long, value_name = "ADDR")]
+    pub dashboard: Option<std::net::SocketAddr>,
 }
 
 /// Start, target and obstacle of the demo.

@@ -30,6 +30,7 @@
 //!   directory of named weights shared between sessions.
 //! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
 //! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`).
+//! - [`telemetry`]: spans, trace file, Prometheus metrics, live dashboard.
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
@@ -44,4 +45,5 @@ pub mod reproduce;
 pub mod scenarios;
 pub mod service;
 pub mod shm;
+pub mod telemetry;
 pub mod weights;
