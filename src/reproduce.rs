@@ -190,18 +190,6 @@ fn controller(
     Controller::new(Arc::new(lattice.clone()), obs, commands, config)
 }
 
-/// The controller settings of the completeness trial: the paper's dipole field with each blob
-/// neuron's interneuron outputs normalised (the paper's footnote to Eq. 15). Measured on the 20
-/// trials of the full run: without normalisation the prewired plant stalls once (19/20) in a
-/// corridor one neuron wide along the box's border, with it all 20 are reached.
-pub fn completeness_config() -> ControllerConfig {
-    ControllerConfig {
-        relax: relax_opts(),
-        normalise_flows: true,
-        ..ControllerConfig::default()
-    }
-}
-
 /// Angle in degrees between two 2-vectors (0 when either is zero).
 fn angle(a: &[f64], b: &[f64]) -> f64 {
     let (na, nb) = (
@@ -725,20 +713,9 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
 
     // --- completeness on random obstacle maps ---------------------------------------------------
     bar.set_message("completeness");
-    let (comp_pre, comp_paths) = completeness(
-        &lattice,
-        cfg,
-        nonlinear.as_ref(),
-        &prewired_non,
-        &completeness_config(),
-    )?;
-    let (comp_learned, learned_paths) = completeness(
-        &lattice,
-        cfg,
-        nonlinear.as_ref(),
-        &nonlinear_learned,
-        &completeness_config(),
-    )?;
+    let (comp_pre, comp_paths) = completeness(&lattice, cfg, nonlinear.as_ref(), &prewired_non)?;
+    let (comp_learned, learned_paths) =
+        completeness(&lattice, cfg, nonlinear.as_ref(), &nonlinear_learned)?;
     for (file, what, paths) in [
         ("completeness.png", "prewired", comp_paths),
         ("completeness_learned.png", "learned", learned_paths),
@@ -851,14 +828,12 @@ fn failures_first(panels: Vec<Panel>, k: usize) -> Vec<Panel> {
     bad
 }
 
-/// Random box maps on which start and target are connected; drives each with a controller of
-/// `config` and counts. Returns the JSON summary and one picture panel per trial.
-pub fn completeness(
+/// Random box maps on which start and target are connected; drives each and counts.
+fn completeness(
     lattice: &Lattice,
     cfg: &ReproduceConfig,
     plant: &dyn Plant,
     commands: &Arc<dyn CommandConnections>,
-    config: &ControllerConfig,
 ) -> Result<(Value, Vec<Panel>), ModelError> {
     let mut rng = Rng::new(cfg.seed ^ 0xC0_FFEE);
     let (mut reached, mut collisions, mut trials) = (0, 0, 0);
@@ -877,15 +852,7 @@ pub fn completeness(
                 }
             })
             .collect();
-        let mut ctl = {
-            let obs = Obstacles::new(lattice.lower(), lattice.upper(), obstacles.clone())?;
-            Controller::new(
-                Arc::new(lattice.clone()),
-                obs,
-                commands.clone(),
-                config.clone(),
-            )?
-        };
+        let mut ctl = controller(lattice, obstacles.clone(), commands.clone())?;
         let free = |rng: &mut Rng, ctl: &Controller| loop {
             let q = [rng.range(0.03, 0.97), rng.range(0.03, 0.97)];
             let slot = ctl.free_space().slot(lattice.nearest(&q));
