@@ -215,7 +215,7 @@ impl Discretizing {
                         }
                         Err(e) => {
                             tracing::trace!(seq, error = %e, "tick refused");
-                            let _ = reply.send(Err(e.into()));
+                            let _ = reply.send(Err(e));
                         }
                     }
                 }
