@@ -205,14 +205,9 @@ impl Learner {
                 }
             }
             Rule::Regression => {
-                let top = inter
-                    .units
-                    .iter()
-                    .map(|x| x.weight * x.flow.max(0.0))
-                    .fold(0.0, f64::max);
-                if top <= 0.0 {
+                let Some(top) = top_gate(inter) else {
                     return;
-                }
+                };
                 let len = Self::moment_len(n, m);
                 for unit in &inter.units {
                     let a = unit.weight * unit.flow.max(0.0) / top;
@@ -242,14 +237,9 @@ impl Learner {
                 }
             }
             Rule::Gated => {
-                let top = inter
-                    .units
-                    .iter()
-                    .map(|x| x.weight * x.flow.max(0.0))
-                    .fold(0.0, f64::max);
-                if top <= 0.0 {
+                let Some(top) = top_gate(inter) else {
                     return;
-                }
+                };
                 for unit in &inter.units {
                     let a = unit.weight * unit.flow.max(0.0) / top;
                     if a <= 0.0 {
@@ -313,6 +303,17 @@ impl Learner {
         }
         t
     }
+}
+
+/// The largest rectified interneuron output `(s_i/s)·max(I_ij, 0)` of a sample, which normalises
+/// the gates; `None` when no interneuron carries flow.
+fn top_gate(inter: &InterneuronOutputs) -> Option<f64> {
+    let top = inter
+        .units
+        .iter()
+        .map(|x| x.weight * x.flow.max(0.0))
+        .fold(0.0, f64::max);
+    (top > 0.0).then_some(top)
 }
 
 impl Learner {
