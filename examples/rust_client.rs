@@ -95,6 +95,7 @@ async fn main() -> anyhow::Result<()> {
     for seq in 0..5000u64 {
         let first = seq == 0;
         tx.send(proto::ControlRequest {
+            time: None,
             session_id: if first {
                 info.session_id.clone()
             } else {

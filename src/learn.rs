@@ -688,12 +688,42 @@ pub fn babble_reporting(
     truth: Option<&Truth>,
     on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
 ) -> Result<bool, ModelError> {
+    babble_reporting_from::<ModelError>(
+        babbler,
+        learner,
+        samples,
+        report_every,
+        cfg,
+        rng,
+        truth,
+        None,
+        on_progress,
+    )
+}
+
+/// [`babble_reporting`] with the movements drawn from `source` (a real plant) instead of the
+/// babbler's model plant when it is given.
+#[allow(clippy::too_many_arguments)]
+pub fn babble_reporting_from<E: From<ModelError>>(
+    babbler: &mut Babbler<'_>,
+    learner: &mut Learner,
+    samples: usize,
+    report_every: usize,
+    cfg: &LearnConfig,
+    rng: &mut Rng,
+    truth: Option<&Truth>,
+    mut source: Option<&mut dyn FnMut(&mut Rng) -> Result<Movement, E>>,
+    on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
+) -> Result<bool, E> {
     let chunk = report_every.max(1);
     let (mut done, mut seconds) = (0usize, 0.0);
     while done < samples {
         let n = chunk.min(samples - done);
         let t0 = Instant::now();
-        babbler.babble(learner, n, cfg, rng, &mut |_| {})?;
+        match source.as_mut() {
+            Some(src) => babbler.babble_from(learner, n, rng, &mut **src)?,
+            None => babbler.babble(learner, n, cfg, rng, &mut |_| {})?,
+        }
         seconds += t0.elapsed().as_secs_f64();
         done += n;
         let (command_error, speed_field_deg) = match truth {

@@ -79,6 +79,10 @@ enum Command {
         /// TOML file with limits and defaults (see `neuropilot::service::config`).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Serve the `*.safetensors` weights files of this directory by name (the file stem) for
+        /// `ControllerSpec.weights` of LEARNED sessions; `Learn` with `save_as` saves here.
+        #[arg(long)]
+        weights: Option<PathBuf>,
         #[command(flatten)]
         telemetry: TelemetryArgs,
     },
@@ -371,8 +375,16 @@ fn main() -> Result<()> {
         Command::Serve {
             listen,
             config,
+            weights,
             telemetry,
         } => {
+            let store: std::sync::Arc<dyn neuropilot::service::WeightsStore> = match &weights {
+                Some(dir) => std::sync::Arc::new(
+                    neuropilot::weights::WeightsDir::open(dir)
+                        .with_context(|| format!("opening --weights {}", dir.display()))?,
+                ),
+                None => std::sync::Arc::new(neuropilot::service::NoWeights),
+            };
             let mut config = match &config {
                 Some(path) => neuropilot::service::ServiceConfig::from_file(path)
                     .map_err(|e| anyhow::anyhow!(e))
@@ -388,7 +400,7 @@ fn main() -> Result<()> {
                     let listener = tokio::net::TcpListener::bind(listen)
                         .await
                         .with_context(|| format!("listening on {listen}"))?;
-                    neuropilot::service::serve(listener, config, shutdown_signal())
+                    neuropilot::service::serve_with(listener, config, store, shutdown_signal())
                         .await
                         .context("serving")
                 })

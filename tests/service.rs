@@ -121,6 +121,7 @@ impl Stream {
 
 fn req(id: &str, seq: u64, state: &[f64], target: &[f64]) -> ControlRequest {
     ControlRequest {
+        time: None,
         session_id: id.into(),
         seq,
         state: state.to_vec(),
@@ -289,6 +290,7 @@ async fn every_rpc_and_the_paper_closed_loop() {
             target: vec![0.1, 0.1],
             dt: 0.0,
             max_steps: 0,
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -630,6 +632,7 @@ async fn every_error_code() {
         target: vec![0.1, 0.1],
         dt,
         max_steps,
+        ..Default::default()
     };
     let drive_code = |r: Result<
         tonic::Response<tonic::Streaming<proto::DriveStep>>,
@@ -891,6 +894,7 @@ async fn disconnect_close_and_shutdown_while_streaming() {
             target: vec![0.1, 0.1],
             dt: 0.0,
             max_steps: 0,
+            ..Default::default()
         })
         .await
         .unwrap()
@@ -1026,6 +1030,7 @@ async fn target_field_mode_matches_the_library() {
             target: vec![0.1, 0.1],
             dt: 0.0,
             max_steps: 0,
+            ..Default::default()
         })
         .await
         .unwrap()

@@ -78,6 +78,7 @@ async fn run_ticks(url: String, ticks: u64) -> String {
     let mut q = vec![0.9, 0.9];
     for seq in 0..ticks {
         tx.send(ControlRequest {
+            time: None,
             session_id: if seq == 0 {
                 info.session_id.clone()
             } else {

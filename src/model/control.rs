@@ -46,6 +46,12 @@ pub trait CommandConnections: Send + Sync {
         };
         self.accumulate(disc, from, &[unit], out);
     }
+
+    /// For a table of connections: how many connection ids it holds (so that a replacement can
+    /// be checked against a lattice); `None` for connections computed on demand.
+    fn table_ids(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// The control layer's output for one tick.
@@ -195,6 +201,10 @@ impl CommandTable {
 impl CommandConnections for CommandTable {
     fn controls(&self) -> usize {
         self.controls
+    }
+
+    fn table_ids(&self) -> Option<usize> {
+        Some(self.ids())
     }
 
     fn accumulate(

@@ -305,6 +305,28 @@ impl Learner {
     }
 }
 
+impl Learner {
+    /// The learned connections where the learner has seen at least `min_mass` of gated activity,
+    /// `base` elsewhere: online adaptation refines a controller's commands where the plant went
+    /// and leaves the rest as they were (a fresh learner alone would zero every connection it has
+    /// not seen yet).
+    pub fn commands_over(
+        &self,
+        disc: &dyn Discretization,
+        base: &dyn CommandConnections,
+        min_mass: f64,
+    ) -> CommandTable {
+        let learned = self.commands(disc);
+        let mut t = CommandTable::materialize(disc, base);
+        for (id, &mass) in self.mass.iter().enumerate() {
+            if mass >= min_mass {
+                t.get_mut(id).copy_from_slice(learned.get(id));
+            }
+        }
+        t
+    }
+}
+
 /// The largest rectified interneuron output `(s_i/s)·max(I_ij, 0)` of a sample, which normalises
 /// the gates; `None` when no interneuron carries flow.
 fn top_gate(inter: &InterneuronOutputs) -> Option<f64> {
@@ -533,6 +555,38 @@ impl Babbler<'_> {
             .collect();
         learner.observe(inter, &mv.control, &velocity);
         Ok(true)
+    }
+
+    /// Learns from `samples` usable movements drawn from `source` (e.g. a real plant process);
+    /// fails when more than `10 · samples + 1000` movements in a row could not be used.
+    pub fn babble_from<E: From<ModelError>>(
+        &mut self,
+        learner: &mut Learner,
+        samples: usize,
+        rng: &mut Rng,
+        source: &mut dyn FnMut(&mut Rng) -> Result<Movement, E>,
+    ) -> Result<(), E> {
+        let mut flow = ExternalFlow::default();
+        let mut sigma = Vec::new();
+        let mut inter = InterneuronOutputs::default();
+        let (mut done, mut unused) = (0, 0);
+        while done < samples {
+            let mv = source(rng)?;
+            if self.learn_from(learner, &mv, &mut flow, &mut sigma, &mut inter)? {
+                done += 1;
+                unused = 0;
+            } else {
+                unused += 1;
+                if unused > 10 * samples + 1000 {
+                    return Err(ModelError::invalid(
+                        "babbling",
+                        format!("{unused} movements in a row could not be learned from"),
+                    )
+                    .into());
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Babbles `samples` times against the model plant, calling `progress(done)` every so often.

@@ -117,6 +117,7 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
     for seq in 0..ticks as u64 {
         let t0 = Instant::now();
         tx.send(proto::ControlRequest {
+            time: None,
             session_id: if seq == 0 {
                 info.session_id.clone()
             } else {

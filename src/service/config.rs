@@ -19,6 +19,9 @@
 //! [runtime]
 //! channel_capacity = 8
 //! idle_timeout_secs = 600
+//! shm_fault_timeout_ms = 500       # shared-memory plant silent this long: UNAVAILABLE
+//! shm_liveness_ms = 50             # dead-process check interval
+//! shm_attach_timeout_ms = 3000
 //!
 //! [telemetry]                      # all off by default; see `crate::telemetry`
 //! log_format = "text"              # or "json"
@@ -98,6 +101,14 @@ pub struct Runtime {
     pub channel_capacity: usize,
     /// Sessions with no stream and no request for this long are closed (0 = never).
     pub idle_timeout_secs: u64,
+    /// A shared-memory plant that publishes nothing (not even a heartbeat) for this long ends its
+    /// stream with UNAVAILABLE.
+    pub shm_fault_timeout_ms: u64,
+    /// After this long without a state the bridge asks iceoryx2 whether the plant's process is
+    /// alive (a killed plant is noticed within about this interval).
+    pub shm_liveness_ms: u64,
+    /// How long attaching waits for a plant's first state.
+    pub shm_attach_timeout_ms: u64,
 }
 
 impl Default for Runtime {
@@ -105,6 +116,21 @@ impl Default for Runtime {
         Runtime {
             channel_capacity: 8,
             idle_timeout_secs: 600,
+            shm_fault_timeout_ms: 500,
+            shm_liveness_ms: 50,
+            shm_attach_timeout_ms: 3000,
+        }
+    }
+}
+
+impl Runtime {
+    /// The bridge settings for shared-memory plants.
+    pub fn bridge(&self) -> crate::shm::BridgeConfig {
+        crate::shm::BridgeConfig {
+            fault_timeout: std::time::Duration::from_millis(self.shm_fault_timeout_ms),
+            liveness_interval: std::time::Duration::from_millis(self.shm_liveness_ms),
+            attach_timeout: std::time::Duration::from_millis(self.shm_attach_timeout_ms),
+            channel_capacity: 64,
         }
     }
 }
@@ -141,6 +167,10 @@ impl ServiceConfig {
     pub fn validate(&self) -> Result<(), String> {
         if self.runtime.channel_capacity == 0 {
             return Err("runtime.channel_capacity must be at least 1".into());
+        }
+        let r = &self.runtime;
+        if r.shm_liveness_ms == 0 || r.shm_fault_timeout_ms < r.shm_liveness_ms {
+            return Err("runtime: need 0 < shm_liveness_ms <= shm_fault_timeout_ms".into());
         }
         if !(self.defaults.relax_tolerance.is_finite() && self.defaults.relax_tolerance > 0.0) {
             return Err("defaults.relax_tolerance must be a positive number".into());

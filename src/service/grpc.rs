@@ -13,6 +13,7 @@ use crate::model::error::check_vector;
 use crate::model::field::{equilibrium, full_field, ExternalFlow};
 use crate::model::grid::Discretization;
 use crate::model::interneuron::{Guard, InterneuronOutputs};
+use crate::model::learning::command_error;
 use crate::model::plant::rk4_step;
 use crate::model::relax::solver_by_name;
 use std::sync::Arc;
@@ -109,6 +110,8 @@ impl ControllerService {
         let _guard: StreamGuard =
             session.start_stream(self.registry.config.limits.max_streams_per_session)?;
         let mut target = Vec::new();
+        // (state, control, time) of the previous timed request: with the next one, a movement
+        let mut prev: Option<(Vec<f64>, Vec<f64>, f64)> = None;
         tracing::info!(session = %session.id, "control stream started");
         loop {
             if !msg.session_id.is_empty() && msg.session_id != session.id {
@@ -127,14 +130,23 @@ impl ControllerService {
                 seq = msg.seq,
                 rpc = "StreamControl"
             );
+            let state = std::mem::take(&mut msg.state);
+            if let (Some((before, control, t0)), Some(t1)) = (&prev, msg.time) {
+                session.observe_movement(before, control, &state, t1 - t0);
+            }
+            let keep = (session.adapts() && msg.time.is_some()).then(|| state.clone());
             let tick = session
-                .tick(msg.seq, std::mem::take(&mut msg.state), target.clone())
+                .tick(msg.seq, state, target.clone())
                 .instrument(span);
             let reply = tokio::select! {
                 r = tick => r?,
                 _ = tx.closed() => return Ok(()),
             };
             session.touch();
+            prev = match (keep, msg.time) {
+                (Some(q), Some(t)) => Some((q, reply.control.clone(), t)),
+                _ => None,
+            };
             if !send_or_cancel(tx, reply_to_proto(reply), &session).await? {
                 return Ok(()); // the client went away
             }
@@ -206,6 +218,7 @@ impl ControllerService {
                 return Ok(());
             }
             rk4_step(session.plant.as_ref(), &q, &control, dt, &mut next);
+            session.observe_movement(&q, &control, &next, dt);
             t += dt;
             let world = session.world();
             if disc.check_point("state", &next).is_err()
@@ -228,6 +241,60 @@ impl ControllerService {
             "{max_steps} steps were not enough; {:.4} from the target",
             dist(&q, &target)
         )))
+    }
+}
+
+impl ControllerService {
+    fn max_steps(&self, asked: u32) -> Result<u32, ServiceError> {
+        let max_steps = if asked == 0 {
+            self.registry.config.defaults.drive_max_steps
+        } else {
+            asked
+        };
+        let limit = self.registry.config.limits.max_drive_steps;
+        if max_steps > limit {
+            return Err(ServiceError::Limit(format!(
+                "max_steps = {max_steps} is above this server's limit of {limit}"
+            )));
+        }
+        Ok(max_steps)
+    }
+
+    async fn drive_shm(
+        &self,
+        session: Arc<Session>,
+        req: proto::DriveRequest,
+    ) -> Reply<ReceiverStream<Result<proto::DriveStep, Status>>> {
+        let n = session.disc.dim();
+        check_vector("target", &req.target, n).map_err(ServiceError::from)?;
+        session
+            .world()
+            .check_point(&session.disc, "target", &req.target)
+            .map_err(ServiceError::from)?;
+        crate::shm::wire::validate_name(&req.shm_plant).map_err(ServiceError::from)?;
+        let max_steps = self.max_steps(req.max_steps)?;
+        let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let _guard = guard;
+            tracing::info!(session = %session.id, plant = %req.shm_plant, max_steps, "shared-memory drive started");
+            let r = super::bridge::drive_shm(
+                session,
+                req.shm_plant,
+                req.target,
+                max_steps,
+                this.registry.config.defaults.stall_window,
+                this.registry.config.runtime.bridge(),
+                &tx,
+            )
+            .await;
+            if let Err(e) = r {
+                tracing::info!(error = %e, "shared-memory drive ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
     }
 }
 
@@ -337,7 +404,20 @@ impl Controller for ControllerService {
 
     async fn get_session(&self, request: Request<proto::SessionRef>) -> Reply<proto::SessionInfo> {
         let s = self.registry.get(&request.into_inner().session_id)?;
-        Ok(Response::new(s.info()))
+        let mut info = s.info();
+        let err = tokio::task::spawn_blocking(move || {
+            let w = s.world();
+            command_error(
+                s.disc.as_ref(),
+                &w.space,
+                s.plant.as_ref(),
+                s.commands.current().as_ref(),
+            )
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(format!("measuring the commands: {e}")))?;
+        info.command_error = Some(err.mean);
+        Ok(Response::new(info))
     }
 
     async fn list_sessions(
@@ -420,6 +500,9 @@ impl Controller for ControllerService {
         let session = self.registry.get(&req.session_id)?;
         let limits = &self.registry.config.limits;
         let n = session.disc.dim();
+        if !req.shm_plant.is_empty() {
+            return self.drive_shm(session, req).await;
+        }
         check_vector("start", &req.start, n).map_err(ServiceError::from)?;
         check_vector("target", &req.target, n).map_err(ServiceError::from)?;
         session
@@ -459,6 +542,33 @@ impl Controller for ControllerService {
             tracing::info!(session = %session.id, max_steps, "drive started");
             if let Err(e) = this.run_drive(session, req, max_steps, &tx).await {
                 tracing::debug!(error = %e, "drive ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    type LearnStream = ReceiverStream<Result<proto::LearnProgress, Status>>;
+
+    async fn learn(&self, request: Request<proto::LearnRequest>) -> Reply<Self::LearnStream> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let plan = super::learning::plan(&req)?;
+        if plan.save_as.is_some() && !self.registry.weights.can_publish() {
+            return Err(ServiceError::NoWeights(
+                "save_as needs a weights directory: start the server with `neuropilot serve --weights DIR`"
+                    .into(),
+            )
+            .into());
+        }
+        let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let _guard = guard;
+            let r = super::learning::run(this.registry.clone(), session, plan, &tx).await;
+            if let Err(e) = r {
+                tracing::info!(error = %e, "learning ended with an error");
                 let _ = tx.send(Err(this.finish(e))).await;
             }
         });

@@ -2,12 +2,17 @@
 //! control vectors.
 //!
 //! - [`proto`]: the generated `neuropilot.v1` messages, client and server;
-//! - [`actors`]: per session, the **discretizing**, **interneuron** and **control** layer actors;
+//! - [`actors`]: per session, the **discretizing**, **interneuron** and **control** layer actors
+//!   (and the **adaptation** learner beside them when a session adapts online);
+//! - [`bridge`]: `Drive` with `shm_plant`: the session attached to a plant process over shared
+//!   memory, the loop closed on the bridge's thread, gRPC watching;
+//! - [`learning`]: the `Learn` RPC (babbling against the model or a plant process);
 //! - [`session`]: sessions and the registry (a `DashMap`), limits and memory accounting;
 //! - [`grpc`]: the `Controller` service;
 //! - [`status`]: the one place where errors become gRPC status codes;
 //! - [`config`]: limits and defaults (TOML);
-//! - [`weights`]: learned weights for LEARNED sessions;
+//! - [`weights`]: learned weights for LEARNED sessions (a `--weights DIR` store), and each
+//!   session's replaceable command connections;
 //! - [`bench`](mod@bench): the closed loop over gRPC against direct library calls.
 //!
 //! [`serve`] runs the server until its shutdown future resolves; then every stream ends with
@@ -15,8 +20,10 @@
 
 pub mod actors;
 pub mod bench;
+pub mod bridge;
 pub mod config;
 pub mod grpc;
+pub mod learning;
 pub mod session;
 pub mod spec;
 pub mod status;

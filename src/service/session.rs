@@ -6,6 +6,7 @@
 //! cancels the session's token, so its streams end and drop their handles, and the actors stop
 //! once the last handle is gone.
 
+use super::actors::adaptation::{AdaptationHandle, AdaptationInit, Observed};
 use super::actors::control::{ControlHandle, ControlInit};
 use super::actors::discretizing::{DiscretizingHandle, DiscretizingInit, DiscretizingMsg};
 use super::actors::interneuron::{InterneuronHandle, InterneuronSettings};
@@ -14,7 +15,7 @@ use super::config::ServiceConfig;
 use super::proto;
 use super::spec;
 use super::status::ServiceError;
-use super::weights::WeightsStore;
+use super::weights::{CommandCell, WeightsStore};
 use crate::model::closed_loop::{ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
@@ -131,6 +132,9 @@ pub struct Session {
     pub relax: RelaxOptions,
     /// Which equilibrium the control follows.
     pub field: FieldMode,
+    /// The command connections in use (read by the control layer every tick).
+    pub commands: Arc<CommandCell>,
+    adapter: Option<AdaptationHandle>,
     world: RwLock<World>,
     pipeline: DiscretizingHandle,
     /// Cancelled when the session closes (a child of the server's token).
@@ -222,7 +226,51 @@ impl Session {
                 FieldMode::Dipole => "dipole".into(),
                 FieldMode::Target => "target".into(),
             },
+            commands: {
+                let (src, _) = self.commands.describe();
+                if self.adapter.is_some() && !src.ends_with("+adapting") {
+                    format!("{src}+adapting")
+                } else {
+                    src
+                }
+            },
+            commands_version: self.commands.describe().1,
+            adapted_movements: self
+                .adapter
+                .as_ref()
+                .map_or(0, |a| a.stats().learned.load(Ordering::Relaxed)),
+            command_error: None,
         }
+    }
+
+    /// Hands a movement observed while controlling to online adaptation (when the session
+    /// adapts); never blocks. Movements that leave free space are not learned from.
+    pub fn observe_movement(&self, before: &[f64], control: &[f64], after: &[f64], dt: f64) {
+        let Some(a) = &self.adapter else { return };
+        if !(dt > 0.0 && dt.is_finite()) || control.len() != self.plant.controls() {
+            return;
+        }
+        let w = self.world();
+        if w.check_point(&self.disc, "after", after).is_err()
+            || w.check_point(&self.disc, "before", before).is_err()
+        {
+            return;
+        }
+        a.offer(Observed {
+            movement: crate::model::learning::Movement {
+                before: before.to_vec(),
+                control: control.to_vec(),
+                after: after.to_vec(),
+                dt,
+            },
+            space: w.space,
+            obstacles: w.obstacles,
+        });
+    }
+
+    /// True when the session adapts its commands online.
+    pub fn adapts(&self) -> bool {
+        self.adapter.is_some()
     }
 
     /// One tick through the three layers. Ends with [`ServiceError::SessionClosed`] when the
@@ -420,10 +468,31 @@ impl Registry {
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
         let cap = self.config.runtime.channel_capacity;
+        let commands = Arc::new(CommandCell::new(
+            settings.commands,
+            settings.source,
+            settings.follow,
+            disc.connection_ids(),
+            plant.controls(),
+        ));
+        let adapter = match settings.adapt {
+            Some(a) => Some(AdaptationHandle::spawn(AdaptationInit {
+                session: id.clone(),
+                disc: disc.clone(),
+                coder,
+                plant: plant.clone(),
+                solver: settings.solver.clone(),
+                relax: settings.relax,
+                settings: a,
+                commands: commands.clone(),
+                capacity: 1024,
+            })?),
+            None => None,
+        };
         let control = ControlHandle::spawn(ControlInit {
             session: id.clone(),
             disc: disc.clone(),
-            commands: settings.commands,
+            commands: commands.clone(),
             speed: settings.speed,
             tolerance: settings.tolerance,
             capacity: cap,
@@ -465,6 +534,8 @@ impl Registry {
             solver: settings.solver,
             relax: settings.relax,
             field: settings.field,
+            commands,
+            adapter,
             world: RwLock::new(world),
             pipeline,
             cancel: self.shutdown.child_token(),

@@ -4,7 +4,7 @@
 use super::config::{Limits, ServiceConfig};
 use super::proto;
 use super::status::ServiceError;
-use super::weights::WeightsStore;
+use super::weights::{SharedCommands, WeightsStore};
 use crate::model::closed_loop::{FieldMode, SpeedProfile};
 use crate::model::coding::{CoarseCoder, DEFAULT_CUTOFF};
 use crate::model::control::{CommandConnections, PrewiredCommands};
@@ -140,10 +140,25 @@ pub fn plant(spec: Option<&proto::PlantSpec>, dim: usize) -> Result<Arc<dyn Plan
     Ok(plant)
 }
 
+/// Online adaptation of a session's command connections (`ControllerSpec.adapt`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptSettings {
+    /// Constant learning rate in (0, 1).
+    pub rate: f64,
+    /// Observed movements between refreshes of the commands.
+    pub refresh: usize,
+}
+
 /// What a session's controller uses.
 pub struct ControllerSettings {
     /// Command connections.
     pub commands: Arc<dyn CommandConnections>,
+    /// Where they come from ("prewired", "learned:NAME").
+    pub source: String,
+    /// The store's slot of LEARNED weights, followed for later publishes.
+    pub follow: Option<Arc<dyn SharedCommands>>,
+    /// Online adaptation, when asked for.
+    pub adapt: Option<AdaptSettings>,
     /// Tracked speed profile.
     pub speed: SpeedProfile,
     /// Reach tolerance.
@@ -166,12 +181,19 @@ pub fn controller(
 ) -> Result<ControllerSettings, ServiceError> {
     let default = proto::ControllerSpec::default();
     let spec = spec.unwrap_or(&default);
+    let mut follow = None;
+    let mut source = "prewired".to_string();
     let commands: Arc<dyn CommandConnections> = match proto::CommandSource::try_from(spec.commands)
     {
         Ok(proto::CommandSource::Unspecified) | Ok(proto::CommandSource::Prewired) => {
             Arc::new(PrewiredCommands::new(plant.clone()))
         }
-        Ok(proto::CommandSource::Learned) => weights.load(&spec.weights, disc, plant.controls())?,
+        Ok(proto::CommandSource::Learned) => {
+            let c = weights.load(&spec.weights, disc, plant.controls())?;
+            follow = weights.follow(&spec.weights);
+            source = format!("learned:{}", spec.weights);
+            c
+        }
         Err(_) => {
             return Err(ServiceError::invalid(format!(
                 "controller.commands = {} is not a CommandSource",
@@ -238,9 +260,34 @@ pub fn controller(
             .into())
         }
     };
+    let adapt = if spec.adapt {
+        let rate = if spec.adapt_rate == 0.0 {
+            0.1
+        } else {
+            spec.adapt_rate
+        };
+        if !(rate > 0.0 && rate < 1.0) {
+            return Err(ModelError::invalid(
+                "controller.adapt_rate",
+                format!("{rate} (must be in (0, 1), or 0 for the default)"),
+            )
+            .into());
+        }
+        let refresh = if spec.adapt_refresh == 0 {
+            100
+        } else {
+            spec.adapt_refresh as usize
+        };
+        Some(AdaptSettings { rate, refresh })
+    } else {
+        None
+    };
     Ok(ControllerSettings {
         field,
         commands,
+        source,
+        follow,
+        adapt,
         speed,
         tolerance,
         solver,

@@ -8,7 +8,7 @@
 //! | limits: sessions, neurons per session, total memory, streams, samples, steps | RESOURCE_EXHAUSTED |
 //! | a drive stalled or collided; the session closed while streaming | ABORTED |
 //! | a drive ran out of steps | DEADLINE_EXCEEDED |
-//! | the server is shutting down | UNAVAILABLE |
+//! | the server is shutting down; a shared-memory plant died, went silent, stopped, is absent or busy | UNAVAILABLE |
 //! | a relaxation that did not converge, I/O, a broken pipeline | INTERNAL |
 
 use crate::model::ModelError;
@@ -45,6 +45,9 @@ pub enum ServiceError {
     /// A drive ran out of steps.
     #[error("drive ran out of steps: {0}")]
     OutOfSteps(String),
+    /// A shared-memory plant cannot be driven (died, silent, stopped, not found, busy).
+    #[error("plant unavailable: {0}")]
+    PlantUnavailable(String),
     /// Something that should not happen (a layer actor went away).
     #[error("internal error: {0}")]
     Internal(String),
@@ -71,7 +74,7 @@ impl ServiceError {
             ServiceError::Limit(_) => Code::ResourceExhausted,
             ServiceError::NoWeights(_) => Code::FailedPrecondition,
             ServiceError::SessionClosed(_) | ServiceError::DriveAborted(_) => Code::Aborted,
-            ServiceError::ShuttingDown => Code::Unavailable,
+            ServiceError::ShuttingDown | ServiceError::PlantUnavailable(_) => Code::Unavailable,
             ServiceError::OutOfSteps(_) => Code::DeadlineExceeded,
             ServiceError::Internal(_) => Code::Internal,
         }
@@ -80,6 +83,21 @@ impl ServiceError {
     /// Shorthand for [`ServiceError::InvalidRequest`].
     pub fn invalid(why: impl Into<String>) -> Self {
         ServiceError::InvalidRequest(why.into())
+    }
+}
+
+impl From<crate::shm::ShmError> for ServiceError {
+    fn from(e: crate::shm::ShmError) -> Self {
+        use crate::shm::ShmError as E;
+        match e {
+            e if e.is_unavailable() => ServiceError::PlantUnavailable(e.to_string()),
+            E::Model(m) => ServiceError::Model(m),
+            E::Controller(c) => ServiceError::Internal(format!("controller on the bridge: {c}")),
+            e @ (E::InvalidName { .. } | E::Invalid { .. } | E::Dimension { .. }) => {
+                ServiceError::InvalidRequest(e.to_string())
+            }
+            e => ServiceError::PlantUnavailable(e.to_string()),
+        }
     }
 }
 

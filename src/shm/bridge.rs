@@ -231,6 +231,7 @@ enum TxMsg {
 pub struct ControlSender {
     name: String,
     controls: usize,
+    dim: usize,
     tx: std_mpsc::SyncSender<TxMsg>,
     shared: Arc<Shared>,
 }
@@ -240,6 +241,32 @@ impl ControlSender {
     /// (a fault: no further commands), for a wrong dimension, or when the queue is full.
     pub fn send(&self, seq: u64, control: &[f64]) -> Result<(), ShmError> {
         self.send_flagged(seq, control, 0, 0)
+    }
+
+    /// Asks a simulator to jump to `state` ([`flags::RESET`]), answering state `seq`; the plant
+    /// publishes `state` as its next step.
+    pub fn reset(&self, seq: u64, state: &[f64]) -> Result<(), ShmError> {
+        if state.len() != self.dim {
+            return Err(ShmError::Dimension {
+                what: "reset state".into(),
+                max: self.dim,
+                got: state.len(),
+            });
+        }
+        self.queue(ControlMsg::new(seq, state, flags::RESET, 0)?)
+    }
+
+    fn queue(&self, msg: ControlMsg) -> Result<(), ShmError> {
+        if self.shared.closed.load(Ordering::Acquire) {
+            return Err(ShmError::LinkClosed {
+                name: self.name.clone(),
+            });
+        }
+        self.tx
+            .try_send(TxMsg::Control(msg))
+            .map_err(|_| ShmError::LinkClosed {
+                name: self.name.clone(),
+            })
     }
 
     /// As [`ControlSender::send`] with [`flags`] bits and the controller's compute time.
@@ -262,12 +289,7 @@ impl ControlSender {
                 got: control.len(),
             });
         }
-        let msg = ControlMsg::new(seq, control, flag_bits, tick_ns)?;
-        self.tx
-            .try_send(TxMsg::Control(msg))
-            .map_err(|_| ShmError::LinkClosed {
-                name: self.name.clone(),
-            })
+        self.queue(ControlMsg::new(seq, control, flag_bits, tick_ns)?)
     }
 }
 
@@ -363,6 +385,7 @@ impl PlantLink {
             sender = Some(ControlSender {
                 name: name.to_string(),
                 controls: info.controls,
+                dim: info.dim,
                 tx: ctl_tx,
                 shared: shared.clone(),
             });

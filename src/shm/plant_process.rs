@@ -66,6 +66,12 @@ pub struct PlantConfig {
     pub exit_when_reached: bool,
     /// Record the round trip "state published → its control received" of every step.
     pub record_latency: bool,
+    /// Lock-step only: after publishing a state while a controller is answering, poll for its
+    /// control this long before sleeping on the event. A sleeping process (and, on a VM, its
+    /// halted virtual CPU) takes tens of microseconds to wake once the controller's tick has run
+    /// for a while; a bounded spin hides that, and costs CPU only while a controller is active
+    /// (at idle the plant sleeps as before). Zero = always sleep.
+    pub spin: Duration,
 }
 
 impl PlantConfig {
@@ -82,6 +88,7 @@ impl PlantConfig {
             max_steps: None,
             exit_when_reached: false,
             record_latency: false,
+            spin: Duration::from_micros(500),
         }
     }
 
@@ -167,6 +174,8 @@ pub struct PlantReport {
     pub controls_applied: u64,
     /// Controls ignored (stale sequence number or wrong dimension).
     pub controls_ignored: u64,
+    /// Resets received ([`wire::flags::RESET`]).
+    pub resets: u64,
     /// Raw pings echoed (bench).
     pub pings: u64,
     /// Heartbeats published.
@@ -231,6 +240,7 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
         state: q.clone(),
         controls_applied: 0,
         controls_ignored: 0,
+        resets: 0,
         pings: 0,
         heartbeats: 0,
         active_seconds: 0.0,
@@ -272,7 +282,19 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
             }
         }
         let wait = deadline.saturating_duration_since(now);
-        if !wait.is_zero() {
+        let mut woke = false;
+        if have_control && period.is_none() && !cfg.spin.is_zero() && !wait.is_zero() {
+            let until = now + cfg.spin.min(wait);
+            while !woke && Instant::now() < until {
+                match listener.try_wait(|_| woke = true) {
+                    Ok(_) => {}
+                    Err(e) => return Err(wire::ipc_err("polling for a control", e)),
+                }
+                std::hint::spin_loop();
+            }
+        }
+        if woke {
+        } else if !wait.is_zero() {
             match listener.timed_wait(|_| {}, wait) {
                 Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
                 Err(e) => return Err(wire::ipc_err("waiting for a control", e)),
@@ -297,7 +319,12 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
             .map_err(|e| wire::ipc_err("receiving a control", e))?
         {
             let c = *c;
-            let usable = c.dim as usize == m
+            let expected = if c.flags & wire::flags::RESET != 0 {
+                n
+            } else {
+                m
+            };
+            let usable = c.dim as usize == expected
                 && c.control().iter().all(|x| x.is_finite())
                 && (period.is_some() || c.seq == msg.seq);
             if usable {
@@ -317,6 +344,18 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
             }
             last_heard = now;
             first_control.get_or_insert(now);
+            if c.flags & wire::flags::RESET != 0 {
+                // the simulator's reset: jump to the given state, publish it as the next step
+                q.copy_from_slice(c.control());
+                u.copy_from_slice(&zero);
+                have_control = true;
+                report.resets += 1;
+                msg.seq += 1;
+                msg.state[..n].copy_from_slice(&q);
+                msg.status = 0;
+                publish(&mut msg, &mut published_at)?;
+                continue 'run;
+            }
             u.copy_from_slice(c.control());
             have_control = true;
             report.controls_applied += 1;
@@ -423,6 +462,10 @@ pub struct PlantArgs {
     /// Record the round trip of every step and include it in the JSON report.
     #[arg(long)]
     pub record_latency: bool,
+    /// Lock-step: microseconds to poll for the control before sleeping (hides the wake-up
+    /// latency of a sleeping process; CPU is spent only while a controller answers).
+    #[arg(long, default_value_t = 500)]
+    pub spin_us: u64,
 }
 
 /// `--model` values.
@@ -465,6 +508,7 @@ impl PlantArgs {
         cfg.max_steps = self.max_steps;
         cfg.exit_when_reached = self.exit_when_reached;
         cfg.record_latency = self.record_latency;
+        cfg.spin = Duration::from_micros(self.spin_us);
         Ok(cfg)
     }
 }

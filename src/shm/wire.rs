@@ -41,6 +41,10 @@ pub mod status {
 pub mod flags {
     /// The controller considers the target reached (the control is zero).
     pub const REACHED: u32 = 1;
+    /// A reset, not a control: the payload's first `dim` entries (the plant's state dimension)
+    /// are a state the simulator jumps to; it publishes that state as its next step without
+    /// integrating. Babbling against a simulator uses it to sample states over the whole box.
+    pub const RESET: u32 = 2;
 }
 
 /// The plant's state as published by the plant process (112 bytes).

@@ -154,6 +154,7 @@ async fn drive(
         let target = corners[(leg + 1) % 2].to_vec();
         let sent = tx
             .send(proto::ControlRequest {
+                time: None,
                 session_id: if seq == 0 {
                     info.session_id.clone()
                 } else {

@@ -1,12 +1,14 @@
 //! The control layer's actor (Eq. 14–16): sums the interneuron outputs through the command
 //! connections into the control vector, scales it to the tracked speed and answers the tick.
-//! (Hebbian updates of learned command connections will live here.)
+//! The command connections are read from the session's [`CommandCell`] once per tick, so the
+//! `Learn` RPC, online adaptation and publishes of shared weights take effect at the next tick.
 
 use super::{elapsed_ns, PipelineClosed, TickMeta, TickReply};
 use crate::model::closed_loop::{norm, SpeedProfile};
-use crate::model::control::{control_vector, CommandConnections};
+use crate::model::control::control_vector;
 use crate::model::grid::Lattice;
 use crate::model::interneuron::InterneuronOutputs;
+use crate::service::weights::CommandCell;
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::mpsc;
@@ -33,7 +35,7 @@ pub struct ControlInit {
     /// The lattice.
     pub disc: Arc<Lattice>,
     /// Command connections.
-    pub commands: Arc<dyn CommandConnections>,
+    pub commands: Arc<CommandCell>,
     /// Tracked speed.
     pub speed: SpeedProfile,
     /// Reach tolerance.
@@ -58,10 +60,11 @@ impl ControlHandle {
                 );
                 let _enter = span.enter();
                 let t0 = Instant::now();
+                let commands = init.commands.current();
                 control_vector(
                     init.disc.as_ref(),
                     &msg.outputs,
-                    init.commands.as_ref(),
+                    commands.as_ref(),
                     &mut raw,
                 );
                 let TickMeta {

@@ -13,6 +13,7 @@
 //! discretizing actor is dropped its thread ends, which drops the interneuron handle, which ends
 //! that task, and so on down the pipeline.
 
+pub mod adaptation;
 pub mod control;
 pub mod discretizing;
 pub mod interneuron;

@@ -1,0 +1,187 @@
+//! Online adaptation (the paper's command connections "trained ... during control"): a learner
+//! beside the three layers that takes the movements the session observes while it controls
+//! (state before, control applied, state after, time step), makes the Hebbian update of
+//! Sec. 3.4 for each (relaxing between the coded states before and after, as in babbling), and
+//! every `refresh` movements installs refreshed command connections in the session's
+//! [`CommandCell`]: the learned ones where the plant went, the old ones elsewhere.
+//!
+//! It runs on a thread of its own (each update relaxes a field) and is fed through a bounded
+//! channel with `try_send`: when it falls behind, movements are dropped (and counted), never the
+//! control loop slowed.
+
+use crate::model::coding::CoarseCoder;
+use crate::model::field::ExternalFlow;
+use crate::model::freespace::FreeSpace;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::interneuron::InterneuronOutputs;
+use crate::model::learning::{Babbler, Learner, Movement, Rule, Schedule};
+use crate::model::obstacles::Obstacles;
+use crate::model::plant::Plant;
+use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation};
+use crate::service::spec::AdaptSettings;
+use crate::service::weights::CommandCell;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
+use std::sync::Arc;
+
+/// Gated activity a connection needs before adaptation overwrites its command.
+pub const MIN_MASS: f64 = 2.0;
+
+/// One movement observed while controlling, with the world it happened in.
+pub struct Observed {
+    /// The movement.
+    pub movement: Movement,
+    /// Free space at the time.
+    pub space: Arc<FreeSpace>,
+    /// Obstacles at the time.
+    pub obstacles: Arc<Obstacles>,
+}
+
+/// Counters of an adaptation actor.
+#[derive(Debug, Default)]
+pub struct AdaptStats {
+    /// Movements learned from.
+    pub learned: AtomicU64,
+    /// Movements dropped because the learner was busy.
+    pub dropped: AtomicU64,
+    /// Refreshes of the commands.
+    pub refreshes: AtomicU64,
+}
+
+/// What the adaptation actor works with.
+pub struct AdaptationInit {
+    /// Session id (logs).
+    pub session: String,
+    /// The lattice.
+    pub disc: Arc<Lattice>,
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// The plant model (only its control dimension is used: the movements are observed).
+    pub plant: Arc<dyn Plant>,
+    /// Solver name for the learning relaxations.
+    pub solver: String,
+    /// Relaxation options.
+    pub relax: RelaxOptions,
+    /// Rate and refresh interval.
+    pub settings: AdaptSettings,
+    /// Where refreshed commands go.
+    pub commands: Arc<CommandCell>,
+    /// Channel capacity.
+    pub capacity: usize,
+}
+
+/// Handle to a session's adaptation actor; the thread ends when the handle is dropped.
+pub struct AdaptationHandle {
+    tx: SyncSender<Observed>,
+    stats: Arc<AdaptStats>,
+}
+
+impl AdaptationHandle {
+    /// Starts the actor on its own thread.
+    pub fn spawn(init: AdaptationInit) -> Result<Self, crate::model::ModelError> {
+        let learner = Learner::new(
+            init.disc.as_ref(),
+            init.plant.controls(),
+            Rule::Regression,
+            Schedule::Constant {
+                alpha: init.settings.rate,
+            },
+        )?;
+        let (tx, rx) = sync_channel::<Observed>(init.capacity.max(1));
+        let stats = Arc::new(AdaptStats::default());
+        let st = stats.clone();
+        std::thread::Builder::new()
+            .name(format!("adapt-{}", init.session))
+            .spawn(move || run(init, learner, rx, st))
+            .map_err(|e| crate::model::ModelError::invalid("adaptation thread", e.to_string()))?;
+        Ok(AdaptationHandle { tx, stats })
+    }
+
+    /// Offers a movement; false when it was dropped (the learner is busy or gone).
+    pub fn offer(&self, obs: Observed) -> bool {
+        match self.tx.try_send(obs) {
+            Ok(()) => true,
+            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
+                self.stats.dropped.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+        }
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> &AdaptStats {
+        &self.stats
+    }
+}
+
+fn run(
+    init: AdaptationInit,
+    mut learner: Learner,
+    rx: std::sync::mpsc::Receiver<Observed>,
+    stats: Arc<AdaptStats>,
+) {
+    let n = init.disc.dim();
+    let mut flow = ExternalFlow::default();
+    let mut sigma = Vec::new();
+    let mut inter = InterneuronOutputs::default();
+    let mut solver: Option<(Arc<FreeSpace>, Box<dyn Relaxation>)> = None;
+    let mut since = 0usize;
+    let (base_source, _) = init.commands.describe();
+    let source = format!("{base_source}+adapting");
+    while let Ok(obs) = rx.recv() {
+        // one solver per free-space layout (its factorization or hierarchy is per layout)
+        let stale = solver
+            .as_ref()
+            .is_none_or(|(s, _)| !Arc::ptr_eq(s, &obs.space));
+        if stale {
+            match solver_by_name(&init.solver, &obs.space, n) {
+                Ok(s) => solver = Some((obs.space.clone(), s)),
+                Err(e) => {
+                    tracing::warn!(session = %init.session, error = %e, "adaptation: no solver");
+                    continue;
+                }
+            }
+        }
+        let Some((_, s)) = solver.as_mut() else {
+            continue;
+        };
+        let mut babbler = Babbler {
+            disc: init.disc.as_ref(),
+            space: &obs.space,
+            obstacles: &obs.obstacles,
+            coder: init.coder,
+            plant: init.plant.as_ref(),
+            solver: s.as_mut(),
+            relax: init.relax,
+        };
+        match babbler.learn_from(
+            &mut learner,
+            &obs.movement,
+            &mut flow,
+            &mut sigma,
+            &mut inter,
+        ) {
+            Ok(true) => {
+                stats.learned.fetch_add(1, Ordering::Relaxed);
+                since += 1;
+            }
+            Ok(false) => {}
+            Err(e) => {
+                tracing::debug!(session = %init.session, error = %e, "adaptation: movement not used");
+            }
+        }
+        if since >= init.settings.refresh {
+            since = 0;
+            let current = init.commands.current();
+            let table = learner.commands_over(init.disc.as_ref(), current.as_ref(), MIN_MASS);
+            match init.commands.install(Arc::new(table), source.clone(), None) {
+                Ok(v) => {
+                    stats.refreshes.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!(session = %init.session, version = v, samples = learner.samples(), "adapted commands installed");
+                }
+                Err(e) => tracing::warn!(session = %init.session, error = %e, "adaptation"),
+            }
+        }
+    }
+    tracing::debug!(session = %init.session, "adaptation stopped");
+}

@@ -1,0 +1,231 @@
+//! The bridge layer of a session: `Drive` with `shm_plant` attaches the session to a plant
+//! process over shared memory ([`crate::shm::PlantLink::attach_with_handler`]).
+//!
+//! The hot path stays off gRPC: each state the plant publishes is answered on the bridge's own
+//! thread (iceoryx2 ports are not `Send`), which sends it through the session's three layer
+//! actors and publishes the control vector back over shared memory. The gRPC stream only
+//! watches: the handler offers each step to a bounded channel with `try_send`, so a slow client
+//! skips steps instead of slowing the plant (the last step always goes out). A fault of the plant
+//! (dead, silent, stopped) ends the link, so no further command is sent, and the stream ends with
+//! UNAVAILABLE; attaching again works once a plant of that name publishes again.
+
+use super::grpc::reply_to_proto;
+use super::proto;
+use super::session::Session;
+use super::status::ServiceError;
+use crate::model::closed_loop::{dist, LoopMonitor};
+use crate::model::grid::Discretization;
+use crate::shm::bridge::Reply;
+use crate::shm::wire::PlantState;
+use crate::shm::{ControlHandler, LinkEvent, PlantLink};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::mpsc;
+use tonic::Status;
+use tracing::Instrument;
+
+/// Answers a plant's states through the session's layer actors (on the bridge's thread).
+struct SessionHandler {
+    session: Arc<Session>,
+    rt: tokio::runtime::Handle,
+    plant: String,
+    target: Vec<f64>,
+    steps: mpsc::Sender<proto::DriveStep>,
+    skipped: Arc<AtomicU64>,
+    error: Arc<Mutex<Option<ServiceError>>>,
+    monitor: LoopMonitor,
+    prev: Option<(Vec<f64>, Vec<f64>, f64, f64)>,
+    step: u64,
+    max_steps: u32,
+}
+
+impl SessionHandler {
+    fn fail(&self, e: ServiceError) -> String {
+        let msg = e.to_string();
+        *self.error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
+        msg
+    }
+
+    fn answer(&mut self, s: &PlantState) -> Result<Reply, ServiceError> {
+        let disc = self.session.disc.clone();
+        if s.dim as usize != disc.dim() || s.controls as usize != self.session.plant.controls() {
+            return Err(ServiceError::invalid(format!(
+                "plant {:?} has {} states and {} controls; session {} has {} and {}",
+                self.plant,
+                s.dim,
+                s.controls,
+                self.session.id,
+                disc.dim(),
+                self.session.plant.controls()
+            )));
+        }
+        let q = s.state().to_vec();
+        let world = self.session.world();
+        if let Err(e) = world.check_point(&disc, "plant state", &q) {
+            return Err(ServiceError::DriveAborted(format!(
+                "collision: at step {} plant {:?} is at {q:?}: {e}",
+                self.step, self.plant
+            )));
+        }
+        if let Some((before, control, t, to_go)) = &self.prev {
+            self.session
+                .observe_movement(before, control, &q, s.time - t);
+            if let Some(verdict) = self.monitor.observe(before, &q, *to_go) {
+                return Err(ServiceError::DriveAborted(format!(
+                    "{verdict:?} after {} steps, {:.4} from the target",
+                    self.step,
+                    dist(&q, &self.target)
+                )));
+            }
+        }
+        if self.step >= self.max_steps as u64 {
+            return Err(ServiceError::OutOfSteps(format!(
+                "{} steps were not enough; {:.4} from the target",
+                self.max_steps,
+                dist(&q, &self.target)
+            )));
+        }
+        if s.round_trip_ns > 0 {
+            crate::telemetry::metrics::record_shm_round_trip(s.round_trip_ns as f64 * 1e-9);
+        }
+        let span = tracing::trace_span!(
+            parent: &self.session.span,
+            "bridge",
+            session = %self.session.id,
+            seq = self.step,
+            plant = %self.plant,
+            plant_seq = s.seq,
+            round_trip_ns = s.round_trip_ns
+        );
+        let reply = self.rt.block_on(
+            self.session
+                .tick(self.step, q.clone(), self.target.clone())
+                .instrument(span),
+        )?;
+        self.session.touch();
+        let out = Reply {
+            control: if reply.reached {
+                vec![0.0; reply.control.len()]
+            } else {
+                reply.control.clone()
+            },
+            reached: reply.reached,
+            finish: reply.reached,
+            distance: reply.distance,
+            layers_ns: reply.timings_ns,
+        };
+        self.prev = Some((q.clone(), out.control.clone(), s.time, reply.distance_to_go));
+        let step = proto::DriveStep {
+            step: self.step,
+            time: s.time,
+            state: q,
+            reply: Some(reply_to_proto(reply)),
+        };
+        self.step += 1;
+        if out.finish {
+            // the last step is never skipped
+            let _ = self.steps.blocking_send(step);
+        } else if self.steps.try_send(step).is_err() {
+            self.skipped.fetch_add(1, Ordering::Relaxed);
+        }
+        Ok(out)
+    }
+}
+
+impl ControlHandler for SessionHandler {
+    fn on_state(&mut self, s: &PlantState) -> Result<Reply, String> {
+        self.answer(s).map_err(|e| self.fail(e))
+    }
+}
+
+/// Drives `plant` (a shared-memory plant process) towards `target` with `session`, streaming
+/// the steps to `tx` until the target is reached (Ok), the client leaves (Ok), or an error.
+pub(crate) async fn drive_shm(
+    session: Arc<Session>,
+    plant: String,
+    target: Vec<f64>,
+    max_steps: u32,
+    stall_window: usize,
+    cfg: crate::shm::BridgeConfig,
+    tx: &mpsc::Sender<Result<proto::DriveStep, Status>>,
+) -> Result<(), ServiceError> {
+    let h_min = session
+        .disc
+        .spacing()
+        .iter()
+        .cloned()
+        .fold(f64::INFINITY, f64::min);
+    let (steps_tx, mut steps_rx) = mpsc::channel(1024);
+    let error = Arc::new(Mutex::new(None));
+    let skipped = Arc::new(AtomicU64::new(0));
+    let handler = SessionHandler {
+        session: session.clone(),
+        rt: tokio::runtime::Handle::current(),
+        plant: plant.clone(),
+        target,
+        steps: steps_tx,
+        skipped: skipped.clone(),
+        error: error.clone(),
+        monitor: LoopMonitor::new(stall_window, 0.01 * h_min),
+        prev: None,
+        step: 0,
+        max_steps,
+    };
+    let name = plant.clone();
+    let mut link =
+        tokio::task::spawn_blocking(move || PlantLink::attach_with_handler(&name, cfg, handler))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("attaching to a plant: {e}")))??;
+    tracing::info!(session = %session.id, plant = %plant, pid = link.info().pid, "attached to a shared-memory plant");
+    let taken = |error: &Mutex<Option<ServiceError>>| {
+        error.lock().unwrap_or_else(|p| p.into_inner()).take()
+    };
+    let result = loop {
+        tokio::select! {
+            biased;
+            step = steps_rx.recv() => {
+                let Some(step) = step else { break Ok(()) };
+                let last = step.reply.as_ref().is_some_and(|r| r.reached);
+                match tokio::select! {
+                    r = tx.send(Ok(step)) => Ok(r.is_ok()),
+                    _ = session.cancel.cancelled() => Err(ServiceError::SessionClosed(session.id.clone())),
+                } {
+                    Ok(true) if last => break Ok(()),
+                    Ok(true) => {}
+                    Ok(false) => break Ok(()), // the client went away
+                    Err(e) => break Err(e),
+                }
+            }
+            ev = link.recv() => match ev {
+                Some(LinkEvent::Finished { .. }) | None => {
+                    // the reached step is already queued: forward what is left
+                    while let Ok(step) = steps_rx.try_recv() {
+                        if tx.send(Ok(step)).await.is_err() {
+                            break;
+                        }
+                    }
+                    break match taken(&error) {
+                        Some(e) => Err(e),
+                        None => Ok(()),
+                    };
+                }
+                Some(LinkEvent::Fault(f)) => {
+                    while let Ok(step) = steps_rx.try_recv() {
+                        if tx.send(Ok(step)).await.is_err() {
+                            break;
+                        }
+                    }
+                    break Err(taken(&error).unwrap_or_else(|| f.into()));
+                }
+                Some(_) => {}
+            },
+            _ = tx.closed() => break Ok(()),
+            _ = session.cancel.cancelled() => break Err(ServiceError::SessionClosed(session.id.clone())),
+        }
+    };
+    let skipped = skipped.load(Ordering::Relaxed);
+    tracing::info!(session = %session.id, plant = %plant, skipped, ok = result.is_ok(), "detached from the shared-memory plant");
+    // joining the bridge's threads takes up to one liveness interval: not on a runtime worker
+    let _ = tokio::task::spawn_blocking(move || drop(link)).await;
+    result
+}
