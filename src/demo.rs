@@ -2,20 +2,20 @@
 //! process (`neuropilot plant`) and driven over shared memory from the upper-right to the
 //! lower-left corner of the unit square, around an obstacle in the middle.
 //!
-//! For now the controller runs on the bridge's thread ([`ControllerHandler`]); the service's layer
-//! actors will take its place when the service lands. Writes `trajectory.csv`, `demo.png` (the
-//! equilibrium field at the start, the obstacle, the planned speed field and the path) and
-//! `summary.json` into the output directory, and exits 0 when the target is reached.
+//! Everything goes the way a user's deployment goes: the gRPC service starts in-process (on a
+//! free loopback port), a gRPC client creates a session (the three layer actors) and asks it to
+//! `Drive` the plant process (`DriveRequest.shm_plant`). The loop closes over shared memory on
+//! the server's bridge thread; the client only watches the stream of steps (progress bar), then
+//! asks `GetField` for the picture. Writes `trajectory.csv`, `demo.png` (the equilibrium field at
+//! the start, the obstacle, the planned speed field and the path) and `summary.json` into the
+//! output directory, and exits 0 when the target is reached.
 
-use crate::model::closed_loop::{dist, Controller, ControllerConfig};
-use crate::model::control::PrewiredCommands;
-use crate::model::grid::{Discretization, Lattice};
+use crate::model::closed_loop::dist;
 use crate::model::obstacles::{Obstacle, Obstacles};
-use crate::model::plant::{Plant, RotationPlant};
 use crate::plot::{self, Heat, Panel};
-use crate::shm::bridge::StepRecord;
-use crate::shm::stats::LatencyStats;
-use crate::shm::{BridgeConfig, ControllerHandler, LinkEvent, PlantLink};
+use crate::service::proto::controller_client::ControllerClient;
+use crate::service::proto::{self, plant_spec};
+use crate::service::{NoWeights, RunningServer, ServiceConfig};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 use std::fmt::Write as _;
@@ -52,29 +52,120 @@ pub struct DemoArgs {
 pub const START: [f64; 2] = [0.9, 0.9];
 /// The target (lower-left).
 pub const TARGET: [f64; 2] = [0.1, 0.1];
+/// The obstacle: a box in the middle.
+pub const OBSTACLE: ([f64; 2], [f64; 2]) = ([0.35, 0.35], [0.65, 0.65]);
 
-fn world(cells: usize) -> Result<(Arc<dyn Discretization>, Obstacles)> {
-    let l: Arc<dyn Discretization> = Arc::new(Lattice::unit(2, cells)?);
-    let obstacles = Obstacles::new(
-        l.lower(),
-        l.upper(),
-        vec![Obstacle::Box {
-            lower: vec![0.35, 0.35],
-            upper: vec![0.65, 0.65],
-        }],
-    )?;
-    Ok((l, obstacles))
+fn session_request(cells: usize) -> proto::CreateSessionRequest {
+    proto::CreateSessionRequest {
+        world: Some(proto::WorldSpec {
+            lower: vec![0.0, 0.0],
+            upper: vec![1.0, 1.0],
+            cells: vec![cells as u32, cells as u32],
+            obstacles: vec![proto::Obstacle {
+                shape: Some(proto::obstacle::Shape::Box(proto::Box {
+                    lower: OBSTACLE.0.to_vec(),
+                    upper: OBSTACLE.1.to_vec(),
+                })),
+            }],
+            ..Default::default()
+        }),
+        plant: Some(proto::PlantSpec {
+            kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
+                alpha_max: std::f64::consts::FRAC_PI_2,
+            })),
+        }),
+        controller: None,
+    }
 }
 
-fn controller(cells: usize) -> Result<Controller> {
-    let (l, obstacles) = world(cells)?;
-    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(std::f64::consts::FRAC_PI_2)?);
-    Ok(Controller::new(
-        l,
-        obstacles,
-        Arc::new(PrewiredCommands::new(plant)),
-        ControllerConfig::default(),
-    )?)
+/// What the watching client saw.
+struct Watched {
+    steps: Vec<proto::DriveStep>,
+    outcome: String,
+    field: Option<proto::Field>,
+    session: Option<proto::SessionInfo>,
+}
+
+async fn drive_through_the_service(
+    args: &DemoArgs,
+    plant_name: &str,
+    bar: &indicatif::ProgressBar,
+) -> Result<Watched> {
+    let server = RunningServer::start(
+        "127.0.0.1:0".parse().expect("address"),
+        ServiceConfig::default(),
+        Arc::new(NoWeights),
+    )
+    .await
+    .context("starting the in-process service")?;
+    let mut client = ControllerClient::connect(server.url())
+        .await
+        .context("connecting to the in-process service")?;
+    let info = client
+        .create_session(session_request(args.cells))
+        .await
+        .context("CreateSession")?
+        .into_inner();
+    let d0 = dist(&START, &TARGET);
+    let mut stream = client
+        .drive(proto::DriveRequest {
+            session_id: info.session_id.clone(),
+            target: TARGET.to_vec(),
+            max_steps: args.max_steps.min(u32::MAX as u64) as u32,
+            shm_plant: plant_name.to_string(),
+            ..Default::default()
+        })
+        .await
+        .context("Drive")?
+        .into_inner();
+    let mut steps = vec![];
+    let outcome = loop {
+        match tokio::time::timeout(Duration::from_secs(30), stream.message()).await {
+            Ok(Ok(Some(step))) => {
+                let d = step.reply.as_ref().map_or(d0, |r| r.distance_to_target);
+                bar.set_position(((1.0 - d / d0).clamp(0.0, 1.0) * 1000.0) as u64);
+                if steps.len() % 16 == 0 {
+                    bar.set_message(format!(
+                        "step {} at ({:.3}, {:.3}), {d:.3} to go",
+                        step.step, step.state[0], step.state[1]
+                    ));
+                }
+                let reached = step.reply.as_ref().is_some_and(|r| r.reached);
+                steps.push(step);
+                if reached {
+                    break "reached".to_string();
+                }
+            }
+            Ok(Ok(None)) => break "the stream ended before the target".into(),
+            Ok(Err(status)) => break format!("{:?}: {}", status.code(), status.message()),
+            Err(_) => break "no progress for 30 s".into(),
+        }
+    };
+    drop(stream);
+    let field = client
+        .get_field(proto::FieldRequest {
+            session_id: info.session_id.clone(),
+            state: START.to_vec(),
+            target: TARGET.to_vec(),
+            samples_per_axis: 12,
+        })
+        .await
+        .ok()
+        .map(|r| r.into_inner());
+    let session = client
+        .get_session(proto::SessionRef {
+            session_id: info.session_id.clone(),
+        })
+        .await
+        .ok()
+        .map(|r| r.into_inner());
+    server.shutdown().await.context("stopping the service")?;
+    Ok(Watched {
+        steps,
+        outcome,
+        field,
+        session,
+    })
 }
 
 /// Runs the demo; returns its summary.
@@ -90,8 +181,9 @@ pub fn run(args: &DemoArgs) -> Result<serde_json::Value> {
         .args(["--start", &start_arg, "--dt", &args.dt.to_string()])
         .args([
             "--max-steps",
-            &args.max_steps.to_string(),
+            &(args.max_steps + 1).to_string(),
             "--exit-when-reached",
+            "--record-latency",
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
@@ -100,13 +192,6 @@ pub fn run(args: &DemoArgs) -> Result<serde_json::Value> {
     let plant_pid = plant_proc.id();
     let guard = KillOnDrop(Some(plant_proc));
 
-    let handler = ControllerHandler::new(controller(args.cells)?, &TARGET)?;
-    let cfg = BridgeConfig {
-        channel_capacity: 1 << 16,
-        ..BridgeConfig::default()
-    };
-    let mut link = PlantLink::attach_with_handler(&name, cfg, handler)?;
-    let d0 = dist(&START, &TARGET);
     let bar = if args.quiet {
         indicatif::ProgressBar::hidden()
     } else {
@@ -117,38 +202,19 @@ pub fn run(args: &DemoArgs) -> Result<serde_json::Value> {
             .expect("template"),
     );
     let t0 = Instant::now();
-    let mut steps: Vec<StepRecord> = vec![];
-    let outcome = loop {
-        match link.blocking_recv_timeout(Duration::from_secs(30)) {
-            Ok(Some(LinkEvent::Step(s))) => {
-                let done = ((1.0 - s.distance / d0).clamp(0.0, 1.0) * 1000.0) as u64;
-                bar.set_position(done);
-                if steps.len() % 16 == 0 {
-                    bar.set_message(format!(
-                        "step {} at ({:.3}, {:.3}), {:.3} to go",
-                        s.state.seq, s.state.state[0], s.state.state[1], s.distance
-                    ));
-                }
-                steps.push(*s);
-            }
-            Ok(Some(LinkEvent::Finished { .. })) => break "reached".to_string(),
-            Ok(Some(LinkEvent::Fault(e))) => break format!("fault: {e}"),
-            Ok(Some(LinkEvent::State(_))) => {}
-            Ok(None) => break "link closed".into(),
-            Err(_) => break "no progress for 30 s".into(),
-        }
-    };
+    let watched = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?
+        .block_on(drive_through_the_service(args, &name, &bar))?;
     let wall = t0.elapsed();
     bar.finish_and_clear();
-    let dropped = link.dropped_events();
-    drop(link);
     let report = guard.report(Duration::from_secs(10));
 
     // the path, as the plant published it; the final state from the plant's report
-    let mut path: Vec<[f64; 2]> = steps
-        .iter()
-        .map(|s| [s.state.state[0], s.state.state[1]])
-        .collect();
+    let steps = &watched.steps;
+    let mut path: Vec<[f64; 2]> = steps.iter().map(|s| [s.state[0], s.state[1]]).collect();
     if let Some(fin) = report.as_ref().and_then(|r| r["state"].as_array()) {
         if let (Some(x), Some(y)) = (fin[0].as_f64(), fin[1].as_f64()) {
             if path.last() != Some(&[x, y]) {
@@ -157,40 +223,66 @@ pub fn run(args: &DemoArgs) -> Result<serde_json::Value> {
         }
     }
     let path_length: f64 = path.windows(2).map(|w| dist(&w[0], &w[1])).sum();
-    let (_, obstacles) = world(args.cells)?;
+    let obstacles = Obstacles::new(
+        &[0.0, 0.0],
+        &[1.0, 1.0],
+        vec![Obstacle::Box {
+            lower: OBSTACLE.0.to_vec(),
+            upper: OBSTACLE.1.to_vec(),
+        }],
+    )?;
     let collided = path.iter().any(|q| obstacles.contains(q));
     let n = steps.len().max(1) as f64;
-    let layer_us = |k: usize| steps.iter().map(|s| s.layers_ns[k]).sum::<u64>() as f64 / n / 1e3;
-    let rtts: Vec<u64> = steps
-        .iter()
-        .filter(|s| s.state.round_trip_ns > 0)
-        .map(|s| s.state.round_trip_ns)
-        .collect();
-    let reached = outcome == "reached";
+    let layer_us = |k: usize| {
+        steps
+            .iter()
+            .filter_map(|s| s.reply.as_ref()?.timings)
+            .map(|t| [t.discretizing_ns, t.interneuron_ns, t.control_ns][k])
+            .sum::<u64>() as f64
+            / n
+            / 1e3
+    };
+    let reached = watched.outcome == "reached";
+    let skipped = steps
+        .last()
+        .map_or(0, |s| (s.step + 1).saturating_sub(steps.len() as u64));
 
-    write_csv(&args.out.join("trajectory.csv"), &steps)?;
-    draw(&args.out.join("demo.png"), args.cells, &path)?;
+    write_csv(&args.out.join("trajectory.csv"), steps)?;
+    draw(
+        &args.out.join("demo.png"),
+        args.cells,
+        watched.field.as_ref(),
+        &path,
+    )?;
     let summary = json!({
-        "outcome": outcome,
+        "outcome": watched.outcome,
         "reached": reached,
+        "path": "gRPC client -> in-process service (session actors) -> bridge thread -> shared memory -> plant process",
         "plant": "rotation (Eq. 17), alpha_max = pi/2, separate process over shared memory",
         "plant_pid": plant_pid,
         "world": format!("{0}x{0} unit square, box obstacle [0.35,0.65]^2", args.cells),
         "start": START,
         "target": TARGET,
         "steps": steps.len(),
-        "simulated_seconds": steps.last().map_or(0.0, |s| s.state.time + args.dt),
+        "steps_skipped_by_the_watcher": skipped,
+        "simulated_seconds": steps.last().map_or(0.0, |s| s.time + args.dt),
         "wall_seconds": wall.as_secs_f64(),
         "path_length": path_length,
-        "straight_line": d0,
+        "straight_line": dist(&START, &TARGET),
         "entered_obstacle": collided,
         "mean_layer_us": {
             "discretizing": layer_us(0),
             "interneuron": layer_us(1),
             "control": layer_us(2),
         },
-        "shm_round_trip": LatencyStats::from_ns(&rtts),
-        "watch_events_dropped": dropped,
+        "shm_round_trip": report.as_ref().map(|r| r["round_trip"].clone()),
+        "session": watched.session.as_ref().map(|s| json!({
+            "session_id": s.session_id,
+            "neurons": s.neurons,
+            "active_neurons": s.active_neurons,
+            "solver": s.solver,
+            "commands": s.commands,
+        })),
         "plant_report": report,
         "files": ["trajectory.csv", "demo.png", "summary.json"],
     });
@@ -232,56 +324,56 @@ impl Drop for KillOnDrop {
     }
 }
 
-fn write_csv(path: &Path, steps: &[StepRecord]) -> Result<()> {
-    let mut s = String::from("step,time,q1,q2,u1,u2,u3,u4,distance,round_trip_us\n");
+fn write_csv(path: &Path, steps: &[proto::DriveStep]) -> Result<()> {
+    let mut s = String::from(
+        "step,time,q1,q2,u1,u2,u3,u4,distance,discretizing_us,interneuron_us,control_us\n",
+    );
     for r in steps {
-        let u = r.control.control();
+        let Some(reply) = &r.reply else { continue };
+        let u = &reply.control;
+        let t = reply.timings.unwrap_or_default();
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{},{},{}",
-            r.state.seq,
-            r.state.time,
-            r.state.state[0],
-            r.state.state[1],
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            r.step,
+            r.time,
+            r.state[0],
+            r.state[1],
             u.first().unwrap_or(&0.0),
             u.get(1).unwrap_or(&0.0),
             u.get(2).unwrap_or(&0.0),
             u.get(3).unwrap_or(&0.0),
-            r.distance,
-            r.state.round_trip_ns as f64 / 1e3
+            reply.distance_to_target,
+            t.discretizing_ns as f64 / 1e3,
+            t.interneuron_ns as f64 / 1e3,
+            t.control_ns as f64 / 1e3,
         );
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
 
-/// The equilibrium at the start (NaN at inactive neurons), planned speeds on a grid, the path.
-fn draw(path: &Path, cells: usize, trajectory: &[[f64; 2]]) -> Result<()> {
-    let mut c = controller(cells)?;
-    c.tick(&START, Some(&TARGET))?;
-    let space = c.free_space().clone();
-    let mut field = vec![f64::NAN; cells * cells];
-    for (a, v) in c.sigma().iter().enumerate() {
-        field[space.neuron(a)] = *v;
-    }
+/// The equilibrium at the start (NaN at inactive neurons), planned speeds on a grid (both from
+/// the service's `GetField`), the path.
+fn draw(
+    path: &Path,
+    cells: usize,
+    field: Option<&proto::Field>,
+    trajectory: &[[f64; 2]],
+) -> Result<()> {
     let mut arrows = vec![];
-    let k = 12;
-    let (_, obstacles) = world(cells)?;
-    for i in 0..k {
-        for j in 0..k {
-            let q = [(i as f64 + 0.5) / k as f64, (j as f64 + 0.5) / k as f64];
-            if obstacles.contains(&q) {
-                continue;
-            }
-            if let Ok(t) = c.tick(&q, None) {
-                let v = &t.planned_velocity;
-                let norm = (v[0] * v[0] + v[1] * v[1]).sqrt();
-                if norm > 0.0 {
-                    let s = 0.6 / k as f64 / norm;
-                    arrows.push((q, [v[0] * s, v[1] * s]));
-                }
+    let heat = field.map(|f| {
+        for (p, v) in f.points.chunks(2).zip(f.velocities.chunks(2)) {
+            let norm = (v[0] * v[0] + v[1] * v[1]).sqrt();
+            if norm > 0.0 && norm.is_finite() {
+                let s = 0.6 / 12.0 / norm;
+                arrows.push(([p[0], p[1]], [v[0] * s, v[1] * s]));
             }
         }
-    }
+        Heat {
+            cells: [cells, cells],
+            values: f.activity.clone(),
+        }
+    });
     plot::panels(
         path,
         "neuropilot demo: rotation plant (α_max = π/2) over shared memory",
@@ -292,10 +384,7 @@ fn draw(path: &Path, cells: usize, trajectory: &[[f64; 2]]) -> Result<()> {
             title: "equilibrium at the start, planned directions, path".into(),
             lower: [0.0, 0.0],
             upper: [1.0, 1.0],
-            heat: Some(Heat {
-                cells: [cells, cells],
-                values: field,
-            }),
+            heat,
             arrows,
             paths: vec![trajectory.to_vec()],
             points: vec![(START, "start".into()), (TARGET, "target".into())],
@@ -310,7 +399,7 @@ pub fn main(args: &DemoArgs) -> Result<()> {
     println!(
         "{}: {} steps, {:.2} s simulated in {:.2} s, path {:.3} (straight line {:.3}), \
          layers {:.0}/{:.0}/{:.0} µs per tick (discretizing/interneuron/control), \
-         shm round trip p50 {:.1} µs",
+         shm round trip p50 {:.1} µs (gRPC client -> in-process service -> shared memory)",
         s["outcome"].as_str().unwrap_or(""),
         s["steps"],
         s["simulated_seconds"].as_f64().unwrap_or(0.0),

@@ -413,3 +413,236 @@ fn the_demo_reaches_the_target_around_the_obstacle_and_writes_its_files() {
     assert!(s["path_length"].as_f64().unwrap() > s["straight_line"].as_f64().unwrap());
     let _ = std::fs::remove_dir_all(&out);
 }
+
+// ---- through the gRPC service: Drive.shm_plant, faults, Learn against the process ----
+
+mod through_the_service {
+    use super::*;
+    use neuropilot::service::proto::controller_client::ControllerClient;
+    use neuropilot::service::proto::{self, plant_spec};
+    use neuropilot::service::{MemoryWeights, RunningServer, ServiceConfig};
+    use tonic::Code;
+
+    fn config() -> ServiceConfig {
+        let mut c = ServiceConfig::default();
+        c.runtime.shm_fault_timeout_ms = 400;
+        c.runtime.shm_liveness_ms = 40;
+        c.runtime.shm_attach_timeout_ms = 10_000;
+        c
+    }
+
+    async fn server() -> (RunningServer, ControllerClient<tonic::transport::Channel>) {
+        let s = RunningServer::start(
+            "127.0.0.1:0".parse().unwrap(),
+            config(),
+            Arc::new(MemoryWeights::new()),
+        )
+        .await
+        .unwrap();
+        let c = ControllerClient::connect(s.url()).await.unwrap();
+        (s, c)
+    }
+
+    fn create(cells: u32, adapt: bool) -> proto::CreateSessionRequest {
+        proto::CreateSessionRequest {
+            world: Some(proto::WorldSpec {
+                lower: vec![0.0, 0.0],
+                upper: vec![1.0, 1.0],
+                cells: vec![cells, cells],
+                ..Default::default()
+            }),
+            plant: Some(proto::PlantSpec {
+                kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
+                    alpha_max: FRAC_PI_2,
+                })),
+            }),
+            controller: Some(proto::ControllerSpec {
+                adapt,
+                ..Default::default()
+            }),
+        }
+    }
+
+    fn drive_req(id: &str, plant: &str) -> proto::DriveRequest {
+        proto::DriveRequest {
+            session_id: id.into(),
+            target: TARGET.to_vec(),
+            shm_plant: plant.into(),
+            ..Default::default()
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_session_drives_the_plant_process_over_shared_memory_and_grpc_watches() {
+        let name = unique("grpc-drive");
+        let proc_ = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+        let (server, mut c) = server().await;
+        let info = c
+            .create_session(create(20, false))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut stream = c
+            .drive(drive_req(&info.session_id, &name))
+            .await
+            .unwrap()
+            .into_inner();
+        let (mut steps, mut last) = (0u64, None);
+        while let Some(step) = stream.message().await.unwrap() {
+            steps += 1;
+            last = Some(step);
+        }
+        let last = last.expect("steps were streamed");
+        let reply = last.reply.unwrap();
+        assert!(reply.reached, "the last step says reached");
+        assert!(reply.timings.unwrap().discretizing_ns > 0);
+        assert!(steps > 20, "{steps} steps");
+        let report = proc_.report(Duration::from_secs(10));
+        assert_eq!(report["exit"], "reached");
+        let fin: Vec<f64> = serde_json::from_value(report["state"].clone()).unwrap();
+        let d = ((fin[0] - TARGET[0]).powi(2) + (fin[1] - TARGET[1]).powi(2)).sqrt();
+        assert!(d < 0.05, "the plant process ended {d} from the target");
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_killed_plant_ends_the_stream_with_unavailable_and_a_restarted_one_can_attach() {
+        let name = unique("grpc-kill");
+        let mut proc_ = PlantProc::spawn(&name, &START, &[]);
+        let (server, mut c) = server().await;
+        let info = c
+            .create_session(create(20, false))
+            .await
+            .unwrap()
+            .into_inner();
+        let other = c
+            .create_session(create(12, false))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut stream = c
+            .drive(drive_req(&info.session_id, &name))
+            .await
+            .unwrap()
+            .into_inner();
+        // a few steps, then the plant dies mid-run
+        for _ in 0..5 {
+            stream.message().await.unwrap().expect("a step");
+        }
+        proc_.kill();
+        let t0 = Instant::now();
+        let err = loop {
+            match stream.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the stream ended without an error"),
+                Err(s) => break s,
+            }
+        };
+        assert_eq!(err.code(), Code::Unavailable, "{err:?}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "noticed after {:?}",
+            t0.elapsed()
+        );
+        // the server keeps serving others
+        let r = c
+            .get_session(proto::SessionRef {
+                session_id: other.session_id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(r.session_id, other.session_id);
+        // restart the plant, attach again, reach the target
+        let again = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+        let mut stream = c
+            .drive(drive_req(&info.session_id, &name))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut reached = false;
+        while let Some(step) = stream.message().await.unwrap() {
+            reached = step.reply.unwrap().reached;
+        }
+        assert!(reached);
+        assert_eq!(again.report(Duration::from_secs(10))["exit"], "reached");
+        // an absent plant is UNAVAILABLE too (after the attach timeout: make it short)
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn bad_shm_requests_are_typed_errors() {
+        let (server, mut c) = server().await;
+        let info = c
+            .create_session(create(12, false))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut bad = drive_req(&info.session_id, "no/such plant");
+        let e = c.drive(bad.clone()).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        bad.shm_plant = unique("ok");
+        bad.target = vec![f64::NAN, 0.1];
+        let e = c.drive(bad).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn learned_against_the_plant_process_the_controller_drives_it_like_the_prewired_one() {
+        let name = unique("grpc-learn");
+        let proc_ = PlantProc::spawn(&name, &START, &[]);
+        let (server, mut c) = server().await;
+        let info = c
+            .create_session(create(10, false))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut progress = c
+            .learn(proto::LearnRequest {
+                session_id: info.session_id.clone(),
+                samples: 1500,
+                seed: 3,
+                shm_plant: name.clone(),
+                report_every: 500,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut reports = vec![];
+        while let Some(p) = progress.message().await.unwrap() {
+            reports.push(p);
+        }
+        let last = reports.last().unwrap();
+        assert!(last.done);
+        assert_eq!(last.samples_done, 1500);
+        assert!(reports[0].error_mean > last.error_mean, "{reports:?}");
+        // the tolerance: the speed fields of learned and prewired agree within 10 degrees
+        assert!(last.speed_field_deg < 10.0, "{} deg", last.speed_field_deg);
+        let s = c
+            .get_session(proto::SessionRef {
+                session_id: info.session_id.clone(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(s.commands, "learn-rpc");
+        assert!(s.command_error.unwrap() < 0.2, "{:?}", s.command_error);
+        drop(proc_);
+        // and the learned controller drives the plant process to the target
+        let proc_ = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+        let mut stream = c
+            .drive(drive_req(&info.session_id, &name))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut reached = false;
+        while let Some(step) = stream.message().await.unwrap() {
+            reached = step.reply.unwrap().reached;
+        }
+        assert!(reached);
+        assert_eq!(proc_.report(Duration::from_secs(10))["exit"], "reached");
+        server.shutdown().await.unwrap();
+    }
+}

@@ -316,3 +316,293 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
     assert!(deg < 10.0, "speed field differs by {deg} deg");
     assert!(reports[2].samples_per_second > 0.0);
 }
+
+// ---- through the gRPC service: serve --weights DIR, Learn, shared publishes, adaptation ----
+
+mod through_the_service {
+    use super::*;
+    use neuropilot::service::proto::controller_client::ControllerClient;
+    use neuropilot::service::proto::{self, plant_spec};
+    use neuropilot::service::{RunningServer, ServiceConfig};
+    use tonic::transport::Channel;
+    use tonic::Code;
+
+    fn session(
+        cells: u32,
+        rotation: bool,
+        learned: &str,
+        adapt: bool,
+    ) -> proto::CreateSessionRequest {
+        proto::CreateSessionRequest {
+            world: Some(proto::WorldSpec {
+                lower: vec![0.0, 0.0],
+                upper: vec![1.0, 1.0],
+                cells: vec![cells, cells],
+                ..Default::default()
+            }),
+            plant: Some(proto::PlantSpec {
+                kind: Some(if rotation {
+                    plant_spec::Kind::Rotation(proto::RotationPlant {
+                        alpha_max: FRAC_PI_2,
+                    })
+                } else {
+                    plant_spec::Kind::Linear(proto::LinearPlant::default())
+                }),
+            }),
+            controller: Some(proto::ControllerSpec {
+                commands: if learned.is_empty() {
+                    proto::CommandSource::Prewired as i32
+                } else {
+                    proto::CommandSource::Learned as i32
+                },
+                weights: learned.into(),
+                adapt,
+                ..Default::default()
+            }),
+        }
+    }
+
+    async fn start(dir: &Path) -> (RunningServer, ControllerClient<Channel>) {
+        let store = Arc::new(WeightsDir::open(dir).unwrap());
+        let server = RunningServer::start(
+            "127.0.0.1:0".parse().unwrap(),
+            ServiceConfig::default(),
+            store,
+        )
+        .await
+        .unwrap();
+        let c = ControllerClient::connect(server.url()).await.unwrap();
+        (server, c)
+    }
+
+    async fn info(c: &mut ControllerClient<Channel>, id: &str) -> proto::SessionInfo {
+        c.get_session(proto::SessionRef {
+            session_id: id.into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+    }
+
+    async fn learn(
+        c: &mut ControllerClient<Channel>,
+        id: &str,
+        samples: u64,
+        save_as: &str,
+    ) -> Vec<proto::LearnProgress> {
+        let mut s = c
+            .learn(proto::LearnRequest {
+                session_id: id.into(),
+                samples,
+                seed: 5,
+                save_as: save_as.into(),
+                report_every: samples / 4,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut out = vec![];
+        while let Some(p) = s.message().await.unwrap() {
+            out.push(p);
+        }
+        out
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn learned_sessions_use_weights_files_and_refuse_bad_ones() {
+        let dir = scratch("service-files");
+        learn_to_file(
+            &options(&dir.join("rot.safetensors"), 10, 300, 1),
+            &mut |_| {},
+        )
+        .unwrap();
+        let mut bytes = std::fs::read(dir.join("rot.safetensors")).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 1;
+        std::fs::write(dir.join("bad.safetensors"), bytes).unwrap();
+        let (server, mut c) = start(&dir).await;
+        let info = c
+            .create_session(session(10, true, "rot", false))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(info.controls, 4);
+        assert_eq!(info.commands, "learned:rot");
+        for (cells, name, says) in [
+            (10, "nope", "no weights"),
+            (12, "rot", "cells"),
+            (10, "bad", "checksum"),
+        ] {
+            let e = c
+                .create_session(session(cells, true, name, false))
+                .await
+                .unwrap_err();
+            assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+            assert!(e.message().contains(says), "{}", e.message());
+        }
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn learn_streams_progress_saves_and_publishes_to_sessions_sharing_the_name() {
+        let dir = scratch("service-learn");
+        let (server, mut c) = start(&dir).await;
+        let a = c
+            .create_session(session(10, true, "", false))
+            .await
+            .unwrap()
+            .into_inner();
+        let p = learn(&mut c, &a.session_id, 2000, "shared").await;
+        assert_eq!(p.len(), 5, "4 progress messages and the final one");
+        let last = p.last().unwrap();
+        assert!(last.done && last.saved_as == "shared" && last.version == 1);
+        assert!(p[0].error_mean > last.error_mean, "{p:?}");
+        assert!(last.speed_field_deg < 10.0, "{last:?}");
+        assert!(last.samples_per_second > 0.0);
+        // the file is there, loadable, and a second session reads the same weights by name
+        let w = weights::read(&dir.join("shared.safetensors")).unwrap();
+        assert_eq!(w.meta.samples, 2000);
+        let b = c
+            .create_session(session(10, true, "shared", false))
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(b.commands, "learned:shared");
+        let before = info(&mut c, &b.session_id).await;
+        // a second learning run on session a publishes version 2: b follows at its next tick
+        let p = learn(&mut c, &a.session_id, 400, "shared").await;
+        assert_eq!(p.last().unwrap().version, 2);
+        let mut s = c
+            .drive(proto::DriveRequest {
+                session_id: b.session_id.clone(),
+                start: vec![0.8, 0.8],
+                target: vec![0.2, 0.2],
+                max_steps: 1,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        while let Ok(Some(_)) = s.message().await {}
+        let after = info(&mut c, &b.session_id).await;
+        assert_eq!(after.commands_version, before.commands_version + 1);
+        assert_ne!(after.command_error, before.command_error);
+        // save_as with a bad name is refused up front
+        let e = c
+            .learn(proto::LearnRequest {
+                session_id: a.session_id.clone(),
+                samples: 10,
+                save_as: "../escape".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        let e = c
+            .learn(proto::LearnRequest {
+                session_id: a.session_id.clone(),
+                samples: 0,
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn cancelling_learn_keeps_the_weights_learned_so_far() {
+        let dir = scratch("service-cancel");
+        let (server, mut c) = start(&dir).await;
+        let a = c
+            .create_session(session(10, true, "", false))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut s = c
+            .learn(proto::LearnRequest {
+                session_id: a.session_id.clone(),
+                samples: 1_000_000,
+                seed: 1,
+                save_as: "partial".into(),
+                report_every: 200,
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let first = s.message().await.unwrap().unwrap();
+        assert_eq!(first.samples_done, 200);
+        drop(s); // cancel
+                 // the run stops at a sample boundary and saves; wait for the file (bounded)
+        let path = dir.join("partial.safetensors");
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        let w = loop {
+            if let Ok(w) = weights::read(&path) {
+                break w;
+            }
+            assert!(std::time::Instant::now() < deadline, "no weights saved");
+            tokio::task::yield_now().await;
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        };
+        assert!(
+            w.meta.samples >= 200 && w.meta.samples < 1_000_000,
+            "{}",
+            w.meta.samples
+        );
+        let i = info(&mut c, &a.session_id).await;
+        assert_eq!(i.commands, "learned:partial");
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn online_adaptation_follows_the_switch_from_the_linear_to_the_rotation_plant() {
+        let dir = scratch("service-adapt");
+        let (server, mut c) = start(&dir).await;
+        // weights learned on the linear plant...
+        let lin = c
+            .create_session(session(12, false, "", false))
+            .await
+            .unwrap()
+            .into_inner();
+        learn(&mut c, &lin.session_id, 2000, "linear").await;
+        // ...drive the rotation plant, adapting while they control
+        let rot = c
+            .create_session(session(12, true, "linear", true))
+            .await
+            .unwrap()
+            .into_inner();
+        let e0 = info(&mut c, &rot.session_id).await.command_error.unwrap();
+        let corners = [[0.15, 0.15], [0.85, 0.85], [0.15, 0.85], [0.85, 0.15]];
+        let mut q = [0.5, 0.5];
+        for k in 0..16 {
+            let target = corners[k % 4];
+            let mut s = c
+                .drive(proto::DriveRequest {
+                    session_id: rot.session_id.clone(),
+                    start: q.to_vec(),
+                    target: target.to_vec(),
+                    max_steps: 400,
+                    ..Default::default()
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            // a drive may stall while the commands are wrong; the movements still teach
+            while let Ok(Some(step)) = s.message().await {
+                q = [step.state[0], step.state[1]];
+            }
+        }
+        let after = info(&mut c, &rot.session_id).await;
+        assert!(after.adapted_movements > 500, "{after:?}");
+        assert!(after.commands.ends_with("+adapting"), "{}", after.commands);
+        let e1 = after.command_error.unwrap();
+        eprintln!(
+            "adaptation: error {e0:.3} -> {e1:.3} after {} movements, {} refreshes",
+            after.adapted_movements, after.commands_version
+        );
+        assert!(e1 < 0.7 * e0, "error {e0} -> {e1}");
+        server.shutdown().await.unwrap();
+    }
+}

@@ -535,7 +535,12 @@ impl Babbler<'_> {
             Some(&mv.after),
         ) {
             Ok(()) => {}
-            Err(ModelError::NoPath { .. } | ModelError::InObstacle { .. }) => return Ok(false),
+            // a real plant may leave free space while babbling: not a sample, not an error
+            Err(
+                ModelError::NoPath { .. }
+                | ModelError::InObstacle { .. }
+                | ModelError::OutsideBox { .. },
+            ) => return Ok(false),
             Err(e) => return Err(e),
         }
         sigma.clear();

@@ -97,7 +97,8 @@ impl SessionHandler {
             plant_seq = s.seq,
             round_trip_ns = s.round_trip_ns
         );
-        let reply = self.rt.block_on(
+        let reply = spin_then_block(
+            &self.rt,
             self.session
                 .tick(self.step, q.clone(), self.target.clone())
                 .instrument(span),
@@ -120,6 +121,7 @@ impl SessionHandler {
             time: s.time,
             state: q,
             reply: Some(reply_to_proto(reply)),
+            shm_round_trip_ns: s.round_trip_ns,
         };
         self.step += 1;
         if out.finish {
@@ -137,6 +139,26 @@ impl ControlHandler for SessionHandler {
         self.answer(s).map_err(|e| self.fail(e))
     }
 }
+
+/// Runs `fut` to completion on this (non-runtime) thread: polls it, yielding the core between
+/// polls, for up to [`SPIN`], then parks in `block_on`. A tick through the layer actors takes
+/// tens of microseconds; parking the bridge thread for it would add the wake-up latency of a
+/// sleeping thread (large on a VM) to every round trip.
+fn spin_then_block<F: std::future::Future>(rt: &tokio::runtime::Handle, fut: F) -> F::Output {
+    let mut fut = std::pin::pin!(fut);
+    let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+    let until = std::time::Instant::now() + SPIN;
+    while std::time::Instant::now() < until {
+        if let std::task::Poll::Ready(out) = fut.as_mut().poll(&mut cx) {
+            return out;
+        }
+        std::thread::yield_now();
+    }
+    rt.block_on(fut)
+}
+
+/// How long the bridge thread polls a tick before parking.
+const SPIN: std::time::Duration = std::time::Duration::from_micros(500);
 
 /// Drives `plant` (a shared-memory plant process) towards `target` with `session`, streaming
 /// the steps to `tx` until the target is reached (Ok), the client leaves (Ok), or an error.
@@ -180,11 +202,17 @@ pub(crate) async fn drive_shm(
     let taken = |error: &Mutex<Option<ServiceError>>| {
         error.lock().unwrap_or_else(|p| p.into_inner()).take()
     };
+    // the handler's channel closes when the bridge thread ends; the link's last event (fault or
+    // finish) says why, so keep reading that
+    let mut handler_gone = false;
     let result = loop {
         tokio::select! {
             biased;
-            step = steps_rx.recv() => {
-                let Some(step) = step else { break Ok(()) };
+            step = steps_rx.recv(), if !handler_gone => {
+                let Some(step) = step else {
+                    handler_gone = true;
+                    continue;
+                };
                 let last = step.reply.as_ref().is_some_and(|r| r.reached);
                 match tokio::select! {
                     r = tx.send(Ok(step)) => Ok(r.is_ok()),

@@ -210,6 +210,7 @@ impl ControllerService {
                 time: t,
                 state: q.clone(),
                 reply: Some(reply_to_proto(reply)),
+                shm_round_trip_ns: 0,
             };
             if !send_or_cancel(tx, out, &session).await? {
                 return Ok(());

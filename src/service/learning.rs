@@ -330,17 +330,22 @@ pub(crate) async fn run(
     }
     tracing::info!(session = %session.id, samples = plan.samples, shm_plant = ?plan.shm_plant, "learning started");
     let mut client_gone = false;
+    let mut progress_open = true;
     let learned = loop {
         tokio::select! {
             biased;
-            p = prx.recv(), if !client_gone => {
-                if let Some(p) = p {
+            // drained even after the client left, so the thread never blocks on a full channel
+            p = prx.recv(), if progress_open => match p {
+                Some(_) if client_gone => {}
+                Some(p) => {
                     if tx.send(Ok(progress_to_proto(&p))).await.is_err() {
                         client_gone = true;
                         cancel.store(true, Ordering::Release);
                     }
                 }
-            }
+                // the thread is done: its result is next
+                None => progress_open = false,
+            },
             r = &mut done_rx => break r.map_err(|_| ServiceError::Internal("the learning thread died".into()))??,
             _ = tx.closed(), if !client_gone => {
                 // cancelled: stop at the next sample boundary, keep what was learned

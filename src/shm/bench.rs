@@ -14,7 +14,13 @@
 //!    bounded channel, ticks, and sends the control back through the [`ControlSender`] (the path
 //!    the service's layer actors take).
 //!
-//! In phases 2–4 the plant measures each round trip itself (from publishing state k to
+//! 5. **service**: the path users take: an in-process gRPC server, a session's layer actors,
+//!    `Drive` with `shm_plant` (the loop closes on the server's bridge thread; gRPC watches).
+//!    "Tick" there is the layers' compute; hops between the actors count as overhead.
+//! 6. **bridge, handler, plant without spin**: phase 3 against a second plant process started
+//!    with `--spin-us 0`, to show what the plant's bounded spin before sleeping buys.
+//!
+//! In phases 2–6 the plant measures each round trip itself (from publishing state k to
 //! receiving the control answering k; reported in state k+1) and the controller side measures the
 //! tick; "bridge overhead" is the round trip's median minus the tick's median. The target moves
 //! between two corners so the loop runs for as many steps as asked.
@@ -50,6 +56,10 @@ pub struct BenchArgs {
     /// Unmeasured warm-up iterations before each phase.
     #[arg(long, default_value_t = 300)]
     pub warmup: usize,
+    /// Spin (µs) of the plant process before it sleeps (`neuropilot plant --spin-us`); a second
+    /// plant with no spin runs the handler phase once more for comparison.
+    #[arg(long, default_value_t = 500)]
+    pub spin_us: u64,
     /// CPU time (µs) the no-op handler burns per state: a stand-in for a tick that touches no
     /// memory, to tell the transport's cost from effects of a long tick on wake-ups.
     #[arg(long, default_value_t = 0)]
@@ -316,20 +326,120 @@ fn machine() -> serde_json::Value {
     })
 }
 
-/// Runs the bench and returns its JSON.
-pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
-    let name = format!("bench-{}", std::process::id());
-    let names = ServiceNames::new(&name)?;
+fn spawn_plant(name: &str, spin_us: u64) -> Result<PlantChild, ShmError> {
     let exe = std::env::current_exe().map_err(|e| wire::ipc_err("current exe", e))?;
     let child = Command::new(exe)
-        .args(["plant", "--name", &name, "--model", "rotation"])
+        .args(["plant", "--name", name, "--model", "rotation"])
         .args(["--start", "0.9,0.9", "--dt", "0.002"])
         .args(["--controller-timeout", "1", "--heartbeat", "0.05"])
+        .args(["--spin-us", &spin_us.to_string()])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .map_err(|e| wire::ipc_err("spawning the plant process", e))?;
-    let _child = PlantChild(child);
+    Ok(PlantChild(child))
+}
+
+/// The service's path: an in-process gRPC server, a session (its three layer actors), `Drive`
+/// with `shm_plant` between the corners; the plant's own round trips (carried by the steps)
+/// against the layers' compute of the step they answer.
+fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
+    use crate::service::proto::controller_client::ControllerClient;
+    use crate::service::proto::{self, plant_spec};
+    let err = |what: &str, e: String| wire::ipc_err(what, e);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| wire::ipc_err("tokio runtime", e))?;
+    let k = args.cells as u32;
+    rt.block_on(async {
+        let server = crate::service::RunningServer::start(
+            "127.0.0.1:0".parse().expect("address"),
+            crate::service::ServiceConfig::default(),
+            Arc::new(crate::service::NoWeights),
+        )
+        .await
+        .map_err(|e| err("starting the service", e.to_string()))?;
+        let mut c = ControllerClient::connect(server.url())
+            .await
+            .map_err(|e| err("connecting", e.to_string()))?;
+        let info = c
+            .create_session(proto::CreateSessionRequest {
+                world: Some(proto::WorldSpec {
+                    lower: vec![0.0, 0.0],
+                    upper: vec![1.0, 1.0],
+                    cells: vec![k, k],
+                    ..Default::default()
+                }),
+                plant: Some(proto::PlantSpec {
+                    kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
+                        alpha_max: std::f64::consts::FRAC_PI_2,
+                    })),
+                }),
+                controller: None,
+            })
+            .await
+            .map_err(|e| err("CreateSession", e.to_string()))?
+            .into_inner();
+        let mut samples = Samples::default();
+        let (mut seen, mut corner) = (0usize, 0usize);
+        let limit = args.warmup + args.steps;
+        let mut ended = Instant::now();
+        while seen <= limit {
+            let mut stream = c
+                .drive(proto::DriveRequest {
+                    session_id: info.session_id.clone(),
+                    target: CORNERS[corner].to_vec(),
+                    shm_plant: name.to_string(),
+                    ..Default::default()
+                })
+                .await
+                .map_err(|e| err("Drive", e.to_string()))?
+                .into_inner();
+            corner ^= 1;
+            let mut prev_compute: Option<u64> = None; // a new attach: its first round trip is not ours
+            while let Some(step) = stream
+                .message()
+                .await
+                .map_err(|e| err("Drive stream", e.to_string()))?
+            {
+                let compute = step
+                    .reply
+                    .as_ref()
+                    .and_then(|r| r.timings)
+                    .map(|t| t.discretizing_ns + t.interneuron_ns + t.control_ns)
+                    .unwrap_or(0);
+                if seen == args.warmup {
+                    samples.started = Some(Instant::now());
+                }
+                if seen > args.warmup && seen <= limit {
+                    if let (Some(prev), true) = (prev_compute, step.shm_round_trip_ns > 0) {
+                        samples.rtts.push(step.shm_round_trip_ns);
+                        samples.ticks.push(prev);
+                        samples
+                            .overheads
+                            .push(step.shm_round_trip_ns.saturating_sub(prev));
+                    }
+                }
+                if seen == limit {
+                    ended = Instant::now();
+                }
+                prev_compute = Some(compute);
+                seen += 1;
+            }
+        }
+        let _ = server.shutdown().await;
+        let measured = samples.rtts.len();
+        Ok(phase(&Mutex::new(samples), measured.max(1), ended))
+    })
+}
+
+/// Runs the bench and returns its JSON.
+pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
+    let name = format!("bench-{}", std::process::id());
+    let names = ServiceNames::new(&name)?;
+    let _child = spawn_plant(&name, args.spin_us)?;
     let cfg = BridgeConfig {
         channel_capacity: 1 << 14,
         ..BridgeConfig::default()
@@ -340,6 +450,13 @@ pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
     let noop = handler_phase(&name, args, cfg, true)?;
     let handler = handler_phase(&name, args, cfg, false)?;
     let channels = channel_phase(&name, args, cfg)?;
+    let service = service_phase(&name, args)?;
+    let still = format!("{name}-nospin");
+    let no_spin = {
+        let _c = spawn_plant(&still, 0)?;
+        drop(PlantLink::observe(&still, cfg)?);
+        handler_phase(&still, args, cfg, false)?
+    };
     let pass = |p: &Phase| p.bridge_overhead_p50_us < 20.0 && p.loop_hz >= 5000.0;
     Ok(json!({
         "bench": "shm",
@@ -352,11 +469,15 @@ pub fn run(args: &BenchArgs) -> Result<serde_json::Value, ShmError> {
         "noop_busy_us": args.noop_busy_us,
         "bridge_handler": handler,
         "bridge_channels": channels,
+        "service_drive_shm": service,
+        "bridge_handler_plant_without_spin": no_spin,
+        "plant_spin_us": args.spin_us,
         "targets": {
             "bridge_overhead_p50_us_below": 20.0,
             "loop_hz_at_least": 5000.0,
             "handler_meets": pass(&handler),
             "channels_meets": pass(&channels),
+            "service_meets": pass(&service),
         },
     }))
 }

@@ -290,7 +290,8 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
                     Ok(_) => {}
                     Err(e) => return Err(wire::ipc_err("polling for a control", e)),
                 }
-                std::hint::spin_loop();
+                // yield rather than burn: on a loaded machine the controller gets the core
+                std::thread::yield_now();
             }
         }
         if woke {
@@ -517,6 +518,8 @@ impl PlantArgs {
 pub fn main(args: &PlantArgs) -> anyhow::Result<()> {
     let cfg = args.config()?;
     let report = run_plant(&cfg)?;
-    println!("{}", serde_json::to_string(&report)?);
+    // the parent may have closed our stdout (it killed us, or stopped reading): not an error
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stdout(), "{}", serde_json::to_string(&report)?);
     Ok(())
 }
