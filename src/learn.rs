@@ -712,7 +712,7 @@ pub fn babble_reporting_from<E: From<ModelError>>(
     cfg: &LearnConfig,
     rng: &mut Rng,
     truth: Option<&Truth>,
-    mut source: Option<&mut dyn FnMut(&mut Rng) -> Result<Movement, E>>,
+    mut source: Option<&mut crate::model::learning::MovementSource<'_, E>>,
     on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
 ) -> Result<bool, E> {
     let chunk = report_every.max(1);

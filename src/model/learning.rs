@@ -465,6 +465,9 @@ pub struct Babbler<'a> {
     pub relax: RelaxOptions,
 }
 
+/// Where babbling movements come from when not from the model plant (e.g. a plant process).
+pub type MovementSource<'a, E> = dyn FnMut(&mut Rng) -> Result<Movement, E> + 'a;
+
 /// One babbling sample's movement.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Movement {
@@ -569,7 +572,7 @@ impl Babbler<'_> {
         learner: &mut Learner,
         samples: usize,
         rng: &mut Rng,
-        source: &mut dyn FnMut(&mut Rng) -> Result<Movement, E>,
+        source: &mut MovementSource<'_, E>,
     ) -> Result<(), E> {
         let mut flow = ExternalFlow::default();
         let mut sigma = Vec::new();

@@ -278,7 +278,7 @@ fn babble(
             None => Err(ServiceError::Internal("no shared-memory plant".into())),
         }
     };
-    let source: Option<&mut dyn FnMut(&mut Rng) -> Result<Movement, ServiceError>> =
+    let source: Option<&mut crate::model::learning::MovementSource<'_, ServiceError>> =
         if plan.shm_plant.is_some() {
             Some(&mut from_shm)
         } else {
