@@ -26,7 +26,8 @@ pub struct Interneuron {
 /// The interneuron layer's reading of one equilibrium at the plant.
 #[derive(Debug, Clone, Default)]
 pub struct InterneuronOutputs {
-    /// One entry per connection leaving a blob neuron into free space.
+    /// One entry per connection leaving a blob neuron into free space, then one per withdrawal
+    /// reflex of the guard (whose connection may lead to an inactive neuron).
     pub units: Vec<Interneuron>,
     /// Planned speed vector `d = Σ_i (s_i/s) d_i`, `d_i = Σ_j I_ij g_ij` (Eq. 5, 8).
     pub planned: Vec<f64>,
@@ -54,10 +55,46 @@ pub struct ReadSettings<'a> {
 /// along the axes, and works the same for prewired and learned commands. It does not see a
 /// convex corner approached diagonally; the default obstacle margin (half a spacing of silent
 /// neurons around every obstacle) is what keeps such a plant out of the obstacle itself.
+///
+/// Silencing alone cannot push a plant back: along a wall every remaining interneuron runs
+/// parallel to it, so a command's small rotation error (learned commands, or prewired ones on a
+/// plant whose gain varies within a cell) drifts the plant across the wall unopposed, and a plant
+/// that has drifted past the last active cell finds every flow silenced and stalls. So the guard
+/// also *withdraws* (see [`Withdrawal`]): past its home neuron's centre towards a blocked side, the
+/// plant gets an extra interneuron output along the home neuron's connection on that axis, pushing
+/// it back towards the centre in proportion to how far past it is.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Guard {
     /// Unit normals of the blocked half-spaces: a motion v is blocked when `v · b > 0`.
     pub blocked: Vec<Vec<f64>>,
+    /// Withdrawal reflexes, at most one per blocked direction.
+    pub withdrawals: Vec<Withdrawal>,
+}
+
+/// One withdrawal reflex of the [`Guard`]: an interneuron output on connection `from → to` of the
+/// plant's home neuron (the active neuron nearest to it), the connection running along an axis
+/// whose side beyond the home neuron is a wall (the box, or an inactive neuron).
+///
+/// Its planned-speed contribution is `fraction · |d₀|` away from the wall, with `d₀` the planned
+/// speed before the guard silenced anything: the same units as the rest of the planned speed, so
+/// after the controller scales the planned speed to the tracked speed the reflex tilts the motion
+/// by at most 45° (at `fraction` 1) and never changes its size. `fraction` is how far past the
+/// home centre the plant is, in half spacings, capped at 1: zero on the centre line, so a plant
+/// running down the middle of a corridor is not disturbed, and a restoring push that grows with
+/// the drift (a proportional reflex: a command error of angle ε settles at `fraction ≈ tan ε`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Withdrawal {
+    /// The home neuron.
+    pub from: u32,
+    /// Its neighbour along the axis (active or not: the command connection exists either way).
+    pub to: u32,
+    /// The directed connection id.
+    pub connection: u32,
+    /// `(c_to − c_from) · w`, with w the unit withdrawal direction (±spacing along the axis): the
+    /// flow `fraction · |d₀| / along` moves the plant by `fraction · |d₀|` along w.
+    pub along: f64,
+    /// Depth past the home centre towards the wall, in half spacings, in (0, 1].
+    pub fraction: f64,
 }
 
 impl Guard {
@@ -81,7 +118,14 @@ impl Guard {
                 p[a] = q[a];
             }
         }
-        Guard { blocked }
+        let withdrawals = match home(disc, space, q) {
+            Some(i) if !blocked.is_empty() => withdrawals(disc, space, q, i, &blocked),
+            _ => Vec::new(),
+        };
+        Guard {
+            blocked,
+            withdrawals,
+        }
     }
 
     /// True when a flow on connection ci → cj moves the plant along a blocked direction.
@@ -105,6 +149,89 @@ impl Guard {
             along.abs() > 1e-9 * glen && flow * along > 0.0
         })
     }
+}
+
+/// The active neuron nearest to `q`: its own neuron, or (when the plant has drifted into an
+/// inactive neuron's cell) the nearest active one among that neuron's neighbours.
+fn home(disc: &dyn Discretization, space: &FreeSpace, q: &[f64]) -> Option<usize> {
+    let i = disc.nearest(q);
+    if space.slot(i).is_some() {
+        return Some(i);
+    }
+    let mut c = vec![0.0; disc.dim()];
+    let mut best: Option<(f64, usize)> = None;
+    disc.for_each_neighbour(i, &mut |j| {
+        if space.slot(j).is_none() {
+            return;
+        }
+        disc.centre(j, &mut c);
+        let d: f64 = c.iter().zip(q).map(|(x, y)| (x - y).powi(2)).sum();
+        if best.is_none_or(|(b, _)| d < b) {
+            best = Some((d, j));
+        }
+    });
+    best.map(|(_, j)| j)
+}
+
+/// The withdrawal reflexes at `q` with home neuron `i`, for the blocked directions whose side
+/// beyond the home neuron really is a wall (no active neighbour there: a blocked probe that only
+/// says the plant itself sits in an inactive cell does not count) and past whose centre the plant
+/// is.
+fn withdrawals(
+    disc: &dyn Discretization,
+    space: &FreeSpace,
+    q: &[f64],
+    i: usize,
+    blocked: &[Vec<f64>],
+) -> Vec<Withdrawal> {
+    let n = disc.dim();
+    let ci = disc.centre_vec(i);
+    let mut cj = vec![0.0; n];
+    let mut out = Vec::new();
+    for b in blocked {
+        let Some(a) = b.iter().position(|x| *x != 0.0) else {
+            continue;
+        };
+        let depth: f64 = (0..n).map(|k| b[k] * (q[k] - ci[k])).sum();
+        let half = 0.5 * disc.spacing()[a];
+        if depth <= 0.0 || !(half > 0.0) {
+            continue;
+        }
+        // the home neuron's connections along the axis: the one towards the wall (if any) says
+        // whether there is a wall, the best aligned one carries the reflex (a signed flow moves
+        // the plant either way along it)
+        let mut wall = true;
+        let mut best: Option<(f64, usize, usize)> = None;
+        disc.for_each_connection(i, &mut |j, id| {
+            disc.centre(j, &mut cj);
+            let g: Vec<f64> = (0..n).map(|k| cj[k] - ci[k]).collect();
+            let len = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let along_b: f64 = (0..n).map(|k| b[k] * g[k]).sum();
+            // axis-aligned connections only: a diagonal one would also push along the wall
+            if len == 0.0 || (along_b.abs() - len).abs() > 1e-9 * len {
+                return;
+            }
+            if along_b > 0.0 && space.slot(j).is_some() {
+                wall = false;
+            }
+            // w = -b, so (c_j - c_i) · w = -along_b; prefer the connection pointing away from
+            // the wall (a positive flow), which is the one babbling exercised most
+            let along = -along_b;
+            if best.is_none_or(|(x, _, _)| along > x) {
+                best = Some((along, j, id));
+            }
+        });
+        if let (true, Some((along, j, id))) = (wall, best) {
+            out.push(Withdrawal {
+                from: i as u32,
+                to: j as u32,
+                connection: id as u32,
+                along,
+                fraction: (depth / half).min(1.0),
+            });
+        }
+    }
+    out
 }
 
 /// Whether interneurons pass negative flows (the paper is silent; READING-NOTES question 1).
@@ -157,6 +284,10 @@ impl InterneuronOutputs {
         }
         let mut ci = vec![0.0; n];
         let mut cj = vec![0.0; n];
+        // the planned speed before the guard, per neuron scaled like the outputs (it sets the
+        // size of the withdrawal reflexes)
+        let mut unguarded = vec![0.0; n];
+        let mut unguarded_total = vec![0.0; n];
         for (&a, &s) in blob.slots.iter().zip(&blob.activity) {
             let i = space.neuron(a as usize);
             disc.centre(i, &mut ci);
@@ -178,6 +309,9 @@ impl InterneuronOutputs {
                     flow = flow.max(0.0);
                 }
                 activity += flow.abs() * len;
+                for k in 0..n {
+                    unguarded[k] += weight * flow * (cj[k] - ci[k]);
+                }
                 if guard.blocks(flow, &ci, &cj) {
                     flow = 0.0;
                 }
@@ -197,6 +331,10 @@ impl InterneuronOutputs {
             } else {
                 1.0
             };
+            for k in 0..n {
+                unguarded_total[k] += scale * unguarded[k];
+            }
+            unguarded.fill(0.0);
             for u in &mut self.units[first..] {
                 u.flow *= scale;
                 disc.centre(u.to as usize, &mut cj);
@@ -204,6 +342,25 @@ impl InterneuronOutputs {
                     self.planned[k] += weight * u.flow * (cj[k] - ci[k]);
                 }
             }
+        }
+        let size = unguarded_total.iter().map(|x| x * x).sum::<f64>().sqrt();
+        for w in &guard.withdrawals {
+            if size == 0.0 || w.along == 0.0 {
+                continue;
+            }
+            let flow = w.fraction * size / w.along;
+            disc.centre(w.from as usize, &mut ci);
+            disc.centre(w.to as usize, &mut cj);
+            for k in 0..n {
+                self.planned[k] += flow * (cj[k] - ci[k]);
+            }
+            self.units.push(Interneuron {
+                from: w.from,
+                to: w.to,
+                connection: w.connection,
+                flow,
+                weight: 1.0,
+            });
         }
     }
 }
