@@ -417,23 +417,16 @@ impl Controller {
             },
         );
         let t2 = Instant::now();
-        let mut raw = Vec::new();
-        control_vector(
+        let distance = dist(state, &tgt);
+        let distance_to_go = self.distance_to_go(state, &tgt);
+        let tracked = tracked_control(
             self.disc.as_ref(),
             &self.inter,
             self.commands.as_ref(),
-            &mut raw,
+            self.speed.at(distance),
         );
-        let distance = dist(state, &tgt);
-        let distance_to_go = self.distance_to_go(state, &tgt);
-        let dnorm = norm(&self.inter.planned);
-        let gain = if dnorm > 0.0 {
-            self.speed.at(distance) / dnorm
-        } else {
-            0.0
-        };
-        let control = raw.iter().map(|u| u * gain).collect();
-        let planned_velocity = self.inter.planned.iter().map(|d| d * gain).collect();
+        let (raw, control, planned_velocity) =
+            (tracked.raw, tracked.control, tracked.planned_velocity);
         let t3 = Instant::now();
         Ok(Tick {
             control,
@@ -447,6 +440,61 @@ impl Controller {
             interneuron: t2 - t1,
             control_time: t3 - t2,
         })
+    }
+}
+
+/// The control layer's output for one tick (Eq. 16 and the tracked speed).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TrackedControl {
+    /// Eq. 16 as it is, unscaled (without the withdrawal reflexes).
+    pub raw: Vec<f64>,
+    /// The control to apply: Eq. 16 scaled so that the planned speed d has the tracked speed,
+    /// plus the guard's withdrawal reflexes at the tracked speed times their fraction.
+    pub control: Vec<f64>,
+    /// The velocity the plant should get: d scaled like the control, plus the withdrawal.
+    pub planned_velocity: Vec<f64>,
+}
+
+/// Sums the interneuron outputs through the command connections and scales them to the tracked
+/// speed `speed` (the controller's tick and the service's control layer both come here).
+pub fn tracked_control(
+    disc: &dyn Discretization,
+    inter: &InterneuronOutputs,
+    commands: &dyn CommandConnections,
+    speed: f64,
+) -> TrackedControl {
+    let mut raw = Vec::new();
+    control_vector(disc, inter, commands, &mut raw);
+    let dnorm = norm(&inter.planned);
+    let gain = if dnorm > 0.0 { speed / dnorm } else { 0.0 };
+    let mut control: Vec<f64> = raw.iter().map(|u| u * gain).collect();
+    let mut planned_velocity: Vec<f64> = inter.planned.iter().map(|d| d * gain).collect();
+    if !inter.withdrawal.is_empty() {
+        // the reflexes are flows per unit of tracked speed, added after the scaling so that a
+        // small (or fully silenced) d cannot make them dominate or vanish
+        let mut reflex = vec![0.0; commands.controls()];
+        let mut start = 0;
+        let units = &inter.withdrawal;
+        while start < units.len() {
+            let from = units[start].from;
+            let mut end = start;
+            while end < units.len() && units[end].from == from {
+                end += 1;
+            }
+            commands.accumulate(disc, from as usize, &units[start..end], &mut reflex);
+            start = end;
+        }
+        for (c, r) in control.iter_mut().zip(&reflex) {
+            *c += speed * r;
+        }
+        for (p, w) in planned_velocity.iter_mut().zip(&inter.withdrawal_velocity) {
+            *p += speed * w;
+        }
+    }
+    TrackedControl {
+        raw,
+        control,
+        planned_velocity,
     }
 }
 

@@ -26,11 +26,17 @@ pub struct Interneuron {
 /// The interneuron layer's reading of one equilibrium at the plant.
 #[derive(Debug, Clone, Default)]
 pub struct InterneuronOutputs {
-    /// One entry per connection leaving a blob neuron into free space, then one per withdrawal
-    /// reflex of the guard (whose connection may lead to an inactive neuron).
+    /// One entry per connection leaving a blob neuron into free space.
     pub units: Vec<Interneuron>,
     /// Planned speed vector `d = Σ_i (s_i/s) d_i`, `d_i = Σ_j I_ij g_ij` (Eq. 5, 8).
     pub planned: Vec<f64>,
+    /// The guard's withdrawal reflexes as interneuron outputs (their connections may lead to an
+    /// inactive neuron), with flows per unit of tracked speed: they are not part of `d`, and the
+    /// control layer adds them after scaling `d` to the tracked speed (see [`Withdrawal`]).
+    pub withdrawal: Vec<Interneuron>,
+    /// Their velocity per unit of tracked speed, `Σ flow · g_ij`: a vector of size `fraction`
+    /// pointing away from the wall.
+    pub withdrawal_velocity: Vec<f64>,
 }
 
 /// How the interneuron layer reads the flows.
@@ -75,13 +81,16 @@ pub struct Guard {
 /// plant's home neuron (the active neuron nearest to it), the connection running along an axis
 /// whose side beyond the home neuron is a wall (the box, or an inactive neuron).
 ///
-/// Its planned-speed contribution is `fraction · |d₀|` away from the wall, with `d₀` the planned
-/// speed before the guard silenced anything: the same units as the rest of the planned speed, so
-/// after the controller scales the planned speed to the tracked speed the reflex tilts the motion
-/// by at most 45° (at `fraction` 1) and never changes its size. `fraction` is how far past the
-/// home centre the plant is, in half spacings, capped at 1: zero on the centre line, so a plant
-/// running down the middle of a corridor is not disturbed, and a restoring push that grows with
-/// the drift (a proportional reflex: a command error of angle ε settles at `fraction ≈ tan ε`).
+/// Its velocity is `fraction · v` away from the wall, v the tracked speed, added by the control
+/// layer *after* it has scaled the planned speed d to v: it does not depend on the size of d, so it
+/// acts when the guard has silenced every flow (a plant that drifted past the last active cell),
+/// and it cannot take over the direction when d is small. (Mixed into d before the scaling it was
+/// measured to make plants bounce between a wall and the point where the guard lets go.)
+/// `fraction` is how far past the home centre the plant is, in half spacings, capped at 1: zero
+/// on the centre line, so a plant running down the middle of a corridor is not disturbed, and a
+/// restoring push that grows with the drift (a proportional reflex: a command error of angle ε
+/// settles at `fraction ≈ ε`; at the default step, a quarter spacing at speed v, one step undoes
+/// half of the depth, so the reflex does not overshoot).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Withdrawal {
     /// The home neuron.
@@ -91,7 +100,7 @@ pub struct Withdrawal {
     /// The directed connection id.
     pub connection: u32,
     /// `(c_to − c_from) · w`, with w the unit withdrawal direction (±spacing along the axis): the
-    /// flow `fraction · |d₀| / along` moves the plant by `fraction · |d₀|` along w.
+    /// flow `fraction / along` moves the plant at `fraction` along w per unit of tracked speed.
     pub along: f64,
     /// Depth past the home centre towards the wall, in half spacings, in (0, 1].
     pub fraction: f64,
@@ -278,16 +287,15 @@ impl InterneuronOutputs {
         self.units.clear();
         self.planned.clear();
         self.planned.resize(n, 0.0);
+        self.withdrawal.clear();
+        self.withdrawal_velocity.clear();
+        self.withdrawal_velocity.resize(n, 0.0);
         let total = blob.total();
         if total <= 0.0 {
             return;
         }
         let mut ci = vec![0.0; n];
         let mut cj = vec![0.0; n];
-        // the planned speed before the guard, per neuron scaled like the outputs (it sets the
-        // size of the withdrawal reflexes)
-        let mut unguarded = vec![0.0; n];
-        let mut unguarded_total = vec![0.0; n];
         for (&a, &s) in blob.slots.iter().zip(&blob.activity) {
             let i = space.neuron(a as usize);
             disc.centre(i, &mut ci);
@@ -309,9 +317,6 @@ impl InterneuronOutputs {
                     flow = flow.max(0.0);
                 }
                 activity += flow.abs() * len;
-                for k in 0..n {
-                    unguarded[k] += weight * flow * (cj[k] - ci[k]);
-                }
                 if guard.blocks(flow, &ci, &cj) {
                     flow = 0.0;
                 }
@@ -331,10 +336,6 @@ impl InterneuronOutputs {
             } else {
                 1.0
             };
-            for k in 0..n {
-                unguarded_total[k] += scale * unguarded[k];
-            }
-            unguarded.fill(0.0);
             for u in &mut self.units[first..] {
                 u.flow *= scale;
                 disc.centre(u.to as usize, &mut cj);
@@ -343,18 +344,17 @@ impl InterneuronOutputs {
                 }
             }
         }
-        let size = unguarded_total.iter().map(|x| x * x).sum::<f64>().sqrt();
         for w in &guard.withdrawals {
-            if size == 0.0 || w.along == 0.0 {
+            if w.along == 0.0 {
                 continue;
             }
-            let flow = w.fraction * size / w.along;
+            let flow = w.fraction / w.along;
             disc.centre(w.from as usize, &mut ci);
             disc.centre(w.to as usize, &mut cj);
             for k in 0..n {
-                self.planned[k] += flow * (cj[k] - ci[k]);
+                self.withdrawal_velocity[k] += flow * (cj[k] - ci[k]);
             }
-            self.units.push(Interneuron {
+            self.withdrawal.push(Interneuron {
                 from: w.from,
                 to: w.to,
                 connection: w.connection,

@@ -308,13 +308,18 @@ pub(crate) fn compute_field(
                 guard: &guard,
             },
         );
+        // the planned velocity as the control layer makes it (tracked speed plus the guard's
+        // withdrawal), without the command connections
+        let v = session.speed.at(dist(&p, target));
         let d = norm(&inter.planned);
-        let gain = if d > 0.0 {
-            session.speed.at(dist(&p, target)) / d
-        } else {
-            0.0
-        };
-        velocities.extend(inter.planned.iter().map(|v| v * gain));
+        let gain = if d > 0.0 { v / d } else { 0.0 };
+        velocities.extend(
+            inter
+                .planned
+                .iter()
+                .zip(&inter.withdrawal_velocity)
+                .map(|(p, w)| p * gain + v * w),
+        );
     }
     Ok(proto::Field {
         cells: session.disc.cells().iter().map(|&c| c as u32).collect(),

@@ -3,8 +3,8 @@
 //! (Hebbian updates of learned command connections will live here.)
 
 use super::{elapsed_ns, PipelineClosed, TickMeta, TickReply};
-use crate::model::closed_loop::{norm, SpeedProfile};
-use crate::model::control::{control_vector, CommandConnections};
+use crate::model::closed_loop::{tracked_control, SpeedProfile, TrackedControl};
+use crate::model::control::CommandConnections;
 use crate::model::grid::Lattice;
 use crate::model::interneuron::InterneuronOutputs;
 use std::sync::Arc;
@@ -47,7 +47,6 @@ impl ControlHandle {
     pub fn spawn(init: ControlInit) -> Self {
         let (tx, mut rx) = mpsc::channel::<InterneuronActivity>(init.capacity);
         tokio::spawn(async move {
-            let mut raw = Vec::new();
             while let Some(msg) = rx.recv().await {
                 let span = tracing::trace_span!(
                     parent: &msg.meta.span,
@@ -58,12 +57,6 @@ impl ControlHandle {
                 );
                 let _enter = span.enter();
                 let t0 = Instant::now();
-                control_vector(
-                    init.disc.as_ref(),
-                    &msg.outputs,
-                    init.commands.as_ref(),
-                    &mut raw,
-                );
                 let TickMeta {
                     seq,
                     distance,
@@ -74,14 +67,16 @@ impl ControlHandle {
                     reply,
                     span: _,
                 } = msg.meta;
-                let dnorm = norm(&msg.outputs.planned);
-                let gain = if dnorm > 0.0 {
-                    init.speed.at(distance) / dnorm
-                } else {
-                    0.0
-                };
-                let control = raw.iter().map(|u| u * gain).collect();
-                let planned_velocity = msg.outputs.planned.iter().map(|d| d * gain).collect();
+                let TrackedControl {
+                    control,
+                    planned_velocity,
+                    ..
+                } = tracked_control(
+                    init.disc.as_ref(),
+                    &msg.outputs,
+                    init.commands.as_ref(),
+                    init.speed.at(distance),
+                );
                 timings_ns[2] = elapsed_ns(t0);
                 tracing::trace!(
                     distance,
