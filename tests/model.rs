@@ -9,6 +9,7 @@ use neuropilot::model::coding::CoarseCoder;
 use neuropilot::model::control::{CommandConnections, CommandTable, PrewiredCommands};
 use neuropilot::model::freespace::FreeSpace;
 use neuropilot::model::grid::{Discretization, Lattice};
+use neuropilot::model::interneuron::Guard;
 use neuropilot::model::learning::{
     command_error, Babbler, CommandError, LearnConfig, Learner, Rule, Schedule,
 };
@@ -190,6 +191,74 @@ fn completeness_on_random_box_maps() {
                 assert!(traj.states.iter().all(|q| !c.obstacles().contains(q)));
             }
             Err(e) => panic!("{e}"),
+        }
+    }
+}
+
+/// The map of `reproduce`'s completeness trial that failed before the guard withdrew: the only way
+/// to the target is a corridor one neuron wide along the box's left border.
+fn border_corridor() -> (Vec<Obstacle>, [f64; 2], [f64; 2]) {
+    let b = |lower: [f64; 2], upper: [f64; 2]| Obstacle::Box {
+        lower: lower.to_vec(),
+        upper: upper.to_vec(),
+    };
+    (
+        vec![
+            b([0.1844, 0.0680], [0.3090, 0.3223]),
+            b([0.2296, 0.1636], [0.5061, 0.4313]),
+            b([0.0912, 0.3962], [0.2809, 0.7248]),
+            b([0.5835, 0.6643], [0.7939, 0.7600]),
+        ],
+        [0.7122, 0.5741],
+        [0.0604, 0.1317],
+    )
+}
+
+#[test]
+fn guard_withdraws_a_plant_past_the_centre_of_a_wall_neuron() {
+    let l = lattice(20);
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    let (obstacles, _, target) = border_corridor();
+    let mut c = prewired(&l, &plant, obstacles);
+    // the corridor is column 0 (centre x = 0.025) at y ≈ 0.42; column 1 is silent
+    let tick = |c: &mut Controller, x: f64| {
+        let q = [x, 0.4223];
+        let g = Guard::at(l.as_ref(), c.free_space(), &q);
+        (g, c.tick(&q, Some(&target)).unwrap())
+    };
+    // on the centre line: nothing to withdraw from, the plant runs down the corridor
+    let (g, t) = tick(&mut c, 0.025);
+    assert!(g.withdrawals.is_empty(), "{g:?}");
+    assert!(t.planned_velocity[1] < 0.0 && t.planned_velocity[0].abs() < 1e-9);
+    // past the centre towards the box's border: pushed back (+x), still running down
+    let (g, t) = tick(&mut c, 0.01);
+    assert_eq!(g.withdrawals.len(), 1, "{g:?}");
+    assert!((g.withdrawals[0].fraction - 0.6).abs() < 1e-9);
+    assert!(t.planned_velocity[0] > 0.0 && t.planned_velocity[1] < 0.0);
+    // drifted into the silent column: every flow is silenced (all three probes hit silent
+    // neurons), and the withdrawal alone brings the plant back at the tracked speed
+    let (g, t) = tick(&mut c, 0.0508);
+    assert_eq!(g.withdrawals.len(), 1, "{g:?}");
+    assert!(t.planned_velocity[0] < 0.0, "{:?}", t.planned_velocity);
+    assert!(t.control.iter().any(|u| u.abs() > 0.1), "{:?}", t.control);
+}
+
+#[test]
+fn one_neuron_corridor_along_the_border_is_passed_despite_command_errors() {
+    let l = lattice(20);
+    let (obstacles, start, target) = border_corridor();
+    let model: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    // the plant as the commands assume it, and one whose gain is rotated by 0.1 rad (about a
+    // learned command's error): along a wall the guard alone let such a plant drift out of the box
+    for eps in [0.0, 0.1, -0.1f64] {
+        let (s, co) = eps.sin_cos();
+        let rot = nalgebra::DMatrix::from_row_slice(2, 2, &[co, -s, s, co]);
+        let plant = LinearPlant::new(rot * neuropilot::model::plant::f0()).unwrap();
+        let mut c = prewired(&l, &model, obstacles.clone());
+        let t = drive(&mut c, &plant, &start, &target, &DriveOptions::default()).unwrap();
+        assert_eq!(t.outcome, Some(Outcome::Reached), "rotation {eps}");
+        for q in &t.states {
+            assert!(!c.obstacles().contains(q) && q.iter().all(|x| (0.0..=1.0).contains(x)));
         }
     }
 }
