@@ -203,7 +203,7 @@ fn withdrawals(
         };
         let depth: f64 = (0..n).map(|k| b[k] * (q[k] - ci[k])).sum();
         let half = 0.5 * disc.spacing()[a];
-        if depth <= 0.0 || !(half > 0.0) {
+        if depth <= 0.0 || half <= 0.0 {
             continue;
         }
         // the home neuron's connections along the axis: the one towards the wall (if any) says
