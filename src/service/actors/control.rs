@@ -4,8 +4,7 @@
 //! `Learn` RPC, online adaptation and publishes of shared weights take effect at the next tick.
 
 use super::{elapsed_ns, PipelineClosed, TickMeta, TickReply};
-use crate::model::closed_loop::{norm, SpeedProfile};
-use crate::model::control::control_vector;
+use crate::model::closed_loop::{tracked_control, SpeedProfile, TrackedControl};
 use crate::model::grid::Lattice;
 use crate::model::interneuron::InterneuronOutputs;
 use crate::service::weights::CommandCell;
@@ -49,7 +48,6 @@ impl ControlHandle {
     pub fn spawn(init: ControlInit) -> Self {
         let (tx, mut rx) = mpsc::channel::<InterneuronActivity>(init.capacity);
         tokio::spawn(async move {
-            let mut raw = Vec::new();
             while let Some(msg) = rx.recv().await {
                 let span = tracing::trace_span!(
                     parent: &msg.meta.span,
@@ -61,12 +59,6 @@ impl ControlHandle {
                 let _enter = span.enter();
                 let t0 = Instant::now();
                 let commands = init.commands.current();
-                control_vector(
-                    init.disc.as_ref(),
-                    &msg.outputs,
-                    commands.as_ref(),
-                    &mut raw,
-                );
                 let TickMeta {
                     seq,
                     distance,
@@ -77,14 +69,16 @@ impl ControlHandle {
                     reply,
                     span: _,
                 } = msg.meta;
-                let dnorm = norm(&msg.outputs.planned);
-                let gain = if dnorm > 0.0 {
-                    init.speed.at(distance) / dnorm
-                } else {
-                    0.0
-                };
-                let control = raw.iter().map(|u| u * gain).collect();
-                let planned_velocity = msg.outputs.planned.iter().map(|d| d * gain).collect();
+                let TrackedControl {
+                    control,
+                    planned_velocity,
+                    ..
+                } = tracked_control(
+                    init.disc.as_ref(),
+                    &msg.outputs,
+                    commands.as_ref(),
+                    init.speed.at(distance),
+                );
                 timings_ns[2] = elapsed_ns(t0);
                 tracing::trace!(
                     distance,
