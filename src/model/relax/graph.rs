@@ -138,6 +138,18 @@ impl Laplacian for WeightedGraph {
     fn nnz(&self) -> usize {
         self.cols.len()
     }
+    #[inline]
+    fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
+        // columns are not sorted: select without a branch (a mispredicted one per entry otherwise)
+        let lo = self.offsets[i] as usize;
+        let hi = self.offsets[i + 1] as usize;
+        let mut s = 0.0;
+        for (&j, &w) in self.cols[lo..hi].iter().zip(&self.weights[lo..hi]) {
+            let j = j as usize;
+            s += if j > i { w as f64 * x[j] } else { 0.0 };
+        }
+        s
+    }
 }
 
 /// Connected components of a Laplacian's graph: (label per node, number of components).

@@ -30,6 +30,7 @@ mod direct;
 mod graph;
 mod multigrid;
 mod recurrent;
+mod stencil;
 
 pub use cg::ConjugateGradient;
 pub use direct::Direct;

@@ -23,6 +23,7 @@
 
 use super::direct::GroundedCholesky;
 use super::graph::{apply, residual, Laplacian, WeightedGraph};
+use super::stencil::Stencil;
 use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
@@ -180,6 +181,9 @@ struct Hierarchy {
     coarse: Vec<CoarseLevel>,
     /// Exact solve of the coarsest level (of the fine level when `coarse` is empty).
     bottom: GroundedCholesky,
+    /// The fine level as a matrix-free stencil, when the free space is one (a lattice) and
+    /// [`Multigrid::matrix_free`] is set.
+    stencil: Option<Stencil>,
 }
 
 #[derive(Clone, Copy)]
@@ -243,14 +247,63 @@ fn vcycle<A: Laplacian>(
     }
 }
 
+/// The V-cycle of [`vcycle`] with the finest level smoothed on the stencil (`b`, `x`, `r` in the
+/// stencil layout); the coarse levels are the same.
+#[allow(clippy::too_many_arguments)]
+fn vcycle_stencil(
+    st: &Stencil,
+    space: &FreeSpace,
+    agg: &[u32],
+    b: &[f64],
+    x: &mut [f64],
+    r: &mut [f64],
+    coarse: &mut [CoarseLevel],
+    bottom: &mut GroundedCholesky,
+    cyc: Cycle,
+) {
+    x.fill(0.0);
+    for _ in 0..cyc.sweeps {
+        st.gs_forward(b, x);
+    }
+    if cyc.sweeps == 1 {
+        st.upper_apply(x, r);
+    } else {
+        st.residual(b, x, r);
+    }
+    let (next, rest) = coarse.split_first_mut().expect("a coarse level");
+    let CoarseLevel {
+        a: ca,
+        agg: cagg,
+        b: cb,
+        x: cx,
+        r: cr,
+    } = next;
+    st.restrict(space, agg, r, cb);
+    if rest.is_empty() {
+        bottom.solve(cb, cx);
+    } else {
+        vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
+    }
+    st.prolong_add(space, agg, cyc.alpha, cx, x);
+    for _ in 0..cyc.sweeps {
+        st.gs_backward(b, x);
+    }
+}
+
 impl Hierarchy {
-    fn build(space: &FreeSpace, coarsest: usize, theta: f64) -> Result<Self, ModelError> {
+    fn build(
+        space: &FreeSpace,
+        coarsest: usize,
+        theta: f64,
+        matrix_free: bool,
+    ) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
                 generation: space.generation(),
                 fine_agg: Vec::new(),
                 coarse: Vec::new(),
                 bottom: GroundedCholesky::new(space)?,
+                stencil: None,
             });
         }
         let (fine_agg, nc) = aggregate(space, theta);
@@ -290,6 +343,11 @@ impl Hierarchy {
             fine_agg,
             coarse,
             bottom,
+            stencil: if matrix_free {
+                Stencil::detect(space)
+            } else {
+                None
+            },
         })
     }
 
@@ -329,6 +387,7 @@ impl Hierarchy {
                 })
                 .sum::<usize>()
             + self.bottom.heap_bytes()
+            + self.stencil.as_ref().map_or(0, |s| s.heap_bytes())
     }
 }
 
@@ -349,7 +408,13 @@ pub struct Multigrid {
     z: Vec<f64>,
     p: Vec<f64>,
     q: Vec<f64>,
+    /// Right-hand side and field in the stencil layout.
+    full_rhs: Vec<f64>,
+    full_sigma: Vec<f64>,
     setups: usize,
+    /// Smooth the finest level on a matrix-free stencil when the free space is a lattice (same
+    /// operator, same iterations, less memory traffic); `false` keeps the CSR graph.
+    pub matrix_free: bool,
 }
 
 impl Default for Multigrid {
@@ -364,7 +429,10 @@ impl Default for Multigrid {
             z: Vec::new(),
             p: Vec::new(),
             q: Vec::new(),
+            full_rhs: Vec::new(),
+            full_sigma: Vec::new(),
             setups: 0,
+            matrix_free: true,
         }
     }
 }
@@ -382,6 +450,7 @@ impl Multigrid {
                 space,
                 self.coarsest.max(1),
                 self.strength,
+                self.matrix_free,
             )?);
             self.setups += 1;
         }
@@ -400,6 +469,137 @@ impl Multigrid {
             v.extend(h.coarse.iter().map(|l| l.a.n()));
         }
         v
+    }
+}
+
+/// The finest level's operations for [`pcg`], on whichever layout the vectors are in.
+trait FineLevel {
+    /// `y = b − L x`, returning `‖y‖²`.
+    fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64;
+    /// `y = L x`.
+    fn apply(&self, x: &[f64], y: &mut [f64]);
+    /// Subtracts the per-component mean.
+    fn zero_mean(&self, x: &mut [f64]);
+}
+
+impl FineLevel for FreeSpace {
+    fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        residual(self, b, x, y)
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        apply(self, x, y)
+    }
+    fn zero_mean(&self, x: &mut [f64]) {
+        FreeSpace::zero_mean(self, x)
+    }
+}
+
+/// A stencil with its free space (for the per-component means).
+struct OnStencil<'a>(&'a Stencil, &'a FreeSpace);
+
+impl FineLevel for OnStencil<'_> {
+    fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        self.0.residual(b, x, y)
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) {
+        self.0.apply(x, y)
+    }
+    fn zero_mean(&self, x: &mut [f64]) {
+        self.0.zero_mean(self.1, x)
+    }
+}
+
+/// Work vectors of one conjugate-gradient solve.
+struct Work<'a> {
+    r: &'a mut [f64],
+    z: &'a mut [f64],
+    p: &'a mut [f64],
+    q: &'a mut [f64],
+}
+
+/// Preconditioned conjugate gradients on `fine` from the warm start `sigma`, `precondition(r, z,
+/// scratch)` applying the V-cycle. Returns (iterations, true relative residual) or the failure.
+fn pcg<F: FineLevel>(
+    fine: &F,
+    rhs: &[f64],
+    sigma: &mut [f64],
+    bnorm: f64,
+    opts: &RelaxOptions,
+    w: Work<'_>,
+    mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]),
+) -> Result<SolveStats, ModelError> {
+    let Work { r, z, p, q } = w;
+    let n = r.len();
+    let not_converged = |iterations, residual| ModelError::NotConverged {
+        solver: "multigrid".into(),
+        iterations,
+        residual,
+        tolerance: opts.tolerance,
+    };
+    let mut it = 0;
+    let mut restarts = 0;
+    'restart: loop {
+        let rr = fine.residual(rhs, sigma, r);
+        fine.zero_mean(r);
+        let mut res = rr.sqrt() / bnorm;
+        if res <= opts.tolerance {
+            fine.zero_mean(sigma);
+            return Ok(SolveStats {
+                solver: "multigrid",
+                iterations: it,
+                residual: res,
+            });
+        }
+        precondition(r, z, q);
+        p.copy_from_slice(z);
+        let mut rz: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
+        loop {
+            // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
+            if it >= opts.max_iterations
+                || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+            {
+                return Err(not_converged(it, res));
+            }
+            fine.apply(p, q);
+            let pq: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
+            if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+                return Err(not_converged(it, res));
+            }
+            let alpha = rz / pq;
+            let mut rr = 0.0;
+            for a in 0..n {
+                sigma[a] += alpha * p[a];
+                let ra = r[a] - alpha * q[a];
+                r[a] = ra;
+                rr += ra * ra;
+            }
+            it += 1;
+            res = rr.sqrt() / bnorm;
+            if res <= opts.tolerance {
+                // confirm with the true residual (the recursive one drifts by rounding)
+                restarts += 1;
+                if restarts > 3 {
+                    let true_res = fine.residual(rhs, sigma, q).sqrt() / bnorm;
+                    fine.zero_mean(sigma);
+                    if true_res <= opts.tolerance {
+                        return Ok(SolveStats {
+                            solver: "multigrid",
+                            iterations: it,
+                            residual: true_res,
+                        });
+                    }
+                    return Err(not_converged(it, true_res));
+                }
+                continue 'restart;
+            }
+            precondition(r, z, q);
+            let rz_new: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
+            let beta = rz_new / rz;
+            rz = rz_new;
+            for a in 0..n {
+                p[a] = z[a] + beta * p[a];
+            }
+        }
     }
 }
 
@@ -430,91 +630,40 @@ impl Relaxation for Multigrid {
             alpha: self.over_correction,
         };
         let h = self.hierarchy.as_mut().expect("prepared");
-        let n = space.len();
+        let stencil = h.stencil.as_ref().filter(|_| !h.coarse.is_empty());
+        let n = stencil.map_or(space.len(), |s| s.vec_len());
         for v in [&mut self.r, &mut self.z, &mut self.p, &mut self.q] {
             v.resize(n, 0.0);
         }
-        let (r, z, p, q) = (&mut self.r, &mut self.z, &mut self.p, &mut self.q);
-        let mut it = 0;
-        let mut restarts = 0;
-        'restart: loop {
-            let rr = residual(space, rhs, sigma, r);
-            space.zero_mean(r);
-            let mut res = rr.sqrt() / bnorm;
-            if res <= opts.tolerance {
-                space.zero_mean(sigma);
-                return Ok(SolveStats {
-                    solver: "multigrid",
-                    iterations: it,
-                    residual: res,
-                });
-            }
-            h.precondition(space, r, z, q, cyc);
-            p.copy_from_slice(z);
-            let mut rz: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
-            loop {
-                // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
-                if it >= opts.max_iterations
-                    || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
-                {
-                    return Err(ModelError::NotConverged {
-                        solver: "multigrid".into(),
-                        iterations: it,
-                        residual: res,
-                        tolerance: opts.tolerance,
-                    });
-                }
-                apply(space, p, q);
-                let pq: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
-                if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
-                    return Err(ModelError::NotConverged {
-                        solver: "multigrid".into(),
-                        iterations: it,
-                        residual: res,
-                        tolerance: opts.tolerance,
-                    });
-                }
-                let alpha = rz / pq;
-                let mut rr = 0.0;
-                for a in 0..n {
-                    sigma[a] += alpha * p[a];
-                    let ra = r[a] - alpha * q[a];
-                    r[a] = ra;
-                    rr += ra * ra;
-                }
-                it += 1;
-                res = rr.sqrt() / bnorm;
-                if res <= opts.tolerance {
-                    // confirm with the true residual (the recursive one drifts by rounding)
-                    restarts += 1;
-                    if restarts > 3 {
-                        let true_res = residual(space, rhs, sigma, q).sqrt() / bnorm;
-                        space.zero_mean(sigma);
-                        if true_res <= opts.tolerance {
-                            return Ok(SolveStats {
-                                solver: "multigrid",
-                                iterations: it,
-                                residual: true_res,
-                            });
-                        }
-                        return Err(ModelError::NotConverged {
-                            solver: "multigrid".into(),
-                            iterations: it,
-                            residual: true_res,
-                            tolerance: opts.tolerance,
-                        });
-                    }
-                    continue 'restart;
-                }
-                h.precondition(space, r, z, q, cyc);
-                let rz_new: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
-                let beta = rz_new / rz;
-                rz = rz_new;
-                for a in 0..n {
-                    p[a] = z[a] + beta * p[a];
-                }
-            }
+        let w = Work {
+            r: &mut self.r,
+            z: &mut self.z,
+            p: &mut self.p,
+            q: &mut self.q,
+        };
+        let Some(st) = stencil else {
+            return pcg(space, rhs, sigma, bnorm, opts, w, |r, z, t| {
+                h.precondition(space, r, z, t, cyc)
+            });
+        };
+        // the stencil layout: the right-hand side and the field are carried over and back
+        for v in [&mut self.full_rhs, &mut self.full_sigma] {
+            v.resize(n, 0.0);
         }
+        st.scatter(space, rhs, &mut self.full_rhs);
+        st.scatter(space, sigma, &mut self.full_sigma);
+        let (agg, coarse, bottom) = (&h.fine_agg, &mut h.coarse, &mut h.bottom);
+        let out = pcg(
+            &OnStencil(st, space),
+            &self.full_rhs,
+            &mut self.full_sigma,
+            bnorm,
+            opts,
+            w,
+            |r, z, t| vcycle_stencil(st, space, agg, r, z, t, coarse, bottom, cyc),
+        );
+        st.gather(space, &self.full_sigma, sigma);
+        out
     }
 
     fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
@@ -530,8 +679,11 @@ impl Relaxation for Multigrid {
             .iter()
             .map(|l| format!("{}n/{}nnz", l.a.n(), l.a.nnz()))
             .collect();
+        let fine = h.stencil.as_ref().map_or("fine".to_string(), |s| {
+            format!("fine stencil {}", s.width())
+        });
         format!(
-            "levels [fine, {}], bottom factor nnz {}, sweeps {}, over-correction {}",
+            "levels [{fine}, {}], bottom factor nnz {}, sweeps {}, over-correction {}",
             levels.join(", "),
             h.bottom.factor_nnz(),
             self.sweeps,
@@ -541,7 +693,12 @@ impl Relaxation for Multigrid {
 
     fn heap_bytes(&self) -> usize {
         self.hierarchy.as_ref().map_or(0, |h| h.heap_bytes())
-            + 8 * (self.r.capacity() + self.z.capacity() + self.p.capacity() + self.q.capacity())
+            + 8 * (self.r.capacity()
+                + self.z.capacity()
+                + self.p.capacity()
+                + self.q.capacity()
+                + self.full_rhs.capacity()
+                + self.full_sigma.capacity())
     }
 }
 
@@ -587,6 +744,64 @@ mod tests {
             h.precondition(f, &x, &mut z, &mut t2, c);
         }
         eprintln!("vcycle {:?}", t.elapsed() / 10);
+        let st = Stencil::detect(f).unwrap();
+        let nf = st.vec_len();
+        let mut xf = vec![0.0; nf];
+        st.scatter(f, &x, &mut xf);
+        let mut yf = vec![0.0; nf];
+        let bf = vec![0.0; nf];
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.apply(&xf, &mut yf);
+        }
+        eprintln!("stencil apply {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.gs_forward(&bf, &mut xf);
+        }
+        eprintln!("stencil gs {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.upper_apply(&xf, &mut yf);
+        }
+        eprintln!("stencil upper {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.restrict(f, &h.fine_agg, &xf, &mut h.coarse[0].b);
+        }
+        eprintln!("stencil restrict {:?}", t.elapsed() / 10);
+        let mut zf = vec![0.0; nf];
+        let mut tf = vec![0.0; nf];
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            vcycle_stencil(
+                &st,
+                f,
+                &h.fine_agg,
+                &xf,
+                &mut zf,
+                &mut tf,
+                &mut h.coarse,
+                &mut h.bottom,
+                c,
+            );
+        }
+        eprintln!("stencil vcycle {:?}", t.elapsed() / 10);
+        let (l1, rest) = h.coarse.split_first_mut().unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            vcycle(
+                &l1.a,
+                &l1.agg,
+                &l1.b,
+                &mut l1.x,
+                &mut l1.r,
+                rest,
+                &mut h.bottom,
+                c,
+            );
+        }
+        eprintln!("coarse vcycle {:?}", t.elapsed() / 10);
     }
 
     #[test]
@@ -601,25 +816,46 @@ mod tests {
         p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
         p.flow_at(&coder, 1, &mut flows[1], true).unwrap();
         let opts = RelaxOptions::default();
-        for (sweeps, alpha, strength) in [
-            (1, 1.5, 0.5),
-            (1, 1.9, 0.5),
-            (2, 1.5, 0.5),
-            (2, 1.8, 0.5),
-            (1, 1.5, 0.0),
-            (3, 1.8, 0.5),
-        ] {
+        let configs: Vec<(bool, usize, f64, f64)> = match std::env::var("MG_CONFIGS") {
+            Ok(v) => v
+                .split(';')
+                .map(|c| {
+                    let f: Vec<&str> = c.split(',').collect();
+                    (
+                        f[0] == "1",
+                        f[1].parse().unwrap(),
+                        f[2].parse().unwrap(),
+                        f[3].parse().unwrap(),
+                    )
+                })
+                .collect(),
+            Err(_) => vec![(false, 1, 1.5, 0.5), (true, 1, 1.5, 0.5)],
+        };
+        for (matrix_free, sweeps, alpha, strength) in configs {
             let mut m = Multigrid::default();
+            m.matrix_free = matrix_free;
             m.sweeps = sweeps;
             m.over_correction = alpha;
             m.strength = strength;
             let mut x = vec![0.0; p.space.len()];
             m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
+            let warm_res = crate::model::relax::relative_residual(&p.space, &flows[1].rhs, &x);
+            let w0 = std::time::Instant::now();
             let c0 = crate::bench::thread_cpu_seconds().unwrap();
             let st = m.relax(&p.space, &flows[1].rhs, &mut x, &opts).unwrap();
             let st2 = m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
             let c1 = crate::bench::thread_cpu_seconds().unwrap();
-            eprintln!("sweeps {sweeps} alpha {alpha} strength {strength}: warm its {} {}, cpu per tick {:.3}", st.iterations, st2.iterations, (c1 - c0) / 2.0);
+            let wall = w0.elapsed().as_secs_f64() / 2.0;
+            eprintln!(
+                "matrix_free {matrix_free} sweeps {sweeps} alpha {alpha} strength {strength}: \
+                 warm start residual {warm_res:.2e}, warm its {} {}, res {:.1e}, \
+                 cpu per tick {:.3}, wall {wall:.3}, {}",
+                st.iterations,
+                st2.iterations,
+                st.residual.max(st2.residual),
+                (c1 - c0) / 2.0,
+                m.describe()
+            );
         }
     }
 }
