@@ -171,16 +171,15 @@ pub struct SolveReport {
     pub cold_iterations: usize,
     /// Ticks measured after the cold solve.
     pub ticks: usize,
-    /// CPU time of the set-up, seconds (this thread; `None` off Linux).
+    /// CPU time of the set-up, seconds (the whole process, all threads; `None` off Linux).
     pub setup_cpu_s: Option<f64>,
-    /// CPU time of the cold solve, seconds (scheduler-tick resolution).
+    /// CPU time of the cold solve, seconds (all threads).
     pub cold_solve_cpu_s: Option<f64>,
     /// Median solve time per tick (source moved one lattice step, warm start), seconds.
     pub per_tick_s: f64,
-    /// Mean CPU time per tick's solve, seconds: the cost on an idle core (the wall time also
-    /// counts the time other processes held the core). A mean, not a median: the kernel accounts
-    /// a thread's run time in scheduler ticks (a few ms), so single short solves read as 0 or one
-    /// tick while their sum over many ticks is right.
+    /// Mean CPU time per tick's solve, seconds, summed over the solver's threads: the cost on idle
+    /// cores (the wall time also counts the time other processes held them). A mean, not a
+    /// median, so that it stays comparable with earlier figures.
     pub per_tick_cpu_s: Option<f64>,
     /// 90th percentile of the per-tick solve time, seconds.
     pub p90_tick_s: f64,
@@ -246,8 +245,20 @@ pub fn thread_cpu_seconds() -> Option<f64> {
     Some(ns * 1e-9)
 }
 
+/// CPU time of this process (every thread, including finished ones: the multigrid splits its
+/// kernels over two threads) in seconds, nanosecond resolution (`CLOCK_PROCESS_CPUTIME_ID`).
+pub fn process_cpu_seconds() -> Option<f64> {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes the timespec it is given and nothing else
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    (rc == 0).then(|| ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+}
+
 fn cpu_since(t0: Option<f64>) -> Option<f64> {
-    t0.zip(thread_cpu_seconds()).map(|(a, b)| b - a)
+    t0.zip(process_cpu_seconds()).map(|(a, b)| b - a)
 }
 
 /// Runs the benchmark.
@@ -263,14 +274,14 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
     let coder = CoarseCoder::default();
     let mut flow = ExternalFlow::default();
     let t = Instant::now();
-    let c = thread_cpu_seconds();
+    let c = process_cpu_seconds();
     solver.prepare(space)?;
     let setup_s = t.elapsed().as_secs_f64();
     let setup_cpu_s = cpu_since(c);
     problem.flow_at(&coder, 0, &mut flow, true)?;
     let mut sigma = vec![0.0; space.len()];
     let t = Instant::now();
-    let c = thread_cpu_seconds();
+    let c = process_cpu_seconds();
     let cold = solver.relax(space, &flow.rhs, &mut sigma, &opts)?;
     let cold_solve_s = t.elapsed().as_secs_f64();
     let cold_solve_cpu_s = cpu_since(c);
@@ -286,7 +297,7 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
         problem.flow_at(&coder, k, &mut flow, false)?;
         codes.push(t.elapsed().as_secs_f64());
         let t = Instant::now();
-        let c = thread_cpu_seconds();
+        let c = process_cpu_seconds();
         let st = solver.relax(space, &flow.rhs, &mut sigma, &opts)?;
         times.push(t.elapsed().as_secs_f64());
         if let Some(dc) = cpu_since(c) {

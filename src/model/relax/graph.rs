@@ -84,7 +84,7 @@ fn gather_sum(idx: &[u32], x: &[f64]) -> f64 {
 }
 
 /// A weighted graph Laplacian (weights stored as `f32`: the multigrid's quotient graphs have
-/// integer edge counts as weights, exact in `f32` up to 2^24).
+/// integer edge counts as weights, exact in `f32` up to 2^24). Each row's columns are ascending.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct WeightedGraph {
     pub offsets: Vec<u32>,
@@ -140,13 +140,14 @@ impl Laplacian for WeightedGraph {
     }
     #[inline]
     fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
-        // columns are not sorted: select without a branch (a mispredicted one per entry otherwise)
+        // columns are sorted (the multigrid's `coarsen` builds them so): the upper part is a suffix
         let lo = self.offsets[i] as usize;
         let hi = self.offsets[i + 1] as usize;
+        let cols = &self.cols[lo..hi];
+        let k = cols.partition_point(|&j| (j as usize) <= i);
         let mut s = 0.0;
-        for (&j, &w) in self.cols[lo..hi].iter().zip(&self.weights[lo..hi]) {
-            let j = j as usize;
-            s += if j > i { w as f64 * x[j] } else { 0.0 };
+        for (&j, &w) in cols[k..].iter().zip(&self.weights[lo + k..hi]) {
+            s += w as f64 * x[j as usize];
         }
         s
     }

@@ -29,6 +29,7 @@ mod cg;
 mod direct;
 mod graph;
 mod multigrid;
+mod par;
 mod recurrent;
 mod stencil;
 

@@ -23,6 +23,7 @@
 
 use super::direct::GroundedCholesky;
 use super::graph::{apply, residual, Laplacian, WeightedGraph};
+use super::par;
 use super::stencil::Stencil;
 use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
 use crate::model::error::ModelError;
@@ -133,6 +134,17 @@ fn coarsen<A: Laplacian>(a: &A, agg: &[u32], nc: usize) -> WeightedGraph {
                 }
             });
         }
+        // sorted columns: the upper part of a row is then a suffix (`upper_dot`)
+        let mut row: Vec<(u32, f32)> = g.cols[row_start..]
+            .iter()
+            .copied()
+            .zip(g.weights[row_start..].iter().copied())
+            .collect();
+        row.sort_unstable_by_key(|e| e.0);
+        for (k, (j, w)) in row.into_iter().enumerate() {
+            g.cols[row_start + k] = j;
+            g.weights[row_start + k] = w;
+        }
         let d: f64 = g.weights[row_start..].iter().map(|&w| w as f64).sum();
         g.diag.push(d);
         g.offsets.push(g.cols.len() as u32);
@@ -190,6 +202,10 @@ struct Hierarchy {
 struct Cycle {
     sweeps: usize,
     alpha: f64,
+    /// Red-black instead of lexicographic Gauss–Seidel on a stencil's finest level.
+    red_black: bool,
+    /// Threads for the finest level's kernels.
+    threads: usize,
 }
 
 /// `r = U x`, the strictly upper (j > i) part of the off-diagonal weights: the residual
@@ -262,13 +278,20 @@ fn vcycle_stencil(
     cyc: Cycle,
 ) {
     x.fill(0.0);
+    let red_black = cyc.red_black && st.has_colours();
     for _ in 0..cyc.sweeps {
-        st.gs_forward(b, x);
+        if red_black {
+            st.red_black_forward(cyc.threads, b, x);
+        } else {
+            st.gs_forward(b, x);
+        }
     }
-    if cyc.sweeps == 1 {
+    if red_black {
+        st.residual_after_red_black(cyc.threads, b, x, r);
+    } else if cyc.sweeps == 1 {
         st.upper_apply(x, r);
     } else {
-        st.residual(b, x, r);
+        st.residual(cyc.threads, b, x, r);
     }
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
     let CoarseLevel {
@@ -286,7 +309,11 @@ fn vcycle_stencil(
     }
     st.prolong_add(space, agg, cyc.alpha, cx, x);
     for _ in 0..cyc.sweeps {
-        st.gs_backward(b, x);
+        if red_black {
+            st.red_black_backward(cyc.threads, b, x);
+        } else {
+            st.gs_backward(b, x);
+        }
     }
 }
 
@@ -415,6 +442,12 @@ pub struct Multigrid {
     /// Smooth the finest level on a matrix-free stencil when the free space is a lattice (same
     /// operator, same iterations, less memory traffic); `false` keeps the CSR graph.
     pub matrix_free: bool,
+    /// On a matrix-free finest level, smooth with red-black Gauss–Seidel (independent updates
+    /// within a colour, so no loop-carried chain through the field) instead of lexicographic.
+    pub red_black: bool,
+    /// Threads for the finest level's kernels and the conjugate-gradient vector operations on a
+    /// matrix-free finest level (2 by default, or 1 when the machine has one core).
+    pub threads: usize,
 }
 
 impl Default for Multigrid {
@@ -433,6 +466,8 @@ impl Default for Multigrid {
             full_sigma: Vec::new(),
             setups: 0,
             matrix_free: true,
+            red_black: true,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
         }
     }
 }
@@ -476,8 +511,12 @@ impl Multigrid {
 trait FineLevel {
     /// `y = b − L x`, returning `‖y‖²`.
     fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64;
-    /// `y = L x`.
-    fn apply(&self, x: &[f64], y: &mut [f64]);
+    /// `y = L x`, returning `x · y`.
+    fn apply(&self, x: &[f64], y: &mut [f64]) -> f64;
+    /// Threads the vector operations may use.
+    fn threads(&self) -> usize {
+        1
+    }
     /// Subtracts the per-component mean.
     fn zero_mean(&self, x: &mut [f64]);
 }
@@ -486,23 +525,27 @@ impl FineLevel for FreeSpace {
     fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
         residual(self, b, x, y)
     }
-    fn apply(&self, x: &[f64], y: &mut [f64]) {
-        apply(self, x, y)
+    fn apply(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        apply(self, x, y);
+        x.iter().zip(y.iter()).map(|(a, b)| a * b).sum()
     }
     fn zero_mean(&self, x: &mut [f64]) {
         FreeSpace::zero_mean(self, x)
     }
 }
 
-/// A stencil with its free space (for the per-component means).
-struct OnStencil<'a>(&'a Stencil, &'a FreeSpace);
+/// A stencil with its free space (for the per-component means) and threads.
+struct OnStencil<'a>(&'a Stencil, &'a FreeSpace, usize);
 
 impl FineLevel for OnStencil<'_> {
     fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
-        self.0.residual(b, x, y)
+        self.0.residual(self.2, b, x, y)
     }
-    fn apply(&self, x: &[f64], y: &mut [f64]) {
-        self.0.apply(x, y)
+    fn apply(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        self.0.apply(self.2, x, y)
+    }
+    fn threads(&self) -> usize {
+        self.2
     }
     fn zero_mean(&self, x: &mut [f64]) {
         self.0.zero_mean(self.1, x)
@@ -529,7 +572,7 @@ fn pcg<F: FineLevel>(
     mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]),
 ) -> Result<SolveStats, ModelError> {
     let Work { r, z, p, q } = w;
-    let n = r.len();
+    let threads = fine.threads();
     let not_converged = |iterations, residual| ModelError::NotConverged {
         solver: "multigrid".into(),
         iterations,
@@ -552,7 +595,7 @@ fn pcg<F: FineLevel>(
         }
         precondition(r, z, q);
         p.copy_from_slice(z);
-        let mut rz: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
+        let mut rz = par::dot(threads, r, z);
         loop {
             // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
             if it >= opts.max_iterations
@@ -560,19 +603,12 @@ fn pcg<F: FineLevel>(
             {
                 return Err(not_converged(it, res));
             }
-            fine.apply(p, q);
-            let pq: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
+            let pq = fine.apply(p, q);
             if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                 return Err(not_converged(it, res));
             }
             let alpha = rz / pq;
-            let mut rr = 0.0;
-            for a in 0..n {
-                sigma[a] += alpha * p[a];
-                let ra = r[a] - alpha * q[a];
-                r[a] = ra;
-                rr += ra * ra;
-            }
+            let rr = par::cg_update(threads, alpha, p, q, sigma, r);
             it += 1;
             res = rr.sqrt() / bnorm;
             if res <= opts.tolerance {
@@ -593,12 +629,10 @@ fn pcg<F: FineLevel>(
                 continue 'restart;
             }
             precondition(r, z, q);
-            let rz_new: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
+            let rz_new = par::dot(threads, r, z);
             let beta = rz_new / rz;
             rz = rz_new;
-            for a in 0..n {
-                p[a] = z[a] + beta * p[a];
-            }
+            par::xpby(threads, z, beta, p);
         }
     }
 }
@@ -628,6 +662,8 @@ impl Relaxation for Multigrid {
         let cyc = Cycle {
             sweeps: self.sweeps.max(1),
             alpha: self.over_correction,
+            red_black: self.red_black,
+            threads: self.threads.max(1),
         };
         let h = self.hierarchy.as_mut().expect("prepared");
         let stencil = h.stencil.as_ref().filter(|_| !h.coarse.is_empty());
@@ -654,7 +690,7 @@ impl Relaxation for Multigrid {
         st.scatter(space, sigma, &mut self.full_sigma);
         let (agg, coarse, bottom) = (&h.fine_agg, &mut h.coarse, &mut h.bottom);
         let out = pcg(
-            &OnStencil(st, space),
+            &OnStencil(st, space, cyc.threads),
             &self.full_rhs,
             &mut self.full_sigma,
             bnorm,
@@ -738,6 +774,8 @@ mod tests {
         let c = Cycle {
             sweeps: 1,
             alpha: 1.5,
+            red_black: false,
+            threads: 1,
         };
         let t = std::time::Instant::now();
         for _ in 0..10 {
@@ -752,7 +790,7 @@ mod tests {
         let bf = vec![0.0; nf];
         let t = std::time::Instant::now();
         for _ in 0..10 {
-            st.apply(&xf, &mut yf);
+            st.apply(1, &xf, &mut yf);
         }
         eprintln!("stencil apply {:?}", t.elapsed() / 10);
         let t = std::time::Instant::now();
@@ -760,6 +798,11 @@ mod tests {
             st.gs_forward(&bf, &mut xf);
         }
         eprintln!("stencil gs {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.red_black_forward(1, &bf, &mut xf);
+        }
+        eprintln!("stencil red-black {:?}", t.elapsed() / 10);
         let t = std::time::Instant::now();
         for _ in 0..10 {
             st.upper_apply(&xf, &mut yf);
@@ -802,6 +845,31 @@ mod tests {
             );
         }
         eprintln!("coarse vcycle {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            gs_forward(&l1.a, &l1.b, &mut l1.x);
+        }
+        eprintln!("level-1 gs {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            upper_apply(&l1.a, &l1.x, &mut l1.r);
+        }
+        eprintln!("level-1 upper {:?}", t.elapsed() / 10);
+        let (l2, rest2) = rest.split_first_mut().unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            vcycle(
+                &l2.a,
+                &l2.agg,
+                &l2.b,
+                &mut l2.x,
+                &mut l2.r,
+                rest2,
+                &mut h.bottom,
+                c,
+            );
+        }
+        eprintln!("level-2 vcycle {:?}", t.elapsed() / 10);
     }
 
     #[test]
@@ -816,38 +884,48 @@ mod tests {
         p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
         p.flow_at(&coder, 1, &mut flows[1], true).unwrap();
         let opts = RelaxOptions::default();
-        let configs: Vec<(bool, usize, f64, f64)> = match std::env::var("MG_CONFIGS") {
+        // MG_CONFIGS="fine,sweeps,alpha,strength,threads;...", fine 0 = CSR, 1 = stencil,
+        // 2 = stencil red-black
+        let configs: Vec<(u8, usize, f64, f64, usize)> = match std::env::var("MG_CONFIGS") {
             Ok(v) => v
                 .split(';')
                 .map(|c| {
                     let f: Vec<&str> = c.split(',').collect();
                     (
-                        f[0] == "1",
+                        f[0].parse().unwrap(),
                         f[1].parse().unwrap(),
                         f[2].parse().unwrap(),
                         f[3].parse().unwrap(),
+                        f[4].parse().unwrap(),
                     )
                 })
                 .collect(),
-            Err(_) => vec![(false, 1, 1.5, 0.5), (true, 1, 1.5, 0.5)],
+            Err(_) => vec![
+                (0, 1, 1.5, 0.5, 1),
+                (1, 1, 1.5, 0.5, 1),
+                (2, 1, 1.5, 0.5, 1),
+                (2, 1, 1.5, 0.5, 2),
+            ],
         };
-        for (matrix_free, sweeps, alpha, strength) in configs {
+        for (fine, sweeps, alpha, strength, threads) in configs {
             let mut m = Multigrid::default();
-            m.matrix_free = matrix_free;
+            m.matrix_free = fine > 0;
+            m.red_black = fine > 1;
             m.sweeps = sweeps;
             m.over_correction = alpha;
             m.strength = strength;
+            m.threads = threads;
             let mut x = vec![0.0; p.space.len()];
             m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
             let warm_res = crate::model::relax::relative_residual(&p.space, &flows[1].rhs, &x);
             let w0 = std::time::Instant::now();
-            let c0 = crate::bench::thread_cpu_seconds().unwrap();
+            let c0 = crate::bench::process_cpu_seconds().unwrap();
             let st = m.relax(&p.space, &flows[1].rhs, &mut x, &opts).unwrap();
             let st2 = m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
-            let c1 = crate::bench::thread_cpu_seconds().unwrap();
+            let c1 = crate::bench::process_cpu_seconds().unwrap();
             let wall = w0.elapsed().as_secs_f64() / 2.0;
             eprintln!(
-                "matrix_free {matrix_free} sweeps {sweeps} alpha {alpha} strength {strength}: \
+                "fine {fine} sweeps {sweeps} alpha {alpha} strength {strength} threads {threads}: \
                  warm start residual {warm_res:.2e}, warm its {} {}, res {:.1e}, \
                  cpu per tick {:.3}, wall {wall:.3}, {}",
                 st.iterations,

@@ -15,11 +15,12 @@
 //! mask is empty, their degree zero); [`Stencil::scatter`] and [`Stencil::gather`] convert from and
 //! to the compact slot order of [`FreeSpace`].
 
+use super::par::{join, split};
 use crate::model::freespace::FreeSpace;
 
-/// Most distinct offsets a stencil may have (6-D axis-aligned lattices have 12; the bit masks are
-/// `u16`).
-pub(crate) const MAX_OFFSETS: usize = 16;
+/// Most distinct offsets a stencil may have (6-D axis-aligned lattices have 12, 7-D ones 14; the
+/// bit masks are `u16`).
+pub(crate) const MAX_OFFSETS: usize = 14;
 
 /// `1 / degree`, indexed by the number of neighbours (zero for an isolated or inactive neuron, so
 /// that the smoothers leave it at zero without a branch).
@@ -42,6 +43,10 @@ pub(crate) struct Stencil {
     pad: usize,
     /// Neighbour bits per neuron (active or not).
     masks: Vec<u16>,
+    /// A two-colouring of the active neurons (red, black: every connection joins the two
+    /// colours), when the graph is bipartite as every axis-aligned lattice is. Then a half-sweep
+    /// of Gauss–Seidel over one colour has no dependencies (see [`Stencil::red_black_forward`]).
+    colours: Option<[Vec<u32>; 2]>,
 }
 
 impl Stencil {
@@ -74,11 +79,18 @@ impl Stencil {
             }
             masks[i] = m;
         }
+        let colours = two_colouring(space);
         Some(Stencil {
             offsets,
             pad,
             masks,
+            colours,
         })
+    }
+
+    /// Whether the red-black smoother is available (the graph is bipartite).
+    pub fn has_colours(&self) -> bool {
+        self.colours.is_some()
     }
 
     /// Length of a vector in the stencil layout (neurons plus both margins).
@@ -93,7 +105,12 @@ impl Stencil {
 
     /// Bytes held.
     pub fn heap_bytes(&self) -> usize {
-        2 * self.masks.capacity() + 8 * self.offsets.capacity()
+        2 * self.masks.capacity()
+            + 8 * self.offsets.capacity()
+            + self
+                .colours
+                .as_ref()
+                .map_or(0, |[r, b]| 4 * (r.capacity() + b.capacity()))
     }
 
     /// Writes compact `x` (slot order of `space`) into `full` (zero elsewhere).
@@ -148,20 +165,58 @@ impl Stencil {
     }
 }
 
+/// The neurons of each colour of a two-colouring of `space` (ascending), or `None` when the graph
+/// has an odd cycle.
+fn two_colouring(space: &FreeSpace) -> Option<[Vec<u32>; 2]> {
+    let n = space.len();
+    let mut colour = vec![u8::MAX; n];
+    let mut stack = Vec::new();
+    for s in 0..n {
+        if colour[s] != u8::MAX {
+            continue;
+        }
+        colour[s] = 0;
+        stack.push(s as u32);
+        while let Some(v) = stack.pop() {
+            let cv = colour[v as usize];
+            for &w in space.neighbours(v as usize) {
+                let cw = &mut colour[w as usize];
+                if *cw == u8::MAX {
+                    *cw = 1 - cv;
+                    stack.push(w);
+                } else if *cw == cv {
+                    return None;
+                }
+            }
+        }
+    }
+    let mut lists = [Vec::new(), Vec::new()];
+    for (a, &c) in colour.iter().enumerate() {
+        lists[c as usize].push(space.neuron(a) as u32);
+    }
+    Some(lists)
+}
+
 /// Calls the const-generic kernel `$f::<K>` for the stencil's width (unrolled neighbour loops).
 macro_rules! by_width {
     ($s:expr, $f:ident ( $($arg:expr),* )) => {
         match $s.offsets.len() {
             2 => $f::<2>($s, $($arg),*),
+            12 => $f::<12>($s, $($arg),*),
             4 => $f::<4>($s, $($arg),*),
             6 => $f::<6>($s, $($arg),*),
             8 => $f::<8>($s, $($arg),*),
             10 => $f::<10>($s, $($arg),*),
-            12 => $f::<12>($s, $($arg),*),
-            14 => $f::<14>($s, $($arg),*),
-            _ => $f::<16>($s, $($arg),*),
+            _ => $f::<14>($s, $($arg),*),
         }
     };
+}
+
+/// `v` when bit `k` of `m` is set, else zero, by masking the bits: an `if` here compiles to a
+/// branch that obstacles make unpredictable (measured: the Gauss–Seidel sweep ran 2–3× slower).
+#[inline(always)]
+fn select(m: u16, k: usize, v: f64) -> f64 {
+    f64::from_bits(v.to_bits() & 0u64.wrapping_sub(((m >> k) & 1) as u64))
 }
 
 /// `Σ_k [bit k of m] x[c + off[k]]` over the offsets `lo..hi` (four partial sums, no branches: a
@@ -170,8 +225,7 @@ macro_rules! by_width {
 fn masked_sum<const K: usize>(off: &[isize; K], m: u16, x: &[f64], c: usize, k0: usize) -> f64 {
     let mut s = [0.0f64; 4];
     for k in k0..K {
-        let v = x[(c as isize + off[k]) as usize];
-        s[k & 3] += if m & (1 << k) != 0 { v } else { 0.0 };
+        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
     }
     (s[0] + s[1]) + (s[2] + s[3])
 }
@@ -199,8 +253,7 @@ fn masked_sum_but<const K: usize>(
         if k == skip {
             continue;
         }
-        let v = x[(c as isize + off[k]) as usize];
-        s[k & 3] += if m & (1 << k) != 0 { v } else { 0.0 };
+        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
     }
     (s[0] + s[1]) + (s[2] + s[3])
 }
@@ -230,13 +283,11 @@ fn gs_sweep_k<const K: usize, const FORWARD: bool>(s: &Stencil, b: &[f64], x: &m
         }
         return;
     }
-    let bit = 1u16 << near;
     let mut step_one = |i: usize, prev: f64| {
         let m = s.masks[i];
         let c = p + i;
         let sum = masked_sum_but(&off, m, x, c, near);
-        let v = (b[c] + sum + if m & bit != 0 { prev } else { 0.0 })
-            * INV_DEGREE[m.count_ones() as usize];
+        let v = (b[c] + sum + select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
         x[c] = v;
         v
     };
@@ -270,31 +321,170 @@ fn upper_apply_k<const K: usize>(s: &Stencil, x: &[f64], r: &mut [f64]) {
     }
 }
 
-fn residual_k<const K: usize>(s: &Stencil, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+fn residual_k<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    b: &[f64],
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
     let off = offsets::<K>(s);
     let p = s.pad;
     let mut rr = 0.0;
-    for (i, &m) in s.masks.iter().enumerate() {
+    for i in range {
+        let m = s.masks[i];
         let c = p + i;
         let sum = masked_sum(&off, m, x, c, 0);
         let r = b[c] - (m.count_ones() as f64 * x[c] - sum);
-        y[c] = r;
+        y[c - base] = r;
         rr += r * r;
     }
     rr
 }
 
-fn apply_k<const K: usize>(s: &Stencil, x: &[f64], y: &mut [f64]) {
+fn apply_k<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
     let off = offsets::<K>(s);
     let p = s.pad;
-    for (i, &m) in s.masks.iter().enumerate() {
+    let mut xy = 0.0;
+    for i in range {
+        let m = s.masks[i];
         let c = p + i;
         let sum = masked_sum(&off, m, x, c, 0);
-        y[c] = m.count_ones() as f64 * x[c] - sum;
+        let v = m.count_ones() as f64 * x[c] - sum;
+        y[c - base] = v;
+        xy += x[c] * v;
+    }
+    xy
+}
+
+/// The field shared by the two threads of a red-black half-sweep: each writes only its own
+/// neurons of the colour being relaxed and reads only neighbours of the other colour, which
+/// nobody writes during the half-sweep, so the accesses never conflict; raw pointers because safe
+/// Rust cannot express "disjoint writes, reads of the rest" on one slice.
+#[derive(Clone, Copy)]
+struct Field {
+    ptr: *mut f64,
+}
+
+// SAFETY: see the type's docs: concurrent users write disjoint neurons of one colour and read only
+// the other colour's.
+unsafe impl Send for Field {}
+unsafe impl Sync for Field {}
+
+/// One Gauss–Seidel half-sweep over the neurons `list` of one colour (their neighbours all have
+/// the other colour, so the updates are independent of each other).
+///
+/// # Safety
+/// `x` must point to a vector of [`Stencil::vec_len`] entries, and no other thread may write the
+/// neighbours of `list` or read `list`'s neurons meanwhile.
+unsafe fn half_sweep_k<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    for &i in list {
+        let m = s.masks[i as usize];
+        let c = p + i as usize;
+        let mut acc = [0.0f64; 4];
+        for k in 0..K {
+            // in bounds: p ≤ c < p + neurons and |off[k]| ≤ p
+            let v = unsafe { *x.ptr.offset(c as isize + off[k]) };
+            acc[k & 3] += select(m, k, v);
+        }
+        let sum = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+        unsafe { *x.ptr.add(c) = (b[c] + sum) * INV_DEGREE[m.count_ones() as usize] };
+    }
+}
+
+/// [`half_sweep_k`] for [`by_width`]'s calling convention.
+fn run_half<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
+    // SAFETY: only called from `Stencil::half_sweep`, which checks the length and splits one
+    // colour's list
+    unsafe { half_sweep_k::<K>(s, list, b, x) }
+}
+
+/// `y[c − base] = b − L x` at the neurons `list` (c their stencil-layout slots).
+fn residual_on_k<const K: usize>(
+    s: &Stencil,
+    list: &[u32],
+    b: &[f64],
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    for &i in list {
+        let m = s.masks[i as usize];
+        let c = p + i as usize;
+        let sum = masked_sum(&off, m, x, c, 0);
+        y[c - base] = b[c] - (m.count_ones() as f64 * x[c] - sum);
     }
 }
 
 impl Stencil {
+    /// A half-sweep over `list`, split over `threads`.
+    fn half_sweep(&self, threads: usize, list: &[u32], b: &[f64], x: &mut [f64]) {
+        assert!(x.len() >= self.vec_len() && b.len() >= self.vec_len());
+        let field = Field {
+            ptr: x.as_mut_ptr(),
+        };
+        let run = |l: &[u32]| {
+            // SAFETY: x has vec_len entries (asserted); the halves of one colour's list write
+            // disjoint neurons and read only the other colour (see `Field`)
+            by_width!(self, run_half(l, b, field))
+        };
+        if split(threads, list.len()) {
+            let (l0, l1) = list.split_at(list.len() / 2);
+            join(|| run(l0), || run(l1));
+        } else {
+            run(list);
+        }
+    }
+
+    /// One red-black Gauss–Seidel sweep (red, then black); needs [`has_colours`](Self::has_colours).
+    pub fn red_black_forward(&self, threads: usize, b: &[f64], x: &mut [f64]) {
+        let [red, black] = self.colours.as_ref().expect("a two-colouring");
+        self.half_sweep(threads, red, b, x);
+        self.half_sweep(threads, black, b, x);
+    }
+
+    /// The adjoint sweep (black, then red), so that a V-cycle with [`red_black_forward`] before
+    /// and this after the coarse correction is symmetric.
+    ///
+    /// [`red_black_forward`]: Self::red_black_forward
+    pub fn red_black_backward(&self, threads: usize, b: &[f64], x: &mut [f64]) {
+        let [red, black] = self.colours.as_ref().expect("a two-colouring");
+        self.half_sweep(threads, black, b, x);
+        self.half_sweep(threads, red, b, x);
+    }
+
+    /// `r = b − L x` right after a [`red_black_forward`](Self::red_black_forward) sweep: the black
+    /// neurons were just relaxed, so their residual is zero (to rounding) and only the red ones
+    /// are computed.
+    pub fn residual_after_red_black(&self, threads: usize, b: &[f64], x: &[f64], r: &mut [f64]) {
+        let [red, black] = self.colours.as_ref().expect("a two-colouring");
+        for &i in black {
+            r[self.pad + i as usize] = 0.0;
+        }
+        if split(threads, red.len()) {
+            let (l0, l1) = red.split_at(red.len() / 2);
+            let base = self.pad + l1[0] as usize;
+            let (r0, r1) = r.split_at_mut(base);
+            join(
+                || by_width!(self, residual_on_k(l0, b, x, r0, 0)),
+                || by_width!(self, residual_on_k(l1, b, x, r1, base)),
+            );
+        } else {
+            by_width!(self, residual_on_k(red, b, x, r, 0));
+        }
+    }
+
     /// One forward (increasing neuron index) Gauss–Seidel sweep on `L x = b`: the same order as
     /// the CSR smoother's, since slots are numbered in neuron order.
     pub fn gs_forward(&self, b: &[f64], x: &mut [f64]) {
@@ -312,14 +502,38 @@ impl Stencil {
         by_width!(self, upper_apply_k(x, r))
     }
 
-    /// `y = b − L x`, returning `‖y‖²`.
-    pub fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
-        by_width!(self, residual_k(b, x, y))
+    /// `y = b − L x`, returning `‖y‖²`, split over `threads`.
+    pub fn residual(&self, threads: usize, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        let n = self.masks.len();
+        if split(threads, n) {
+            let m = n / 2;
+            let (y0, y1) = y.split_at_mut(self.pad + m);
+            let base = self.pad + m;
+            let (a, c) = join(
+                || by_width!(self, residual_k(0..m, b, x, y0, 0)),
+                || by_width!(self, residual_k(m..n, b, x, y1, base)),
+            );
+            a + c
+        } else {
+            by_width!(self, residual_k(0..n, b, x, y, 0))
+        }
     }
 
-    /// `y = L x`.
-    pub fn apply(&self, x: &[f64], y: &mut [f64]) {
-        by_width!(self, apply_k(x, y))
+    /// `y = L x`, split over `threads`; returns `x · y` (the conjugate-gradient step needs it).
+    pub fn apply(&self, threads: usize, x: &[f64], y: &mut [f64]) -> f64 {
+        let n = self.masks.len();
+        if split(threads, n) {
+            let m = n / 2;
+            let (y0, y1) = y.split_at_mut(self.pad + m);
+            let base = self.pad + m;
+            let (a, c) = join(
+                || by_width!(self, apply_k(0..m, x, y0, 0)),
+                || by_width!(self, apply_k(m..n, x, y1, base)),
+            );
+            a + c
+        } else {
+            by_width!(self, apply_k(0..n, x, y, 0))
+        }
     }
 }
 
@@ -341,7 +555,7 @@ mod tests {
             let mut xf = vec![0.0; s.vec_len()];
             let mut yf = vec![0.0; s.vec_len()];
             s.scatter(&f, &x, &mut xf);
-            s.apply(&xf, &mut yf);
+            s.apply(1, &xf, &mut yf);
             let mut y2 = vec![0.0; f.len()];
             s.gather(&f, &yf, &mut y2);
             assert_eq!(y, y2, "dim {dim}");
