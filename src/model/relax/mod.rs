@@ -410,6 +410,46 @@ pub(crate) mod tests {
         assert!(d.heap_bytes() > 0 && m.heap_bytes() > 0);
     }
 
+    /// The multigrid's finest-level variants (CSR graph, matrix-free stencil lexicographic, red-black
+    /// on one and on two threads) return the same equilibrium, on a problem large enough for the
+    /// kernels to be split over the threads.
+    #[test]
+    fn multigrid_fine_level_variants_agree() {
+        let (f, rhs) = random_problem(21, 2, 420);
+        assert!(f.len() > 2 * par::MIN_PARALLEL);
+        let opts = RelaxOptions {
+            tolerance: 1e-10,
+            max_iterations: 500,
+        };
+        let mut reference = vec![0.0; f.len()];
+        Direct::default()
+            .relax(&f, &rhs, &mut reference, &opts)
+            .unwrap();
+        let scale = range(&reference);
+        for (matrix_free, red_black, threads) in [
+            (false, false, 1),
+            (true, false, 1),
+            (true, true, 1),
+            (true, true, 2),
+        ] {
+            let mut m = Multigrid::default();
+            (m.matrix_free, m.red_black, m.threads) = (matrix_free, red_black, threads);
+            let mut x = vec![0.0; f.len()];
+            let st = m.relax(&f, &rhs, &mut x, &opts).unwrap();
+            assert!(m.describe().contains("stencil") == matrix_free);
+            let true_res = relative_residual(&f, &rhs, &x);
+            assert!(true_res <= 1e-10, "{st:?} {true_res}");
+            let d = max_diff(&x, &reference);
+            assert!(
+                d < 1e-6 * scale,
+                "matrix_free {matrix_free} red_black {red_black} threads {threads}: {d} / {scale}"
+            );
+            // warm start from the solution: no iterations needed
+            let st = m.relax(&f, &rhs, &mut x, &opts).unwrap();
+            assert!(st.iterations <= 1, "{st:?}");
+        }
+    }
+
     /// A warm start from the previous tick's field saves multigrid iterations.
     #[test]
     fn multigrid_warm_start_helps() {

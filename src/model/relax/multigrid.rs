@@ -803,6 +803,23 @@ mod tests {
             st.red_black_forward(1, &bf, &mut xf);
         }
         eprintln!("stencil red-black {:?}", t.elapsed() / 10);
+        let mut v1 = vec![1.0; nf];
+        let mut v2 = vec![2.0; nf];
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            std::hint::black_box(par::dot(1, &v1, &v2));
+        }
+        eprintln!("dot {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            par::cg_update(1, 1e-3, &xf, &yf, &mut v1, &mut v2);
+        }
+        eprintln!("cg_update {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            par::xpby(1, &xf, 0.5, &mut v1);
+        }
+        eprintln!("xpby {:?}", t.elapsed() / 10);
         let t = std::time::Instant::now();
         for _ in 0..10 {
             st.upper_apply(&xf, &mut yf);
