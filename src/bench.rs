@@ -254,7 +254,7 @@ pub fn process_cpu_seconds() -> Option<f64> {
     };
     // SAFETY: clock_gettime writes the timespec it is given and nothing else
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
-    (rc == 0).then(|| ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
+    (rc == 0).then_some(ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9)
 }
 
 fn cpu_since(t0: Option<f64>) -> Option<f64> {

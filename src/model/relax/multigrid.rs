@@ -277,11 +277,14 @@ fn vcycle_stencil(
     bottom: &mut GroundedCholesky,
     cyc: Cycle,
 ) {
-    x.fill(0.0);
     let red_black = cyc.red_black && st.has_colours();
-    for _ in 0..cyc.sweeps {
+    if !red_black {
+        // the red-black sweep writes every active neuron from zero instead
+        x.fill(0.0);
+    }
+    for sweep in 0..cyc.sweeps {
         if red_black {
-            st.red_black_forward(cyc.threads, b, x);
+            st.red_black_forward(cyc.threads, b, x, sweep == 0);
         } else {
             st.gs_forward(b, x);
         }
@@ -438,6 +441,8 @@ pub struct Multigrid {
     /// Right-hand side and field in the stencil layout.
     full_rhs: Vec<f64>,
     full_sigma: Vec<f64>,
+    /// Layout the work vectors were last used on.
+    work_generation: u64,
     setups: usize,
     /// Smooth the finest level on a matrix-free stencil when the free space is a lattice (same
     /// operator, same iterations, less memory traffic); `false` keeps the CSR graph.
@@ -464,6 +469,7 @@ impl Default for Multigrid {
             q: Vec::new(),
             full_rhs: Vec::new(),
             full_sigma: Vec::new(),
+            work_generation: 0,
             setups: 0,
             matrix_free: true,
             red_black: true,
@@ -668,7 +674,13 @@ impl Relaxation for Multigrid {
         let h = self.hierarchy.as_mut().expect("prepared");
         let stencil = h.stencil.as_ref().filter(|_| !h.coarse.is_empty());
         let n = stencil.map_or(space.len(), |s| s.vec_len());
+        let new_layout = self.work_generation != space.generation();
+        self.work_generation = space.generation();
         for v in [&mut self.r, &mut self.z, &mut self.p, &mut self.q] {
+            if new_layout {
+                // the stencil kernels rely on zeros at inactive neurons and in the margins
+                v.clear();
+            }
             v.resize(n, 0.0);
         }
         let w = Work {
@@ -800,7 +812,7 @@ mod tests {
         eprintln!("stencil gs {:?}", t.elapsed() / 10);
         let t = std::time::Instant::now();
         for _ in 0..10 {
-            st.red_black_forward(1, &bf, &mut xf);
+            st.red_black_forward(1, &bf, &mut xf, false);
         }
         eprintln!("stencil red-black {:?}", t.elapsed() / 10);
         let mut v1 = vec![1.0; nf];

@@ -53,32 +53,53 @@ impl Stencil {
     /// The stencil of `space`, or `None` when its connections use more than [`MAX_OFFSETS`]
     /// distinct index offsets (e.g. a diagonal lattice in many dimensions, or a general graph).
     pub fn detect(space: &FreeSpace) -> Option<Stencil> {
-        let mut offsets: Vec<isize> = Vec::new();
-        for a in 0..space.len() {
-            let i = space.neuron(a) as isize;
-            for &b in space.neighbours(a) {
-                let d = space.neuron(b as usize) as isize - i;
-                if !offsets.contains(&d) {
-                    if offsets.len() == MAX_OFFSETS {
-                        return None;
-                    }
-                    offsets.push(d);
-                }
-            }
-        }
-        offsets.sort_unstable();
-        let pad = offsets.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
+        // one pass: offsets numbered in order of discovery, bits set by that number, renumbered in
+        // ascending order at the end; a neighbour list's t-th entry usually has the offset the
+        // previous list's t-th had (lattices list neighbours in a fixed order), so that is tried
+        // first
+        let mut found: Vec<isize> = Vec::new();
+        let mut guess = [0usize; MAX_OFFSETS];
         let mut masks = vec![0u16; space.neurons()];
         for a in 0..space.len() {
             let i = space.neuron(a);
             let mut m = 0u16;
-            for &b in space.neighbours(a) {
+            for (t, &b) in space.neighbours(a).iter().enumerate() {
                 let d = space.neuron(b as usize) as isize - i as isize;
-                let k = offsets.binary_search(&d).expect("collected above");
+                let g = guess.get(t).copied().unwrap_or(0);
+                let k = if found.get(g) == Some(&d) {
+                    g
+                } else if let Some(k) = found.iter().position(|&e| e == d) {
+                    k
+                } else if found.len() < MAX_OFFSETS {
+                    found.push(d);
+                    found.len() - 1
+                } else {
+                    return None;
+                };
+                if t < MAX_OFFSETS {
+                    guess[t] = k;
+                }
                 m |= 1 << k;
             }
             masks[i] = m;
         }
+        let mut offsets = found.clone();
+        offsets.sort_unstable();
+        // bit k of discovery order → bit rank[k] of ascending order
+        let rank: Vec<usize> = found
+            .iter()
+            .map(|d| offsets.binary_search(d).expect("same set"))
+            .collect();
+        if rank.iter().enumerate().any(|(k, &r)| k != r) {
+            for m in masks.iter_mut().filter(|m| **m != 0) {
+                let mut out = 0u16;
+                for (k, &r) in rank.iter().enumerate() {
+                    out |= ((*m >> k) & 1) << r;
+                }
+                *m = out;
+            }
+        }
+        let pad = offsets.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
         let colours = two_colouring(space);
         Some(Stencil {
             offsets,
@@ -384,14 +405,20 @@ unsafe impl Sync for Field {}
 /// # Safety
 /// `x` must point to a vector of [`Stencil::vec_len`] entries, and no other thread may write the
 /// neighbours of `list` or read `list`'s neurons meanwhile.
-unsafe fn half_sweep_k<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
+unsafe fn half_sweep_k<const K: usize, const FROM_ZERO: bool>(
+    s: &Stencil,
+    list: &[u32],
+    b: &[f64],
+    x: Field,
+) {
     let off = offsets::<K>(s);
     let p = s.pad;
     for &i in list {
         let m = s.masks[i as usize];
         let c = p + i as usize;
         let mut acc = [0.0f64; 4];
-        for k in 0..K {
+        // from a zero field the neighbours contribute nothing (and need not be read)
+        for k in 0..if FROM_ZERO { 0 } else { K } {
             // in bounds: p ≤ c < p + neurons and |off[k]| ≤ p
             let v = unsafe { *x.ptr.offset(c as isize + off[k]) };
             acc[k & 3] += select(m, k, v);
@@ -405,7 +432,13 @@ unsafe fn half_sweep_k<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: 
 fn run_half<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
     // SAFETY: only called from `Stencil::half_sweep`, which checks the length and splits one
     // colour's list
-    unsafe { half_sweep_k::<K>(s, list, b, x) }
+    unsafe { half_sweep_k::<K, false>(s, list, b, x) }
+}
+
+/// [`run_half`] when the field is zero before the half-sweep.
+fn run_half_from_zero<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
+    // SAFETY: as for `run_half`
+    unsafe { half_sweep_k::<K, true>(s, list, b, x) }
 }
 
 /// `y[c − base] = b − L x` at the neurons `list` (c their stencil-layout slots).
@@ -429,15 +462,19 @@ fn residual_on_k<const K: usize>(
 
 impl Stencil {
     /// A half-sweep over `list`, split over `threads`.
-    fn half_sweep(&self, threads: usize, list: &[u32], b: &[f64], x: &mut [f64]) {
+    fn half_sweep(&self, threads: usize, list: &[u32], b: &[f64], x: &mut [f64], from_zero: bool) {
         assert!(x.len() >= self.vec_len() && b.len() >= self.vec_len());
         let field = Field {
             ptr: x.as_mut_ptr(),
         };
         let run = |l: &[u32]| {
-            // SAFETY: x has vec_len entries (asserted); the halves of one colour's list write
-            // disjoint neurons and read only the other colour (see `Field`)
-            by_width!(self, run_half(l, b, field))
+            // x has vec_len entries (asserted); the halves of one colour's list write disjoint
+            // neurons and read only the other colour (see `Field`)
+            if from_zero {
+                by_width!(self, run_half_from_zero(l, b, field))
+            } else {
+                by_width!(self, run_half(l, b, field))
+            }
         };
         if split(threads, list.len()) {
             let (l0, l1) = list.split_at(list.len() / 2);
@@ -448,10 +485,12 @@ impl Stencil {
     }
 
     /// One red-black Gauss–Seidel sweep (red, then black); needs [`has_colours`](Self::has_colours).
-    pub fn red_black_forward(&self, threads: usize, b: &[f64], x: &mut [f64]) {
+    /// With `from_zero` the field is taken as zero on entry whatever `x` holds at the active
+    /// neurons (every active neuron is written; inactive ones and the margins must hold zero).
+    pub fn red_black_forward(&self, threads: usize, b: &[f64], x: &mut [f64], from_zero: bool) {
         let [red, black] = self.colours.as_ref().expect("a two-colouring");
-        self.half_sweep(threads, red, b, x);
-        self.half_sweep(threads, black, b, x);
+        self.half_sweep(threads, red, b, x, from_zero);
+        self.half_sweep(threads, black, b, x, false);
     }
 
     /// The adjoint sweep (black, then red), so that a V-cycle with [`red_black_forward`] before
@@ -460,8 +499,8 @@ impl Stencil {
     /// [`red_black_forward`]: Self::red_black_forward
     pub fn red_black_backward(&self, threads: usize, b: &[f64], x: &mut [f64]) {
         let [red, black] = self.colours.as_ref().expect("a two-colouring");
-        self.half_sweep(threads, black, b, x);
-        self.half_sweep(threads, red, b, x);
+        self.half_sweep(threads, black, b, x, false);
+        self.half_sweep(threads, red, b, x, false);
     }
 
     /// `r = b − L x` right after a [`red_black_forward`](Self::red_black_forward) sweep: the black
