@@ -17,6 +17,13 @@
 //! The coarse correction is scaled by [`Multigrid::over_correction`] (> 1 compensates the energy
 //! that piecewise-constant prolongation loses, the usual remedy for unsmoothed aggregation).
 //!
+//! **Finest level on a lattice** (the usual case): the free space is smoothed as a matrix-free
+//! stencil (see `stencil.rs`: neighbour bit masks over the lattice's index offsets, vectors in
+//! neuron order with zero margins), the same operator and Gauss–Seidel order as the CSR graph with
+//! a fraction of its memory traffic; on the 6-D benchmark (10⁶ neurons) it cuts a warm tick from
+//! ~1.8 s to ~1.1 s CPU at the same 20 iterations. Optional red-black ordering and two threads
+//! ([`Multigrid::red_black`], [`Multigrid::threads`]).
+//!
 //! **Warm start**: the σ passed in (the previous tick's field) is the initial guess; CG then only
 //! has to remove the change the moved source made. Iterations and the true final residual are
 //! reported in [`SolveStats`].
@@ -326,6 +333,7 @@ impl Hierarchy {
         coarsest: usize,
         theta: f64,
         matrix_free: bool,
+        red_black: bool,
     ) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
@@ -374,7 +382,7 @@ impl Hierarchy {
             coarse,
             bottom,
             stencil: if matrix_free {
-                Stencil::detect(space)
+                Stencil::detect(space, red_black)
             } else {
                 None
             },
@@ -445,13 +453,19 @@ pub struct Multigrid {
     work_generation: u64,
     setups: usize,
     /// Smooth the finest level on a matrix-free stencil when the free space is a lattice (same
-    /// operator, same iterations, less memory traffic); `false` keeps the CSR graph.
+    /// operator, same iterations, less memory traffic); `false` keeps the CSR graph. Read, like
+    /// [`red_black`](Self::red_black), when the hierarchy of a layout is built.
     pub matrix_free: bool,
     /// On a matrix-free finest level, smooth with red-black Gauss–Seidel (independent updates
-    /// within a colour, so no loop-carried chain through the field) instead of lexicographic.
+    /// within a colour, so no loop-carried chain and splittable over threads) instead of
+    /// lexicographic. Off by default: on the 6-D benchmark one red-black sweep needs 22
+    /// iterations against 20 and costs about the same per sweep, so it only pays with
+    /// [`threads`](Self::threads) > 1 on idle cores (two red-black sweeps with over-correction 1.8:
+    /// 15 iterations, the same CPU time as the default).
     pub red_black: bool,
-    /// Threads for the finest level's kernels and the conjugate-gradient vector operations on a
-    /// matrix-free finest level (2 by default, or 1 when the machine has one core).
+    /// Threads for the red-black half-sweeps, the stencil's matrix-vector products and the
+    /// conjugate-gradient vector operations on a matrix-free finest level. 1 by default: on the
+    /// shared 2-core benchmark machine (load ~5) a second thread did not lower the wall time.
     pub threads: usize,
 }
 
@@ -472,8 +486,8 @@ impl Default for Multigrid {
             work_generation: 0,
             setups: 0,
             matrix_free: true,
-            red_black: true,
-            threads: std::thread::available_parallelism().map_or(1, |n| n.get().min(2)),
+            red_black: false,
+            threads: 1,
         }
     }
 }
@@ -492,6 +506,7 @@ impl Multigrid {
                 self.coarsest.max(1),
                 self.strength,
                 self.matrix_free,
+                self.red_black,
             )?);
             self.setups += 1;
         }
@@ -794,7 +809,7 @@ mod tests {
             h.precondition(f, &x, &mut z, &mut t2, c);
         }
         eprintln!("vcycle {:?}", t.elapsed() / 10);
-        let st = Stencil::detect(f).unwrap();
+        let st = Stencil::detect(f, true).unwrap();
         let nf = st.vec_len();
         let mut xf = vec![0.0; nf];
         st.scatter(f, &x, &mut xf);

@@ -52,7 +52,8 @@ pub(crate) struct Stencil {
 impl Stencil {
     /// The stencil of `space`, or `None` when its connections use more than [`MAX_OFFSETS`]
     /// distinct index offsets (e.g. a diagonal lattice in many dimensions, or a general graph).
-    pub fn detect(space: &FreeSpace) -> Option<Stencil> {
+    /// With `colour`, also a two-colouring for the red-black smoother (when there is one).
+    pub fn detect(space: &FreeSpace, colour: bool) -> Option<Stencil> {
         // one pass: offsets numbered in order of discovery, bits set by that number, renumbered in
         // ascending order at the end; a neighbour list's t-th entry usually has the offset the
         // previous list's t-th had (lattices list neighbours in a fixed order), so that is tried
@@ -100,7 +101,7 @@ impl Stencil {
             }
         }
         let pad = offsets.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
-        let colours = two_colouring(space);
+        let colours = if colour { two_colouring(space) } else { None };
         Some(Stencil {
             offsets,
             pad,
@@ -586,7 +587,8 @@ mod tests {
     fn stencil_matches_csr() {
         for (dim, k) in [(1, 30), (2, 12), (3, 7), (4, 5), (5, 4), (6, 3)] {
             let (f, _) = random_problem(40 + dim as u64, dim, k);
-            let s = Stencil::detect(&f).expect("a lattice is a stencil");
+            let s = Stencil::detect(&f, true).expect("a lattice is a stencil");
+            assert!(s.has_colours());
             assert_eq!(s.width(), 2 * dim);
             let x: Vec<f64> = (0..f.len()).map(|a| ((a * 37) % 11) as f64 - 5.0).collect();
             let mut y = vec![0.0; f.len()];
