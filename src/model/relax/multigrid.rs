@@ -17,12 +17,21 @@
 //! The coarse correction is scaled by [`Multigrid::over_correction`] (> 1 compensates the energy
 //! that piecewise-constant prolongation loses, the usual remedy for unsmoothed aggregation).
 //!
+//! **Finest level on a lattice** (the usual case): the free space is smoothed as a matrix-free
+//! stencil (see `stencil.rs`: neighbour bit masks over the lattice's index offsets, vectors in
+//! neuron order with zero margins), the same operator and Gauss–Seidel order as the CSR graph with
+//! a fraction of its memory traffic; on the 6-D benchmark (10⁶ neurons) it cuts a warm tick from
+//! ~1.8 s to ~1.1 s CPU at the same 20 iterations. Optional red-black ordering and two threads
+//! ([`Multigrid::red_black`], [`Multigrid::threads`]).
+//!
 //! **Warm start**: the σ passed in (the previous tick's field) is the initial guess; CG then only
 //! has to remove the change the moved source made. Iterations and the true final residual are
 //! reported in [`SolveStats`].
 
 use super::direct::GroundedCholesky;
 use super::graph::{apply, residual, Laplacian, WeightedGraph};
+use super::par;
+use super::stencil::Stencil;
 use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
@@ -132,6 +141,17 @@ fn coarsen<A: Laplacian>(a: &A, agg: &[u32], nc: usize) -> WeightedGraph {
                 }
             });
         }
+        // sorted columns: the upper part of a row is then a suffix (`upper_dot`)
+        let mut row: Vec<(u32, f32)> = g.cols[row_start..]
+            .iter()
+            .copied()
+            .zip(g.weights[row_start..].iter().copied())
+            .collect();
+        row.sort_unstable_by_key(|e| e.0);
+        for (k, (j, w)) in row.into_iter().enumerate() {
+            g.cols[row_start + k] = j;
+            g.weights[row_start + k] = w;
+        }
         let d: f64 = g.weights[row_start..].iter().map(|&w| w as f64).sum();
         g.diag.push(d);
         g.offsets.push(g.cols.len() as u32);
@@ -180,12 +200,19 @@ struct Hierarchy {
     coarse: Vec<CoarseLevel>,
     /// Exact solve of the coarsest level (of the fine level when `coarse` is empty).
     bottom: GroundedCholesky,
+    /// The fine level as a matrix-free stencil, when the free space is one (a lattice) and
+    /// [`Multigrid::matrix_free`] is set.
+    stencil: Option<Stencil>,
 }
 
 #[derive(Clone, Copy)]
 struct Cycle {
     sweeps: usize,
     alpha: f64,
+    /// Red-black instead of lexicographic Gauss–Seidel on a stencil's finest level.
+    red_black: bool,
+    /// Threads for the finest level's kernels.
+    threads: usize,
 }
 
 /// `r = U x`, the strictly upper (j > i) part of the off-diagonal weights: the residual
@@ -243,14 +270,78 @@ fn vcycle<A: Laplacian>(
     }
 }
 
+/// The V-cycle of [`vcycle`] with the finest level smoothed on the stencil (`b`, `x`, `r` in the
+/// stencil layout); the coarse levels are the same.
+#[allow(clippy::too_many_arguments)]
+fn vcycle_stencil(
+    st: &Stencil,
+    space: &FreeSpace,
+    agg: &[u32],
+    b: &[f64],
+    x: &mut [f64],
+    r: &mut [f64],
+    coarse: &mut [CoarseLevel],
+    bottom: &mut GroundedCholesky,
+    cyc: Cycle,
+) {
+    let red_black = cyc.red_black && st.has_colours();
+    if !red_black {
+        // the red-black sweep writes every active neuron from zero instead
+        x.fill(0.0);
+    }
+    for sweep in 0..cyc.sweeps {
+        if red_black {
+            st.red_black_forward(cyc.threads, b, x, sweep == 0);
+        } else {
+            st.gs_forward(b, x);
+        }
+    }
+    if red_black {
+        st.residual_after_red_black(cyc.threads, b, x, r);
+    } else if cyc.sweeps == 1 {
+        st.upper_apply(x, r);
+    } else {
+        st.residual(cyc.threads, b, x, r);
+    }
+    let (next, rest) = coarse.split_first_mut().expect("a coarse level");
+    let CoarseLevel {
+        a: ca,
+        agg: cagg,
+        b: cb,
+        x: cx,
+        r: cr,
+    } = next;
+    st.restrict(space, agg, r, cb);
+    if rest.is_empty() {
+        bottom.solve(cb, cx);
+    } else {
+        vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
+    }
+    st.prolong_add(space, agg, cyc.alpha, cx, x);
+    for _ in 0..cyc.sweeps {
+        if red_black {
+            st.red_black_backward(cyc.threads, b, x);
+        } else {
+            st.gs_backward(b, x);
+        }
+    }
+}
+
 impl Hierarchy {
-    fn build(space: &FreeSpace, coarsest: usize, theta: f64) -> Result<Self, ModelError> {
+    fn build(
+        space: &FreeSpace,
+        coarsest: usize,
+        theta: f64,
+        matrix_free: bool,
+        red_black: bool,
+    ) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
                 generation: space.generation(),
                 fine_agg: Vec::new(),
                 coarse: Vec::new(),
                 bottom: GroundedCholesky::new(space)?,
+                stencil: None,
             });
         }
         let (fine_agg, nc) = aggregate(space, theta);
@@ -290,6 +381,11 @@ impl Hierarchy {
             fine_agg,
             coarse,
             bottom,
+            stencil: if matrix_free {
+                Stencil::detect(space, red_black)
+            } else {
+                None
+            },
         })
     }
 
@@ -329,6 +425,7 @@ impl Hierarchy {
                 })
                 .sum::<usize>()
             + self.bottom.heap_bytes()
+            + self.stencil.as_ref().map_or(0, |s| s.heap_bytes())
     }
 }
 
@@ -349,7 +446,27 @@ pub struct Multigrid {
     z: Vec<f64>,
     p: Vec<f64>,
     q: Vec<f64>,
+    /// Right-hand side and field in the stencil layout.
+    full_rhs: Vec<f64>,
+    full_sigma: Vec<f64>,
+    /// Layout the work vectors were last used on.
+    work_generation: u64,
     setups: usize,
+    /// Smooth the finest level on a matrix-free stencil when the free space is a lattice (same
+    /// operator, same iterations, less memory traffic); `false` keeps the CSR graph. Read, like
+    /// [`red_black`](Self::red_black), when the hierarchy of a layout is built.
+    pub matrix_free: bool,
+    /// On a matrix-free finest level, smooth with red-black Gauss–Seidel (independent updates
+    /// within a colour, so no loop-carried chain and splittable over threads) instead of
+    /// lexicographic. Off by default: on the 6-D benchmark one red-black sweep needs 22
+    /// iterations against 20 and costs about the same per sweep, so it only pays with
+    /// [`threads`](Self::threads) > 1 on idle cores (two red-black sweeps with over-correction 1.8:
+    /// 15 iterations, the same CPU time as the default).
+    pub red_black: bool,
+    /// Threads for the red-black half-sweeps, the stencil's matrix-vector products and the
+    /// conjugate-gradient vector operations on a matrix-free finest level. 1 by default: on the
+    /// shared 2-core benchmark machine (load ~5) a second thread did not lower the wall time.
+    pub threads: usize,
 }
 
 impl Default for Multigrid {
@@ -364,7 +481,13 @@ impl Default for Multigrid {
             z: Vec::new(),
             p: Vec::new(),
             q: Vec::new(),
+            full_rhs: Vec::new(),
+            full_sigma: Vec::new(),
+            work_generation: 0,
             setups: 0,
+            matrix_free: true,
+            red_black: false,
+            threads: 1,
         }
     }
 }
@@ -382,6 +505,8 @@ impl Multigrid {
                 space,
                 self.coarsest.max(1),
                 self.strength,
+                self.matrix_free,
+                self.red_black,
             )?);
             self.setups += 1;
         }
@@ -400,6 +525,136 @@ impl Multigrid {
             v.extend(h.coarse.iter().map(|l| l.a.n()));
         }
         v
+    }
+}
+
+/// The finest level's operations for [`pcg`], on whichever layout the vectors are in.
+trait FineLevel {
+    /// `y = b − L x`, returning `‖y‖²`.
+    fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64;
+    /// `y = L x`, returning `x · y`.
+    fn apply(&self, x: &[f64], y: &mut [f64]) -> f64;
+    /// Threads the vector operations may use.
+    fn threads(&self) -> usize {
+        1
+    }
+    /// Subtracts the per-component mean.
+    fn zero_mean(&self, x: &mut [f64]);
+}
+
+impl FineLevel for FreeSpace {
+    fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        residual(self, b, x, y)
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        apply(self, x, y);
+        x.iter().zip(y.iter()).map(|(a, b)| a * b).sum()
+    }
+    fn zero_mean(&self, x: &mut [f64]) {
+        FreeSpace::zero_mean(self, x)
+    }
+}
+
+/// A stencil with its free space (for the per-component means) and threads.
+struct OnStencil<'a>(&'a Stencil, &'a FreeSpace, usize);
+
+impl FineLevel for OnStencil<'_> {
+    fn residual(&self, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        self.0.residual(self.2, b, x, y)
+    }
+    fn apply(&self, x: &[f64], y: &mut [f64]) -> f64 {
+        self.0.apply(self.2, x, y)
+    }
+    fn threads(&self) -> usize {
+        self.2
+    }
+    fn zero_mean(&self, x: &mut [f64]) {
+        self.0.zero_mean(self.1, x)
+    }
+}
+
+/// Work vectors of one conjugate-gradient solve.
+struct Work<'a> {
+    r: &'a mut [f64],
+    z: &'a mut [f64],
+    p: &'a mut [f64],
+    q: &'a mut [f64],
+}
+
+/// Preconditioned conjugate gradients on `fine` from the warm start `sigma`, `precondition(r, z,
+/// scratch)` applying the V-cycle. Returns (iterations, true relative residual) or the failure.
+fn pcg<F: FineLevel>(
+    fine: &F,
+    rhs: &[f64],
+    sigma: &mut [f64],
+    bnorm: f64,
+    opts: &RelaxOptions,
+    w: Work<'_>,
+    mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]),
+) -> Result<SolveStats, ModelError> {
+    let Work { r, z, p, q } = w;
+    let threads = fine.threads();
+    let not_converged = |iterations, residual| ModelError::NotConverged {
+        solver: "multigrid".into(),
+        iterations,
+        residual,
+        tolerance: opts.tolerance,
+    };
+    let mut it = 0;
+    let mut restarts = 0;
+    'restart: loop {
+        let rr = fine.residual(rhs, sigma, r);
+        fine.zero_mean(r);
+        let mut res = rr.sqrt() / bnorm;
+        if res <= opts.tolerance {
+            fine.zero_mean(sigma);
+            return Ok(SolveStats {
+                solver: "multigrid",
+                iterations: it,
+                residual: res,
+            });
+        }
+        precondition(r, z, q);
+        p.copy_from_slice(z);
+        let mut rz = par::dot(threads, r, z);
+        loop {
+            // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
+            if it >= opts.max_iterations
+                || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+            {
+                return Err(not_converged(it, res));
+            }
+            let pq = fine.apply(p, q);
+            if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
+                return Err(not_converged(it, res));
+            }
+            let alpha = rz / pq;
+            let rr = par::cg_update(threads, alpha, p, q, sigma, r);
+            it += 1;
+            res = rr.sqrt() / bnorm;
+            if res <= opts.tolerance {
+                // confirm with the true residual (the recursive one drifts by rounding)
+                restarts += 1;
+                if restarts > 3 {
+                    let true_res = fine.residual(rhs, sigma, q).sqrt() / bnorm;
+                    fine.zero_mean(sigma);
+                    if true_res <= opts.tolerance {
+                        return Ok(SolveStats {
+                            solver: "multigrid",
+                            iterations: it,
+                            residual: true_res,
+                        });
+                    }
+                    return Err(not_converged(it, true_res));
+                }
+                continue 'restart;
+            }
+            precondition(r, z, q);
+            let rz_new = par::dot(threads, r, z);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            par::xpby(threads, z, beta, p);
+        }
     }
 }
 
@@ -428,93 +683,50 @@ impl Relaxation for Multigrid {
         let cyc = Cycle {
             sweeps: self.sweeps.max(1),
             alpha: self.over_correction,
+            red_black: self.red_black,
+            threads: self.threads.max(1),
         };
         let h = self.hierarchy.as_mut().expect("prepared");
-        let n = space.len();
+        let stencil = h.stencil.as_ref().filter(|_| !h.coarse.is_empty());
+        let n = stencil.map_or(space.len(), |s| s.vec_len());
+        let new_layout = self.work_generation != space.generation();
+        self.work_generation = space.generation();
         for v in [&mut self.r, &mut self.z, &mut self.p, &mut self.q] {
+            if new_layout {
+                // the stencil kernels rely on zeros at inactive neurons and in the margins
+                v.clear();
+            }
             v.resize(n, 0.0);
         }
-        let (r, z, p, q) = (&mut self.r, &mut self.z, &mut self.p, &mut self.q);
-        let mut it = 0;
-        let mut restarts = 0;
-        'restart: loop {
-            let rr = residual(space, rhs, sigma, r);
-            space.zero_mean(r);
-            let mut res = rr.sqrt() / bnorm;
-            if res <= opts.tolerance {
-                space.zero_mean(sigma);
-                return Ok(SolveStats {
-                    solver: "multigrid",
-                    iterations: it,
-                    residual: res,
-                });
-            }
-            h.precondition(space, r, z, q, cyc);
-            p.copy_from_slice(z);
-            let mut rz: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
-            loop {
-                // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
-                if it >= opts.max_iterations
-                    || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
-                {
-                    return Err(ModelError::NotConverged {
-                        solver: "multigrid".into(),
-                        iterations: it,
-                        residual: res,
-                        tolerance: opts.tolerance,
-                    });
-                }
-                apply(space, p, q);
-                let pq: f64 = p.iter().zip(q.iter()).map(|(a, b)| a * b).sum();
-                if pq.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
-                    return Err(ModelError::NotConverged {
-                        solver: "multigrid".into(),
-                        iterations: it,
-                        residual: res,
-                        tolerance: opts.tolerance,
-                    });
-                }
-                let alpha = rz / pq;
-                let mut rr = 0.0;
-                for a in 0..n {
-                    sigma[a] += alpha * p[a];
-                    let ra = r[a] - alpha * q[a];
-                    r[a] = ra;
-                    rr += ra * ra;
-                }
-                it += 1;
-                res = rr.sqrt() / bnorm;
-                if res <= opts.tolerance {
-                    // confirm with the true residual (the recursive one drifts by rounding)
-                    restarts += 1;
-                    if restarts > 3 {
-                        let true_res = residual(space, rhs, sigma, q).sqrt() / bnorm;
-                        space.zero_mean(sigma);
-                        if true_res <= opts.tolerance {
-                            return Ok(SolveStats {
-                                solver: "multigrid",
-                                iterations: it,
-                                residual: true_res,
-                            });
-                        }
-                        return Err(ModelError::NotConverged {
-                            solver: "multigrid".into(),
-                            iterations: it,
-                            residual: true_res,
-                            tolerance: opts.tolerance,
-                        });
-                    }
-                    continue 'restart;
-                }
-                h.precondition(space, r, z, q, cyc);
-                let rz_new: f64 = r.iter().zip(z.iter()).map(|(a, b)| a * b).sum();
-                let beta = rz_new / rz;
-                rz = rz_new;
-                for a in 0..n {
-                    p[a] = z[a] + beta * p[a];
-                }
-            }
+        let w = Work {
+            r: &mut self.r,
+            z: &mut self.z,
+            p: &mut self.p,
+            q: &mut self.q,
+        };
+        let Some(st) = stencil else {
+            return pcg(space, rhs, sigma, bnorm, opts, w, |r, z, t| {
+                h.precondition(space, r, z, t, cyc)
+            });
+        };
+        // the stencil layout: the right-hand side and the field are carried over and back
+        for v in [&mut self.full_rhs, &mut self.full_sigma] {
+            v.resize(n, 0.0);
         }
+        st.scatter(space, rhs, &mut self.full_rhs);
+        st.scatter(space, sigma, &mut self.full_sigma);
+        let (agg, coarse, bottom) = (&h.fine_agg, &mut h.coarse, &mut h.bottom);
+        let out = pcg(
+            &OnStencil(st, space, cyc.threads),
+            &self.full_rhs,
+            &mut self.full_sigma,
+            bnorm,
+            opts,
+            w,
+            |r, z, t| vcycle_stencil(st, space, agg, r, z, t, coarse, bottom, cyc),
+        );
+        st.gather(space, &self.full_sigma, sigma);
+        out
     }
 
     fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
@@ -530,8 +742,11 @@ impl Relaxation for Multigrid {
             .iter()
             .map(|l| format!("{}n/{}nnz", l.a.n(), l.a.nnz()))
             .collect();
+        let fine = h.stencil.as_ref().map_or("fine".to_string(), |s| {
+            format!("fine stencil {}", s.width())
+        });
         format!(
-            "levels [fine, {}], bottom factor nnz {}, sweeps {}, over-correction {}",
+            "levels [{fine}, {}], bottom factor nnz {}, sweeps {}, over-correction {}",
             levels.join(", "),
             h.bottom.factor_nnz(),
             self.sweeps,
@@ -541,7 +756,12 @@ impl Relaxation for Multigrid {
 
     fn heap_bytes(&self) -> usize {
         self.hierarchy.as_ref().map_or(0, |h| h.heap_bytes())
-            + 8 * (self.r.capacity() + self.z.capacity() + self.p.capacity() + self.q.capacity())
+            + 8 * (self.r.capacity()
+                + self.z.capacity()
+                + self.p.capacity()
+                + self.q.capacity()
+                + self.full_rhs.capacity()
+                + self.full_sigma.capacity())
     }
 }
 
@@ -581,12 +801,119 @@ mod tests {
         let c = Cycle {
             sweeps: 1,
             alpha: 1.5,
+            red_black: false,
+            threads: 1,
         };
         let t = std::time::Instant::now();
         for _ in 0..10 {
             h.precondition(f, &x, &mut z, &mut t2, c);
         }
         eprintln!("vcycle {:?}", t.elapsed() / 10);
+        let st = Stencil::detect(f, true).unwrap();
+        let nf = st.vec_len();
+        let mut xf = vec![0.0; nf];
+        st.scatter(f, &x, &mut xf);
+        let mut yf = vec![0.0; nf];
+        let bf = vec![0.0; nf];
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.apply(1, &xf, &mut yf);
+        }
+        eprintln!("stencil apply {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.gs_forward(&bf, &mut xf);
+        }
+        eprintln!("stencil gs {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.red_black_forward(1, &bf, &mut xf, false);
+        }
+        eprintln!("stencil red-black {:?}", t.elapsed() / 10);
+        let mut v1 = vec![1.0; nf];
+        let mut v2 = vec![2.0; nf];
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            std::hint::black_box(par::dot(1, &v1, &v2));
+        }
+        eprintln!("dot {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            par::cg_update(1, 1e-3, &xf, &yf, &mut v1, &mut v2);
+        }
+        eprintln!("cg_update {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            par::xpby(1, &xf, 0.5, &mut v1);
+        }
+        eprintln!("xpby {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.upper_apply(&xf, &mut yf);
+        }
+        eprintln!("stencil upper {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            st.restrict(f, &h.fine_agg, &xf, &mut h.coarse[0].b);
+        }
+        eprintln!("stencil restrict {:?}", t.elapsed() / 10);
+        let mut zf = vec![0.0; nf];
+        let mut tf = vec![0.0; nf];
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            vcycle_stencil(
+                &st,
+                f,
+                &h.fine_agg,
+                &xf,
+                &mut zf,
+                &mut tf,
+                &mut h.coarse,
+                &mut h.bottom,
+                c,
+            );
+        }
+        eprintln!("stencil vcycle {:?}", t.elapsed() / 10);
+        let (l1, rest) = h.coarse.split_first_mut().unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            vcycle(
+                &l1.a,
+                &l1.agg,
+                &l1.b,
+                &mut l1.x,
+                &mut l1.r,
+                rest,
+                &mut h.bottom,
+                c,
+            );
+        }
+        eprintln!("coarse vcycle {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            gs_forward(&l1.a, &l1.b, &mut l1.x);
+        }
+        eprintln!("level-1 gs {:?}", t.elapsed() / 10);
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            upper_apply(&l1.a, &l1.x, &mut l1.r);
+        }
+        eprintln!("level-1 upper {:?}", t.elapsed() / 10);
+        let (l2, rest2) = rest.split_first_mut().unwrap();
+        let t = std::time::Instant::now();
+        for _ in 0..10 {
+            vcycle(
+                &l2.a,
+                &l2.agg,
+                &l2.b,
+                &mut l2.x,
+                &mut l2.r,
+                rest2,
+                &mut h.bottom,
+                c,
+            );
+        }
+        eprintln!("level-2 vcycle {:?}", t.elapsed() / 10);
     }
 
     #[test]
@@ -601,25 +928,56 @@ mod tests {
         p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
         p.flow_at(&coder, 1, &mut flows[1], true).unwrap();
         let opts = RelaxOptions::default();
-        for (sweeps, alpha, strength) in [
-            (1, 1.5, 0.5),
-            (1, 1.9, 0.5),
-            (2, 1.5, 0.5),
-            (2, 1.8, 0.5),
-            (1, 1.5, 0.0),
-            (3, 1.8, 0.5),
-        ] {
+        // MG_CONFIGS="fine,sweeps,alpha,strength,threads;...", fine 0 = CSR, 1 = stencil,
+        // 2 = stencil red-black
+        let configs: Vec<(u8, usize, f64, f64, usize)> = match std::env::var("MG_CONFIGS") {
+            Ok(v) => v
+                .split(';')
+                .map(|c| {
+                    let f: Vec<&str> = c.split(',').collect();
+                    (
+                        f[0].parse().unwrap(),
+                        f[1].parse().unwrap(),
+                        f[2].parse().unwrap(),
+                        f[3].parse().unwrap(),
+                        f[4].parse().unwrap(),
+                    )
+                })
+                .collect(),
+            Err(_) => vec![
+                (0, 1, 1.5, 0.5, 1),
+                (1, 1, 1.5, 0.5, 1),
+                (2, 1, 1.5, 0.5, 1),
+                (2, 1, 1.5, 0.5, 2),
+            ],
+        };
+        for (fine, sweeps, alpha, strength, threads) in configs {
             let mut m = Multigrid::default();
+            m.matrix_free = fine > 0;
+            m.red_black = fine > 1;
             m.sweeps = sweeps;
             m.over_correction = alpha;
             m.strength = strength;
+            m.threads = threads;
             let mut x = vec![0.0; p.space.len()];
             m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
-            let c0 = crate::bench::thread_cpu_seconds().unwrap();
+            let warm_res = crate::model::relax::relative_residual(&p.space, &flows[1].rhs, &x);
+            let w0 = std::time::Instant::now();
+            let c0 = crate::bench::process_cpu_seconds().unwrap();
             let st = m.relax(&p.space, &flows[1].rhs, &mut x, &opts).unwrap();
             let st2 = m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
-            let c1 = crate::bench::thread_cpu_seconds().unwrap();
-            eprintln!("sweeps {sweeps} alpha {alpha} strength {strength}: warm its {} {}, cpu per tick {:.3}", st.iterations, st2.iterations, (c1 - c0) / 2.0);
+            let c1 = crate::bench::process_cpu_seconds().unwrap();
+            let wall = w0.elapsed().as_secs_f64() / 2.0;
+            eprintln!(
+                "fine {fine} sweeps {sweeps} alpha {alpha} strength {strength} threads {threads}: \
+                 warm start residual {warm_res:.2e}, warm its {} {}, res {:.1e}, \
+                 cpu per tick {:.3}, wall {wall:.3}, {}",
+                st.iterations,
+                st2.iterations,
+                st.residual.max(st2.residual),
+                (c1 - c0) / 2.0,
+                m.describe()
+            );
         }
     }
 }

@@ -1,0 +1,608 @@
+//! The free space as a matrix-free stencil, for the multigrid's finest level.
+//!
+//! On a lattice every connection joins neuron `i` to `i + d` for one of a few fixed index offsets
+//! `d` (±1, ±k₀, ±k₀k₁, ... on an axis-aligned lattice). When the free space has at most
+//! [`MAX_OFFSETS`] distinct offsets, its Laplacian is stored as one bit mask per neuron (bit `k`
+//! set when `i + offsets[k]` is an active neighbour of `i`): 2 bytes per neuron instead of the CSR
+//! row (4 bytes per connection, 48 in 6-D), and the neighbours are read as a dozen sequential
+//! streams the prefetcher follows instead of gathered through an index array. The masks
+//! reproduce the CSR graph exactly (bits only where the CSR has the connection), so it is the same
+//! operator; only the memory traffic of the finest level, which dominates a V-cycle, shrinks.
+//!
+//! **Layout.** Vectors are indexed by neuron (active or not), shifted by a zero margin of
+//! [`Stencil::pad`] entries at both ends so that every `i + d` is in bounds: slot `pad + i` holds
+//! neuron `i`. Inactive neurons and the margins hold zero and stay zero under every kernel (their
+//! mask is empty, their degree zero); [`Stencil::scatter`] and [`Stencil::gather`] convert from and
+//! to the compact slot order of [`FreeSpace`].
+
+use super::par::{join, split};
+use crate::model::freespace::FreeSpace;
+
+/// Most distinct offsets a stencil may have (6-D axis-aligned lattices have 12, 7-D ones 14; the
+/// bit masks are `u16`).
+pub(crate) const MAX_OFFSETS: usize = 14;
+
+/// `1 / degree`, indexed by the number of neighbours (zero for an isolated or inactive neuron, so
+/// that the smoothers leave it at zero without a branch).
+const INV_DEGREE: [f64; MAX_OFFSETS + 1] = {
+    let mut t = [0.0; MAX_OFFSETS + 1];
+    let mut k = 1;
+    while k <= MAX_OFFSETS {
+        t[k] = 1.0 / k as f64;
+        k += 1;
+    }
+    t
+};
+
+/// A free space as neighbour bit masks over fixed neuron-index offsets (see the module docs).
+#[derive(Debug, Clone)]
+pub(crate) struct Stencil {
+    /// Distinct neighbour offsets, ascending (negative first; the set is symmetric).
+    offsets: Vec<isize>,
+    /// Zero margin at each end of a vector: the largest `|offset|`.
+    pad: usize,
+    /// Neighbour bits per neuron (active or not).
+    masks: Vec<u16>,
+    /// A two-colouring of the active neurons (red, black: every connection joins the two
+    /// colours), when the graph is bipartite as every axis-aligned lattice is. Then a half-sweep
+    /// of Gauss–Seidel over one colour has no dependencies (see [`Stencil::red_black_forward`]).
+    colours: Option<[Vec<u32>; 2]>,
+}
+
+impl Stencil {
+    /// The stencil of `space`, or `None` when its connections use more than [`MAX_OFFSETS`]
+    /// distinct index offsets (e.g. a diagonal lattice in many dimensions, or a general graph).
+    /// With `colour`, also a two-colouring for the red-black smoother (when there is one).
+    pub fn detect(space: &FreeSpace, colour: bool) -> Option<Stencil> {
+        // one pass: offsets numbered in order of discovery, bits set by that number, renumbered in
+        // ascending order at the end; a neighbour list's t-th entry usually has the offset the
+        // previous list's t-th had (lattices list neighbours in a fixed order), so that is tried
+        // first
+        let mut found: Vec<isize> = Vec::new();
+        let mut guess = [0usize; MAX_OFFSETS];
+        let mut masks = vec![0u16; space.neurons()];
+        for a in 0..space.len() {
+            let i = space.neuron(a);
+            let mut m = 0u16;
+            for (t, &b) in space.neighbours(a).iter().enumerate() {
+                let d = space.neuron(b as usize) as isize - i as isize;
+                let g = guess.get(t).copied().unwrap_or(0);
+                let k = if found.get(g) == Some(&d) {
+                    g
+                } else if let Some(k) = found.iter().position(|&e| e == d) {
+                    k
+                } else if found.len() < MAX_OFFSETS {
+                    found.push(d);
+                    found.len() - 1
+                } else {
+                    return None;
+                };
+                if t < MAX_OFFSETS {
+                    guess[t] = k;
+                }
+                m |= 1 << k;
+            }
+            masks[i] = m;
+        }
+        let mut offsets = found.clone();
+        offsets.sort_unstable();
+        // bit k of discovery order → bit rank[k] of ascending order
+        let rank: Vec<usize> = found
+            .iter()
+            .map(|d| offsets.binary_search(d).expect("same set"))
+            .collect();
+        if rank.iter().enumerate().any(|(k, &r)| k != r) {
+            for m in masks.iter_mut().filter(|m| **m != 0) {
+                let mut out = 0u16;
+                for (k, &r) in rank.iter().enumerate() {
+                    out |= ((*m >> k) & 1) << r;
+                }
+                *m = out;
+            }
+        }
+        let pad = offsets.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
+        let colours = if colour { two_colouring(space) } else { None };
+        Some(Stencil {
+            offsets,
+            pad,
+            masks,
+            colours,
+        })
+    }
+
+    /// Whether the red-black smoother is available (the graph is bipartite).
+    pub fn has_colours(&self) -> bool {
+        self.colours.is_some()
+    }
+
+    /// Length of a vector in the stencil layout (neurons plus both margins).
+    pub fn vec_len(&self) -> usize {
+        self.masks.len() + 2 * self.pad
+    }
+
+    /// Number of distinct offsets.
+    pub fn width(&self) -> usize {
+        self.offsets.len()
+    }
+
+    /// Bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        2 * self.masks.capacity()
+            + 8 * self.offsets.capacity()
+            + self
+                .colours
+                .as_ref()
+                .map_or(0, |[r, b]| 4 * (r.capacity() + b.capacity()))
+    }
+
+    /// Writes compact `x` (slot order of `space`) into `full` (zero elsewhere).
+    pub fn scatter(&self, space: &FreeSpace, x: &[f64], full: &mut [f64]) {
+        full.fill(0.0);
+        for (a, &v) in x.iter().enumerate() {
+            full[self.pad + space.neuron(a)] = v;
+        }
+    }
+
+    /// Reads `full` back into compact `x`.
+    pub fn gather(&self, space: &FreeSpace, full: &[f64], x: &mut [f64]) {
+        for (a, v) in x.iter_mut().enumerate() {
+            *v = full[self.pad + space.neuron(a)];
+        }
+    }
+
+    /// Adds `alpha · coarse[agg[a]]` to every active neuron (piecewise-constant prolongation).
+    pub fn prolong_add(
+        &self,
+        space: &FreeSpace,
+        agg: &[u32],
+        alpha: f64,
+        coarse: &[f64],
+        x: &mut [f64],
+    ) {
+        for (a, &g) in agg.iter().enumerate() {
+            x[self.pad + space.neuron(a)] += alpha * coarse[g as usize];
+        }
+    }
+
+    /// `coarse[agg[a]] = Σ r` over the members of each aggregate (restriction, `Pᵀ r`).
+    pub fn restrict(&self, space: &FreeSpace, agg: &[u32], r: &[f64], coarse: &mut [f64]) {
+        coarse.fill(0.0);
+        for (a, &g) in agg.iter().enumerate() {
+            coarse[g as usize] += r[self.pad + space.neuron(a)];
+        }
+    }
+
+    /// Subtracts the per-component mean over the active neurons.
+    pub fn zero_mean(&self, space: &FreeSpace, x: &mut [f64]) {
+        let mut sums = vec![0.0; space.component_count()];
+        for a in 0..space.len() {
+            sums[space.component(a)] += x[self.pad + space.neuron(a)];
+        }
+        for (s, n) in sums.iter_mut().zip(space.component_sizes()) {
+            *s /= *n as f64;
+        }
+        for a in 0..space.len() {
+            x[self.pad + space.neuron(a)] -= sums[space.component(a)];
+        }
+    }
+}
+
+/// The neurons of each colour of a two-colouring of `space` (ascending), or `None` when the graph
+/// has an odd cycle.
+fn two_colouring(space: &FreeSpace) -> Option<[Vec<u32>; 2]> {
+    let n = space.len();
+    let mut colour = vec![u8::MAX; n];
+    let mut stack = Vec::new();
+    for s in 0..n {
+        if colour[s] != u8::MAX {
+            continue;
+        }
+        colour[s] = 0;
+        stack.push(s as u32);
+        while let Some(v) = stack.pop() {
+            let cv = colour[v as usize];
+            for &w in space.neighbours(v as usize) {
+                let cw = &mut colour[w as usize];
+                if *cw == u8::MAX {
+                    *cw = 1 - cv;
+                    stack.push(w);
+                } else if *cw == cv {
+                    return None;
+                }
+            }
+        }
+    }
+    let mut lists = [Vec::new(), Vec::new()];
+    for (a, &c) in colour.iter().enumerate() {
+        lists[c as usize].push(space.neuron(a) as u32);
+    }
+    Some(lists)
+}
+
+/// Calls the const-generic kernel `$f::<K>` for the stencil's width (unrolled neighbour loops).
+macro_rules! by_width {
+    ($s:expr, $f:ident ( $($arg:expr),* )) => {
+        match $s.offsets.len() {
+            2 => $f::<2>($s, $($arg),*),
+            12 => $f::<12>($s, $($arg),*),
+            4 => $f::<4>($s, $($arg),*),
+            6 => $f::<6>($s, $($arg),*),
+            8 => $f::<8>($s, $($arg),*),
+            10 => $f::<10>($s, $($arg),*),
+            _ => $f::<14>($s, $($arg),*),
+        }
+    };
+}
+
+/// `v` when bit `k` of `m` is set, else zero, by masking the bits: an `if` here compiles to a
+/// branch that obstacles make unpredictable (measured: the Gauss–Seidel sweep ran 2–3× slower).
+#[inline(always)]
+fn select(m: u16, k: usize, v: f64) -> f64 {
+    f64::from_bits(v.to_bits() & 0u64.wrapping_sub(((m >> k) & 1) as u64))
+}
+
+/// `Σ_k [bit k of m] x[c + off[k]]` over the offsets `lo..hi` (four partial sums, no branches: a
+/// cleared bit selects zero).
+#[inline(always)]
+fn masked_sum<const K: usize>(off: &[isize; K], m: u16, x: &[f64], c: usize, k0: usize) -> f64 {
+    let mut s = [0.0f64; 4];
+    for k in k0..K {
+        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
+    }
+    (s[0] + s[1]) + (s[2] + s[3])
+}
+
+/// The offsets as a fixed-size array (zero-filled beyond the stencil's width, whose bits are
+/// never set).
+#[inline(always)]
+fn offsets<const K: usize>(s: &Stencil) -> [isize; K] {
+    let mut o = [0isize; K];
+    o[..s.offsets.len().min(K)].copy_from_slice(&s.offsets[..s.offsets.len().min(K)]);
+    o
+}
+
+/// `Σ_k [bit k of m] x[c + off[k]]` over all offsets but `skip`.
+#[inline(always)]
+fn masked_sum_but<const K: usize>(
+    off: &[isize; K],
+    m: u16,
+    x: &[f64],
+    c: usize,
+    skip: usize,
+) -> f64 {
+    let mut s = [0.0f64; 4];
+    for k in 0..K {
+        if k == skip {
+            continue;
+        }
+        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
+    }
+    (s[0] + s[1]) + (s[2] + s[3])
+}
+
+/// One Gauss–Seidel sweep, forward or backward. The neighbour just updated (offset −1 forward,
+/// +1 backward; the middle of the sorted offsets) is carried in a register and added last: the
+/// other neighbours' sum does not wait on it, so the loop-carried chain is one add and one multiply
+/// instead of a store, a reload and the whole sum.
+#[inline(always)]
+fn gs_sweep_k<const K: usize, const FORWARD: bool>(s: &Stencil, b: &[f64], x: &mut [f64]) {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    let w = s.offsets.len();
+    let (near, step) = if FORWARD { (w / 2 - 1, -1) } else { (w / 2, 1) };
+    if K != w || off[near] != step {
+        // not an axis-aligned lattice with a unit stride: the plain sweep
+        let mut sweep = |i: usize| {
+            let m = s.masks[i];
+            let c = p + i;
+            let sum = masked_sum(&off, m, x, c, 0);
+            x[c] = (b[c] + sum) * INV_DEGREE[m.count_ones() as usize];
+        };
+        if FORWARD {
+            (0..s.masks.len()).for_each(&mut sweep);
+        } else {
+            (0..s.masks.len()).rev().for_each(&mut sweep);
+        }
+        return;
+    }
+    let mut step_one = |i: usize, prev: f64| {
+        let m = s.masks[i];
+        let c = p + i;
+        let sum = masked_sum_but(&off, m, x, c, near);
+        let v = (b[c] + sum + select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
+        x[c] = v;
+        v
+    };
+    let mut prev = 0.0;
+    if FORWARD {
+        for i in 0..s.masks.len() {
+            prev = step_one(i, prev);
+        }
+    } else {
+        for i in (0..s.masks.len()).rev() {
+            prev = step_one(i, prev);
+        }
+    }
+}
+
+fn gs_forward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) {
+    gs_sweep_k::<K, true>(s, b, x)
+}
+
+fn gs_backward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) {
+    gs_sweep_k::<K, false>(s, b, x)
+}
+
+fn upper_apply_k<const K: usize>(s: &Stencil, x: &[f64], r: &mut [f64]) {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    let first_up = s.offsets.len() / 2;
+    for (i, &m) in s.masks.iter().enumerate() {
+        let c = p + i;
+        r[c] = masked_sum(&off, m, x, c, first_up);
+    }
+}
+
+fn residual_k<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    b: &[f64],
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    let mut rr = 0.0;
+    for i in range {
+        let m = s.masks[i];
+        let c = p + i;
+        let sum = masked_sum(&off, m, x, c, 0);
+        let r = b[c] - (m.count_ones() as f64 * x[c] - sum);
+        y[c - base] = r;
+        rr += r * r;
+    }
+    rr
+}
+
+fn apply_k<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    let mut xy = 0.0;
+    for i in range {
+        let m = s.masks[i];
+        let c = p + i;
+        let sum = masked_sum(&off, m, x, c, 0);
+        let v = m.count_ones() as f64 * x[c] - sum;
+        y[c - base] = v;
+        xy += x[c] * v;
+    }
+    xy
+}
+
+/// The field shared by the two threads of a red-black half-sweep: each writes only its own
+/// neurons of the colour being relaxed and reads only neighbours of the other colour, which
+/// nobody writes during the half-sweep, so the accesses never conflict; raw pointers because safe
+/// Rust cannot express "disjoint writes, reads of the rest" on one slice.
+#[derive(Clone, Copy)]
+struct Field {
+    ptr: *mut f64,
+}
+
+// SAFETY: see the type's docs: concurrent users write disjoint neurons of one colour and read only
+// the other colour's.
+unsafe impl Send for Field {}
+unsafe impl Sync for Field {}
+
+/// One Gauss–Seidel half-sweep over the neurons `list` of one colour (their neighbours all have
+/// the other colour, so the updates are independent of each other).
+///
+/// # Safety
+/// `x` must point to a vector of [`Stencil::vec_len`] entries, and no other thread may write the
+/// neighbours of `list` or read `list`'s neurons meanwhile.
+unsafe fn half_sweep_k<const K: usize, const FROM_ZERO: bool>(
+    s: &Stencil,
+    list: &[u32],
+    b: &[f64],
+    x: Field,
+) {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    for &i in list {
+        let m = s.masks[i as usize];
+        let c = p + i as usize;
+        let mut acc = [0.0f64; 4];
+        // from a zero field the neighbours contribute nothing (and need not be read)
+        for k in 0..if FROM_ZERO { 0 } else { K } {
+            // in bounds: p ≤ c < p + neurons and |off[k]| ≤ p
+            let v = unsafe { *x.ptr.offset(c as isize + off[k]) };
+            acc[k & 3] += select(m, k, v);
+        }
+        let sum = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+        unsafe { *x.ptr.add(c) = (b[c] + sum) * INV_DEGREE[m.count_ones() as usize] };
+    }
+}
+
+/// [`half_sweep_k`] for [`by_width`]'s calling convention.
+fn run_half<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
+    // SAFETY: only called from `Stencil::half_sweep`, which checks the length and splits one
+    // colour's list
+    unsafe { half_sweep_k::<K, false>(s, list, b, x) }
+}
+
+/// [`run_half`] when the field is zero before the half-sweep.
+fn run_half_from_zero<const K: usize>(s: &Stencil, list: &[u32], b: &[f64], x: Field) {
+    // SAFETY: as for `run_half`
+    unsafe { half_sweep_k::<K, true>(s, list, b, x) }
+}
+
+/// `y[c − base] = b − L x` at the neurons `list` (c their stencil-layout slots).
+fn residual_on_k<const K: usize>(
+    s: &Stencil,
+    list: &[u32],
+    b: &[f64],
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) {
+    let off = offsets::<K>(s);
+    let p = s.pad;
+    for &i in list {
+        let m = s.masks[i as usize];
+        let c = p + i as usize;
+        let sum = masked_sum(&off, m, x, c, 0);
+        y[c - base] = b[c] - (m.count_ones() as f64 * x[c] - sum);
+    }
+}
+
+impl Stencil {
+    /// A half-sweep over `list`, split over `threads`.
+    fn half_sweep(&self, threads: usize, list: &[u32], b: &[f64], x: &mut [f64], from_zero: bool) {
+        assert!(x.len() >= self.vec_len() && b.len() >= self.vec_len());
+        let field = Field {
+            ptr: x.as_mut_ptr(),
+        };
+        let run = |l: &[u32]| {
+            // x has vec_len entries (asserted); the halves of one colour's list write disjoint
+            // neurons and read only the other colour (see `Field`)
+            if from_zero {
+                by_width!(self, run_half_from_zero(l, b, field))
+            } else {
+                by_width!(self, run_half(l, b, field))
+            }
+        };
+        if split(threads, list.len()) {
+            let (l0, l1) = list.split_at(list.len() / 2);
+            join(|| run(l0), || run(l1));
+        } else {
+            run(list);
+        }
+    }
+
+    /// One red-black Gauss–Seidel sweep (red, then black); needs [`has_colours`](Self::has_colours).
+    /// With `from_zero` the field is taken as zero on entry whatever `x` holds at the active
+    /// neurons (every active neuron is written; inactive ones and the margins must hold zero).
+    pub fn red_black_forward(&self, threads: usize, b: &[f64], x: &mut [f64], from_zero: bool) {
+        let [red, black] = self.colours.as_ref().expect("a two-colouring");
+        self.half_sweep(threads, red, b, x, from_zero);
+        self.half_sweep(threads, black, b, x, false);
+    }
+
+    /// The adjoint sweep (black, then red), so that a V-cycle with [`red_black_forward`] before
+    /// and this after the coarse correction is symmetric.
+    ///
+    /// [`red_black_forward`]: Self::red_black_forward
+    pub fn red_black_backward(&self, threads: usize, b: &[f64], x: &mut [f64]) {
+        let [red, black] = self.colours.as_ref().expect("a two-colouring");
+        self.half_sweep(threads, black, b, x, false);
+        self.half_sweep(threads, red, b, x, false);
+    }
+
+    /// `r = b − L x` right after a [`red_black_forward`](Self::red_black_forward) sweep: the black
+    /// neurons were just relaxed, so their residual is zero (to rounding) and only the red ones
+    /// are computed.
+    pub fn residual_after_red_black(&self, threads: usize, b: &[f64], x: &[f64], r: &mut [f64]) {
+        let [red, black] = self.colours.as_ref().expect("a two-colouring");
+        for &i in black {
+            r[self.pad + i as usize] = 0.0;
+        }
+        if split(threads, red.len()) {
+            let (l0, l1) = red.split_at(red.len() / 2);
+            let base = self.pad + l1[0] as usize;
+            let (r0, r1) = r.split_at_mut(base);
+            join(
+                || by_width!(self, residual_on_k(l0, b, x, r0, 0)),
+                || by_width!(self, residual_on_k(l1, b, x, r1, base)),
+            );
+        } else {
+            by_width!(self, residual_on_k(red, b, x, r, 0));
+        }
+    }
+
+    /// One forward (increasing neuron index) Gauss–Seidel sweep on `L x = b`: the same order as
+    /// the CSR smoother's, since slots are numbered in neuron order.
+    pub fn gs_forward(&self, b: &[f64], x: &mut [f64]) {
+        by_width!(self, gs_forward_k(b, x))
+    }
+
+    /// One backward Gauss–Seidel sweep.
+    pub fn gs_backward(&self, b: &[f64], x: &mut [f64]) {
+        by_width!(self, gs_backward_k(b, x))
+    }
+
+    /// `r = U x` (the neighbours at positive offsets), the residual after one forward sweep from
+    /// zero.
+    pub fn upper_apply(&self, x: &[f64], r: &mut [f64]) {
+        by_width!(self, upper_apply_k(x, r))
+    }
+
+    /// `y = b − L x`, returning `‖y‖²`, split over `threads`.
+    pub fn residual(&self, threads: usize, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        let n = self.masks.len();
+        if split(threads, n) {
+            let m = n / 2;
+            let (y0, y1) = y.split_at_mut(self.pad + m);
+            let base = self.pad + m;
+            let (a, c) = join(
+                || by_width!(self, residual_k(0..m, b, x, y0, 0)),
+                || by_width!(self, residual_k(m..n, b, x, y1, base)),
+            );
+            a + c
+        } else {
+            by_width!(self, residual_k(0..n, b, x, y, 0))
+        }
+    }
+
+    /// `y = L x`, split over `threads`; returns `x · y` (the conjugate-gradient step needs it).
+    pub fn apply(&self, threads: usize, x: &[f64], y: &mut [f64]) -> f64 {
+        let n = self.masks.len();
+        if split(threads, n) {
+            let m = n / 2;
+            let (y0, y1) = y.split_at_mut(self.pad + m);
+            let base = self.pad + m;
+            let (a, c) = join(
+                || by_width!(self, apply_k(0..m, x, y0, 0)),
+                || by_width!(self, apply_k(m..n, x, y1, base)),
+            );
+            a + c
+        } else {
+            by_width!(self, apply_k(0..n, x, y, 0))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::relax::tests::random_problem;
+
+    /// The stencil is the CSR operator: same `L x` on random problems in 1–6 D.
+    #[test]
+    fn stencil_matches_csr() {
+        for (dim, k) in [(1, 30), (2, 12), (3, 7), (4, 5), (5, 4), (6, 3)] {
+            let (f, _) = random_problem(40 + dim as u64, dim, k);
+            let s = Stencil::detect(&f, true).expect("a lattice is a stencil");
+            assert!(s.has_colours());
+            assert_eq!(s.width(), 2 * dim);
+            let x: Vec<f64> = (0..f.len()).map(|a| ((a * 37) % 11) as f64 - 5.0).collect();
+            let mut y = vec![0.0; f.len()];
+            f.laplacian_apply(&x, &mut y);
+            let mut xf = vec![0.0; s.vec_len()];
+            let mut yf = vec![0.0; s.vec_len()];
+            s.scatter(&f, &x, &mut xf);
+            s.apply(1, &xf, &mut yf);
+            let mut y2 = vec![0.0; f.len()];
+            s.gather(&f, &yf, &mut y2);
+            assert_eq!(y, y2, "dim {dim}");
+            // inactive neurons and margins stay zero
+            let nz = yf.iter().filter(|v| **v != 0.0).count();
+            assert!(nz <= f.len());
+        }
+    }
+}
