@@ -145,3 +145,56 @@ def test_config_file_sets_limits(tmp_path):
         timeout=60,
     )
     assert out.returncode != 0 and "no_such_key" in out.stderr
+
+
+def test_learn_saves_weights_and_a_learned_session_drives_a_plant_process(tmp_path):
+    """Learn (streamed progress, save_as into --weights DIR), numpy reads the file, a LEARNED
+    session drives a shared-memory plant process (Drive.shm_plant) to the target."""
+    from safetensors.numpy import load_file
+
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    addr = f"127.0.0.1:{free_port()}"
+    server = subprocess.Popen(
+        [str(binary()), "serve", "--listen", addr, "--weights", str(weights)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    name = f"py-{os.getpid()}"
+    plant = subprocess.Popen(
+        [str(binary()), "plant", "--name", name, "--model", "rotation",
+         "--start", "0.9,0.9", "--dt", "0.01", "--exit-when-reached"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        with grpc.insecure_channel(addr) as ch:
+            grpc.channel_ready_future(ch).result(timeout=60)
+            stub = pb2_grpc.ControllerStub(ch)
+            world = pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[12, 12])
+            rotation = pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=1.5707963267948966))
+            info = stub.CreateSession(pb2.CreateSessionRequest(world=world, plant=rotation))
+            progress = list(stub.Learn(pb2.LearnRequest(
+                session_id=info.session_id, samples=2000, seed=1, save_as="py", report_every=500)))
+            assert [p.samples_done for p in progress] == [500, 1000, 1500, 2000, 2000]
+            assert progress[-1].done and progress[-1].saved_as == "py"
+            assert progress[-1].error_mean < progress[0].error_mean
+            tensors = load_file(str(weights / "py.safetensors"))
+            ids = 12 * 12 * 4  # connection ids: neurons x neighbours per neuron (2n)
+            assert tensors["commands"].shape == (ids, 4)
+            learned = stub.CreateSession(pb2.CreateSessionRequest(
+                world=world, plant=rotation,
+                controller=pb2.ControllerSpec(commands=pb2.LEARNED, weights="py")))
+            assert learned.commands == "learned:py"
+            steps = list(stub.Drive(pb2.DriveRequest(
+                session_id=learned.session_id, target=[0.1, 0.1], shm_plant=name)))
+            assert steps[-1].reply.reached, steps[-1]
+        out, _ = plant.communicate(timeout=30)
+        assert json.loads(out.strip().splitlines()[-1])["exit"] == "reached"
+    finally:
+        for p in (plant, server):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                p.communicate(timeout=30)
