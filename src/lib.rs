@@ -29,7 +29,9 @@
 //! - [`weights`]: learned weights on disk (safetensors, atomic saves, checked loads) and a
 //!   directory of named weights shared between sessions.
 //! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
-//! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`).
+//! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`): the
+//!   discretizing, interneuron and control actors per session (and an adaptation learner), the
+//!   bridge layer attaching a session to a shared-memory plant, the `Learn` RPC.
 //! - [`telemetry`]: spans, trace file, Prometheus metrics, live dashboard.
 
 #![warn(missing_docs)]

@@ -162,6 +162,10 @@ enum BenchWhat {
         /// Also draw the curves into this PNG.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Samples of the side-by-side Learn-RPC run (model plant vs a plant process over shared
+        /// memory); 0 = skip it.
+        #[arg(long, default_value_t = 2000)]
+        rpc_samples: u64,
     },
     /// The closed loop over gRPC on loopback against the same ticks by direct library calls.
     Grpc {
@@ -574,9 +578,22 @@ fn main() -> Result<()> {
                     checkpoints,
                     seed,
                     plot,
+                    rpc_samples,
                 },
         } => {
-            let v = neuropilot::learn::bench_learn(cells, samples, checkpoints, seed)?;
+            let mut v = neuropilot::learn::bench_learn(cells, samples, checkpoints, seed)?;
+            if rpc_samples > 0 {
+                let rpc = tokio::runtime::Runtime::new()
+                    .context("starting the async runtime")?
+                    .block_on(neuropilot::service::bench::learn_rpc(
+                        cells as u32,
+                        rpc_samples,
+                        seed,
+                    ))
+                    .map_err(|e| anyhow::anyhow!(e))
+                    .context("the Learn RPC bench")?;
+                v["learn_rpc"] = rpc;
+            }
             if let Some(p) = plot {
                 neuropilot::learn::plot_bench(&v, &p)?;
             }

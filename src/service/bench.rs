@@ -220,3 +220,90 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, Str
         "ratio_p50": g50 / d50,
     }))
 }
+
+/// Babbling through the `Learn` RPC, side by side in one run: against the session's plant model
+/// and against a plant process over shared memory (the rotation plant, α_max = π/2, on a
+/// `cells`² unit square). Returns samples per second and the final errors of both.
+pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, String> {
+    let name = format!("bench-learn-{}", std::process::id());
+    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let mut plant = std::process::Command::new(exe)
+        .args(["plant", "--name", &name, "--model", "rotation"])
+        .args(["--start", "0.5,0.5", "--dt", "0.005"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .map_err(|e| format!("spawning the plant process: {e}"))?;
+    let run = async {
+        let server = RunningServer::start(
+            "127.0.0.1:0".parse().expect("address"),
+            ServiceConfig::default(),
+            Arc::new(NoWeights),
+        )
+        .await
+        .map_err(|e| e.to_string())?;
+        let mut c = ControllerClient::connect(server.url())
+            .await
+            .map_err(|e| e.to_string())?;
+        let mut out = serde_json::Map::new();
+        for (key, shm) in [("model_plant", ""), ("shm_plant", name.as_str())] {
+            let info = c
+                .create_session(proto::CreateSessionRequest {
+                    world: Some(proto::WorldSpec {
+                        lower: vec![0.0, 0.0],
+                        upper: vec![1.0, 1.0],
+                        cells: vec![cells, cells],
+                        ..Default::default()
+                    }),
+                    plant: Some(proto::PlantSpec {
+                        kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
+                            alpha_max: std::f64::consts::FRAC_PI_2,
+                        })),
+                    }),
+                    controller: None,
+                })
+                .await
+                .map_err(|e| e.to_string())?
+                .into_inner();
+            let t0 = Instant::now();
+            let mut s = c
+                .learn(proto::LearnRequest {
+                    session_id: info.session_id,
+                    samples,
+                    seed,
+                    shm_plant: shm.into(),
+                    report_every: samples,
+                    ..Default::default()
+                })
+                .await
+                .map_err(|e| e.to_string())?
+                .into_inner();
+            let mut last = None;
+            while let Some(p) = s.message().await.map_err(|e| e.to_string())? {
+                last = Some(p);
+            }
+            let p = last.ok_or("no progress")?;
+            out.insert(
+                key.into(),
+                json!({
+                    "samples": p.samples_done,
+                    "samples_per_second": p.samples_per_second,
+                    "wall_seconds": t0.elapsed().as_secs_f64(),
+                    "error_mean": p.error_mean,
+                    "error_max": p.error_max,
+                    "speed_field_deg": p.speed_field_deg,
+                }),
+            );
+        }
+        let _ = server.shutdown().await;
+        Ok::<_, String>(Value::Object(out))
+    };
+    let r = run.await;
+    let _ = plant.kill();
+    let _ = plant.wait();
+    Ok(json!({
+        "bench": "Learn RPC: babbling against the model plant and against a plant process over shared memory",
+        "world": format!("{cells}x{cells} unit square, rotation plant alpha_max = pi/2"),
+        "results": r?,
+    }))
+}
