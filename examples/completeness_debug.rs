@@ -10,7 +10,7 @@ use neuropilot::model::control::{CommandConnections, PrewiredCommands};
 use neuropilot::model::freespace::FreeSpace;
 use neuropilot::model::grid::{Discretization, Lattice};
 use neuropilot::model::learning::{Babbler, LearnConfig, Learner};
-use neuropilot::model::obstacles::{Obstacle, Obstacles};
+use neuropilot::model::obstacles::Obstacles;
 use neuropilot::model::plant::{Plant, RotationPlant};
 use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
 use neuropilot::model::rng::Rng;
@@ -68,17 +68,7 @@ fn main() {
     let mut t = 0;
     let mut reached = 0;
     while t < trials {
-        let boxes = 2 + rng.below(4);
-        let obstacles: Vec<Obstacle> = (0..boxes)
-            .map(|_| {
-                let (w, hgt) = (rng.range(0.08, 0.35), rng.range(0.08, 0.35));
-                let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - hgt));
-                Obstacle::Box {
-                    lower: vec![x, y],
-                    upper: vec![x + w, y + hgt],
-                }
-            })
-            .collect();
+        let obstacles = neuropilot::reproduce::random_boxes(&mut rng);
         let obs = Obstacles::new(lattice.lower(), lattice.upper(), obstacles.clone()).unwrap();
         let config = ControllerConfig {
             relax: RelaxOptions {

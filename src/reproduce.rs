@@ -828,6 +828,21 @@ fn failures_first(panels: Vec<Panel>, k: usize) -> Vec<Panel> {
     bad
 }
 
+/// One random map of the completeness experiment: 2–5 boxes, sides 0.08–0.35, in the unit square.
+pub fn random_boxes(rng: &mut Rng) -> Vec<Obstacle> {
+    let boxes = 2 + rng.below(4);
+    (0..boxes)
+        .map(|_| {
+            let (w, hgt) = (rng.range(0.08, 0.35), rng.range(0.08, 0.35));
+            let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - hgt));
+            Obstacle::Box {
+                lower: vec![x, y],
+                upper: vec![x + w, y + hgt],
+            }
+        })
+        .collect()
+}
+
 /// Random box maps on which start and target are connected; drives each and counts.
 fn completeness(
     lattice: &Lattice,
@@ -841,17 +856,7 @@ fn completeness(
     let mut panels = Vec::new();
     let mut ratios = Vec::new();
     while trials < cfg.trials {
-        let boxes = 2 + rng.below(4);
-        let obstacles: Vec<Obstacle> = (0..boxes)
-            .map(|_| {
-                let (w, hgt) = (rng.range(0.08, 0.35), rng.range(0.08, 0.35));
-                let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - hgt));
-                Obstacle::Box {
-                    lower: vec![x, y],
-                    upper: vec![x + w, y + hgt],
-                }
-            })
-            .collect();
+        let obstacles = random_boxes(&mut rng);
         let mut ctl = controller(lattice, obstacles.clone(), commands.clone())?;
         let free = |rng: &mut Rng, ctl: &Controller| loop {
             let q = [rng.range(0.03, 0.97), rng.range(0.03, 0.97)];

@@ -472,6 +472,24 @@ mod through_the_service {
         }
     }
 
+    /// Drives the plant process to the end of the stream; whether the last step reached.
+    async fn drive_to_the_end(
+        c: &mut ControllerClient<tonic::transport::Channel>,
+        session: &str,
+        plant: &str,
+    ) -> bool {
+        let mut stream = c
+            .drive(drive_req(session, plant))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut reached = false;
+        while let Some(step) = stream.message().await.unwrap() {
+            reached = step.reply.unwrap().reached;
+        }
+        reached
+    }
+
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_session_drives_the_plant_process_over_shared_memory_and_grpc_watches() {
         let name = unique("grpc-drive");
@@ -555,16 +573,7 @@ mod through_the_service {
         assert_eq!(r.session_id, other.session_id);
         // restart the plant, attach again, reach the target
         let again = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
-        let mut stream = c
-            .drive(drive_req(&info.session_id, &name))
-            .await
-            .unwrap()
-            .into_inner();
-        let mut reached = false;
-        while let Some(step) = stream.message().await.unwrap() {
-            reached = step.reply.unwrap().reached;
-        }
-        assert!(reached);
+        assert!(drive_to_the_end(&mut c, &info.session_id, &name).await);
         assert_eq!(again.report(Duration::from_secs(10))["exit"], "reached");
         // an absent plant is UNAVAILABLE too (after the attach timeout: make it short)
         server.shutdown().await.unwrap();
@@ -632,16 +641,7 @@ mod through_the_service {
         drop(proc_);
         // and the learned controller drives the plant process to the target
         let proc_ = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
-        let mut stream = c
-            .drive(drive_req(&info.session_id, &name))
-            .await
-            .unwrap()
-            .into_inner();
-        let mut reached = false;
-        while let Some(step) = stream.message().await.unwrap() {
-            reached = step.reply.unwrap().reached;
-        }
-        assert!(reached);
+        assert!(drive_to_the_end(&mut c, &info.session_id, &name).await);
         assert_eq!(proc_.report(Duration::from_secs(10))["exit"], "reached");
         server.shutdown().await.unwrap();
     }

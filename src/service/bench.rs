@@ -19,6 +19,25 @@ use tokio_stream::StreamExt;
 const START: [f64; 2] = [0.9, 0.9];
 const TARGET: [f64; 2] = [0.1, 0.1];
 
+/// A session on a `cells`² lattice over the unit square, no obstacles, driving the paper's
+/// rotation plant (α_max = π/2) with prewired commands: the benches' common world.
+pub fn rotation_session(cells: u32) -> proto::CreateSessionRequest {
+    proto::CreateSessionRequest {
+        world: Some(proto::WorldSpec {
+            lower: vec![0.0, 0.0],
+            upper: vec![1.0, 1.0],
+            cells: vec![cells, cells],
+            ..Default::default()
+        }),
+        plant: Some(proto::PlantSpec {
+            kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
+                alpha_max: std::f64::consts::FRAC_PI_2,
+            })),
+        }),
+        controller: None,
+    }
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -80,20 +99,7 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
         .await
         .map_err(|e| e.to_string())?;
     let info = client
-        .create_session(proto::CreateSessionRequest {
-            world: Some(proto::WorldSpec {
-                lower: vec![0.0, 0.0],
-                upper: vec![1.0, 1.0],
-                cells: vec![cells, cells],
-                ..Default::default()
-            }),
-            plant: Some(proto::PlantSpec {
-                kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
-                    alpha_max: std::f64::consts::FRAC_PI_2,
-                })),
-            }),
-            controller: None,
-        })
+        .create_session(rotation_session(cells))
         .await
         .map_err(|e| e.to_string())?
         .into_inner();
@@ -248,20 +254,7 @@ pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, Str
         let mut out = serde_json::Map::new();
         for (key, shm) in [("model_plant", ""), ("shm_plant", name.as_str())] {
             let info = c
-                .create_session(proto::CreateSessionRequest {
-                    world: Some(proto::WorldSpec {
-                        lower: vec![0.0, 0.0],
-                        upper: vec![1.0, 1.0],
-                        cells: vec![cells, cells],
-                        ..Default::default()
-                    }),
-                    plant: Some(proto::PlantSpec {
-                        kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
-                            alpha_max: std::f64::consts::FRAC_PI_2,
-                        })),
-                    }),
-                    controller: None,
-                })
+                .create_session(rotation_session(cells))
                 .await
                 .map_err(|e| e.to_string())?
                 .into_inner();

@@ -127,8 +127,10 @@ struct ShmSource {
     sender: crate::shm::bridge::ControlSender,
     last: PlantState,
     wait: Duration,
-    hold_steps: usize,
 }
+
+/// Most plant steps one babbling control is held for.
+const MAX_HOLD_STEPS: usize = 1000;
 
 impl ShmSource {
     fn attach(name: &str, cfg: BridgeConfig, session: &Session) -> Result<ShmSource, ServiceError> {
@@ -153,7 +155,6 @@ impl ShmSource {
             sender,
             last: info.first,
             wait: cfg.fault_timeout,
-            hold_steps: 0,
         })
     }
 
@@ -199,32 +200,14 @@ impl ShmSource {
             .collect();
         self.sender.reset(self.last.seq, &before)?;
         let s1 = self.next_state(self.last.seq)?;
-        if self.hold_steps == 0 {
-            // hold the control for about one smallest spacing at unit speed, as model babbling does
-            let h = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
-            self.last = s1;
-            self.sender.send(s1.seq, &u)?;
-            let s2 = self.next_state(s1.seq)?;
-            let dt = (s2.time - s1.time).max(1e-12);
-            self.hold_steps = ((h / dt).round() as usize).clamp(1, 1000);
-            self.last = s2;
-            if self.hold_steps == 1 {
-                return Ok(Movement {
-                    before: s1.state().to_vec(),
-                    control: u,
-                    after: s2.state().to_vec(),
-                    dt,
-                });
-            }
-            for _ in 1..self.hold_steps {
-                self.sender.send(self.last.seq, &u)?;
-                self.last = self.next_state(self.last.seq)?;
-            }
-        } else {
-            self.last = s1;
-            for _ in 0..self.hold_steps {
-                self.sender.send(self.last.seq, &u)?;
-                self.last = self.next_state(self.last.seq)?;
+        self.last = s1;
+        // hold the control for about one smallest spacing at unit speed, as model babbling does
+        let h = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
+        for _ in 0..MAX_HOLD_STEPS {
+            self.sender.send(self.last.seq, &u)?;
+            self.last = self.next_state(self.last.seq)?;
+            if self.last.time - s1.time >= h * (1.0 - 1e-9) {
+                break;
             }
         }
         Ok(Movement {

@@ -344,8 +344,8 @@ fn spawn_plant(name: &str, spin_us: u64) -> Result<PlantChild, ShmError> {
 /// with `shm_plant` between the corners; the plant's own round trips (carried by the steps)
 /// against the layers' compute of the step they answer.
 fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
+    use crate::service::proto;
     use crate::service::proto::controller_client::ControllerClient;
-    use crate::service::proto::{self, plant_spec};
     let err = |what: &str, e: String| wire::ipc_err(what, e);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -365,20 +365,7 @@ fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
             .await
             .map_err(|e| err("connecting", e.to_string()))?;
         let info = c
-            .create_session(proto::CreateSessionRequest {
-                world: Some(proto::WorldSpec {
-                    lower: vec![0.0, 0.0],
-                    upper: vec![1.0, 1.0],
-                    cells: vec![k, k],
-                    ..Default::default()
-                }),
-                plant: Some(proto::PlantSpec {
-                    kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
-                        alpha_max: std::f64::consts::FRAC_PI_2,
-                    })),
-                }),
-                controller: None,
-            })
+            .create_session(crate::service::bench::rotation_session(k))
             .await
             .map_err(|e| err("CreateSession", e.to_string()))?
             .into_inner();

@@ -21,7 +21,7 @@ use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation};
 use crate::service::spec::AdaptSettings;
 use crate::service::weights::CommandCell;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, SyncSender};
 use std::sync::Arc;
 
 /// Gated activity a connection needs before adaptation overwrites its command.
@@ -37,15 +37,11 @@ pub struct Observed {
     pub obstacles: Arc<Obstacles>,
 }
 
-/// Counters of an adaptation actor.
+/// Counters of an adaptation actor (refreshes show as the session's commands version).
 #[derive(Debug, Default)]
 pub struct AdaptStats {
     /// Movements learned from.
     pub learned: AtomicU64,
-    /// Movements dropped because the learner was busy.
-    pub dropped: AtomicU64,
-    /// Refreshes of the commands.
-    pub refreshes: AtomicU64,
 }
 
 /// What the adaptation actor works with.
@@ -99,13 +95,7 @@ impl AdaptationHandle {
 
     /// Offers a movement; false when it was dropped (the learner is busy or gone).
     pub fn offer(&self, obs: Observed) -> bool {
-        match self.tx.try_send(obs) {
-            Ok(()) => true,
-            Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
-                self.stats.dropped.fetch_add(1, Ordering::Relaxed);
-                false
-            }
-        }
+        self.tx.try_send(obs).is_ok()
     }
 
     /// The counters.
@@ -176,7 +166,6 @@ fn run(
             let table = learner.commands_over(init.disc.as_ref(), current.as_ref(), MIN_MASS);
             match init.commands.install(Arc::new(table), source.clone(), None) {
                 Ok(v) => {
-                    stats.refreshes.fetch_add(1, Ordering::Relaxed);
                     tracing::debug!(session = %init.session, version = v, samples = learner.samples(), "adapted commands installed");
                 }
                 Err(e) => tracing::warn!(session = %init.session, error = %e, "adaptation"),
