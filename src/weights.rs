@@ -786,21 +786,9 @@ impl WeightsSlot {
 /// whole. A `std` `RwLock<Arc<_>>` is used rather than `arc-swap`: readers take it once per
 /// session or per tick, not per neuron, so the lock is never hot, and no dependency is added.
 ///
-/// To plug it into the service's `WeightsStore` trait (service branch, `src/service/weights.rs`),
-/// an adapter maps errors to `ServiceError::NoWeights` (FAILED_PRECONDITION):
-///
-/// ```ignore
-/// impl WeightsStore for WeightsDir {
-///     fn load(&self, name: &str, disc: &dyn Discretization, controls: usize)
-///         -> Result<Arc<dyn CommandConnections>, ServiceError> {
-///         let spec = SessionSpec { lattice: LatticeSpec::from_discretization(disc), controls,
-///                                  receptive_field: None };
-///         self.commands(name, &spec).map(|t| t as Arc<dyn CommandConnections>)
-///             .map_err(|e| ServiceError::NoWeights(e.to_string()))
-///     }
-///     fn names(&self) -> Vec<String> { WeightsDir::names(self) }
-/// }
-/// ```
+/// The service serves it through its `WeightsStore` trait (`neuropilot serve --weights DIR`; the
+/// impl is in `src/service/weights.rs`, mapping every error to FAILED_PRECONDITION), and sessions
+/// follow a name's [`WeightsSlot`] so a publish reaches them at their next tick.
 #[derive(Debug)]
 pub struct WeightsDir {
     dir: PathBuf,
