@@ -4,8 +4,8 @@
 //! The hot path stays off gRPC: each state the plant publishes is answered on the bridge's own
 //! thread (iceoryx2 ports are not `Send`), which sends it through the session's three layer
 //! actors and publishes the control vector back over shared memory. The gRPC stream only
-//! watches: the handler offers each step to a bounded channel with `try_send`, so a slow client
-//! skips steps instead of slowing the plant (the last step always goes out). A fault of the plant
+//! watches: the handler hands its steps over in small batches (see [`Watch`]) with `try_send`, so
+//! a slow client skips steps instead of slowing the plant (the last step always goes out). A fault of the plant
 //! (dead, silent, stopped) ends the link, so no further command is sent, and the stream ends with
 //! UNAVAILABLE; attaching again works once a plant of that name publishes again.
 
@@ -30,8 +30,7 @@ struct SessionHandler {
     rt: tokio::runtime::Handle,
     plant: String,
     target: Vec<f64>,
-    steps: mpsc::Sender<proto::DriveStep>,
-    skipped: Arc<AtomicU64>,
+    watch: Watch,
     error: Arc<Mutex<Option<ServiceError>>>,
     monitor: LoopMonitor,
     prev: Option<(Vec<f64>, Vec<f64>, f64, f64)>,
@@ -122,15 +121,64 @@ impl SessionHandler {
             state: q,
             reply: Some(reply_to_proto(reply)),
             shm_round_trip_ns: s.round_trip_ns,
+            shm_published_ns: s.timestamp_ns,
         };
         self.step += 1;
-        if out.finish {
-            // the last step is never skipped
-            let _ = self.steps.blocking_send(step);
-        } else if self.steps.try_send(step).is_err() {
-            self.skipped.fetch_add(1, Ordering::Relaxed);
-        }
+        self.watch.push(step, out.finish);
         Ok(out)
+    }
+}
+
+/// Steps for the watching stream, handed to it in batches: waking the stream's task (and
+/// tonic's encoder and the socket behind it) once per step competes with the loop for the cores
+/// at kilohertz rates, while the watcher gains nothing from seeing a step sooner than a
+/// millisecond. A batch leaves when a millisecond has passed since the last one (so a slow plant's
+/// every step goes out at once), at [`WATCH_BATCH`] steps, on the last step, and when the link
+/// ends (drop).
+struct Watch {
+    tx: mpsc::Sender<Vec<proto::DriveStep>>,
+    pending: Vec<proto::DriveStep>,
+    last_flush: Option<std::time::Instant>,
+    skipped: Arc<AtomicU64>,
+}
+
+/// Most steps in one batch for the watching stream.
+const WATCH_BATCH: usize = 64;
+/// Longest a step waits for its batch (while the plant keeps publishing).
+const WATCH_FLUSH: std::time::Duration = std::time::Duration::from_millis(1);
+
+impl Watch {
+    fn push(&mut self, step: proto::DriveStep, last: bool) {
+        self.pending.push(step);
+        if last {
+            // the last step is never skipped
+            let batch = std::mem::take(&mut self.pending);
+            let _ = self.tx.blocking_send(batch);
+        } else if self.pending.len() >= WATCH_BATCH
+            || self.last_flush.is_none_or(|t| t.elapsed() >= WATCH_FLUSH)
+        {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        if self.pending.is_empty() {
+            return;
+        }
+        self.last_flush = Some(std::time::Instant::now());
+        let batch = std::mem::take(&mut self.pending);
+        if let Err(e) = self.tx.try_send(batch) {
+            let lost = match e {
+                mpsc::error::TrySendError::Full(b) | mpsc::error::TrySendError::Closed(b) => b,
+            };
+            self.skipped.fetch_add(lost.len() as u64, Ordering::Relaxed);
+        }
+    }
+}
+
+impl Drop for Watch {
+    fn drop(&mut self) {
+        self.flush();
     }
 }
 
@@ -185,8 +233,12 @@ pub(crate) async fn drive_shm(
         rt: tokio::runtime::Handle::current(),
         plant: plant.clone(),
         target,
-        steps: steps_tx,
-        skipped: skipped.clone(),
+        watch: Watch {
+            tx: steps_tx,
+            pending: Vec::with_capacity(WATCH_BATCH),
+            last_flush: None,
+            skipped: skipped.clone(),
+        },
         error: error.clone(),
         monitor: LoopMonitor::new(stall_window, 0.01 * h_min),
         prev: None,
@@ -208,27 +260,26 @@ pub(crate) async fn drive_shm(
     let result = loop {
         tokio::select! {
             biased;
-            step = steps_rx.recv(), if !handler_gone => {
-                let Some(step) = step else {
+            batch = steps_rx.recv(), if !handler_gone => {
+                let Some(batch) = batch else {
                     handler_gone = true;
                     continue;
                 };
-                let last = step.reply.as_ref().is_some_and(|r| r.reached);
                 match tokio::select! {
-                    r = tx.send(Ok(step)) => Ok(r.is_ok()),
+                    r = forward(tx, batch) => Ok(r),
                     _ = session.cancel.cancelled() => Err(ServiceError::SessionClosed(session.id.clone())),
                 } {
-                    Ok(true) if last => break Ok(()),
-                    Ok(true) => {}
-                    Ok(false) => break Ok(()), // the client went away
+                    Ok(Forwarded::Last) => break Ok(()),
+                    Ok(Forwarded::More) => {}
+                    Ok(Forwarded::Gone) => break Ok(()), // the client went away
                     Err(e) => break Err(e),
                 }
             }
             ev = link.recv() => match ev {
                 Some(LinkEvent::Finished { .. }) | None => {
                     // the reached step is already queued: forward what is left
-                    while let Ok(step) = steps_rx.try_recv() {
-                        if tx.send(Ok(step)).await.is_err() {
+                    while let Ok(batch) = steps_rx.try_recv() {
+                        if forward(tx, batch).await == Forwarded::Gone {
                             break;
                         }
                     }
@@ -238,8 +289,8 @@ pub(crate) async fn drive_shm(
                     };
                 }
                 Some(LinkEvent::Fault(f)) => {
-                    while let Ok(step) = steps_rx.try_recv() {
-                        if tx.send(Ok(step)).await.is_err() {
+                    while let Ok(batch) = steps_rx.try_recv() {
+                        if forward(tx, batch).await == Forwarded::Gone {
                             break;
                         }
                     }
@@ -256,4 +307,99 @@ pub(crate) async fn drive_shm(
     // joining the bridge's threads takes up to one liveness interval: not on a runtime worker
     let _ = tokio::task::spawn_blocking(move || drop(link)).await;
     result
+}
+
+/// What became of a batch of steps sent to the watching stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Forwarded {
+    /// All sent; more to come.
+    More,
+    /// All sent up to the step that reached the target.
+    Last,
+    /// The client went away.
+    Gone,
+}
+
+async fn forward(
+    tx: &mpsc::Sender<Result<proto::DriveStep, Status>>,
+    batch: Vec<proto::DriveStep>,
+) -> Forwarded {
+    for step in batch {
+        let last = step.reply.as_ref().is_some_and(|r| r.reached);
+        if tx.send(Ok(step)).await.is_err() {
+            return Forwarded::Gone;
+        }
+        if last {
+            return Forwarded::Last;
+        }
+    }
+    Forwarded::More
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(k: u64, reached: bool) -> proto::DriveStep {
+        proto::DriveStep {
+            step: k,
+            reply: Some(proto::ControlReply {
+                reached,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
+    }
+
+    fn watch(capacity: usize) -> (Watch, mpsc::Receiver<Vec<proto::DriveStep>>) {
+        let (tx, rx) = mpsc::channel(capacity);
+        let w = Watch {
+            tx,
+            pending: Vec::new(),
+            last_flush: None,
+            skipped: Arc::new(AtomicU64::new(0)),
+        };
+        (w, rx)
+    }
+
+    #[test]
+    fn watched_steps_arrive_in_order_batched_and_the_rest_on_drop() {
+        let (mut w, mut rx) = watch(1024);
+        for k in 0..200 {
+            w.push(step(k, false), false);
+        }
+        // the first step goes at once (nothing sent yet), the others at most WATCH_BATCH apart
+        let first = rx.try_recv().unwrap();
+        assert_eq!(first.len(), 1);
+        let skipped = w.skipped.clone();
+        drop(w);
+        let mut got: Vec<u64> = first.iter().map(|s| s.step).collect();
+        while let Ok(b) = rx.try_recv() {
+            assert!(!b.is_empty() && b.len() <= WATCH_BATCH);
+            got.extend(b.iter().map(|s| s.step));
+        }
+        assert_eq!(got, (0..200).collect::<Vec<_>>());
+        assert_eq!(skipped.load(Ordering::Relaxed), 0);
+    }
+
+    #[test]
+    fn a_full_watcher_skips_steps_but_never_the_last() {
+        let (mut w, mut rx) = watch(1);
+        for k in 0..(3 * WATCH_BATCH as u64) {
+            w.push(step(k, false), false);
+        }
+        let skipped = w.skipped.load(Ordering::Relaxed);
+        assert!(skipped > 0, "a channel of one batch must overflow");
+        // make room for the last step (blocking_send waits otherwise)
+        let seen = rx.try_recv().unwrap();
+        let last = 3 * WATCH_BATCH as u64;
+        w.push(step(last, true), true);
+        let tail = rx.try_recv().unwrap();
+        assert_eq!(tail.last().unwrap().step, last);
+        assert_eq!(
+            seen.len() as u64 + tail.len() as u64 + w.skipped.load(Ordering::Relaxed),
+            last + 1,
+            "every step is either watched or counted as skipped"
+        );
+    }
 }

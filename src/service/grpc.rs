@@ -211,6 +211,7 @@ impl ControllerService {
                 state: q.clone(),
                 reply: Some(reply_to_proto(reply)),
                 shm_round_trip_ns: 0,
+                shm_published_ns: 0,
             };
             if !send_or_cancel(tx, out, &session).await? {
                 return Ok(());

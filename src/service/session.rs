@@ -489,25 +489,7 @@ impl Registry {
             })?),
             None => None,
         };
-        let control = ControlHandle::spawn(ControlInit {
-            session: id.clone(),
-            disc: disc.clone(),
-            commands: commands.clone(),
-            speed: settings.speed,
-            tolerance: settings.tolerance,
-            capacity: cap,
-        });
         let defaults = ControllerConfig::default();
-        let inter = InterneuronHandle::spawn(
-            id.clone(),
-            disc.clone(),
-            InterneuronSettings {
-                rectification: defaults.rectification,
-                normalise: defaults.normalise_flows,
-            },
-            cap,
-            control,
-        );
         let pipeline = DiscretizingHandle::spawn(
             DiscretizingInit {
                 session: id.clone(),
@@ -522,7 +504,27 @@ impl Registry {
                 field: settings.field,
                 capacity: cap,
             },
-            inter,
+            // interneuron and control run on the discretizing actor's layer thread
+            || {
+                let control = ControlHandle::spawn(ControlInit {
+                    session: id.clone(),
+                    disc: disc.clone(),
+                    commands: commands.clone(),
+                    speed: settings.speed,
+                    tolerance: settings.tolerance,
+                    capacity: cap,
+                });
+                InterneuronHandle::spawn(
+                    id.clone(),
+                    disc.clone(),
+                    InterneuronSettings {
+                        rectification: defaults.rectification,
+                        normalise: defaults.normalise_flows,
+                    },
+                    cap,
+                    control,
+                )
+            },
         )?;
         let session = Arc::new(Session {
             id: id.clone(),

@@ -237,6 +237,15 @@ struct Phase {
     bridge_overhead_p50_us: f64,
     loop_hz: f64,
     steps: usize,
+    /// Service phase: the plant's period between consecutive published states within one drive.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    loop_period: Option<LatencyStats>,
+    /// Service phase: drives (attach, corner to corner, detach) the steps took.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    drives: Option<usize>,
+    /// Service phase: steps per second of wall time with the attaches and detaches in between.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    loop_hz_with_attach: Option<f64>,
 }
 
 fn phase(samples: &Mutex<Samples>, steps: usize, ended: Instant) -> Phase {
@@ -249,6 +258,9 @@ fn phase(samples: &Mutex<Samples>, steps: usize, ended: Instant) -> Phase {
         bridge_overhead_p50_us: overhead.p50_us,
         loop_hz: steps as f64 / seconds,
         steps,
+        loop_period: None,
+        drives: None,
+        loop_hz_with_attach: None,
         overhead,
         round_trip,
         tick,
@@ -373,7 +385,9 @@ fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
         let (mut seen, mut corner) = (0usize, 0usize);
         let limit = args.warmup + args.steps;
         let mut ended = Instant::now();
+        let (mut periods, mut drives) = (Vec::new(), 0usize);
         while seen <= limit {
+            drives += 1;
             let mut stream = c
                 .drive(proto::DriveRequest {
                     session_id: info.session_id.clone(),
@@ -386,6 +400,7 @@ fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
                 .into_inner();
             corner ^= 1;
             let mut prev_compute: Option<u64> = None; // a new attach: its first round trip is not ours
+            let mut prev_published: Option<(u64, u64)> = None;
             while let Some(step) = stream
                 .message()
                 .await
@@ -408,7 +423,12 @@ fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
                             .overheads
                             .push(step.shm_round_trip_ns.saturating_sub(prev));
                     }
+                    // consecutive steps only (the watcher may skip some)
+                    if let Some((_, p)) = prev_published.filter(|&(k, _)| k + 1 == step.step) {
+                        periods.push(step.shm_published_ns.saturating_sub(p));
+                    }
                 }
+                prev_published = Some((step.step, step.shm_published_ns));
                 if seen == limit {
                     ended = Instant::now();
                 }
@@ -418,7 +438,15 @@ fn service_phase(name: &str, args: &BenchArgs) -> Result<Phase, ShmError> {
         }
         let _ = server.shutdown().await;
         let measured = samples.rtts.len();
-        Ok(phase(&Mutex::new(samples), measured.max(1), ended))
+        let mut p = phase(&Mutex::new(samples), measured.max(1), ended);
+        // the lock-step loop's rate is that of the plant's states within a drive; each new
+        // drive's attach and detach (tens of milliseconds) is reported apart
+        let total: u64 = periods.iter().sum();
+        p.loop_hz_with_attach = Some(p.loop_hz);
+        p.loop_hz = periods.len() as f64 / (total.max(1) as f64 * 1e-9);
+        p.loop_period = Some(LatencyStats::from_ns(&periods));
+        p.drives = Some(drives);
+        Ok(p)
     })
 }
 

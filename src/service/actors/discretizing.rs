@@ -1,8 +1,9 @@
 //! The discretizing layer's actor: coarse-codes state and target, relaxes the field (Eq. 4), and
 //! passes on only the neurons around the plant's blob (their σ and their neighbours' σ).
 //!
-//! Relaxation is CPU-heavy, so this actor runs on its own OS thread (blocking receive), never on
-//! the async worker threads.
+//! Relaxation is CPU-heavy, so this actor never runs on the service's async worker threads: each
+//! session has its own *layer thread*, a single-threaded runtime that carries this actor together
+//! with the session's interneuron and control actors (see [`super`]).
 
 use super::interneuron::{BlobActivity, InterneuronHandle};
 use super::{elapsed_ns, ReplyTx, TickMeta};
@@ -80,11 +81,23 @@ pub struct DiscretizingInit {
 }
 
 impl DiscretizingHandle {
-    /// Starts the actor on its own thread, feeding `next`.
-    pub fn spawn(init: DiscretizingInit, next: InterneuronHandle) -> Result<Self, ServiceError> {
+    /// Starts the session's layer thread: a single-threaded runtime on which `next_layers` spawns
+    /// the interneuron and control actors (it runs inside that runtime's context) and this actor
+    /// then runs, feeding the interneuron actor `next_layers` returned.
+    pub fn spawn(
+        init: DiscretizingInit,
+        next_layers: impl FnOnce() -> InterneuronHandle,
+    ) -> Result<Self, ServiceError> {
         let solver = init.prepared;
         let (tx, rx) = mpsc::channel(init.capacity);
-        let name = format!("discretizing-{}", init.session);
+        let name = format!("layers-{}", init.session);
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .map_err(|e| ServiceError::Internal(format!("cannot start a layer runtime: {e}")))?;
+        let next = {
+            let _in_layer_runtime = rt.enter();
+            next_layers()
+        };
         let actor = Discretizing {
             session: init.session,
             disc: init.disc,
@@ -106,10 +119,9 @@ impl DiscretizingHandle {
         std::thread::Builder::new()
             .name(name)
             .stack_size(1 << 20)
-            .spawn(move || actor.run(rx))
-            .map_err(|e| {
-                ServiceError::Internal(format!("cannot start a discretizing thread: {e}"))
-            })?;
+            // the runtime (with the other two layers' tasks) ends when this actor does
+            .spawn(move || rt.block_on(actor.run(rx)))
+            .map_err(|e| ServiceError::Internal(format!("cannot start a layer thread: {e}")))?;
         Ok(DiscretizingHandle { tx })
     }
 
@@ -143,9 +155,9 @@ struct Discretizing {
 }
 
 impl Discretizing {
-    fn run(mut self, mut rx: mpsc::Receiver<DiscretizingMsg>) {
+    async fn run(mut self, mut rx: mpsc::Receiver<DiscretizingMsg>) {
         tracing::debug!(session = %self.session, "discretizing layer started");
-        while let Some(msg) = rx.blocking_recv() {
+        while let Some(msg) = rx.recv().await {
             match msg {
                 DiscretizingMsg::Tick {
                     seq,
@@ -209,7 +221,10 @@ impl Discretizing {
                                 patch,
                                 guard,
                             };
-                            if self.next.blocking_send(msg).is_err() {
+                            // the span is entered only while this actor computes, not while
+                            // the runtime runs the other layers
+                            drop(_enter);
+                            if self.next.send(msg).await.is_err() {
                                 break; // the pipeline is shutting down
                             }
                         }

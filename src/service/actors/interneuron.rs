@@ -106,8 +106,8 @@ impl InterneuronHandle {
         InterneuronHandle { tx }
     }
 
-    /// Sends from a blocking thread (the discretizing actor). Fails when the actor is gone.
-    pub fn blocking_send(&self, msg: BlobActivity) -> Result<(), PipelineClosed> {
-        self.tx.blocking_send(msg).map_err(|_| PipelineClosed)
+    /// Sends (waits while the layer's queue is full). Fails when the actor is gone.
+    pub async fn send(&self, msg: BlobActivity) -> Result<(), PipelineClosed> {
+        self.tx.send(msg).await.map_err(|_| PipelineClosed)
     }
 }

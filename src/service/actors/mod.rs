@@ -1,17 +1,24 @@
 //! The three layer actors of one session, named after the paper's layers, and the messages between
-//! them. Each actor is a handle (owning a bounded `mpsc::Sender`) and a task or thread (owning the
-//! layer's state and the `Receiver`). The pipeline is forward-only:
+//! them. Each actor is a handle (owning a bounded `mpsc::Sender`) and a task (owning the layer's
+//! state and the `Receiver`). The pipeline is forward-only:
 //!
 //! ```text
 //! stream ──Tick──▶ discretizing ──BlobActivity──▶ interneuron ──InterneuronActivity──▶ control
-//!    ▲                (thread)                       (task)                            (task)
+//!    ▲             └──────────── the session's layer thread (one single-threaded runtime) ────┘
 //!    └──────────────────────────── oneshot reply ◀─────────────────────────────────────┘
 //! ```
 //!
+//! The three actors of a session share one *layer thread*, a single-threaded runtime of its own:
+//! the relaxation is CPU-heavy, so it must stay off the service's async workers, and a hand-off
+//! between two actors on one thread is a task switch, not the wake-up of a parked OS thread (tens
+//! of microseconds on a VM; it set the shared-memory loop's rate when the interneuron and control
+//! actors lived on the worker pool). A tick costs one cross-thread wake-up in and its reply out.
+//! Sessions run side by side on their own layer threads.
+//!
 //! Replies travel on a oneshot channel carried by each message, so there is no cycle of bounded
 //! channels; a layer that fails answers on the oneshot itself. When every handle to the
-//! discretizing actor is dropped its thread ends, which drops the interneuron handle, which ends
-//! that task, and so on down the pipeline.
+//! discretizing actor is dropped (no tick can be in flight then: a caller holds the session) its
+//! loop ends and the layer thread's runtime drops the other two actors.
 
 pub mod adaptation;
 pub mod control;
