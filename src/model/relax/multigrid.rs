@@ -271,7 +271,8 @@ fn vcycle<A: Laplacian>(
 }
 
 /// The V-cycle of [`vcycle`] with the finest level smoothed on the stencil (`b`, `x`, `r` in the
-/// stencil layout); the coarse levels are the same.
+/// stencil layout); the coarse levels are the same. Returns `b · x` (the conjugate-gradient step's
+/// `r · z`, computed in the last sweep where both are streamed anyway).
 #[allow(clippy::too_many_arguments)]
 fn vcycle_stencil(
     st: &Stencil,
@@ -283,15 +284,14 @@ fn vcycle_stencil(
     coarse: &mut [CoarseLevel],
     bottom: &mut GroundedCholesky,
     cyc: Cycle,
-) {
+) -> f64 {
     let red_black = cyc.red_black && st.has_colours();
-    if !red_black {
-        // the red-black sweep writes every active neuron from zero instead
-        x.fill(0.0);
-    }
+    // both first sweeps write every active neuron from zero (no fill needed)
     for sweep in 0..cyc.sweeps {
         if red_black {
             st.red_black_forward(cyc.threads, b, x, sweep == 0);
+        } else if sweep == 0 {
+            st.gs_forward_from_zero(b, x);
         } else {
             st.gs_forward(b, x);
         }
@@ -318,12 +318,17 @@ fn vcycle_stencil(
         vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
     }
     st.prolong_add(space, agg, cyc.alpha, cx, x);
-    for _ in 0..cyc.sweeps {
-        if red_black {
+    if red_black {
+        for _ in 0..cyc.sweeps {
             st.red_black_backward(cyc.threads, b, x);
-        } else {
-            st.gs_backward(b, x);
         }
+        par::dot(cyc.threads, b, x)
+    } else {
+        let mut bx = 0.0;
+        for _ in 0..cyc.sweeps {
+            bx = st.gs_backward(b, x);
+        }
+        bx
     }
 }
 
@@ -582,7 +587,8 @@ struct Work<'a> {
 }
 
 /// Preconditioned conjugate gradients on `fine` from the warm start `sigma`, `precondition(r, z,
-/// scratch)` applying the V-cycle. Returns (iterations, true relative residual) or the failure.
+/// scratch)` applying the V-cycle and returning `r · z`. Returns (iterations, true relative
+/// residual) or the failure.
 fn pcg<F: FineLevel>(
     fine: &F,
     rhs: &[f64],
@@ -590,7 +596,7 @@ fn pcg<F: FineLevel>(
     bnorm: f64,
     opts: &RelaxOptions,
     w: Work<'_>,
-    mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]),
+    mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]) -> f64,
 ) -> Result<SolveStats, ModelError> {
     let Work { r, z, p, q } = w;
     let threads = fine.threads();
@@ -614,9 +620,8 @@ fn pcg<F: FineLevel>(
                 residual: res,
             });
         }
-        precondition(r, z, q);
+        let mut rz = precondition(r, z, q);
         p.copy_from_slice(z);
-        let mut rz = par::dot(threads, r, z);
         loop {
             // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
             if it >= opts.max_iterations
@@ -649,8 +654,7 @@ fn pcg<F: FineLevel>(
                 }
                 continue 'restart;
             }
-            precondition(r, z, q);
-            let rz_new = par::dot(threads, r, z);
+            let rz_new = precondition(r, z, q);
             let beta = rz_new / rz;
             rz = rz_new;
             par::xpby(threads, z, beta, p);
@@ -706,7 +710,8 @@ impl Relaxation for Multigrid {
         };
         let Some(st) = stencil else {
             return pcg(space, rhs, sigma, bnorm, opts, w, |r, z, t| {
-                h.precondition(space, r, z, t, cyc)
+                h.precondition(space, r, z, t, cyc);
+                r.iter().zip(z.iter()).map(|(a, b)| a * b).sum()
             });
         };
         // the stencil layout: the right-hand side and the field are carried over and back

@@ -18,6 +18,9 @@
 use super::par::{join, split};
 use crate::model::freespace::FreeSpace;
 
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+
 /// Most distinct offsets a stencil may have (6-D axis-aligned lattices have 12, 7-D ones 14; the
 /// bit masks are `u16`).
 pub(crate) const MAX_OFFSETS: usize = 14;
@@ -29,6 +32,17 @@ const INV_DEGREE: [f64; MAX_OFFSETS + 1] = {
     let mut k = 1;
     while k <= MAX_OFFSETS {
         t[k] = 1.0 / k as f64;
+        k += 1;
+    }
+    t
+};
+
+/// The number of neighbours as a float, indexed by itself (for the vector kernels' lookups).
+const DEGREE: [f64; MAX_OFFSETS + 1] = {
+    let mut t = [0.0; MAX_OFFSETS + 1];
+    let mut k = 1;
+    while k <= MAX_OFFSETS {
+        t[k] = k as f64;
         k += 1;
     }
     t
@@ -47,6 +61,11 @@ pub(crate) struct Stencil {
     /// colours), when the graph is bipartite as every axis-aligned lattice is. Then a half-sweep
     /// of Gauss–Seidel over one colour has no dependencies (see [`Stencil::red_black_forward`]).
     colours: Option<[Vec<u32>; 2]>,
+    /// The CPU has the vector kernels' instructions (`avx2.rs`).
+    simd: bool,
+    /// The lexicographic Gauss–Seidel sweep can be blocked by four: a unit stride at the middle
+    /// offsets, every other offset at least 4 away.
+    blockable: bool,
 }
 
 impl Stencil {
@@ -102,11 +121,24 @@ impl Stencil {
         }
         let pad = offsets.iter().map(|d| d.unsigned_abs()).max().unwrap_or(0);
         let colours = if colour { two_colouring(space) } else { None };
+        let w = offsets.len();
+        let blockable = w >= 2
+            && offsets[w / 2 - 1] == -1
+            && offsets[w / 2] == 1
+            && offsets
+                .iter()
+                .all(|d| d.unsigned_abs() == 1 || d.unsigned_abs() >= 4);
+        #[cfg(target_arch = "x86_64")]
+        let simd = avx2::available();
+        #[cfg(not(target_arch = "x86_64"))]
+        let simd = false;
         Some(Stencil {
             offsets,
             pad,
             masks,
             colours,
+            simd,
+            blockable,
         })
     }
 
@@ -252,6 +284,22 @@ fn masked_sum<const K: usize>(off: &[isize; K], m: u16, x: &[f64], c: usize, k0:
     (s[0] + s[1]) + (s[2] + s[3])
 }
 
+/// `Σ_k [bit k of m] x[c + off[k]]` over the offsets `ks` (the lower ones of a sweep from zero).
+#[inline(always)]
+fn masked_sum_in<const K: usize>(
+    off: &[isize; K],
+    m: u16,
+    x: &[f64],
+    c: usize,
+    ks: std::ops::Range<usize>,
+) -> f64 {
+    let mut s = [0.0f64; 4];
+    for k in ks {
+        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
+    }
+    (s[0] + s[1]) + (s[2] + s[3])
+}
+
 /// The offsets as a fixed-size array (zero-filled beyond the stencil's width, whose bits are
 /// never set).
 #[inline(always)]
@@ -280,35 +328,53 @@ fn masked_sum_but<const K: usize>(
     (s[0] + s[1]) + (s[2] + s[3])
 }
 
-/// One Gauss–Seidel sweep, forward or backward. The neighbour just updated (offset −1 forward,
-/// +1 backward; the middle of the sorted offsets) is carried in a register and added last: the
-/// other neighbours' sum does not wait on it, so the loop-carried chain is one add and one multiply
-/// instead of a store, a reload and the whole sum.
+/// One Gauss–Seidel sweep, forward or backward; returns `b · x` after a backward one (zero after
+/// a forward one). The neighbour just updated (offset −1 forward, +1 backward; the middle of the
+/// sorted offsets) is carried in a register and added last: the other neighbours' sum does not
+/// wait on it, so the loop-carried chain is one add and one multiply instead of a store, a reload
+/// and the whole sum. With `FROM_ZERO` (forward only) the field is taken as zero on entry: the
+/// upper neighbours are not read, and every neuron is written.
 #[inline(always)]
-fn gs_sweep_k<const K: usize, const FORWARD: bool>(s: &Stencil, b: &[f64], x: &mut [f64]) {
+fn gs_sweep_k<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>(
+    s: &Stencil,
+    b: &[f64],
+    x: &mut [f64],
+) -> f64 {
     let off = offsets::<K>(s);
     let p = s.pad;
     let w = s.offsets.len();
     let (near, step) = if FORWARD { (w / 2 - 1, -1) } else { (w / 2, 1) };
+    let mut bx = 0.0;
     if K != w || off[near] != step {
         // not an axis-aligned lattice with a unit stride: the plain sweep
         let mut sweep = |i: usize| {
             let m = s.masks[i];
             let c = p + i;
-            let sum = masked_sum(&off, m, x, c, 0);
+            let sum = if FROM_ZERO {
+                masked_sum_in(&off, m, x, c, 0..w / 2)
+            } else {
+                masked_sum(&off, m, x, c, 0)
+            };
             x[c] = (b[c] + sum) * INV_DEGREE[m.count_ones() as usize];
+            if !FORWARD {
+                bx += b[c] * x[c];
+            }
         };
         if FORWARD {
             (0..s.masks.len()).for_each(&mut sweep);
         } else {
             (0..s.masks.len()).rev().for_each(&mut sweep);
         }
-        return;
+        return bx;
     }
     let mut step_one = |i: usize, prev: f64| {
         let m = s.masks[i];
         let c = p + i;
-        let sum = masked_sum_but(&off, m, x, c, near);
+        let sum = if FROM_ZERO {
+            masked_sum_in(&off, m, x, c, 0..near)
+        } else {
+            masked_sum_but(&off, m, x, c, near)
+        };
         let v = (b[c] + sum + select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
         x[c] = v;
         v
@@ -321,19 +387,52 @@ fn gs_sweep_k<const K: usize, const FORWARD: bool>(s: &Stencil, b: &[f64], x: &m
     } else {
         for i in (0..s.masks.len()).rev() {
             prev = step_one(i, prev);
+            bx += b[p + i] * prev;
         }
     }
+    bx
+}
+
+/// Whether the vector kernels of `avx2.rs` may run (and, for Gauss–Seidel, be blocked by four) on
+/// `s` with the width `K` it is dispatched at.
+#[inline(always)]
+fn vector_gs<const K: usize>(s: &Stencil) -> bool {
+    s.simd && s.blockable && K == s.offsets.len()
 }
 
 fn gs_forward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) {
-    gs_sweep_k::<K, true>(s, b, x)
+    #[cfg(target_arch = "x86_64")]
+    if vector_gs::<K>(s) {
+        // SAFETY: the CPU has the features (`simd`), the lengths are checked by the caller
+        return unsafe { avx2::gs_forward::<K, false>(s, b, x) };
+    }
+    gs_sweep_k::<K, true, false>(s, b, x);
 }
 
-fn gs_backward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) {
-    gs_sweep_k::<K, false>(s, b, x)
+fn gs_forward_from_zero_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if vector_gs::<K>(s) {
+        // SAFETY: as in `gs_forward_k`
+        return unsafe { avx2::gs_forward::<K, true>(s, b, x) };
+    }
+    gs_sweep_k::<K, true, true>(s, b, x);
+}
+
+fn gs_backward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if vector_gs::<K>(s) {
+        // SAFETY: as in `gs_forward_k`
+        return unsafe { avx2::gs_backward::<K>(s, b, x) };
+    }
+    gs_sweep_k::<K, false, false>(s, b, x)
 }
 
 fn upper_apply_k<const K: usize>(s: &Stencil, x: &[f64], r: &mut [f64]) {
+    #[cfg(target_arch = "x86_64")]
+    if s.simd {
+        // SAFETY: as in `gs_forward_k`
+        return unsafe { avx2::upper_apply::<K>(s, x, r) };
+    }
     let off = offsets::<K>(s);
     let p = s.pad;
     let first_up = s.offsets.len() / 2;
@@ -341,6 +440,39 @@ fn upper_apply_k<const K: usize>(s: &Stencil, x: &[f64], r: &mut [f64]) {
         let c = p + i;
         r[c] = masked_sum(&off, m, x, c, first_up);
     }
+}
+
+/// [`residual_k`], vectorized when the CPU allows.
+fn residual_d<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    b: &[f64],
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if s.simd {
+        // SAFETY: as in `gs_forward_k`; `y` covers `range` shifted by `base` (the callers split)
+        return unsafe { avx2::residual::<K>(s, range, b, x, y, base) };
+    }
+    residual_k::<K>(s, range, b, x, y, base)
+}
+
+/// [`apply_k`], vectorized when the CPU allows.
+fn apply_d<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if s.simd {
+        // SAFETY: as in `residual_d`
+        return unsafe { avx2::apply::<K>(s, range, x, y, base) };
+    }
+    apply_k::<K>(s, range, x, y, base)
 }
 
 fn residual_k<const K: usize>(
@@ -525,54 +657,72 @@ impl Stencil {
         }
     }
 
+    /// Asserts the lengths the kernels (the vector ones without bounds checks) rely on.
+    fn check(&self, a: &[f64], b: &[f64]) {
+        assert!(a.len() == self.vec_len() && b.len() == self.vec_len());
+    }
+
     /// One forward (increasing neuron index) Gauss–Seidel sweep on `L x = b`: the same order as
     /// the CSR smoother's, since slots are numbered in neuron order.
     pub fn gs_forward(&self, b: &[f64], x: &mut [f64]) {
+        self.check(b, x);
         by_width!(self, gs_forward_k(b, x))
     }
 
-    /// One backward Gauss–Seidel sweep.
-    pub fn gs_backward(&self, b: &[f64], x: &mut [f64]) {
+    /// [`gs_forward`](Self::gs_forward) from a zero field, whatever `x` holds at the active
+    /// neurons (all are written; only the lower neighbours are read, at half the cost).
+    pub fn gs_forward_from_zero(&self, b: &[f64], x: &mut [f64]) {
+        self.check(b, x);
+        by_width!(self, gs_forward_from_zero_k(b, x))
+    }
+
+    /// One backward Gauss–Seidel sweep; returns `b · x` after it.
+    pub fn gs_backward(&self, b: &[f64], x: &mut [f64]) -> f64 {
+        self.check(b, x);
         by_width!(self, gs_backward_k(b, x))
     }
 
     /// `r = U x` (the neighbours at positive offsets), the residual after one forward sweep from
     /// zero.
     pub fn upper_apply(&self, x: &[f64], r: &mut [f64]) {
+        self.check(x, r);
         by_width!(self, upper_apply_k(x, r))
     }
 
     /// `y = b − L x`, returning `‖y‖²`, split over `threads`.
     pub fn residual(&self, threads: usize, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
+        self.check(b, x);
+        self.check(x, y);
         let n = self.masks.len();
         if split(threads, n) {
             let m = n / 2;
             let (y0, y1) = y.split_at_mut(self.pad + m);
             let base = self.pad + m;
             let (a, c) = join(
-                || by_width!(self, residual_k(0..m, b, x, y0, 0)),
-                || by_width!(self, residual_k(m..n, b, x, y1, base)),
+                || by_width!(self, residual_d(0..m, b, x, y0, 0)),
+                || by_width!(self, residual_d(m..n, b, x, y1, base)),
             );
             a + c
         } else {
-            by_width!(self, residual_k(0..n, b, x, y, 0))
+            by_width!(self, residual_d(0..n, b, x, y, 0))
         }
     }
 
     /// `y = L x`, split over `threads`; returns `x · y` (the conjugate-gradient step needs it).
     pub fn apply(&self, threads: usize, x: &[f64], y: &mut [f64]) -> f64 {
+        self.check(x, y);
         let n = self.masks.len();
         if split(threads, n) {
             let m = n / 2;
             let (y0, y1) = y.split_at_mut(self.pad + m);
             let base = self.pad + m;
             let (a, c) = join(
-                || by_width!(self, apply_k(0..m, x, y0, 0)),
-                || by_width!(self, apply_k(m..n, x, y1, base)),
+                || by_width!(self, apply_d(0..m, x, y0, 0)),
+                || by_width!(self, apply_d(m..n, x, y1, base)),
             );
             a + c
         } else {
-            by_width!(self, apply_k(0..n, x, y, 0))
+            by_width!(self, apply_d(0..n, x, y, 0))
         }
     }
 }
@@ -603,6 +753,70 @@ mod tests {
             // inactive neurons and margins stay zero
             let nz = yf.iter().filter(|v| **v != 0.0).count();
             assert!(nz <= f.len());
+        }
+    }
+
+    /// The vector kernels (when the CPU has them) agree with the scalar ones to rounding, in 1–6
+    /// D, blockable lattices (every offset but ±1 at least 4) and not.
+    #[test]
+    fn vector_kernels_match_scalar() {
+        for (dim, k) in [(1, 37), (2, 13), (3, 7), (4, 5), (5, 4), (6, 4), (6, 3)] {
+            let (f, _) = random_problem(60 + dim as u64, dim, k);
+            let v = Stencil::detect(&f, false).unwrap();
+            let mut s = v.clone();
+            s.simd = false;
+            let n = v.vec_len();
+            let fill = |seed: usize| {
+                let mut x = vec![0.0; n];
+                let c: Vec<f64> = (0..f.len())
+                    .map(|a| ((a * seed) % 13) as f64 * 0.37 - 2.0)
+                    .collect();
+                v.scatter(&f, &c, &mut x);
+                x
+            };
+            let (b, x0) = (fill(31), fill(17));
+            let close = |a: &[f64], c: &[f64]| {
+                let scale = c.iter().fold(1.0f64, |m, e| m.max(e.abs()));
+                a.iter().zip(c).all(|(p, q)| (p - q).abs() <= 1e-12 * scale)
+            };
+            let (mut y1, mut y2) = (vec![0.0; n], vec![0.0; n]);
+            let (d1, d2) = (v.apply(1, &x0, &mut y1), s.apply(1, &x0, &mut y2));
+            assert!(
+                close(&y1, &y2) && (d1 - d2).abs() <= 1e-9 * d2.abs().max(1.0),
+                "apply {dim}"
+            );
+            let (r1, r2) = (
+                v.residual(1, &b, &x0, &mut y1),
+                s.residual(1, &b, &x0, &mut y2),
+            );
+            assert!(
+                close(&y1, &y2) && (r1 - r2).abs() <= 1e-9 * r2.max(1.0),
+                "residual {dim}"
+            );
+            v.upper_apply(&x0, &mut y1);
+            s.upper_apply(&x0, &mut y2);
+            assert!(close(&y1, &y2), "upper {dim}");
+            let (mut x1, mut x2) = (x0.clone(), x0.clone());
+            v.gs_forward(&b, &mut x1);
+            s.gs_forward(&b, &mut x2);
+            assert!(close(&x1, &x2), "forward {dim}");
+            let (e1, e2) = (v.gs_backward(&b, &mut x1), s.gs_backward(&b, &mut x2));
+            assert!(
+                close(&x1, &x2) && (e1 - e2).abs() <= 1e-9 * e2.abs().max(1.0),
+                "backward {dim}"
+            );
+            let direct: f64 = b.iter().zip(&x2).map(|(p, q)| p * q).sum();
+            assert!(
+                (e2 - direct).abs() <= 1e-9 * direct.abs().max(1.0),
+                "b·x {dim}"
+            );
+            // from zero: whatever the field held before
+            let mut z = vec![0.0; n];
+            s.gs_forward(&b, &mut z);
+            let (mut z1, mut z2) = (x0.clone(), x0.clone());
+            v.gs_forward_from_zero(&b, &mut z1);
+            s.gs_forward_from_zero(&b, &mut z2);
+            assert!(close(&z1, &z) && close(&z2, &z), "from zero {dim}");
         }
     }
 }
