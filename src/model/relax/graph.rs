@@ -18,16 +18,28 @@ pub(crate) trait Laplacian {
     fn for_each(&self, i: usize, f: impl FnMut(usize, f64));
     /// Number of stored off-diagonal entries.
     fn nnz(&self) -> usize;
-    /// `Σ_{j > i} w_ij x_j`.
-    #[inline]
-    fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
-        let mut s = 0.0;
-        self.for_each(i, |j, w| {
-            if j > i {
-                s += w * x[j];
-            }
-        });
-        s
+    /// One forward Gauss–Seidel sweep on `A x = b` from `x = 0`, and the residual it leaves,
+    /// `r = b − A x = U x`, in one pass over the lower triangle: `x_i` reads only its lower
+    /// neighbours, and once known it is added to their residuals (`r_j += w_ij x_i`, j < i), so
+    /// the upper triangle is never read. `x` and `r` are overwritten.
+    fn gs_forward_from_zero_residual(&self, b: &[f64], x: &mut [f64], r: &mut [f64]) {
+        r.fill(0.0);
+        for i in 0..self.n() {
+            let mut s = 0.0;
+            self.for_each(i, |j, w| {
+                if j < i {
+                    s += w * x[j];
+                }
+            });
+            let d = self.diag(i);
+            let xi = if d > 0.0 { (b[i] + s) / d } else { 0.0 };
+            x[i] = xi;
+            self.for_each(i, |j, w| {
+                if j < i {
+                    r[j] += w * xi;
+                }
+            });
+        }
     }
 }
 
@@ -52,16 +64,6 @@ impl Laplacian for FreeSpace {
     }
     fn nnz(&self) -> usize {
         self.connections()
-    }
-    #[inline]
-    fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
-        // lattice neighbour lists are not sorted; filter without a branch
-        let mut s = 0.0;
-        for &j in self.neighbours(i) {
-            let j = j as usize;
-            s += if j > i { x[j] } else { 0.0 };
-        }
-        s
     }
 }
 
@@ -138,18 +140,30 @@ impl Laplacian for WeightedGraph {
     fn nnz(&self) -> usize {
         self.cols.len()
     }
-    #[inline]
-    fn upper_dot(&self, i: usize, x: &[f64]) -> f64 {
-        // columns are sorted (the multigrid's `coarsen` builds them so): the upper part is a suffix
-        let lo = self.offsets[i] as usize;
-        let hi = self.offsets[i + 1] as usize;
-        let cols = &self.cols[lo..hi];
-        let k = cols.partition_point(|&j| (j as usize) <= i);
-        let mut s = 0.0;
-        for (&j, &w) in cols[k..].iter().zip(&self.weights[lo + k..hi]) {
-            s += w as f64 * x[j as usize];
+    fn gs_forward_from_zero_residual(&self, b: &[f64], x: &mut [f64], r: &mut [f64]) {
+        // columns are sorted: the lower part of a row is a prefix
+        r.fill(0.0);
+        for i in 0..self.n() {
+            let lo = self.offsets[i] as usize;
+            let hi = self.offsets[i + 1] as usize;
+            let mut k = lo;
+            let (mut s0, mut s1) = (0.0, 0.0);
+            while k + 1 < hi && (self.cols[k + 1] as usize) < i {
+                s0 += self.weights[k] as f64 * x[self.cols[k] as usize];
+                s1 += self.weights[k + 1] as f64 * x[self.cols[k + 1] as usize];
+                k += 2;
+            }
+            if k < hi && (self.cols[k] as usize) < i {
+                s0 += self.weights[k] as f64 * x[self.cols[k] as usize];
+                k += 1;
+            }
+            let d = self.diag[i];
+            let xi = if d > 0.0 { (b[i] + s0 + s1) / d } else { 0.0 };
+            x[i] = xi;
+            for (&j, &w) in self.cols[lo..k].iter().zip(&self.weights[lo..k]) {
+                r[j as usize] += w as f64 * xi;
+            }
         }
-        s
     }
 }
 

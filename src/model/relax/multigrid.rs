@@ -141,7 +141,7 @@ fn coarsen<A: Laplacian>(a: &A, agg: &[u32], nc: usize) -> WeightedGraph {
                 }
             });
         }
-        // sorted columns: the upper part of a row is then a suffix (`upper_dot`)
+        // sorted columns: the lower part of a row is then a prefix (`gs_forward_from_zero_residual`)
         let mut row: Vec<(u32, f32)> = g.cols[row_start..]
             .iter()
             .copied()
@@ -215,15 +215,6 @@ struct Cycle {
     threads: usize,
 }
 
-/// `r = U x`, the strictly upper (j > i) part of the off-diagonal weights: the residual
-/// `b − A x` after one forward Gauss–Seidel sweep from zero, at half the cost of a matvec.
-#[inline]
-fn upper_apply<A: Laplacian>(a: &A, x: &[f64], r: &mut [f64]) {
-    for (i, ri) in r.iter_mut().enumerate() {
-        *ri = a.upper_dot(i, x);
-    }
-}
-
 /// One V-cycle on `a` for `b` into `x` (x is overwritten), `r` scratch.
 #[allow(clippy::too_many_arguments)]
 fn vcycle<A: Laplacian>(
@@ -236,13 +227,13 @@ fn vcycle<A: Laplacian>(
     bottom: &mut GroundedCholesky,
     cyc: Cycle,
 ) {
-    x.fill(0.0);
-    for _ in 0..cyc.sweeps {
-        gs_forward(a, b, x);
-    }
     if cyc.sweeps == 1 {
-        upper_apply(a, x, r);
+        a.gs_forward_from_zero_residual(b, x, r);
     } else {
+        x.fill(0.0);
+        for _ in 0..cyc.sweeps {
+            gs_forward(a, b, x);
+        }
         residual(a, b, x, r);
     }
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
@@ -339,6 +330,7 @@ impl Hierarchy {
         theta: f64,
         matrix_free: bool,
         red_black: bool,
+        box_aggregation: bool,
     ) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
@@ -349,7 +341,17 @@ impl Hierarchy {
                 stencil: None,
             });
         }
-        let (fine_agg, nc) = aggregate(space, theta);
+        let stencil = if matrix_free {
+            Stencil::detect(space, red_black)
+        } else {
+            None
+        };
+        let boxes = if box_aggregation {
+            stencil.as_ref().and_then(|s| s.box_aggregates(space))
+        } else {
+            None
+        };
+        let (fine_agg, nc) = boxes.unwrap_or_else(|| aggregate(space, theta));
         let mut coarse = vec![CoarseLevel {
             a: coarsen(space, &fine_agg, nc),
             agg: Vec::new(),
@@ -386,11 +388,7 @@ impl Hierarchy {
             fine_agg,
             coarse,
             bottom,
-            stencil: if matrix_free {
-                Stencil::detect(space, red_black)
-            } else {
-                None
-            },
+            stencil,
         })
     }
 
@@ -472,6 +470,11 @@ pub struct Multigrid {
     /// conjugate-gradient vector operations on a matrix-free finest level. 1 by default: on the
     /// shared 2-core benchmark machine (load ~5) a second thread did not lower the wall time.
     pub threads: usize,
+    /// On a matrix-free lattice of 4 or more dimensions, make the first coarse level of box
+    /// aggregates (see `Stencil::box_aggregates`) instead of greedy ones. On the 6-D benchmark:
+    /// 15 iterations instead of 20, and a level-1 graph of 0.64 M instead of 1.95 M entries.
+    /// Read when the hierarchy of a layout is built.
+    pub box_aggregation: bool,
 }
 
 impl Default for Multigrid {
@@ -493,6 +496,7 @@ impl Default for Multigrid {
             matrix_free: true,
             red_black: false,
             threads: 1,
+            box_aggregation: true,
         }
     }
 }
@@ -512,6 +516,7 @@ impl Multigrid {
                 self.strength,
                 self.matrix_free,
                 self.red_black,
+                self.box_aggregation,
             )?);
             self.setups += 1;
         }
@@ -777,28 +782,36 @@ mod tests {
     #[test]
     #[ignore = "timing probe: cargo test --release -- --ignored --nocapture"]
     fn kernel_timing_6d() {
+        // the fastest of the runs: the machine is shared, and interference only adds
+        fn min_of(runs: usize, mut f: impl FnMut()) -> std::time::Duration {
+            (0..runs)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed()
+                })
+                .min()
+                .expect("runs > 0")
+        }
         let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
         let f = &p.space;
         let n = f.len();
         let x: Vec<f64> = (0..n).map(|i| (i % 7) as f64).collect();
         let mut y = vec![0.0; n];
         let b = y.clone();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             apply(f, &x, &mut y);
-        }
-        eprintln!("apply {:?}", t.elapsed() / 10);
+        });
+        eprintln!("apply {t:?}");
         let mut z = x.clone();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             gs_forward(f, &b, &mut z);
-        }
-        eprintln!("gs {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
-            upper_apply(f, &x, &mut y);
-        }
-        eprintln!("upper {:?}", t.elapsed() / 10);
+        });
+        eprintln!("gs {t:?}");
+        let t = min_of(10, || {
+            f.gs_forward_from_zero_residual(&b, &mut z, &mut y);
+        });
+        eprintln!("gs from zero + residual {t:?}");
         let mut m = Multigrid::default();
         m.prepare_layout(f).unwrap();
         let h = m.hierarchy.as_mut().unwrap();
@@ -809,63 +822,53 @@ mod tests {
             red_black: false,
             threads: 1,
         };
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             h.precondition(f, &x, &mut z, &mut t2, c);
-        }
-        eprintln!("vcycle {:?}", t.elapsed() / 10);
+        });
+        eprintln!("vcycle {t:?}");
         let st = Stencil::detect(f, true).unwrap();
         let nf = st.vec_len();
         let mut xf = vec![0.0; nf];
         st.scatter(f, &x, &mut xf);
         let mut yf = vec![0.0; nf];
         let bf = vec![0.0; nf];
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             st.apply(1, &xf, &mut yf);
-        }
-        eprintln!("stencil apply {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("stencil apply {t:?}");
+        let t = min_of(10, || {
             st.gs_forward(&bf, &mut xf);
-        }
-        eprintln!("stencil gs {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("stencil gs {t:?}");
+        let t = min_of(10, || {
             st.red_black_forward(1, &bf, &mut xf, false);
-        }
-        eprintln!("stencil red-black {:?}", t.elapsed() / 10);
+        });
+        eprintln!("stencil red-black {t:?}");
         let mut v1 = vec![1.0; nf];
         let mut v2 = vec![2.0; nf];
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             std::hint::black_box(par::dot(1, &v1, &v2));
-        }
-        eprintln!("dot {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("dot {t:?}");
+        let t = min_of(10, || {
             par::cg_update(1, 1e-3, &xf, &yf, &mut v1, &mut v2);
-        }
-        eprintln!("cg_update {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("cg_update {t:?}");
+        let t = min_of(10, || {
             par::xpby(1, &xf, 0.5, &mut v1);
-        }
-        eprintln!("xpby {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("xpby {t:?}");
+        let t = min_of(10, || {
             st.upper_apply(&xf, &mut yf);
-        }
-        eprintln!("stencil upper {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("stencil upper {t:?}");
+        let t = min_of(10, || {
             st.restrict(f, &h.fine_agg, &xf, &mut h.coarse[0].b);
-        }
-        eprintln!("stencil restrict {:?}", t.elapsed() / 10);
+        });
+        eprintln!("stencil restrict {t:?}");
         let mut zf = vec![0.0; nf];
         let mut tf = vec![0.0; nf];
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             vcycle_stencil(
                 &st,
                 f,
@@ -877,11 +880,10 @@ mod tests {
                 &mut h.bottom,
                 c,
             );
-        }
-        eprintln!("stencil vcycle {:?}", t.elapsed() / 10);
+        });
+        eprintln!("stencil vcycle {t:?}");
         let (l1, rest) = h.coarse.split_first_mut().unwrap();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             vcycle(
                 &l1.a,
                 &l1.agg,
@@ -892,21 +894,18 @@ mod tests {
                 &mut h.bottom,
                 c,
             );
-        }
-        eprintln!("coarse vcycle {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("coarse vcycle {t:?}");
+        let t = min_of(10, || {
             gs_forward(&l1.a, &l1.b, &mut l1.x);
-        }
-        eprintln!("level-1 gs {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
-            upper_apply(&l1.a, &l1.x, &mut l1.r);
-        }
-        eprintln!("level-1 upper {:?}", t.elapsed() / 10);
+        });
+        eprintln!("level-1 gs {t:?}");
+        let t = min_of(10, || {
+            l1.a.gs_forward_from_zero_residual(&l1.b, &mut l1.x, &mut l1.r);
+        });
+        eprintln!("level-1 gs from zero + residual {t:?}");
         let (l2, rest2) = rest.split_first_mut().unwrap();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             vcycle(
                 &l2.a,
                 &l2.agg,
@@ -917,8 +916,8 @@ mod tests {
                 &mut h.bottom,
                 c,
             );
-        }
-        eprintln!("level-2 vcycle {:?}", t.elapsed() / 10);
+        });
+        eprintln!("level-2 vcycle {t:?}");
     }
 
     #[test]
@@ -964,6 +963,7 @@ mod tests {
             m.over_correction = alpha;
             m.strength = strength;
             m.threads = threads;
+            m.box_aggregation = std::env::var("MG_BOXES").map_or(true, |v| v != "0");
             let mut x = vec![0.0; p.space.len()];
             m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
             let warm_res = crate::model::relax::relative_residual(&p.space, &flows[1].rhs, &x);

@@ -219,6 +219,94 @@ impl Stencil {
     }
 }
 
+/// Lattice extents behind a stencil's offsets: `(strides, extents)` when the positive offsets are
+/// the strides of an axis-aligned lattice of `neurons` (each a multiple of the previous, the
+/// first 1), else `None`.
+fn lattice_shape(offsets: &[isize], neurons: usize) -> Option<(Vec<usize>, Vec<usize>)> {
+    let strides: Vec<usize> = offsets
+        .iter()
+        .filter(|&&d| d > 0)
+        .map(|&d| d as usize)
+        .collect();
+    if strides.first() != Some(&1) {
+        return None;
+    }
+    let mut extents = Vec::with_capacity(strides.len());
+    for (d, &st) in strides.iter().enumerate() {
+        let next = strides.get(d + 1).copied().unwrap_or(neurons);
+        if next % st != 0 || next / st < 2 {
+            return None;
+        }
+        extents.push(next / st);
+    }
+    Some((strides, extents))
+}
+
+impl Stencil {
+    /// Box aggregates for the first coarsening of a lattice of 4 or more dimensions: the lattice
+    /// cut into boxes two cells wide along the `h` longest axes (one cell along the others), `2^h`
+    /// ≥ 2·dim + 1, each box's active neurons split into their connected pieces; returns (aggregate
+    /// of every slot of `space`, number of aggregates), or `None` when the stencil is not an
+    /// axis-aligned lattice of 4+ dimensions. In 6-D a box of 2⁴ cells keeps each neuron tied to
+    /// 4 others inside it, where greedy aggregation's stars (a root and its 12 neighbours) leave
+    /// 11 of a leaf's 12 ties cut; the coarse graph is again a lattice (12 neighbours, not ~35).
+    pub fn box_aggregates(&self, space: &FreeSpace) -> Option<(Vec<u32>, usize)> {
+        let (strides, extents) = lattice_shape(&self.offsets, space.neurons())?;
+        let dim = extents.len();
+        if dim < 4 || self.offsets.len() != 2 * dim {
+            return None;
+        }
+        let mut h = 0;
+        while (1usize << h) < 2 * dim + 1 {
+            h += 1;
+        }
+        let mut order: Vec<usize> = (0..dim).collect();
+        order.sort_by_key(|&d| std::cmp::Reverse(extents[d]));
+        let mut halve = vec![false; dim];
+        for &d in order.iter().take(h) {
+            halve[d] = true;
+        }
+        let box_of = |i: usize| {
+            let mut key = 0usize;
+            let mut scale = 1usize;
+            for d in 0..dim {
+                let x = (i / strides[d]) % extents[d];
+                let (x, e) = if halve[d] {
+                    (x / 2, extents[d].div_ceil(2))
+                } else {
+                    (x, extents[d])
+                };
+                key += x * scale;
+                scale *= e;
+            }
+            key
+        };
+        let boxes: Vec<usize> = (0..space.len()).map(|a| box_of(space.neuron(a))).collect();
+        // connected pieces of each box, numbered in slot order (a depth-first walk inside the box)
+        let mut agg = vec![u32::MAX; space.len()];
+        let mut count = 0u32;
+        let mut stack = Vec::new();
+        for a in 0..space.len() {
+            if agg[a] != u32::MAX {
+                continue;
+            }
+            let key = boxes[a];
+            agg[a] = count;
+            stack.push(a as u32);
+            while let Some(v) = stack.pop() {
+                for &w in space.neighbours(v as usize) {
+                    if agg[w as usize] == u32::MAX && boxes[w as usize] == key {
+                        agg[w as usize] = count;
+                        stack.push(w);
+                    }
+                }
+            }
+            count += 1;
+        }
+        Some((agg, count as usize))
+    }
+}
+
 /// The neurons of each colour of a two-colouring of `space` (ascending), or `None` when the graph
 /// has an odd cycle.
 fn two_colouring(space: &FreeSpace) -> Option<[Vec<u32>; 2]> {
@@ -817,6 +905,47 @@ mod tests {
             v.gs_forward_from_zero(&b, &mut z1);
             s.gs_forward_from_zero(&b, &mut z2);
             assert!(close(&z1, &z) && close(&z2, &z), "from zero {dim}");
+        }
+    }
+
+    /// Box aggregates cover every slot with connected aggregates of at most `2^h` neurons, only
+    /// from 4 dimensions on.
+    #[test]
+    fn box_aggregates_are_connected_pieces() {
+        for (dim, k) in [(2, 12), (3, 6), (4, 5), (5, 4), (6, 4)] {
+            let (f, _) = random_problem(80 + dim as u64, dim, k);
+            let s = Stencil::detect(&f, false).unwrap();
+            let Some((agg, count)) = s.box_aggregates(&f) else {
+                assert!(dim < 4, "dim {dim}");
+                continue;
+            };
+            assert!(dim >= 4);
+            let mut size = vec![0usize; count];
+            for &g in &agg {
+                size[g as usize] += 1;
+            }
+            assert!(size.iter().all(|&n| (1..=16).contains(&n)), "dim {dim}");
+            // each aggregate is reached from its first member without leaving it
+            let mut seen = vec![false; f.len()];
+            let mut reached = vec![0usize; count];
+            for a in 0..f.len() {
+                if seen[a] || reached[agg[a] as usize] > 0 {
+                    continue;
+                }
+                let mut stack = vec![a];
+                seen[a] = true;
+                while let Some(v) = stack.pop() {
+                    reached[agg[v] as usize] += 1;
+                    for &w in f.neighbours(v) {
+                        let w = w as usize;
+                        if !seen[w] && agg[w] == agg[v] {
+                            seen[w] = true;
+                            stack.push(w);
+                        }
+                    }
+                }
+            }
+            assert_eq!(reached, size, "dim {dim}");
         }
     }
 }

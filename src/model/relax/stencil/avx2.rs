@@ -146,41 +146,108 @@ pub(super) unsafe fn upper_apply<const K: usize>(s: &Stencil, x: &[f64], r: &mut
     }
 }
 
-/// One forward Gauss–Seidel sweep; with `FROM_ZERO` the field is taken as zero on entry (the
-/// upper neighbours are not read, every neuron is written). Needs a unit stride at the middle
-/// offsets and every other offset at least 4 away.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn gs_forward<const K: usize, const FROM_ZERO: bool>(
+/// `[lo[4 − s..], hi[..4 − s]]`: four consecutive entries that straddle two blocks.
+#[inline(always)]
+unsafe fn straddle(lo: __m256d, hi: __m256d, s: usize) -> __m256d {
+    let mid = _mm256_permute2f128_pd::<0x21>(lo, hi);
+    match s {
+        0 => hi,
+        1 => _mm256_shuffle_pd::<0b0101>(mid, hi),
+        2 => mid,
+        _ => _mm256_shuffle_pd::<0b0101>(lo, mid),
+    }
+}
+
+/// Where the neighbours at offset `d` (on the side a sweep has just written) are among the last
+/// four blocks: `(q, s)` with `|d| = 4q + s`, or `None` when they are farther back (or `d` is the
+/// unit-stride chain itself, or on the other side).
+#[inline(always)]
+fn window(d: isize, forward: bool) -> Option<(usize, usize)> {
+    let a = d.unsigned_abs();
+    let recent = if forward { d < 0 } else { d > 0 };
+    (recent && (4..16).contains(&a)).then_some((a / 4, a % 4))
+}
+
+/// The four neighbours at offset `d` from the last blocks (`hist[0]` the one just written): the
+/// sweep's recent stores are read back from registers, since a vector load that straddles
+/// several of them cannot be forwarded from the store buffer and would stall until they reach
+/// the cache (measured: that stall, not the arithmetic, bounded the sweep).
+#[inline(always)]
+unsafe fn from_window(hist: &[__m256d; 4], q: usize, s: usize, forward: bool) -> __m256d {
+    if s == 0 {
+        hist[q - 1]
+    } else if forward {
+        straddle(hist[q], hist[q - 1], s)
+    } else {
+        straddle(hist[q - 1], hist[q], 4 - s)
+    }
+}
+
+/// The recurrence `x_j = a_j + c_j x_{j−1}` (forward; `x_{j+1}` backward) over four lanes,
+/// composed: returns `(A, C)` with `x_j = A_j + C_j p` for the value `p` entering the block.
+#[inline(always)]
+unsafe fn scan<const FORWARD: bool>(a: __m256d, c: __m256d) -> (__m256d, __m256d) {
+    let one = _mm256_set1_pd(1.0);
+    // lanes moved one and two places along the chain, zero (ones for `c`) shifted in
+    let by1 = |v: __m256d| {
+        if FORWARD {
+            let t = _mm256_permute2f128_pd::<0x08>(v, v);
+            _mm256_shuffle_pd::<0b0101>(t, v)
+        } else {
+            let t = _mm256_permute2f128_pd::<0x81>(v, v);
+            _mm256_shuffle_pd::<0b0101>(v, t)
+        }
+    };
+    let by2 = |v: __m256d| {
+        if FORWARD {
+            _mm256_permute2f128_pd::<0x08>(v, v)
+        } else {
+            _mm256_permute2f128_pd::<0x81>(v, v)
+        }
+    };
+    let fill1 = if FORWARD {
+        _mm256_blend_pd::<0b0001>(by1(c), one)
+    } else {
+        _mm256_blend_pd::<0b1000>(by1(c), one)
+    };
+    let a1 = _mm256_fmadd_pd(c, by1(a), a);
+    let c1 = _mm256_mul_pd(c, fill1);
+    let c1s = if FORWARD {
+        _mm256_blend_pd::<0b0011>(by2(c1), one)
+    } else {
+        _mm256_blend_pd::<0b1100>(by2(c1), one)
+    };
+    let a2 = _mm256_fmadd_pd(c1, by2(a1), a1);
+    (a2, _mm256_mul_pd(c1, c1s))
+}
+
+/// One Gauss–Seidel sweep blocked by four, forward or backward (see the module docs); with
+/// `FROM_ZERO` (forward only) the field is taken as zero on entry (the upper neighbours are not
+/// read, every neuron is written). Returns `b · x` after a backward sweep. Needs a unit stride at
+/// the middle offsets and every other offset at least 4 away.
+#[inline(always)]
+unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>(
     s: &Stencil,
     b: &[f64],
     x: &mut [f64],
-) {
+) -> f64 {
     let off = super::offsets::<K>(s);
     let p = s.pad;
     let n = s.masks.len();
-    let near = K / 2 - 1;
+    let near = if FORWARD { K / 2 - 1 } else { K / 2 };
     let ks = 0..if FROM_ZERO { near } else { K };
-    let xp = x.as_mut_ptr();
-    let mut prev = 0.0f64;
-    let mut i = 0;
-    let (mut a, mut cn) = ([0.0f64; 4], [0.0f64; 4]);
-    while i + 4 <= n {
-        let c = p + i;
-        let m = masks4(s, i);
-        let inv = by_degree4(s, i, &INV_DEGREE);
-        let t = _mm256_add_pd(
-            _mm256_loadu_pd(b.as_ptr().add(c)),
-            msum(&off, m, xp, c, ks.clone(), near),
-        );
-        _mm256_storeu_pd(a.as_mut_ptr(), _mm256_mul_pd(t, inv));
-        _mm256_storeu_pd(cn.as_mut_ptr(), _mm256_and_pd(inv, sel(m, near)));
-        for j in 0..4 {
-            prev = cn[j].mul_add(prev, a[j]);
-            *xp.add(c + j) = prev;
+    let win: [Option<(usize, usize)>; K] = std::array::from_fn(|k| {
+        if k == near {
+            None
+        } else {
+            window(off[k], FORWARD)
         }
-        i += 4;
-    }
-    for i in i..n {
+    });
+    let mut prev = 0.0f64;
+    let mut bx = 0.0f64;
+    // the scalar part: the last n % 4 neurons (forward after the blocks, backward before them)
+    let top = n - n % 4;
+    let scalar = |i: usize, prev: f64, x: &mut [f64]| {
         let m = s.masks[i];
         let c = p + i;
         let sum = if FROM_ZERO {
@@ -188,49 +255,96 @@ pub(super) unsafe fn gs_forward<const K: usize, const FROM_ZERO: bool>(
         } else {
             super::masked_sum_but(&off, m, x, c, near)
         };
-        prev = (b[c] + sum + super::select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
-        x[c] = prev;
+        let v = (b[c] + sum + super::select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
+        x[c] = v;
+        v
+    };
+    if !FORWARD {
+        for i in (top..n).rev() {
+            prev = scalar(i, prev, x);
+            bx += b[p + i] * prev;
+        }
     }
-}
-
-/// One backward Gauss–Seidel sweep, returning `b · x` after it (the conjugate-gradient step needs
-/// `r · z` of the preconditioned residual, and both are streamed here anyway). Same conditions
-/// as [`gs_forward`].
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn gs_backward<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) -> f64 {
-    let off = super::offsets::<K>(s);
-    let p = s.pad;
-    let n = s.masks.len();
-    let near = K / 2;
-    let mut prev = 0.0f64;
-    let mut bx = 0.0f64;
-    let top = n - n % 4;
-    for i in (top..n).rev() {
-        let m = s.masks[i];
-        let c = p + i;
-        let sum = super::masked_sum_but(&off, m, x, c, near);
-        prev = (b[c] + sum + super::select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
-        x[c] = prev;
-        bx += b[c] * prev;
-    }
+    // the last four blocks written: at the start, what memory holds there (margins, the scalar
+    // part; zero beyond the vector, where no used lane falls)
+    let start = if FORWARD { p } else { p + top };
+    let mut hist: [__m256d; 4] = std::array::from_fn(|j| {
+        let at = if FORWARD {
+            start as isize - 4 * (j as isize + 1)
+        } else {
+            start as isize + 4 * j as isize
+        };
+        let get = |l: isize| {
+            usize::try_from(at + l)
+                .ok()
+                .and_then(|e| x.get(e).copied())
+                .unwrap_or(0.0)
+        };
+        _mm256_set_pd(get(3), get(2), get(1), get(0))
+    });
     let xp = x.as_mut_ptr();
-    let (mut a, mut cn) = ([0.0f64; 4], [0.0f64; 4]);
     let mut acc = _mm256_setzero_pd();
-    let mut i = top;
-    while i >= 4 {
-        i -= 4;
+    let mut prev = _mm256_set1_pd(prev);
+    for blk in 0..top / 4 {
+        let i = if FORWARD {
+            4 * blk
+        } else {
+            top - 4 * (blk + 1)
+        };
         let c = p + i;
         let m = masks4(s, i);
         let inv = by_degree4(s, i, &INV_DEGREE);
         let bv = _mm256_loadu_pd(b.as_ptr().add(c));
-        let t = _mm256_add_pd(bv, msum(&off, m, xp, c, 0..K, near));
-        _mm256_storeu_pd(a.as_mut_ptr(), _mm256_mul_pd(t, inv));
-        _mm256_storeu_pd(cn.as_mut_ptr(), _mm256_and_pd(inv, sel(m, near)));
-        for j in (0..4).rev() {
-            prev = cn[j].mul_add(prev, a[j]);
-            *xp.add(c + j) = prev;
+        let mut sums = [bv, _mm256_setzero_pd()];
+        for k in ks.clone() {
+            if k == near {
+                continue;
+            }
+            let v = match win[k] {
+                Some((q, r)) => from_window(&hist, q, r, FORWARD),
+                None => _mm256_loadu_pd(xp.offset(c as isize + off[k])),
+            };
+            sums[k & 1] = _mm256_add_pd(sums[k & 1], _mm256_and_pd(v, sel(m, k)));
         }
-        acc = _mm256_fmadd_pd(bv, _mm256_loadu_pd(xp.add(c)), acc);
+        let t = _mm256_add_pd(sums[0], sums[1]);
+        // x_j = a_j + c_j x_{j∓1} over the block, as a prefix in two doubling steps (off the
+        // critical path), so that the chain from block to block is one FMA and one broadcast
+        let (a, cn) = scan::<FORWARD>(_mm256_mul_pd(t, inv), _mm256_and_pd(inv, sel(m, near)));
+        let xv = _mm256_fmadd_pd(cn, prev, a);
+        prev = if FORWARD {
+            _mm256_permute4x64_pd::<0xFF>(xv)
+        } else {
+            _mm256_permute4x64_pd::<0x00>(xv)
+        };
+        _mm256_storeu_pd(xp.add(c), xv);
+        if !FORWARD {
+            acc = _mm256_fmadd_pd(bv, xv, acc);
+        }
+        hist = [xv, hist[0], hist[1], hist[2]];
+    }
+    if FORWARD {
+        let mut prev = _mm256_cvtsd_f64(prev);
+        for i in top..n {
+            prev = scalar(i, prev, x);
+        }
     }
     bx + hsum(acc)
+}
+
+/// One forward Gauss–Seidel sweep ([`gs_blocked`]).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn gs_forward<const K: usize, const FROM_ZERO: bool>(
+    s: &Stencil,
+    b: &[f64],
+    x: &mut [f64],
+) {
+    gs_blocked::<K, true, FROM_ZERO>(s, b, x);
+}
+
+/// One backward Gauss–Seidel sweep ([`gs_blocked`]), returning `b · x` after it (the
+/// conjugate-gradient step needs `r · z` of the preconditioned residual, and both are streamed
+/// here anyway).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn gs_backward<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) -> f64 {
+    gs_blocked::<K, false, false>(s, b, x)
 }
