@@ -203,6 +203,8 @@ struct Hierarchy {
     /// The fine level as a matrix-free stencil, when the free space is one (a lattice) and
     /// [`Multigrid::matrix_free`] is set.
     stencil: Option<Stencil>,
+    /// `fine_agg` by neuron, for the stencil's kernels (empty without a stencil).
+    stencil_agg: Vec<u32>,
 }
 
 #[derive(Clone, Copy)]
@@ -262,12 +264,11 @@ fn vcycle<A: Laplacian>(
 }
 
 /// The V-cycle of [`vcycle`] with the finest level smoothed on the stencil (`b`, `x`, `r` in the
-/// stencil layout); the coarse levels are the same. Returns `b · x` (the conjugate-gradient step's
+/// stencil layout, `agg` the aggregates by neuron); the coarse levels are the same. Returns `b · x` (the conjugate-gradient step's
 /// `r · z`, computed in the last sweep where both are streamed anyway).
 #[allow(clippy::too_many_arguments)]
 fn vcycle_stencil(
     st: &Stencil,
-    space: &FreeSpace,
     agg: &[u32],
     b: &[f64],
     x: &mut [f64],
@@ -287,13 +288,6 @@ fn vcycle_stencil(
             st.gs_forward(b, x);
         }
     }
-    if red_black {
-        st.residual_after_red_black(cyc.threads, b, x, r);
-    } else if cyc.sweeps == 1 {
-        st.upper_apply(x, r);
-    } else {
-        st.residual(cyc.threads, b, x, r);
-    }
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
     let CoarseLevel {
         a: ca,
@@ -302,13 +296,21 @@ fn vcycle_stencil(
         x: cx,
         r: cr,
     } = next;
-    st.restrict(space, agg, r, cb);
+    if red_black {
+        st.residual_after_red_black(cyc.threads, b, x, r);
+        st.restrict(agg, r, cb);
+    } else if cyc.sweeps == 1 {
+        st.upper_restrict(agg, x, cb);
+    } else {
+        st.residual(cyc.threads, b, x, r);
+        st.restrict(agg, r, cb);
+    }
     if rest.is_empty() {
         bottom.solve(cb, cx);
     } else {
         vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
     }
-    st.prolong_add(space, agg, cyc.alpha, cx, x);
+    st.prolong_add(agg, cyc.alpha, cx, x);
     if red_black {
         for _ in 0..cyc.sweeps {
             st.red_black_backward(cyc.threads, b, x);
@@ -339,6 +341,7 @@ impl Hierarchy {
                 coarse: Vec::new(),
                 bottom: GroundedCholesky::new(space)?,
                 stencil: None,
+                stencil_agg: Vec::new(),
             });
         }
         let stencil = if matrix_free {
@@ -383,11 +386,15 @@ impl Hierarchy {
             });
         }
         let bottom = GroundedCholesky::new(&coarse.last().expect("one level").a)?;
+        let stencil_agg = stencil
+            .as_ref()
+            .map_or(Vec::new(), |st| st.aggregates_by_neuron(space, &fine_agg));
         Ok(Hierarchy {
             generation: space.generation(),
             fine_agg,
             coarse,
             bottom,
+            stencil_agg,
             stencil,
         })
     }
@@ -429,6 +436,7 @@ impl Hierarchy {
                 .sum::<usize>()
             + self.bottom.heap_bytes()
             + self.stencil.as_ref().map_or(0, |s| s.heap_bytes())
+            + 4 * self.stencil_agg.capacity()
     }
 }
 
@@ -725,7 +733,7 @@ impl Relaxation for Multigrid {
         }
         st.scatter(space, rhs, &mut self.full_rhs);
         st.scatter(space, sigma, &mut self.full_sigma);
-        let (agg, coarse, bottom) = (&h.fine_agg, &mut h.coarse, &mut h.bottom);
+        let (agg, coarse, bottom) = (&h.stencil_agg, &mut h.coarse, &mut h.bottom);
         let out = pcg(
             &OnStencil(st, space, cyc.threads),
             &self.full_rhs,
@@ -733,7 +741,7 @@ impl Relaxation for Multigrid {
             bnorm,
             opts,
             w,
-            |r, z, t| vcycle_stencil(st, space, agg, r, z, t, coarse, bottom, cyc),
+            |r, z, t| vcycle_stencil(st, agg, r, z, t, coarse, bottom, cyc),
         );
         st.gather(space, &self.full_sigma, sigma);
         out
@@ -840,6 +848,12 @@ mod tests {
             st.gs_forward(&bf, &mut xf);
         });
         eprintln!("stencil gs {t:?}");
+        let t = min_of(10, || st.gs_forward_from_zero(&bf, &mut xf));
+        eprintln!("stencil gs from zero {t:?}");
+        let t = min_of(10, || {
+            std::hint::black_box(st.gs_backward(&bf, &mut xf));
+        });
+        eprintln!("stencil gs backward {t:?}");
         let t = min_of(10, || {
             st.red_black_forward(1, &bf, &mut xf, false);
         });
@@ -859,20 +873,19 @@ mod tests {
         });
         eprintln!("xpby {t:?}");
         let t = min_of(10, || {
-            st.upper_apply(&xf, &mut yf);
+            st.upper_restrict(&h.stencil_agg, &xf, &mut h.coarse[0].b);
         });
-        eprintln!("stencil upper {t:?}");
+        eprintln!("stencil upper + restrict {t:?}");
         let t = min_of(10, || {
-            st.restrict(f, &h.fine_agg, &xf, &mut h.coarse[0].b);
+            st.prolong_add(&h.stencil_agg, 1.5, &h.coarse[0].x, &mut yf);
         });
-        eprintln!("stencil restrict {t:?}");
+        eprintln!("stencil prolong {t:?}");
         let mut zf = vec![0.0; nf];
         let mut tf = vec![0.0; nf];
         let t = min_of(10, || {
             vcycle_stencil(
                 &st,
-                f,
-                &h.fine_agg,
+                &h.stencil_agg,
                 &xf,
                 &mut zf,
                 &mut tf,

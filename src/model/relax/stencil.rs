@@ -182,25 +182,35 @@ impl Stencil {
         }
     }
 
-    /// Adds `alpha · coarse[agg[a]]` to every active neuron (piecewise-constant prolongation).
-    pub fn prolong_add(
-        &self,
-        space: &FreeSpace,
-        agg: &[u32],
-        alpha: f64,
-        coarse: &[f64],
-        x: &mut [f64],
-    ) {
+    /// The aggregate of every neuron (the stencil layout's order, without the margins) from the
+    /// aggregate of every slot of `space`; inactive neurons get aggregate 0, which the kernels
+    /// below may touch harmlessly (see there).
+    pub fn aggregates_by_neuron(&self, space: &FreeSpace, agg: &[u32]) -> Vec<u32> {
+        let mut out = vec![0u32; self.masks.len()];
         for (a, &g) in agg.iter().enumerate() {
-            x[self.pad + space.neuron(a)] += alpha * coarse[g as usize];
+            out[space.neuron(a)] = g;
+        }
+        out
+    }
+
+    /// Adds `alpha · coarse[agg[i]]` to every neuron (piecewise-constant prolongation, streamed
+    /// in neuron order). Inactive neurons get a finite value too; the backward sweep that
+    /// follows every prolongation rewrites them to zero (their degree is zero), and no kernel
+    /// reads them meanwhile (their bits are clear in every mask).
+    pub fn prolong_add(&self, agg: &[u32], alpha: f64, coarse: &[f64], x: &mut [f64]) {
+        assert_eq!(agg.len(), self.masks.len());
+        for (xi, &g) in x[self.pad..self.pad + agg.len()].iter_mut().zip(agg) {
+            *xi += alpha * coarse[g as usize];
         }
     }
 
-    /// `coarse[agg[a]] = Σ r` over the members of each aggregate (restriction, `Pᵀ r`).
-    pub fn restrict(&self, space: &FreeSpace, agg: &[u32], r: &[f64], coarse: &mut [f64]) {
+    /// `coarse[agg[i]] = Σ r` over the neurons of each aggregate (restriction, `Pᵀ r`; `r` is
+    /// zero at inactive neurons).
+    pub fn restrict(&self, agg: &[u32], r: &[f64], coarse: &mut [f64]) {
+        assert_eq!(agg.len(), self.masks.len());
         coarse.fill(0.0);
-        for (a, &g) in agg.iter().enumerate() {
-            coarse[g as usize] += r[self.pad + space.neuron(a)];
+        for (ri, &g) in r[self.pad..self.pad + agg.len()].iter().zip(agg) {
+            coarse[g as usize] += ri;
         }
     }
 
@@ -515,18 +525,16 @@ fn gs_backward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) -> f64 {
     gs_sweep_k::<K, false, false>(s, b, x)
 }
 
-fn upper_apply_k<const K: usize>(s: &Stencil, x: &[f64], r: &mut [f64]) {
+fn upper_restrict_k<const K: usize>(s: &Stencil, agg: &[u32], x: &[f64], coarse: &mut [f64]) {
     #[cfg(target_arch = "x86_64")]
     if s.simd {
         // SAFETY: as in `gs_forward_k`
-        return unsafe { avx2::upper_apply::<K>(s, x, r) };
+        return unsafe { avx2::upper_restrict::<K>(s, agg, x, coarse) };
     }
     let off = offsets::<K>(s);
-    let p = s.pad;
     let first_up = s.offsets.len() / 2;
-    for (i, &m) in s.masks.iter().enumerate() {
-        let c = p + i;
-        r[c] = masked_sum(&off, m, x, c, first_up);
+    for (i, (&m, &g)) in s.masks.iter().zip(agg).enumerate() {
+        coarse[g as usize] += masked_sum(&off, m, x, s.pad + i, first_up);
     }
 }
 
@@ -770,11 +778,12 @@ impl Stencil {
         by_width!(self, gs_backward_k(b, x))
     }
 
-    /// `r = U x` (the neighbours at positive offsets), the residual after one forward sweep from
-    /// zero.
-    pub fn upper_apply(&self, x: &[f64], r: &mut [f64]) {
-        self.check(x, r);
-        by_width!(self, upper_apply_k(x, r))
+    /// [`restrict`](Self::restrict) of `U x`, the residual after one forward sweep from zero,
+    /// without storing it (`U`: the neighbours at positive offsets).
+    pub fn upper_restrict(&self, agg: &[u32], x: &[f64], coarse: &mut [f64]) {
+        assert!(agg.len() == self.masks.len() && x.len() == self.vec_len());
+        coarse.fill(0.0);
+        by_width!(self, upper_restrict_k(agg, x, coarse))
     }
 
     /// `y = b − L x`, returning `‖y‖²`, split over `threads`.
@@ -881,9 +890,11 @@ mod tests {
                 close(&y1, &y2) && (r1 - r2).abs() <= 1e-9 * r2.max(1.0),
                 "residual {dim}"
             );
-            v.upper_apply(&x0, &mut y1);
-            s.upper_apply(&x0, &mut y2);
-            assert!(close(&y1, &y2), "upper {dim}");
+            let agg: Vec<u32> = (0..v.masks.len()).map(|i| (i % 7) as u32).collect();
+            let (mut c1, mut c2) = (vec![0.0; 7], vec![0.0; 7]);
+            v.upper_restrict(&agg, &x0, &mut c1);
+            s.upper_restrict(&agg, &x0, &mut c2);
+            assert!(close(&c1, &c2), "upper {dim}");
             let (mut x1, mut x2) = (x0.clone(), x0.clone());
             v.gs_forward(&b, &mut x1);
             s.gs_forward(&b, &mut x2);

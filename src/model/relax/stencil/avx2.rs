@@ -125,24 +125,31 @@ pub(super) unsafe fn residual<const K: usize>(
     hsum(acc) + super::residual_k::<K>(s, i..range.end, b, x, y, base)
 }
 
-/// `r = U x` (the neighbours at positive offsets) at every neuron.
+/// `coarse[agg[i]] += (U x)_i` at every neuron (`coarse` zeroed by the caller).
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn upper_apply<const K: usize>(s: &Stencil, x: &[f64], r: &mut [f64]) {
+pub(super) unsafe fn upper_restrict<const K: usize>(
+    s: &Stencil,
+    agg: &[u32],
+    x: &[f64],
+    coarse: &mut [f64],
+) {
     let off = super::offsets::<K>(s);
     let p = s.pad;
     let n = s.masks.len();
-    let (xp, rp) = (x.as_ptr(), r.as_mut_ptr());
+    let xp = x.as_ptr();
     let first_up = s.offsets.len() / 2;
+    let mut t = [0.0f64; 4];
     let mut i = 0;
     while i + 4 <= n {
-        let c = p + i;
-        let sum = msum(&off, masks4(s, i), xp, c, first_up..K, usize::MAX);
-        _mm256_storeu_pd(rp.add(c), sum);
+        let sum = msum(&off, masks4(s, i), xp, p + i, first_up..K, usize::MAX);
+        _mm256_storeu_pd(t.as_mut_ptr(), sum);
+        for j in 0..4 {
+            coarse[agg[i + j] as usize] += t[j];
+        }
         i += 4;
     }
     for i in i..n {
-        let c = p + i;
-        r[c] = super::masked_sum(&off, s.masks[i], x, c, first_up);
+        coarse[agg[i] as usize] += super::masked_sum(&off, s.masks[i], x, p + i, first_up);
     }
 }
 
