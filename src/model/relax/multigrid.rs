@@ -446,7 +446,10 @@ pub struct Multigrid {
     hierarchy: Option<Hierarchy>,
     /// Gauss–Seidel sweeps before and after each coarse correction.
     pub sweeps: usize,
-    /// Scale of the coarse-grid correction (in `[1, 2)`).
+    /// Scale of the coarse-grid correction (in `[1, 2)`). 1.7 by default: warm ticks from
+    /// 1.5 to 1.7 took 15 → 14 PCG iterations on the 6-D benchmark, 24 → 21 on 64³, 23 → 22 on
+    /// 256² (1.8 gains one more on 64³ and 256², none in 6-D; kept below it, as too large a scale
+    /// on the inexact coarse solves could make the preconditioner indefinite).
     pub over_correction: f64,
     /// Coarsening stops at or below this many nodes (the coarsest level is factored).
     pub coarsest: usize,
@@ -490,7 +493,7 @@ impl Default for Multigrid {
         Multigrid {
             hierarchy: None,
             sweeps: 1,
-            over_correction: 1.5,
+            over_correction: 1.7,
             coarsest: DEFAULT_COARSEST,
             strength: 0.5,
             r: Vec::new(),
@@ -826,7 +829,7 @@ mod tests {
         let mut t2 = vec![0.0; n];
         let c = Cycle {
             sweeps: 1,
-            alpha: 1.5,
+            alpha: 1.7,
             red_black: false,
             threads: 1,
         };
@@ -877,7 +880,7 @@ mod tests {
         });
         eprintln!("stencil upper + restrict {t:?}");
         let t = min_of(10, || {
-            st.prolong_add(&h.stencil_agg, 1.5, &h.coarse[0].x, &mut yf);
+            st.prolong_add(&h.stencil_agg, 1.7, &h.coarse[0].x, &mut yf);
         });
         eprintln!("stencil prolong {t:?}");
         let mut zf = vec![0.0; nf];
@@ -939,7 +942,11 @@ mod tests {
     fn tuning_probe_6d() {
         use crate::model::coding::CoarseCoder;
         use crate::model::field::ExternalFlow;
-        let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
+        // MG_CELLS="64,64,64" probes another lattice
+        let cells: Vec<usize> = std::env::var("MG_CELLS").map_or(vec![10; 6], |v| {
+            v.split(',').map(|c| c.parse().unwrap()).collect()
+        });
+        let p = crate::bench::Problem::random(&cells, 0.2, 1).unwrap();
         let coder = CoarseCoder::default();
         let mut flows = [ExternalFlow::default(), ExternalFlow::default()];
         p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
@@ -962,10 +969,10 @@ mod tests {
                 })
                 .collect(),
             Err(_) => vec![
-                (0, 1, 1.5, 0.5, 1),
-                (1, 1, 1.5, 0.5, 1),
-                (2, 1, 1.5, 0.5, 1),
-                (2, 1, 1.5, 0.5, 2),
+                (0, 1, 1.7, 0.5, 1),
+                (1, 1, 1.7, 0.5, 1),
+                (2, 1, 1.7, 0.5, 1),
+                (2, 1, 1.7, 0.5, 2),
             ],
         };
         for (fine, sweeps, alpha, strength, threads) in configs {
