@@ -4,25 +4,45 @@
 //!
 //! **Hierarchy** (built once per layout, keyed on [`FreeSpace::generation`]): nodes are grouped into
 //! aggregates by greedy aggregation (a root with all its still-free neighbours; left-over nodes
-//! join the neighbouring aggregate they are most strongly tied to). Prolongation is piecewise
-//! constant, so the Galerkin coarse operator `Pᵀ L P` is again a graph Laplacian: that of the
-//! quotient graph, whose edge weights count the fine edges between two aggregates. Nothing but the
-//! aggregate map and the (much smaller) coarse graphs is stored; the finest operator is the free
-//! space itself with its unit weights. Coarsening stops at a few hundred nodes, which are solved
-//! exactly by the grounded sparse Cholesky of the `direct` solver (one grounded node per
-//! component, so the singular coarse system is handled as on the fine level).
+//! join the neighbouring aggregate they are most strongly tied to). On a lattice of 4 or more
+//! dimensions the first coarsening instead cuts the lattice into boxes two cells wide along the
+//! longest axes (2⁴ cells in 6-D), split into connected pieces ([`Multigrid::box_aggregation`]):
+//! a 6-D star leaves 11 of a leaf's 12 ties cut where a box keeps 4 of each neuron's 12 inside, so
+//! the benchmark needs 14 iterations instead of 19, and the coarse graph is again a lattice (10
+//! entries a row instead of 35). Prolongation is piecewise constant, so the Galerkin coarse
+//! operator `Pᵀ L P` is again a graph Laplacian: that of the quotient graph, whose edge weights
+//! count the fine edges between two aggregates. Nothing but the aggregate maps and the (much
+//! smaller) coarse graphs is stored; the finest operator is the free space itself with its unit
+//! weights. Coarsening stops at a few hundred nodes, which are solved exactly by the grounded
+//! sparse Cholesky of the `direct` solver (one grounded node per component, so the singular
+//! coarse system is handled as on the fine level).
 //!
 //! **Cycle**: forward Gauss–Seidel before, backward Gauss–Seidel after the coarse correction, so the
 //! V-cycle is a symmetric positive (semi)definite preconditioner and conjugate gradients stay valid.
 //! The coarse correction is scaled by [`Multigrid::over_correction`] (> 1 compensates the energy
-//! that piecewise-constant prolongation loses, the usual remedy for unsmoothed aggregation).
+//! that piecewise-constant prolongation loses, the usual remedy for unsmoothed aggregation). The
+//! forward sweep starts from zero, so it reads only the lower neighbours, and the residual it
+//! leaves (`U x`) is restricted as it is computed (on the stencil) or accumulated from the lower
+//! triangle in the same pass (CSR levels); the backward sweep returns `r · z` for CG.
 //!
 //! **Finest level on a lattice** (the usual case): the free space is smoothed as a matrix-free
 //! stencil (see `stencil.rs`: neighbour bit masks over the lattice's index offsets, vectors in
 //! neuron order with zero margins), the same operator and Gauss–Seidel order as the CSR graph with
-//! a fraction of its memory traffic; on the 6-D benchmark (10⁶ neurons) it cuts a warm tick from
-//! ~1.8 s to ~1.1 s CPU at the same 20 iterations. Optional red-black ordering and two threads
+//! a fraction of its memory traffic, with AVX2 kernels (four neurons a vector, detected at run
+//! time) where the CPU has them. Optional red-black ordering and two threads
 //! ([`Multigrid::red_black`], [`Multigrid::threads`]).
+//!
+//! **6-D benchmark** (10⁶ neurons, 0.8 M active; `bench solve --cells 10,10,10,10,10,10
+//! --obstacles 0.2 --seed 1 --ticks 5`, 2 shared vCPUs): warm tick 0.96 s → ~0.3 s on an idle
+//! core (box aggregates 20 → 15 iterations and a level-1 graph a third as large; AVX2 kernels:
+//! stencil product 8.4 → 2.4 ms, sweep 7.5 → 5.5 ms; over-correction 1.7: 14 iterations; see the
+//! README for the side-by-side figures). A fine-level iteration costs (kernel probe, fastest of 10)
+//! ~15 ms in the V-cycle (of which the backward sweep 5.5, the forward sweep from zero 2.1, the
+//! coarse levels 2.0) and ~5.5 ms in CG (product 2.4, vector updates 3.2).
+//! Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18 iterations instead
+//! of 20 with the star aggregates and cost more per iteration; the warm start barely helps (its
+//! relative residual is 0.63: the moved source changes half the right-hand side); reading the
+//! backward sweep's old side from a second vector did not make it cheaper.
 //!
 //! **Warm start**: the σ passed in (the previous tick's field) is the initial guess; CG then only
 //! has to remove the change the moved source made. Iterations and the true final residual are

@@ -243,13 +243,30 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
     let n = s.masks.len();
     let near = if FORWARD { K / 2 - 1 } else { K / 2 };
     let ks = 0..if FROM_ZERO { near } else { K };
-    let win: [Option<(usize, usize)>; K] = std::array::from_fn(|k| {
+    // offsets read from memory, and those read back from the last blocks (usually one: ∓10 on
+    // the benchmark); kept apart so that the loop over the former unrolls with its sums in
+    // registers (a runtime choice inside it left the sums in memory, a chain through the stack)
+    let mut mem_bits = 0i64;
+    let mut wins = [(0usize, 0usize, 0usize); K];
+    let mut nwin = 0;
+    for k in ks.clone() {
         if k == near {
-            None
-        } else {
-            window(off[k], FORWARD)
+            continue;
         }
-    });
+        match window(off[k], FORWARD) {
+            Some((q, r)) => {
+                wins[nwin] = (k, q, r);
+                nwin += 1;
+            }
+            None => mem_bits |= 1 << k,
+        }
+    }
+    // the offsets not read from memory load from a far one instead (cached, masked to zero), so
+    // that the loop has no branch
+    let far = if FORWARD { off[K - 1] } else { off[0] };
+    let mem_off: [isize; K] =
+        std::array::from_fn(|k| if mem_bits >> k & 1 == 1 { off[k] } else { far });
+    let mem_bits = _mm256_set1_epi64x(mem_bits);
     let mut prev = 0.0f64;
     let mut bx = 0.0f64;
     // the scalar part: the last n % 4 neurons (forward after the blocks, backward before them)
@@ -302,18 +319,26 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
         let m = masks4(s, i);
         let inv = by_degree4(s, i, &INV_DEGREE);
         let bv = _mm256_loadu_pd(b.as_ptr().add(c));
-        let mut sums = [bv, _mm256_setzero_pd()];
+        let (mut s0, mut s1) = (bv, _mm256_setzero_pd());
+        let mm = _mm256_and_si256(m, mem_bits);
         for k in ks.clone() {
-            if k == near {
-                continue;
+            let v = _mm256_and_pd(
+                _mm256_loadu_pd(xp.offset(c as isize + mem_off[k])),
+                sel(mm, k),
+            );
+            if k & 1 == 0 {
+                s0 = _mm256_add_pd(s0, v);
+            } else {
+                s1 = _mm256_add_pd(s1, v);
             }
-            let v = match win[k] {
-                Some((q, r)) => from_window(&hist, q, r, FORWARD),
-                None => _mm256_loadu_pd(xp.offset(c as isize + off[k])),
-            };
-            sums[k & 1] = _mm256_add_pd(sums[k & 1], _mm256_and_pd(v, sel(m, k)));
         }
-        let t = _mm256_add_pd(sums[0], sums[1]);
+        for &(k, q, r) in &wins[..nwin] {
+            s1 = _mm256_add_pd(
+                s1,
+                _mm256_and_pd(from_window(&hist, q, r, FORWARD), sel(m, k)),
+            );
+        }
+        let t = _mm256_add_pd(s0, s1);
         // x_j = a_j + c_j x_{j∓1} over the block, as a prefix in two doubling steps (off the
         // critical path), so that the chain from block to block is one FMA and one broadcast
         let (a, cn) = scan::<FORWARD>(_mm256_mul_pd(t, inv), _mm256_and_pd(inv, sel(m, near)));
