@@ -299,15 +299,6 @@ fn vcycle_stencil(
 ) -> f64 {
     let red_black = cyc.red_black && st.has_colours();
     // both first sweeps write every active neuron from zero (no fill needed)
-    for sweep in 0..cyc.sweeps {
-        if red_black {
-            st.red_black_forward(cyc.threads, b, x, sweep == 0);
-        } else if sweep == 0 {
-            st.gs_forward_from_zero(b, x);
-        } else {
-            st.gs_forward(b, x);
-        }
-    }
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
     let CoarseLevel {
         a: ca,
@@ -316,15 +307,24 @@ fn vcycle_stencil(
         x: cx,
         r: cr,
     } = next;
+    for sweep in 0..cyc.sweeps {
+        if red_black {
+            st.red_black_forward(cyc.threads, b, x, sweep == 0);
+        } else if sweep == 0 && cyc.sweeps == 1 {
+            st.gs_forward_from_zero_restrict(b, x, agg, cb);
+        } else if sweep == 0 {
+            st.gs_forward_from_zero(b, x);
+        } else {
+            st.gs_forward(b, x);
+        }
+    }
     if red_black {
         st.residual_after_red_black(cyc.threads, b, x, r);
         st.restrict(agg, r, cb);
-    } else if cyc.sweeps == 1 {
-        st.upper_restrict(agg, x, cb);
-    } else {
+    } else if cyc.sweeps > 1 {
         st.residual(cyc.threads, b, x, r);
         st.restrict(agg, r, cb);
-    }
+    } // else restricted in the sweep
     if rest.is_empty() {
         bottom.solve(cb, cx);
     } else {
@@ -899,6 +899,10 @@ mod tests {
             st.upper_restrict(&h.stencil_agg, &xf, &mut h.coarse[0].b);
         });
         eprintln!("stencil upper + restrict {t:?}");
+        let t = min_of(10, || {
+            st.gs_forward_from_zero_restrict(&bf, &mut xf, &h.stencil_agg, &mut h.coarse[0].b);
+        });
+        eprintln!("stencil gs from zero + upper + restrict {t:?}");
         let t = min_of(10, || {
             st.prolong_add(&h.stencil_agg, 1.7, &h.coarse[0].x, &mut yf);
         });

@@ -516,6 +516,23 @@ fn gs_forward_from_zero_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64])
     gs_sweep_k::<K, true, true>(s, b, x);
 }
 
+fn gs_forward_from_zero_restrict_k<const K: usize>(
+    s: &Stencil,
+    b: &[f64],
+    x: &mut [f64],
+    agg: &[u32],
+    coarse: &mut [f64],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if vector_gs::<K>(s) {
+        // SAFETY: as in `gs_forward_k`; `agg` has one entry per neuron and its values index
+        // `coarse` (checked by the caller)
+        return unsafe { avx2::gs_forward_from_zero_restrict::<K>(s, b, x, agg, coarse) };
+    }
+    gs_sweep_k::<K, true, true>(s, b, x);
+    upper_restrict_k::<K>(s, agg, x, coarse);
+}
+
 fn gs_backward_k<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) -> f64 {
     #[cfg(target_arch = "x86_64")]
     if vector_gs::<K>(s) {
@@ -772,6 +789,22 @@ impl Stencil {
         by_width!(self, gs_forward_from_zero_k(b, x))
     }
 
+    /// [`gs_forward_from_zero`](Self::gs_forward_from_zero) followed by
+    /// [`upper_restrict`](Self::upper_restrict), in one pass where the CPU allows.
+    pub fn gs_forward_from_zero_restrict(
+        &self,
+        b: &[f64],
+        x: &mut [f64],
+        agg: &[u32],
+        coarse: &mut [f64],
+    ) {
+        self.check(b, x);
+        assert_eq!(agg.len(), self.masks.len());
+        assert!(agg.iter().all(|&g| (g as usize) < coarse.len()));
+        coarse.fill(0.0);
+        by_width!(self, gs_forward_from_zero_restrict_k(b, x, agg, coarse))
+    }
+
     /// One backward Gauss–Seidel sweep; returns `b · x` after it.
     pub fn gs_backward(&self, b: &[f64], x: &mut [f64]) -> f64 {
         self.check(b, x);
@@ -780,6 +813,8 @@ impl Stencil {
 
     /// [`restrict`](Self::restrict) of `U x`, the residual after one forward sweep from zero,
     /// without storing it (`U`: the neighbours at positive offsets).
+    /// (The V-cycle uses it fused into the sweep; kept for the tests and the kernel probe.)
+    #[cfg(test)]
     pub fn upper_restrict(&self, agg: &[u32], x: &[f64], coarse: &mut [f64]) {
         assert!(agg.len() == self.masks.len() && x.len() == self.vec_len());
         coarse.fill(0.0);
@@ -908,6 +943,15 @@ mod tests {
             assert!(
                 (e2 - direct).abs() <= 1e-9 * direct.abs().max(1.0),
                 "b·x {dim}"
+            );
+            let (mut q1, mut q2) = (x0.clone(), x0.clone());
+            let (mut c3, mut c4) = (vec![0.0; 7], vec![0.0; 7]);
+            v.gs_forward_from_zero_restrict(&b, &mut q1, &agg, &mut c3);
+            s.gs_forward_from_zero(&b, &mut q2);
+            s.upper_restrict(&agg, &q2, &mut c4);
+            assert!(
+                close(&q1, &q2) && close(&c3, &c4),
+                "from zero + restrict {dim}"
             );
             // from zero: whatever the field held before
             let mut z = vec![0.0; n];

@@ -237,6 +237,7 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
     s: &Stencil,
     b: &[f64],
     x: &mut [f64],
+    mut restrict: Option<(&[u32], &mut [f64])>,
 ) -> f64 {
     let off = super::offsets::<K>(s);
     let p = s.pad;
@@ -271,6 +272,8 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
     let mut bx = 0.0f64;
     // the scalar part: the last n % 4 neurons (forward after the blocks, backward before them)
     let top = n - n % 4;
+    // the fused restriction's lag: the farthest upper neighbour, in whole blocks
+    let lag = s.pad.div_ceil(4) * 4;
     let scalar = |i: usize, prev: f64, x: &mut [f64]| {
         let m = s.masks[i];
         let c = p + i;
@@ -353,6 +356,12 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
             acc = _mm256_fmadd_pd(bv, xv, acc);
         }
         hist = [xv, hist[0], hist[1], hist[2]];
+        if let Some((agg, coarse)) = &mut restrict {
+            // the block `lag` behind has all its upper neighbours swept by now
+            if i >= lag {
+                upper_restrict_block(s, &off, i - lag, xp, agg, coarse);
+            }
+        }
     }
     if FORWARD {
         let mut prev = _mm256_cvtsd_f64(prev);
@@ -360,7 +369,37 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
             prev = scalar(i, prev, x);
         }
     }
+    if let Some((agg, coarse)) = restrict {
+        let done = top.saturating_sub(lag);
+        let mut i = done;
+        while i + 4 <= top {
+            upper_restrict_block(s, &off, i, x.as_ptr(), agg, coarse);
+            i += 4;
+        }
+        for i in i..n {
+            let u = super::masked_sum(&off, s.masks[i], x, p + i, K / 2);
+            coarse[agg[i] as usize] += u;
+        }
+    }
     bx + hsum(acc)
+}
+
+/// `coarse[agg[j]] += (U x)_j` for the four neurons from `i`.
+#[inline(always)]
+unsafe fn upper_restrict_block<const K: usize>(
+    s: &Stencil,
+    off: &[isize; K],
+    i: usize,
+    x: *const f64,
+    agg: &[u32],
+    coarse: &mut [f64],
+) {
+    let sum = msum(off, masks4(s, i), x, s.pad + i, K / 2..K, usize::MAX);
+    let mut t = [0.0f64; 4];
+    _mm256_storeu_pd(t.as_mut_ptr(), sum);
+    for j in 0..4 {
+        *coarse.get_unchecked_mut(*agg.get_unchecked(i + j) as usize) += t[j];
+    }
 }
 
 /// One forward Gauss–Seidel sweep ([`gs_blocked`]).
@@ -370,7 +409,21 @@ pub(super) unsafe fn gs_forward<const K: usize, const FROM_ZERO: bool>(
     b: &[f64],
     x: &mut [f64],
 ) {
-    gs_blocked::<K, true, FROM_ZERO>(s, b, x);
+    gs_blocked::<K, true, FROM_ZERO>(s, b, x, None);
+}
+
+/// One forward Gauss–Seidel sweep from zero ([`gs_blocked`]) and the restriction of the residual it
+/// leaves, `coarse[agg[i]] += (U x)_i`, computed a lag behind the sweep, where the neighbours it
+/// reads are still in cache (`coarse` zeroed, `agg` by neuron, checked by the caller).
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn gs_forward_from_zero_restrict<const K: usize>(
+    s: &Stencil,
+    b: &[f64],
+    x: &mut [f64],
+    agg: &[u32],
+    coarse: &mut [f64],
+) {
+    gs_blocked::<K, true, true>(s, b, x, Some((agg, coarse)));
 }
 
 /// One backward Gauss–Seidel sweep ([`gs_blocked`]), returning `b · x` after it (the
@@ -378,5 +431,5 @@ pub(super) unsafe fn gs_forward<const K: usize, const FROM_ZERO: bool>(
 /// here anyway).
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn gs_backward<const K: usize>(s: &Stencil, b: &[f64], x: &mut [f64]) -> f64 {
-    gs_blocked::<K, false, false>(s, b, x)
+    gs_blocked::<K, false, false>(s, b, x, None)
 }
