@@ -33,16 +33,17 @@
 //! ([`Multigrid::red_black`], [`Multigrid::threads`]).
 //!
 //! **6-D benchmark** (10⁶ neurons, 0.8 M active; `bench solve --cells 10,10,10,10,10,10
-//! --obstacles 0.2 --seed 1 --ticks 5`, 2 shared vCPUs): warm tick 0.96 s → ~0.3 s on an idle
-//! core (box aggregates 20 → 15 iterations and a level-1 graph a third as large; AVX2 kernels:
-//! stencil product 8.4 → 2.4 ms, sweep 7.5 → 5.5 ms; over-correction 1.7: 14 iterations; see the
-//! README for the side-by-side figures). A fine-level iteration costs (kernel probe, fastest of 10)
-//! ~15 ms in the V-cycle (of which the backward sweep 5.5, the forward sweep from zero 2.1, the
-//! coarse levels 2.0) and ~5.5 ms in CG (product 2.4, vector updates 3.2).
-//! Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18 iterations instead
-//! of 20 with the star aggregates and cost more per iteration; the warm start barely helps (its
-//! relative residual is 0.63: the moved source changes half the right-hand side); reading the
-//! backward sweep's old side from a second vector did not make it cheaper.
+//! --obstacles 0.2 --seed 1 --ticks 5`, 2 shared vCPUs, 2026-12-15): warm tick 0.99–1.56 s before
+//! these changes, 0.30–0.42 s after, side by side (box aggregates: 20 → 15 iterations and a level-1
+//! graph a third as large; AVX2 kernels: stencil product 8.4 → 2.3 ms, sweep 7.5 → 3.4 ms; fused
+//! passes; over-correction 1.7: 14 iterations; the README has the table). A fine-level iteration
+//! costs (kernel probe, fastest of 10) ~12.6 ms in the V-cycle (backward sweep 3.4, forward sweep
+//! from zero with the restriction ~3.8, coarse levels 2.0) and ~5.5 ms in CG (product 2.3, vector
+//! updates 3.2). Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18
+//! iterations instead of 20 with star aggregates and cost more per iteration; boxes of 2³ or 2⁵
+//! cells (13 or 15 iterations, no cheaper); two sweeps (9 iterations, about the same time); two
+//! threads (slower: a spawn per kernel call); the warm start barely helps (its relative residual is
+//! 0.63: the moved source changes half the right-hand side).
 //!
 //! **Warm start**: the σ passed in (the previous tick's field) is the initial guess; CG then only
 //! has to remove the change the moved source made. Iterations and the true final residual are
@@ -492,18 +493,19 @@ pub struct Multigrid {
     pub matrix_free: bool,
     /// On a matrix-free finest level, smooth with red-black Gauss–Seidel (independent updates
     /// within a colour, so no loop-carried chain and splittable over threads) instead of
-    /// lexicographic. Off by default: on the 6-D benchmark one red-black sweep needs 22
-    /// iterations against 20 and costs about the same per sweep, so it only pays with
-    /// [`threads`](Self::threads) > 1 on idle cores (two red-black sweeps with over-correction 1.8:
-    /// 15 iterations, the same CPU time as the default).
+    /// lexicographic. Off by default: on the 6-D benchmark it needs 16 iterations against 14, and
+    /// its half-sweeps (scalar, through the colour lists) cost more than the vectorized
+    /// lexicographic sweep.
     pub red_black: bool,
     /// Threads for the red-black half-sweeps, the stencil's matrix-vector products and the
     /// conjugate-gradient vector operations on a matrix-free finest level. 1 by default: on the
-    /// shared 2-core benchmark machine (load ~5) a second thread did not lower the wall time.
+    /// shared 2-core benchmark machine two threads made the 6-D warm tick slower (0.32–0.43 s
+    /// against 0.28–0.32 s; a thread is spawned per kernel call, which lasts milliseconds).
     pub threads: usize,
     /// On a matrix-free lattice of 4 or more dimensions, make the first coarse level of box
     /// aggregates (see `Stencil::box_aggregates`) instead of greedy ones. On the 6-D benchmark:
-    /// 15 iterations instead of 20, and a level-1 graph of 0.64 M instead of 1.95 M entries.
+    /// 14 iterations instead of 19 (over-correction 1.7), and a level-1 graph of 0.64 M instead
+    /// of 1.95 M entries.
     /// Read when the hierarchy of a layout is built.
     pub box_aggregation: bool,
 }

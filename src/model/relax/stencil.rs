@@ -12,8 +12,14 @@
 //! **Layout.** Vectors are indexed by neuron (active or not), shifted by a zero margin of
 //! [`Stencil::pad`] entries at both ends so that every `i + d` is in bounds: slot `pad + i` holds
 //! neuron `i`. Inactive neurons and the margins hold zero and stay zero under every kernel (their
-//! mask is empty, their degree zero); [`Stencil::scatter`] and [`Stencil::gather`] convert from and
-//! to the compact slot order of [`FreeSpace`].
+//! mask is empty, their degree zero) but the prolongation, which streams all neurons and may leave
+//! a finite value at an inactive one until the backward sweep that follows rewrites it to zero
+//! (no kernel reads it: its bit is clear in every mask); [`Stencil::scatter`] and
+//! [`Stencil::gather`] convert from and to the compact slot order of [`FreeSpace`].
+//!
+//! **Vector kernels.** Where the CPU has AVX2 and FMA (detected at run time), the product, the
+//! residual, the sweeps and the fused restriction run four neurons a vector (`avx2.rs`); the
+//! scalar kernels here are the fallback and the tests' reference.
 
 use super::par::{join, split};
 use crate::model::freespace::FreeSpace;
