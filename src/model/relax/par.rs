@@ -24,7 +24,23 @@ pub(crate) fn join<A: Send, B>(f: impl FnOnce() -> A + Send, g: impl FnOnce() ->
 
 /// `Σ a_i b_i`.
 pub(crate) fn dot(threads: usize, a: &[f64], b: &[f64]) -> f64 {
-    let serial = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+    let serial = |a: &[f64], b: &[f64]| {
+        // four partial sums (see `cg_update`)
+        let mut acc = [0.0f64; 4];
+        let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+        let tail: f64 = ca
+            .remainder()
+            .iter()
+            .zip(cb.remainder())
+            .map(|(x, y)| x * y)
+            .sum();
+        for (x, y) in ca.zip(cb) {
+            for l in 0..4 {
+                acc[l] += x[l] * y[l];
+            }
+        }
+        (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+    };
     if !split(threads, a.len()) {
         return serial(a, b);
     }
@@ -43,11 +59,27 @@ pub(crate) fn cg_update(
     r: &mut [f64],
 ) -> f64 {
     let serial = |p: &[f64], q: &[f64], sigma: &mut [f64], r: &mut [f64]| {
-        let mut rr = 0.0;
-        for (((s, r), p), q) in sigma.iter_mut().zip(r.iter_mut()).zip(p).zip(q) {
-            *s += alpha * p;
-            *r -= alpha * q;
-            rr += *r * *r;
+        // four partial sums over chunks of four: one sum would be a chain of dependent additions
+        // (bound by their latency), and the compiler may not reorder floating-point sums itself
+        let mut acc = [0.0f64; 4];
+        let n4 = p.len() / 4 * 4;
+        for (((s, r), p), q) in sigma[..n4]
+            .chunks_exact_mut(4)
+            .zip(r[..n4].chunks_exact_mut(4))
+            .zip(p[..n4].chunks_exact(4))
+            .zip(q[..n4].chunks_exact(4))
+        {
+            for l in 0..4 {
+                s[l] += alpha * p[l];
+                r[l] -= alpha * q[l];
+                acc[l] += r[l] * r[l];
+            }
+        }
+        let mut rr = (acc[0] + acc[1]) + (acc[2] + acc[3]);
+        for i in n4..p.len() {
+            sigma[i] += alpha * p[i];
+            r[i] -= alpha * q[i];
+            rr += r[i] * r[i];
         }
         rr
     };
