@@ -4,25 +4,46 @@
 //!
 //! **Hierarchy** (built once per layout, keyed on [`FreeSpace::generation`]): nodes are grouped into
 //! aggregates by greedy aggregation (a root with all its still-free neighbours; left-over nodes
-//! join the neighbouring aggregate they are most strongly tied to). Prolongation is piecewise
-//! constant, so the Galerkin coarse operator `Pᵀ L P` is again a graph Laplacian: that of the
-//! quotient graph, whose edge weights count the fine edges between two aggregates. Nothing but the
-//! aggregate map and the (much smaller) coarse graphs is stored; the finest operator is the free
-//! space itself with its unit weights. Coarsening stops at a few hundred nodes, which are solved
-//! exactly by the grounded sparse Cholesky of the `direct` solver (one grounded node per
-//! component, so the singular coarse system is handled as on the fine level).
+//! join the neighbouring aggregate they are most strongly tied to). On a lattice of 4 or more
+//! dimensions the first coarsening instead cuts the lattice into boxes two cells wide along the
+//! longest axes (2⁴ cells in 6-D), split into connected pieces ([`Multigrid::box_aggregation`]):
+//! a 6-D star leaves 11 of a leaf's 12 ties cut where a box keeps 4 of each neuron's 12 inside, so
+//! the benchmark needs 14 iterations instead of 19, and the coarse graph is again a lattice (10
+//! entries a row instead of 35). Prolongation is piecewise constant, so the Galerkin coarse
+//! operator `Pᵀ L P` is again a graph Laplacian: that of the quotient graph, whose edge weights
+//! count the fine edges between two aggregates. Nothing but the aggregate maps and the (much
+//! smaller) coarse graphs is stored; the finest operator is the free space itself with its unit
+//! weights. Coarsening stops at a few hundred nodes, which are solved exactly by the grounded
+//! sparse Cholesky of the `direct` solver (one grounded node per component, so the singular
+//! coarse system is handled as on the fine level).
 //!
 //! **Cycle**: forward Gauss–Seidel before, backward Gauss–Seidel after the coarse correction, so the
 //! V-cycle is a symmetric positive (semi)definite preconditioner and conjugate gradients stay valid.
 //! The coarse correction is scaled by [`Multigrid::over_correction`] (> 1 compensates the energy
-//! that piecewise-constant prolongation loses, the usual remedy for unsmoothed aggregation).
+//! that piecewise-constant prolongation loses, the usual remedy for unsmoothed aggregation). The
+//! forward sweep starts from zero, so it reads only the lower neighbours, and the residual it
+//! leaves (`U x`) is restricted as it is computed (on the stencil) or accumulated from the lower
+//! triangle in the same pass (CSR levels); the backward sweep returns `r · z` for CG.
 //!
 //! **Finest level on a lattice** (the usual case): the free space is smoothed as a matrix-free
 //! stencil (see `stencil.rs`: neighbour bit masks over the lattice's index offsets, vectors in
 //! neuron order with zero margins), the same operator and Gauss–Seidel order as the CSR graph with
-//! a fraction of its memory traffic; on the 6-D benchmark (10⁶ neurons) it cuts a warm tick from
-//! ~1.8 s to ~1.1 s CPU at the same 20 iterations. Optional red-black ordering and two threads
+//! a fraction of its memory traffic, with AVX2 kernels (four neurons a vector, detected at run
+//! time) where the CPU has them. Optional red-black ordering and two threads
 //! ([`Multigrid::red_black`], [`Multigrid::threads`]).
+//!
+//! **6-D benchmark** (10⁶ neurons, 0.8 M active; `bench solve --cells 10,10,10,10,10,10
+//! --obstacles 0.2 --seed 1 --ticks 5`, 2 shared vCPUs, 2026-12-15): warm tick 0.99–1.56 s before
+//! these changes, 0.30–0.42 s after, side by side (box aggregates: 20 → 15 iterations and a level-1
+//! graph a third as large; AVX2 kernels: stencil product 8.4 → 2.3 ms, sweep 7.5 → 3.4 ms; fused
+//! passes; over-correction 1.7: 14 iterations; the README has the table). A fine-level iteration
+//! costs (kernel probe, fastest of 10) ~12.6 ms in the V-cycle (backward sweep 3.4, forward sweep
+//! from zero with the restriction ~3.8, coarse levels 2.0) and ~5.5 ms in CG (product 2.3, vector
+//! updates 3.2). Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18
+//! iterations instead of 20 with star aggregates and cost more per iteration; boxes of 2³ or 2⁵
+//! cells (13 or 15 iterations, no cheaper); two sweeps (9 iterations, about the same time); two
+//! threads (slower: a spawn per kernel call); the warm start barely helps (its relative residual is
+//! 0.63: the moved source changes half the right-hand side).
 //!
 //! **Warm start**: the σ passed in (the previous tick's field) is the initial guess; CG then only
 //! has to remove the change the moved source made. Iterations and the true final residual are
@@ -141,7 +162,7 @@ fn coarsen<A: Laplacian>(a: &A, agg: &[u32], nc: usize) -> WeightedGraph {
                 }
             });
         }
-        // sorted columns: the upper part of a row is then a suffix (`upper_dot`)
+        // sorted columns: the lower part of a row is then a prefix (`gs_forward_from_zero_residual`)
         let mut row: Vec<(u32, f32)> = g.cols[row_start..]
             .iter()
             .copied()
@@ -203,6 +224,8 @@ struct Hierarchy {
     /// The fine level as a matrix-free stencil, when the free space is one (a lattice) and
     /// [`Multigrid::matrix_free`] is set.
     stencil: Option<Stencil>,
+    /// `fine_agg` by neuron, for the stencil's kernels (empty without a stencil).
+    stencil_agg: Vec<u32>,
 }
 
 #[derive(Clone, Copy)]
@@ -213,15 +236,6 @@ struct Cycle {
     red_black: bool,
     /// Threads for the finest level's kernels.
     threads: usize,
-}
-
-/// `r = U x`, the strictly upper (j > i) part of the off-diagonal weights: the residual
-/// `b − A x` after one forward Gauss–Seidel sweep from zero, at half the cost of a matvec.
-#[inline]
-fn upper_apply<A: Laplacian>(a: &A, x: &[f64], r: &mut [f64]) {
-    for (i, ri) in r.iter_mut().enumerate() {
-        *ri = a.upper_dot(i, x);
-    }
 }
 
 /// One V-cycle on `a` for `b` into `x` (x is overwritten), `r` scratch.
@@ -236,13 +250,13 @@ fn vcycle<A: Laplacian>(
     bottom: &mut GroundedCholesky,
     cyc: Cycle,
 ) {
-    x.fill(0.0);
-    for _ in 0..cyc.sweeps {
-        gs_forward(a, b, x);
-    }
     if cyc.sweeps == 1 {
-        upper_apply(a, x, r);
+        a.gs_forward_from_zero_residual(b, x, r);
     } else {
+        x.fill(0.0);
+        for _ in 0..cyc.sweeps {
+            gs_forward(a, b, x);
+        }
         residual(a, b, x, r);
     }
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
@@ -271,11 +285,11 @@ fn vcycle<A: Laplacian>(
 }
 
 /// The V-cycle of [`vcycle`] with the finest level smoothed on the stencil (`b`, `x`, `r` in the
-/// stencil layout); the coarse levels are the same.
+/// stencil layout, `agg` the aggregates by neuron); the coarse levels are the same. Returns `b · x` (the conjugate-gradient step's
+/// `r · z`, computed in the last sweep where both are streamed anyway).
 #[allow(clippy::too_many_arguments)]
 fn vcycle_stencil(
     st: &Stencil,
-    space: &FreeSpace,
     agg: &[u32],
     b: &[f64],
     x: &mut [f64],
@@ -283,26 +297,9 @@ fn vcycle_stencil(
     coarse: &mut [CoarseLevel],
     bottom: &mut GroundedCholesky,
     cyc: Cycle,
-) {
+) -> f64 {
     let red_black = cyc.red_black && st.has_colours();
-    if !red_black {
-        // the red-black sweep writes every active neuron from zero instead
-        x.fill(0.0);
-    }
-    for sweep in 0..cyc.sweeps {
-        if red_black {
-            st.red_black_forward(cyc.threads, b, x, sweep == 0);
-        } else {
-            st.gs_forward(b, x);
-        }
-    }
-    if red_black {
-        st.residual_after_red_black(cyc.threads, b, x, r);
-    } else if cyc.sweeps == 1 {
-        st.upper_apply(x, r);
-    } else {
-        st.residual(cyc.threads, b, x, r);
-    }
+    // both first sweeps write every active neuron from zero (no fill needed)
     let (next, rest) = coarse.split_first_mut().expect("a coarse level");
     let CoarseLevel {
         a: ca,
@@ -311,19 +308,41 @@ fn vcycle_stencil(
         x: cx,
         r: cr,
     } = next;
-    st.restrict(space, agg, r, cb);
+    for sweep in 0..cyc.sweeps {
+        if red_black {
+            st.red_black_forward(cyc.threads, b, x, sweep == 0);
+        } else if sweep == 0 && cyc.sweeps == 1 {
+            st.gs_forward_from_zero_restrict(b, x, agg, cb);
+        } else if sweep == 0 {
+            st.gs_forward_from_zero(b, x);
+        } else {
+            st.gs_forward(b, x);
+        }
+    }
+    if red_black {
+        st.residual_after_red_black(cyc.threads, b, x, r);
+        st.restrict(agg, r, cb);
+    } else if cyc.sweeps > 1 {
+        st.residual(cyc.threads, b, x, r);
+        st.restrict(agg, r, cb);
+    } // else restricted in the sweep
     if rest.is_empty() {
         bottom.solve(cb, cx);
     } else {
         vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
     }
-    st.prolong_add(space, agg, cyc.alpha, cx, x);
-    for _ in 0..cyc.sweeps {
-        if red_black {
+    st.prolong_add(agg, cyc.alpha, cx, x);
+    if red_black {
+        for _ in 0..cyc.sweeps {
             st.red_black_backward(cyc.threads, b, x);
-        } else {
-            st.gs_backward(b, x);
         }
+        par::dot(cyc.threads, b, x)
+    } else {
+        let mut bx = 0.0;
+        for _ in 0..cyc.sweeps {
+            bx = st.gs_backward(b, x);
+        }
+        bx
     }
 }
 
@@ -334,6 +353,7 @@ impl Hierarchy {
         theta: f64,
         matrix_free: bool,
         red_black: bool,
+        box_aggregation: bool,
     ) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
@@ -342,9 +362,20 @@ impl Hierarchy {
                 coarse: Vec::new(),
                 bottom: GroundedCholesky::new(space)?,
                 stencil: None,
+                stencil_agg: Vec::new(),
             });
         }
-        let (fine_agg, nc) = aggregate(space, theta);
+        let stencil = if matrix_free {
+            Stencil::detect(space, red_black)
+        } else {
+            None
+        };
+        let boxes = if box_aggregation {
+            stencil.as_ref().and_then(|s| s.box_aggregates(space))
+        } else {
+            None
+        };
+        let (fine_agg, nc) = boxes.unwrap_or_else(|| aggregate(space, theta));
         let mut coarse = vec![CoarseLevel {
             a: coarsen(space, &fine_agg, nc),
             agg: Vec::new(),
@@ -376,16 +407,16 @@ impl Hierarchy {
             });
         }
         let bottom = GroundedCholesky::new(&coarse.last().expect("one level").a)?;
+        let stencil_agg = stencil
+            .as_ref()
+            .map_or(Vec::new(), |st| st.aggregates_by_neuron(space, &fine_agg));
         Ok(Hierarchy {
             generation: space.generation(),
             fine_agg,
             coarse,
             bottom,
-            stencil: if matrix_free {
-                Stencil::detect(space, red_black)
-            } else {
-                None
-            },
+            stencil_agg,
+            stencil,
         })
     }
 
@@ -426,6 +457,7 @@ impl Hierarchy {
                 .sum::<usize>()
             + self.bottom.heap_bytes()
             + self.stencil.as_ref().map_or(0, |s| s.heap_bytes())
+            + 4 * self.stencil_agg.capacity()
     }
 }
 
@@ -435,7 +467,10 @@ pub struct Multigrid {
     hierarchy: Option<Hierarchy>,
     /// Gauss–Seidel sweeps before and after each coarse correction.
     pub sweeps: usize,
-    /// Scale of the coarse-grid correction (in `[1, 2)`).
+    /// Scale of the coarse-grid correction (in `[1, 2)`). 1.7 by default: warm ticks from
+    /// 1.5 to 1.7 took 15 → 14 PCG iterations on the 6-D benchmark, 24 → 21 on 64³, 23 → 22 on
+    /// 256² (1.8 gains one more on 64³ and 256², none in 6-D; kept below it, as too large a scale
+    /// on the inexact coarse solves could make the preconditioner indefinite).
     pub over_correction: f64,
     /// Coarsening stops at or below this many nodes (the coarsest level is factored).
     pub coarsest: usize,
@@ -458,15 +493,21 @@ pub struct Multigrid {
     pub matrix_free: bool,
     /// On a matrix-free finest level, smooth with red-black Gauss–Seidel (independent updates
     /// within a colour, so no loop-carried chain and splittable over threads) instead of
-    /// lexicographic. Off by default: on the 6-D benchmark one red-black sweep needs 22
-    /// iterations against 20 and costs about the same per sweep, so it only pays with
-    /// [`threads`](Self::threads) > 1 on idle cores (two red-black sweeps with over-correction 1.8:
-    /// 15 iterations, the same CPU time as the default).
+    /// lexicographic. Off by default: on the 6-D benchmark it needs 16 iterations against 14, and
+    /// its half-sweeps (scalar, through the colour lists) cost more than the vectorized
+    /// lexicographic sweep.
     pub red_black: bool,
     /// Threads for the red-black half-sweeps, the stencil's matrix-vector products and the
     /// conjugate-gradient vector operations on a matrix-free finest level. 1 by default: on the
-    /// shared 2-core benchmark machine (load ~5) a second thread did not lower the wall time.
+    /// shared 2-core benchmark machine two threads made the 6-D warm tick slower (0.32–0.43 s
+    /// against 0.28–0.32 s; a thread is spawned per kernel call, which lasts milliseconds).
     pub threads: usize,
+    /// On a matrix-free lattice of 4 or more dimensions, make the first coarse level of box
+    /// aggregates (see `Stencil::box_aggregates`) instead of greedy ones. On the 6-D benchmark:
+    /// 14 iterations instead of 19 (over-correction 1.7), and a level-1 graph of 0.64 M instead
+    /// of 1.95 M entries.
+    /// Read when the hierarchy of a layout is built.
+    pub box_aggregation: bool,
 }
 
 impl Default for Multigrid {
@@ -474,7 +515,7 @@ impl Default for Multigrid {
         Multigrid {
             hierarchy: None,
             sweeps: 1,
-            over_correction: 1.5,
+            over_correction: 1.7,
             coarsest: DEFAULT_COARSEST,
             strength: 0.5,
             r: Vec::new(),
@@ -488,6 +529,7 @@ impl Default for Multigrid {
             matrix_free: true,
             red_black: false,
             threads: 1,
+            box_aggregation: true,
         }
     }
 }
@@ -507,6 +549,7 @@ impl Multigrid {
                 self.strength,
                 self.matrix_free,
                 self.red_black,
+                self.box_aggregation,
             )?);
             self.setups += 1;
         }
@@ -582,7 +625,8 @@ struct Work<'a> {
 }
 
 /// Preconditioned conjugate gradients on `fine` from the warm start `sigma`, `precondition(r, z,
-/// scratch)` applying the V-cycle. Returns (iterations, true relative residual) or the failure.
+/// scratch)` applying the V-cycle and returning `r · z`. Returns (iterations, true relative
+/// residual) or the failure.
 fn pcg<F: FineLevel>(
     fine: &F,
     rhs: &[f64],
@@ -590,7 +634,7 @@ fn pcg<F: FineLevel>(
     bnorm: f64,
     opts: &RelaxOptions,
     w: Work<'_>,
-    mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]),
+    mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]) -> f64,
 ) -> Result<SolveStats, ModelError> {
     let Work { r, z, p, q } = w;
     let threads = fine.threads();
@@ -614,9 +658,8 @@ fn pcg<F: FineLevel>(
                 residual: res,
             });
         }
-        precondition(r, z, q);
+        let mut rz = precondition(r, z, q);
         p.copy_from_slice(z);
-        let mut rz = par::dot(threads, r, z);
         loop {
             // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
             if it >= opts.max_iterations
@@ -649,8 +692,7 @@ fn pcg<F: FineLevel>(
                 }
                 continue 'restart;
             }
-            precondition(r, z, q);
-            let rz_new = par::dot(threads, r, z);
+            let rz_new = precondition(r, z, q);
             let beta = rz_new / rz;
             rz = rz_new;
             par::xpby(threads, z, beta, p);
@@ -706,7 +748,8 @@ impl Relaxation for Multigrid {
         };
         let Some(st) = stencil else {
             return pcg(space, rhs, sigma, bnorm, opts, w, |r, z, t| {
-                h.precondition(space, r, z, t, cyc)
+                h.precondition(space, r, z, t, cyc);
+                r.iter().zip(z.iter()).map(|(a, b)| a * b).sum()
             });
         };
         // the stencil layout: the right-hand side and the field are carried over and back
@@ -715,7 +758,7 @@ impl Relaxation for Multigrid {
         }
         st.scatter(space, rhs, &mut self.full_rhs);
         st.scatter(space, sigma, &mut self.full_sigma);
-        let (agg, coarse, bottom) = (&h.fine_agg, &mut h.coarse, &mut h.bottom);
+        let (agg, coarse, bottom) = (&h.stencil_agg, &mut h.coarse, &mut h.bottom);
         let out = pcg(
             &OnStencil(st, space, cyc.threads),
             &self.full_rhs,
@@ -723,7 +766,7 @@ impl Relaxation for Multigrid {
             bnorm,
             opts,
             w,
-            |r, z, t| vcycle_stencil(st, space, agg, r, z, t, coarse, bottom, cyc),
+            |r, z, t| vcycle_stencil(st, agg, r, z, t, coarse, bottom, cyc),
         );
         st.gather(space, &self.full_sigma, sigma);
         out
@@ -772,99 +815,106 @@ mod tests {
     #[test]
     #[ignore = "timing probe: cargo test --release -- --ignored --nocapture"]
     fn kernel_timing_6d() {
+        // the fastest of the runs: the machine is shared, and interference only adds
+        fn min_of(runs: usize, mut f: impl FnMut()) -> std::time::Duration {
+            (0..runs)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed()
+                })
+                .min()
+                .expect("runs > 0")
+        }
         let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
         let f = &p.space;
         let n = f.len();
         let x: Vec<f64> = (0..n).map(|i| (i % 7) as f64).collect();
         let mut y = vec![0.0; n];
         let b = y.clone();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             apply(f, &x, &mut y);
-        }
-        eprintln!("apply {:?}", t.elapsed() / 10);
+        });
+        eprintln!("apply {t:?}");
         let mut z = x.clone();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             gs_forward(f, &b, &mut z);
-        }
-        eprintln!("gs {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
-            upper_apply(f, &x, &mut y);
-        }
-        eprintln!("upper {:?}", t.elapsed() / 10);
+        });
+        eprintln!("gs {t:?}");
+        let t = min_of(10, || {
+            f.gs_forward_from_zero_residual(&b, &mut z, &mut y);
+        });
+        eprintln!("gs from zero + residual {t:?}");
         let mut m = Multigrid::default();
         m.prepare_layout(f).unwrap();
         let h = m.hierarchy.as_mut().unwrap();
         let mut t2 = vec![0.0; n];
         let c = Cycle {
             sweeps: 1,
-            alpha: 1.5,
+            alpha: 1.7,
             red_black: false,
             threads: 1,
         };
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             h.precondition(f, &x, &mut z, &mut t2, c);
-        }
-        eprintln!("vcycle {:?}", t.elapsed() / 10);
+        });
+        eprintln!("vcycle {t:?}");
         let st = Stencil::detect(f, true).unwrap();
         let nf = st.vec_len();
         let mut xf = vec![0.0; nf];
         st.scatter(f, &x, &mut xf);
         let mut yf = vec![0.0; nf];
         let bf = vec![0.0; nf];
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             st.apply(1, &xf, &mut yf);
-        }
-        eprintln!("stencil apply {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("stencil apply {t:?}");
+        let t = min_of(10, || {
             st.gs_forward(&bf, &mut xf);
-        }
-        eprintln!("stencil gs {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("stencil gs {t:?}");
+        let t = min_of(10, || st.gs_forward_from_zero(&bf, &mut xf));
+        eprintln!("stencil gs from zero {t:?}");
+        let t = min_of(10, || {
+            std::hint::black_box(st.gs_backward(&bf, &mut xf));
+        });
+        eprintln!("stencil gs backward {t:?}");
+        let t = min_of(10, || {
             st.red_black_forward(1, &bf, &mut xf, false);
-        }
-        eprintln!("stencil red-black {:?}", t.elapsed() / 10);
+        });
+        eprintln!("stencil red-black {t:?}");
         let mut v1 = vec![1.0; nf];
         let mut v2 = vec![2.0; nf];
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             std::hint::black_box(par::dot(1, &v1, &v2));
-        }
-        eprintln!("dot {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("dot {t:?}");
+        let t = min_of(10, || {
             par::cg_update(1, 1e-3, &xf, &yf, &mut v1, &mut v2);
-        }
-        eprintln!("cg_update {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("cg_update {t:?}");
+        let t = min_of(10, || {
             par::xpby(1, &xf, 0.5, &mut v1);
-        }
-        eprintln!("xpby {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
-            st.upper_apply(&xf, &mut yf);
-        }
-        eprintln!("stencil upper {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
-            st.restrict(f, &h.fine_agg, &xf, &mut h.coarse[0].b);
-        }
-        eprintln!("stencil restrict {:?}", t.elapsed() / 10);
+        });
+        eprintln!("xpby {t:?}");
+        let t = min_of(10, || {
+            st.upper_restrict(&h.stencil_agg, &xf, &mut h.coarse[0].b);
+        });
+        eprintln!("stencil upper + restrict {t:?}");
+        let t = min_of(10, || {
+            st.gs_forward_from_zero_restrict(&bf, &mut xf, &h.stencil_agg, &mut h.coarse[0].b);
+        });
+        eprintln!("stencil gs from zero + upper + restrict {t:?}");
+        let t = min_of(10, || {
+            st.prolong_add(&h.stencil_agg, 1.7, &h.coarse[0].x, &mut yf);
+        });
+        eprintln!("stencil prolong {t:?}");
         let mut zf = vec![0.0; nf];
         let mut tf = vec![0.0; nf];
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             vcycle_stencil(
                 &st,
-                f,
-                &h.fine_agg,
+                &h.stencil_agg,
                 &xf,
                 &mut zf,
                 &mut tf,
@@ -872,11 +922,10 @@ mod tests {
                 &mut h.bottom,
                 c,
             );
-        }
-        eprintln!("stencil vcycle {:?}", t.elapsed() / 10);
+        });
+        eprintln!("stencil vcycle {t:?}");
         let (l1, rest) = h.coarse.split_first_mut().unwrap();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             vcycle(
                 &l1.a,
                 &l1.agg,
@@ -887,21 +936,18 @@ mod tests {
                 &mut h.bottom,
                 c,
             );
-        }
-        eprintln!("coarse vcycle {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        });
+        eprintln!("coarse vcycle {t:?}");
+        let t = min_of(10, || {
             gs_forward(&l1.a, &l1.b, &mut l1.x);
-        }
-        eprintln!("level-1 gs {:?}", t.elapsed() / 10);
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
-            upper_apply(&l1.a, &l1.x, &mut l1.r);
-        }
-        eprintln!("level-1 upper {:?}", t.elapsed() / 10);
+        });
+        eprintln!("level-1 gs {t:?}");
+        let t = min_of(10, || {
+            l1.a.gs_forward_from_zero_residual(&l1.b, &mut l1.x, &mut l1.r);
+        });
+        eprintln!("level-1 gs from zero + residual {t:?}");
         let (l2, rest2) = rest.split_first_mut().unwrap();
-        let t = std::time::Instant::now();
-        for _ in 0..10 {
+        let t = min_of(10, || {
             vcycle(
                 &l2.a,
                 &l2.agg,
@@ -912,8 +958,8 @@ mod tests {
                 &mut h.bottom,
                 c,
             );
-        }
-        eprintln!("level-2 vcycle {:?}", t.elapsed() / 10);
+        });
+        eprintln!("level-2 vcycle {t:?}");
     }
 
     #[test]
@@ -922,7 +968,11 @@ mod tests {
     fn tuning_probe_6d() {
         use crate::model::coding::CoarseCoder;
         use crate::model::field::ExternalFlow;
-        let p = crate::bench::Problem::random(&[10; 6], 0.2, 1).unwrap();
+        // MG_CELLS="64,64,64" probes another lattice
+        let cells: Vec<usize> = std::env::var("MG_CELLS").map_or(vec![10; 6], |v| {
+            v.split(',').map(|c| c.parse().unwrap()).collect()
+        });
+        let p = crate::bench::Problem::random(&cells, 0.2, 1).unwrap();
         let coder = CoarseCoder::default();
         let mut flows = [ExternalFlow::default(), ExternalFlow::default()];
         p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
@@ -945,10 +995,10 @@ mod tests {
                 })
                 .collect(),
             Err(_) => vec![
-                (0, 1, 1.5, 0.5, 1),
-                (1, 1, 1.5, 0.5, 1),
-                (2, 1, 1.5, 0.5, 1),
-                (2, 1, 1.5, 0.5, 2),
+                (0, 1, 1.7, 0.5, 1),
+                (1, 1, 1.7, 0.5, 1),
+                (2, 1, 1.7, 0.5, 1),
+                (2, 1, 1.7, 0.5, 2),
             ],
         };
         for (fine, sweeps, alpha, strength, threads) in configs {
@@ -959,6 +1009,7 @@ mod tests {
             m.over_correction = alpha;
             m.strength = strength;
             m.threads = threads;
+            m.box_aggregation = std::env::var("MG_BOXES").map_or(true, |v| v != "0");
             let mut x = vec![0.0; p.space.len()];
             m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
             let warm_res = crate::model::relax::relative_residual(&p.space, &flows[1].rhs, &x);
