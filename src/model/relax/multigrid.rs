@@ -34,12 +34,12 @@
 //!
 //! **6-D benchmark** (10⁶ neurons, 0.8 M active; `bench solve --cells 10,10,10,10,10,10
 //! --obstacles 0.2 --seed 1 --ticks 5`, 2 shared vCPUs, 2026-12-15): warm tick 0.99–1.56 s before
-//! these changes, 0.30–0.42 s after, side by side (box aggregates: 20 → 15 iterations and a level-1
+//! these changes, 0.29–0.47 s after, side by side (box aggregates: 20 → 15 iterations and a level-1
 //! graph a third as large; AVX2 kernels: stencil product 8.4 → 2.3 ms, sweep 7.5 → 3.4 ms; fused
 //! passes; over-correction 1.7: 14 iterations; the README has the table). A fine-level iteration
 //! costs (kernel probe, fastest of 10) ~12.6 ms in the V-cycle (backward sweep 3.4, forward sweep
-//! from zero with the restriction ~3.8, coarse levels 2.0) and ~5.5 ms in CG (product 2.3, vector
-//! updates 3.2). Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18
+//! from zero with the restriction ~3.8, coarse levels 2.0) and ~5 ms in CG (product 2.3, vector
+//! updates 2.7). Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18
 //! iterations instead of 20 with star aggregates and cost more per iteration; boxes of 2³ or 2⁵
 //! cells (13 or 15 iterations, no cheaper); two sweeps (9 iterations, about the same time); two
 //! threads (slower: a spawn per kernel call); the warm start barely helps (its relative residual is
