@@ -523,6 +523,69 @@ mod through_the_service {
         server.shutdown().await.unwrap();
     }
 
+    /// While a plant process holds the session's layers (the bridge drives them on its own
+    /// thread), the session still answers StreamControl ticks, the same as the library's.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_session_attached_to_a_plant_still_answers_stream_control() {
+        let name = unique("grpc-both");
+        let _proc = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+        let (server, mut c) = server().await;
+        let info = c
+            .create_session(create(20, false))
+            .await
+            .unwrap()
+            .into_inner();
+        let mut drive = c
+            .drive(drive_req(&info.session_id, &name))
+            .await
+            .unwrap()
+            .into_inner();
+        // the link is up once the first step arrives
+        let first = drive.message().await.unwrap().expect("a first step");
+        assert!(first.shm_published_ns > 0);
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let mut replies = c
+            .clone()
+            .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await
+            .unwrap()
+            .into_inner();
+        let state = [0.5, 0.8];
+        tx.send(proto::ControlRequest {
+            session_id: info.session_id.clone(),
+            seq: 7,
+            state: state.to_vec(),
+            target: TARGET.to_vec(),
+            time: None,
+        })
+        .await
+        .unwrap();
+        // a guard against a hang, not a synchronisation: the reply comes within a few ticks
+        let reply = tokio::time::timeout(Duration::from_secs(30), replies.message())
+            .await
+            .expect("StreamControl answered while the plant is attached")
+            .unwrap()
+            .expect("a reply");
+        assert_eq!(reply.seq, 7);
+        // the library's controller gives the same control for that state
+        let lib = controller().tick(&state, Some(&TARGET)).unwrap();
+        for (a, b) in reply.control.iter().zip(&lib.control) {
+            assert!(
+                (a - b).abs() < 1e-9,
+                "service {:?} vs library {:?}",
+                reply.control,
+                lib.control
+            );
+        }
+        drop(tx);
+        let mut reached = false;
+        while let Some(step) = drive.message().await.unwrap() {
+            reached = step.reply.unwrap().reached;
+        }
+        assert!(reached, "the plant process reached the target meanwhile");
+        server.shutdown().await.unwrap();
+    }
+
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_killed_plant_ends_the_stream_with_unavailable_and_a_restarted_one_can_attach() {
         let name = unique("grpc-kill");

@@ -9,6 +9,7 @@
 //! (dead, silent, stopped) ends the link, so no further command is sent, and the stream ends with
 //! UNAVAILABLE; attaching again works once a plant of that name publishes again.
 
+use super::actors::discretizing::LayerLease;
 use super::grpc::reply_to_proto;
 use super::proto;
 use super::session::Session;
@@ -28,6 +29,9 @@ use tracing::Instrument;
 struct SessionHandler {
     session: Arc<Session>,
     rt: tokio::runtime::Handle,
+    /// The session's layer runtime, driven from this (the bridge's) thread; None: another
+    /// bridge holds it, so ticks hop to the layer thread.
+    lease: Option<LayerLease>,
     plant: String,
     target: Vec<f64>,
     watch: Watch,
@@ -96,12 +100,14 @@ impl SessionHandler {
             plant_seq = s.seq,
             round_trip_ns = s.round_trip_ns
         );
-        let reply = spin_then_block(
-            &self.rt,
-            self.session
-                .tick(self.step, q.clone(), self.target.clone())
-                .instrument(span),
-        )?;
+        let tick = self
+            .session
+            .tick(self.step, q.clone(), self.target.clone())
+            .instrument(span);
+        let reply = match &self.lease {
+            Some(lease) => lease.block_on(tick),
+            None => spin_then_block(&self.rt, tick),
+        }?;
         self.session.touch();
         let out = Reply {
             control: if reply.reached {
@@ -228,9 +234,11 @@ pub(crate) async fn drive_shm(
     let (steps_tx, mut steps_rx) = mpsc::channel(1024);
     let error = Arc::new(Mutex::new(None));
     let skipped = Arc::new(AtomicU64::new(0));
+    let lease = session.lend_layers().await;
     let handler = SessionHandler {
         session: session.clone(),
         rt: tokio::runtime::Handle::current(),
+        lease,
         plant: plant.clone(),
         target,
         watch: Watch {

@@ -8,7 +8,9 @@
 
 use super::actors::adaptation::{AdaptationHandle, AdaptationInit, Observed};
 use super::actors::control::{ControlHandle, ControlInit};
-use super::actors::discretizing::{DiscretizingHandle, DiscretizingInit, DiscretizingMsg};
+use super::actors::discretizing::{
+    DiscretizingHandle, DiscretizingInit, DiscretizingMsg, LayerLease,
+};
 use super::actors::interneuron::{InterneuronHandle, InterneuronSettings};
 use super::actors::TickReply;
 use super::config::ServiceConfig;
@@ -271,6 +273,12 @@ impl Session {
     /// True when the session adapts its commands online.
     pub fn adapts(&self) -> bool {
         self.adapter.is_some()
+    }
+
+    /// Borrows the session's layer runtime for a bridge thread that will drive the layer actors
+    /// itself ([`LayerLease`]); None when another bridge holds it.
+    pub async fn lend_layers(&self) -> Option<LayerLease> {
+        self.pipeline.lend().await
     }
 
     /// One tick through the three layers. Ends with [`ServiceError::SessionClosed`] when the

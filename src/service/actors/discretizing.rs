@@ -17,6 +17,7 @@ use crate::model::obstacles::Obstacles;
 use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
 use crate::model::ModelError;
 use crate::service::status::ServiceError;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::{mpsc, oneshot};
@@ -52,6 +53,39 @@ pub enum DiscretizingMsg {
 #[derive(Debug, Clone)]
 pub struct DiscretizingHandle {
     tx: mpsc::Sender<DiscretizingMsg>,
+    lend: mpsc::Sender<oneshot::Sender<LayerLease>>,
+    lent: Arc<AtomicBool>,
+}
+
+/// The session's layer runtime, lent to another thread (a shared-memory bridge) which then drives
+/// the three layer actors itself: a tick is answered without any cross-thread wake-up. While the
+/// lease is out the layer thread sleeps, so the session's layers only run when the borrower
+/// drives them (`block_on`); dropping the lease gives the runtime back.
+pub struct LayerLease {
+    rt: Arc<tokio::runtime::Runtime>,
+    lent: Arc<AtomicBool>,
+    // dropped after `lent` is cleared: wakes the layer thread
+    _back: std::sync::mpsc::Sender<()>,
+}
+
+impl std::fmt::Debug for LayerLease {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LayerLease").finish_non_exhaustive()
+    }
+}
+
+impl LayerLease {
+    /// Runs `fut` to completion on this thread, driving the session's layer actors meanwhile.
+    /// Must not be called from inside an async runtime.
+    pub fn block_on<F: std::future::Future>(&self, fut: F) -> F::Output {
+        self.rt.block_on(fut)
+    }
+}
+
+impl Drop for LayerLease {
+    fn drop(&mut self) {
+        self.lent.store(false, Ordering::Release);
+    }
 }
 
 /// What the discretizing actor starts with.
@@ -116,13 +150,36 @@ impl DiscretizingHandle {
             coded_target: None,
             next,
         };
+        let rt = Arc::new(rt);
+        let (lend, lend_rx) = mpsc::channel(1);
+        let run = rt.spawn(actor.run(rx));
+        let layer_rt = rt.clone();
+        let lent = Arc::new(AtomicBool::new(false));
+        let layer_lent = lent.clone();
         std::thread::Builder::new()
             .name(name)
             .stack_size(1 << 20)
             // the runtime (with the other two layers' tasks) ends when this actor does
-            .spawn(move || rt.block_on(actor.run(rx)))
+            .spawn(move || layer_thread(layer_rt, layer_lent, run, lend_rx))
             .map_err(|e| ServiceError::Internal(format!("cannot start a layer thread: {e}")))?;
-        Ok(DiscretizingHandle { tx })
+        Ok(DiscretizingHandle { tx, lend, lent })
+    }
+
+    /// Borrows the session's layer runtime (see [`LayerLease`]); None when it is lent already
+    /// (another bridge drives this session) or the layers have stopped.
+    pub async fn lend(&self) -> Option<LayerLease> {
+        if self.lent.swap(true, Ordering::AcqRel) {
+            return None;
+        }
+        let (ask, answer) = oneshot::channel();
+        let lease = match self.lend.try_send(ask) {
+            Ok(()) => answer.await.ok(),
+            Err(_) => None,
+        };
+        if lease.is_none() {
+            self.lent.store(false, Ordering::Release);
+        }
+        lease
     }
 
     /// Sends a message (waits while the layer's queue is full). Fails when the actor is gone.
@@ -131,6 +188,41 @@ impl DiscretizingHandle {
             .send(msg)
             .await
             .map_err(|_| ServiceError::Internal("the discretizing layer has stopped".into()))
+    }
+}
+
+/// The layer thread: drives the layer runtime until the discretizing actor ends, stepping aside
+/// while the runtime is lent.
+fn layer_thread(
+    rt: Arc<tokio::runtime::Runtime>,
+    lent: Arc<AtomicBool>,
+    mut run: tokio::task::JoinHandle<()>,
+    mut lend_rx: mpsc::Receiver<oneshot::Sender<LayerLease>>,
+) {
+    loop {
+        let ask = rt.block_on(async {
+            tokio::select! {
+                biased;
+                _ = &mut run => None,
+                ask = lend_rx.recv() => ask,
+            }
+        });
+        let Some(ask) = ask else { break };
+        let (back, returned) = std::sync::mpsc::channel();
+        let lease = LayerLease {
+            rt: rt.clone(),
+            lent: lent.clone(),
+            _back: back,
+        };
+        // a requester that went away drops the lease, which clears the flag; otherwise wait
+        // until the borrower drops it (its sender with it)
+        if ask.send(lease).is_ok() {
+            let _ = returned.recv();
+        }
+    }
+    // every handle is gone: let the actor finish what it holds
+    if !run.is_finished() {
+        let _ = rt.block_on(run);
     }
 }
 
