@@ -28,7 +28,7 @@
 //!   the bridge.
 //! - [`weights`]: learned weights on disk (safetensors, atomic saves, checked loads) and a
 //!   directory of named weights shared between sessions.
-//! - [`bench`]: solver benchmarks and the export of the free-space system (MatrixMarket).
+//! - [`bench`](mod@bench): solver benchmarks and the export of the free-space system (MatrixMarket).
 //! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`): the
 //!   discretizing, interneuron and control actors per session (and an adaptation learner), the
 //!   bridge layer attaching a session to a shared-memory plant, the `Learn` RPC.

@@ -4,7 +4,7 @@
 //! The hot path stays off gRPC: each state the plant publishes is answered on the bridge's own
 //! thread (iceoryx2 ports are not `Send`), which sends it through the session's three layer
 //! actors and publishes the control vector back over shared memory. The gRPC stream only
-//! watches: the handler hands its steps over in small batches (see [`Watch`]) with `try_send`, so
+//! watches: the handler hands its steps over in small batches (see `Watch`) with `try_send`, so
 //! a slow client skips steps instead of slowing the plant (the last step always goes out). A fault of the plant
 //! (dead, silent, stopped) ends the link, so no further command is sent, and the stream ends with
 //! UNAVAILABLE; attaching again works once a plant of that name publishes again.

@@ -10,7 +10,7 @@
 //! - [`bridge`]: [`bridge::PlantLink`], the controller side: threads that own the iceoryx2
 //!   ports and talk to async code through bounded channels, fault detection, and a mode where a
 //!   handler answers each state on the bridge's thread (no async hop in the loop).
-//! - [`bench`]: `neuropilot bench shm`.
+//! - [`bench`](mod@bench): `neuropilot bench shm`.
 //!
 //! Nothing here is imported by [`crate::model`]: the numerics stay free of shared memory.
 

@@ -12,8 +12,10 @@
 //! the relaxation is CPU-heavy, so it must stay off the service's async workers, and a hand-off
 //! between two actors on one thread is a task switch, not the wake-up of a parked OS thread (tens
 //! of microseconds on a VM; it set the shared-memory loop's rate when the interneuron and control
-//! actors lived on the worker pool). A tick costs one cross-thread wake-up in and its reply out.
-//! Sessions run side by side on their own layer threads.
+//! actors lived on the worker pool). A tick costs one cross-thread wake-up in and its reply out;
+//! a shared-memory bridge borrows the runtime instead ([`discretizing::LayerLease`]) and drives the
+//! three actors on its own thread, with no wake-up at all. Sessions run side by side on their own
+//! layer threads.
 //!
 //! Replies travel on a oneshot channel carried by each message, so there is no cycle of bounded
 //! channels; a layer that fails answers on the oneshot itself. When every handle to the
