@@ -490,21 +490,36 @@ mod through_the_service {
         reached
     }
 
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn a_session_drives_the_plant_process_over_shared_memory_and_grpc_watches() {
-        let name = unique("grpc-drive");
-        let proc_ = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+    /// A plant process (exits when reached), a server, a 20×20 session and its `Drive` towards
+    /// `TARGET` over shared memory.
+    async fn attached(
+        tag: &str,
+    ) -> (
+        PlantProc,
+        RunningServer,
+        ControllerClient<tonic::transport::Channel>,
+        String,
+        tonic::Streaming<proto::DriveStep>,
+    ) {
+        let name = unique(tag);
+        let plant = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
         let (server, mut c) = server().await;
         let info = c
             .create_session(create(20, false))
             .await
             .unwrap()
             .into_inner();
-        let mut stream = c
+        let stream = c
             .drive(drive_req(&info.session_id, &name))
             .await
             .unwrap()
             .into_inner();
+        (plant, server, c, info.session_id, stream)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_session_drives_the_plant_process_over_shared_memory_and_grpc_watches() {
+        let (proc_, server, _c, _session, mut stream) = attached("grpc-drive").await;
         let (mut steps, mut last) = (0u64, None);
         while let Some(step) = stream.message().await.unwrap() {
             steps += 1;
@@ -527,19 +542,7 @@ mod through_the_service {
     /// thread), the session still answers StreamControl ticks, the same as the library's.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_session_attached_to_a_plant_still_answers_stream_control() {
-        let name = unique("grpc-both");
-        let _proc = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
-        let (server, mut c) = server().await;
-        let info = c
-            .create_session(create(20, false))
-            .await
-            .unwrap()
-            .into_inner();
-        let mut drive = c
-            .drive(drive_req(&info.session_id, &name))
-            .await
-            .unwrap()
-            .into_inner();
+        let (_proc, server, c, session, mut drive) = attached("grpc-both").await;
         // the link is up once the first step arrives
         let first = drive.message().await.unwrap().expect("a first step");
         assert!(first.shm_published_ns > 0);
@@ -552,7 +555,7 @@ mod through_the_service {
             .into_inner();
         let state = [0.5, 0.8];
         tx.send(proto::ControlRequest {
-            session_id: info.session_id.clone(),
+            session_id: session.clone(),
             seq: 7,
             state: state.to_vec(),
             target: TARGET.to_vec(),
