@@ -495,11 +495,8 @@ fn main() -> Result<()> {
                 }
                 other => anyhow::bail!("unknown plant {other:?} (linear or rotation)"),
             };
-            let field = match field.as_str() {
-                "target" => neuropilot::model::closed_loop::FieldMode::Target,
-                "dipole" => neuropilot::model::closed_loop::FieldMode::Dipole,
-                other => anyhow::bail!("unknown field {other:?} (target or dipole)"),
-            };
+            let field = neuropilot::model::closed_loop::FieldMode::from_name(&field)
+                .ok_or_else(|| anyhow::anyhow!("unknown field {field:?} (descent, target or dipole)"))?;
             let bar = indicatif::ProgressBar::new(list.len() as u64);
             let results =
                 scenarios::run_scenarios(&world, &list, plant, &solver, field, width, &mut |_| {

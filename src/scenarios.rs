@@ -167,7 +167,7 @@ pub fn run_scenarios(
     // stay open (refine 3: the corridor's middle neuron line).
     let config = ControllerConfig {
         solver: solver.to_string(),
-        obstacle_margin: margin_for(world.refine),
+        clearance: Some(margin_for(world.refine) * world.cell / world.refine as f64),
         coder: crate::model::coding::CoarseCoder::new(width, crate::model::coding::DEFAULT_CUTOFF)?,
         tolerance: Some(0.5 * world.cell),
         field,
@@ -261,6 +261,18 @@ pub fn summary(map: &str, results: &[ScenarioResult]) -> serde_json::Value {
         .iter()
         .map(|r| r.ms_per_tick * (r.steps + 1) as f64)
         .sum();
+    let mut by_ratio = reached.clone();
+    by_ratio.sort_by(|a, b| b.ratio.total_cmp(&a.ratio));
+    let longest: Vec<serde_json::Value> = by_ratio
+        .iter()
+        .take(5)
+        .map(|r| {
+            serde_json::json!({
+                "index": r.index, "start": r.scenario.start, "goal": r.scenario.goal,
+                "ratio": r.ratio, "optimal": r.scenario.optimal,
+            })
+        })
+        .collect();
     serde_json::json!({
         "map": map,
         "scenarios": results.len(),
@@ -272,6 +284,7 @@ pub fn summary(map: &str, results: &[ScenarioResult]) -> serde_json::Value {
         "max_ratio_to_optimal": pick(1.0),
         "ms_per_tick": if ticks > 0 { ms / ticks as f64 } else { 0.0 },
         "failures": results.iter().filter(|r| r.outcome != Some(Outcome::Reached)).collect::<Vec<_>>(),
+        "longest": longest,
     })
 }
 

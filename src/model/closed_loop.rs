@@ -10,14 +10,18 @@
 
 use super::coding::CoarseCoder;
 use super::control::{control_vector, CommandConnections};
+#[allow(unused_imports)]
+use super::discretizing::Coded;
+use super::discretizing::{DiscretizingLayer, LayerSettings};
 use super::error::{check_vector, ModelError};
-use super::field::{equilibrium, ExternalFlow};
 use super::freespace::FreeSpace;
 use super::grid::Discretization;
-use super::interneuron::{Guard, InterneuronOutputs, ReadSettings, Rectification};
+#[allow(unused_imports)]
+use super::interneuron::Guard;
+use super::interneuron::{InterneuronOutputs, ReadSettings, Reading, Rectification};
 use super::obstacles::Obstacles;
 use super::plant::{rk4_step, Plant};
-use super::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
+use super::relax::{RelaxOptions, SolveStats};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -37,44 +41,21 @@ impl SpeedProfile {
     pub fn at(&self, distance: f64) -> f64 {
         self.speed * (distance / self.slow_radius).clamp(self.min_fraction, 1.0)
     }
-}
 
-/// Which equilibrium the controller follows.
-///
-/// The equilibrium is linear in I, so the paper's field splits exactly into the plant's own part
-/// and the target's part: `σ = L⁺(s/s) − L⁺(t/t)`. Near a wall the plant's own part pushes the
-/// plant away from the wall (its Neumann image); this is the edge effect of the paper's Fig. 4, and
-/// far from the target it outweighs the target's pull (which falls like 1/distance in 2-D), so on
-/// large maps the plant can come to rest in open space short of the target.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FieldMode {
-    /// The paper: `I = s/s − t/t`, relaxed again at every tick as the plant moves.
-    #[default]
-    Dipole,
-    /// The target's part alone: `I = c − t/t` with the compensating source `c` spread uniformly
-    /// over the target's component. Away from the target its field is superharmonic with zero
-    /// normal derivative at the walls, so its only minimum is the target: no spurious rest points.
-    /// Relaxed once per target and layout; a tick only reads the interneurons.
-    Target,
-}
-
-/// The right-hand side of [`FieldMode::Target`]: −t/t plus a uniform source on its component.
-pub fn target_rhs(space: &FreeSpace, flow: &ExternalFlow) -> Vec<f64> {
-    let mut rhs = vec![0.0; space.len()];
-    let comp = flow.target.component;
-    let size = space.component_sizes()[comp] as f64;
-    for (a, r) in rhs.iter_mut().enumerate() {
-        if space.component(a) == comp {
-            *r = 1.0 / size;
+    /// The tracked speed at `distance` from the target when the interneuron layer steers the
+    /// plant at a point `reach` away ([`InterneuronOutputs::reach`]): never more than a step of a
+    /// client that moves at most `tolerance` per step at cruise speed (speed × dt ≤ tolerance)
+    /// needs to get there, so no step overshoots it.
+    pub fn tracked(&self, distance: f64, reach: Option<f64>, tolerance: f64) -> f64 {
+        let v = self.at(distance);
+        match reach {
+            Some(r) if tolerance > 0.0 => v.min(self.speed * r / tolerance),
+            _ => v,
         }
     }
-    let t = flow.target.total();
-    for (a, v) in flow.target.slots.iter().zip(&flow.target.activity) {
-        rhs[*a as usize] -= v / t;
-    }
-    rhs
 }
+
+pub use super::field::{target_rhs, FieldMode};
 
 /// Settings of a controller.
 #[derive(Debug, Clone, PartialEq)]
@@ -85,10 +66,12 @@ pub struct ControllerConfig {
     pub rectification: Rectification,
     /// Obstacle activity above which a neuron is inactive.
     pub obstacle_threshold: f64,
-    /// Widening of each neuron's obstacle window, in spacings (0 = its own cell). The default,
-    /// half a spacing, silences the neurons whose centre is within one spacing of an obstacle: a
-    /// buffer of silent cells that the plant may graze without touching the obstacle.
-    pub obstacle_margin: f64,
+    /// Clearance from obstacles in state units: a neuron whose cell widened by it overlaps an
+    /// obstacle falls silent unless free space needs it to stay connected
+    /// ([`Obstacles::clearance_mask`]). `None` = half a spacing along each axis, which silences
+    /// the neurons whose centre is within one spacing of an obstacle: a buffer of silent cells
+    /// that the plant may graze without touching the obstacle.
+    pub clearance: Option<f64>,
     /// Relaxation residual and budget.
     pub relax: RelaxOptions,
     /// Solver name (see [`super::relax::SOLVER_NAMES`]).
@@ -96,7 +79,7 @@ pub struct ControllerConfig {
     /// Which external flow the control reads.
     pub field: FieldMode,
     /// Silence interneurons that push the plant out of free space when it touches its edge
-    /// (see [`Guard`]).
+    /// (see [`Guard`]; blob readings only).
     pub wall_guard: bool,
     /// Normalise each blob neuron's interneuron outputs to one unit of activity (the paper's
     /// footnote to Eq. 15).
@@ -113,7 +96,7 @@ impl Default for ControllerConfig {
             coder: CoarseCoder::default(),
             rectification: Rectification::Signed,
             obstacle_threshold: 0.0,
-            obstacle_margin: 0.5,
+            clearance: None,
             relax: RelaxOptions::default(),
             solver: "auto".into(),
             field: FieldMode::Dipole,
@@ -123,6 +106,36 @@ impl Default for ControllerConfig {
             tolerance: None,
         }
     }
+}
+
+/// The active mask of `obstacles` on `disc` for an obstacle `threshold` and a `clearance` (state
+/// units; `None` = half a spacing along each axis), keeping free space connected.
+pub fn free_mask(
+    disc: &dyn Discretization,
+    obstacles: &Obstacles,
+    threshold: f64,
+    clearance: Option<f64>,
+) -> Result<Vec<bool>, ModelError> {
+    if !(threshold.is_finite() && (0.0..1.0).contains(&threshold)) {
+        return Err(ModelError::invalid(
+            "obstacle threshold",
+            format!("{threshold} (must be in [0, 1))"),
+        ));
+    }
+    let widen: Vec<f64> = match clearance {
+        None => disc.spacing().iter().map(|h| 0.5 * h).collect(),
+        Some(c) => {
+            let h_max = disc.spacing().iter().cloned().fold(0.0, f64::max);
+            if !(c.is_finite() && c >= 0.0 && c <= 8.0 * h_max) {
+                return Err(ModelError::invalid(
+                    "clearance",
+                    format!("{c} (must be in [0, 8 spacings])"),
+                ));
+            }
+            vec![c; disc.dim()]
+        }
+    };
+    Ok(obstacles.clearance_mask(disc, threshold, &widen))
 }
 
 /// What one tick produced.
@@ -136,12 +149,12 @@ pub struct Tick {
     pub planned_velocity: Vec<f64>,
     /// Distance from the state to the target.
     pub distance: f64,
-    /// Distance to go through free space (shortest path on the neighbour graph from the plant's
-    /// blob to the target's nearest neuron): the progress measure of stall detection, which a
-    /// straight-line distance is not in a maze.
+    /// Distance to go through free space (see [`Coded::distance_to_go`]).
     pub distance_to_go: f64,
     /// True within the tolerance.
     pub reached: bool,
+    /// True when the interneuron layer found no way on (see [`InterneuronOutputs::stalled`]).
+    pub stalled: bool,
     /// Relaxation statistics.
     pub solve: Option<SolveStats>,
     /// Time spent in the discretizing layer (coding + relaxation).
@@ -154,23 +167,45 @@ pub struct Tick {
 
 /// A controller: discretizing layer, interneurons and control neurons for one world.
 pub struct Controller {
-    disc: Arc<dyn Discretization>,
-    obstacles: Obstacles,
-    space: Arc<FreeSpace>,
-    solver: Box<dyn Relaxation>,
+    layer: DiscretizingLayer,
     commands: Arc<dyn CommandConnections>,
     config: ControllerConfig,
     speed: SpeedProfile,
     tolerance: f64,
-    flow: ExternalFlow,
-    sigma: Vec<f64>,
     inter: InterneuronOutputs,
     target: Option<Vec<f64>>,
-    /// Free-space path distance of every active slot to the target (computed per target/layout).
-    geodesic: Option<Vec<f64>>,
-    /// In [`FieldMode::Target`], whether `sigma` holds the current target's field.
-    target_field_ready: bool,
-    target_stats: SolveStats,
+}
+
+/// The tracked-speed profile and reach tolerance a controller on `disc` uses: the configured
+/// ones, or cruise speed 1 slowing within two spacings and half the smallest spacing.
+pub fn speed_and_tolerance(
+    disc: &dyn Discretization,
+    speed: Option<SpeedProfile>,
+    tolerance: Option<f64>,
+) -> Result<(SpeedProfile, f64), ModelError> {
+    let h_min = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
+    let h_max = disc.spacing().iter().cloned().fold(0.0, f64::max);
+    let speed = speed.unwrap_or(SpeedProfile {
+        speed: 1.0,
+        slow_radius: 2.0 * h_max,
+        min_fraction: 0.1,
+    });
+    let positive = |x: f64| x.is_finite() && x > 0.0;
+    let valid = positive(speed.speed)
+        && positive(speed.slow_radius)
+        && speed.min_fraction > 0.0
+        && speed.min_fraction <= 1.0;
+    if !valid {
+        return Err(ModelError::invalid(
+            "speed profile",
+            format!("{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"),
+        ));
+    }
+    let tolerance = tolerance.unwrap_or(0.5 * h_min);
+    if !(tolerance.is_finite() && tolerance > 0.0) {
+        return Err(ModelError::invalid("tolerance", format!("{tolerance}")));
+    }
+    Ok((speed, tolerance))
 }
 
 impl Controller {
@@ -181,85 +216,53 @@ impl Controller {
         commands: Arc<dyn CommandConnections>,
         config: ControllerConfig,
     ) -> Result<Self, ModelError> {
-        if !(config.obstacle_threshold.is_finite()
-            && (0.0..1.0).contains(&config.obstacle_threshold))
-        {
-            return Err(ModelError::invalid(
-                "obstacle threshold",
-                format!("{} (must be in [0, 1))", config.obstacle_threshold),
-            ));
-        }
-        if !(config.obstacle_margin.is_finite() && (0.0..=8.0).contains(&config.obstacle_margin)) {
-            return Err(ModelError::invalid(
-                "obstacle margin",
-                format!("{} (must be in [0, 8] spacings)", config.obstacle_margin),
-            ));
-        }
-        let mask = obstacles.active_mask(
+        let mask = free_mask(
             disc.as_ref(),
+            &obstacles,
             config.obstacle_threshold,
-            config.obstacle_margin,
-        );
+            config.clearance,
+        )?;
         let space = Arc::new(FreeSpace::new(disc.as_ref(), &mask)?);
-        let solver = solver_by_name(&config.solver, &space, disc.dim())?;
-        let h_min = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
-        let h_max = disc.spacing().iter().cloned().fold(0.0, f64::max);
-        let speed = config.speed.unwrap_or(SpeedProfile {
-            speed: 1.0,
-            slow_radius: 2.0 * h_max,
-            min_fraction: 0.1,
-        });
-        let positive = |x: f64| x.is_finite() && x > 0.0;
-        let valid = positive(speed.speed)
-            && positive(speed.slow_radius)
-            && speed.min_fraction > 0.0
-            && speed.min_fraction <= 1.0;
-        if !valid {
-            return Err(ModelError::invalid(
-                "speed profile",
-                format!(
-                    "{speed:?}: speed and slow radius must be positive, min fraction in (0, 1]"
-                ),
-            ));
-        }
-        let tolerance = config.tolerance.unwrap_or(0.5 * h_min);
-        if !(tolerance.is_finite() && tolerance > 0.0) {
-            return Err(ModelError::invalid("tolerance", format!("{tolerance}")));
-        }
-        Ok(Controller {
+        let (speed, tolerance) = speed_and_tolerance(disc.as_ref(), config.speed, config.tolerance)?;
+        let layer = DiscretizingLayer::new(
             disc,
-            obstacles,
             space,
-            solver,
+            Arc::new(obstacles),
+            LayerSettings {
+                coder: config.coder,
+                field: config.field,
+                wall_guard: config.wall_guard,
+                relax: config.relax,
+                solver: config.solver.clone(),
+            },
+            None,
+        )?;
+        Ok(Controller {
+            layer,
             commands,
             config,
             speed,
             tolerance,
-            flow: ExternalFlow::default(),
-            sigma: Vec::new(),
             inter: InterneuronOutputs::default(),
             target: None,
-            geodesic: None,
-            target_field_ready: false,
-            target_stats: SolveStats {
-                solver: "none",
-                iterations: 0,
-                residual: 0.0,
-            },
         })
     }
 
     /// The discretization.
     pub fn discretization(&self) -> &Arc<dyn Discretization> {
-        &self.disc
+        self.layer.discretization()
     }
     /// The free space.
     pub fn free_space(&self) -> &Arc<FreeSpace> {
-        &self.space
+        self.layer.free_space()
     }
     /// The obstacles.
     pub fn obstacles(&self) -> &Obstacles {
-        &self.obstacles
+        self.layer.obstacles()
+    }
+    /// The discretizing layer.
+    pub fn layer(&self) -> &DiscretizingLayer {
+        &self.layer
     }
     /// The configuration.
     pub fn config(&self) -> &ControllerConfig {
@@ -294,7 +297,7 @@ impl Controller {
     }
     /// The last equilibrium, over the active slots.
     pub fn sigma(&self) -> &[f64] {
-        &self.sigma
+        self.layer.sigma()
     }
     /// The last interneuron outputs.
     pub fn interneurons(&self) -> &InterneuronOutputs {
@@ -307,49 +310,36 @@ impl Controller {
 
     /// Replaces the obstacles (nonstationary environments): the next tick uses the new layout.
     pub fn set_obstacles(&mut self, obstacles: Obstacles) -> Result<(), ModelError> {
-        let mask = obstacles.active_mask(
-            self.disc.as_ref(),
+        let disc = self.layer.discretization().clone();
+        let mask = free_mask(
+            disc.as_ref(),
+            &obstacles,
             self.config.obstacle_threshold,
-            self.config.obstacle_margin,
-        );
+            self.config.clearance,
+        )?;
+        let old = self.layer.free_space();
         let same = mask
             .iter()
             .enumerate()
-            .all(|(i, &m)| m == self.space.slot(i).is_some());
-        if same {
-            // the same free space: keep it, its generation, and so the solver's factor or
-            // hierarchy and the warm start
-            self.obstacles = obstacles;
-            return Ok(());
-        }
-        let space = Arc::new(FreeSpace::new(self.disc.as_ref(), &mask)?);
-        self.space = space;
-        self.obstacles = obstacles;
-        self.sigma.clear(); // the old warm start lives on other slots
-        self.geodesic = None;
-        self.target_field_ready = false;
+            .all(|(i, &m)| m == old.slot(i).is_some());
+        // the same free space keeps its generation, and so the solver's factor or hierarchy
+        let space = if same {
+            old.clone()
+        } else {
+            Arc::new(FreeSpace::new(disc.as_ref(), &mask)?)
+        };
+        self.layer.set_world(space, Arc::new(obstacles));
         Ok(())
     }
 
     /// Checks a state or target: dimension, finiteness, inside the box, not inside an obstacle.
     pub fn check_point(&self, what: &str, q: &[f64]) -> Result<(), ModelError> {
-        self.disc.check_point(what, q)?;
-        if self.obstacles.contains(q) {
-            return Err(ModelError::InObstacle {
-                what: what.into(),
-                point: q.to_vec(),
-            });
-        }
-        Ok(())
+        self.layer.check_point(what, q)
     }
 
     /// Sets the target (checked).
     pub fn set_target(&mut self, target: &[f64]) -> Result<(), ModelError> {
         self.check_point("target", target)?;
-        if self.target.as_deref() != Some(target) {
-            self.geodesic = None;
-            self.target_field_ready = false;
-        }
         self.target = Some(target.to_vec());
         Ok(())
     }
@@ -357,85 +347,52 @@ impl Controller {
     /// One tick at `state` (Steps 1–4 of Sec. 3.3). `target` replaces the current one when given.
     pub fn tick(&mut self, state: &[f64], target: Option<&[f64]>) -> Result<Tick, ModelError> {
         let t0 = Instant::now();
-        self.check_point("state", state)?;
         if let Some(t) = target {
             self.set_target(t)?;
         }
         let Some(tgt) = self.target.clone() else {
             return Err(ModelError::invalid("target", "no target has been set"));
         };
-        self.flow.update(
-            self.disc.as_ref(),
-            &self.space,
-            &self.config.coder,
-            state,
-            Some(&tgt),
-        )?;
-        let stats = match self.config.field {
-            FieldMode::Dipole => equilibrium(
-                self.solver.as_mut(),
-                &self.space,
-                &self.flow,
-                &mut self.sigma,
-                &self.config.relax,
-            )?,
-            FieldMode::Target => {
-                if !self.target_field_ready {
-                    let rhs = target_rhs(&self.space, &self.flow);
-                    self.sigma.clear();
-                    self.sigma.resize(self.space.len(), 0.0);
-                    let stats = self.solver.relax(
-                        &self.space,
-                        &rhs,
-                        &mut self.sigma,
-                        &self.config.relax,
-                    )?;
-                    self.target_field_ready = true;
-                    self.target_stats = stats;
-                }
-                SolveStats {
-                    iterations: 0,
-                    ..self.target_stats
-                }
-            }
-        };
+        let coded = self.layer.tick(state, &tgt)?;
         let t1 = Instant::now();
-        let guard = if self.config.wall_guard {
-            Guard::at(self.disc.as_ref(), &self.space, state)
-        } else {
-            Guard::default()
-        };
-        self.inter.compute_guarded(
-            self.disc.as_ref(),
-            &self.space,
-            &self.sigma,
-            &self.flow.start,
+        let layer = &self.layer;
+        self.inter.read(
+            &Reading {
+                disc: layer.discretization().as_ref(),
+                space: layer.free_space(),
+                sigma: layer.sigma(),
+                blob: layer.blob(),
+                state,
+                target: &tgt,
+                sink: layer.sink(),
+            },
             &ReadSettings {
                 rectification: self.config.rectification,
                 normalise: self.config.normalise_flows,
-                guard: &guard,
+                guard: &coded.guard,
             },
         );
         let t2 = Instant::now();
-        let distance = dist(state, &tgt);
-        let distance_to_go = self.distance_to_go(state, &tgt);
+        let speed = self
+            .speed
+            .tracked(coded.distance, self.inter.reach, self.tolerance);
         let tracked = tracked_control(
-            self.disc.as_ref(),
+            layer.discretization().as_ref(),
             &self.inter,
             self.commands.as_ref(),
-            self.speed.at(distance),
+            speed,
         );
-        let (raw, control, planned_velocity) =
-            (tracked.raw, tracked.control, tracked.planned_velocity);
         let t3 = Instant::now();
+        let reached = coded.distance <= self.tolerance;
         Ok(Tick {
-            control,
-            raw_control: raw,
-            planned_velocity,
-            distance,
-            distance_to_go,
-            reached: distance <= self.tolerance,
-            solve: Some(stats),
+            control: tracked.control,
+            raw_control: tracked.raw,
+            planned_velocity: tracked.planned_velocity,
+            distance: coded.distance,
+            distance_to_go: coded.distance_to_go,
+            reached,
+            stalled: !reached && self.inter.stalled,
+            solve: Some(coded.solve),
             discretizing: t1 - t0,
             interneuron: t2 - t1,
             control_time: t3 - t2,
@@ -495,31 +452,6 @@ pub fn tracked_control(
         raw,
         control,
         planned_velocity,
-    }
-}
-
-impl Controller {
-    /// Shortest free-space path length from `state` (through its blob) to the target.
-    fn distance_to_go(&mut self, state: &[f64], target: &[f64]) -> f64 {
-        if self.geodesic.is_none() {
-            self.geodesic = Some(geodesic(
-                self.disc.as_ref(),
-                &self.space,
-                &self.flow.target.slots,
-                target,
-            ));
-        }
-        let geo = self.geodesic.as_ref().expect("just computed");
-        let mut c = vec![0.0; state.len()];
-        self.flow
-            .start
-            .slots
-            .iter()
-            .map(|&a| {
-                self.disc.centre(self.space.neuron(a as usize), &mut c);
-                geo[a as usize] + dist(&c, state)
-            })
-            .fold(f64::INFINITY, f64::min)
     }
 }
 

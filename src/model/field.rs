@@ -72,6 +72,72 @@ impl ExternalFlow {
     }
 }
 
+/// Which equilibrium the controller follows.
+///
+/// The equilibrium is linear in I, so the paper's field splits exactly into the plant's own part
+/// and the target's part: `σ = L⁺(s/s) − L⁺(t/t)`. Near a wall the plant's own part pushes the
+/// plant away from the wall (its Neumann image); this is the edge effect of the paper's Fig. 4, and
+/// far from the target it outweighs the target's pull (which falls like 1/distance in 2-D), so on
+/// large maps the plant can come to rest in open space short of the target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FieldMode {
+    /// The paper: `I = s/s − t/t`, relaxed again at every tick as the plant moves.
+    #[default]
+    Dipole,
+    /// The target's part alone: `I = c − t/t` with the compensating source `c` spread uniformly
+    /// over the target's component. Away from the target its field is superharmonic with zero
+    /// normal derivative at the walls, so its only minimum is the target: no spurious rest points.
+    /// Relaxed once per target and layout; a tick only reads the interneurons.
+    Target,
+    /// The target's home neuron as a unit sink with the uniform compensating source, read by the
+    /// *descent* reading of the interneuron layer
+    /// ([`InterneuronOutputs::compute_descent`](super::interneuron::InterneuronOutputs::compute_descent)):
+    /// the plant is steered from its home neuron towards the flow-weighted blend of the lower
+    /// neighbours, never across the corner of a silent cell, so it reaches the target from every
+    /// start of its component without touching an inactive neuron's cell. Relaxed once per target
+    /// and layout. The default for occupancy maps.
+    Descent,
+}
+
+impl FieldMode {
+    /// The name used on the wire and the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            FieldMode::Dipole => "dipole",
+            FieldMode::Target => "target",
+            FieldMode::Descent => "descent",
+        }
+    }
+
+    /// The mode called `name` ("dipole", "target" or "descent").
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "dipole" => Some(FieldMode::Dipole),
+            "target" => Some(FieldMode::Target),
+            "descent" => Some(FieldMode::Descent),
+            _ => None,
+        }
+    }
+}
+
+/// The right-hand side of [`FieldMode::Target`]: −t/t plus a uniform source on its component.
+pub fn target_rhs(space: &FreeSpace, flow: &ExternalFlow) -> Vec<f64> {
+    let mut rhs = vec![0.0; space.len()];
+    let comp = flow.target.component;
+    let size = space.component_sizes()[comp] as f64;
+    for (a, r) in rhs.iter_mut().enumerate() {
+        if space.component(a) == comp {
+            *r = 1.0 / size;
+        }
+    }
+    let t = flow.target.total();
+    for (a, v) in flow.target.slots.iter().zip(&flow.target.activity) {
+        rhs[*a as usize] -= v / t;
+    }
+    rhs
+}
+
 /// Relaxes `flow` with `solver` into `sigma` (warm start on entry).
 pub fn equilibrium(
     solver: &mut dyn Relaxation,

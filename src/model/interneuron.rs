@@ -37,6 +37,39 @@ pub struct InterneuronOutputs {
     /// Their velocity per unit of tracked speed, `Σ flow · g_ij`: a vector of size `fraction`
     /// pointing away from the wall.
     pub withdrawal_velocity: Vec<f64>,
+    /// The descent reading (see [`InterneuronOutputs::compute_descent`]): the distance from the
+    /// plant to the point it is steered at, which bounds the tracked speed so that one step
+    /// cannot overshoot it. `None` for the blob reading.
+    pub reach: Option<f64>,
+    /// True when the layer found no way on: the descent reading at a neuron that has no lower
+    /// active neighbour and is not the target's (a rest point of the field short of the target).
+    pub stalled: bool,
+}
+
+/// What the interneuron layer reads for one tick: the discretizing layer's field and codes.
+#[derive(Debug, Clone, Copy)]
+pub struct Reading<'a> {
+    /// The discretization.
+    pub disc: &'a dyn Discretization,
+    /// Its free space.
+    pub space: &'a FreeSpace,
+    /// The equilibrium over the active slots (only the slots the reading looks at need be set).
+    pub sigma: &'a [f64],
+    /// The plant's blob.
+    pub blob: &'a Blob,
+    /// The plant's state.
+    pub state: &'a [f64],
+    /// The target.
+    pub target: &'a [f64],
+    /// In the descent field, the slot of the target's home neuron: the descent reading; `None` =
+    /// the blob reading (Eq. 8).
+    pub sink: Option<usize>,
+}
+
+impl std::fmt::Debug for dyn Discretization + '_ {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Discretization({} neurons in {} dimensions)", self.len(), self.dim())
+    }
 }
 
 /// How the interneuron layer reads the flows.
@@ -160,9 +193,9 @@ impl Guard {
     }
 }
 
-/// The active neuron nearest to `q`: its own neuron, or (when the plant has drifted into an
+/// The active neuron nearest to `q` (its *home*): its own neuron, or (when the plant has drifted into an
 /// inactive neuron's cell) the nearest active one among that neuron's neighbours.
-fn home(disc: &dyn Discretization, space: &FreeSpace, q: &[f64]) -> Option<usize> {
+pub fn home(disc: &dyn Discretization, space: &FreeSpace, q: &[f64]) -> Option<usize> {
     let i = disc.nearest(q);
     if space.slot(i).is_some() {
         return Some(i);
@@ -254,6 +287,28 @@ pub enum Rectification {
 }
 
 impl InterneuronOutputs {
+    /// One tick of the interneuron layer: the descent reading when `reading.sink` is set, else
+    /// the blob reading with `settings`.
+    pub fn read(&mut self, reading: &Reading, settings: &ReadSettings) {
+        match reading.sink {
+            Some(sink) => self.compute_descent(
+                reading.disc,
+                reading.space,
+                reading.sigma,
+                reading.state,
+                reading.target,
+                sink,
+            ),
+            None => self.compute_guarded(
+                reading.disc,
+                reading.space,
+                reading.sigma,
+                reading.blob,
+                settings,
+            ),
+        }
+    }
+
     /// Reads the flows around `blob` from `sigma` (active slots).
     pub fn compute(
         &mut self,
@@ -290,6 +345,8 @@ impl InterneuronOutputs {
         self.withdrawal.clear();
         self.withdrawal_velocity.clear();
         self.withdrawal_velocity.resize(n, 0.0);
+        self.reach = None;
+        self.stalled = false;
         let total = blob.total();
         if total <= 0.0 {
             return;
@@ -363,4 +420,187 @@ impl InterneuronOutputs {
             });
         }
     }
+}
+
+/// The connections of neuron `i` along the axes: `[axis][0]` towards lower coordinates, `[1]`
+/// towards higher ones, as `(neighbour, connection id)`.
+fn axis_connections(disc: &dyn Discretization, i: usize) -> Vec<[Option<(usize, usize)>; 2]> {
+    let n = disc.dim();
+    let h = disc.spacing();
+    let ci = disc.centre_vec(i);
+    let mut cj = vec![0.0; n];
+    let mut out = vec![[None, None]; n];
+    disc.for_each_connection(i, &mut |j, id| {
+        disc.centre(j, &mut cj);
+        let mut axis = None;
+        for a in 0..n {
+            let d = cj[a] - ci[a];
+            if d.abs() > 1e-9 * h[a] {
+                if axis.is_some() {
+                    return; // not along one axis
+                }
+                axis = Some((a, usize::from(d > 0.0)));
+            }
+        }
+        if let Some((a, side)) = axis {
+            out[a][side] = Some((j, id));
+        }
+    });
+    out
+}
+
+impl InterneuronOutputs {
+    /// The *descent* reading: the interneurons of the plant's home neuron H (the active neuron
+    /// whose cell holds the plant) steer it down the field towards its lower neighbours.
+    ///
+    /// Along each axis the interneuron with the larger positive flow out of H is the axis's
+    /// candidate; candidates join, strongest first, while every cell of the box they span (H
+    /// stepped along any subset of the joined axes) is active and lower than H, so the plant
+    /// never cuts the corner of a silent cell and every cell it can enter is lower. With flows
+    /// `f_a` of the joined axes and `f_max` the strongest, the plant is steered at the point
+    /// `P = c_H + Σ_a (f_a / f_max) g_a`: from H's centre the direction of the flow-weighted
+    /// gradient, and always inside a lower neighbour's cell, half a spacing past H's face. The
+    /// segment from the plant to P lies in the box of active cells, so a step that does not
+    /// overshoot P stays in free space; the tracked speed is bounded by [`Self::reach`] so that
+    /// it cannot. Each cell the plant enters is lower than the last, so it reaches the target's
+    /// neuron `sink` after finitely many cells; there it is steered at the target itself. A plant
+    /// outside its home's cell (in a silent neuron's cell) is steered at the home's centre first.
+    ///
+    /// The displacement `P − q` is carried by one interneuron per axis on H's connection along
+    /// that axis (the command connections turn it into a control like any flow); `planned` is
+    /// that displacement.
+    #[allow(clippy::too_many_arguments)]
+    pub fn compute_descent(
+        &mut self,
+        disc: &dyn Discretization,
+        space: &FreeSpace,
+        sigma: &[f64],
+        q: &[f64],
+        target: &[f64],
+        sink: usize,
+    ) {
+        let n = disc.dim();
+        self.units.clear();
+        self.planned.clear();
+        self.planned.resize(n, 0.0);
+        self.withdrawal.clear();
+        self.withdrawal_velocity.clear();
+        self.withdrawal_velocity.resize(n, 0.0);
+        self.stalled = false;
+        self.reach = Some(0.0);
+        let Some(home) = home(disc, space, q) else {
+            self.stalled = true;
+            return;
+        };
+        let hs = space.slot(home).expect("home is active");
+        let h = disc.spacing();
+        let ch = disc.centre_vec(home);
+        let axes = axis_connections(disc, home);
+        let inside = (0..n).all(|a| (q[a] - ch[a]).abs() <= 0.5 * h[a] * (1.0 + 1e-9));
+        let goal: Vec<f64> = if hs == sink {
+            target.to_vec()
+        } else if !inside {
+            ch.clone()
+        } else {
+            let sh = sigma[hs];
+            // the best downhill interneuron along each axis: (flow, axis, side)
+            let mut cand: Vec<(f64, usize, usize)> = Vec::new();
+            for (a, conns) in axes.iter().enumerate() {
+                let mut best: Option<(f64, usize, usize)> = None;
+                for (side, c) in conns.iter().enumerate() {
+                    let Some((j, _)) = c else { continue };
+                    let Some(b) = space.slot(*j) else { continue };
+                    let flow = (sh - sigma[b]) / h[a];
+                    if flow > 0.0 && best.is_none_or(|x| flow > x.0) {
+                        best = Some((flow, a, side));
+                    }
+                }
+                cand.extend(best);
+            }
+            cand.sort_by(|x, y| y.0.total_cmp(&x.0));
+            let mut joined: Vec<(f64, usize, usize)> = Vec::new();
+            let mut p = vec![0.0; n];
+            for c in cand {
+                // at most 2^12 cells to check per tick
+                if joined.len() >= 12 {
+                    break;
+                }
+                let ok = (0..1usize << joined.len()).all(|subset| {
+                    p.copy_from_slice(&ch);
+                    let (_, a, side) = c;
+                    p[a] += if side == 1 { h[a] } else { -h[a] };
+                    for (k, &(_, b, s)) in joined.iter().enumerate() {
+                        if subset & (1 << k) != 0 {
+                            p[b] += if s == 1 { h[b] } else { -h[b] };
+                        }
+                    }
+                    lower_active_cell(disc, space, sigma, &p, sh)
+                });
+                if ok {
+                    joined.push(c);
+                }
+            }
+            if joined.is_empty() {
+                // no lower neighbour: a rest point short of the target
+                self.stalled = true;
+                return;
+            }
+            let fmax = joined[0].0;
+            let mut g = ch.clone();
+            for &(f, a, side) in &joined {
+                g[a] += (f / fmax) * if side == 1 { h[a] } else { -h[a] };
+            }
+            g
+        };
+        let mut reach2 = 0.0;
+        let ci = &ch;
+        let mut cj = vec![0.0; n];
+        for a in 0..n {
+            let d = goal[a] - q[a];
+            reach2 += d * d;
+            if d == 0.0 {
+                continue;
+            }
+            // the connection along a in the direction of d into an active neuron if there is one,
+            // else the other active one, else any (its command connection exists all the same)
+            let want = usize::from(d > 0.0);
+            let active = |c: Option<(usize, usize)>| c.filter(|(j, _)| space.slot(*j).is_some());
+            let Some((j, id)) = active(axes[a][want])
+                .or(active(axes[a][1 - want]))
+                .or(axes[a][want])
+                .or(axes[a][1 - want])
+            else {
+                continue; // a one-neuron axis: nothing moves the plant along it
+            };
+            disc.centre(j, &mut cj);
+            let g = cj[a] - ci[a];
+            self.units.push(Interneuron {
+                from: home as u32,
+                to: j as u32,
+                connection: id as u32,
+                flow: d / g,
+                weight: 1.0,
+            });
+            self.planned[a] += d;
+        }
+        self.reach = Some(reach2.sqrt());
+    }
+}
+
+/// True when the neuron whose centre is `p` exists, is active and is lower than `than`.
+fn lower_active_cell(
+    disc: &dyn Discretization,
+    space: &FreeSpace,
+    sigma: &[f64],
+    p: &[f64],
+    than: f64,
+) -> bool {
+    let (lo, up, h) = (disc.lower(), disc.upper(), disc.spacing());
+    if p.iter().enumerate().any(|(a, x)| *x < lo[a] || *x > up[a]) {
+        return false;
+    }
+    let j = disc.nearest(p);
+    let cj = disc.centre_vec(j);
+    let same = (0..p.len()).all(|a| (cj[a] - p[a]).abs() <= 1e-6 * h[a]);
+    same && space.slot(j).is_some_and(|b| sigma[b] < than)
 }

@@ -5,6 +5,7 @@
 //! | discretizing neurons, neighbour graph, geometry vectors (Sec. 2.1, 3.1) | [`grid`] |
 //! | coarse coding, start/target activities (Sec. 3.1) | [`coding`] |
 //! | obstacles, inactive neurons (Sec. 3.1) | [`obstacles`], [`freespace`] |
+//! | the discretizing layer: coding, field, guard, one tick (Sec. 3.1, 3.3) | [`discretizing`] |
 //! | external flow, equilibrium (Eq. 4) | [`field`], [`relax`] |
 //! | interneurons, activity flow, planned speed (Eq. 5–8) | [`interneuron`] |
 //! | control neurons, command connections (Eq. 14–16) | [`control`] |
@@ -15,6 +16,7 @@
 pub mod closed_loop;
 pub mod coding;
 pub mod control;
+pub mod discretizing;
 pub mod error;
 pub mod field;
 pub mod freespace;

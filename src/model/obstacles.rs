@@ -488,11 +488,19 @@ impl Obstacles {
     /// `margin` spacings on every side: with a margin, neurons near an obstacle fall silent too,
     /// which keeps the plant that far from it (the paper's "prudence").
     pub fn activity(&self, disc: &dyn Discretization, margin: f64) -> Vec<f64> {
+        let widen: Vec<f64> = disc.spacing().iter().map(|h| h * margin.max(0.0)).collect();
+        self.activity_widened(disc, &widen)
+    }
+
+    /// Obstacle activity of each neuron over its cell widened by `widen[a]` (state units) on both
+    /// sides along axis a.
+    pub fn activity_widened(&self, disc: &dyn Discretization, widen: &[f64]) -> Vec<f64> {
         let n = disc.dim();
         let h: Vec<f64> = disc
             .spacing()
             .iter()
-            .map(|x| x * (1.0 + 2.0 * margin.max(0.0)))
+            .zip(widen)
+            .map(|(x, w)| x + 2.0 * w.max(0.0))
             .collect();
         let h = h.as_slice();
         let mut c = vec![0.0; n];
@@ -515,13 +523,61 @@ impl Obstacles {
             .collect()
     }
 
+    /// The active mask with a clearance (`widen[a]` state units along axis a) that never changes
+    /// the connectivity of free space.
+    ///
+    /// A neuron is *blocked* when its own cell's obstacle activity is above `threshold`; blocked
+    /// neurons are always silent. A free neuron whose cell widened by `clearance` on every side
+    /// is above the threshold lies in the *clearance band*; band neurons fall silent one at a
+    /// time, nearest the obstacles first, but only while the silencing keeps free space as
+    /// connected as it was: a band neuron stays active when it is an end point (fewer than two
+    /// active neighbours), when its active neighbours are not connected to each other through
+    /// active neurons next to it, or when a silent band neighbour would lose its last active
+    /// neighbour. So a corridor narrower than twice the clearance keeps a line of active neurons
+    /// (the ones farthest from its walls), every free neuron keeps an active neighbour or stays
+    /// active itself, and two free cells connected in the map stay connected through active
+    /// neurons; only wide passages get the full clearance.
+    pub fn clearance_mask(
+        &self,
+        disc: &dyn Discretization,
+        threshold: f64,
+        widen: &[f64],
+    ) -> Vec<bool> {
+        let zero = vec![0.0; disc.dim()];
+        let hard: Vec<bool> = self
+            .activity_widened(disc, &zero)
+            .iter()
+            .map(|a| *a <= threshold)
+            .collect();
+        if widen.iter().all(|w| *w <= 0.0) || self.items.is_empty() {
+            return hard;
+        }
+        let soft = self.activity_widened(disc, widen);
+        // the band, most covered (nearest the obstacles) first
+        let mut band: Vec<usize> = (0..disc.len())
+            .filter(|&i| hard[i] && soft[i] > threshold)
+            .collect();
+        band.sort_by(|&a, &b| soft[b].total_cmp(&soft[a]).then(a.cmp(&b)));
+        let mut mask = hard.clone();
+        for i in band {
+            if silencing_keeps_connectivity(disc, &hard, &mask, i) {
+                mask[i] = false;
+            }
+        }
+        mask
+    }
     fn coverage(&self, o: &Obstacle, c: &[f64], h: &[f64]) -> f64 {
         match o {
             Obstacle::Box { lower, upper } => (0..c.len())
                 .map(|a| {
                     let lo = (c[a] - h[a] / 2.0).max(lower[a]);
                     let hi = (c[a] + h[a] / 2.0).min(upper[a]);
-                    ((hi - lo) / h[a]).max(0.0)
+                    let part = (hi - lo) / h[a];
+                    if part > 1e-9 {
+                        part
+                    } else {
+                        0.0
+                    }
                 })
                 .product(),
             Obstacle::Ball { center, radius } => {
@@ -567,7 +623,9 @@ impl Obstacles {
                             let cell_lo = self.lower[a] + k[a] as f64 * gh[a];
                             let l = (c[a] - h[a] / 2.0).max(cell_lo);
                             let u = (c[a] + h[a] / 2.0).min(cell_lo + gh[a]);
-                            f *= ((u - l) / h[a]).max(0.0);
+                            let part = (u - l) / h[a];
+                            // a sliver from rounding at a shared cell face is no overlap
+                            f *= if part > 1e-9 { part } else { 0.0 };
                         }
                         total += f;
                     }
@@ -587,6 +645,63 @@ impl Obstacles {
             }
         }
     }
+}
+
+/// True when neuron `i` (active in `mask`) can fall silent without changing how free space is
+/// connected (see [`Obstacles::clearance_mask`]).
+fn silencing_keeps_connectivity(
+    disc: &dyn Discretization,
+    hard: &[bool],
+    mask: &[bool],
+    i: usize,
+) -> bool {
+    let mut nbrs = Vec::new();
+    let mut silent_free = Vec::new();
+    disc.for_each_neighbour(i, &mut |j| {
+        if mask[j] {
+            nbrs.push(j);
+        } else if hard[j] {
+            silent_free.push(j);
+        }
+    });
+    if nbrs.len() < 2 {
+        return false; // an end point: the tip of a dead end keeps its neuron
+    }
+    // a silent free neighbour must keep an active neighbour besides i
+    for &k in &silent_free {
+        let mut other = false;
+        disc.for_each_neighbour(k, &mut |j| other |= j != i && mask[j]);
+        if !other {
+            return false;
+        }
+    }
+    // the active neighbours must stay connected through active neurons next to i (within one
+    // spacing of it along every axis)
+    let n = disc.dim();
+    let ci = disc.centre_vec(i);
+    let h = disc.spacing().to_vec();
+    let mut c = vec![0.0; n];
+    let mut near = |j: usize| {
+        disc.centre(j, &mut c);
+        (0..n).all(|a| (c[a] - ci[a]).abs() <= h[a] * (1.0 + 1e-9))
+    };
+    let mut seen = vec![nbrs[0]];
+    let mut stack = vec![nbrs[0]];
+    while let Some(v) = stack.pop() {
+        let mut next = Vec::new();
+        disc.for_each_neighbour(v, &mut |j| {
+            if j != i && mask[j] && !seen.contains(&j) {
+                next.push(j);
+            }
+        });
+        for j in next {
+            if near(j) {
+                seen.push(j);
+                stack.push(j);
+            }
+        }
+    }
+    nbrs.iter().all(|j| seen.contains(j))
 }
 
 #[cfg(test)]

@@ -7,15 +7,15 @@ use super::session::{Registry, Session, StreamGuard, World};
 use super::spec;
 use super::status::ServiceError;
 use crate::model::closed_loop::{
-    dist, norm, segment_hits, target_rhs, ControllerConfig, FieldMode, LoopMonitor,
+    dist, segment_hits, tracked_control, ControllerConfig, LoopMonitor,
 };
+use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
 use crate::model::error::check_vector;
-use crate::model::field::{equilibrium, full_field, ExternalFlow};
+use crate::model::field::full_field;
 use crate::model::grid::Discretization;
-use crate::model::interneuron::{Guard, InterneuronOutputs};
+use crate::model::interneuron::{InterneuronOutputs, ReadSettings, Reading};
 use crate::model::learning::command_error;
 use crate::model::plant::rk4_step;
-use crate::model::relax::solver_by_name;
 use std::sync::Arc;
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -58,6 +58,7 @@ pub fn reply_to_proto(r: TickReply) -> proto::ControlReply {
         planned_velocity: r.planned_velocity,
         distance_to_target: r.distance,
         reached: r.reached,
+        stalled: r.stalled,
         timings: Some(proto::LayerTimings {
             discretizing_ns: r.timings_ns[0],
             interneuron_ns: r.timings_ns[1],
@@ -112,6 +113,16 @@ impl ControllerService {
         let mut target = Vec::new();
         // (state, control, time) of the previous timed request: with the next one, a movement
         let mut prev: Option<(Vec<f64>, Vec<f64>, f64)> = None;
+        // progress along the free-space path, for the replies' `stalled`
+        let h_min = session
+            .disc
+            .spacing()
+            .iter()
+            .cloned()
+            .fold(f64::INFINITY, f64::min);
+        let window = self.registry.config.defaults.stall_window;
+        let mut monitor = LoopMonitor::new(window, 0.01 * h_min);
+        let mut last_state: Option<Vec<f64>> = None;
         tracing::info!(session = %session.id, "control stream started");
         loop {
             if !msg.session_id.is_empty() && msg.session_id != session.id {
@@ -121,6 +132,9 @@ impl ControllerService {
                 )));
             }
             if !msg.target.is_empty() {
+                if msg.target != target {
+                    monitor = LoopMonitor::new(window, 0.01 * h_min);
+                }
                 target = std::mem::take(&mut msg.target);
             }
             let span = tracing::trace_span!(
@@ -135,13 +149,19 @@ impl ControllerService {
                 session.observe_movement(before, control, &state, t1 - t0);
             }
             let keep = (session.adapts() && msg.time.is_some()).then(|| state.clone());
+            let here = state.clone();
             let tick = session
                 .tick(msg.seq, state, target.clone())
                 .instrument(span);
-            let reply = tokio::select! {
+            let mut reply = tokio::select! {
                 r = tick => r?,
                 _ = tx.closed() => return Ok(()),
             };
+            let from = last_state.as_deref().unwrap_or(&here);
+            if !reply.reached && monitor.observe(from, &here, reply.distance_to_go).is_some() {
+                reply.stalled = true;
+            }
+            last_state = Some(here);
             session.touch();
             prev = match (keep, msg.time) {
                 (Some(q), Some(t)) => Some((q, reply.control.clone(), t)),
@@ -203,6 +223,7 @@ impl ControllerService {
             };
             session.touch();
             let reached = reply.reached;
+            let stalled = reply.stalled;
             let to_go = reply.distance_to_go;
             let control = reply.control.clone();
             let out = proto::DriveStep {
@@ -218,6 +239,12 @@ impl ControllerService {
             }
             if reached {
                 return Ok(());
+            }
+            if stalled {
+                return Err(ServiceError::DriveAborted(format!(
+                    "stalled after {step} steps, {:.4} from the target: no lower neuron on the way",
+                    dist(&q, &target)
+                )));
             }
             rk4_step(session.plant.as_ref(), &q, &control, dt, &mut next);
             session.observe_movement(&q, &control, &next, dt);
@@ -300,7 +327,8 @@ impl ControllerService {
     }
 }
 
-/// The equilibrium for `state`/`target` and planned velocities at sample points (blocking).
+/// The equilibrium for `state`/`target` and planned velocities at sample points (blocking),
+/// through the same discretizing, interneuron and control units the session's layers run.
 pub(crate) fn compute_field(
     session: &Session,
     world: &World,
@@ -308,33 +336,31 @@ pub(crate) fn compute_field(
     target: &[f64],
     k: usize,
 ) -> Result<proto::Field, ServiceError> {
-    let disc = session.disc.as_ref();
+    let disc: Arc<dyn Discretization> = session.disc.clone();
     let n = disc.dim();
-    let mut solver = solver_by_name(&session.solver, &world.space, n)?;
-    let mut flow = ExternalFlow::build(disc, &world.space, &session.coder, state, target)?;
-    let mut sigma = Vec::new();
-    let target_mode = session.field == FieldMode::Target;
-    if target_mode {
-        let rhs = target_rhs(&world.space, &flow);
-        sigma.resize(world.space.len(), 0.0);
-        solver.relax(&world.space, &rhs, &mut sigma, &session.relax)?;
-    } else {
-        equilibrium(
-            solver.as_mut(),
-            &world.space,
-            &flow,
-            &mut sigma,
-            &session.relax,
-        )?;
-    }
-    let activity = full_field(&world.space, &sigma);
+    let defaults = ControllerConfig::default();
+    let mut layer = DiscretizingLayer::new(
+        disc.clone(),
+        world.space.clone(),
+        world.obstacles.clone(),
+        LayerSettings {
+            coder: session.coder,
+            field: session.field,
+            wall_guard: defaults.wall_guard,
+            relax: session.relax,
+            solver: session.solver.clone(),
+        },
+        None,
+    )?;
+    layer.tick(state, target)?;
+    let activity = full_field(&world.space, layer.sigma());
     let active = activity.iter().map(|a| !a.is_nan()).collect();
     let samples = if k == 0 { 0 } else { k.pow(n as u32) };
     let mut points = Vec::with_capacity(samples * n);
     let mut velocities = Vec::with_capacity(samples * n);
     let mut p = vec![0.0; n];
     let mut inter = InterneuronOutputs::default();
-    let defaults = ControllerConfig::default();
+    let commands = session.commands.current();
     let (lo, up) = (disc.lower(), disc.upper());
     for s in 0..samples {
         let mut rest = s;
@@ -344,51 +370,33 @@ pub(crate) fn compute_field(
             p[a] = lo[a] + (i as f64 + 0.5) * (up[a] - lo[a]) / k as f64;
         }
         points.extend_from_slice(&p);
-        let ok = world.check_point(disc, "sample", &p).is_ok()
-            && flow
-                .update(disc, &world.space, &session.coder, &p, None)
-                .is_ok()
-            && (target_mode
-                || equilibrium(
-                    solver.as_mut(),
-                    &world.space,
-                    &flow,
-                    &mut sigma,
-                    &session.relax,
-                )
-                .is_ok());
-        if !ok {
+        let Ok(coded) = layer.tick(&p, target) else {
             velocities.extend(std::iter::repeat_n(f64::NAN, n));
             continue;
-        }
-        let guard = if defaults.wall_guard {
-            Guard::at(disc, &world.space, &p)
-        } else {
-            Guard::default()
         };
-        inter.compute_guarded(
-            disc,
-            &world.space,
-            &sigma,
-            &flow.start,
-            &crate::model::interneuron::ReadSettings {
+        inter.read(
+            &Reading {
+                disc: disc.as_ref(),
+                space: layer.free_space(),
+                sigma: layer.sigma(),
+                blob: layer.blob(),
+                state: &p,
+                target,
+                sink: layer.sink(),
+            },
+            &ReadSettings {
                 rectification: defaults.rectification,
                 normalise: defaults.normalise_flows,
-                guard: &guard,
+                guard: &coded.guard,
             },
         );
-        // the planned velocity as the control layer makes it (tracked speed plus the guard's
-        // withdrawal), without the command connections
-        let v = session.speed.at(dist(&p, target));
-        let d = norm(&inter.planned);
-        let gain = if d > 0.0 { v / d } else { 0.0 };
-        velocities.extend(
-            inter
-                .planned
-                .iter()
-                .zip(&inter.withdrawal_velocity)
-                .map(|(p, w)| p * gain + v * w),
-        );
+        // the planned velocity as the control layer makes it (tracked speed, the guard's
+        // withdrawal), which does not depend on the command connections
+        let v = session
+            .speed
+            .tracked(coded.distance, inter.reach, session.tolerance);
+        let tracked = tracked_control(disc.as_ref(), &inter, commands.as_ref(), v);
+        velocities.extend(tracked.planned_velocity);
     }
     Ok(proto::Field {
         cells: session.disc.cells().iter().map(|&c| c as u32).collect(),
@@ -396,6 +404,7 @@ pub(crate) fn compute_field(
         active,
         points,
         velocities,
+        centres: Vec::new(),
     })
 }
 
@@ -470,7 +479,21 @@ impl Controller for ControllerService {
             .into());
         }
         let obstacles = spec::obstacles(&world, disc.as_ref())?;
-        let new = tokio::task::spawn_blocking(move || World::build(&disc, obstacles))
+        let shape = spec::grid_shape_of(&obstacles);
+        if let (Some(new), Some(old)) = (&shape, &session.grid_shape) {
+            if new != old {
+                return Err(ServiceError::invalid(format!(
+                    "world.occupancy.shape {new:?}: UpdateWorld takes a grid of the session's shape {old:?}"
+                ))
+                .into());
+            }
+        }
+        // the session's clearance unless the update sets one
+        let clearance = match world.clearance {
+            Some(_) => spec::clearance(&world)?,
+            None => session.clearance,
+        };
+        let new = tokio::task::spawn_blocking(move || World::build(&disc, obstacles, clearance))
             .await
             .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))?
             .map_err(ServiceError::from)?;

@@ -18,7 +18,7 @@ use super::proto;
 use super::spec;
 use super::status::ServiceError;
 use super::weights::{CommandCell, WeightsStore};
-use crate::model::closed_loop::{ControllerConfig, FieldMode, SpeedProfile};
+use crate::model::closed_loop::{free_mask, ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
@@ -45,10 +45,15 @@ pub struct World {
 
 impl World {
     /// Builds the free space of `obstacles` on `disc` (CPU: one pass over all neurons), with the
-    /// library controller's default obstacle threshold and margin.
-    pub fn build(disc: &Lattice, obstacles: Obstacles) -> Result<Self, ModelError> {
+    /// library controller's default obstacle threshold and the world's `clearance` (state units;
+    /// `None` = half a spacing).
+    pub fn build(
+        disc: &Lattice,
+        obstacles: Obstacles,
+        clearance: Option<f64>,
+    ) -> Result<Self, ModelError> {
         let c = ControllerConfig::default();
-        let mask = obstacles.active_mask(disc, c.obstacle_threshold, c.obstacle_margin);
+        let mask = free_mask(disc, &obstacles, c.obstacle_threshold, clearance)?;
         let space = FreeSpace::new(disc, &mask)?;
         Ok(World {
             obstacles: Arc::new(obstacles),
@@ -134,6 +139,10 @@ pub struct Session {
     pub relax: RelaxOptions,
     /// Which equilibrium the control follows.
     pub field: FieldMode,
+    /// The world's clearance from obstacles (state units; `None` = half a spacing).
+    pub clearance: Option<f64>,
+    /// The shape of the world's occupancy grid, when it has one (UpdateWorld keeps it).
+    pub grid_shape: Option<Vec<usize>>,
     /// The command connections in use (read by the control layer every tick).
     pub commands: Arc<CommandCell>,
     adapter: Option<AdaptationHandle>,
@@ -224,10 +233,10 @@ impl Session {
             active_streams: self.streams(),
             memory_bytes: self.reservation.bytes,
             plant: self.plant.describe(),
-            field: match self.field {
-                FieldMode::Dipole => "dipole".into(),
-                FieldMode::Target => "target".into(),
-            },
+            field: self.field.name().into(),
+            clearance: self.clearance.unwrap_or_else(|| {
+                0.5 * self.disc.spacing().iter().cloned().fold(0.0, f64::max)
+            }),
             commands: {
                 let (src, _) = self.commands.describe();
                 if self.adapter.is_some() && !src.ends_with("+adapting") {
@@ -458,12 +467,15 @@ impl Registry {
             &plant,
             self.weights.as_ref(),
             &self.config,
+            spec::has_grid(&world_spec),
         )?;
+        let clearance = spec::clearance(&world_spec)?;
         let obstacles = spec::obstacles(&world_spec, disc.as_ref())?;
+        let grid_shape = spec::grid_shape_of(&obstacles);
         let d = disc.clone();
         let solver_name = settings.solver.clone();
         let (world, solver) = tokio::task::spawn_blocking(move || {
-            let world = World::build(&d, obstacles)?;
+            let world = World::build(&d, obstacles, clearance)?;
             // per-layout work (a factorization, a hierarchy) now, so that its memory is counted
             let mut solver = solver_by_name(&solver_name, &world.space, d.dim())?;
             solver.prepare(&world.space)?;
@@ -544,6 +556,8 @@ impl Registry {
             solver: settings.solver,
             relax: settings.relax,
             field: settings.field,
+            clearance,
+            grid_shape,
             commands,
             adapter,
             world: RwLock::new(world),

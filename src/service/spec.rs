@@ -24,14 +24,40 @@ pub fn estimate_session_bytes(neurons: usize, max_neighbours: usize) -> u64 {
     FIXED + per_neuron * neurons as u64
 }
 
+/// The occupancy grid's shape, when the world has a grid.
+fn grid_shape(world: &proto::WorldSpec) -> Option<&[u32]> {
+    world
+        .occupancy
+        .as_ref()
+        .filter(|g| !(g.shape.is_empty() && g.occupied.is_empty()))
+        .map(|g| g.shape.as_slice())
+}
+
+/// True when the world has an occupancy grid.
+pub fn has_grid(world: &proto::WorldSpec) -> bool {
+    grid_shape(world).is_some()
+}
+
+/// The lattice a world asks for: `cells`, or with an occupancy grid and no `cells`, one neuron
+/// per grid cell (the lattice that lines up with the grid exactly, so the map's connectivity is
+/// the free space's; the descent field needs nothing finer).
+pub fn cells_of(world: &proto::WorldSpec) -> Result<Vec<u32>, ServiceError> {
+    if !world.cells.is_empty() {
+        return Ok(world.cells.clone());
+    }
+    match grid_shape(world) {
+        Some(shape) if !shape.is_empty() => Ok(shape.to_vec()),
+        _ => Err(ServiceError::invalid(
+            "world.cells is empty: give the number of neurons along each axis (it may be left \
+             empty only with an occupancy grid)",
+        )),
+    }
+}
+
 /// Checks the box and lattice of a world and builds the lattice.
 pub fn lattice(world: &proto::WorldSpec, limits: &Limits) -> Result<Lattice, ServiceError> {
-    let n = world.cells.len();
-    if n == 0 {
-        return Err(ServiceError::invalid(
-            "world.cells is empty: give the number of neurons along each axis",
-        ));
-    }
+    let cells = cells_of(world)?;
+    let n = cells.len();
     if world.lower.len() != n || world.upper.len() != n {
         return Err(ServiceError::invalid(format!(
             "world.lower ({}), world.upper ({}) and world.cells ({n}) must have one entry per axis",
@@ -42,17 +68,36 @@ pub fn lattice(world: &proto::WorldSpec, limits: &Limits) -> Result<Lattice, Ser
     check_finite("world.lower", &world.lower)?;
     check_finite("world.upper", &world.upper)?;
     let mut neurons: u64 = 1;
-    for &k in &world.cells {
+    for &k in &cells {
         neurons = neurons.saturating_mul(k as u64);
     }
     if neurons > limits.max_neurons_per_session as u64 {
+        let what = if world.cells.is_empty() {
+            "the occupancy grid's shape (one neuron per cell)"
+        } else {
+            "world.cells"
+        };
         return Err(ServiceError::Limit(format!(
-            "world.cells {:?} is {neurons} neurons; this server allows {} per session",
-            world.cells, limits.max_neurons_per_session
+            "{what} {cells:?} is {neurons} neurons; this server allows {} per session",
+            limits.max_neurons_per_session
         )));
     }
-    let cells: Vec<usize> = world.cells.iter().map(|&k| k as usize).collect();
+    let cells: Vec<usize> = cells.iter().map(|&k| k as usize).collect();
     Ok(Lattice::new(&world.lower, &world.upper, &cells, false)?)
+}
+
+/// The clearance of a world in state units (`None` = half a spacing along each axis), checked.
+pub fn clearance(world: &proto::WorldSpec) -> Result<Option<f64>, ServiceError> {
+    match world.clearance {
+        Some(c) if !(c.is_finite() && c >= 0.0) => Err(ModelError::invalid(
+            "world.clearance",
+            format!("{c} (must be 0 or positive, in state units)"),
+        )
+        .into()),
+        Some(c) => Ok(Some(c)),
+        None if has_grid(world) => Ok(Some(0.0)),
+        None => Ok(None),
+    }
 }
 
 /// The receptive fields of a world.
@@ -97,6 +142,14 @@ pub fn obstacles(
         }
     }
     Ok(Obstacles::new(disc.lower(), disc.upper(), items)?)
+}
+
+/// The shape of the occupancy grid among `obstacles`, if there is one.
+pub fn grid_shape_of(obstacles: &Obstacles) -> Option<Vec<usize>> {
+    obstacles.items().iter().find_map(|o| match o {
+        Obstacle::Grid(g) => Some(g.shape().to_vec()),
+        _ => None,
+    })
 }
 
 /// The plant of a session; its dimension must be the world's.
@@ -171,13 +224,15 @@ pub struct ControllerSettings {
     pub field: FieldMode,
 }
 
-/// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`].
+/// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`];
+/// `grid` says whether the world has an occupancy grid (the default field is then `descent`).
 pub fn controller(
     spec: Option<&proto::ControllerSpec>,
     disc: &dyn Discretization,
     plant: &Arc<dyn Plant>,
     weights: &dyn WeightsStore,
     config: &ServiceConfig,
+    grid: bool,
 ) -> Result<ControllerSettings, ServiceError> {
     let default = proto::ControllerSpec::default();
     let spec = spec.unwrap_or(&default);
@@ -250,15 +305,14 @@ pub fn controller(
         .into());
     }
     let field = match spec.field.as_str() {
-        "" | "dipole" => FieldMode::Dipole,
-        "target" => FieldMode::Target,
-        other => {
-            return Err(ModelError::invalid(
+        "" if grid => FieldMode::Descent,
+        "" => FieldMode::Dipole,
+        other => FieldMode::from_name(other).ok_or_else(|| {
+            ModelError::invalid(
                 "controller.field",
-                format!("{other:?} (\"dipole\" or \"target\")"),
+                format!("{other:?} (\"dipole\", \"target\" or \"descent\")"),
             )
-            .into())
-        }
+        })?,
     };
     let adapt = if spec.adapt {
         let rate = if spec.adapt_rate == 0.0 {

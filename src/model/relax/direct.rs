@@ -55,9 +55,16 @@ impl std::fmt::Debug for GroundedCholesky {
 impl GroundedCholesky {
     /// Factors `a`, grounding the first node of each component.
     pub fn new<A: Laplacian>(a: &A) -> Result<Self, ModelError> {
+        GroundedCholesky::with_shift(a, 0.0)
+    }
+
+    /// Factors `a + shift·I`; with a positive shift the matrix is positive definite and no node
+    /// is grounded.
+    pub fn with_shift<A: Laplacian>(a: &A, shift: f64) -> Result<Self, ModelError> {
         let n = a.n();
         let (comp, count) = components(a);
-        let mut seen = vec![false; count];
+        // a positive shift: every node is in the reduced system
+        let mut seen = vec![shift > 0.0; count];
         let mut reduced = vec![GROUNDED; n];
         let mut m = 0u32;
         for i in 0..n {
@@ -90,7 +97,7 @@ impl GroundedCholesky {
             });
             col.sort_unstable_by_key(|e| e.0);
             row_idx.push(ri);
-            vals.push(a.diag(i));
+            vals.push(a.diag(i) + shift);
             for &(r, v) in &col {
                 row_idx.push(r);
                 vals.push(v);

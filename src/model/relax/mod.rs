@@ -31,6 +31,7 @@ mod graph;
 mod multigrid;
 mod par;
 mod recurrent;
+pub mod screened;
 mod stencil;
 
 pub use cg::ConjugateGradient;

@@ -77,8 +77,10 @@ impl ControlHandle {
                     init.disc.as_ref(),
                     &msg.outputs,
                     commands.as_ref(),
-                    init.speed.at(distance),
+                    init.speed
+                        .tracked(distance, msg.outputs.reach, init.tolerance),
                 );
+                let reached = distance <= init.tolerance;
                 timings_ns[2] = elapsed_ns(t0);
                 tracing::trace!(
                     distance,
@@ -91,7 +93,8 @@ impl ControlHandle {
                     planned_velocity,
                     distance,
                     distance_to_go,
-                    reached: distance <= init.tolerance,
+                    reached,
+                    stalled: !reached && msg.outputs.stalled,
                     timings_ns,
                     solve,
                 }));

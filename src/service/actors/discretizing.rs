@@ -5,17 +5,14 @@
 //! session has its own *layer thread*, a single-threaded runtime that carries this actor together
 //! with the session's interneuron and control actors (see [`super`]).
 
-use super::interneuron::{BlobActivity, InterneuronHandle};
+use super::interneuron::{BlobActivity, FieldValues, InterneuronHandle};
 use super::{elapsed_ns, ReplyTx, TickMeta};
-use crate::model::closed_loop::{dist, geodesic, target_rhs, FieldMode};
-use crate::model::coding::CoarseCoder;
-use crate::model::field::{equilibrium, ExternalFlow};
+use crate::model::closed_loop::FieldMode;
+use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
 use crate::model::freespace::FreeSpace;
-use crate::model::grid::{Discretization, Lattice};
-use crate::model::interneuron::Guard;
+use crate::model::grid::Lattice;
 use crate::model::obstacles::Obstacles;
-use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation, SolveStats};
-use crate::model::ModelError;
+use crate::model::relax::{RelaxOptions, Relaxation};
 use crate::service::status::ServiceError;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -95,7 +92,7 @@ pub struct DiscretizingInit {
     /// The lattice.
     pub disc: Arc<Lattice>,
     /// Receptive fields.
-    pub coder: CoarseCoder,
+    pub coder: crate::model::coding::CoarseCoder,
     /// Free space.
     pub space: Arc<FreeSpace>,
     /// Obstacles.
@@ -132,22 +129,23 @@ impl DiscretizingHandle {
             let _in_layer_runtime = rt.enter();
             next_layers()
         };
+        let layer = DiscretizingLayer::new(
+            init.disc.clone(),
+            init.space,
+            init.obstacles,
+            LayerSettings {
+                coder: init.coder,
+                field: init.field,
+                wall_guard: init.wall_guard,
+                relax: init.relax,
+                solver: init.solver,
+            },
+            Some(solver),
+        )
+        .map_err(ServiceError::from)?;
         let actor = Discretizing {
             session: init.session,
-            disc: init.disc,
-            coder: init.coder,
-            space: init.space,
-            obstacles: init.obstacles,
-            solver,
-            solver_name: init.solver,
-            relax: init.relax,
-            wall_guard: init.wall_guard,
-            field: init.field,
-            target_stats: None,
-            geodesic: None,
-            flow: ExternalFlow::default(),
-            sigma: Vec::new(),
-            coded_target: None,
+            layer,
             next,
         };
         let rt = Arc::new(rt);
@@ -228,21 +226,7 @@ fn layer_thread(
 
 struct Discretizing {
     session: String,
-    disc: Arc<Lattice>,
-    coder: CoarseCoder,
-    space: Arc<FreeSpace>,
-    obstacles: Arc<Obstacles>,
-    solver: Box<dyn Relaxation>,
-    solver_name: String,
-    relax: RelaxOptions,
-    wall_guard: bool,
-    field: FieldMode,
-    /// In [`FieldMode::Target`], the solve of the current target's field (None = to do).
-    target_stats: Option<SolveStats>,
-    geodesic: Option<Vec<f64>>,
-    flow: ExternalFlow,
-    sigma: Vec<f64>,
-    coded_target: Option<Vec<f64>>,
+    layer: DiscretizingLayer,
     next: InterneuronHandle,
 }
 
@@ -272,34 +256,44 @@ impl Discretizing {
                     let t0 = Instant::now();
                     // a panic in the numerics fails this tick, not the session's actor
                     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        self.tick(&state, &target).map_err(ServiceError::from)
+                        self.layer.tick(&state, &target).map_err(ServiceError::from)
                     }))
                     .unwrap_or_else(|_| {
-                        self.sigma.clear();
-                        self.coded_target = None;
-                        self.geodesic = None;
-                        self.target_stats = None;
+                        let (space, obstacles) = (
+                            self.layer.free_space().clone(),
+                            self.layer.obstacles().clone(),
+                        );
+                        self.layer.set_world(space, obstacles);
                         Err(ServiceError::Internal(
                             "the discretizing layer failed on this state (a panic in the numerics)"
                                 .into(),
                         ))
                     });
                     match result {
-                        Ok((patch, guard, distance_to_go, solve)) => {
+                        Ok(coded) => {
+                            let solve = coded.solve;
+                            let blob = self.layer.blob().clone();
                             span.record("solver", solve.solver);
                             span.record("iterations", solve.iterations);
                             span.record("residual", solve.residual);
-                            span.record("blob", self.flow.start.len());
+                            span.record("blob", blob.len());
                             tracing::trace!(
                                 iterations = solve.iterations,
                                 residual = solve.residual,
-                                blob = self.flow.start.len(),
+                                blob = blob.len(),
                                 "relaxed"
                             );
+                            // a field relaxed once per target is shared as it is; the dipole's,
+                            // relaxed every tick, travels as the patch the blob reading needs
+                            let values = if self.layer.field() == FieldMode::Dipole {
+                                FieldValues::Patch(self.layer.patch())
+                            } else {
+                                FieldValues::Shared(self.layer.sigma().clone())
+                            };
                             let meta = TickMeta {
                                 seq,
-                                distance: dist(&state, &target),
-                                distance_to_go,
+                                distance: coded.distance,
+                                distance_to_go: coded.distance_to_go,
                                 solve,
                                 timings_ns: [elapsed_ns(t0), 0, 0],
                                 entered: t0,
@@ -308,10 +302,13 @@ impl Discretizing {
                             };
                             let msg = BlobActivity {
                                 meta,
-                                space: self.space.clone(),
-                                blob: self.flow.start.clone(),
-                                patch,
-                                guard,
+                                space: self.layer.free_space().clone(),
+                                blob,
+                                values,
+                                guard: coded.guard,
+                                state,
+                                target,
+                                sink: self.layer.sink(),
                             };
                             // the span is entered only while this actor computes, not while
                             // the runtime runs the other layers
@@ -331,113 +328,12 @@ impl Discretizing {
                     obstacles,
                     done,
                 } => {
-                    match solver_by_name(&self.solver_name, &space, self.disc.dim()) {
-                        Ok(s) => self.solver = s,
-                        Err(e) => tracing::warn!(error = %e, "keeping the old solver"),
-                    }
-                    self.space = space;
-                    self.obstacles = obstacles;
-                    self.sigma.clear(); // the warm start lives on other slots
-                    self.coded_target = None;
-                    self.geodesic = None;
-                    self.target_stats = None;
-                    tracing::debug!(session = %self.session, active = self.space.len(), "world updated");
+                    self.layer.set_world(space, obstacles);
+                    tracing::debug!(session = %self.session, active = self.layer.free_space().len(), "world updated");
                     let _ = done.send(());
                 }
             }
         }
         tracing::debug!(session = %self.session, "discretizing layer stopped");
-    }
-
-    fn check(&self, what: &str, q: &[f64]) -> Result<(), ModelError> {
-        self.disc.check_point(what, q)?;
-        if self.obstacles.contains(q) {
-            return Err(ModelError::InObstacle {
-                what: what.into(),
-                point: q.to_vec(),
-            });
-        }
-        Ok(())
-    }
-
-    #[allow(clippy::type_complexity)]
-    fn tick(
-        &mut self,
-        state: &[f64],
-        target: &[f64],
-    ) -> Result<(Vec<(u32, f64)>, Guard, f64, SolveStats), ModelError> {
-        self.check("state", state)?;
-        let new_target = self.coded_target.as_deref() != Some(target);
-        if new_target {
-            self.coded_target = None;
-            self.geodesic = None;
-            self.target_stats = None;
-            self.check("target", target)?;
-        }
-        self.flow.update(
-            self.disc.as_ref(),
-            &self.space,
-            &self.coder,
-            state,
-            new_target.then_some(target),
-        )?;
-        if new_target {
-            self.coded_target = Some(target.to_vec());
-        }
-        let stats = match self.field {
-            FieldMode::Dipole => equilibrium(
-                self.solver.as_mut(),
-                &self.space,
-                &self.flow,
-                &mut self.sigma,
-                &self.relax,
-            )?,
-            FieldMode::Target => match self.target_stats {
-                Some(s) => SolveStats { iterations: 0, ..s },
-                None => {
-                    let rhs = target_rhs(&self.space, &self.flow);
-                    self.sigma.clear();
-                    self.sigma.resize(self.space.len(), 0.0);
-                    let s = self
-                        .solver
-                        .relax(&self.space, &rhs, &mut self.sigma, &self.relax)?;
-                    self.target_stats = Some(s);
-                    s
-                }
-            },
-        };
-        // only what the interneurons around the plant read: σ on the blob and its neighbours
-        let blob = &self.flow.start;
-        let mut patch = Vec::with_capacity(blob.len() * (1 + self.disc.max_neighbours()));
-        for &a in &blob.slots {
-            patch.push((a, self.sigma[a as usize]));
-            for &b in self.space.neighbours(a as usize) {
-                patch.push((b, self.sigma[b as usize]));
-            }
-        }
-        let guard = if self.wall_guard {
-            Guard::at(self.disc.as_ref(), &self.space, state)
-        } else {
-            Guard::default()
-        };
-        // free-space distance to go (the stall measure), as the library's controller has it
-        let geo = self.geodesic.get_or_insert_with(|| {
-            geodesic(
-                self.disc.as_ref(),
-                &self.space,
-                &self.flow.target.slots,
-                target,
-            )
-        });
-        let mut c = vec![0.0; state.len()];
-        let to_go = blob
-            .slots
-            .iter()
-            .map(|&a| {
-                self.disc.centre(self.space.neuron(a as usize), &mut c);
-                geo[a as usize] + dist(&c, state)
-            })
-            .fold(f64::INFINITY, f64::min);
-        Ok((patch, guard, to_go, stats))
     }
 }

@@ -3,14 +3,15 @@
 //!
 //! It gets only the blob and the σ of the blob's neurons and their neighbours (a few dozen values),
 //! never the whole field: it scatters them into its own buffer over the free space's slots and
-//! runs the library's [`InterneuronOutputs::compute_guarded`], which reads exactly those slots.
+//! runs the library's [`InterneuronOutputs::read`], which reads exactly those slots. A field relaxed
+//! once per target (target and descent fields) is shared instead, never copied.
 
 use super::control::{ControlHandle, InterneuronActivity};
 use super::{elapsed_ns, PipelineClosed, TickMeta};
 use crate::model::coding::Blob;
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::Lattice;
-use crate::model::interneuron::{Guard, InterneuronOutputs, ReadSettings, Rectification};
+use crate::model::interneuron::{Guard, InterneuronOutputs, ReadSettings, Reading, Rectification};
 use std::sync::Arc;
 use std::time::Instant;
 use tokio::sync::mpsc;
@@ -24,10 +25,26 @@ pub struct BlobActivity {
     pub space: Arc<FreeSpace>,
     /// The plant's blob (slots and coding activities).
     pub blob: Blob,
-    /// `(slot, σ)` of the blob's neurons and their active neighbours.
-    pub patch: Vec<(u32, f64)>,
+    /// The field's values the reading needs.
+    pub values: FieldValues,
     /// Blocked directions at the plant (the wall guard).
     pub guard: Guard,
+    /// The plant's state.
+    pub state: Vec<f64>,
+    /// The target.
+    pub target: Vec<f64>,
+    /// Descent field: the slot of the target's home neuron (the descent reading).
+    pub sink: Option<usize>,
+}
+
+/// The equilibrium as the discretizing layer passes it on.
+#[derive(Debug, Clone)]
+pub enum FieldValues {
+    /// `(slot, σ)` of the blob's neurons and their active neighbours (a field relaxed anew every
+    /// tick: only what the blob reading looks at).
+    Patch(Vec<(u32, f64)>),
+    /// The whole equilibrium, shared (a field relaxed once per target).
+    Shared(Arc<Vec<f64>>),
 }
 
 /// Interneuron settings.
@@ -68,20 +85,31 @@ impl InterneuronHandle {
                 );
                 let _enter = span.enter();
                 let t0 = Instant::now();
-                if generation != msg.space.generation() || sigma.len() != msg.space.len() {
-                    sigma.clear();
-                    sigma.resize(msg.space.len(), 0.0);
-                    generation = msg.space.generation();
-                }
-                for &(a, v) in &msg.patch {
-                    sigma[a as usize] = v;
-                }
+                let sigma: &[f64] = match &msg.values {
+                    FieldValues::Shared(all) => all,
+                    FieldValues::Patch(patch) => {
+                        if generation != msg.space.generation() || sigma.len() != msg.space.len() {
+                            sigma.clear();
+                            sigma.resize(msg.space.len(), 0.0);
+                            generation = msg.space.generation();
+                        }
+                        for &(a, v) in patch {
+                            sigma[a as usize] = v;
+                        }
+                        &sigma
+                    }
+                };
                 let mut outputs = InterneuronOutputs::default();
-                outputs.compute_guarded(
-                    disc.as_ref(),
-                    &msg.space,
-                    &sigma,
-                    &msg.blob,
+                outputs.read(
+                    &Reading {
+                        disc: disc.as_ref(),
+                        space: &msg.space,
+                        sigma,
+                        blob: &msg.blob,
+                        state: &msg.state,
+                        target: &msg.target,
+                        sink: msg.sink,
+                    },
                     &ReadSettings {
                         rectification: settings.rectification,
                         normalise: settings.normalise,

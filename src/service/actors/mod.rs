@@ -47,6 +47,8 @@ pub struct TickReply {
     pub distance_to_go: f64,
     /// Within the tolerance.
     pub reached: bool,
+    /// The layers found no way on (a rest point short of the target).
+    pub stalled: bool,
     /// Nanoseconds of compute in the discretizing, interneuron and control layers.
     pub timings_ns: [u64; 3],
     /// The relaxation's statistics.
