@@ -20,7 +20,8 @@
 //!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
 //! - [`learn`]: babbling into weights files, the learning-curve bench, online adaptation.
 //! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
-//! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end.
+//! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end;
+//!   [`bench_maps`]: every map of a directory through the gRPC API.
 //! - [`plot`]: small PNG plotting helpers on top of `plotters`.
 //! - [`bench`](mod@bench): solver benchmarks and the export of the free-space system (MatrixMarket).
 //! - [`demo`]: `neuropilot demo`, the shared-memory plant driven around an obstacle.
@@ -33,12 +34,16 @@
 //!   discretizing, interneuron and control actors per session (and an adaptation learner), the
 //!   bridge layer attaching a session to a shared-memory plant, the `Learn` RPC.
 //! - [`telemetry`]: spans, trace file, Prometheus metrics, live dashboard.
+//! - [`client`]: a Rust client of the service (worlds from map files, the closed loop over
+//!   `StreamControl`).
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
 #![allow(clippy::needless_range_loop)]
 
 pub mod bench;
+pub mod bench_maps;
+pub mod client;
 pub mod demo;
 pub mod learn;
 pub mod model;

@@ -30,6 +30,8 @@ enum Command {
         seed: u64,
     },
     /// Drive the plant through Moving AI scenarios on a map and compare with the grid optimum.
+    /// The map is set up as the service sets up the same request (the flags override the
+    /// service's defaults); `--server` drives a running `neuropilot serve` instead.
     Scenarios {
         /// The `.map` file.
         #[arg(long)]
@@ -46,20 +48,25 @@ enum Command {
         /// alpha_max of the rotation plant.
         #[arg(long, default_value_t = std::f64::consts::FRAC_PI_2)]
         alpha_max: f64,
-        /// Relaxation solver.
-        #[arg(long, default_value = "auto")]
+        /// Relaxation solver (default: the service's).
+        #[arg(long, default_value = "")]
         solver: String,
-        /// Discretizing neurons per map cell and axis (3 keeps one-cell corridors open while
-        /// the plant keeps clear of walls).
-        #[arg(long, default_value_t = 3)]
-        refine: usize,
-        /// Field the plant follows: `target` (the target's part of the equilibrium, relaxed once)
-        /// or `dipole` (the paper's I = s/s - t/t, relaxed every tick).
-        #[arg(long, default_value = "target")]
+        /// Discretizing neurons per map cell and axis (default: the service's choice, one).
+        #[arg(long)]
+        refine: Option<usize>,
+        /// Field the plant follows: `descent`, `target` or `dipole` (default: the service's for
+        /// occupancy maps, `descent`).
+        #[arg(long, default_value = "")]
         field: String,
-        /// Receptive-field width in lattice spacings (narrow fields follow corridors closely).
-        #[arg(long, default_value_t = 0.6)]
+        /// Receptive-field width in lattice spacings (0 = the service's default).
+        #[arg(long, default_value_t = 0.0)]
         width: f64,
+        /// Clearance from blocked cells, in map cells (default: the service's).
+        #[arg(long)]
+        clearance: Option<f64>,
+        /// Drive a running `neuropilot serve` at this address over gRPC instead of in-process.
+        #[arg(long)]
+        server: Option<String>,
         /// Write a picture of each run into this directory.
         #[arg(long)]
         plot: Option<PathBuf>,
@@ -126,6 +133,19 @@ struct ProblemArgs {
 
 #[derive(Subcommand)]
 enum BenchWhat {
+    /// Every Moving AI map of a directory through the gRPC API at the map's own resolution
+    /// (holonomic plant, speed 4, tolerance 0.5, the client's Euler steps of 0.1 s).
+    Maps {
+        /// Directory of `X.map` files with `X.map.scen` or `X-*.scen` beside them.
+        #[arg(long)]
+        maps: PathBuf,
+        /// Scenarios per map, spread evenly over its file (0 = all).
+        #[arg(long, default_value_t = 0)]
+        limit: usize,
+        /// A running `neuropilot serve` (default: one in this process on a free port).
+        #[arg(long)]
+        server: Option<String>,
+    },
     /// Relax the field tick after tick as the plant moves one lattice step per tick.
     Solve {
         #[command(flatten)]
@@ -474,10 +494,26 @@ fn main() -> Result<()> {
             refine,
             field,
             width,
+            clearance,
+            server,
             plot,
         } => {
             use neuropilot::scenarios;
-            let world = scenarios::MapWorld::load(&map, refine)
+            use neuropilot::service::proto;
+            let plant = match plant.as_str() {
+                "linear" => proto::plant_spec::Kind::Linear(proto::LinearPlant::default()),
+                "rotation" => proto::plant_spec::Kind::Rotation(proto::RotationPlant { alpha_max }),
+                other => anyhow::bail!("unknown plant {other:?} (linear or rotation)"),
+            };
+            let setup = scenarios::ScenarioSetup {
+                plant: proto::PlantSpec { kind: Some(plant) },
+                refine,
+                field,
+                width,
+                solver,
+                clearance,
+            };
+            let world = scenarios::MapWorld::load(&map, &setup)
                 .with_context(|| format!("loading map {}", map.display()))?;
             let scen_path = scen.unwrap_or_else(|| {
                 let mut p = map.clone().into_os_string();
@@ -488,26 +524,43 @@ fn main() -> Result<()> {
                 .with_context(|| format!("reading scenarios {}", scen_path.display()))?;
             let list = scenarios::parse_scen(&scen_path.display().to_string(), &text)?;
             let list = scenarios::spread(list, limit);
-            let plant: std::sync::Arc<dyn neuropilot::model::plant::Plant> = match plant.as_str() {
-                "linear" => std::sync::Arc::new(neuropilot::model::plant::LinearPlant::paper()),
-                "rotation" => {
-                    std::sync::Arc::new(neuropilot::model::plant::RotationPlant::new(alpha_max)?)
-                }
-                other => anyhow::bail!("unknown plant {other:?} (linear or rotation)"),
-            };
-            let field = neuropilot::model::closed_loop::FieldMode::from_name(&field)
-                .ok_or_else(|| anyhow::anyhow!("unknown field {field:?} (descent, target or dipole)"))?;
             let bar = indicatif::ProgressBar::new(list.len() as u64);
-            let results =
-                scenarios::run_scenarios(&world, &list, plant, &solver, field, width, &mut |_| {
-                    bar.inc(1)
-                })?;
+            let results = match server {
+                None => scenarios::run_scenarios(&world, &list, &mut |_| bar.inc(1))?,
+                Some(addr) => {
+                    let url = if addr.starts_with("http") {
+                        addr
+                    } else {
+                        format!("http://{addr}")
+                    };
+                    tokio::runtime::Runtime::new()?.block_on(scenarios::run_scenarios_grpc(
+                        &url,
+                        &world,
+                        &list,
+                        &mut |_| bar.inc(1),
+                    ))?
+                }
+            };
             bar.finish_and_clear();
             if let Some(dir) = plot {
                 scenarios::plot_results(&world, &results, &dir)?;
             }
             let summary = scenarios::summary(&map.display().to_string(), &results);
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(())
+        }
+        Command::Bench {
+            what:
+                BenchWhat::Maps {
+                    maps,
+                    limit,
+                    server,
+                },
+        } => {
+            let report = tokio::runtime::Runtime::new()?
+                .block_on(neuropilot::bench_maps::run(&maps, limit, server.as_deref()))
+                .with_context(|| format!("benchmarking the maps of {}", maps.display()))?;
+            println!("{}", serde_json::to_string_pretty(&report)?);
             Ok(())
         }
         Command::Bench {

@@ -1,20 +1,23 @@
 //! Moving AI benchmark scenarios: drive the plant through a `.map` from each scenario's start to its
 //! goal and compare the path with the grid optimum (`neuropilot scenarios`).
 //!
-//! The map's cells become the lattice one to one (`cells = [width, height]`); the box is the unit
-//! square scaled to the map's aspect (`[0, W/s] × [0, H/s]`, `s = max(W, H)`), so the paper's
-//! rotation plant (defined on the unit square) applies unchanged. Cell `(x, y)` of the file is
-//! lattice cell `(x, y)`; a scenario's start and goal are the centres of their cells. Path lengths
-//! are reported in cells, against the scenario's optimal 8-connected length.
+//! The map goes to the service's session builder as a `CreateSessionRequest` (an occupancy world
+//! with `cells` left to the service, or refined by `--refine`); the box is the unit square scaled
+//! to the map's aspect (`[0, W/s] × [0, H/s]`, `s = max(W, H)`), so the paper's rotation plant
+//! (defined on the unit square) applies unchanged. Cell `(x, y)` of the file is grid cell
+//! `(x, y)`; a scenario's start and goal are the centres of their cells. The run is either in this
+//! process, with the library controller built from the same request exactly as the service builds
+//! a session ([`SessionPlan`]), or against a running server over gRPC. Path lengths are reported
+//! in cells, against the scenario's optimal 8-connected length.
 
-use crate::model::closed_loop::{
-    drive, Controller, ControllerConfig, DriveOptions, FieldMode, Outcome,
-};
-use crate::model::control::{CommandConnections, PrewiredCommands};
-use crate::model::grid::Lattice;
-use crate::model::obstacles::{Obstacle, Obstacles, OccupancyGrid};
-use crate::model::plant::Plant;
+use crate::client::{Client, LoopEnd};
+use crate::model::closed_loop::{dist, drive, segment_hits, Controller, DriveOptions, Outcome};
+use crate::model::grid::Discretization;
+use crate::model::obstacles::OccupancyGrid;
+use crate::model::plant::rk4_step;
 use crate::model::ModelError;
+use crate::service::spec::SessionPlan;
+use crate::service::{proto, NoWeights, ServiceConfig, ServiceError};
 use serde::Serialize;
 use std::path::Path;
 use std::sync::Arc;
@@ -92,42 +95,75 @@ pub struct ScenarioResult {
     pub path: Vec<[f64; 2]>,
 }
 
-/// A map set up for driving.
+/// How `neuropilot scenarios` sets a map up: the flags that override the service's defaults.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScenarioSetup {
+    /// The plant.
+    pub plant: proto::PlantSpec,
+    /// Neurons per map cell and axis; `None` = the service's choice (one per cell).
+    pub refine: Option<usize>,
+    /// Field mode name; empty = the service's default for occupancy worlds.
+    pub field: String,
+    /// Receptive-field width in spacings; 0 = the service's default.
+    pub width: f64,
+    /// Solver name; empty = the service's default.
+    pub solver: String,
+    /// Clearance in map cells; `None` = the service's default.
+    pub clearance: Option<f64>,
+}
+
+/// A map set up for driving: the request the service gets and the box geometry.
+#[derive(Debug, Clone)]
 pub struct MapWorld {
-    /// The lattice (`refine` neurons per map cell and axis).
-    pub lattice: Lattice,
-    /// Neurons per map cell and axis.
-    pub refine: usize,
-    /// The map's obstacles.
-    pub obstacles: Obstacles,
-    /// Box units per cell.
+    /// The map.
+    pub grid: OccupancyGrid,
+    /// What a client sends to `CreateSession`.
+    pub request: proto::CreateSessionRequest,
+    /// Box units per map cell.
     pub cell: f64,
 }
 
 impl MapWorld {
-    /// Loads a Moving AI map with `refine` neurons per cell and axis.
-    pub fn load(path: &Path, refine: usize) -> Result<Self, ModelError> {
-        MapWorld::from_grid(OccupancyGrid::read_movingai(path)?, refine)
+    /// Loads a Moving AI map.
+    pub fn load(path: &Path, setup: &ScenarioSetup) -> Result<Self, ModelError> {
+        MapWorld::from_grid(OccupancyGrid::read_movingai(path)?, setup)
     }
 
-    /// From an occupancy grid.
-    pub fn from_grid(grid: OccupancyGrid, refine: usize) -> Result<Self, ModelError> {
-        if !(1..=8).contains(&refine) {
-            return Err(ModelError::invalid(
-                "refine",
-                format!("{refine} (must be 1..=8)"),
-            ));
+    /// A map on the unit square scaled to its aspect (`[0, W/s] × [0, H/s]`, `s = max(W, H)`),
+    /// so that the paper's rotation plant, defined on the unit square, applies unchanged.
+    pub fn from_grid(grid: OccupancyGrid, setup: &ScenarioSetup) -> Result<Self, ModelError> {
+        if let Some(r) = setup.refine {
+            if !(1..=8).contains(&r) {
+                return Err(ModelError::invalid(
+                    "refine",
+                    format!("{r} (must be 1..=8)"),
+                ));
+            }
         }
         let (w, h) = (grid.shape()[0], grid.shape()[1]);
         let s = w.max(h) as f64;
-        let upper = [w as f64 / s, h as f64 / s];
-        let lattice = Lattice::new(&[0.0, 0.0], &upper, &[w * refine, h * refine], false)?;
-        let obstacles = Obstacles::new(&[0.0, 0.0], &upper, vec![Obstacle::Grid(grid)])?;
+        let cell = 1.0 / s;
+        let mut world =
+            crate::client::world_from_grid(&grid, &[0.0, 0.0], &[w as f64 / s, h as f64 / s]);
+        if let Some(r) = setup.refine {
+            world.cells = vec![(w * r) as u32, (h * r) as u32];
+        }
+        world.receptive_field = setup.width;
+        world.clearance = setup.clearance.map(|c| c * cell);
+        let request = proto::CreateSessionRequest {
+            world: Some(world),
+            plant: Some(setup.plant.clone()),
+            controller: Some(proto::ControllerSpec {
+                field: setup.field.clone(),
+                solver: setup.solver.clone(),
+                tolerance: 0.5 * cell,
+                ..Default::default()
+            }),
+        };
         Ok(MapWorld {
-            lattice,
-            refine,
-            obstacles,
-            cell: 1.0 / s,
+            grid,
+            request,
+            cell,
         })
     }
 
@@ -138,46 +174,66 @@ impl MapWorld {
             (c[1] as f64 + 0.5) * self.cell,
         ]
     }
-}
 
-/// The obstacle margin for a refinement: with 3 or more neurons per cell, half a spacing keeps
-/// one-cell corridors open; with fewer it would close them, so there is none.
-pub fn margin_for(refine: usize) -> f64 {
-    if refine >= 3 {
-        0.5
-    } else {
-        0.0
+    /// What the service makes of the request (default limits, no weights directory).
+    pub fn plan(&self) -> Result<SessionPlan, ServiceError> {
+        SessionPlan::new(&self.request, &NoWeights, &ServiceConfig::default())
+    }
+
+    fn result(
+        &self,
+        index: usize,
+        sc: &Scenario,
+        outcome: Option<Outcome>,
+        path: Vec<Vec<f64>>,
+        ticks: usize,
+        secs: f64,
+        error: Option<String>,
+    ) -> ScenarioResult {
+        let length: f64 = path.windows(2).map(|w| dist(&w[0], &w[1])).sum();
+        let path_cells = length / self.cell;
+        ScenarioResult {
+            index,
+            scenario: sc.clone(),
+            outcome,
+            path_cells,
+            ratio: if sc.optimal > 0.0 {
+                path_cells / sc.optimal
+            } else {
+                1.0
+            },
+            steps: path.len().saturating_sub(1),
+            ms_per_tick: if ticks > 0 {
+                secs * 1e3 / ticks as f64
+            } else {
+                0.0
+            },
+            error,
+            path: path.iter().map(|q| [q[0], q[1]]).collect(),
+        }
     }
 }
 
-/// Runs `scenarios` on `world` with `plant` and prewired commands; one controller reused (its
-/// solver caches per layout survive across scenarios).
+/// The step budget of a scenario: forty integration steps per cell of the optimum, at least 2000.
+fn budget(sc: &Scenario) -> usize {
+    ((sc.optimal * 40.0) as usize).max(2_000)
+}
+
+/// Runs `scenarios` on `world` in this process, with the library controller built exactly as the
+/// service builds a session from `world.request`; one controller reused (its solver's caches
+/// per layout survive across scenarios).
 pub fn run_scenarios(
     world: &MapWorld,
     scenarios: &[Scenario],
-    plant: Arc<dyn Plant>,
-    solver: &str,
-    field: FieldMode,
-    width: f64,
     progress: &mut dyn FnMut(&ScenarioResult),
-) -> Result<Vec<ScenarioResult>, ModelError> {
-    let commands: Arc<dyn CommandConnections> = Arc::new(PrewiredCommands::new(plant.clone()));
-    // With a refined lattice, a margin of half a spacing silences the neurons next to walls and
-    // keeps the ones at cell centres: the plant keeps clear of walls yet one-cell corridors
-    // stay open (refine 3: the corridor's middle neuron line).
-    let config = ControllerConfig {
-        solver: solver.to_string(),
-        clearance: Some(margin_for(world.refine) * world.cell / world.refine as f64),
-        coder: crate::model::coding::CoarseCoder::new(width, crate::model::coding::DEFAULT_CUTOFF)?,
-        tolerance: Some(0.5 * world.cell),
-        field,
-        normalise_flows: true,
-        ..ControllerConfig::default()
-    };
+) -> Result<Vec<ScenarioResult>, ServiceError> {
+    let plan = world.plan()?;
+    let plant = plan.plant.clone();
+    let config = plan.controller_config();
     let mut ctl = Controller::new(
-        Arc::new(world.lattice.clone()),
-        world.obstacles.clone(),
-        commands,
+        Arc::new(plan.lattice.clone()),
+        plan.obstacles.clone(),
+        plan.settings.commands.clone(),
         config,
     )?;
     let mut results = Vec::new();
@@ -185,44 +241,88 @@ pub fn run_scenarios(
         let start = world.cell_centre(sc.start);
         let goal = world.cell_centre(sc.goal);
         let opts = DriveOptions {
-            max_steps: ((sc.optimal * 40.0) as usize).max(2_000),
+            max_steps: budget(sc),
             ..DriveOptions::default()
         };
         let t0 = Instant::now();
         let r = match drive(&mut ctl, plant.as_ref(), &start, &goal, &opts) {
-            Ok(traj) => {
-                let path_cells = traj.path_length() / world.cell;
-                ScenarioResult {
-                    index,
-                    scenario: sc.clone(),
-                    outcome: traj.outcome,
-                    path_cells,
-                    ratio: if sc.optimal > 0.0 {
-                        path_cells / sc.optimal
-                    } else {
-                        1.0
-                    },
-                    steps: traj.steps(),
-                    ms_per_tick: t0.elapsed().as_secs_f64() * 1e3 / (traj.steps() + 1) as f64,
-                    error: None,
-                    path: traj.states.iter().map(|q| [q[0], q[1]]).collect(),
-                }
-            }
-            Err(e) => ScenarioResult {
+            Ok(traj) => world.result(
                 index,
-                scenario: sc.clone(),
-                outcome: None,
-                path_cells: 0.0,
-                ratio: 0.0,
-                steps: 0,
-                ms_per_tick: 0.0,
-                error: Some(e.to_string()),
-                path: vec![],
-            },
+                sc,
+                traj.outcome,
+                traj.states.clone(),
+                traj.steps() + 1,
+                t0.elapsed().as_secs_f64(),
+                None,
+            ),
+            Err(e) => world.result(index, sc, None, vec![], 0, 0.0, Some(e.to_string())),
         };
         progress(&r);
         results.push(r);
     }
+    Ok(results)
+}
+
+/// Runs `scenarios` on `world` through a running server at `url`: one session from
+/// `world.request`, each scenario a closed loop over `StreamControl` with the plant model's RK4
+/// steps of a quarter cell at cruise speed (the library run's steps), checked against the map at
+/// quarter steps.
+pub async fn run_scenarios_grpc(
+    url: &str,
+    world: &MapWorld,
+    scenarios: &[Scenario],
+    progress: &mut (dyn FnMut(&ScenarioResult) + Send),
+) -> Result<Vec<ScenarioResult>, crate::client::ClientError> {
+    let plan = world.plan().map_err(|e| tonic::Status::from(e))?;
+    let plant = plan.plant.clone();
+    let mut client = Client::connect(url).await?;
+    let info = client.create_session(world.request.clone()).await?;
+    let dt = 0.25 * world.cell / info.speed;
+    let mut results = Vec::new();
+    for (index, sc) in scenarios.iter().enumerate() {
+        let start = world.cell_centre(sc.start);
+        let goal = world.cell_centre(sc.goal);
+        let step = |q: &[f64], u: &[f64], dt: f64| {
+            let mut next = vec![0.0; q.len()];
+            rk4_step(plant.as_ref(), q, u, dt, &mut next);
+            next
+        };
+        let t0 = Instant::now();
+        let r = match client
+            .drive(&info.session_id, &start, &goal, step, dt, budget(sc))
+            .await
+        {
+            Ok(run) => {
+                let collided = run.states.windows(2).any(|w| {
+                    segment_hits(&plan.obstacles, &w[0], &w[1])
+                        || plan.lattice.check_point("state", &w[1]).is_err()
+                });
+                let outcome = if collided {
+                    Outcome::Collision
+                } else {
+                    match run.end {
+                        LoopEnd::Reached => Outcome::Reached,
+                        LoopEnd::Stalled => Outcome::Stalled,
+                        LoopEnd::OutOfSteps => Outcome::OutOfSteps,
+                    }
+                };
+                let ticks = run.round_trip_ms.len();
+                world.result(
+                    index,
+                    sc,
+                    Some(outcome),
+                    run.states,
+                    ticks,
+                    t0.elapsed().as_secs_f64(),
+                    None,
+                )
+            }
+            Err(e) => world.result(index, sc, None, vec![], 0, 0.0, Some(e.to_string())),
+        };
+        progress(&r);
+        results.push(r);
+    }
+    let _ = client.close(&info.session_id).await;
     Ok(results)
 }
 
@@ -288,24 +388,26 @@ pub fn summary(map: &str, results: &[ScenarioResult]) -> serde_json::Value {
     })
 }
 
-/// Draws the map (active neurons light, silent ones dark) with the path of each result into
-/// `dir/scenario-K.png`.
+/// Draws the map (active neurons light, silent free ones grey, blocked dark) with the path of each
+/// result into `dir/scenario-K.png`.
 pub fn plot_results(
     world: &MapWorld,
     results: &[ScenarioResult],
     dir: &Path,
 ) -> Result<(), crate::plot::PlotError> {
-    use crate::model::grid::Discretization;
-    std::fs::create_dir_all(dir).map_err(|e| crate::plot::PlotError {
+    let fail = |why: String| crate::plot::PlotError {
         path: dir.display().to_string(),
-        why: e.to_string(),
-    })?;
-    let margin = margin_for(world.refine);
-    let mask = world.obstacles.active_mask(&world.lattice, 0.0, margin);
-    let occupied: Vec<f64> = (0..world.lattice.len())
+        why,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| fail(e.to_string()))?;
+    let plan = world.plan().map_err(|e| fail(e.to_string()))?;
+    let lattice = &plan.lattice;
+    let mask = crate::model::closed_loop::free_mask(lattice, &plan.obstacles, 0.0, plan.clearance)
+        .map_err(|e| fail(e.to_string()))?;
+    let occupied: Vec<f64> = (0..lattice.len())
         .map(|i| {
-            let c = world.lattice.centre_vec(i);
-            if world.obstacles.contains(&c) {
+            let c = lattice.centre_vec(i);
+            if plan.obstacles.contains(&c) {
                 f64::NAN
             } else if mask[i] {
                 1.0
@@ -314,7 +416,7 @@ pub fn plot_results(
             }
         })
         .collect();
-    let cells = world.lattice.cells();
+    let cells = lattice.cells();
     for (k, r) in results.iter().enumerate() {
         let panel = crate::plot::Panel {
             title: format!(
@@ -322,7 +424,7 @@ pub fn plot_results(
                 r.scenario.start, r.scenario.goal, r.outcome, r.path_cells, r.scenario.optimal
             ),
             lower: [0.0, 0.0],
-            upper: [world.lattice.upper()[0], world.lattice.upper()[1]],
+            upper: [lattice.upper()[0], lattice.upper()[1]],
             heat: Some(crate::plot::Heat {
                 cells: [cells[0], cells[1]],
                 values: occupied.clone(),

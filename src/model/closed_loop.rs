@@ -223,7 +223,8 @@ impl Controller {
             config.clearance,
         )?;
         let space = Arc::new(FreeSpace::new(disc.as_ref(), &mask)?);
-        let (speed, tolerance) = speed_and_tolerance(disc.as_ref(), config.speed, config.tolerance)?;
+        let (speed, tolerance) =
+            speed_and_tolerance(disc.as_ref(), config.speed, config.tolerance)?;
         let layer = DiscretizingLayer::new(
             disc,
             space,

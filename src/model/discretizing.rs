@@ -298,7 +298,12 @@ impl DiscretizingLayer {
     }
 
     /// The guard and the distances, after the field is in place.
-    fn finish(&mut self, state: &[f64], target: &[f64], solve: SolveStats) -> Result<Coded, ModelError> {
+    fn finish(
+        &mut self,
+        state: &[f64],
+        target: &[f64],
+        solve: SolveStats,
+    ) -> Result<Coded, ModelError> {
         let disc = self.disc.as_ref();
         let guard = if self.wall_guard && self.field != FieldMode::Descent {
             Guard::at(disc, &self.space, state)

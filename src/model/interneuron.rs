@@ -68,7 +68,12 @@ pub struct Reading<'a> {
 
 impl std::fmt::Debug for dyn Discretization + '_ {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "Discretization({} neurons in {} dimensions)", self.len(), self.dim())
+        write!(
+            f,
+            "Discretization({} neurons in {} dimensions)",
+            self.len(),
+            self.dim()
+        )
     }
 }
 

@@ -183,7 +183,8 @@ struct RosMeta {
     resolution: f64,
     origin: [f64; 3],
     negate: bool,
-    occupied_thresh: f64,
+    free_thresh: f64,
+    raw: bool,
 }
 
 impl RosMeta {
@@ -193,7 +194,7 @@ impl RosMeta {
             why,
         };
         let (mut image, mut resolution, mut origin) = (None, None, None);
-        let (mut negate, mut occupied_thresh) = (false, 0.65);
+        let (mut negate, mut free_thresh, mut raw_mode) = (false, 0.196, false);
         for (no, raw) in text.lines().enumerate() {
             let line = raw.split('#').next().unwrap_or("").trim();
             if line.is_empty() {
@@ -221,9 +222,17 @@ impl RosMeta {
                     }
                     origin = Some([v[0], v[1], v[2]]);
                 }
-                "negate" => negate = num(value)? != 0.0,
-                "occupied_thresh" => occupied_thresh = num(value)?,
-                _ => {} // free_thresh, mode: a neuron is either free or not here
+                "negate" => {
+                    negate = match value.trim_matches(|c| c == '"' || c == '\'') {
+                        "true" | "True" => true,
+                        "false" | "False" => false,
+                        v => num(v)? != 0.0,
+                    }
+                }
+                "free_thresh" => free_thresh = num(value)?,
+                "mode" => raw_mode = value.trim_matches(|c| c == '"' || c == '\'') == "raw",
+                // occupied_thresh only splits occupied from unknown, and both are blocked here
+                _ => {}
             }
         }
         let resolution = resolution.ok_or_else(|| bad("missing resolution".into()))?;
@@ -236,12 +245,16 @@ impl RosMeta {
                 "rotated maps (origin yaw != 0) are not supported".into()
             ));
         }
+        if !(0.0..=1.0).contains(&free_thresh) {
+            return Err(bad(format!("free_thresh {free_thresh} is not in [0, 1]")));
+        }
         Ok(RosMeta {
             image: image.ok_or_else(|| bad("missing image".into()))?,
             resolution,
             origin,
             negate,
-            occupied_thresh,
+            free_thresh,
+            raw: raw_mode,
         })
     }
 }
@@ -336,10 +349,19 @@ impl RosMap {
         let mut occupied = vec![false; w * h];
         for row in 0..h {
             for x in 0..w {
-                let v = f64::from(pgm.pixels[row * w + x]) / f64::from(pgm.maxval);
-                // map_server: occupancy probability p = (255 - value)/255 unless negated
-                let p = if meta.negate { v } else { 1.0 - v };
-                occupied[(h - 1 - row) * w + x] = p > meta.occupied_thresh;
+                let pixel = pgm.pixels[row * w + x];
+                // map_server: a cell is free when its occupancy probability is below
+                // free_thresh, occupied above occupied_thresh and unknown between; unknown
+                // cells are blocked here. p = (255 − value)/255, or value/255 when negated;
+                // in raw mode the value is the occupancy in per cent (255 = unknown).
+                let free = if meta.raw {
+                    f64::from(pixel) < 100.0 * meta.free_thresh
+                } else {
+                    let v = f64::from(pixel) / f64::from(pgm.maxval);
+                    let p = if meta.negate { v } else { 1.0 - v };
+                    p < meta.free_thresh
+                };
+                occupied[(h - 1 - row) * w + x] = !free;
             }
         }
         let grid = OccupancyGrid::new(vec![w, h], occupied).map_err(|e| ModelError::Map {
@@ -744,9 +766,10 @@ mod tests {
     fn ros_map_reads_pgm_and_yaml() {
         let dir = std::env::temp_dir().join(format!("np-ros-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        // 3x2 image: top row black (occupied) at x=0, bottom row white
+        // 3x2 image: top row black (occupied) at x=0, bottom row white but an unknown (205,
+        // map_server's grey) cell at x=2
         let mut pgm = b"P5\n# c\n3 2\n255\n".to_vec();
-        pgm.extend_from_slice(&[0, 254, 254, 254, 254, 0]);
+        pgm.extend_from_slice(&[0, 254, 254, 254, 254, 205]);
         std::fs::write(dir.join("m.pgm"), &pgm).unwrap();
         std::fs::write(
             dir.join("m.yaml"),

@@ -20,11 +20,12 @@ use super::status::ServiceError;
 use super::weights::{CommandCell, WeightsStore};
 use crate::model::closed_loop::{free_mask, ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
+use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::obstacles::Obstacles;
 use crate::model::plant::Plant;
-use crate::model::relax::{solver_by_name, RelaxOptions};
+use crate::model::relax::RelaxOptions;
 use crate::model::ModelError;
 use crate::telemetry::hub::{Hub, TickRecord};
 use dashmap::DashMap;
@@ -234,9 +235,9 @@ impl Session {
             memory_bytes: self.reservation.bytes,
             plant: self.plant.describe(),
             field: self.field.name().into(),
-            clearance: self.clearance.unwrap_or_else(|| {
-                0.5 * self.disc.spacing().iter().cloned().fold(0.0, f64::max)
-            }),
+            clearance: self
+                .clearance
+                .unwrap_or_else(|| 0.5 * self.disc.spacing().iter().cloned().fold(0.0, f64::max)),
             commands: {
                 let (src, _) = self.commands.describe();
                 if self.adapter.is_some() && !src.ends_with("+adapting") {
@@ -451,40 +452,45 @@ impl Registry {
         if self.shutdown.is_cancelled() {
             return Err(ServiceError::ShuttingDown);
         }
-        let world_spec = req
-            .world
-            .ok_or_else(|| ServiceError::invalid("world is required"))?;
-        let disc = Arc::new(spec::lattice(&world_spec, &self.config.limits)?);
+        let plan = spec::SessionPlan::new(&req, self.weights.as_ref(), &self.config)?;
+        let disc = Arc::new(plan.lattice);
         let reservation = self.reserve(spec::estimate_session_bytes(
             disc.len(),
             disc.max_neighbours(),
         ))?;
-        let coder = spec::coder(&world_spec)?;
-        let plant = spec::plant(req.plant.as_ref(), disc.dim())?;
-        let settings = spec::controller(
-            req.controller.as_ref(),
-            disc.as_ref(),
-            &plant,
-            self.weights.as_ref(),
-            &self.config,
-            spec::has_grid(&world_spec),
-        )?;
-        let clearance = spec::clearance(&world_spec)?;
-        let obstacles = spec::obstacles(&world_spec, disc.as_ref())?;
+        let (coder, plant, settings, clearance, obstacles) = (
+            plan.coder,
+            plan.plant,
+            plan.settings,
+            plan.clearance,
+            plan.obstacles,
+        );
         let grid_shape = spec::grid_shape_of(&obstacles);
         let d = disc.clone();
-        let solver_name = settings.solver.clone();
-        let (world, solver) = tokio::task::spawn_blocking(move || {
+        let layer_settings = LayerSettings {
+            coder,
+            field: settings.field,
+            wall_guard: ControllerConfig::default().wall_guard,
+            relax: settings.relax,
+            solver: settings.solver.clone(),
+        };
+        let (world, layer) = tokio::task::spawn_blocking(move || {
             let world = World::build(&d, obstacles, clearance)?;
+            let mut layer = DiscretizingLayer::new(
+                d,
+                world.space.clone(),
+                world.obstacles.clone(),
+                layer_settings,
+                None,
+            )?;
             // per-layout work (a factorization, a hierarchy) now, so that its memory is counted
-            let mut solver = solver_by_name(&solver_name, &world.space, d.dim())?;
-            solver.prepare(&world.space)?;
-            Ok::<_, ModelError>((world, solver))
+            layer.prepare()?;
+            Ok::<_, ModelError>((world, layer))
         })
         .await
         .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))??;
         let mut reservation = reservation;
-        self.grow(&mut reservation, solver.heap_bytes() as u64)?;
+        self.grow(&mut reservation, layer.solver_bytes() as u64)?;
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
         let cap = self.config.runtime.channel_capacity;
@@ -513,15 +519,7 @@ impl Registry {
         let pipeline = DiscretizingHandle::spawn(
             DiscretizingInit {
                 session: id.clone(),
-                disc: disc.clone(),
-                coder,
-                space: world.space.clone(),
-                obstacles: world.obstacles.clone(),
-                solver: settings.solver.clone(),
-                prepared: solver,
-                relax: settings.relax,
-                wall_guard: defaults.wall_guard,
-                field: settings.field,
+                layer,
                 capacity: cap,
             },
             // interneuron and control run on the discretizing actor's layer thread

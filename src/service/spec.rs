@@ -351,3 +351,72 @@ pub fn controller(
         },
     })
 }
+
+/// Everything a `CreateSessionRequest` asks for, checked and built: what the service makes a
+/// session from, and what `neuropilot scenarios` makes its library controller from, so that the
+/// two drive the same world with the same controller.
+pub struct SessionPlan {
+    /// The lattice.
+    pub lattice: Lattice,
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// The plant model.
+    pub plant: Arc<dyn Plant>,
+    /// The controller's settings.
+    pub settings: ControllerSettings,
+    /// Clearance from obstacles (state units; `None` = half a spacing).
+    pub clearance: Option<f64>,
+    /// The obstacles.
+    pub obstacles: Obstacles,
+}
+
+impl SessionPlan {
+    /// Checks and builds the parts of `req` (the lattice first, so that a world too large for
+    /// `config`'s limits is refused before anything else is made).
+    pub fn new(
+        req: &proto::CreateSessionRequest,
+        weights: &dyn WeightsStore,
+        config: &ServiceConfig,
+    ) -> Result<Self, ServiceError> {
+        let world = req
+            .world
+            .as_ref()
+            .ok_or_else(|| ServiceError::invalid("world is required"))?;
+        let lattice = self::lattice(world, &config.limits)?;
+        let coder = self::coder(world)?;
+        let plant = self::plant(req.plant.as_ref(), lattice.dim())?;
+        let settings = self::controller(
+            req.controller.as_ref(),
+            &lattice,
+            &plant,
+            weights,
+            config,
+            has_grid(world),
+        )?;
+        let clearance = self::clearance(world)?;
+        let obstacles = self::obstacles(world, &lattice)?;
+        Ok(SessionPlan {
+            lattice,
+            coder,
+            plant,
+            settings,
+            clearance,
+            obstacles,
+        })
+    }
+
+    /// The library controller's configuration for this plan (the service's defaults: wall guard
+    /// on, signed flows, no per-neuron normalisation).
+    pub fn controller_config(&self) -> crate::model::closed_loop::ControllerConfig {
+        crate::model::closed_loop::ControllerConfig {
+            coder: self.coder,
+            clearance: self.clearance,
+            relax: self.settings.relax,
+            solver: self.settings.solver.clone(),
+            field: self.settings.field,
+            speed: Some(self.settings.speed),
+            tolerance: Some(self.settings.tolerance),
+            ..Default::default()
+        }
+    }
+}

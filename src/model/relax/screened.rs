@@ -146,8 +146,7 @@ impl Screened {
         sigma: &mut Vec<f64>,
     ) -> Result<SolveStats, ModelError> {
         let level = level_for(self.eccentricity(space, sink));
-        if self.factor.is_none() || self.generation != space.generation() || self.level != level
-        {
+        if self.factor.is_none() || self.generation != space.generation() || self.level != level {
             self.factor_for(space, level)?;
         }
         let factor = self.factor.as_mut().expect("factored");
@@ -175,7 +174,11 @@ impl Screened {
                 y -= sigma[b as usize];
             }
             let r = (y - self.rhs[a]).abs() / diag;
-            worst = worst.max(if sigma[a] > 0.0 { r / sigma[a] } else { f64::INFINITY });
+            worst = worst.max(if sigma[a] > 0.0 {
+                r / sigma[a]
+            } else {
+                f64::INFINITY
+            });
         }
         for v in sigma.iter_mut() {
             *v = -*v / top;
@@ -221,7 +224,10 @@ mod tests {
             if a == sink {
                 continue;
             }
-            let lower = space.neighbours(a).iter().any(|&b| sigma[b as usize] < sigma[a]);
+            let lower = space
+                .neighbours(a)
+                .iter()
+                .any(|&b| sigma[b as usize] < sigma[a]);
             assert!(lower, "slot {a} has no lower neighbour");
             assert!(sigma[a] < 0.0);
         }

@@ -8,11 +8,9 @@
 use super::interneuron::{BlobActivity, FieldValues, InterneuronHandle};
 use super::{elapsed_ns, ReplyTx, TickMeta};
 use crate::model::closed_loop::FieldMode;
-use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
+use crate::model::discretizing::DiscretizingLayer;
 use crate::model::freespace::FreeSpace;
-use crate::model::grid::Lattice;
 use crate::model::obstacles::Obstacles;
-use crate::model::relax::{RelaxOptions, Relaxation};
 use crate::service::status::ServiceError;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -89,24 +87,8 @@ impl Drop for LayerLease {
 pub struct DiscretizingInit {
     /// Session id (for logs).
     pub session: String,
-    /// The lattice.
-    pub disc: Arc<Lattice>,
-    /// Receptive fields.
-    pub coder: crate::model::coding::CoarseCoder,
-    /// Free space.
-    pub space: Arc<FreeSpace>,
-    /// Obstacles.
-    pub obstacles: Arc<Obstacles>,
-    /// Solver name (used again when the world changes).
-    pub solver: String,
-    /// The solver, already prepared for `space` (its memory is accounted for).
-    pub prepared: Box<dyn Relaxation>,
-    /// Relaxation options.
-    pub relax: RelaxOptions,
-    /// Whether the wall guard silences interneurons pushing out of free space.
-    pub wall_guard: bool,
-    /// Which equilibrium the control follows.
-    pub field: FieldMode,
+    /// The layer, with its per-layout work made (its memory is accounted for).
+    pub layer: DiscretizingLayer,
     /// Channel capacity.
     pub capacity: usize,
 }
@@ -119,7 +101,6 @@ impl DiscretizingHandle {
         init: DiscretizingInit,
         next_layers: impl FnOnce() -> InterneuronHandle,
     ) -> Result<Self, ServiceError> {
-        let solver = init.prepared;
         let (tx, rx) = mpsc::channel(init.capacity);
         let name = format!("layers-{}", init.session);
         let rt = tokio::runtime::Builder::new_current_thread()
@@ -129,23 +110,9 @@ impl DiscretizingHandle {
             let _in_layer_runtime = rt.enter();
             next_layers()
         };
-        let layer = DiscretizingLayer::new(
-            init.disc.clone(),
-            init.space,
-            init.obstacles,
-            LayerSettings {
-                coder: init.coder,
-                field: init.field,
-                wall_guard: init.wall_guard,
-                relax: init.relax,
-                solver: init.solver,
-            },
-            Some(solver),
-        )
-        .map_err(ServiceError::from)?;
         let actor = Discretizing {
             session: init.session,
-            layer,
+            layer: init.layer,
             next,
         };
         let rt = Arc::new(rt);

@@ -1,0 +1,239 @@
+//! A Rust client of `neuropilot serve`: connecting, session requests for worlds read from map
+//! files, and the closed loop over `StreamControl` with the caller's own plant step.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
+//! use neuropilot::client::{holonomic_plant, world_from_movingai, Client};
+//! use neuropilot::service::proto;
+//! let mut client = Client::connect("http://127.0.0.1:50051").await?;
+//! let world = world_from_movingai("tests/data/maps/arena.map".as_ref())?;
+//! let info = client
+//!     .create_session(proto::CreateSessionRequest {
+//!         world: Some(world),
+//!         plant: Some(holonomic_plant(2)),
+//!         controller: Some(proto::ControllerSpec { speed: 4.0, tolerance: 0.5, ..Default::default() }),
+//!     })
+//!     .await?;
+//! // Euler steps of q' = u
+//! let step = |q: &[f64], u: &[f64], dt: f64| q.iter().zip(u).map(|(x, v)| x + dt * v).collect();
+//! let run = client.drive(&info.session_id, &[1.5, 11.5], &[17.5, 13.5], step, 0.1, 10_000).await?;
+//! assert_eq!(run.end, neuropilot::client::LoopEnd::Reached);
+//! # Ok(()) }
+//! ```
+
+use crate::model::obstacles::OccupancyGrid;
+use crate::model::ModelError;
+use crate::service::proto;
+use crate::service::proto::controller_client::ControllerClient;
+use std::path::Path;
+use std::time::Instant;
+use tokio_stream::StreamExt;
+use tonic::transport::Channel;
+
+/// What can go wrong on the client side.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The connection could not be made.
+    #[error("cannot connect to {url}: {why}")]
+    Connect {
+        /// The server's URL.
+        url: String,
+        /// Why.
+        why: String,
+    },
+    /// The server answered with an error status.
+    #[error("{0}")]
+    Status(#[from] tonic::Status),
+    /// The server ended the stream without an answer.
+    #[error("the server ended the control stream early")]
+    StreamEnded,
+    /// A map could not be read.
+    #[error(transparent)]
+    Map(#[from] ModelError),
+}
+
+/// How a closed loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoopEnd {
+    /// The server said `reached`.
+    Reached,
+    /// The server said `stalled`.
+    Stalled,
+    /// The step budget ran out.
+    OutOfSteps,
+}
+
+/// A closed loop's record.
+#[derive(Debug, Clone)]
+pub struct ClosedLoop {
+    /// The states sent, starting with the start.
+    pub states: Vec<Vec<f64>>,
+    /// How it ended.
+    pub end: LoopEnd,
+    /// Round trip of each tick (send → reply), milliseconds.
+    pub round_trip_ms: Vec<f64>,
+    /// The server's compute per tick (the three layers), milliseconds.
+    pub compute_ms: Vec<f64>,
+}
+
+impl ClosedLoop {
+    /// Length of the path travelled.
+    pub fn path_length(&self) -> f64 {
+        self.states
+            .windows(2)
+            .map(|w| crate::model::closed_loop::dist(&w[0], &w[1]))
+            .sum()
+    }
+}
+
+/// A connected client.
+#[derive(Debug, Clone)]
+pub struct Client {
+    inner: ControllerClient<Channel>,
+}
+
+impl Client {
+    /// Connects to `url` (e.g. `http://127.0.0.1:50051`).
+    pub async fn connect(url: &str) -> Result<Self, ClientError> {
+        let inner = ControllerClient::connect(url.to_string())
+            .await
+            .map_err(|e| ClientError::Connect {
+                url: url.to_string(),
+                why: e.to_string(),
+            })?;
+        Ok(Client { inner })
+    }
+
+    /// The generated client, for every other RPC.
+    pub fn raw(&mut self) -> &mut ControllerClient<Channel> {
+        &mut self.inner
+    }
+
+    /// Creates a session.
+    pub async fn create_session(
+        &mut self,
+        req: proto::CreateSessionRequest,
+    ) -> Result<proto::SessionInfo, ClientError> {
+        Ok(self.inner.create_session(req).await?.into_inner())
+    }
+
+    /// Closes a session.
+    pub async fn close(&mut self, session_id: &str) -> Result<proto::SessionInfo, ClientError> {
+        let r = proto::SessionRef {
+            session_id: session_id.to_string(),
+        };
+        Ok(self.inner.close_session(r).await?.into_inner())
+    }
+
+    /// The closed loop over `StreamControl`: sends the state, applies the control it gets with
+    /// `plant_step(state, control, dt)` and sends the next state, until the server says
+    /// `reached` or `stalled`, or `max_steps` steps are taken.
+    pub async fn drive(
+        &mut self,
+        session_id: &str,
+        start: &[f64],
+        target: &[f64],
+        mut plant_step: impl FnMut(&[f64], &[f64], f64) -> Vec<f64>,
+        dt: f64,
+        max_steps: usize,
+    ) -> Result<ClosedLoop, ClientError> {
+        let (tx, rx) = tokio::sync::mpsc::channel::<proto::ControlRequest>(2);
+        let mut replies = self
+            .inner
+            .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        let mut run = ClosedLoop {
+            states: vec![start.to_vec()],
+            end: LoopEnd::OutOfSteps,
+            round_trip_ms: Vec::new(),
+            compute_ms: Vec::new(),
+        };
+        let mut q = start.to_vec();
+        for seq in 0..=max_steps as u64 {
+            let first = seq == 0;
+            let t0 = Instant::now();
+            let req = proto::ControlRequest {
+                session_id: if first {
+                    session_id.to_string()
+                } else {
+                    String::new()
+                },
+                seq,
+                state: q.clone(),
+                target: if first { target.to_vec() } else { Vec::new() },
+                time: None,
+            };
+            if tx.send(req).await.is_err() {
+                // the stream is gone: its status comes with the next reply
+                break;
+            }
+            let reply = replies.next().await.ok_or(ClientError::StreamEnded)??;
+            run.round_trip_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            if let Some(t) = &reply.timings {
+                run.compute_ms
+                    .push((t.discretizing_ns + t.interneuron_ns + t.control_ns) as f64 / 1e6);
+            }
+            if reply.reached {
+                run.end = LoopEnd::Reached;
+                break;
+            }
+            if reply.stalled {
+                run.end = LoopEnd::Stalled;
+                break;
+            }
+            if seq as usize == max_steps {
+                break;
+            }
+            q = plant_step(&q, &reply.control, dt);
+            run.states.push(q.clone());
+        }
+        Ok(run)
+    }
+}
+
+/// A world over the box `lower..upper` covered by `grid`, with `cells` left empty: the service
+/// lays one neuron per grid cell and chooses the clearance.
+pub fn world_from_grid(grid: &OccupancyGrid, lower: &[f64], upper: &[f64]) -> proto::WorldSpec {
+    proto::WorldSpec {
+        lower: lower.to_vec(),
+        upper: upper.to_vec(),
+        cells: Vec::new(),
+        occupancy: Some(proto::OccupancyGrid {
+            shape: grid.shape().iter().map(|&k| k as u32).collect(),
+            occupied: grid.occupied().iter().map(|&o| u8::from(o)).collect(),
+        }),
+        ..Default::default()
+    }
+}
+
+/// A Moving AI `.map` as a world at the map's own resolution: box `[0, W] × [0, H]`, cell
+/// `(x, y)` of the file covering `[x, x+1] × [y, y+1]` (so a scenario's cell has its centre at
+/// `(x + 0.5, y + 0.5)`).
+pub fn world_from_movingai(path: &Path) -> Result<proto::WorldSpec, ModelError> {
+    let grid = OccupancyGrid::read_movingai(path)?;
+    let (w, h) = (grid.shape()[0] as f64, grid.shape()[1] as f64);
+    Ok(world_from_grid(&grid, &[0.0, 0.0], &[w, h]))
+}
+
+/// A ROS map_server map (the YAML file and the image it names) as a world over the box it covers
+/// (`origin` to `origin + size · resolution`); unknown cells are blocked.
+pub fn world_from_ros(yaml_path: &Path) -> Result<proto::WorldSpec, ModelError> {
+    let map = OccupancyGrid::read_ros(yaml_path)?;
+    Ok(world_from_grid(&map.grid, &map.lower, &map.upper))
+}
+
+/// A holonomic plant `q' = u` in `n` dimensions (a linear plant with F = I).
+pub fn holonomic_plant(n: usize) -> proto::PlantSpec {
+    let mut f = vec![0.0; n * n];
+    for i in 0..n {
+        f[i * n + i] = 1.0;
+    }
+    proto::PlantSpec {
+        kind: Some(proto::plant_spec::Kind::Linear(proto::LinearPlant {
+            controls: n as u32,
+            f,
+        })),
+    }
+}
