@@ -265,41 +265,69 @@ fn one_neuron_corridor_along_the_border_is_passed_despite_command_errors() {
 
 #[test]
 fn moving_ai_scenarios_are_reached_without_entering_blocked_cells() {
-    use neuropilot::model::closed_loop::FieldMode;
-    use neuropilot::scenarios::{parse_scen, run_scenarios, spread, summary, MapWorld};
+    use neuropilot::scenarios::{
+        parse_scen, run_scenarios, spread, summary, MapWorld, ScenarioSetup,
+    };
+    use neuropilot::service::proto;
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/maps");
-    for name in ["room-32-32-4", "maze-32-32-2", "random-32-32-20"] {
-        let world = MapWorld::load(&dir.join(format!("{name}.map")), 3).unwrap();
-        let text = std::fs::read_to_string(dir.join(format!("{name}-random-1.scen"))).unwrap();
-        let list = spread(parse_scen(name, &text).unwrap(), 6);
-        let results = run_scenarios(
-            &world,
-            &list,
-            Arc::new(LinearPlant::paper()),
-            "auto",
-            FieldMode::Target,
-            0.6,
-            &mut |_| {},
-        )
-        .unwrap();
-        for r in &results {
-            assert_eq!(
-                r.outcome,
-                Some(Outcome::Reached),
-                "{name}: {:?}",
-                r.scenario
-            );
-            // continuous paths may cut the 8-connected optimum, but not by much, and no detours
-            assert!(r.ratio > 0.85 && r.ratio < 1.8, "{name}: ratio {}", r.ratio);
-            for q in &r.path {
-                assert!(
-                    !world.obstacles.contains(q),
-                    "{name}: {q:?} is in a blocked cell"
+    let paper_f0 = proto::PlantSpec {
+        kind: Some(proto::plant_spec::Kind::Linear(
+            proto::LinearPlant::default(),
+        )),
+    };
+    // the service's defaults (one neuron per cell, descent field), and the blob reading of the
+    // target field on a refined lattice with a clearance (3 neurons per cell, narrow fields)
+    let setups = [
+        (
+            ScenarioSetup {
+                plant: paper_f0.clone(),
+                refine: None,
+                field: String::new(),
+                width: 0.0,
+                solver: String::new(),
+                clearance: None,
+            },
+            1.25,
+        ),
+        (
+            ScenarioSetup {
+                plant: paper_f0,
+                refine: Some(3),
+                field: "target".into(),
+                width: 0.6,
+                solver: String::new(),
+                clearance: Some(1.0 / 6.0),
+            },
+            1.8,
+        ),
+    ];
+    for (setup, worst) in &setups {
+        for name in ["room-32-32-4", "maze-32-32-2", "random-32-32-20"] {
+            let world = MapWorld::load(&dir.join(format!("{name}.map")), setup).unwrap();
+            let obstacles = world.plan().unwrap().obstacles;
+            let text = std::fs::read_to_string(dir.join(format!("{name}-random-1.scen"))).unwrap();
+            let list = spread(parse_scen(name, &text).unwrap(), 6);
+            let results = run_scenarios(&world, &list, &mut |_| {}).unwrap();
+            for r in &results {
+                assert_eq!(
+                    r.outcome,
+                    Some(Outcome::Reached),
+                    "{name} {setup:?}: {:?}",
+                    r.scenario
                 );
+                // continuous paths may cut the 8-connected optimum, but not by much, and no detours
+                assert!(
+                    r.ratio > 0.85 && r.ratio < *worst,
+                    "{name}: ratio {}",
+                    r.ratio
+                );
+                for q in &r.path {
+                    assert!(!obstacles.contains(q), "{name}: {q:?} is in a blocked cell");
+                }
             }
+            let s = summary(name, &results);
+            assert_eq!(s["collisions"], 0);
         }
-        let s = summary(name, &results);
-        assert_eq!(s["collisions"], 0);
     }
 }
 

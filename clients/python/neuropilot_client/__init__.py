@@ -79,3 +79,6 @@ class RotationPlant:
         k3 = self.velocity([q[i] + 0.5 * dt * k2[i] for i in range(2)], u)
         k4 = self.velocity([q[i] + dt * k3[i] for i in range(2)], u)
         return [q[i] + dt / 6.0 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]) for i in range(2)]
+
+
+from .maps import world_from_movingai, world_from_ros  # noqa: E402,F401

@@ -101,6 +101,63 @@ def test_error_codes(server):
         stub.CloseSession(pb2.SessionRef(session_id=info.session_id))
 
 
+def test_moving_ai_map_scenarios_are_reached_through_stream_control(server):
+    """world_from_movingai at the map's resolution (cells left to the server), a holonomic plant,
+    the client's own Euler steps: every sampled scenario reached, no step into a blocked cell."""
+    import queue
+
+    from neuropilot_client import world_from_movingai
+    from neuropilot_client.maps import read_movingai
+
+    addr, _ = server
+    maps = REPO / "tests" / "data" / "maps"
+    width, height, blocked = read_movingai(maps / "room-32-32-4.map")
+    lines = (maps / "room-32-32-4-random-1.scen").read_text().splitlines()[1:]
+    picked = [lines[k * len(lines) // 6].split("\t") for k in range(6)]
+    with grpc.insecure_channel(addr) as ch:
+        stub = pb2_grpc.ControllerStub(ch)
+        info = stub.CreateSession(pb2.CreateSessionRequest(
+            world=world_from_movingai(maps / "room-32-32-4.map"),
+            plant=pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1])),
+            controller=pb2.ControllerSpec(speed=4, tolerance=0.5)))
+        assert list(info.cells) == [width, height] and info.field == "descent"
+        for f in picked:
+            start = [int(f[4]) + 0.5, int(f[5]) + 0.5]
+            goal = [int(f[6]) + 0.5, int(f[7]) + 0.5]
+            outbox: queue.Queue = queue.Queue()
+            outbox.put(pb2.ControlRequest(session_id=info.session_id, seq=0, state=start, target=goal))
+            q, reached = start, False
+            replies = stub.StreamControl(iter(outbox.get, None))
+            for seq, reply in enumerate(replies, start=1):
+                if reply.reached or reply.stalled or seq > 2000:
+                    reached = reply.reached
+                    outbox.put(None)
+                    break
+                nxt = [q[i] + 0.1 * reply.control[i] for i in range(2)]
+                for t in (0.25, 0.5, 0.75, 1.0):
+                    x, y = (q[i] + t * (nxt[i] - q[i]) for i in range(2))
+                    assert not blocked[int(y) * width + int(x)], (f, x, y)
+                q = nxt
+                outbox.put(pb2.ControlRequest(seq=seq, state=q))
+            assert reached, f
+        stub.CloseSession(pb2.SessionRef(session_id=info.session_id))
+
+
+def test_ros_map_becomes_a_world_with_unknown_cells_blocked(tmp_path):
+    from neuropilot_client import world_from_ros
+
+    pgm = b"P5\n# c\n3 2\n255\n" + bytes([0, 254, 254, 254, 254, 205])
+    (tmp_path / "m.pgm").write_bytes(pgm)
+    (tmp_path / "m.yaml").write_text(
+        "image: m.pgm\nresolution: 0.5\norigin: [-1.0, 2.0, 0.0]\nnegate: 0\n"
+        "occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    w = world_from_ros(tmp_path / "m.yaml")
+    assert list(w.lower) == [-1.0, 2.0] and list(w.upper) == [0.5, 3.0]
+    assert list(w.occupancy.shape) == [3, 2] and not w.cells
+    # bottom row (y = 0) is the image's last row: free, free, unknown; the top row: occupied, free, free
+    assert list(w.occupancy.occupied) == [0, 0, 1, 1, 0, 0]
+
+
 def test_sigterm_shuts_down_gracefully(server):
     _, proc = server
     proc.send_signal(signal.SIGTERM)
