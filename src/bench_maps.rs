@@ -136,17 +136,18 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-/// Drives `scenarios` on `map` through the server at `url`; returns the map's JSON entry and the
-/// runs.
+/// Drives `scenarios` on `map` through the server at `url` with the session `req` (the bench's
+/// [`request`], or another over the same box); returns the map's JSON entry and the runs.
 pub async fn bench_map(
     url: &str,
     map: &Path,
+    req: proto::CreateSessionRequest,
     scenarios: &[Scenario],
 ) -> Result<(Value, Vec<Run>), BenchError> {
     let grid = OccupancyGrid::read_movingai(map)?;
     let mut client = Client::connect(url).await?;
     let t0 = Instant::now();
-    let info = client.create_session(request(map)?).await?;
+    let info = client.create_session(req).await?;
     let setup_s = t0.elapsed().as_secs_f64();
     let euler = |q: &[f64], u: &[f64], dt: f64| -> Vec<f64> {
         q.iter().zip(u).map(|(x, v)| x + dt * v).collect()
@@ -270,7 +271,7 @@ pub async fn run(dir: &Path, limit: usize, server: Option<&str>) -> Result<Value
             why: e.to_string(),
         })?;
         let list = spread(parse_scen(&scen.display().to_string(), &text)?, limit);
-        let (entry, runs) = bench_map(&url, &map, &list).await?;
+        let (entry, runs) = bench_map(&url, &map, request(&map)?, &list).await?;
         reached += entry["reached"].as_u64().unwrap_or(0);
         total += list.len() as u64;
         for r in runs.into_iter().filter(|r| r.outcome != "reached") {
