@@ -135,8 +135,9 @@ async fn one_cell_corridors_stay_open_under_any_clearance_and_corners_do_not_con
             other => panic!("{other}"),
         }
     }
-    // every free cell of a one-cell corridor is needed: no clearance silences one
-    assert!(neurons.iter().all(|&n| n == neurons[0]), "{neurons:?}");
+    // a one-cell corridor needs every cell but its two dead-end tips (a plant there steps into
+    // the next cell): no clearance silences more
+    assert!(neurons.iter().all(|&n| n + 2 >= neurons[0]), "{neurons:?}");
     server.shutdown().await.unwrap();
 }
 

@@ -609,3 +609,90 @@ fn lower_active_cell(
     let same = (0..p.len()).all(|a| (cj[a] - p[a]).abs() <= 1e-6 * h[a]);
     same && space.slot(j).is_some_and(|b| sigma[b] < than)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::grid::Lattice;
+
+    /// A 3×3 lattice over [0, 3]², σ chosen by hand, neuron (x, y) at index x + 3y.
+    fn space(silent: &[usize]) -> (Lattice, FreeSpace) {
+        let l = Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap();
+        let mut mask = vec![true; 9];
+        for &i in silent {
+            mask[i] = false;
+        }
+        let f = FreeSpace::new(&l, &mask).unwrap();
+        (l, f)
+    }
+
+    fn sigma_of(l: &Lattice, f: &FreeSpace, by_neuron: &[f64; 9]) -> Vec<f64> {
+        let _ = l;
+        (0..f.len()).map(|a| by_neuron[f.neuron(a)]).collect()
+    }
+
+    #[test]
+    fn descent_blends_the_lower_neighbours_into_a_point_past_the_face() {
+        let (l, f) = space(&[]);
+        // from the centre (1, 1) = neuron 4: east (5) falls by 2, north (7) by 1, the corner (8)
+        // lowest; the sink elsewhere (neuron 8)
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        let q = [1.5, 1.5];
+        out.compute_descent(&l, &f, &s, &q, &[2.5, 2.5], f.slot(8).unwrap());
+        assert!(!out.stalled);
+        // P = c_H + (f_e / f_max) e_x + (f_n / f_max) e_y = (2.5, 2.0): the steps are 1 spacing
+        assert!((out.planned[0] - 1.0).abs() < 1e-12, "{:?}", out.planned);
+        assert!((out.planned[1] - 0.5).abs() < 1e-12, "{:?}", out.planned);
+        assert_eq!(out.reach, Some((1.25f64).sqrt()));
+    }
+
+    #[test]
+    fn descent_never_cuts_the_corner_of_a_silent_cell() {
+        // the corner (2, 2) is silent: east and north are both lower, but the plant must not
+        // head between them across the silent cell's corner; it takes the stronger one alone
+        let (l, f) = space(&[8]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        out.compute_descent(&l, &f, &s, &[1.5, 1.5], &[2.5, 0.5], f.slot(2).unwrap());
+        assert_eq!(out.planned, vec![1.0, 0.0]);
+        // off the centre line the plant is steered back to it on the way: at the neighbour's
+        // centre line half a spacing past the face
+        out.compute_descent(&l, &f, &s, &[1.2, 1.8], &[2.5, 0.5], f.slot(2).unwrap());
+        assert!((out.planned[0] - 1.3).abs() < 1e-12 && (out.planned[1] + 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn descent_heads_for_the_target_on_its_neuron_and_stalls_only_at_a_false_minimum() {
+        let (l, f) = space(&[]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        // on the sink's neuron: straight at the target
+        out.compute_descent(&l, &f, &s, &[2.2, 2.9], &[2.6, 2.5], f.slot(8).unwrap());
+        assert!((out.planned[0] - 0.4).abs() < 1e-12 && (out.planned[1] + 0.4).abs() < 1e-12);
+        assert!(!out.stalled);
+        // neuron 0 made a local minimum that is not the sink: the layer says it is stalled
+        let s = sigma_of(&l, &f, &[-1.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        out.compute_descent(&l, &f, &s, &[0.5, 0.5], &[2.5, 2.5], f.slot(8).unwrap());
+        assert!(out.stalled);
+        assert!(out.units.is_empty());
+    }
+
+    #[test]
+    fn descent_units_carry_the_displacement_through_the_home_neurons_connections() {
+        let (l, f) = space(&[]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        let q = [1.3, 1.6];
+        out.compute_descent(&l, &f, &s, &q, &[2.5, 2.5], f.slot(8).unwrap());
+        let mut v = [0.0; 2];
+        for u in &out.units {
+            assert_eq!(u.from, 4);
+            let (ci, cj) = (l.centre_vec(4), l.centre_vec(u.to as usize));
+            for k in 0..2 {
+                v[k] += u.weight * u.flow * (cj[k] - ci[k]);
+            }
+        }
+        assert!((v[0] - out.planned[0]).abs() < 1e-12 && (v[1] - out.planned[1]).abs() < 1e-12);
+    }
+}

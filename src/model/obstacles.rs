@@ -552,10 +552,9 @@ impl Obstacles {
     /// neurons are always silent. A free neuron whose cell widened by `clearance` on every side
     /// is above the threshold lies in the *clearance band*; band neurons fall silent one at a
     /// time, nearest the obstacles first, but only while the silencing keeps free space as
-    /// connected as it was: a band neuron stays active when it is an end point (fewer than two
-    /// active neighbours), when its active neighbours are not connected to each other through
-    /// active neurons next to it, or when a silent band neighbour would lose its last active
-    /// neighbour. So a corridor narrower than twice the clearance keeps a line of active neurons
+    /// connected as it was: a band neuron stays active when it has no active neighbour, when its
+    /// active neighbours are not connected to each other through active neurons next to it, or
+    /// when a silent band neighbour would lose its last active neighbour. So a corridor narrower than twice the clearance keeps a line of active neurons
     /// (the ones farthest from its walls), every free neuron keeps an active neighbour or stays
     /// active itself, and two free cells connected in the map stay connected through active
     /// neurons; only wide passages get the full clearance.
@@ -686,8 +685,8 @@ fn silencing_keeps_connectivity(
             silent_free.push(j);
         }
     });
-    if nbrs.len() < 2 {
-        return false; // an end point: the tip of a dead end keeps its neuron
+    if nbrs.is_empty() {
+        return false; // an isolated pocket of free space keeps its neuron
     }
     // a silent free neighbour must keep an active neighbour besides i
     for &k in &silent_free {
@@ -745,6 +744,43 @@ mod tests {
         );
         assert!(obs.contains(&[1.5, 0.5]));
         assert!(!obs.contains(&[0.5, 0.5]));
+    }
+
+    #[test]
+    fn a_clearance_silences_the_band_but_keeps_every_passage_and_dead_end() {
+        // 9 x 5 map: a wall at x = 4 with a door one cell wide at y = 2, a dead end in the wall
+        let rows = [
+            "....#....",
+            "....#....",
+            ".........",
+            "....#....",
+            "....#....",
+        ];
+        let occupied: Vec<bool> = rows
+            .iter()
+            .flat_map(|r| r.bytes().map(|b| b == b'#'))
+            .collect();
+        let g = OccupancyGrid::new(vec![9, 5], occupied).unwrap();
+        let l = Lattice::new(&[0.0, 0.0], &[9.0, 5.0], &[9, 5], false).unwrap();
+        let obs = Obstacles::new(l.lower(), l.upper(), vec![Obstacle::Grid(g)]).unwrap();
+        let hard = obs.clearance_mask(&l, 0.0, &[0.0, 0.0]);
+        assert_eq!(hard.iter().filter(|m| !**m).count(), 4);
+        let clear = obs.clearance_mask(&l, 0.0, &[1.0, 1.0]);
+        // the door and the cells before it stay: the two rooms stay connected
+        let f = crate::model::freespace::FreeSpace::new(&l, &clear).unwrap();
+        assert_eq!(f.component_count(), 1);
+        assert!(clear[l.index(&[4, 2])]);
+        // cells next to the wall far from the door fall silent; cells two away do not
+        assert!(!clear[l.index(&[3, 0])] && !clear[l.index(&[5, 4])]);
+        assert!(clear[l.index(&[1, 0])] && clear[l.index(&[7, 4])]);
+        // every silent free cell keeps an active neighbour (a plant can start there)
+        for i in 0..l.len() {
+            if hard[i] && !clear[i] {
+                let mut active = false;
+                l.for_each_neighbour(i, &mut |j| active |= clear[j]);
+                assert!(active, "neuron {i}");
+            }
+        }
     }
 
     #[test]
