@@ -1,4 +1,4 @@
-//! Learning workflows on top of [`crate::model::learning`] (issue 7): babbling into a weights
+//! Learning workflows on top of [`crate::model::learning`]: babbling into a weights
 //! file (`neuropilot learn`), the learning-curve bench (`neuropilot bench learn`), and online
 //! adaptation of the command connections from movements observed while driving.
 

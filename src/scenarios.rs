@@ -180,6 +180,7 @@ impl MapWorld {
         SessionPlan::new(&self.request, &NoWeights, &ServiceConfig::default())
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn result(
         &self,
         index: usize,
@@ -273,7 +274,7 @@ pub async fn run_scenarios_grpc(
     scenarios: &[Scenario],
     progress: &mut (dyn FnMut(&ScenarioResult) + Send),
 ) -> Result<Vec<ScenarioResult>, crate::client::ClientError> {
-    let plan = world.plan().map_err(|e| tonic::Status::from(e))?;
+    let plan = world.plan().map_err(tonic::Status::from)?;
     let plant = plan.plant.clone();
     let mut client = Client::connect(url).await?;
     let info = client.create_session(world.request.clone()).await?;

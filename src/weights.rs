@@ -1,5 +1,5 @@
 //! Learned command connections on disk: safetensors files with metadata, atomic saves, checked
-//! loads, and a directory of named weights shared between sessions (issue 7).
+//! loads, and a directory of named weights shared between sessions.
 //!
 //! ## File format
 //!

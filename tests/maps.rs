@@ -299,3 +299,62 @@ async fn a_ros_map_is_driven_like_a_moving_ai_map() {
     server.shutdown().await.unwrap();
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_3d_occupancy_grid_is_driven_by_the_server_and_by_a_client() {
+    // 6 x 6 x 6 cells, a wall at z = 3 with one hole at (4, 1)
+    let n = 6;
+    let mut occupied = vec![false; n * n * n];
+    for y in 0..n {
+        for x in 0..n {
+            occupied[x + n * (y + n * 3)] = !(x == 4 && y == 1);
+        }
+    }
+    let g = OccupancyGrid::new(vec![n, n, n], occupied).unwrap();
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let world = world_from_grid(&g, &[0.0; 3], &[6.0; 3]);
+    let info = client
+        .create_session(proto::CreateSessionRequest {
+            world: Some(world),
+            plant: Some(holonomic_plant(3)),
+            controller: None,
+        })
+        .await
+        .unwrap();
+    assert_eq!(info.cells, vec![6, 6, 6]);
+    let (start, goal) = ([0.5, 5.5, 0.5], [0.5, 5.5, 5.5]);
+    let blocked = |q: &[f64]| {
+        let c: Vec<usize> = q.iter().map(|x| (x.floor() as usize).min(n - 1)).collect();
+        g.occupied()[c[0] + n * (c[1] + n * c[2])]
+    };
+    // the client's Euler steps at the default tolerance (half a cell) and speed (1 per second)
+    let run = client
+        .drive(&info.session_id, &start, &goal, euler, 0.4, 5_000)
+        .await
+        .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached);
+    assert!(run.states.iter().all(|q| !blocked(q)));
+    // and the server's own RK4 steps (Drive)
+    let steps: Vec<proto::DriveStep> = {
+        let mut s = client
+            .raw()
+            .drive(proto::DriveRequest {
+                session_id: info.session_id.clone(),
+                start: start.to_vec(),
+                target: goal.to_vec(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut v = Vec::new();
+        while let Some(step) = tokio_stream::StreamExt::next(&mut s).await {
+            v.push(step.unwrap());
+        }
+        v
+    };
+    assert!(steps.last().unwrap().reply.as_ref().unwrap().reached);
+    assert!(steps.iter().all(|s| !blocked(&s.state)));
+    server.shutdown().await.unwrap();
+}

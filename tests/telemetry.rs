@@ -1,4 +1,4 @@
-//! Telemetry (issue 6): the trace file has every layer of every tick, `/metrics` is Prometheus
+//! Telemetry: the trace file has every layer of every tick, `/metrics` is Prometheus
 //! text whose per-layer histograms count the ticks, and the dashboard renders in headless
 //! Chromium (skipped with a message when `/usr/bin/chromium` is absent).
 //!

@@ -1,4 +1,4 @@
-//! Weights files (issue 7): round trip, checksum, spec mismatch, crash mid-save, the registry,
+//! Weights files: round trip, checksum, spec mismatch, crash mid-save, the registry,
 //! learned weights driving the rotation plant, and online adaptation. Fixed seeds throughout.
 
 use neuropilot::learn::{

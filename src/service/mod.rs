@@ -1,4 +1,4 @@
-//! The service (issue 4): the paper's neuron layers as actors behind a gRPC API that streams
+//! The service: the paper's neuron layers as actors behind a gRPC API that streams
 //! control vectors.
 //!
 //! - [`proto`]: the generated `neuropilot.v1` messages, client and server;

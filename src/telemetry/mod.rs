@@ -1,4 +1,4 @@
-//! Observability (issue 6): spans per layer per tick, structured logs, a Chrome/Perfetto trace
+//! Observability: spans per layer per tick, structured logs, a Chrome/Perfetto trace
 //! file, a Prometheus endpoint, a live dashboard page, and (behind cargo features) OTLP export
 //! and tokio-console.
 //!

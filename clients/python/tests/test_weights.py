@@ -1,4 +1,4 @@
-"""Weights files written by `neuropilot learn` load in numpy through safetensors (issue 7).
+"""Weights files written by `neuropilot learn` load in numpy through safetensors.
 
 Runs the real binary (``NEUROPILOT_BIN``, default ``target/debug/neuropilot`` of this checkout),
 loads the file with ``safetensors.numpy.load_file``, checks shapes and metadata, and recomputes

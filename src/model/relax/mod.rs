@@ -180,7 +180,7 @@ pub fn solver_by_name(
 /// The name of the solver [`auto_solver`] picks for `active` free-space neurons in `dim`
 /// dimensions.
 ///
-/// The rule (measured on a 2-core machine, see README "Fast equilibrium"): a sparse factorization
+/// The rule (measured on a 2-core machine, see docs/solvers.md): a sparse factorization
 /// costs `O(n^{3/2})` to make and `O(n log n)` to apply on 2-D grids, `O(n²)` and `O(n^{4/3})` on
 /// 3-D grids, and its fill explodes beyond; the per-tick solve with the factor beats multigrid
 /// while the factor fits. So `direct` for 1-D and 2-D up to [`AUTO_DIRECT_2D`] active neurons,

@@ -36,7 +36,7 @@
 //! --obstacles 0.2 --seed 1 --ticks 5`, 2 shared vCPUs, 2026-12-15): warm tick 0.99–1.56 s before
 //! these changes, 0.29–0.47 s after, side by side (box aggregates: 20 → 15 iterations and a level-1
 //! graph a third as large; AVX2 kernels: stencil product 8.4 → 2.3 ms, sweep 7.5 → 3.4 ms; fused
-//! passes; over-correction 1.7: 14 iterations; the README has the table). A fine-level iteration
+//! passes; over-correction 1.7: 14 iterations; docs/solvers.md has the table). A fine-level iteration
 //! costs (kernel probe, fastest of 10) ~12.6 ms in the V-cycle (backward sweep 3.4, forward sweep
 //! from zero with the restriction ~3.8, coarse levels 2.0) and ~5 ms in CG (product 2.3, vector
 //! updates 2.7). Measured dead ends: a K-cycle (two flexible-CG steps per coarse level) took 18
