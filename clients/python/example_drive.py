@@ -1,7 +1,9 @@
 """Example: drive the paper's rotation plant corner to corner in a closed loop over gRPC.
 
-The client integrates the plant itself (RK4) and streams its states to ``StreamControl``; the
-server answers each state with the control vector. The path is plotted with matplotlib.
+The client integrates the plant itself (RK4, ``RotationPlant.rk4``) and ``Client.drive`` streams
+its states to ``StreamControl``; the server answers each state with the control vector. The path
+is plotted with matplotlib. Needs the package installed (``pip install clients/python``) and
+matplotlib.
 
     python example_drive.py --addr 127.0.0.1:50051 --out path.png
 """
@@ -11,77 +13,35 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import queue
 import sys
 
-import grpc
-
-from neuropilot_client import RotationPlant, stubs
-
-pb2, pb2_grpc = stubs()
+from neuropilot_client import Client, RotationPlant, pb2
 
 
 def drive(addr: str, cells: int = 32, start=(0.9, 0.9), target=(0.1, 0.1), max_steps: int = 5000):
     """Creates a session, runs the closed loop, closes the session; returns the run's record."""
-    channel = grpc.insecure_channel(addr)
-    grpc.channel_ready_future(channel).result(timeout=30)
-    stub = pb2_grpc.ControllerStub(channel)
-    info = stub.CreateSession(
-        pb2.CreateSessionRequest(
-            world=pb2.WorldSpec(lower=[0.0, 0.0], upper=[1.0, 1.0], cells=[cells, cells]),
-            plant=pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=math.pi / 2)),
-            controller=pb2.ControllerSpec(commands=pb2.PREWIRED),
+    with Client(addr) as client:
+        client.wait_ready(timeout=30)
+        info = client.create_session(
+            pb2.WorldSpec(lower=[0.0, 0.0], upper=[1.0, 1.0], cells=[cells, cells]),
+            pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=math.pi / 2)),
+            pb2.ControllerSpec(commands=pb2.PREWIRED),
         )
-    )
-    plant = RotationPlant(math.pi / 2)
-    dt = 0.25 / cells  # a quarter of the lattice spacing per step at cruise speed 1
-    path = [list(start)]
-    replies = []
-    # a request generator fed by the replies: one state out, one reply back, in order
-    outbox: queue.Queue = queue.Queue()
-
-    def requests():
-        seq = 0
-        while True:
-            q = outbox.get()
-            if q is None:
-                return
-            first = seq == 0
-            yield pb2.ControlRequest(
-                session_id=info.session_id if first else "",
-                seq=seq,
-                state=q,
-                target=list(target) if first else [],
-            )
-            seq += 1
-
-    outbox.put(list(start))
-    stream = stub.StreamControl(requests())
-    reached = False
-    try:
-        for reply in stream:
-            replies.append(reply)
-            if reply.reached:
-                reached = True
-                break
-            if len(replies) >= max_steps:
-                break
-            q = plant.rk4(path[-1], list(reply.control), dt)
-            path.append(q)
-            outbox.put(q)
-    finally:
-        outbox.put(None)
-        stream.cancel()
-        stub.CloseSession(pb2.SessionRef(session_id=info.session_id))
-        channel.close()
+        try:
+            dt = 0.25 / cells  # a quarter of the lattice spacing per step at cruise speed 1
+            run = client.drive(info.session_id, start, target, RotationPlant(math.pi / 2).rk4, dt, max_steps)
+        finally:
+            client.close(info.session_id)
     return {
         "session": info.session_id,
         "neurons": info.neurons,
-        "steps": len(replies),
-        "reached": reached,
-        "final_state": path[-1],
-        "final_distance": replies[-1].distance_to_target if replies else None,
-        "path": path,
+        "steps": run.steps,
+        "ticks": len(run.replies),
+        "reached": run.reached,
+        "stalled": run.stalled,
+        "final_state": run.final_state,
+        "final_distance": run.final_distance,
+        "path": run.states,
     }
 
 

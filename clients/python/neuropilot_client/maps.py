@@ -62,9 +62,7 @@ def world_from_movingai(path, pb2=None):
     of the file covering ``[x, x+1] x [y, y+1]`` (a scenario's cell centre is
     ``(x + 0.5, y + 0.5)``)."""
     if pb2 is None:
-        from . import stubs
-
-        pb2, _ = stubs()
+        from ._proto.neuropilot.v1 import controller_pb2 as pb2
     width, height, blocked = read_movingai(path)
     return _spec(pb2, width, height, blocked, (0.0, 0.0), (float(width), float(height)))
 
@@ -107,9 +105,7 @@ def world_from_ros(yaml_path, pb2=None):
     resolution``). A cell is free when its occupancy probability is below ``free_thresh``;
     occupied and unknown cells are blocked. Image row 0 is the top (the largest y)."""
     if pb2 is None:
-        from . import stubs
-
-        pb2, _ = stubs()
+        from ._proto.neuropilot.v1 import controller_pb2 as pb2
     yaml_path = Path(yaml_path)
     meta = yaml.safe_load(yaml_path.read_text())
     resolution = float(meta["resolution"])

@@ -1,28 +1,37 @@
-"""Runs the Python client against a real ``neuropilot serve`` process on a free port."""
+"""Runs the installed Python client against a real ``neuropilot serve`` process on a free port.
+
+The package comes from site-packages (``run_tests.sh`` installs it and runs pytest outside the
+source tree); ``example_drive.py`` and the repository's map files are found by path.
+"""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
 import socket
 import subprocess
-import sys
 from pathlib import Path
 
 import grpc
 import pytest
 
+from neuropilot_client import Client, stubs
+
 HERE = Path(__file__).resolve().parent
 CLIENT = HERE.parent
 REPO = CLIENT.parent.parent
-sys.path.insert(0, str(CLIENT))
-
-from neuropilot_client import stubs  # noqa: E402
-
-import example_drive  # noqa: E402
 
 pb2, pb2_grpc = stubs()
+
+
+def load_example():
+    """example_drive.py as a module, loaded from its path (its directory stays off sys.path)."""
+    spec = importlib.util.spec_from_file_location("example_drive", CLIENT / "example_drive.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def binary() -> Path:
@@ -51,15 +60,14 @@ def server():
         stderr=subprocess.STDOUT,
         text=True,
     )
-    channel = grpc.insecure_channel(addr)
-    try:
-        grpc.channel_ready_future(channel).result(timeout=60)
-    except grpc.FutureTimeoutError:
-        proc.kill()
-        out, _ = proc.communicate()
-        pytest.fail(f"neuropilot serve did not come up on {addr}:\n{out}")
+    with Client(addr) as client:
+        try:
+            client.wait_ready(timeout=60)
+        except grpc.FutureTimeoutError:
+            proc.kill()
+            out, _ = proc.communicate()
+            pytest.fail(f"neuropilot serve did not come up on {addr}:\n{out}")
     yield addr, proc
-    channel.close()
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
@@ -68,7 +76,7 @@ def server():
 def test_example_drives_rotation_plant_corner_to_corner(server, tmp_path, capsys):
     addr, _ = server
     out = tmp_path / "rotation_path.png"
-    rc = example_drive.main(["--addr", addr, "--out", str(out)])
+    rc = load_example().main(["--addr", addr, "--out", str(out)])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and summary["reached"], summary
     assert summary["final_distance"] < 1.0 / 64
@@ -77,8 +85,8 @@ def test_example_drives_rotation_plant_corner_to_corner(server, tmp_path, capsys
 
 def test_error_codes(server):
     addr, _ = server
-    with grpc.insecure_channel(addr) as ch:
-        stub = pb2_grpc.ControllerStub(ch)
+    with Client(addr) as client:
+        stub = client.stub
         with pytest.raises(grpc.RpcError) as e:
             stub.GetSession(pb2.SessionRef(session_id="nope"))
         assert e.value.code() == grpc.StatusCode.NOT_FOUND
@@ -103,9 +111,8 @@ def test_error_codes(server):
 
 def test_moving_ai_map_scenarios_are_reached_through_stream_control(server):
     """world_from_movingai at the map's resolution (cells left to the server), a holonomic plant,
-    the client's own Euler steps: every sampled scenario reached, no step into a blocked cell."""
-    import queue
-
+    the client's own Euler steps through Client.drive: every sampled scenario reached, no step
+    into a blocked cell."""
     from neuropilot_client import world_from_movingai
     from neuropilot_client.maps import read_movingai
 
@@ -114,33 +121,29 @@ def test_moving_ai_map_scenarios_are_reached_through_stream_control(server):
     width, height, blocked = read_movingai(maps / "room-32-32-4.map")
     lines = (maps / "room-32-32-4-random-1.scen").read_text().splitlines()[1:]
     picked = [lines[k * len(lines) // 6].split("\t") for k in range(6)]
-    with grpc.insecure_channel(addr) as ch:
-        stub = pb2_grpc.ControllerStub(ch)
-        info = stub.CreateSession(pb2.CreateSessionRequest(
-            world=world_from_movingai(maps / "room-32-32-4.map"),
-            plant=pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1])),
-            controller=pb2.ControllerSpec(speed=4, tolerance=0.5)))
+
+    def euler(q, u, dt):
+        return [q[i] + dt * u[i] for i in range(2)]
+
+    with Client(addr) as client:
+        info = client.create_session(
+            world_from_movingai(maps / "room-32-32-4.map"),
+            pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1])),
+            pb2.ControllerSpec(speed=4, tolerance=0.5))
         assert list(info.cells) == [width, height] and info.field == "descent"
         for f in picked:
             start = [int(f[4]) + 0.5, int(f[5]) + 0.5]
             goal = [int(f[6]) + 0.5, int(f[7]) + 0.5]
-            outbox: queue.Queue = queue.Queue()
-            outbox.put(pb2.ControlRequest(session_id=info.session_id, seq=0, state=start, target=goal))
-            q, reached = start, False
-            replies = stub.StreamControl(iter(outbox.get, None))
-            for seq, reply in enumerate(replies, start=1):
-                if reply.reached or reply.stalled or seq > 2000:
-                    reached = reply.reached
-                    outbox.put(None)
-                    break
-                nxt = [q[i] + 0.1 * reply.control[i] for i in range(2)]
+            run = client.drive(info.session_id, start, goal, euler, 0.1, 2000)
+            assert len(run.replies) == len(run.states) and run.states[0] == start
+            for q, nxt in zip(run.states, run.states[1:]):
                 for t in (0.25, 0.5, 0.75, 1.0):
                     x, y = (q[i] + t * (nxt[i] - q[i]) for i in range(2))
                     assert not blocked[int(y) * width + int(x)], (f, x, y)
-                q = nxt
-                outbox.put(pb2.ControlRequest(seq=seq, state=q))
-            assert reached, f
-        stub.CloseSession(pb2.SessionRef(session_id=info.session_id))
+            assert run.reached and not run.stalled, f
+            assert run.final_distance <= 0.5
+        closed = client.close(info.session_id)
+        assert closed.session_id == info.session_id
 
 
 def test_ros_map_becomes_a_world_with_unknown_cells_blocked(tmp_path):
@@ -156,6 +159,21 @@ def test_ros_map_becomes_a_world_with_unknown_cells_blocked(tmp_path):
     assert list(w.occupancy.shape) == [3, 2] and not w.cells
     # bottom row (y = 0) is the image's last row: free, free, unknown; the top row: occupied, free, free
     assert list(w.occupancy.occupied) == [0, 0, 1, 1, 0, 0]
+
+
+def test_client_learn_yields_progress_and_done_last(server):
+    addr, _ = server
+    with Client(addr) as client:
+        info = client.create_session(
+            pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[8, 8]), pb2.PlantSpec(linear=pb2.LinearPlant()))
+        with pytest.raises(ValueError):
+            client.learn(info.session_id, 100, no_such_option=1)
+        progress = list(client.learn(info.session_id, 400, seed=3, report_every=100))
+        assert [p.samples_done for p in progress][:4] == [100, 200, 300, 400]
+        assert progress[-1].done and not any(p.done for p in progress[:-1])
+        assert progress[-1].samples_done == progress[-1].samples_total == 400
+        assert client.stub.GetSession(pb2.SessionRef(session_id=info.session_id)).commands == "learn-rpc"
+        assert client.close(info.session_id).session_id == info.session_id
 
 
 def test_sigterm_shuts_down_gracefully(server):
@@ -177,16 +195,13 @@ def test_config_file_sets_limits(tmp_path):
         text=True,
     )
     try:
-        with grpc.insecure_channel(addr) as ch:
-            grpc.channel_ready_future(ch).result(timeout=60)
-            stub = pb2_grpc.ControllerStub(ch)
-            req = pb2.CreateSessionRequest(
-                world=pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[8, 8]),
-                plant=pb2.PlantSpec(linear=pb2.LinearPlant()),
-            )
-            stub.CreateSession(req)
+        with Client(addr) as client:
+            client.wait_ready(timeout=60)
+            world = pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[8, 8])
+            plant = pb2.PlantSpec(linear=pb2.LinearPlant())
+            client.create_session(world, plant)
             with pytest.raises(grpc.RpcError) as e:
-                stub.CreateSession(req)
+                client.create_session(world, plant)
             assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -227,23 +242,21 @@ def test_learn_saves_weights_and_a_learned_session_drives_a_plant_process(tmp_pa
         text=True,
     )
     try:
-        with grpc.insecure_channel(addr) as ch:
-            grpc.channel_ready_future(ch).result(timeout=60)
-            stub = pb2_grpc.ControllerStub(ch)
+        with Client(addr) as client:
+            client.wait_ready(timeout=60)
+            stub = client.stub
             world = pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[12, 12])
             rotation = pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=1.5707963267948966))
-            info = stub.CreateSession(pb2.CreateSessionRequest(world=world, plant=rotation))
-            progress = list(stub.Learn(pb2.LearnRequest(
-                session_id=info.session_id, samples=2000, seed=1, save_as="py", report_every=500)))
+            info = client.create_session(world, rotation)
+            progress = list(client.learn(info.session_id, 2000, seed=1, save_as="py", report_every=500))
             assert [p.samples_done for p in progress] == [500, 1000, 1500, 2000, 2000]
             assert progress[-1].done and progress[-1].saved_as == "py"
             assert progress[-1].error_mean < progress[0].error_mean
             tensors = load_file(str(weights / "py.safetensors"))
             ids = 12 * 12 * 4  # connection ids: neurons x neighbours per neuron (2n)
             assert tensors["commands"].shape == (ids, 4)
-            learned = stub.CreateSession(pb2.CreateSessionRequest(
-                world=world, plant=rotation,
-                controller=pb2.ControllerSpec(commands=pb2.LEARNED, weights="py")))
+            learned = client.create_session(
+                world, rotation, pb2.ControllerSpec(commands=pb2.LEARNED, weights="py"))
             assert learned.commands == "learned:py"
             steps = list(stub.Drive(pb2.DriveRequest(
                 session_id=learned.session_id, target=[0.1, 0.1], shm_plant=name)))

@@ -1,0 +1,1 @@
+"""Generated gRPC stubs of the neuropilot service (generate_stubs.py). Do not edit."""
