@@ -33,9 +33,12 @@ pub enum BenchError {
         /// Why.
         why: String,
     },
-    /// A map or scenario file is malformed.
+    /// A scenario file is malformed.
     #[error(transparent)]
-    Map(#[from] crate::model::ModelError),
+    Model(#[from] crate::model::ModelError),
+    /// A map file is malformed.
+    #[error(transparent)]
+    Map(#[from] crate::formats::maps::MapError),
     /// The client failed.
     #[error(transparent)]
     Client(#[from] ClientError),
@@ -144,7 +147,7 @@ pub async fn bench_map(
     req: proto::CreateSessionRequest,
     scenarios: &[Scenario],
 ) -> Result<(Value, Vec<Run>), BenchError> {
-    let grid = OccupancyGrid::read_movingai(map)?;
+    let grid = crate::formats::maps::read_movingai(map)?;
     let mut client = Client::connect(url).await?;
     let t0 = Instant::now();
     let info = client.create_session(req).await?;

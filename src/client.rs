@@ -212,7 +212,7 @@ pub fn world_from_grid(grid: &OccupancyGrid, lower: &[f64], upper: &[f64]) -> pr
 /// `(x, y)` of the file covering `[x, x+1] × [y, y+1]` (so a scenario's cell has its centre at
 /// `(x + 0.5, y + 0.5)`).
 pub fn world_from_movingai(path: &Path) -> Result<proto::WorldSpec, ModelError> {
-    let grid = OccupancyGrid::read_movingai(path)?;
+    let grid = crate::formats::maps::read_movingai(path)?;
     let (w, h) = (grid.shape()[0] as f64, grid.shape()[1] as f64);
     Ok(world_from_grid(&grid, &[0.0, 0.0], &[w, h]))
 }
@@ -220,7 +220,7 @@ pub fn world_from_movingai(path: &Path) -> Result<proto::WorldSpec, ModelError> 
 /// A ROS map_server map (the YAML file and the image it names) as a world over the box it covers
 /// (`origin` to `origin + size · resolution`); unknown cells are blocked.
 pub fn world_from_ros(yaml_path: &Path) -> Result<proto::WorldSpec, ModelError> {
-    let map = OccupancyGrid::read_ros(yaml_path)?;
+    let map = crate::formats::maps::read_ros(yaml_path)?;
     Ok(world_from_grid(&map.grid, &map.lower, &map.upper))
 }
 

@@ -18,7 +18,6 @@ use crate::service::proto::{self, plant_spec};
 use crate::service::{NoWeights, RunningServer, ServiceConfig};
 use anyhow::{bail, Context, Result};
 use serde_json::json;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -325,31 +324,41 @@ impl Drop for KillOnDrop {
 }
 
 fn write_csv(path: &Path, steps: &[proto::DriveStep]) -> Result<()> {
-    let mut s = String::from(
-        "step,time,q1,q2,u1,u2,u3,u4,distance,discretizing_us,interneuron_us,control_us\n",
-    );
+    let mut t = crate::formats::table::Table::new(&[
+        "step",
+        "time",
+        "q1",
+        "q2",
+        "u1",
+        "u2",
+        "u3",
+        "u4",
+        "distance",
+        "discretizing_us",
+        "interneuron_us",
+        "control_us",
+    ]);
     for r in steps {
         let Some(reply) = &r.reply else { continue };
-        let u = &reply.control;
-        let t = reply.timings.unwrap_or_default();
-        let _ = writeln!(
-            s,
-            "{},{},{},{},{},{},{},{},{},{},{},{}",
-            r.step,
-            r.time,
-            r.state[0],
-            r.state[1],
-            u.first().unwrap_or(&0.0),
-            u.get(1).unwrap_or(&0.0),
-            u.get(2).unwrap_or(&0.0),
-            u.get(3).unwrap_or(&0.0),
-            reply.distance_to_target,
-            t.discretizing_ns as f64 / 1e3,
-            t.interneuron_ns as f64 / 1e3,
-            t.control_ns as f64 / 1e3,
-        );
+        let u = |k: usize| reply.control.get(k).copied().unwrap_or(0.0);
+        let t_ns = reply.timings.unwrap_or_default();
+        t.row(&[
+            &r.step,
+            &r.time,
+            &r.state[0],
+            &r.state[1],
+            &u(0),
+            &u(1),
+            &u(2),
+            &u(3),
+            &reply.distance_to_target,
+            &(t_ns.discretizing_ns as f64 / 1e3),
+            &(t_ns.interneuron_ns as f64 / 1e3),
+            &(t_ns.control_ns as f64 / 1e3),
+        ]);
     }
-    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
+    t.save(path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// The equilibrium at the start (NaN at inactive neurons), planned speeds on a grid (both from

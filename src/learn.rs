@@ -2,6 +2,7 @@
 //! file (`neuropilot learn`), the learning-curve bench (`neuropilot bench learn`), and online
 //! adaptation of the command connections from movements observed while driving.
 
+use crate::formats::weights::{self, LatticeSpec, PendingSave, Weights, WeightsError, WeightsMeta};
 use crate::model::closed_loop::{Controller, ControllerConfig, FieldMode};
 use crate::model::coding::CoarseCoder;
 use crate::model::control::CommandConnections;
@@ -17,7 +18,6 @@ use crate::model::plant::{rk4_step, LinearPlant, Plant, RotationPlant};
 use crate::model::relax::{ConjugateGradient, RelaxOptions};
 use crate::model::rng::Rng;
 use crate::model::ModelError;
-use crate::weights::{self, LatticeSpec, PendingSave, Weights, WeightsError, WeightsMeta};
 use serde_json::{json, Value};
 use std::path::PathBuf;
 use std::sync::Arc;

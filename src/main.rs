@@ -337,7 +337,7 @@ fn learn(a: LearnArgs) -> Result<()> {
     let coder = neuropilot::model::coding::CoarseCoder::new(a.width, a.cutoff)?;
     let opts = l::LearnOptions {
         plant: l::PlantChoice::parse(&a.plant, a.alpha_max)?,
-        lattice: neuropilot::weights::LatticeSpec {
+        lattice: neuropilot::formats::weights::LatticeSpec {
             lower: a.lower.unwrap_or_else(|| vec![0.0; n]),
             upper: a.upper.unwrap_or_else(|| vec![1.0; n]),
             cells: a.cells,
@@ -404,7 +404,7 @@ fn main() -> Result<()> {
         } => {
             let store: std::sync::Arc<dyn neuropilot::service::WeightsStore> = match &weights {
                 Some(dir) => std::sync::Arc::new(
-                    neuropilot::weights::WeightsDir::open(dir)
+                    neuropilot::formats::weights::WeightsDir::open(dir)
                         .with_context(|| format!("opening --weights {}", dir.display()))?,
                 ),
                 None => std::sync::Arc::new(neuropilot::service::NoWeights),

@@ -22,6 +22,7 @@
 //! - **completeness**: seeded random box-obstacle maps on which a path exists; the nonlinear plant
 //!   with prewired and with learned commands must reach the target without entering an obstacle.
 
+use crate::formats::table::Table;
 use crate::model::closed_loop::{
     dist, drive, Controller, ControllerConfig, DriveOptions, Outcome, Trajectory,
 };
@@ -43,7 +44,6 @@ use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::DMatrix;
 use serde_json::{json, Value};
 use std::f64::consts::PI;
-use std::fmt::Write as _;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -383,7 +383,13 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     )?;
     let ext = full_field(&space, &flow.rhs);
     let field = full_field(&space, &sigma);
-    let mut csv2 = String::from("x,y,start_activity,target_activity,external_flow\n");
+    let mut csv2 = Table::new(&[
+        "x",
+        "y",
+        "start_activity",
+        "target_activity",
+        "external_flow",
+    ]);
     let mut start_full = vec![0.0; lattice.len()];
     let mut target_full = vec![0.0; lattice.len()];
     for (a, s) in flow.start.slots.iter().zip(&flow.start.activity) {
@@ -392,18 +398,14 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     for (a, s) in flow.target.slots.iter().zip(&flow.target.activity) {
         target_full[space.neuron(*a as usize)] = *s;
     }
-    let mut csv3 = String::from("x,y,equilibrium\n");
+    let mut csv3 = Table::new(&["x", "y", "equilibrium"]);
     for i in 0..lattice.len() {
         let c = lattice.centre_vec(i);
-        let _ = writeln!(
-            csv2,
-            "{},{},{},{},{}",
-            c[0], c[1], start_full[i], target_full[i], ext[i]
-        );
-        let _ = writeln!(csv3, "{},{},{}", c[0], c[1], field[i]);
+        csv2.row(&[&c[0], &c[1], &start_full[i], &target_full[i], &ext[i]]);
+        csv3.row(&[&c[0], &c[1], &field[i]]);
     }
-    write(&out.join("fig2.csv"), &csv2)?;
-    write(&out.join("fig3.csv"), &csv3)?;
+    write(&out.join("fig2.csv"), &csv2.into_text())?;
+    write(&out.join("fig3.csv"), &csv3.into_text())?;
     let unit_panel = |title: &str| Panel {
         title: title.to_string(),
         lower: [0.0, 0.0],
@@ -464,7 +466,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         ("nonlinear_learned", &nonlinear, &nonlinear_learned),
     ];
     let mut fields = Vec::new();
-    let mut csv4 = String::from("case,x,y,vx,vy,angle_to_target_deg\n");
+    let mut csv4 = Table::new(&["case", "x", "y", "vx", "vy", "angle_to_target_deg"]);
     let mut fig4 = serde_json::Map::new();
     for (name, plant, cmds) in cases {
         let mut ctl = controller(&lattice, vec![], cmds.clone())?;
@@ -475,7 +477,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
             .map(|(q, v)| angle(v, &[corner_lo[0] - q[0], corner_lo[1] - q[1]]))
             .collect();
         for ((q, v), a) in points.iter().zip(&v).zip(&angles) {
-            let _ = writeln!(csv4, "{name},{},{},{},{},{a}", q[0], q[1], v[0], v[1]);
+            csv4.row(&[&name, &q[0], &q[1], &v[0], &v[1], &a]);
         }
         fig4.insert(
             name.to_string(),
@@ -495,7 +497,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     };
     fig4.insert("linear_learned_vs_prewired_deg".into(), json!(vs(1, 0)));
     fig4.insert("nonlinear_learned_vs_prewired_deg".into(), json!(vs(3, 2)));
-    write(&out.join("fig4.csv"), &csv4)?;
+    write(&out.join("fig4.csv"), &csv4.into_text())?;
     let arrow_scale = 0.8 * (1.0 - 4.0 * h) / (m - 1) as f64;
     let fig4_panels: Vec<Panel> = fields
         .iter()
@@ -607,7 +609,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     )?;
 
     // --- Fig. 7: speed vectors of individual learned commands -----------------------------------
-    let mut csv7 = String::from("plant,from_x,from_y,to_x,to_y,vx,vy\n");
+    let mut csv7 = Table::new(&["plant", "from_x", "from_y", "to_x", "to_y", "vx", "vy"]);
     let mut fig7_panels = Vec::new();
     for (name, plant, cmds) in [
         ("linear", &linear, &linear_learned),
@@ -626,11 +628,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
                     (0..4).map(|c| f[(0, c)] * u[c]).sum::<f64>(),
                     (0..4).map(|c| f[(1, c)] * u[c]).sum::<f64>(),
                 ];
-                let _ = writeln!(
-                    csv7,
-                    "{name},{},{},{},{},{},{}",
-                    ci[0], ci[1], cj[0], cj[1], v[0], v[1]
-                );
+                csv7.row(&[&name, &ci[0], &ci[1], &cj[0], &cj[1], &v[0], &v[1]]);
                 // drawn from a point a quarter of the way along the connection, at 40% length
                 let from = [
                     ci[0] + 0.25 * (cj[0] - ci[0]),
@@ -644,7 +642,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
             ..unit_panel(&format!("learned {name}"))
         });
     }
-    write(&out.join("fig7.csv"), &csv7)?;
+    write(&out.join("fig7.csv"), &csv7.into_text())?;
     plot::panels(
         &out.join("fig7.png"),
         "Fig. 7: speed vectors f(c_i) u_ij of learned command connections (ideal: along the connection)",
@@ -655,16 +653,18 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     )?;
 
     // --- Fig. 8 and 9 ---------------------------------------------------------------------------
-    let mut csv8 =
-        String::from("alpha_max,samples,max_error,mean_error,p90_error,mean_angle_deg\n");
+    let mut csv8 = Table::new(&[
+        "alpha_max",
+        "samples",
+        "max_error",
+        "mean_error",
+        "p90_error",
+        "mean_angle_deg",
+    ]);
     let mut series8 = Vec::new();
     for (a, _, curve) in &fig8 {
         for (s, e) in curve {
-            let _ = writeln!(
-                csv8,
-                "{a},{s},{},{},{},{}",
-                e.max, e.mean, e.p90, e.mean_angle_deg
-            );
+            csv8.row(&[&a, &s, &e.max, &e.mean, &e.p90, &e.mean_angle_deg]);
         }
         series8.push(Series {
             name: format!("alpha_max = {:.3}", a),
@@ -672,7 +672,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
             markers: false,
         });
     }
-    write(&out.join("fig8.csv"), &csv8)?;
+    write(&out.join("fig8.csv"), &csv8.into_text())?;
     plot::line_chart(
         &out.join("fig8.png"),
         "Fig. 8: learning curves, max |f u_ij - g_ij| / |g_ij|",
@@ -683,15 +683,17 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let xs: Vec<f64> = fig9.iter().map(|x| x.0).collect();
     let ys: Vec<f64> = fig9.iter().map(|x| x.1.mean).collect();
     let (fa, fb, r2) = linear_fit(&xs, &ys);
-    let mut csv9 = String::from("alpha_max,mean_error,max_error,p90_error,mean_angle_deg\n");
+    let mut csv9 = Table::new(&[
+        "alpha_max",
+        "mean_error",
+        "max_error",
+        "p90_error",
+        "mean_angle_deg",
+    ]);
     for (a, e) in &fig9 {
-        let _ = writeln!(
-            csv9,
-            "{a},{},{},{},{}",
-            e.mean, e.max, e.p90, e.mean_angle_deg
-        );
+        csv9.row(&[&a, &e.mean, &e.max, &e.p90, &e.mean_angle_deg]);
     }
-    write(&out.join("fig9.csv"), &csv9)?;
+    write(&out.join("fig9.csv"), &csv9.into_text())?;
     plot::line_chart(
         &out.join("fig9.png"),
         &format!("Fig. 9: mean error after identical training vs alpha_max (fit R^2 = {r2:.3})"),
@@ -766,8 +768,8 @@ fn trajectory_figures(
     start: &[f64; 2],
     target: &[f64; 2],
 ) -> (String, String, Value) {
-    let mut csv5 = String::from("time,x,y,distance_to_go,speed,v1,v2\n");
-    let mut csv6 = String::from("time,u1,u2,u3,u4\n");
+    let mut csv5 = Table::new(&["time", "x", "y", "distance_to_go", "speed", "v1", "v2"]);
+    let mut csv6 = Table::new(&["time", "u1", "u2", "u3", "u4"]);
     let mut v = [0.0; 2];
     for (k, q) in traj.states.iter().enumerate() {
         let (speed, v1, v2) = match traj.controls.get(k) {
@@ -777,20 +779,17 @@ fn trajectory_figures(
             }
             None => (0.0, 0.0, 0.0),
         };
-        let _ = writeln!(
-            csv5,
-            "{},{},{},{},{speed},{v1},{v2}",
-            traj.times[k],
-            q[0],
-            q[1],
-            dist(q, target)
-        );
+        csv5.row(&[
+            &traj.times[k],
+            &q[0],
+            &q[1],
+            &dist(q, target),
+            &speed,
+            &v1,
+            &v2,
+        ]);
         if let Some(u) = traj.controls.get(k) {
-            let _ = writeln!(
-                csv6,
-                "{},{},{},{},{}",
-                traj.times[k], u[0], u[1], u[2], u[3]
-            );
+            csv6.row(&[&traj.times[k], &u[0], &u[1], &u[2], &u[3]]);
         }
     }
     let max_jump = traj
@@ -815,7 +814,7 @@ fn trajectory_figures(
         "mean_control_norm": mean_control,
         "time": traj.times.last().copied().unwrap_or(0.0),
     });
-    (csv5, csv6, summary)
+    (csv5.into_text(), csv6.into_text(), summary)
 }
 
 /// Up to `k` panels, those whose run did not reach the target first.

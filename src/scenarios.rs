@@ -126,7 +126,7 @@ pub struct MapWorld {
 impl MapWorld {
     /// Loads a Moving AI map.
     pub fn load(path: &Path, setup: &ScenarioSetup) -> Result<Self, ModelError> {
-        MapWorld::from_grid(OccupancyGrid::read_movingai(path)?, setup)
+        MapWorld::from_grid(crate::formats::maps::read_movingai(path)?, setup)
     }
 
     /// A map on the unit square scaled to its aspect (`[0, W/s] × [0, H/s]`, `s = max(W, H)`),

@@ -22,7 +22,7 @@ async fn drive_maps(per_map: usize, pick: impl Fn(usize) -> bool, cells_given: b
     let (server, _) = common::start_default().await;
     let mut checked = 0;
     for (map, scen) in maps_in(&common::maps_dir()).unwrap() {
-        let grid = OccupancyGrid::read_movingai(&map).unwrap();
+        let grid = neuropilot::formats::maps::read_movingai(&map).unwrap();
         if !pick(grid.shape()[0].max(grid.shape()[1])) {
             continue;
         }

@@ -666,14 +666,16 @@ fn bad_input_gets_a_typed_error() {
     };
     let obs = Obstacles::none(l.as_ref());
     assert!(Controller::new(l.clone(), obs, Arc::new(PrewiredCommands::new(plant)), bad).is_err());
-    let e =
-        OccupancyGrid::parse_movingai("broken.map", "type octile\nheight 2\nwidth 2\nmap\n..\n.")
-            .unwrap_err();
+    let e = neuropilot::formats::maps::parse_movingai(
+        "broken.map",
+        "type octile\nheight 2\nwidth 2\nmap\n..\n.",
+    )
+    .unwrap_err();
     assert!(
         matches!(e, ModelError::Map { .. }) && e.to_string().contains("broken.map"),
         "{e}"
     );
-    assert!(OccupancyGrid::read_movingai(Path::new("/nonexistent.map")).is_err());
+    assert!(neuropilot::formats::maps::read_movingai(Path::new("/nonexistent.map")).is_err());
     assert!(
         neuropilot::scenarios::parse_scen("x.scen", "version 1\n1\tm\t32\t32\t1\t2\n").is_err()
     );

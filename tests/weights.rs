@@ -1,6 +1,9 @@
 //! Weights files: round trip, checksum, spec mismatch, crash mid-save, the registry,
 //! learned weights driving the rotation plant, and online adaptation. Fixed seeds throughout.
 
+use neuropilot::formats::weights::{
+    self, LatticeSpec, PendingSave, SessionSpec, WeightsDir, WeightsError,
+};
 use neuropilot::learn::{
     adapt_linear_to_rotation, learn_to_file, AdaptOptions, LearnOptions, PlantChoice,
 };
@@ -11,7 +14,6 @@ use neuropilot::model::grid::Lattice;
 use neuropilot::model::learning::LearnConfig;
 use neuropilot::model::obstacles::Obstacles;
 use neuropilot::model::plant::{Plant, RotationPlant};
-use neuropilot::weights::{self, LatticeSpec, PendingSave, SessionSpec, WeightsDir, WeightsError};
 use std::f64::consts::FRAC_PI_2;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -78,7 +78,7 @@ pub fn plan(req: &proto::LearnRequest) -> Result<LearnPlan, ServiceError> {
         name => crate::learn::parse_rule(name)?,
     };
     if !req.save_as.is_empty() {
-        crate::weights::check_name(&req.save_as)
+        crate::formats::weights::check_name(&req.save_as)
             .map_err(|e| ServiceError::invalid(format!("save_as: {e}")))?;
     }
     let samples = req.samples as usize;
@@ -352,8 +352,8 @@ pub(crate) async fn run(
     last.done = true;
     match &plan.save_as {
         Some(name) => {
-            let w = crate::weights::Weights {
-                meta: crate::weights::WeightsMeta::for_learner(
+            let w = crate::formats::weights::Weights {
+                meta: crate::formats::weights::WeightsMeta::for_learner(
                     &disc,
                     &session.coder,
                     &learned.learner,

@@ -1,7 +1,7 @@
 //! Learned command connections for `CommandSource::LEARNED` sessions.
 //!
 //! A [`WeightsStore`] resolves `ControllerSpec.weights` (a name) to command connections that fit
-//! the session's lattice and plant: [`crate::weights::WeightsDir`] serves the safetensors files of
+//! the session's lattice and plant: [`crate::formats::weights::WeightsDir`] serves the safetensors files of
 //! `neuropilot serve --weights DIR`, [`MemoryWeights`] holds tables in memory (tests, embedders),
 //! and without either the server runs with [`NoWeights`] (every LEARNED session fails with
 //! FAILED_PRECONDITION).
@@ -44,7 +44,11 @@ pub trait WeightsStore: Send + Sync {
 
     /// Saves `weights` under `name` (atomically) and publishes them to the sessions following
     /// the name; returns the new version.
-    fn publish(&self, name: &str, _weights: crate::weights::Weights) -> Result<u64, ServiceError> {
+    fn publish(
+        &self,
+        name: &str,
+        _weights: crate::formats::weights::Weights,
+    ) -> Result<u64, ServiceError> {
         Err(ServiceError::NoWeights(format!(
             "cannot save weights {name:?}: this server keeps no weights directory \
              (start it with `neuropilot serve --weights DIR`)"
@@ -58,9 +62,9 @@ pub trait SharedCommands: Send + Sync {
     fn current(&self) -> (u64, Arc<dyn CommandConnections>);
 }
 
-impl SharedCommands for crate::weights::WeightsSlot {
+impl SharedCommands for crate::formats::weights::WeightsSlot {
     fn current(&self) -> (u64, Arc<dyn CommandConnections>) {
-        let (v, w) = crate::weights::WeightsSlot::current(self);
+        let (v, w) = crate::formats::weights::WeightsSlot::current(self);
         (v, w.commands.clone() as Arc<dyn CommandConnections>)
     }
 }
@@ -249,7 +253,11 @@ impl WeightsStore for MemoryWeights {
         true
     }
 
-    fn publish(&self, name: &str, weights: crate::weights::Weights) -> Result<u64, ServiceError> {
+    fn publish(
+        &self,
+        name: &str,
+        weights: crate::formats::weights::Weights,
+    ) -> Result<u64, ServiceError> {
         self.tables.insert(name.to_string(), weights.commands);
         Ok(1)
     }
@@ -259,7 +267,7 @@ impl WeightsStore for MemoryWeights {
 /// session's lattice is recovered from its discretization (the receptive field is not checked: the
 /// trait does not carry it); every error of loading or checking becomes FAILED_PRECONDITION with
 /// the weights module's message (checksum, mismatched field, unknown name).
-impl WeightsStore for crate::weights::WeightsDir {
+impl WeightsStore for crate::formats::weights::WeightsDir {
     fn load(
         &self,
         name: &str,
@@ -271,8 +279,8 @@ impl WeightsStore for crate::weights::WeightsDir {
                 "LEARNED commands need ControllerSpec.weights to name the learned weights".into(),
             ));
         }
-        let spec = crate::weights::SessionSpec {
-            lattice: crate::weights::LatticeSpec::from_discretization(disc),
+        let spec = crate::formats::weights::SessionSpec {
+            lattice: crate::formats::weights::LatticeSpec::from_discretization(disc),
             controls,
             receptive_field: None,
         };
@@ -282,7 +290,7 @@ impl WeightsStore for crate::weights::WeightsDir {
     }
 
     fn names(&self) -> Vec<String> {
-        crate::weights::WeightsDir::names(self)
+        crate::formats::weights::WeightsDir::names(self)
     }
 
     fn can_publish(&self) -> bool {
@@ -293,8 +301,12 @@ impl WeightsStore for crate::weights::WeightsDir {
         self.slot(name).ok().map(|s| s as Arc<dyn SharedCommands>)
     }
 
-    fn publish(&self, name: &str, weights: crate::weights::Weights) -> Result<u64, ServiceError> {
-        crate::weights::WeightsDir::publish(self, name, weights)
+    fn publish(
+        &self,
+        name: &str,
+        weights: crate::formats::weights::Weights,
+    ) -> Result<u64, ServiceError> {
+        crate::formats::weights::WeightsDir::publish(self, name, weights)
             .map_err(|e| ServiceError::NoWeights(format!("saving weights {name:?}: {e}")))
     }
 }

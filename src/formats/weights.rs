@@ -23,7 +23,9 @@
 //! bytes. (`clients/python/tests/test_weights.py` recomputes it with `zlib.crc32`.) CRC-32 detects every single-byte and
 //! every burst error up to 32 bits; it guards against corruption, not against tampering.
 //!
-//! The format is written and read here directly (it is tiny); no `safetensors` crate is needed.
+//! Files are read with the `safetensors` crate (header, offsets and sizes validated there) and
+//! written here byte for byte reproducibly (see [`to_bytes`]); the checksum and the metadata schema
+//! are this module's.
 //!
 //! ## Atomic saves
 //!
@@ -52,8 +54,6 @@ pub const FORMAT: &str = "neuropilot-weights";
 pub const FORMAT_VERSION: u32 = 1;
 /// File extension of weights files.
 pub const EXTENSION: &str = "safetensors";
-/// Largest JSON header accepted (bytes).
-const MAX_HEADER: u64 = 16 << 20;
 
 /// What can go wrong saving or loading weights; every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -475,39 +475,58 @@ impl Weights {
     }
 }
 
-/// Serialises weights to safetensors bytes (with the checksum filled in).
-pub fn to_bytes(w: &Weights) -> Vec<u8> {
+/// The tensors of `w`: name, shape and little-endian bytes, in the order the format lays them out
+/// (safetensors sorts tensors of one dtype by name).
+fn tensors_of(w: &Weights) -> Vec<(&'static str, Vec<usize>, Vec<u8>)> {
     let ids = w.commands.ids();
     let m = w.commands.values.len() / ids.max(1);
-    let mut data: Vec<u8> = Vec::with_capacity((w.commands.values.len() + ids) * 8);
-    for v in &w.commands.values {
-        data.extend_from_slice(&v.to_le_bytes());
-    }
-    let mut tensors = BTreeMap::new();
-    tensors.insert(
-        "commands".to_string(),
-        json!({"dtype": "F64", "shape": [ids, m], "data_offsets": [0, data.len()]}),
-    );
+    let le = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let mut out = vec![("commands", vec![ids, m], le(&w.commands.values))];
     if let Some(mass) = &w.mass {
+        out.push(("mass", vec![mass.len()], le(mass)));
+    }
+    out
+}
+
+/// The checksummed description of one tensor: its dtype, shape and data offsets.
+struct TensorLayout {
+    shape: Vec<usize>,
+    offsets: (usize, usize),
+}
+
+/// Serialises weights to safetensors bytes (with the checksum filled in).
+///
+/// Written here rather than by the crate's serializer, which lays the metadata out in hash-map
+/// order: these bytes are the same for the same weights (metadata in key order, tensors by name,
+/// the header padded to 8 bytes), so a saved file can be compared byte for byte. The crate reads
+/// them back ([`from_bytes`]), which checks this writer against an independent reader.
+pub fn to_bytes(w: &Weights) -> Result<Vec<u8>, WeightsError> {
+    let tensors = tensors_of(w);
+    let mut layout = BTreeMap::new();
+    let mut data = Vec::new();
+    for (name, shape, bytes) in &tensors {
         let begin = data.len();
-        for v in mass {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-        tensors.insert(
-            "mass".to_string(),
-            json!({"dtype": "F64", "shape": [mass.len()], "data_offsets": [begin, data.len()]}),
+        data.extend_from_slice(bytes);
+        layout.insert(
+            name.to_string(),
+            TensorLayout {
+                shape: shape.clone(),
+                offsets: (begin, data.len()),
+            },
         );
     }
-    let mut meta = w.meta.to_map(ids);
-    let sum = checksum(&meta, &tensors, &data);
+    let mut meta = w.meta.to_map(w.commands.ids());
+    let sum = checksum(&meta, &layout, &data);
     meta.insert("checksum".into(), sum);
     let mut header = serde_json::Map::new();
     header.insert("__metadata__".into(), json!(meta));
-    for (k, v) in tensors {
-        header.insert(k, v);
+    for (name, t) in &layout {
+        header.insert(
+            name.clone(),
+            json!({"dtype": "F64", "shape": t.shape, "data_offsets": [t.offsets.0, t.offsets.1]}),
+        );
     }
     let mut text = Value::Object(header).to_string().into_bytes();
-    // pad the header with spaces so that the tensor data starts 8-byte aligned
     while (8 + text.len()) % 8 != 0 {
         text.push(b' ');
     }
@@ -515,16 +534,23 @@ pub fn to_bytes(w: &Weights) -> Vec<u8> {
     out.extend_from_slice(&(text.len() as u64).to_le_bytes());
     out.extend_from_slice(&text);
     out.extend_from_slice(&data);
-    out
+    Ok(out)
+}
+
+fn format_error(path: &str, e: safetensors::SafeTensorError) -> WeightsError {
+    WeightsError::Format {
+        path: path.to_string(),
+        why: e.to_string(),
+    }
 }
 
 fn checksum(
     meta: &BTreeMap<String, String>,
-    tensors: &BTreeMap<String, Value>,
+    tensors: &BTreeMap<String, TensorLayout>,
     data: &[u8],
 ) -> String {
-    // netstrings (`LEN:BYTES,`) of sorted keys and values; JSON only for strings and arrays,
-    // whose text does not depend on serde_json's map ordering features
+    // netstrings (`LEN:BYTES,`) of sorted keys and values, then of each tensor's name, dtype,
+    // shape and data offsets as compact JSON, then the tensor bytes
     let mut h = crc32fast::Hasher::new();
     let mut put = |b: &[u8]| {
         h.update(format!("{}:", b.len()).as_bytes());
@@ -537,16 +563,13 @@ fn checksum(
     }
     for (name, t) in tensors {
         put(name.as_bytes());
-        for field in ["dtype", "shape", "data_offsets"] {
-            put(t.get(field).unwrap_or(&Value::Null).to_string().as_bytes());
-        }
+        put(b"\"F64\"");
+        put(json!(t.shape).to_string().as_bytes());
+        put(json!([t.offsets.0, t.offsets.1]).to_string().as_bytes());
     }
     h.update(data);
     format!("crc32:{:08x}", h.finalize())
 }
-
-/// A tensor read back: shape and values.
-type Tensor = (Vec<usize>, Vec<f64>);
 
 /// Parses safetensors bytes (the `path` only names the source in errors).
 pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
@@ -554,33 +577,34 @@ pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
         path: path.to_string(),
         why,
     };
-    if bytes.len() < 8 {
-        return Err(fmt(format!("{} bytes is too short", bytes.len())));
-    }
-    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
-    if n > MAX_HEADER || n > (bytes.len() - 8) as u64 {
-        return Err(fmt(format!(
-            "header length {n} does not fit a {}-byte file",
-            bytes.len()
-        )));
-    }
-    let header: Value = serde_json::from_slice(&bytes[8..8 + n as usize])
-        .map_err(|e| fmt(format!("header is not JSON: {e}")))?;
-    let Value::Object(mut header) = header else {
-        return Err(fmt("header is not a JSON object".into()));
-    };
-    let data = &bytes[8 + n as usize..];
-    let meta: BTreeMap<String, String> = match header.remove("__metadata__") {
-        Some(v) => serde_json::from_value(v)
-            .map_err(|e| fmt(format!("__metadata__ is not a string map: {e}")))?,
+    let (n, header) =
+        safetensors::SafeTensors::read_metadata(bytes).map_err(|e| format_error(path, e))?;
+    let data = &bytes[8 + n..];
+    let meta: BTreeMap<String, String> = match header.metadata() {
+        Some(m) => m.iter().map(|(k, v)| (k.clone(), v.clone())).collect(),
         None => return Err(fmt("no __metadata__ (not a neuropilot weights file)".into())),
     };
-    let tensors: BTreeMap<String, Value> = header.into_iter().collect();
+    let mut layout = BTreeMap::new();
+    for (name, info) in header.tensors() {
+        if info.dtype != safetensors::Dtype::F64 {
+            return Err(fmt(format!(
+                "{name} has dtype {}, expected F64",
+                info.dtype
+            )));
+        }
+        layout.insert(
+            name,
+            TensorLayout {
+                shape: info.shape.clone(),
+                offsets: info.data_offsets,
+            },
+        );
+    }
     let mut unsigned = meta.clone();
     let stored = unsigned
         .remove("checksum")
         .ok_or_else(|| fmt("metadata has no checksum".into()))?;
-    let computed = checksum(&unsigned, &tensors, data);
+    let computed = checksum(&unsigned, &layout, data);
     if stored != computed {
         return Err(WeightsError::Checksum {
             path: path.to_string(),
@@ -589,34 +613,16 @@ pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
         });
     }
     let meta = WeightsMeta::from_map(path, &meta)?;
-    let tensor = |name: &str| -> Result<Option<Tensor>, WeightsError> {
-        let Some(t) = tensors.get(name) else {
-            return Ok(None);
-        };
-        if t["dtype"] != "F64" {
-            return Err(fmt(format!(
-                "{name} has dtype {}, expected F64",
-                t["dtype"]
-            )));
-        }
-        let shape: Vec<usize> = serde_json::from_value(t["shape"].clone())
-            .map_err(|e| fmt(format!("{name} shape: {e}")))?;
-        let off: [usize; 2] = serde_json::from_value(t["data_offsets"].clone())
-            .map_err(|e| fmt(format!("{name} data_offsets: {e}")))?;
-        let count: usize = shape.iter().product();
-        if off[0] > off[1] || off[1] > data.len() || off[1] - off[0] != count * 8 {
-            return Err(fmt(format!(
-                "{name}: offsets {off:?} do not hold {shape:?} f64 in {} data bytes",
-                data.len()
-            )));
-        }
-        let values = data[off[0]..off[1]]
+    // offsets and shapes are validated by read_metadata
+    let tensor = |name: &str| -> Option<(Vec<usize>, Vec<f64>)> {
+        let t = layout.get(name)?;
+        let values = data[t.offsets.0..t.offsets.1]
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
             .collect();
-        Ok(Some((shape, values)))
+        Some((t.shape.clone(), values))
     };
-    let (shape, values) = tensor("commands")?.ok_or_else(|| fmt("no commands tensor".into()))?;
+    let (shape, values) = tensor("commands").ok_or_else(|| fmt("no commands tensor".into()))?;
     if shape.len() != 2 {
         return Err(fmt(format!(
             "commands has shape {shape:?}, expected 2 axes"
@@ -628,7 +634,7 @@ pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
             source,
         }
     })?;
-    let mass = tensor("mass")?.map(|(_, v)| v);
+    let mass = tensor("mass").map(|(_, v)| v);
     let w = Weights {
         meta,
         commands: Arc::new(commands),
@@ -666,7 +672,7 @@ impl PendingSave {
     /// Writes `w` to a temporary file next to `dest` and fsyncs it.
     pub fn write(dest: &Path, w: &Weights) -> Result<Self, WeightsError> {
         w.validate(&dest.display().to_string())?;
-        let bytes = to_bytes(w);
+        let bytes = to_bytes(w)?;
         let dir = parent(dest);
         let name = dest
             .file_name()
