@@ -4,7 +4,7 @@
 //! `cargo bench --bench kernels` (add `-- --quick` for a short run).
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use neuropilot::bench::Problem;
+use neuropilot::apps::bench::solve::Problem;
 use neuropilot::model::coding::{Blob, CoarseCoder};
 use neuropilot::model::field::ExternalFlow;
 use neuropilot::model::grid::Discretization;

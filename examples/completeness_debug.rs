@@ -68,7 +68,7 @@ fn main() {
     let mut t = 0;
     let mut reached = 0;
     while t < trials {
-        let obstacles = neuropilot::reproduce::random_boxes(&mut rng);
+        let obstacles = neuropilot::apps::reproduce::random_boxes(&mut rng);
         let obs = Obstacles::new(lattice.lower(), lattice.upper(), obstacles.clone()).unwrap();
         let config = ControllerConfig {
             relax: RelaxOptions {

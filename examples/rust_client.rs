@@ -9,8 +9,8 @@
 //! ```
 
 use clap::Parser;
-use neuropilot::service::proto::controller_client::ControllerClient;
-use neuropilot::service::proto::{self, plant_spec};
+use neuropilot::grpc::proto::controller_client::ControllerClient;
+use neuropilot::grpc::proto::{self, plant_spec};
 use std::f64::consts::FRAC_PI_2;
 use std::path::PathBuf;
 use tokio_stream::wrappers::ReceiverStream;
@@ -142,11 +142,11 @@ async fn main() -> anyhow::Result<()> {
             .filter(|(_, v)| v[0].is_finite())
             .map(|(p, v)| ([p[0], p[1]], [0.05 * v[0], 0.05 * v[1]]))
             .collect();
-        let panel = neuropilot::plot::Panel {
+        let panel = neuropilot::apps::plot::Panel {
             title: "rotation plant over gRPC".into(),
             lower: [0.0, 0.0],
             upper: [1.0, 1.0],
-            heat: Some(neuropilot::plot::Heat {
+            heat: Some(neuropilot::apps::plot::Heat {
                 cells: [field.cells[0] as usize, field.cells[1] as usize],
                 values: field.activity,
             }),
@@ -154,7 +154,7 @@ async fn main() -> anyhow::Result<()> {
             paths: vec![path.clone()],
             points: vec![(start, "start".into()), (target, "target".into())],
         };
-        neuropilot::plot::panels(&args.out, "neuropilot rust client", 1, 1, 500, &[panel])?;
+        neuropilot::apps::plot::panels(&args.out, "neuropilot rust client", 1, 1, 500, &[panel])?;
         eprintln!("wrote {}", args.out.display());
     }
     client

@@ -4,7 +4,7 @@
 //! ```no_run
 //! # async fn run() -> Result<(), Box<dyn std::error::Error>> {
 //! use neuropilot::client::{holonomic_plant, world_from_movingai, Client};
-//! use neuropilot::service::proto;
+//! use neuropilot::grpc::proto;
 //! let mut client = Client::connect("http://127.0.0.1:50051").await?;
 //! let world = world_from_movingai("tests/data/maps/arena.map".as_ref())?;
 //! let info = client
@@ -21,10 +21,10 @@
 //! # Ok(()) }
 //! ```
 
+use crate::grpc::proto;
+use crate::grpc::proto::controller_client::ControllerClient;
 use crate::model::obstacles::OccupancyGrid;
 use crate::model::ModelError;
-use crate::service::proto;
-use crate::service::proto::controller_client::ControllerClient;
 use std::path::Path;
 use std::time::Instant;
 use tokio_stream::StreamExt;

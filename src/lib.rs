@@ -6,51 +6,31 @@
 //!
 //! ## Layout
 //!
-//! The tree follows the paper's layers:
+//! The tree is the architecture; a module imports only modules above it in this list (checked
+//! by `tests/architecture.rs`):
 //!
-//! - [`model`]: the pure numerics, with no async runtime, RPC or shared-memory imports.
-//!   - [`model::grid`]: discretizing neurons (centres, neighbour graph; lattice and general graph);
-//!   - [`model::coding`]: coarse coding by truncated Gaussian receptive fields;
-//!   - [`model::obstacles`], [`model::freespace`]: obstacles, maps, inactive neurons, the free space F;
-//!   - [`model::field`], [`model::relax`]: the external flow and spreading activation to equilibrium;
-//!   - [`model::interneuron`]: interneurons on neighbour connections, activity flows, planned speed;
-//!   - [`model::control`]: control neurons and command connections (prewired or stored);
-//!   - [`model::learning`]: the Hebbian rule from random motor babbling;
-//!   - [`model::plant`]: plants `q̇ = g(q) + f(q) u`, RK4;
-//!   - [`model::closed_loop`]: the controller and the closed loop from a start to a target.
-//! - [`learn`]: babbling into weights files, the learning-curve bench, online adaptation.
-//! - [`reproduce`]: the experiments of Sec. 4, figure by figure (CSV, PNG, `summary.json`).
-//! - [`scenarios`]: Moving AI benchmark maps and scenarios driven end to end;
-//!   [`bench_maps`]: every map of a directory through the gRPC API.
-//! - [`plot`]: small PNG plotting helpers on top of `plotters`.
-//! - [`bench`](mod@bench): solver benchmarks and the export of the free-space system (MatrixMarket).
-//! - [`demo`]: `neuropilot demo`, the shared-memory plant driven around an obstacle.
-//! - [`shm`]: plant in the loop over shared memory (iceoryx2): the plant simulator process and
-//!   the bridge.
-//! - [`weights`]: learned weights on disk (safetensors, atomic saves, checked loads) and a
-//!   directory of named weights shared between sessions.
-//! - [`bench`](mod@bench): solver benchmarks and the export of the free-space system (MatrixMarket).
-//! - [`service`]: the layers as actors behind the gRPC API (`neuropilot serve`): the
-//!   discretizing, interneuron and control actors per session (and an adaptation learner), the
-//!   bridge layer attaching a session to a shared-memory plant, the `Learn` RPC.
-//! - [`telemetry`]: spans, trace file, Prometheus metrics, live dashboard.
-//! - [`client`]: a Rust client of the service (worlds from map files, the closed loop over
-//!   `StreamControl`).
+//! 1. [`model`]: the numerics, the paper's layers each a unit (discretizing, interneuron,
+//!    control), relaxation, learning, plants, the closed loop. No async runtime, RPC or shared
+//!    memory.
+//! 2. [`formats`]: map files, weights files, CSV tables. [`telemetry`]: spans, metrics, trace
+//!    file, the dashboard (which reads the server through a narrow trait).
+//! 3. [`layers`]: the layer actors of a session, one shape, each wrapping a numerics unit.
+//! 4. [`service`]: sessions, the registry, the drive loop, learning jobs; no protocol.
+//! 5. Adapters: [`grpc`] (the API, the one error → `Status` mapping) and [`shm`] (plant
+//!    processes over iceoryx2 shared memory, a session attached to one).
+//! 6. [`client`]: the Rust client of the API.
+//! 7. [`apps`]: the experiments, scenarios, demos and benches the binary runs.
 
 #![warn(missing_docs)]
 // Numerical kernels index several arrays in lockstep; index loops say that more plainly.
 #![allow(clippy::needless_range_loop)]
 
-pub mod bench;
-pub mod bench_maps;
+pub mod apps;
 pub mod client;
-pub mod demo;
 pub mod formats;
-pub mod learn;
+pub mod grpc;
+pub mod layers;
 pub mod model;
-pub mod plot;
-pub mod reproduce;
-pub mod scenarios;
 pub mod service;
 pub mod shm;
 pub mod telemetry;

@@ -6,11 +6,11 @@
 
 mod common;
 
-use neuropilot::bench_maps::{bench_map, maps_in, request, step_collides, DT};
+use neuropilot::apps::bench::maps::{bench_map, maps_in, request, step_collides, DT};
+use neuropilot::apps::scenarios::{parse_scen, spread};
 use neuropilot::client::{holonomic_plant, world_from_grid, world_from_ros, Client, LoopEnd};
+use neuropilot::grpc::proto;
 use neuropilot::model::obstacles::OccupancyGrid;
-use neuropilot::scenarios::{parse_scen, spread};
-use neuropilot::service::proto;
 use neuropilot::service::{NoWeights, ServiceConfig};
 use std::sync::Arc;
 use tonic::Code;

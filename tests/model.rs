@@ -13,7 +13,7 @@ use neuropilot::model::interneuron::Guard;
 use neuropilot::model::learning::{
     command_error, Babbler, CommandError, LearnConfig, Learner, Rule, Schedule,
 };
-use neuropilot::model::obstacles::{Obstacle, Obstacles, OccupancyGrid};
+use neuropilot::model::obstacles::{Obstacle, Obstacles};
 use neuropilot::model::plant::{LinearPlant, Plant, RotationPlant};
 use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
 use neuropilot::model::rng::Rng;
@@ -265,10 +265,10 @@ fn one_neuron_corridor_along_the_border_is_passed_despite_command_errors() {
 
 #[test]
 fn moving_ai_scenarios_are_reached_without_entering_blocked_cells() {
-    use neuropilot::scenarios::{
+    use neuropilot::apps::scenarios::{
         parse_scen, run_scenarios, spread, summary, MapWorld, ScenarioSetup,
     };
-    use neuropilot::service::proto;
+    use neuropilot::grpc::proto;
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/maps");
     let paper_f0 = proto::PlantSpec {
         kind: Some(proto::plant_spec::Kind::Linear(
@@ -539,7 +539,7 @@ fn learning_curves_fall_and_error_grows_with_nonlinearity() {
         })
         .collect();
     assert!(errors.windows(2).all(|w| w[1] > w[0]), "{errors:?}");
-    let (_, slope, r2) = neuropilot::reproduce::linear_fit(&alphas, &errors);
+    let (_, slope, r2) = neuropilot::apps::reproduce::linear_fit(&alphas, &errors);
     assert!(slope > 0.0 && r2 > 0.95, "slope {slope} r2 {r2}");
 }
 
@@ -672,12 +672,14 @@ fn bad_input_gets_a_typed_error() {
     )
     .unwrap_err();
     assert!(
-        matches!(e, ModelError::Map { .. }) && e.to_string().contains("broken.map"),
+        matches!(e, neuropilot::formats::maps::MapError::Malformed { .. })
+            && e.to_string().contains("broken.map"),
         "{e}"
     );
     assert!(neuropilot::formats::maps::read_movingai(Path::new("/nonexistent.map")).is_err());
     assert!(
-        neuropilot::scenarios::parse_scen("x.scen", "version 1\n1\tm\t32\t32\t1\t2\n").is_err()
+        neuropilot::apps::scenarios::parse_scen("x.scen", "version 1\n1\tm\t32\t32\t1\t2\n")
+            .is_err()
     );
 }
 
@@ -685,9 +687,9 @@ fn bad_input_gets_a_typed_error() {
 fn reproduce_quick_writes_every_figure_and_the_summary() {
     let out =
         std::env::temp_dir().join(format!("neuropilot-reproduce-test-{}", std::process::id()));
-    let summary = neuropilot::reproduce::run(
+    let summary = neuropilot::apps::reproduce::run(
         &out,
-        &neuropilot::reproduce::ReproduceConfig::quick(1),
+        &neuropilot::apps::reproduce::ReproduceConfig::quick(1),
         false,
     )
     .unwrap();

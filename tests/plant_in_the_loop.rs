@@ -418,9 +418,10 @@ fn the_demo_reaches_the_target_around_the_obstacle_and_writes_its_files() {
 
 mod through_the_service {
     use super::*;
-    use neuropilot::service::proto::controller_client::ControllerClient;
-    use neuropilot::service::proto::{self, plant_spec};
-    use neuropilot::service::{MemoryWeights, RunningServer, ServiceConfig};
+    use neuropilot::grpc::proto::controller_client::ControllerClient;
+    use neuropilot::grpc::proto::{self, plant_spec};
+    use neuropilot::grpc::RunningServer;
+    use neuropilot::service::{MemoryWeights, ServiceConfig};
     use tonic::Code;
 
     fn config() -> ServiceConfig {

@@ -4,14 +4,15 @@
 //! mid-stream, a session closed while streaming, shutdown while streaming. Waits are on events
 //! (replies, stream ends, the server task), or bounded polls of server state — never fixed sleeps.
 
+use neuropilot::grpc::proto::controller_client::ControllerClient;
+use neuropilot::grpc::proto::{self, plant_spec, ControlRequest};
+use neuropilot::grpc::RunningServer;
 use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions};
 use neuropilot::model::control::{CommandTable, PrewiredCommands};
 use neuropilot::model::grid::Lattice;
 use neuropilot::model::obstacles::Obstacles;
 use neuropilot::model::plant::{rk4_step, Plant, RotationPlant};
-use neuropilot::service::proto::controller_client::ControllerClient;
-use neuropilot::service::proto::{self, plant_spec, ControlRequest};
-use neuropilot::service::{MemoryWeights, NoWeights, RunningServer, ServiceConfig, WeightsStore};
+use neuropilot::service::{MemoryWeights, NoWeights, ServiceConfig, WeightsStore};
 use std::f64::consts::FRAC_PI_2;
 use std::future::Future;
 use std::sync::Arc;

@@ -5,9 +5,10 @@
 //! The `tracing` subscriber and the `metrics` recorder are process-wide, so the tests share one
 //! subscriber (with the trace-file layer) and run one at a time.
 
-use neuropilot::service::proto::controller_client::ControllerClient;
-use neuropilot::service::proto::{self, plant_spec, ControlRequest};
-use neuropilot::service::{NoWeights, RunningServer, ServiceConfig};
+use neuropilot::grpc::proto::controller_client::ControllerClient;
+use neuropilot::grpc::proto::{self, plant_spec, ControlRequest};
+use neuropilot::grpc::RunningServer;
+use neuropilot::service::{NoWeights, ServiceConfig};
 use neuropilot::telemetry::{self, TelemetryConfig, TelemetryGuard};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
@@ -363,7 +364,7 @@ fn chromium() -> Option<PathBuf> {
 async fn dashboard_renders_in_headless_chromium() {
     let _serial = SERIAL.lock().await;
     let _ = telemetry();
-    let demo = telemetry::demo::start(telemetry::demo::DemoConfig {
+    let demo = neuropilot::apps::watch::start(neuropilot::apps::watch::DemoConfig {
         telemetry: TelemetryConfig {
             dashboard: Some("127.0.0.1:0".parse().unwrap()),
             ..TelemetryConfig::default()

@@ -1,11 +1,11 @@
 //! Weights files: round trip, checksum, spec mismatch, crash mid-save, the registry,
 //! learned weights driving the rotation plant, and online adaptation. Fixed seeds throughout.
 
+use neuropilot::apps::learn::{
+    adapt_linear_to_rotation, learn_to_file, AdaptOptions, LearnOptions, PlantChoice,
+};
 use neuropilot::formats::weights::{
     self, LatticeSpec, PendingSave, SessionSpec, WeightsDir, WeightsError,
-};
-use neuropilot::learn::{
-    adapt_linear_to_rotation, learn_to_file, AdaptOptions, LearnOptions, PlantChoice,
 };
 use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions, Outcome};
 use neuropilot::model::coding::CoarseCoder;
@@ -258,7 +258,7 @@ fn online_adaptation_follows_a_plant_switch() {
 
 #[test]
 fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
-    use neuropilot::learn::{babble_reporting, Truth};
+    use neuropilot::model::babbling::{babble_reporting, Truth};
     use neuropilot::model::freespace::FreeSpace;
     use neuropilot::model::learning::{Babbler, Learner};
     use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
@@ -323,9 +323,10 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
 
 mod through_the_service {
     use super::*;
-    use neuropilot::service::proto::controller_client::ControllerClient;
-    use neuropilot::service::proto::{self, plant_spec};
-    use neuropilot::service::{RunningServer, ServiceConfig};
+    use neuropilot::grpc::proto::controller_client::ControllerClient;
+    use neuropilot::grpc::proto::{self, plant_spec};
+    use neuropilot::grpc::RunningServer;
+    use neuropilot::service::ServiceConfig;
     use tonic::transport::Channel;
     use tonic::Code;
 

@@ -622,3 +622,28 @@ impl Babbler<'_> {
         Ok(())
     }
 }
+
+/// Parses a schedule name: `constant` (with `alpha`) or `robbins-monro` (with `n0`).
+pub fn parse_schedule(name: &str, alpha: f64, n0: f64) -> Result<Schedule, ModelError> {
+    match name {
+        "constant" => Ok(Schedule::Constant { alpha }),
+        "robbins-monro" | "robbins_monro" => Ok(Schedule::RobbinsMonro { n0 }),
+        other => Err(ModelError::invalid(
+            "schedule",
+            format!("{other:?} (constant or robbins-monro)"),
+        )),
+    }
+}
+
+/// Parses a rule name: `regression`, `gated` or `printed`.
+pub fn parse_rule(name: &str) -> Result<Rule, ModelError> {
+    match name {
+        "regression" => Ok(Rule::Regression),
+        "gated" => Ok(Rule::Gated),
+        "printed" => Ok(Rule::Printed),
+        other => Err(ModelError::invalid(
+            "rule",
+            format!("{other:?} (regression, gated or printed)"),
+        )),
+    }
+}

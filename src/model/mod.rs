@@ -9,10 +9,11 @@
 //! | external flow, equilibrium (Eq. 4) | [`field`], [`relax`] |
 //! | interneurons, activity flow, planned speed (Eq. 5–8) | [`interneuron`] |
 //! | control neurons, command connections (Eq. 14–16) | [`control`] |
-//! | Hebbian learning from motor babbling (Sec. 3.4) | [`learning`] |
+//! | Hebbian learning from motor babbling (Sec. 3.4), runs with progress | [`learning`], [`babbling`] |
 //! | plants, Eq. 1 and Eq. 17 | [`plant`] |
 //! | the closed loop (Sec. 3.3, Steps 1–4) | [`closed_loop`] |
 
+pub mod babbling;
 pub mod closed_loop;
 pub mod coding;
 pub mod control;

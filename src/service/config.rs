@@ -123,18 +123,6 @@ impl Default for Runtime {
     }
 }
 
-impl Runtime {
-    /// The bridge settings for shared-memory plants.
-    pub fn bridge(&self) -> crate::shm::BridgeConfig {
-        crate::shm::BridgeConfig {
-            fault_timeout: std::time::Duration::from_millis(self.shm_fault_timeout_ms),
-            liveness_interval: std::time::Duration::from_millis(self.shm_liveness_ms),
-            attach_timeout: std::time::Duration::from_millis(self.shm_attach_timeout_ms),
-            channel_capacity: 64,
-        }
-    }
-}
-
 /// The whole configuration.
 #[derive(Debug, Clone, PartialEq, Default, Deserialize)]
 #[serde(default, deny_unknown_fields)]

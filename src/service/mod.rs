@@ -1,223 +1,31 @@
-//! The service: the paper's neuron layers as actors behind a gRPC API that streams
-//! control vectors.
+//! The service's core: sessions of the paper's controller, each with its three layer actors
+//! ([`crate::layers`]), behind no particular protocol. The gRPC adapter ([`crate::grpc`]) and the
+//! shared-memory adapter ([`crate::shm`]) drive it.
 //!
-//! - [`proto`]: the generated `neuropilot.v1` messages, client and server;
-//! - [`actors`]: per session, the **discretizing**, **interneuron** and **control** layer actors
-//!   (and the **adaptation** learner beside them when a session adapts online);
-//! - [`bridge`]: `Drive` with `shm_plant`: the session attached to a plant process over shared
-//!   memory, the loop closed on the bridge's thread, gRPC watching;
-//! - [`learning`]: the `Learn` RPC (babbling against the model or a plant process);
-//! - [`session`]: sessions and the registry (a `DashMap`), limits and memory accounting;
-//! - [`grpc`]: the `Controller` service;
-//! - [`status`]: the one place where errors become gRPC status codes;
+//! - [`plan`]: what a session is made of (lattice, plant, controller settings, obstacles);
+//! - [`registry`]: the sessions of a server (a `DashMap`), limits, memory accounting, the layers
+//!   runtime;
+//! - [`session`]: one session, its world, and its tick;
+//! - [`stream`]: the closed loop of one control stream (target, adaptation, `stalled`);
+//! - [`drive`]: the server-side closed loop with the plant model (RK4);
+//! - [`field`]: the equilibrium and planned speeds for a state (`GetField`);
+//! - [`learning`]: the babbling job (`Learn`);
+//! - [`weights`]: learned weights for LEARNED sessions (a `--weights DIR` store);
 //! - [`config`]: limits and defaults (TOML);
-//! - [`weights`]: learned weights for LEARNED sessions (a `--weights DIR` store), and each
-//!   session's replaceable command connections;
-//! - [`bench`](mod@bench): the closed loop over gRPC against direct library calls.
-//!
-//! [`serve`] runs the server until its shutdown future resolves; then every stream ends with
-//! UNAVAILABLE, every session closes, and the call returns.
+//! - [`error`]: everything a request can fail with.
 
-pub mod actors;
-pub mod bench;
-pub mod bridge;
 pub mod config;
-pub mod grpc;
+pub mod drive;
+pub mod error;
+pub mod field;
 pub mod learning;
+pub mod plan;
+pub mod registry;
 pub mod session;
-pub mod spec;
-pub mod status;
+pub mod stream;
 pub mod weights;
 
-/// The generated `neuropilot.v1` protocol.
-#[allow(missing_docs, clippy::all)]
-pub mod proto {
-    tonic::include_proto!("neuropilot.v1");
-
-    /// The encoded file descriptor set of `neuropilot.v1` (for server reflection).
-    pub const FILE_DESCRIPTOR_SET: &[u8] =
-        include_bytes!(concat!(env!("OUT_DIR"), "/neuropilot_descriptor.bin"));
-}
-
 pub use config::ServiceConfig;
-pub use session::Registry;
-pub use status::ServiceError;
+pub use error::ServiceError;
+pub use registry::Registry;
 pub use weights::{MemoryWeights, NoWeights, WeightsStore};
-
-use crate::telemetry::dashboard::HttpListeners;
-use proto::controller_server::ControllerServer;
-use std::future::Future;
-use std::net::SocketAddr;
-use std::sync::Arc;
-use std::time::Duration;
-use tokio::net::TcpListener;
-use tokio_util::sync::CancellationToken;
-
-/// Failure to run the server at all.
-#[derive(Debug, thiserror::Error)]
-pub enum ServeError {
-    /// The listener's address could not be read.
-    #[error("listener: {0}")]
-    Listener(#[from] std::io::Error),
-    /// The transport failed.
-    #[error("transport: {0}")]
-    Transport(#[from] tonic::transport::Error),
-    /// Reflection could not be built from the descriptor set.
-    #[error("reflection: {0}")]
-    Reflection(String),
-    /// The server task panicked or was cancelled.
-    #[error("server task: {0}")]
-    Task(String),
-    /// A telemetry exporter (metrics, dashboard) could not start.
-    #[error("telemetry: {0}")]
-    Telemetry(String),
-}
-
-/// Serves `neuropilot.v1.Controller` (plus health and reflection) on `listener` until `shutdown`
-/// resolves, with no learned weights.
-pub async fn serve(
-    listener: TcpListener,
-    config: ServiceConfig,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> Result<(), ServeError> {
-    serve_with(listener, config, Arc::new(NoWeights), shutdown).await
-}
-
-/// [`serve`] with a store of learned weights.
-pub async fn serve_with(
-    listener: TcpListener,
-    config: ServiceConfig,
-    weights: Arc<dyn WeightsStore>,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> Result<(), ServeError> {
-    let http = HttpListeners::bind(&config.telemetry).await?;
-    serve_bound(listener, http, config, weights, shutdown).await
-}
-
-/// [`serve_with`] with the telemetry listeners (`config.telemetry.metrics` / `dashboard`)
-/// already bound.
-pub async fn serve_bound(
-    listener: TcpListener,
-    http: HttpListeners,
-    config: ServiceConfig,
-    weights: Arc<dyn WeightsStore>,
-    shutdown: impl Future<Output = ()> + Send + 'static,
-) -> Result<(), ServeError> {
-    let addr = listener.local_addr()?;
-    let token = CancellationToken::new();
-    let registry = Arc::new(Registry::new(config, weights, token.clone()));
-    let service = grpc::ControllerService::new(registry.clone());
-    http.spawn(registry.clone(), token.clone())
-        .map_err(ServeError::Telemetry)?;
-
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health
-        .set_serving::<ControllerServer<grpc::ControllerService>>()
-        .await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServeError::Reflection(e.to_string()))?;
-
-    // the caller's signal cancels the token: streams end with UNAVAILABLE, then tonic drains
-    {
-        let token = token.clone();
-        let health = health.clone();
-        tokio::spawn(async move {
-            tokio::select! {
-                _ = shutdown => {}
-                _ = token.cancelled() => {}
-            }
-            health
-                .set_not_serving::<ControllerServer<grpc::ControllerService>>()
-                .await;
-            tracing::info!("shutting down: ending streams and closing sessions");
-            token.cancel();
-        });
-    }
-    // idle sessions are closed now and then
-    {
-        let registry = registry.clone();
-        let token = token.clone();
-        let timeout = registry.config.runtime.idle_timeout_secs;
-        if timeout > 0 {
-            tokio::spawn(async move {
-                let mut every =
-                    tokio::time::interval(Duration::from_secs(timeout.div_ceil(4).max(1)));
-                loop {
-                    tokio::select! {
-                        _ = every.tick() => { registry.reap_idle(); }
-                        _ = token.cancelled() => break,
-                    }
-                }
-            });
-        }
-    }
-
-    tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let result = tonic::transport::Server::builder()
-        .add_service(health_service)
-        .add_service(reflection)
-        .add_service(ControllerServer::new(service))
-        .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned())
-        .await;
-    token.cancel();
-    registry.close_all();
-    tracing::info!(%addr, "server stopped");
-    result.map_err(ServeError::from)
-}
-
-/// A server running in the background (tests, benches, embedding).
-pub struct RunningServer {
-    /// The address it listens on.
-    pub addr: SocketAddr,
-    /// Where `/metrics` is served, when `config.telemetry.metrics` is set.
-    pub metrics_addr: Option<SocketAddr>,
-    /// Where the dashboard is served, when `config.telemetry.dashboard` is set.
-    pub dashboard_addr: Option<SocketAddr>,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    join: tokio::task::JoinHandle<Result<(), ServeError>>,
-}
-
-impl RunningServer {
-    /// Binds `addr` (port 0 = any free port) and serves in a background task.
-    pub async fn start(
-        addr: SocketAddr,
-        config: ServiceConfig,
-        weights: Arc<dyn WeightsStore>,
-    ) -> Result<Self, ServeError> {
-        let listener = TcpListener::bind(addr).await?;
-        let addr = listener.local_addr()?;
-        let http = HttpListeners::bind(&config.telemetry).await?;
-        let (metrics_addr, dashboard_addr) = (http.metrics_addr(), http.dashboard_addr());
-        let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-        let join = tokio::spawn(serve_bound(listener, http, config, weights, async move {
-            let _ = rx.await;
-        }));
-        Ok(RunningServer {
-            addr,
-            metrics_addr,
-            dashboard_addr,
-            stop: Some(stop),
-            join,
-        })
-    }
-
-    /// `http://addr`, for clients.
-    pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
-    }
-
-    /// Signals shutdown and waits until the server has stopped.
-    pub async fn shutdown(mut self) -> Result<(), ServeError> {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        match (&mut self.join).await {
-            Ok(r) => r,
-            Err(e) => Err(ServeError::Task(e.to_string())),
-        }
-    }
-}

@@ -6,12 +6,12 @@
 //! and without either the server runs with [`NoWeights`] (every LEARNED session fails with
 //! FAILED_PRECONDITION).
 //!
-//! A session holds its command connections in a [`CommandCell`]: the control layer reads it once
-//! per tick; the `Learn` RPC and online adaptation install new ones; a session whose weights come
-//! from a store *follows* the name, so a publish by one learner reaches every session using it
-//! at its next tick, whole (the cell swaps an `Arc`; nothing is copied).
+//! A session holds its command connections in a [`CommandCell`](crate::layers::commands::CommandCell);
+//! a store's [`WeightsStore::follow`] slot lets a session follow a name, so that a publish by one
+//! learner reaches every session using it at its next tick.
 
-use super::status::ServiceError;
+use super::error::ServiceError;
+use crate::layers::commands::SharedCommands;
 use crate::model::control::{CommandConnections, CommandTable};
 use crate::model::grid::Discretization;
 use dashmap::DashMap;
@@ -53,126 +53,6 @@ pub trait WeightsStore: Send + Sync {
             "cannot save weights {name:?}: this server keeps no weights directory \
              (start it with `neuropilot serve --weights DIR`)"
         )))
-    }
-}
-
-/// Command connections that can be replaced while sessions read them.
-pub trait SharedCommands: Send + Sync {
-    /// The current connections and their version (+1 per publish).
-    fn current(&self) -> (u64, Arc<dyn CommandConnections>);
-}
-
-impl SharedCommands for crate::formats::weights::WeightsSlot {
-    fn current(&self) -> (u64, Arc<dyn CommandConnections>) {
-        let (v, w) = crate::formats::weights::WeightsSlot::current(self);
-        (v, w.commands.clone() as Arc<dyn CommandConnections>)
-    }
-}
-
-struct Installed {
-    commands: Arc<dyn CommandConnections>,
-    source: String,
-    follow: Option<(Arc<dyn SharedCommands>, u64)>,
-}
-
-/// A session's command connections, replaceable between ticks.
-pub struct CommandCell {
-    state: std::sync::RwLock<Installed>,
-    version: std::sync::atomic::AtomicU64,
-    ids: usize,
-    controls: usize,
-}
-
-impl CommandCell {
-    /// Holds `commands` (described by `source`, e.g. "prewired"), following `follow` if given.
-    /// `ids` and `controls` are the session's connection ids and control dimension: anything
-    /// installed later must fit them.
-    pub fn new(
-        commands: Arc<dyn CommandConnections>,
-        source: impl Into<String>,
-        follow: Option<Arc<dyn SharedCommands>>,
-        ids: usize,
-        controls: usize,
-    ) -> Self {
-        let follow = follow.map(|f| {
-            let (v, _) = f.current();
-            (f, v)
-        });
-        CommandCell {
-            state: std::sync::RwLock::new(Installed {
-                commands,
-                source: source.into(),
-                follow,
-            }),
-            version: std::sync::atomic::AtomicU64::new(1),
-            ids,
-            controls,
-        }
-    }
-
-    fn fits(&self, c: &dyn CommandConnections) -> bool {
-        c.controls() == self.controls && c.table_ids().is_none_or(|ids| ids == self.ids)
-    }
-
-    /// The connections for this tick; picks up a publish of the followed weights first (one
-    /// uncontended read lock otherwise).
-    pub fn current(&self) -> Arc<dyn CommandConnections> {
-        let g = self.state.read().unwrap_or_else(|e| e.into_inner());
-        let Some((slot, seen)) = &g.follow else {
-            return g.commands.clone();
-        };
-        let (v, c) = slot.current();
-        if v == *seen {
-            return g.commands.clone();
-        }
-        drop(g);
-        let mut w = self.state.write().unwrap_or_else(|e| e.into_inner());
-        if let Some((_, seen)) = w.follow.as_mut() {
-            *seen = v;
-        }
-        if self.fits(c.as_ref()) {
-            w.commands = c;
-            self.version
-                .fetch_add(1, std::sync::atomic::Ordering::AcqRel);
-        } else {
-            tracing::warn!(source = %w.source, "published weights do not fit this session; kept the old ones");
-        }
-        w.commands.clone()
-    }
-
-    /// Installs new connections (they must fit: same connection ids and controls); the cell stops
-    /// following a store unless `follow` is given. Returns the new version.
-    pub fn install(
-        &self,
-        commands: Arc<dyn CommandConnections>,
-        source: impl Into<String>,
-        follow: Option<Arc<dyn SharedCommands>>,
-    ) -> Result<u64, ServiceError> {
-        if !self.fits(commands.as_ref()) {
-            return Err(ServiceError::Internal(
-                "new command connections do not fit the session".into(),
-            ));
-        }
-        let mut w = self.state.write().unwrap_or_else(|e| e.into_inner());
-        w.commands = commands;
-        w.source = source.into();
-        w.follow = follow.map(|f| {
-            let (v, _) = f.current();
-            (f, v)
-        });
-        Ok(self
-            .version
-            .fetch_add(1, std::sync::atomic::Ordering::AcqRel)
-            + 1)
-    }
-
-    /// Where the connections come from and their version.
-    pub fn describe(&self) -> (String, u64) {
-        let g = self.state.read().unwrap_or_else(|e| e.into_inner());
-        (
-            g.source.clone(),
-            self.version.load(std::sync::atomic::Ordering::Acquire),
-        )
     }
 }
 

@@ -133,3 +133,19 @@ impl ShmError {
         )
     }
 }
+
+impl From<ShmError> for crate::service::ServiceError {
+    fn from(e: ShmError) -> Self {
+        use crate::service::ServiceError;
+        use ShmError as E;
+        match e {
+            e if e.is_unavailable() => ServiceError::PlantUnavailable(e.to_string()),
+            E::Model(m) => ServiceError::Model(m),
+            E::Controller(c) => ServiceError::Internal(format!("controller on the bridge: {c}")),
+            e @ (E::InvalidName { .. } | E::Invalid { .. } | E::Dimension { .. }) => {
+                ServiceError::InvalidRequest(e.to_string())
+            }
+            e => ServiceError::PlantUnavailable(e.to_string()),
+        }
+    }
+}

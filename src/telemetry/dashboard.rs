@@ -14,8 +14,7 @@
 //!   (activity with `null` at inactive neurons = obstacles), box, path and target (JSON);
 //! - `GET /metrics` — also served here when metrics are on.
 
-use crate::model::grid::Discretization;
-use crate::service::session::Registry;
+use crate::telemetry::hub::Hub;
 use crate::telemetry::TelemetryConfig;
 use axum::extract::{Query, State};
 use axum::http::{header, StatusCode};
@@ -33,6 +32,51 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_util::sync::CancellationToken;
+
+/// One open session, as the dashboard lists it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SessionSummary {
+    /// Session id.
+    pub id: String,
+    /// State dimension.
+    pub dimensions: usize,
+    /// Discretizing neurons.
+    pub neurons: usize,
+    /// Solver name.
+    pub solver: String,
+    /// Streams running.
+    pub streams: u32,
+}
+
+/// A session's equilibrium, as the dashboard draws it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FieldView {
+    /// Neurons per axis.
+    pub cells: Vec<u32>,
+    /// Equilibrium per neuron, NaN at inactive neurons.
+    pub activity: Vec<f64>,
+    /// Whether each neuron is active.
+    pub active: Vec<bool>,
+    /// Box lower corner.
+    pub lower: Vec<f64>,
+    /// Box upper corner.
+    pub upper: Vec<f64>,
+}
+
+/// The field of a session, computed off the async workers.
+pub type FieldFuture<'a> =
+    std::pin::Pin<Box<dyn std::future::Future<Output = Result<FieldView, String>> + Send + 'a>>;
+
+/// What the dashboard reads of a server: the narrow interface the server implements over its
+/// sessions, so that telemetry depends on nothing above it.
+pub trait Observatory: Send + Sync + 'static {
+    /// The ticks recorded for the dashboard.
+    fn hub(&self) -> &Hub;
+    /// The open sessions.
+    fn sessions(&self) -> Vec<SessionSummary>;
+    /// The equilibrium of `session` for `state` and `target`.
+    fn field(&self, session: &str, state: Vec<f64>, target: Vec<f64>) -> FieldFuture<'_>;
+}
 
 /// The dashboard page (embedded).
 pub const PAGE: &str = include_str!("dashboard.html");
@@ -70,7 +114,11 @@ impl HttpListeners {
     }
 
     /// Starts the servers in background tasks; they stop when `token` is cancelled.
-    pub fn spawn(self, registry: Arc<Registry>, token: CancellationToken) -> Result<(), String> {
+    pub fn spawn(
+        self,
+        registry: Arc<dyn Observatory>,
+        token: CancellationToken,
+    ) -> Result<(), String> {
         let handle = if self.metrics.is_some() || self.dashboard.is_some() {
             // the dashboard's /metrics works when the recorder can be installed at all
             match super::metrics::install() {
@@ -136,7 +184,7 @@ fn spawn_server(what: &'static str, l: TcpListener, app: Router, token: Cancella
 
 #[derive(Clone)]
 struct DashState {
-    registry: Arc<Registry>,
+    registry: Arc<dyn Observatory>,
     metrics: Option<PrometheusHandle>,
     token: CancellationToken,
 }
@@ -160,28 +208,20 @@ struct Which {
     session: Option<String>,
 }
 
-fn session_list(reg: &Registry) -> Vec<serde_json::Value> {
-    reg.list()
+fn session_list(reg: &dyn Observatory) -> Vec<serde_json::Value> {
+    reg.sessions()
         .iter()
-        .map(|s| {
-            json!({
-                "id": s.id,
-                "dimensions": s.disc.dim(),
-                "neurons": s.disc.len(),
-                "solver": s.solver,
-                "streams": s.streams(),
-            })
-        })
+        .map(|s| serde_json::to_value(s).unwrap_or_default())
         .collect()
 }
 
 async fn sessions(State(s): State<DashState>) -> Json<serde_json::Value> {
-    Json(json!({ "sessions": session_list(&s.registry) }))
+    Json(json!({ "sessions": session_list(s.registry.as_ref()) }))
 }
 
 fn snapshot(s: &DashState, session: Option<&str>) -> serde_json::Value {
-    let hub = &s.registry.hub;
-    let list = session_list(&s.registry);
+    let hub = s.registry.hub();
+    let list = session_list(s.registry.as_ref());
     // default: the first session that has ticked
     let chosen = session
         .map(str::to_string)
@@ -223,42 +263,28 @@ async fn events(State(s): State<DashState>, Query(w): Query<Which>) -> impl Into
 }
 
 async fn field(State(s): State<DashState>, Query(w): Query<Which>) -> Response {
-    let Some(id) = w
-        .session
-        .or_else(|| s.registry.hub.sessions().into_iter().next())
-    else {
+    let hub = s.registry.hub();
+    let Some(id) = w.session.or_else(|| hub.sessions().into_iter().next()) else {
         return (StatusCode::NOT_FOUND, "no session has ticked yet\n").into_response();
     };
-    let session = match s.registry.get(&id) {
-        Ok(x) => x,
-        Err(e) => return (StatusCode::NOT_FOUND, format!("{e}\n")).into_response(),
-    };
-    let Some(track) = s.registry.hub.track(&id) else {
+    let Some(track) = hub.track(&id) else {
         return (StatusCode::NOT_FOUND, "the session has not ticked yet\n").into_response();
     };
     let Some(state) = track.path.back().cloned() else {
         return (StatusCode::NOT_FOUND, "no state yet\n").into_response();
     };
-    let target = track.target.clone();
-    let world = session.world();
-    let sess = session.clone();
-    let r = tokio::task::spawn_blocking(move || {
-        crate::service::grpc::compute_field(&sess, &world, &state, &target, 0)
-    })
-    .await;
-    match r {
-        Ok(Ok(f)) => Json(json!({
+    match s.registry.field(&id, state, track.target.clone()).await {
+        Ok(f) => Json(json!({
             "session": id,
             "cells": f.cells,
             "activity": f.activity,
             "active": f.active,
-            "lower": session.disc.lower(),
-            "upper": session.disc.upper(),
+            "lower": f.lower,
+            "upper": f.upper,
             "path": track.path,
             "target": track.target,
         }))
         .into_response(),
-        Ok(Err(e)) => (StatusCode::CONFLICT, format!("{e}\n")).into_response(),
-        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("{e}\n")).into_response(),
+        Err(e) => (StatusCode::CONFLICT, format!("{e}\n")).into_response(),
     }
 }

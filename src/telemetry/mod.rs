@@ -32,10 +32,8 @@
 
 pub mod chrome;
 pub mod dashboard;
-pub mod demo;
 pub mod hub;
 pub mod metrics;
-pub mod overhead;
 
 pub use hub::Hub;
 
@@ -145,7 +143,7 @@ pub enum TelemetryError {
 /// Installs the process-wide `tracing` subscriber described by `cfg`: the log layer (`RUST_LOG`,
 /// default `info`, text or JSON on stderr), and when configured the trace file, OTLP export and
 /// tokio-console. Metrics and the dashboard are started by the server itself
-/// ([`crate::service::serve_with`]) since they need its registry.
+/// ([`crate::grpc::serve_with`]) since they need its registry.
 ///
 /// Must be called once, from inside a tokio runtime when `otlp_endpoint` or `console` is set.
 pub fn init(cfg: &TelemetryConfig) -> Result<TelemetryGuard, TelemetryError> {

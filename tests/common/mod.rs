@@ -1,8 +1,9 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use neuropilot::service::proto::controller_client::ControllerClient;
-use neuropilot::service::{NoWeights, RunningServer, ServiceConfig, WeightsStore};
+use neuropilot::grpc::proto::controller_client::ControllerClient;
+use neuropilot::grpc::RunningServer;
+use neuropilot::service::{NoWeights, ServiceConfig, WeightsStore};
 use std::path::PathBuf;
 use std::sync::Arc;
 use tonic::transport::Channel;

@@ -1,0 +1,16 @@
+//! The benches behind `neuropilot bench …`, each printing JSON:
+//!
+//! - [`solve`]: the relaxation solvers, tick after tick (`bench solve`), and the export of the
+//!   free-space system (`export laplacian`);
+//! - [`grpc`]: the closed loop over gRPC against direct library calls (`bench grpc`);
+//! - [`tracing`](mod@tracing): what telemetry costs in that loop (`bench tracing`);
+//! - [`shm`]: plant in the loop over shared memory (`bench shm`);
+//! - [`maps`]: every Moving AI map of a directory through the gRPC API (`bench maps`).
+//!
+//! The learning curves (`bench learn`) are in [`crate::apps::learn`].
+
+pub mod grpc;
+pub mod maps;
+pub mod shm;
+pub mod solve;
+pub mod tracing;

@@ -1,0 +1,944 @@
+//! The experiments of Sec. 4, figure by figure: `neuropilot reproduce --out DIR`.
+//!
+//! State space the unit square, the paper's redundant plants (f0, and Eq. 17 with α_max = π/2),
+//! a lattice of `cells × cells` discretizing neurons. What each figure is made of:
+//!
+//! - **fig2**: the external flow `I = s/s − t/t` with the plant in the upper-right and the target in
+//!   the lower-left corner neuron (our sign: source at the plant, see `model::field`; the paper's
+//!   Fig. 2 shows the opposite sign, the same machine).
+//! - **fig3**: its relaxed equilibrium.
+//! - **fig4**: the plant's speed vector `g(q) + f(q) u(q)` (u as the controller applies it) at a
+//!   15 × 15 grid of points at least two lattice spacings from the border, target at the lower-left
+//!   corner neuron: linear/nonlinear × prewired/learned. Angles are against the straight direction to
+//!   the target; `*_vs_prewired_deg` is the mean angle between learned and prewired speed vectors.
+//! - **fig5/fig6**: the learned controller on the nonlinear plant from the upper-right to the
+//!   lower-left corner: distance to go, speed and its components; the control neurons' outputs.
+//! - **fig7**: the speed `f(c_i) u_ij` each learned command produces, drawn from the interneuron.
+//! - **fig8**: error of the learned inverse dynamics over babbling samples for several α_max. The
+//!   error is the paper's "maximum deviation": `max_ij |f(c_i) u_ij − g_ij| / |g_ij|` over all
+//!   connections between active neurons; the CSV also has the mean and the 90th percentile.
+//! - **fig9**: the mean of that deviation after identical training (same seed, same sample count)
+//!   against α_max, with a least-squares line and its R².
+//! - **completeness**: seeded random box-obstacle maps on which a path exists; the nonlinear plant
+//!   with prewired and with learned commands must reach the target without entering an obstacle.
+
+use crate::apps::plot::{self, Heat, Panel, Series};
+use crate::formats::table::Table;
+use crate::model::closed_loop::{
+    dist, drive, Controller, ControllerConfig, DriveOptions, Outcome, Trajectory,
+};
+use crate::model::coding::CoarseCoder;
+use crate::model::control::{CommandConnections, CommandTable, PrewiredCommands};
+use crate::model::field::{equilibrium, full_field, ExternalFlow};
+use crate::model::freespace::FreeSpace;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::learning::{
+    command_error, Babbler, CommandError, LearnConfig, Learner, Rule, Schedule,
+};
+use crate::model::obstacles::{Obstacle, Obstacles};
+use crate::model::plant::{LinearPlant, Plant, RotationPlant};
+use crate::model::relax::{ConjugateGradient, RelaxOptions};
+use crate::model::rng::Rng;
+use crate::model::ModelError;
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::DMatrix;
+use serde_json::{json, Value};
+use std::f64::consts::PI;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Sizes and seeds of a reproduction run.
+#[derive(Debug, Clone)]
+pub struct ReproduceConfig {
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Discretizing neurons per axis.
+    pub cells: usize,
+    /// Babbling samples for the learned controllers (and the length of the Fig. 8 curves).
+    pub samples: usize,
+    /// Checkpoints along the Fig. 8 curves.
+    pub checkpoints: usize,
+    /// α_max values of Fig. 8.
+    pub fig8_alphas: Vec<f64>,
+    /// α_max values of Fig. 9.
+    pub fig9_alphas: Vec<f64>,
+    /// Babbling samples per α_max in Fig. 9.
+    pub fig9_samples: usize,
+    /// Random maps in the completeness trial.
+    pub trials: usize,
+}
+
+impl ReproduceConfig {
+    /// The full run (a few minutes on 2 cores in a release build).
+    pub fn full(seed: u64) -> Self {
+        ReproduceConfig {
+            seed,
+            cells: 20,
+            samples: 20_000,
+            checkpoints: 20,
+            fig8_alphas: vec![0.0, PI / 8.0, PI / 4.0, 3.0 * PI / 8.0, PI / 2.0],
+            fig9_alphas: (0..=8).map(|k| k as f64 * PI / 8.0).collect(),
+            fig9_samples: 10_000,
+            trials: 20,
+        }
+    }
+
+    /// A quick run for tests: coarser lattice, fewer samples, the same figures.
+    pub fn quick(seed: u64) -> Self {
+        ReproduceConfig {
+            seed,
+            cells: 12,
+            samples: 3_000,
+            checkpoints: 6,
+            fig8_alphas: vec![0.0, PI / 4.0, PI / 2.0],
+            fig9_alphas: vec![0.0, PI / 4.0, PI / 2.0, 3.0 * PI / 4.0],
+            fig9_samples: 1_500,
+            trials: 4,
+        }
+    }
+}
+
+/// A failure of the reproduction: the model's, or writing the outputs.
+#[derive(Debug, thiserror::Error)]
+pub enum ReproduceError {
+    /// The model refused something.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A picture could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] plot::PlotError),
+    /// A file could not be written.
+    #[error("writing {path}: {why}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        why: String,
+    },
+}
+
+fn write(path: &Path, text: &str) -> Result<(), ReproduceError> {
+    std::fs::write(path, text).map_err(|e| ReproduceError::Io {
+        path: path.display().to_string(),
+        why: e.to_string(),
+    })
+}
+
+fn relax_opts() -> RelaxOptions {
+    RelaxOptions {
+        tolerance: 1e-8,
+        max_iterations: 100_000,
+    }
+}
+
+/// A learning curve: (samples, error) at each checkpoint.
+type Curve = Vec<(usize, CommandError)>;
+
+/// A learner trained on `plant` with checkpoints: (samples, error) along the way.
+fn train(
+    lattice: &Lattice,
+    space: &FreeSpace,
+    plant: &dyn Plant,
+    samples: usize,
+    checkpoints: usize,
+    cfg: LearnConfig,
+    bar: &ProgressBar,
+) -> Result<(Learner, Curve), ModelError> {
+    let obstacles = Obstacles::none(lattice);
+    let mut solver = ConjugateGradient::default();
+    let mut babbler = Babbler {
+        disc: lattice,
+        space,
+        obstacles: &obstacles,
+        coder: CoarseCoder::default(),
+        plant,
+        solver: &mut solver,
+        relax: RelaxOptions {
+            tolerance: 1e-6,
+            max_iterations: 100_000,
+        },
+    };
+    let mut learner = Learner::new(lattice, plant.controls(), cfg.rule, cfg.schedule)?;
+    let mut rng = Rng::new(cfg.seed);
+    let mut curve = Vec::new();
+    let chunk = samples.div_ceil(checkpoints.max(1));
+    let mut done = 0;
+    while done < samples {
+        let n = chunk.min(samples - done);
+        let mut last = 0;
+        babbler.babble(&mut learner, n, &cfg, &mut rng, &mut |k| {
+            bar.inc((k - last) as u64);
+            last = k;
+        })?;
+        done += n;
+        let table = learner.commands(lattice);
+        curve.push((done, command_error(lattice, space, plant, &table)));
+    }
+    Ok((learner, curve))
+}
+
+fn controller(
+    lattice: &Lattice,
+    obstacles: Vec<Obstacle>,
+    commands: Arc<dyn CommandConnections>,
+) -> Result<Controller, ModelError> {
+    let obs = Obstacles::new(lattice.lower(), lattice.upper(), obstacles)?;
+    let config = ControllerConfig {
+        relax: relax_opts(),
+        ..ControllerConfig::default()
+    };
+    Controller::new(Arc::new(lattice.clone()), obs, commands, config)
+}
+
+/// Angle in degrees between two 2-vectors (0 when either is zero).
+fn angle(a: &[f64], b: &[f64]) -> f64 {
+    let (na, nb) = (
+        (a[0] * a[0] + a[1] * a[1]).sqrt(),
+        (b[0] * b[0] + b[1] * b[1]).sqrt(),
+    );
+    if na == 0.0 || nb == 0.0 {
+        return 180.0;
+    }
+    ((a[0] * b[0] + a[1] * b[1]) / (na * nb))
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
+}
+
+fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+fn percentile(v: &[f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    s[((s.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Least squares `y = a + b x`; returns (a, b, R²).
+pub fn linear_fit(x: &[f64], y: &[f64]) -> (f64, f64, f64) {
+    let (mx, my) = (mean(x), mean(y));
+    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let sxx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
+    let syy: f64 = y.iter().map(|b| (b - my).powi(2)).sum();
+    let b = if sxx > 0.0 { sxy / sxx } else { 0.0 };
+    let a = my - b * mx;
+    let r2 = if syy > 0.0 && sxx > 0.0 {
+        sxy * sxy / (sxx * syy)
+    } else {
+        0.0
+    };
+    (a, b, r2)
+}
+
+/// The speed-vector field of Fig. 4 for one controller: (point, velocity) at the sample points.
+fn speed_field(
+    ctl: &mut Controller,
+    plant: &dyn Plant,
+    points: &[[f64; 2]],
+    target: &[f64; 2],
+) -> Result<Vec<[f64; 2]>, ModelError> {
+    ctl.set_target(target)?;
+    let mut v = [0.0; 2];
+    points
+        .iter()
+        .map(|q| {
+            let tick = ctl.tick(q, None)?;
+            plant.velocity(q, &tick.control, &mut v);
+            Ok(v)
+        })
+        .collect()
+}
+
+/// Runs every experiment into `out` and returns the summary (also written as `summary.json`).
+pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, ReproduceError> {
+    std::fs::create_dir_all(out).map_err(|e| ReproduceError::Io {
+        path: out.display().to_string(),
+        why: e.to_string(),
+    })?;
+    let k = cfg.cells;
+    let lattice = Lattice::unit(2, k)?;
+    let h = 1.0 / k as f64;
+    let space = FreeSpace::all(&lattice)?;
+    let linear: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
+    let nonlinear: Arc<dyn Plant> = Arc::new(RotationPlant::new(PI / 2.0)?);
+    let corner_hi = [1.0 - h / 2.0, 1.0 - h / 2.0];
+    let corner_lo = [h / 2.0, h / 2.0];
+
+    let total = (cfg.samples * cfg.fig8_alphas.len()
+        + cfg.fig9_samples * (cfg.fig9_alphas.len() + 5)) as u64;
+    let bar = if progress {
+        let b = ProgressBar::new(total);
+        b.set_style(
+            ProgressStyle::with_template("{msg:>14} [{bar:40}] {pos}/{len} samples ({eta})")
+                .expect("static template")
+                .progress_chars("=> "),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+
+    // --- learning: Fig. 8 curves (α = 0 is f0 itself: the linear plant) and Fig. 9 -------------
+    bar.set_message("babbling");
+    let seed = cfg.seed;
+    let learn = LearnConfig {
+        seed,
+        ..LearnConfig::default()
+    };
+    let fig8: Vec<(f64, Learner, Curve)> = parallel_map(&cfg.fig8_alphas, |&a| {
+        let plant: Box<dyn Plant> = if a == 0.0 {
+            Box::new(LinearPlant::paper())
+        } else {
+            Box::new(RotationPlant::new(a)?)
+        };
+        let (l, c) = train(
+            &lattice,
+            &space,
+            plant.as_ref(),
+            cfg.samples,
+            cfg.checkpoints,
+            learn,
+            &bar,
+        )?;
+        Ok((a, l, c))
+    })?;
+    let fig9: Vec<(f64, CommandError)> = parallel_map(&cfg.fig9_alphas, |&a| {
+        let plant = RotationPlant::new(a)?;
+        let (_, c) = train(&lattice, &space, &plant, cfg.fig9_samples, 1, learn, &bar)?;
+        Ok((a, c.last().map(|x| x.1).unwrap_or_default()))
+    })?;
+    // the rule as printed against the gated variants, identical samples, on the nonlinear plant
+    let rules = [
+        (
+            "printed_constant_0.01",
+            Rule::Printed,
+            Schedule::Constant { alpha: 0.01 },
+        ),
+        (
+            "gated_constant_0.05",
+            Rule::Gated,
+            Schedule::Constant { alpha: 0.05 },
+        ),
+        (
+            "gated_robbins_monro",
+            Rule::Gated,
+            Schedule::RobbinsMonro { n0: 0.0 },
+        ),
+        (
+            "regression_constant_0.01",
+            Rule::Regression,
+            Schedule::Constant { alpha: 0.01 },
+        ),
+        (
+            "regression_robbins_monro",
+            Rule::Regression,
+            Schedule::RobbinsMonro { n0: 0.0 },
+        ),
+    ];
+    let rule_errors = parallel_map(&rules, |(_, rule, schedule)| {
+        let c = LearnConfig {
+            rule: *rule,
+            schedule: *schedule,
+            ..learn
+        };
+        let (_, curve) = train(
+            &lattice,
+            &space,
+            nonlinear.as_ref(),
+            cfg.fig9_samples,
+            1,
+            c,
+            &bar,
+        )?;
+        Ok(curve.last().map(|x| x.1).unwrap_or_default())
+    })?;
+    let learned_of = |alpha: f64| -> Result<CommandTable, ModelError> {
+        fig8.iter()
+            .find(|(a, _, _)| (*a - alpha).abs() < 1e-12)
+            .map(|(_, l, _)| l.commands(&lattice))
+            .ok_or_else(|| ModelError::invalid("fig8_alphas", format!("must include {alpha}")))
+    };
+    let linear_learned: Arc<dyn CommandConnections> = Arc::new(learned_of(0.0)?);
+    let nonlinear_learned: Arc<dyn CommandConnections> = Arc::new(learned_of(PI / 2.0)?);
+    bar.set_message("figures");
+
+    // --- Fig. 2 and 3: external flow and equilibrium -------------------------------------------
+    let coder = CoarseCoder::default();
+    let flow = ExternalFlow::build(&lattice, &space, &coder, &corner_hi, &corner_lo)?;
+    let mut sigma = Vec::new();
+    let stats = equilibrium(
+        &mut ConjugateGradient::default(),
+        &space,
+        &flow,
+        &mut sigma,
+        &relax_opts(),
+    )?;
+    let ext = full_field(&space, &flow.rhs);
+    let field = full_field(&space, &sigma);
+    let mut csv2 = Table::new(&[
+        "x",
+        "y",
+        "start_activity",
+        "target_activity",
+        "external_flow",
+    ]);
+    let mut start_full = vec![0.0; lattice.len()];
+    let mut target_full = vec![0.0; lattice.len()];
+    for (a, s) in flow.start.slots.iter().zip(&flow.start.activity) {
+        start_full[space.neuron(*a as usize)] = *s;
+    }
+    for (a, s) in flow.target.slots.iter().zip(&flow.target.activity) {
+        target_full[space.neuron(*a as usize)] = *s;
+    }
+    let mut csv3 = Table::new(&["x", "y", "equilibrium"]);
+    for i in 0..lattice.len() {
+        let c = lattice.centre_vec(i);
+        csv2.row(&[&c[0], &c[1], &start_full[i], &target_full[i], &ext[i]]);
+        csv3.row(&[&c[0], &c[1], &field[i]]);
+    }
+    write(&out.join("fig2.csv"), &csv2.into_text())?;
+    write(&out.join("fig3.csv"), &csv3.into_text())?;
+    let unit_panel = |title: &str| Panel {
+        title: title.to_string(),
+        lower: [0.0, 0.0],
+        upper: [1.0, 1.0],
+        ..Panel::default()
+    };
+    plot::panels(
+        &out.join("fig2.png"),
+        "Fig. 2: external flow I = s_i/s - t_i/t (source at the plant, sink at the target)",
+        1,
+        1,
+        640,
+        &[Panel {
+            heat: Some(Heat {
+                cells: [k, k],
+                values: ext.clone(),
+            }),
+            points: vec![(corner_hi, "plant".into()), (corner_lo, "target".into())],
+            ..unit_panel("external flow")
+        }],
+    )?;
+    plot::panels(
+        &out.join("fig3.png"),
+        &format!(
+            "Fig. 3: relaxed equilibrium ({} iterations, residual {:.1e})",
+            stats.iterations, stats.residual
+        ),
+        1,
+        1,
+        640,
+        &[Panel {
+            heat: Some(Heat {
+                cells: [k, k],
+                values: field,
+            }),
+            points: vec![(corner_hi, "plant".into()), (corner_lo, "target".into())],
+            ..unit_panel("equilibrium activity")
+        }],
+    )?;
+
+    // --- Fig. 4: speed-vector fields ------------------------------------------------------------
+    let m = 15;
+    let points: Vec<[f64; 2]> = (0..m * m)
+        .map(|p| {
+            let lo = 2.0 * h;
+            let step = (1.0 - 4.0 * h) / (m - 1) as f64;
+            [lo + (p % m) as f64 * step, lo + (p / m) as f64 * step]
+        })
+        .collect();
+    let prewired_lin: Arc<dyn CommandConnections> = Arc::new(PrewiredCommands::new(linear.clone()));
+    let prewired_non: Arc<dyn CommandConnections> =
+        Arc::new(PrewiredCommands::new(nonlinear.clone()));
+    type Case<'a> = (&'a str, &'a Arc<dyn Plant>, &'a Arc<dyn CommandConnections>);
+    let cases: [Case; 4] = [
+        ("linear_prewired", &linear, &prewired_lin),
+        ("linear_learned", &linear, &linear_learned),
+        ("nonlinear_prewired", &nonlinear, &prewired_non),
+        ("nonlinear_learned", &nonlinear, &nonlinear_learned),
+    ];
+    let mut fields = Vec::new();
+    let mut csv4 = Table::new(&["case", "x", "y", "vx", "vy", "angle_to_target_deg"]);
+    let mut fig4 = serde_json::Map::new();
+    for (name, plant, cmds) in cases {
+        let mut ctl = controller(&lattice, vec![], cmds.clone())?;
+        let v = speed_field(&mut ctl, plant.as_ref(), &points, &corner_lo)?;
+        let angles: Vec<f64> = points
+            .iter()
+            .zip(&v)
+            .map(|(q, v)| angle(v, &[corner_lo[0] - q[0], corner_lo[1] - q[1]]))
+            .collect();
+        for ((q, v), a) in points.iter().zip(&v).zip(&angles) {
+            csv4.row(&[&name, &q[0], &q[1], &v[0], &v[1], &a]);
+        }
+        fig4.insert(
+            name.to_string(),
+            json!({"mean_angle_deg": mean(&angles), "p90_angle_deg": percentile(&angles, 0.9),
+                   "max_angle_deg": percentile(&angles, 1.0), "points": points.len()}),
+        );
+        fields.push((name, v));
+    }
+    let vs = |a: usize, b: usize| {
+        let d: Vec<f64> = fields[a]
+            .1
+            .iter()
+            .zip(&fields[b].1)
+            .map(|(x, y)| angle(x, y))
+            .collect();
+        mean(&d)
+    };
+    fig4.insert("linear_learned_vs_prewired_deg".into(), json!(vs(1, 0)));
+    fig4.insert("nonlinear_learned_vs_prewired_deg".into(), json!(vs(3, 2)));
+    write(&out.join("fig4.csv"), &csv4.into_text())?;
+    let arrow_scale = 0.8 * (1.0 - 4.0 * h) / (m - 1) as f64;
+    let fig4_panels: Vec<Panel> = fields
+        .iter()
+        .map(|(name, v)| {
+            let arrows = points
+                .iter()
+                .zip(v)
+                .map(|(q, v)| {
+                    let n = (v[0] * v[0] + v[1] * v[1]).sqrt().max(1e-300);
+                    // arrows to a common length: the tracked speed is nearly constant by design
+                    (*q, [v[0] / n * arrow_scale, v[1] / n * arrow_scale])
+                })
+                .collect();
+            Panel {
+                arrows,
+                points: vec![(corner_lo, "target".into())],
+                ..unit_panel(&name.replace('_', " "))
+            }
+        })
+        .collect();
+    plot::panels(
+        &out.join("fig4.png"),
+        "Fig. 4: speed-vector fields, target at the lower-left corner",
+        2,
+        2,
+        520,
+        &[
+            fig4_panels[0].clone(),
+            fig4_panels[1].clone(),
+            fig4_panels[2].clone(),
+            fig4_panels[3].clone(),
+        ],
+    )?;
+
+    // --- Fig. 5 and 6: the learned controller on the nonlinear plant, corner to corner ----------
+    let mut ctl = controller(&lattice, vec![], nonlinear_learned.clone())?;
+    let traj = drive(
+        &mut ctl,
+        nonlinear.as_ref(),
+        &corner_hi,
+        &corner_lo,
+        &DriveOptions::default(),
+    )?;
+    let (csv5, csv6, fig5) = trajectory_figures(&traj, nonlinear.as_ref(), &corner_hi, &corner_lo);
+    write(&out.join("fig5.csv"), &csv5)?;
+    write(&out.join("fig6.csv"), &csv6)?;
+    let tcol: Vec<f64> = traj.times.clone();
+    let mut speed = Vec::new();
+    let mut vx = Vec::new();
+    let mut vy = Vec::new();
+    let mut vel = [0.0; 2];
+    for (q, u) in traj.states.iter().zip(&traj.controls) {
+        nonlinear.velocity(q, u, &mut vel);
+        speed.push(((vel[0] * vel[0] + vel[1] * vel[1]).sqrt(), vel));
+        vx.push(vel[0]);
+        vy.push(vel[1]);
+    }
+    let dist_series: Vec<(f64, f64)> = traj
+        .states
+        .iter()
+        .zip(&tcol)
+        .map(|(q, t)| (*t, 10.0 * dist(q, &corner_lo)))
+        .collect();
+    plot::line_chart(
+        &out.join("fig5.png"),
+        "Fig. 5: distance to go (x10) and speed vector, learned controller, nonlinear plant",
+        "time (s)",
+        "value",
+        &[
+            Series {
+                name: "distance to go x10".into(),
+                points: dist_series,
+                markers: false,
+            },
+            Series {
+                name: "speed".into(),
+                points: tcol.iter().zip(&speed).map(|(t, s)| (*t, s.0)).collect(),
+                markers: false,
+            },
+            Series {
+                name: "v1".into(),
+                points: tcol.iter().cloned().zip(vx).collect(),
+                markers: false,
+            },
+            Series {
+                name: "v2".into(),
+                points: tcol.iter().cloned().zip(vy).collect(),
+                markers: false,
+            },
+        ],
+    )?;
+    let controls_series: Vec<Series> = (0..4)
+        .map(|c| Series {
+            name: format!("control neuron {}", c + 1),
+            points: tcol
+                .iter()
+                .zip(&traj.controls)
+                .map(|(t, u)| (*t, u[c]))
+                .collect(),
+            markers: false,
+        })
+        .collect();
+    plot::line_chart(
+        &out.join("fig6.png"),
+        "Fig. 6: control neuron outputs, learned controller, nonlinear plant",
+        "time (s)",
+        "control",
+        &controls_series,
+    )?;
+
+    // --- Fig. 7: speed vectors of individual learned commands -----------------------------------
+    let mut csv7 = Table::new(&["plant", "from_x", "from_y", "to_x", "to_y", "vx", "vy"]);
+    let mut fig7_panels = Vec::new();
+    for (name, plant, cmds) in [
+        ("linear", &linear, &linear_learned),
+        ("nonlinear", &nonlinear, &nonlinear_learned),
+    ] {
+        let mut arrows = Vec::new();
+        let mut f = DMatrix::zeros(2, 4);
+        let mut u = vec![0.0; 4];
+        for i in 0..lattice.len() {
+            let ci = lattice.centre_vec(i);
+            plant.gain(&ci, &mut f);
+            lattice.for_each_connection(i, &mut |j, id| {
+                let cj = lattice.centre_vec(j);
+                cmds.command(&lattice, i, j, id, &mut u);
+                let v = [
+                    (0..4).map(|c| f[(0, c)] * u[c]).sum::<f64>(),
+                    (0..4).map(|c| f[(1, c)] * u[c]).sum::<f64>(),
+                ];
+                csv7.row(&[&name, &ci[0], &ci[1], &cj[0], &cj[1], &v[0], &v[1]]);
+                // drawn from a point a quarter of the way along the connection, at 40% length
+                let from = [
+                    ci[0] + 0.25 * (cj[0] - ci[0]),
+                    ci[1] + 0.25 * (cj[1] - ci[1]),
+                ];
+                arrows.push((from, [0.4 * v[0], 0.4 * v[1]]));
+            });
+        }
+        fig7_panels.push(Panel {
+            arrows,
+            ..unit_panel(&format!("learned {name}"))
+        });
+    }
+    write(&out.join("fig7.csv"), &csv7.into_text())?;
+    plot::panels(
+        &out.join("fig7.png"),
+        "Fig. 7: speed vectors f(c_i) u_ij of learned command connections (ideal: along the connection)",
+        1,
+        2,
+        640,
+        &fig7_panels,
+    )?;
+
+    // --- Fig. 8 and 9 ---------------------------------------------------------------------------
+    let mut csv8 = Table::new(&[
+        "alpha_max",
+        "samples",
+        "max_error",
+        "mean_error",
+        "p90_error",
+        "mean_angle_deg",
+    ]);
+    let mut series8 = Vec::new();
+    for (a, _, curve) in &fig8 {
+        for (s, e) in curve {
+            csv8.row(&[&a, &s, &e.max, &e.mean, &e.p90, &e.mean_angle_deg]);
+        }
+        series8.push(Series {
+            name: format!("alpha_max = {:.3}", a),
+            points: curve.iter().map(|(s, e)| (*s as f64, e.max)).collect(),
+            markers: false,
+        });
+    }
+    write(&out.join("fig8.csv"), &csv8.into_text())?;
+    plot::line_chart(
+        &out.join("fig8.png"),
+        "Fig. 8: learning curves, max |f u_ij - g_ij| / |g_ij|",
+        "babbling samples",
+        "max relative deviation",
+        &series8,
+    )?;
+    let xs: Vec<f64> = fig9.iter().map(|x| x.0).collect();
+    let ys: Vec<f64> = fig9.iter().map(|x| x.1.mean).collect();
+    let (fa, fb, r2) = linear_fit(&xs, &ys);
+    let mut csv9 = Table::new(&[
+        "alpha_max",
+        "mean_error",
+        "max_error",
+        "p90_error",
+        "mean_angle_deg",
+    ]);
+    for (a, e) in &fig9 {
+        csv9.row(&[&a, &e.mean, &e.max, &e.p90, &e.mean_angle_deg]);
+    }
+    write(&out.join("fig9.csv"), &csv9.into_text())?;
+    plot::line_chart(
+        &out.join("fig9.png"),
+        &format!("Fig. 9: mean error after identical training vs alpha_max (fit R^2 = {r2:.3})"),
+        "alpha_max (rad)",
+        "mean relative deviation",
+        &[
+            Series {
+                name: "measured".into(),
+                points: xs.iter().cloned().zip(ys.iter().cloned()).collect(),
+                markers: true,
+            },
+            Series {
+                name: format!("fit {fa:.4} + {fb:.4} alpha"),
+                points: xs.iter().map(|x| (*x, fa + fb * x)).collect(),
+                markers: false,
+            },
+        ],
+    )?;
+
+    // --- completeness on random obstacle maps ---------------------------------------------------
+    bar.set_message("completeness");
+    let (comp_pre, comp_paths) = completeness(&lattice, cfg, nonlinear.as_ref(), &prewired_non)?;
+    let (comp_learned, learned_paths) =
+        completeness(&lattice, cfg, nonlinear.as_ref(), &nonlinear_learned)?;
+    for (file, what, paths) in [
+        ("completeness.png", "prewired", comp_paths),
+        ("completeness_learned.png", "learned", learned_paths),
+    ] {
+        plot::panels(
+            &out.join(file),
+            &format!(
+                "Completeness: random maps, nonlinear plant, {what} commands (failures first)"
+            ),
+            2,
+            2,
+            420,
+            &failures_first(paths, 4),
+        )?;
+    }
+    bar.finish_and_clear();
+
+    let fig8_json = json!({
+        "alpha_max": cfg.fig8_alphas,
+        "final_error": fig8.iter().map(|(_, _, c)| c.last().map_or(0.0, |x| x.1.max)).collect::<Vec<_>>(),
+        "final_mean_error": fig8.iter().map(|(_, _, c)| c.last().map_or(0.0, |x| x.1.mean)).collect::<Vec<_>>(),
+        "samples": cfg.samples,
+        "error_definition": "max over connections of |f(c_i) u_ij - g_ij| / |g_ij|",
+    });
+    let summary = json!({
+        "fig4": Value::Object(fig4),
+        "fig5": fig5,
+        "fig8": fig8_json,
+        "fig9": {"alpha_max": xs, "error": ys, "linear_fit_r2": r2, "fit_intercept": fa, "fit_slope": fb,
+                 "samples": cfg.fig9_samples, "error_definition": "mean over connections of |f(c_i) u_ij - g_ij| / |g_ij|"},
+        "completeness": comp_pre,
+        "completeness_learned": comp_learned,
+        "learning_rules": rules.iter().zip(&rule_errors).map(|((name, _, _), e)| (name.to_string(), json!(e)))
+            .collect::<serde_json::Map<String, Value>>(),
+        "config": {"cells": k, "samples": cfg.samples, "seed": cfg.seed, "receptive_field_width": coder.width(),
+                   "rule": "regression (activity-gated control/movement correlation), Robbins-Monro"},
+    });
+    write(
+        &out.join("summary.json"),
+        &serde_json::to_string_pretty(&summary).expect("json values serialise"),
+    )?;
+    Ok(summary)
+}
+
+fn trajectory_figures(
+    traj: &Trajectory,
+    plant: &dyn Plant,
+    start: &[f64; 2],
+    target: &[f64; 2],
+) -> (String, String, Value) {
+    let mut csv5 = Table::new(&["time", "x", "y", "distance_to_go", "speed", "v1", "v2"]);
+    let mut csv6 = Table::new(&["time", "u1", "u2", "u3", "u4"]);
+    let mut v = [0.0; 2];
+    for (k, q) in traj.states.iter().enumerate() {
+        let (speed, v1, v2) = match traj.controls.get(k) {
+            Some(u) => {
+                plant.velocity(q, u, &mut v);
+                ((v[0] * v[0] + v[1] * v[1]).sqrt(), v[0], v[1])
+            }
+            None => (0.0, 0.0, 0.0),
+        };
+        csv5.row(&[
+            &traj.times[k],
+            &q[0],
+            &q[1],
+            &dist(q, target),
+            &speed,
+            &v1,
+            &v2,
+        ]);
+        if let Some(u) = traj.controls.get(k) {
+            csv6.row(&[&traj.times[k], &u[0], &u[1], &u[2], &u[3]]);
+        }
+    }
+    let max_jump = traj
+        .controls
+        .windows(2)
+        .map(|w| dist(&w[0], &w[1]))
+        .fold(0.0, f64::max);
+    let mean_control = mean(
+        &traj
+            .controls
+            .iter()
+            .map(|u| u.iter().map(|x| x * x).sum::<f64>().sqrt())
+            .collect::<Vec<_>>(),
+    );
+    let summary = json!({
+        "reached": traj.reached(),
+        "outcome": traj.outcome,
+        "steps": traj.steps(),
+        "path_length": traj.path_length(),
+        "straight_line": dist(start, target),
+        "max_control_jump": max_jump,
+        "mean_control_norm": mean_control,
+        "time": traj.times.last().copied().unwrap_or(0.0),
+    });
+    (csv5.into_text(), csv6.into_text(), summary)
+}
+
+/// Up to `k` panels, those whose run did not reach the target first.
+fn failures_first(panels: Vec<Panel>, k: usize) -> Vec<Panel> {
+    let (mut bad, good): (Vec<Panel>, Vec<Panel>) = panels
+        .into_iter()
+        .partition(|p| !p.title.ends_with("Reached"));
+    bad.extend(good);
+    bad.truncate(k);
+    bad
+}
+
+/// One random map of the completeness experiment: 2–5 boxes, sides 0.08–0.35, in the unit square.
+pub fn random_boxes(rng: &mut Rng) -> Vec<Obstacle> {
+    let boxes = 2 + rng.below(4);
+    (0..boxes)
+        .map(|_| {
+            let (w, hgt) = (rng.range(0.08, 0.35), rng.range(0.08, 0.35));
+            let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - hgt));
+            Obstacle::Box {
+                lower: vec![x, y],
+                upper: vec![x + w, y + hgt],
+            }
+        })
+        .collect()
+}
+
+/// Random box maps on which start and target are connected; drives each and counts.
+fn completeness(
+    lattice: &Lattice,
+    cfg: &ReproduceConfig,
+    plant: &dyn Plant,
+    commands: &Arc<dyn CommandConnections>,
+) -> Result<(Value, Vec<Panel>), ModelError> {
+    let mut rng = Rng::new(cfg.seed ^ 0xC0_FFEE);
+    let (mut reached, mut collisions, mut trials) = (0, 0, 0);
+    let mut outcomes = Vec::new();
+    let mut panels = Vec::new();
+    let mut ratios = Vec::new();
+    while trials < cfg.trials {
+        let obstacles = random_boxes(&mut rng);
+        let mut ctl = controller(lattice, obstacles.clone(), commands.clone())?;
+        let free = |rng: &mut Rng, ctl: &Controller| loop {
+            let q = [rng.range(0.03, 0.97), rng.range(0.03, 0.97)];
+            let slot = ctl.free_space().slot(lattice.nearest(&q));
+            if slot.is_some() && !ctl.obstacles().contains(&q) {
+                return q;
+            }
+        };
+        let start = free(&mut rng, &ctl);
+        let target = free(&mut rng, &ctl);
+        if dist(&start, &target) < 0.3 {
+            continue;
+        }
+        let traj = match drive(&mut ctl, plant, &start, &target, &DriveOptions::default()) {
+            Ok(t) => t,
+            Err(ModelError::NoPath { .. }) => continue, // the map must have a path
+            Err(e) => return Err(e),
+        };
+        trials += 1;
+        if traj.reached() {
+            reached += 1;
+            ratios.push(traj.path_length() / dist(&start, &target));
+        }
+        if traj.outcome == Some(Outcome::Collision) {
+            collisions += 1;
+        }
+        outcomes.push(traj.outcome);
+        let mut mask_field = vec![0.0; lattice.len()];
+        for (i, v) in mask_field.iter_mut().enumerate() {
+            if ctl.free_space().slot(i).is_none() {
+                *v = f64::NAN;
+            }
+        }
+        panels.push(Panel {
+            title: format!(
+                "trial {trials}: {:?}",
+                traj.outcome.unwrap_or(Outcome::OutOfSteps)
+            ),
+            lower: [0.0, 0.0],
+            upper: [1.0, 1.0],
+            heat: Some(Heat {
+                cells: [lattice.cells()[0], lattice.cells()[1]],
+                values: mask_field,
+            }),
+            paths: vec![traj.states.iter().map(|q| [q[0], q[1]]).collect()],
+            points: vec![(start, "S".into()), (target, "T".into())],
+            arrows: vec![],
+        });
+    }
+    Ok((
+        json!({"trials": trials, "reached": reached, "collisions": collisions,
+               "outcomes": outcomes, "mean_path_over_straight": mean(&ratios)}),
+        panels,
+    ))
+}
+
+/// Maps `f` over `items` on two threads (the machine's cores), keeping the order.
+fn parallel_map<T: Sync, R: Send>(
+    items: &[T],
+    f: impl Fn(&T) -> Result<R, ModelError> + Sync,
+) -> Result<Vec<R>, ModelError> {
+    let threads = std::thread::available_parallelism()
+        .map_or(2, |n| n.get())
+        .clamp(1, 4);
+    let mut slots: Vec<Option<Result<R, ModelError>>> = (0..items.len()).map(|_| None).collect();
+    std::thread::scope(|s| {
+        let chunks: Vec<_> = slots
+            .chunks_mut(items.len().div_ceil(threads).max(1))
+            .collect();
+        let mut start = 0;
+        for chunk in chunks {
+            let begin = start;
+            start += chunk.len();
+            let f = &f;
+            s.spawn(move || {
+                for (k, slot) in chunk.iter_mut().enumerate() {
+                    *slot = Some(f(&items[begin + k]));
+                }
+            });
+        }
+    });
+    slots
+        .into_iter()
+        .map(|s| s.expect("every slot is filled"))
+        .collect()
+}

@@ -1,0 +1,218 @@
+//! `neuropilot bench …`: the benches, each printing JSON.
+
+use super::SolverArg;
+use anyhow::{anyhow, Context, Result};
+use neuropilot::apps::bench;
+use std::path::PathBuf;
+
+/// A random-obstacle lattice problem (shared by `bench solve` and `export laplacian`).
+#[derive(clap::Args)]
+pub struct ProblemArgs {
+    /// Cells per axis, comma separated (e.g. 256,256 or 10,10,10,10,10,10).
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub cells: Vec<usize>,
+    /// Probability that a cell is an obstacle.
+    #[arg(long, default_value_t = 0.2)]
+    pub obstacles: f64,
+    /// Seed of the obstacles, start and target.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Arguments of `neuropilot bench shm`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ShmArgs {
+    /// Neurons per axis of the square world.
+    #[arg(long, default_value_t = 32)]
+    pub cells: usize,
+    /// Control steps measured per bridge phase.
+    #[arg(long, default_value_t = 5000)]
+    pub steps: usize,
+    /// Raw pings measured.
+    #[arg(long, default_value_t = 10000)]
+    pub pings: usize,
+    /// Unmeasured warm-up iterations before each phase.
+    #[arg(long, default_value_t = 300)]
+    pub warmup: usize,
+    /// Spin (µs) of the plant process before it sleeps (`neuropilot plant --spin-us`); a second
+    /// plant with no spin runs the handler phase once more for comparison.
+    #[arg(long, default_value_t = 500)]
+    pub spin_us: u64,
+    /// CPU time (µs) the no-op handler burns per state: a stand-in for a tick that touches no
+    /// memory, to tell the transport's cost from effects of a long tick on wake-ups.
+    #[arg(long, default_value_t = 0)]
+    pub noop_busy_us: u64,
+}
+
+/// The benches.
+#[derive(clap::Subcommand)]
+pub enum What {
+    /// Every Moving AI map of a directory through the gRPC API at the map's own resolution
+    /// (holonomic plant, speed 4, tolerance 0.5, the client's Euler steps of 0.1 s).
+    Maps {
+        /// Directory of `X.map` files with `X.map.scen` or `X-*.scen` beside them.
+        #[arg(long)]
+        maps: PathBuf,
+        /// Scenarios per map, spread evenly over its file (0 = all).
+        #[arg(long, default_value_t = 0)]
+        limit: usize,
+        /// A running `neuropilot serve` (default: one in this process on a free port).
+        #[arg(long)]
+        server: Option<String>,
+    },
+    /// Relax the field tick after tick as the plant moves one lattice step per tick.
+    Solve {
+        #[command(flatten)]
+        problem: ProblemArgs,
+        /// The solver.
+        #[arg(long, value_enum, default_value_t = SolverArg::Auto)]
+        solver: SolverArg,
+        /// Ticks measured after the cold solve.
+        #[arg(long, default_value_t = 200)]
+        ticks: usize,
+        /// Relative residual ‖I − Lσ‖/‖I‖ of every solve.
+        #[arg(long, default_value_t = 1e-8)]
+        tolerance: f64,
+        /// Iteration (sweep) budget per solve.
+        #[arg(long, default_value_t = 100_000_000)]
+        max_iterations: usize,
+    },
+    /// Plant in the loop over shared memory: bridge round trip next to a raw iceoryx2 ping-pong.
+    Shm(ShmArgs),
+    /// Babbling speed and learning curves (error vs samples) for alpha_max in {0, pi/4, pi/2}.
+    Learn {
+        /// Lattice cells per axis (unit square).
+        #[arg(long, default_value_t = 20)]
+        cells: usize,
+        /// Samples per curve.
+        #[arg(long, default_value_t = 6000)]
+        samples: usize,
+        /// Points per curve.
+        #[arg(long, default_value_t = 12)]
+        checkpoints: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also draw the curves into this PNG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Samples of the side-by-side Learn-RPC run (model plant vs a plant process over shared
+        /// memory); 0 = skip it.
+        #[arg(long, default_value_t = 2000)]
+        rpc_samples: u64,
+    },
+    /// The closed loop over gRPC on loopback against the same ticks by direct library calls.
+    Grpc {
+        /// Lattice cells per axis (unit square).
+        #[arg(long, default_value_t = 32)]
+        cells: u32,
+        /// Ticks per stream.
+        #[arg(long, default_value_t = 2000)]
+        ticks: usize,
+        /// Concurrent streams (each its own session).
+        #[arg(long, default_value_t = 1)]
+        streams: usize,
+    },
+    /// What tracing costs in the gRPC closed loop: no tracing / exporters off / trace file on,
+    /// interleaved in one process.
+    Tracing {
+        /// Lattice cells per axis (unit square).
+        #[arg(long, default_value_t = 32)]
+        cells: u32,
+        /// Ticks per run.
+        #[arg(long, default_value_t = 2000)]
+        ticks: usize,
+        /// Rounds of the three settings.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        /// Where the trace-file phase writes.
+        #[arg(long, default_value = "target/bench-trace.json")]
+        trace_file: PathBuf,
+    },
+}
+
+fn print(v: &serde_json::Value) -> Result<()> {
+    println!("{}", serde_json::to_string_pretty(v)?);
+    Ok(())
+}
+
+/// Runs a bench and prints its JSON.
+pub fn run(what: What) -> Result<()> {
+    match what {
+        What::Maps {
+            maps,
+            limit,
+            server,
+        } => print(
+            &super::block_on(bench::maps::run(&maps, limit, server.as_deref()))?
+                .with_context(|| format!("benchmarking the maps of {}", maps.display()))?,
+        ),
+        What::Solve {
+            problem,
+            solver,
+            ticks,
+            tolerance,
+            max_iterations,
+        } => {
+            let report = bench::solve::run_solve(&bench::solve::SolveBench {
+                cells: problem.cells,
+                obstacles: problem.obstacles,
+                seed: problem.seed,
+                solver: solver.name().to_string(),
+                ticks,
+                tolerance,
+                max_iterations,
+            })
+            .map_err(|e| anyhow!(e))?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        What::Shm(a) => print(&bench::shm::run(&bench::shm::BenchOptions {
+            cells: a.cells,
+            steps: a.steps,
+            pings: a.pings,
+            warmup: a.warmup,
+            spin_us: a.spin_us,
+            noop_busy_us: a.noop_busy_us,
+        })?),
+        What::Learn {
+            cells,
+            samples,
+            checkpoints,
+            seed,
+            plot,
+            rpc_samples,
+        } => {
+            let mut v = neuropilot::apps::learn::bench_learn(cells, samples, checkpoints, seed)?;
+            if rpc_samples > 0 {
+                v["learn_rpc"] =
+                    super::block_on(bench::grpc::learn_rpc(cells as u32, rpc_samples, seed))?
+                        .map_err(|e| anyhow!(e))
+                        .context("the Learn RPC bench")?;
+            }
+            if let Some(p) = plot {
+                neuropilot::apps::learn::plot_bench(&v, &p)?;
+            }
+            print(&v)
+        }
+        What::Grpc {
+            cells,
+            ticks,
+            streams,
+        } => print(
+            &super::block_on(bench::grpc::grpc(cells, ticks, streams))?
+                .map_err(|e| anyhow!(e))
+                .context("running the gRPC bench")?,
+        ),
+        What::Tracing {
+            cells,
+            ticks,
+            rounds,
+            trace_file,
+        } => print(
+            &super::block_on(bench::tracing::run(cells, ticks, rounds, &trace_file))?
+                .map_err(|e| anyhow!(e))
+                .context("running the tracing bench")?,
+        ),
+    }
+}

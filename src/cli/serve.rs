@@ -1,0 +1,54 @@
+//! `neuropilot serve`: the gRPC API until SIGINT/SIGTERM.
+
+use super::telemetry::TelemetryArgs;
+use anyhow::{anyhow, Context, Result};
+use neuropilot::formats::weights::WeightsDir;
+use neuropilot::service::{NoWeights, ServiceConfig, WeightsStore};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// Arguments of `neuropilot serve`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    listen: std::net::SocketAddr,
+    /// TOML file with limits and defaults (see `neuropilot::service::config`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Serve the `*.safetensors` weights files of this directory by name (the file stem) for
+    /// `ControllerSpec.weights` of LEARNED sessions; `Learn` with `save_as` saves here.
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    #[command(flatten)]
+    telemetry: TelemetryArgs,
+}
+
+/// Serves until a signal.
+pub fn run(a: Args) -> Result<()> {
+    let store: Arc<dyn WeightsStore> = match &a.weights {
+        Some(dir) => Arc::new(
+            WeightsDir::open(dir)
+                .with_context(|| format!("opening --weights {}", dir.display()))?,
+        ),
+        None => Arc::new(NoWeights),
+    };
+    let mut config = match &a.config {
+        Some(path) => ServiceConfig::from_file(path)
+            .map_err(|e| anyhow!(e))
+            .context("reading --config")?,
+        None => ServiceConfig::default(),
+    };
+    a.telemetry.apply(&mut config.telemetry);
+    let listen = a.listen;
+    super::block_on(async move {
+        let _guard =
+            neuropilot::telemetry::init(&config.telemetry).context("starting telemetry")?;
+        let listener = tokio::net::TcpListener::bind(listen)
+            .await
+            .with_context(|| format!("listening on {listen}"))?;
+        neuropilot::grpc::serve_with(listener, config, store, super::shutdown_signal())
+            .await
+            .context("serving")
+    })?
+}

@@ -1,0 +1,538 @@
+//! The `neuropilot.v1.Controller` gRPC service: a thin layer that turns requests into the
+//! service's plans, runs them, and turns the results into messages.
+
+use super::proto;
+use super::proto::controller_server::Controller;
+use super::spec;
+use crate::layers::TickReply;
+use crate::model::grid::Discretization;
+use crate::model::learning::command_error;
+use crate::service::drive::{DrivePlan, DriveStep};
+use crate::service::learning::LearnReport;
+use crate::service::session::{Session, World};
+use crate::service::stream::ControlStream;
+use crate::service::{Registry, ServiceError};
+use crate::telemetry::dashboard::{FieldFuture, FieldView, Observatory, SessionSummary};
+use std::sync::Arc;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+/// The gRPC service over a registry of sessions.
+#[derive(Clone)]
+pub struct ControllerService {
+    registry: Arc<Registry>,
+}
+
+impl ControllerService {
+    /// The service over `registry`.
+    pub fn new(registry: Arc<Registry>) -> Self {
+        ControllerService { registry }
+    }
+
+    /// The registry.
+    pub fn registry(&self) -> &Arc<Registry> {
+        &self.registry
+    }
+
+    /// A session-closed error becomes "shutting down" when the whole server is stopping.
+    fn finish(&self, e: ServiceError) -> Status {
+        match e {
+            ServiceError::SessionClosed(_) if self.registry.shutdown.is_cancelled() => {
+                ServiceError::ShuttingDown.into()
+            }
+            e => e.into(),
+        }
+    }
+
+    fn max_steps(&self, asked: u32) -> Result<u32, ServiceError> {
+        let max_steps = if asked == 0 {
+            self.registry.config.defaults.drive_max_steps
+        } else {
+            asked
+        };
+        let limit = self.registry.config.limits.max_drive_steps;
+        if max_steps > limit {
+            return Err(ServiceError::Limit(format!(
+                "max_steps = {max_steps} is above this server's limit of {limit}"
+            )));
+        }
+        Ok(max_steps)
+    }
+}
+
+/// The wire form of a tick's answer.
+pub fn reply_to_proto(r: TickReply) -> proto::ControlReply {
+    proto::ControlReply {
+        seq: r.seq,
+        control: r.control,
+        planned_velocity: r.planned_velocity,
+        distance_to_target: r.distance,
+        reached: r.reached,
+        stalled: r.stalled,
+        timings: Some(proto::LayerTimings {
+            discretizing_ns: r.timings_ns[0],
+            interneuron_ns: r.timings_ns[1],
+            control_ns: r.timings_ns[2],
+        }),
+        solve: Some(proto::SolveStats {
+            solver: r.solve.solver.to_string(),
+            iterations: r.solve.iterations.min(u32::MAX as usize) as u32,
+            residual: r.solve.residual,
+        }),
+    }
+}
+
+/// The wire form of a drive step.
+pub fn step_to_proto(s: DriveStep) -> proto::DriveStep {
+    proto::DriveStep {
+        step: s.step,
+        time: s.time,
+        state: s.state,
+        reply: Some(reply_to_proto(s.reply)),
+        shm_round_trip_ns: s.shm_round_trip_ns,
+        shm_published_ns: s.shm_published_ns,
+    }
+}
+
+/// The wire form of a learning report.
+pub fn report_to_proto(r: &LearnReport) -> proto::LearnProgress {
+    let p = &r.progress;
+    let (saved_as, version) = r.saved.clone().unwrap_or_default();
+    proto::LearnProgress {
+        samples_done: p.samples_done,
+        samples_total: p.samples_total,
+        error_mean: p.command_error.map_or(f64::NAN, |e| e.mean),
+        error_max: p.command_error.map_or(f64::NAN, |e| e.max),
+        speed_field_deg: p.speed_field_deg.unwrap_or(f64::NAN),
+        samples_per_second: p.samples_per_second,
+        done: r.done,
+        saved_as,
+        version,
+    }
+}
+
+/// A session's description.
+pub fn session_info(s: &Session) -> proto::SessionInfo {
+    let w = s.world();
+    let (commands, commands_version) = s.commands_source();
+    proto::SessionInfo {
+        session_id: s.id.clone(),
+        dimensions: s.disc.dim() as u32,
+        controls: s.plant.controls() as u32,
+        neurons: s.disc.len() as u64,
+        active_neurons: w.space.len() as u64,
+        interneurons: w.space.connections() as u64,
+        solver: s.solver.clone(),
+        tolerance: s.tolerance,
+        speed: s.speed.speed,
+        lower: s.disc.lower().to_vec(),
+        upper: s.disc.upper().to_vec(),
+        cells: s.disc.cells().iter().map(|&k| k as u32).collect(),
+        active_streams: s.streams(),
+        memory_bytes: s.memory_bytes(),
+        plant: s.plant.describe(),
+        field: s.field.name().into(),
+        commands,
+        commands_version,
+        adapted_movements: s.adapted_movements(),
+        command_error: None,
+        clearance: s
+            .clearance
+            .unwrap_or_else(|| 0.5 * s.disc.spacing().iter().cloned().fold(0.0, f64::max)),
+    }
+}
+
+type Reply<T> = Result<Response<T>, Status>;
+
+/// Sends one item towards the client, waiting while the client reads slowly but not past the
+/// session's closing (or shutdown). `Ok(false)` = the client went away.
+async fn send_or_cancel<T>(
+    tx: &mpsc::Sender<Result<T, Status>>,
+    item: T,
+    session: &Session,
+) -> Result<bool, ServiceError> {
+    tokio::select! {
+        r = tx.send(Ok(item)) => Ok(r.is_ok()),
+        _ = session.cancel.cancelled() => Err(ServiceError::SessionClosed(session.id.clone())),
+    }
+}
+
+impl ControllerService {
+    async fn run_stream(
+        &self,
+        mut inbound: Streaming<proto::ControlRequest>,
+        tx: &mpsc::Sender<Result<proto::ControlReply, Status>>,
+    ) -> Result<(), ServiceError> {
+        let shutdown = self.registry.shutdown.clone();
+        let first = tokio::select! {
+            m = inbound.message() => m,
+            _ = shutdown.cancelled() => return Err(ServiceError::ShuttingDown),
+            _ = tx.closed() => return Ok(()),
+        };
+        let Ok(Some(mut msg)) = first else {
+            return Ok(()); // the client went away or sent nothing
+        };
+        let session = self.registry.get(&msg.session_id)?;
+        if msg.target.is_empty() {
+            return Err(ServiceError::invalid(
+                "the first ControlRequest of a stream must carry the target",
+            ));
+        }
+        let _guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let mut stream = ControlStream::new(&session, self.registry.config.defaults.stall_window);
+        tracing::info!(session = %session.id, "control stream started");
+        loop {
+            if !msg.session_id.is_empty() && msg.session_id != session.id {
+                return Err(ServiceError::invalid(format!(
+                    "this stream drives session {}, a request names {}",
+                    session.id, msg.session_id
+                )));
+            }
+            let tick = stream.tick(
+                &session,
+                msg.seq,
+                std::mem::take(&mut msg.state),
+                std::mem::take(&mut msg.target),
+                msg.time,
+            );
+            let reply = tokio::select! {
+                r = tick => r?,
+                _ = tx.closed() => return Ok(()),
+            };
+            if !send_or_cancel(tx, reply_to_proto(reply), &session).await? {
+                return Ok(()); // the client went away
+            }
+            let next = tokio::select! {
+                m = inbound.message() => m,
+                _ = session.cancel.cancelled() => return Err(ServiceError::SessionClosed(session.id.clone())),
+                _ = tx.closed() => return Ok(()),
+            };
+            match next {
+                Ok(Some(m)) => msg = m,
+                Ok(None) => return Ok(()),
+                Err(status) => {
+                    tracing::debug!(session = %session.id, %status, "control stream broken by the client");
+                    return Ok(());
+                }
+            }
+        }
+    }
+
+    async fn drive_shm(
+        &self,
+        session: Arc<Session>,
+        req: proto::DriveRequest,
+    ) -> Reply<ReceiverStream<Result<proto::DriveStep, Status>>> {
+        let n = session.disc.dim();
+        crate::model::error::check_vector("target", &req.target, n).map_err(ServiceError::from)?;
+        session
+            .world()
+            .check_point(&session.disc, "target", &req.target)
+            .map_err(ServiceError::from)?;
+        crate::shm::wire::validate_name(&req.shm_plant).map_err(ServiceError::from)?;
+        let max_steps = self.max_steps(req.max_steps)?;
+        let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let _guard = guard;
+            tracing::info!(session = %session.id, plant = %req.shm_plant, max_steps, "shared-memory drive started");
+            let out = tx.clone();
+            let r = crate::shm::attach::drive(
+                session,
+                req.shm_plant,
+                req.target,
+                max_steps,
+                this.registry.config.defaults.stall_window,
+                crate::shm::BridgeConfig::from_runtime(&this.registry.config.runtime),
+                |batch: Vec<DriveStep>| {
+                    let out = out.clone();
+                    async move {
+                        for s in batch {
+                            if out.send(Ok(step_to_proto(s))).await.is_err() {
+                                return false;
+                            }
+                        }
+                        true
+                    }
+                },
+                tx.closed(),
+            )
+            .await;
+            if let Err(e) = r {
+                tracing::info!(error = %e, "shared-memory drive ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+}
+
+#[tonic::async_trait]
+impl Controller for ControllerService {
+    async fn create_session(
+        &self,
+        request: Request<proto::CreateSessionRequest>,
+    ) -> Reply<proto::SessionInfo> {
+        let plan = spec::plan(
+            &request.into_inner(),
+            self.registry.weights.as_ref(),
+            &self.registry.config,
+        )?;
+        let s = self.registry.create(plan).await?;
+        Ok(Response::new(session_info(&s)))
+    }
+
+    async fn get_session(&self, request: Request<proto::SessionRef>) -> Reply<proto::SessionInfo> {
+        let s = self.registry.get(&request.into_inner().session_id)?;
+        let mut info = session_info(&s);
+        let err = self
+            .registry
+            .compute(move || {
+                let w = s.world();
+                command_error(
+                    s.disc.as_ref(),
+                    &w.space,
+                    s.plant.as_ref(),
+                    s.commands.current().as_ref(),
+                )
+            })
+            .await?;
+        info.command_error = Some(err.mean);
+        Ok(Response::new(info))
+    }
+
+    async fn list_sessions(
+        &self,
+        _request: Request<proto::ListSessionsRequest>,
+    ) -> Reply<proto::ListSessionsResponse> {
+        let sessions = self
+            .registry
+            .list()
+            .iter()
+            .map(|s| session_info(s))
+            .collect();
+        Ok(Response::new(proto::ListSessionsResponse { sessions }))
+    }
+
+    async fn close_session(
+        &self,
+        request: Request<proto::SessionRef>,
+    ) -> Reply<proto::SessionInfo> {
+        let s = self
+            .registry
+            .close(&request.into_inner().session_id, "closed by a client")?;
+        Ok(Response::new(session_info(&s)))
+    }
+
+    async fn update_world(
+        &self,
+        request: Request<proto::UpdateWorldRequest>,
+    ) -> Reply<proto::SessionInfo> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let world = req
+            .world
+            .ok_or_else(|| ServiceError::invalid("world is required"))?;
+        let (obstacles, clearance) = spec::update(&world, &session)?;
+        let disc = session.disc.clone();
+        let new = self
+            .registry
+            .compute(move || World::build(&disc, obstacles, clearance))
+            .await?
+            .map_err(ServiceError::from)?;
+        session.set_world(new).await.map_err(|e| self.finish(e))?;
+        tracing::info!(session = %session.id, active = session.world().space.len(), "world updated");
+        Ok(Response::new(session_info(&session)))
+    }
+
+    type StreamControlStream = ReceiverStream<Result<proto::ControlReply, Status>>;
+
+    async fn stream_control(
+        &self,
+        request: Request<Streaming<proto::ControlRequest>>,
+    ) -> Reply<Self::StreamControlStream> {
+        let inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            match this.run_stream(inbound, &tx).await {
+                Ok(()) => tracing::info!("control stream ended"),
+                Err(e) => {
+                    tracing::info!(error = %e, "control stream ended with an error");
+                    let _ = tx.send(Err(this.finish(e))).await;
+                }
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    type DriveStream = ReceiverStream<Result<proto::DriveStep, Status>>;
+
+    async fn drive(&self, request: Request<proto::DriveRequest>) -> Reply<Self::DriveStream> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        if !req.shm_plant.is_empty() {
+            return self.drive_shm(session, req).await;
+        }
+        let plan = DrivePlan::new(
+            &session,
+            req.start,
+            req.target,
+            req.dt,
+            self.max_steps(req.max_steps)?,
+            self.registry.config.defaults.stall_window,
+        )?;
+        let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let _guard = guard;
+            tracing::info!(session = %session.id, max_steps = plan.max_steps, "drive started");
+            let s = session.clone();
+            let out = tx.clone();
+            let r = crate::service::drive::run(session, plan, |step| {
+                let (out, s) = (out.clone(), s.clone());
+                async move { send_or_cancel(&out, step_to_proto(step), &s).await }
+            });
+            let r = tokio::select! {
+                r = r => r,
+                _ = tx.closed() => Ok(()),
+            };
+            if let Err(e) = r {
+                tracing::debug!(error = %e, "drive ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    type LearnStream = ReceiverStream<Result<proto::LearnProgress, Status>>;
+
+    async fn learn(&self, request: Request<proto::LearnRequest>) -> Reply<Self::LearnStream> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let plan = spec::learn_plan(&req)?;
+        if plan.save_as.is_some() && !self.registry.weights.can_publish() {
+            return Err(ServiceError::NoWeights(
+                "save_as needs a weights directory: start the server with `neuropilot serve --weights DIR`"
+                    .into(),
+            )
+            .into());
+        }
+        let source = plan.shm_plant.clone().map(|name| {
+            crate::shm::attach::babbling_source(
+                name,
+                crate::shm::BridgeConfig::from_runtime(&self.registry.config.runtime),
+            )
+        });
+        let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            let _guard = guard;
+            let out = tx.clone();
+            let r = crate::service::learning::run(
+                this.registry.clone(),
+                session,
+                plan,
+                source,
+                |report| {
+                    let out = out.clone();
+                    async move { out.send(Ok(report_to_proto(&report))).await.is_ok() }
+                },
+                tx.closed(),
+            )
+            .await;
+            if let Err(e) = r {
+                tracing::info!(error = %e, "learning ended with an error");
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn get_field(&self, request: Request<proto::FieldRequest>) -> Reply<proto::Field> {
+        let req = request.into_inner();
+        let session = self.registry.get(&req.session_id)?;
+        let world = session.world();
+        world
+            .check_pair(
+                &session.disc,
+                &session.coder,
+                "state",
+                &req.state,
+                &req.target,
+            )
+            .map_err(ServiceError::from)?;
+        let k = req.samples_per_axis as usize;
+        let samples = (k as u64).saturating_pow(session.disc.dim() as u32);
+        let max = self.registry.config.limits.max_field_samples as u64;
+        if k > 0 && samples > max {
+            return Err(ServiceError::Limit(format!(
+                "samples_per_axis = {k} is {samples} sample points; this server allows {max}"
+            ))
+            .into());
+        }
+        let f = self
+            .registry
+            .compute(move || {
+                crate::service::field::compute(&session, &world, &req.state, &req.target, k)
+            })
+            .await??;
+        Ok(Response::new(proto::Field {
+            cells: f.cells,
+            activity: f.activity,
+            active: f.active,
+            points: f.points,
+            velocities: f.velocities,
+            centres: Vec::new(),
+        }))
+    }
+}
+
+/// The registry as the dashboard sees it (the telemetry's narrow interface).
+pub struct RegistryView(pub Arc<Registry>);
+
+impl Observatory for RegistryView {
+    fn hub(&self) -> &crate::telemetry::Hub {
+        &self.0.hub
+    }
+
+    fn sessions(&self) -> Vec<SessionSummary> {
+        self.0
+            .list()
+            .iter()
+            .map(|s| SessionSummary {
+                id: s.id.clone(),
+                dimensions: s.disc.dim(),
+                neurons: s.disc.len(),
+                solver: s.solver.clone(),
+                streams: s.streams(),
+            })
+            .collect()
+    }
+
+    fn field(&self, session: &str, state: Vec<f64>, target: Vec<f64>) -> FieldFuture<'_> {
+        let id = session.to_string();
+        Box::pin(async move {
+            let s = self.0.get(&id).map_err(|e| e.to_string())?;
+            let world = s.world();
+            let (lower, upper) = (s.disc.lower().to_vec(), s.disc.upper().to_vec());
+            let f = self
+                .0
+                .compute(move || crate::service::field::compute(&s, &world, &state, &target, 0))
+                .await
+                .map_err(|e| e.to_string())?
+                .map_err(|e| e.to_string())?;
+            Ok(FieldView {
+                cells: f.cells,
+                activity: f.activity,
+                active: f.active,
+                lower,
+                upper,
+            })
+        })
+    }
+}

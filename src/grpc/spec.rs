@@ -1,0 +1,441 @@
+//! From the wire specs (`WorldSpec`, `PlantSpec`, `ControllerSpec`) to the service's session plan,
+//! with every check that the model does not do itself.
+
+use super::proto;
+use crate::layers::adaptation::AdaptSettings;
+use crate::model::closed_loop::{FieldMode, SpeedProfile};
+use crate::model::coding::{CoarseCoder, DEFAULT_CUTOFF};
+use crate::model::control::{CommandConnections, PrewiredCommands};
+use crate::model::error::check_finite;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::learning::{LearnConfig, Rule, Schedule};
+use crate::model::obstacles::{Obstacle, Obstacles, OccupancyGrid};
+use crate::model::plant::{LinearPlant, Plant, RotationPlant};
+use crate::model::relax::RelaxOptions;
+use crate::model::ModelError;
+use crate::service::config::{Limits, ServiceConfig};
+use crate::service::learning::{LearnPlan, MAX_SAMPLES};
+use crate::service::plan::{grid_shape_of, ControllerSettings, SessionPlan};
+use crate::service::session::Session;
+use crate::service::weights::WeightsStore;
+use crate::service::ServiceError;
+use std::sync::Arc;
+
+/// The occupancy grid's shape, when the world has a grid.
+fn grid_shape(world: &proto::WorldSpec) -> Option<&[u32]> {
+    world
+        .occupancy
+        .as_ref()
+        .filter(|g| !(g.shape.is_empty() && g.occupied.is_empty()))
+        .map(|g| g.shape.as_slice())
+}
+
+/// True when the world has an occupancy grid.
+pub fn has_grid(world: &proto::WorldSpec) -> bool {
+    grid_shape(world).is_some()
+}
+
+/// The lattice a world asks for: `cells`, or with an occupancy grid and no `cells`, one neuron
+/// per grid cell (the lattice that lines up with the grid exactly, so the map's connectivity is
+/// the free space's; the descent field needs nothing finer).
+pub fn cells_of(world: &proto::WorldSpec) -> Result<Vec<u32>, ServiceError> {
+    if !world.cells.is_empty() {
+        return Ok(world.cells.clone());
+    }
+    match grid_shape(world) {
+        Some(shape) if !shape.is_empty() => Ok(shape.to_vec()),
+        _ => Err(ServiceError::invalid(
+            "world.cells is empty: give the number of neurons along each axis (it may be left \
+             empty only with an occupancy grid)",
+        )),
+    }
+}
+
+/// Checks the box and lattice of a world and builds the lattice.
+pub fn lattice(world: &proto::WorldSpec, limits: &Limits) -> Result<Lattice, ServiceError> {
+    let cells = cells_of(world)?;
+    let n = cells.len();
+    if world.lower.len() != n || world.upper.len() != n {
+        return Err(ServiceError::invalid(format!(
+            "world.lower ({}), world.upper ({}) and world.cells ({n}) must have one entry per axis",
+            world.lower.len(),
+            world.upper.len()
+        )));
+    }
+    check_finite("world.lower", &world.lower)?;
+    check_finite("world.upper", &world.upper)?;
+    let mut neurons: u64 = 1;
+    for &k in &cells {
+        neurons = neurons.saturating_mul(k as u64);
+    }
+    if neurons > limits.max_neurons_per_session as u64 {
+        let what = if world.cells.is_empty() {
+            "the occupancy grid's shape (one neuron per cell)"
+        } else {
+            "world.cells"
+        };
+        return Err(ServiceError::Limit(format!(
+            "{what} {cells:?} is {neurons} neurons; this server allows {} per session",
+            limits.max_neurons_per_session
+        )));
+    }
+    let cells: Vec<usize> = cells.iter().map(|&k| k as usize).collect();
+    Ok(Lattice::new(&world.lower, &world.upper, &cells, false)?)
+}
+
+/// The clearance of a world in state units (`None` = half a spacing along each axis), checked.
+pub fn clearance(world: &proto::WorldSpec) -> Result<Option<f64>, ServiceError> {
+    match world.clearance {
+        Some(c) if !(c.is_finite() && c >= 0.0) => Err(ModelError::invalid(
+            "world.clearance",
+            format!("{c} (must be 0 or positive, in state units)"),
+        )
+        .into()),
+        Some(c) => Ok(Some(c)),
+        None if has_grid(world) => Ok(Some(0.0)),
+        None => Ok(None),
+    }
+}
+
+/// The receptive fields of a world.
+pub fn coder(world: &proto::WorldSpec) -> Result<CoarseCoder, ServiceError> {
+    if world.receptive_field == 0.0 {
+        Ok(CoarseCoder::default())
+    } else {
+        Ok(CoarseCoder::new(world.receptive_field, DEFAULT_CUTOFF)?)
+    }
+}
+
+/// The obstacles of a world on `disc`'s box.
+pub fn obstacles(
+    world: &proto::WorldSpec,
+    disc: &dyn Discretization,
+) -> Result<Obstacles, ServiceError> {
+    let mut items = Vec::with_capacity(world.obstacles.len() + 1);
+    for (i, o) in world.obstacles.iter().enumerate() {
+        match &o.shape {
+            Some(proto::obstacle::Shape::Box(b)) => items.push(Obstacle::Box {
+                lower: b.lower.clone(),
+                upper: b.upper.clone(),
+            }),
+            Some(proto::obstacle::Shape::Ball(b)) => items.push(Obstacle::Ball {
+                center: b.center.clone(),
+                radius: b.radius,
+            }),
+            None => {
+                return Err(ServiceError::invalid(format!(
+                    "world.obstacles[{i}] has no shape (set box or ball)"
+                )))
+            }
+        }
+    }
+    if let Some(g) = &world.occupancy {
+        if !(g.shape.is_empty() && g.occupied.is_empty()) {
+            let shape = g.shape.iter().map(|&k| k as usize).collect();
+            items.push(Obstacle::Grid(OccupancyGrid::from_bytes(
+                shape,
+                &g.occupied,
+            )?));
+        }
+    }
+    Ok(Obstacles::new(disc.lower(), disc.upper(), items)?)
+}
+
+/// The plant of a session; its dimension must be the world's.
+pub fn plant(spec: Option<&proto::PlantSpec>, dim: usize) -> Result<Arc<dyn Plant>, ServiceError> {
+    let Some(kind) = spec.and_then(|p| p.kind.as_ref()) else {
+        return Err(ServiceError::invalid(
+            "plant is required (set plant.linear or plant.rotation)",
+        ));
+    };
+    let plant: Arc<dyn Plant> = match kind {
+        proto::plant_spec::Kind::Linear(l) => {
+            if l.f.is_empty() {
+                if l.controls != 0 && l.controls != 4 {
+                    return Err(ServiceError::invalid(format!(
+                        "plant.linear.f is empty (the paper's f0, 4 controls) but controls = {}",
+                        l.controls
+                    )));
+                }
+                Arc::new(LinearPlant::paper())
+            } else {
+                let m = l.controls as usize;
+                if m == 0 || l.f.len() % m != 0 {
+                    return Err(ServiceError::invalid(format!(
+                        "plant.linear.f has {} entries, not a multiple of controls = {m} (row-major n x m)",
+                        l.f.len()
+                    )));
+                }
+                Arc::new(LinearPlant::from_rows(l.f.len() / m, m, &l.f)?)
+            }
+        }
+        proto::plant_spec::Kind::Rotation(r) => Arc::new(RotationPlant::new(r.alpha_max)?),
+    };
+    if plant.dim() != dim {
+        return Err(ModelError::Dimension {
+            what: "plant state".into(),
+            expected: dim,
+            got: plant.dim(),
+        }
+        .into());
+    }
+    Ok(plant)
+}
+
+/// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`];
+/// `grid` says whether the world has an occupancy grid (the default field is then `descent`).
+pub fn controller(
+    spec: Option<&proto::ControllerSpec>,
+    disc: &dyn Discretization,
+    plant: &Arc<dyn Plant>,
+    weights: &dyn WeightsStore,
+    config: &ServiceConfig,
+    grid: bool,
+) -> Result<ControllerSettings, ServiceError> {
+    let default = proto::ControllerSpec::default();
+    let spec = spec.unwrap_or(&default);
+    let mut follow = None;
+    let mut source = "prewired".to_string();
+    let commands: Arc<dyn CommandConnections> = match proto::CommandSource::try_from(spec.commands)
+    {
+        Ok(proto::CommandSource::Unspecified) | Ok(proto::CommandSource::Prewired) => {
+            Arc::new(PrewiredCommands::new(plant.clone()))
+        }
+        Ok(proto::CommandSource::Learned) => {
+            let c = weights.load(&spec.weights, disc, plant.controls())?;
+            follow = weights.follow(&spec.weights);
+            source = format!("learned:{}", spec.weights);
+            c
+        }
+        Err(_) => {
+            return Err(ServiceError::invalid(format!(
+                "controller.commands = {} is not a CommandSource",
+                spec.commands
+            )))
+        }
+    };
+    if commands.controls() != plant.controls() {
+        return Err(ServiceError::NoWeights(format!(
+            "weights {:?} drive {} controls, the plant has {}",
+            spec.weights,
+            commands.controls(),
+            plant.controls()
+        )));
+    }
+    for (what, v) in [
+        ("controller.speed", spec.speed),
+        ("controller.tolerance", spec.tolerance),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(ModelError::invalid(
+                what,
+                format!("{v} (must be 0 for the default, or positive)"),
+            )
+            .into());
+        }
+    }
+    let h = disc.spacing();
+    let h_min = h.iter().cloned().fold(f64::INFINITY, f64::min);
+    let h_max = h.iter().cloned().fold(0.0, f64::max);
+    let speed = SpeedProfile {
+        speed: if spec.speed > 0.0 { spec.speed } else { 1.0 },
+        slow_radius: 2.0 * h_max,
+        min_fraction: 0.1,
+    };
+    let tolerance = if spec.tolerance > 0.0 {
+        spec.tolerance
+    } else {
+        0.5 * h_min
+    };
+    let solver = if spec.solver.is_empty() {
+        config.defaults.solver.clone()
+    } else {
+        spec.solver.clone()
+    };
+    if !crate::model::relax::SOLVER_NAMES.contains(&solver.as_str()) {
+        return Err(ModelError::invalid(
+            "controller.solver",
+            format!(
+                "unknown solver {solver:?}; known: {:?}",
+                crate::model::relax::SOLVER_NAMES
+            ),
+        )
+        .into());
+    }
+    let field = match spec.field.as_str() {
+        "" if grid => FieldMode::Descent,
+        "" => FieldMode::Dipole,
+        other => FieldMode::from_name(other).ok_or_else(|| {
+            ModelError::invalid(
+                "controller.field",
+                format!("{other:?} (\"dipole\", \"target\" or \"descent\")"),
+            )
+        })?,
+    };
+    let adapt = if spec.adapt {
+        let rate = if spec.adapt_rate == 0.0 {
+            0.1
+        } else {
+            spec.adapt_rate
+        };
+        if !(rate > 0.0 && rate < 1.0) {
+            return Err(ModelError::invalid(
+                "controller.adapt_rate",
+                format!("{rate} (must be in (0, 1), or 0 for the default)"),
+            )
+            .into());
+        }
+        let refresh = if spec.adapt_refresh == 0 {
+            100
+        } else {
+            spec.adapt_refresh as usize
+        };
+        Some(AdaptSettings { rate, refresh })
+    } else {
+        None
+    };
+    Ok(ControllerSettings {
+        field,
+        commands,
+        source,
+        follow,
+        adapt,
+        speed,
+        tolerance,
+        solver,
+        relax: RelaxOptions {
+            tolerance: config.defaults.relax_tolerance,
+            max_iterations: config.defaults.relax_max_iterations,
+        },
+    })
+}
+
+/// Checks and builds the parts of `req` (the lattice first, so that a world too large for
+/// `config`'s limits is refused before anything else is made): what the service makes a session
+/// from, and what `neuropilot scenarios` makes its library controller from.
+pub fn plan(
+    req: &proto::CreateSessionRequest,
+    weights: &dyn WeightsStore,
+    config: &ServiceConfig,
+) -> Result<SessionPlan, ServiceError> {
+    let world = req
+        .world
+        .as_ref()
+        .ok_or_else(|| ServiceError::invalid("world is required"))?;
+    let lattice = self::lattice(world, &config.limits)?;
+    let coder = self::coder(world)?;
+    let plant = self::plant(req.plant.as_ref(), lattice.dim())?;
+    let settings = self::controller(
+        req.controller.as_ref(),
+        &lattice,
+        &plant,
+        weights,
+        config,
+        has_grid(world),
+    )?;
+    let clearance = self::clearance(world)?;
+    let obstacles = self::obstacles(world, &lattice)?;
+    Ok(SessionPlan {
+        lattice,
+        coder,
+        plant,
+        settings,
+        clearance,
+        obstacles,
+    })
+}
+/// Checks a `LearnRequest` (INVALID_ARGUMENT naming the field otherwise).
+pub fn learn_plan(req: &proto::LearnRequest) -> Result<LearnPlan, ServiceError> {
+    if req.samples == 0 || req.samples > MAX_SAMPLES {
+        return Err(ServiceError::invalid(format!(
+            "samples = {} (must be in 1..={MAX_SAMPLES})",
+            req.samples
+        )));
+    }
+    let finite = |what: &str, v: f64| {
+        if v.is_finite() && v >= 0.0 {
+            Ok(v)
+        } else {
+            Err(ServiceError::from(ModelError::invalid(
+                what,
+                format!("{v} (0 = default, or positive)"),
+            )))
+        }
+    };
+    let rate = finite("rate", req.rate)?;
+    let n0 = finite("n0", req.n0)?;
+    let amplitude = finite("amplitude", req.amplitude)?;
+    let schedule = match req.schedule.as_str() {
+        "" => Schedule::RobbinsMonro { n0 },
+        name => {
+            crate::model::learning::parse_schedule(name, if rate == 0.0 { 0.05 } else { rate }, n0)?
+        }
+    };
+    if let Schedule::Constant { alpha } = schedule {
+        if !(alpha > 0.0 && alpha < 1.0) {
+            return Err(ModelError::invalid("rate", format!("{alpha} (must be in (0, 1))")).into());
+        }
+    }
+    let rule = match req.rule.as_str() {
+        "" => Rule::Regression,
+        name => crate::model::learning::parse_rule(name)?,
+    };
+    if !req.save_as.is_empty() {
+        crate::formats::weights::check_name(&req.save_as)
+            .map_err(|e| ServiceError::invalid(format!("save_as: {e}")))?;
+    }
+    let samples = req.samples as usize;
+    let report_every = match req.report_every {
+        0 => (samples / 20).max(50).min(samples),
+        k => (k as usize).min(samples),
+    };
+    Ok(LearnPlan {
+        samples,
+        report_every,
+        config: LearnConfig {
+            rule,
+            schedule,
+            amplitude: if amplitude == 0.0 { 1.0 } else { amplitude },
+            babble_dt: 0.0,
+            seed: req.seed,
+        },
+        save_as: (!req.save_as.is_empty()).then(|| req.save_as.clone()),
+        shm_plant: (!req.shm_plant.is_empty()).then(|| req.shm_plant.clone()),
+    })
+}
+
+/// Checks an `UpdateWorld` world against `session` (same box and lattice, a grid of the session's
+/// grid shape) and builds its obstacles and clearance (the session's unless the update sets one).
+pub fn update(
+    world: &proto::WorldSpec,
+    session: &Session,
+) -> Result<(Obstacles, Option<f64>), ServiceError> {
+    let disc = session.disc.as_ref();
+    let same = |a: &[f64], b: &[f64]| a.is_empty() || a == b;
+    let cells: Vec<usize> = world.cells.iter().map(|&c| c as usize).collect();
+    if !same(&world.lower, disc.lower())
+        || !same(&world.upper, disc.upper())
+        || !(cells.is_empty() || cells == disc.cells())
+    {
+        return Err(ServiceError::invalid(format!(
+            "UpdateWorld keeps the lattice: lower/upper/cells must be empty or {:?}/{:?}/{:?}",
+            disc.lower(),
+            disc.upper(),
+            disc.cells()
+        )));
+    }
+    let obstacles = obstacles(world, disc)?;
+    let shape = grid_shape_of(&obstacles);
+    if let (Some(new), Some(old)) = (&shape, &session.grid_shape) {
+        if new != old {
+            return Err(ServiceError::invalid(format!(
+                "world.occupancy.shape {new:?}: UpdateWorld takes a grid of the session's shape {old:?}"
+            )));
+        }
+    }
+    let clearance = match world.clearance {
+        Some(_) => clearance(world)?,
+        None => session.clearance,
+    };
+    Ok((obstacles, clearance))
+}

@@ -1,0 +1,180 @@
+//! Babbling runs with progress (Sec. 3.4 driven to a sample budget): the core of `neuropilot
+//! learn` and of the `Learn` RPC. After each chunk of samples a [`LearnProgress`] reports the
+//! error of the learned inverse dynamics against the true plant when it is known ([`Truth`]), so
+//! a learning curve (Fig. 8) falls out of any run.
+
+use super::closed_loop::{Controller, ControllerConfig};
+use super::control::CommandConnections;
+use super::freespace::FreeSpace;
+use super::grid::Discretization;
+use super::learning::{command_error, Babbler, CommandError, LearnConfig, Learner};
+use super::obstacles::Obstacles;
+use super::plant::Plant;
+use super::rng::Rng;
+use super::ModelError;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// One progress report of a babbling run (what the `Learn` RPC streams).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct LearnProgress {
+    /// Samples learned from so far.
+    pub samples_done: u64,
+    /// Samples asked for.
+    pub samples_total: u64,
+    /// Error of the learned inverse dynamics against the true plant, when it is known (Fig. 8).
+    pub command_error: Option<CommandError>,
+    /// Mean angle (degrees) between the speed fields of the learned and the prewired controller,
+    /// when the true plant is known (see [`speed_field_difference`]).
+    pub speed_field_deg: Option<f64>,
+    /// Babbling rate so far (samples per second of babbling, reporting excluded).
+    pub samples_per_second: f64,
+}
+
+/// The true plant of a babbling run, for progress measures.
+pub struct Truth {
+    /// The discretization (shared, for controllers).
+    pub disc: Arc<dyn Discretization>,
+    /// Free space of the discretization.
+    pub space: Arc<FreeSpace>,
+    /// The plant.
+    pub plant: Arc<dyn Plant>,
+    /// Compute the speed-field difference too (two controllers, `8×8` ticks each).
+    pub speed_field: bool,
+}
+
+/// Mean angle in degrees between the plant velocities that a controller with `learned` commands
+/// and one with the prewired commands produce, at an `k×k` grid of points over the middle 60% of
+/// the box, towards a target near the lower corner (the paper's Fig. 4 comparison).
+pub fn speed_field_difference(
+    disc: Arc<dyn Discretization>,
+    plant: Arc<dyn Plant>,
+    learned: Arc<dyn CommandConnections>,
+    k: usize,
+) -> Result<f64, ModelError> {
+    let n = disc.dim();
+    let (lo, up) = (disc.lower().to_vec(), disc.upper().to_vec());
+    let make = |c: Arc<dyn CommandConnections>| {
+        Controller::new(
+            disc.clone(),
+            Obstacles::none(disc.as_ref()),
+            c,
+            ControllerConfig::default(),
+        )
+    };
+    let mut a = make(learned)?;
+    let mut b = make(Arc::new(super::control::PrewiredCommands::new(
+        plant.clone(),
+    )))?;
+    let target: Vec<f64> = (0..n).map(|i| lo[i] + 0.05 * (up[i] - lo[i])).collect();
+    let (mut v1, mut v2) = (vec![0.0; n], vec![0.0; n]);
+    let k = k.max(2);
+    let total = k.pow(n as u32);
+    let mut sum = 0.0;
+    for p in 0..total {
+        let mut rest = p;
+        let q: Vec<f64> = (0..n)
+            .map(|i| {
+                let c = rest % k;
+                rest /= k;
+                lo[i] + (0.2 + 0.6 * c as f64 / (k - 1) as f64) * (up[i] - lo[i])
+            })
+            .collect();
+        let ta = a.tick(&q, Some(&target))?;
+        let tb = b.tick(&q, Some(&target))?;
+        plant.velocity(&q, &ta.control, &mut v1);
+        plant.velocity(&q, &tb.control, &mut v2);
+        let dot: f64 = v1.iter().zip(&v2).map(|(x, y)| x * y).sum();
+        let den =
+            (v1.iter().map(|x| x * x).sum::<f64>() * v2.iter().map(|x| x * x).sum::<f64>()).sqrt();
+        let cos = if den > 0.0 { dot / den } else { -1.0 };
+        sum += cos.clamp(-1.0, 1.0).acos().to_degrees();
+    }
+    Ok(sum / total as f64)
+}
+
+/// Babbles `samples` times in chunks of `report_every`, calling `on_progress` after each chunk;
+/// returning [`std::ops::ControlFlow::Break`] stops the run. The learner is updated one whole
+/// sample at a time, so when the run stops (cancelled or done) it holds every sample seen so far
+/// and `learner.commands(disc)` are the last consistent weights. Returns true when all samples
+/// were done, false when cancelled. This is the core of the `Learn` RPC.
+#[allow(clippy::too_many_arguments)]
+pub fn babble_reporting(
+    babbler: &mut Babbler<'_>,
+    learner: &mut Learner,
+    samples: usize,
+    report_every: usize,
+    cfg: &LearnConfig,
+    rng: &mut Rng,
+    truth: Option<&Truth>,
+    on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
+) -> Result<bool, ModelError> {
+    babble_reporting_from::<ModelError>(
+        babbler,
+        learner,
+        samples,
+        report_every,
+        cfg,
+        rng,
+        truth,
+        None,
+        on_progress,
+    )
+}
+
+/// [`babble_reporting`] with the movements drawn from `source` (a real plant) instead of the
+/// babbler's model plant when it is given.
+#[allow(clippy::too_many_arguments)]
+pub fn babble_reporting_from<E: From<ModelError>>(
+    babbler: &mut Babbler<'_>,
+    learner: &mut Learner,
+    samples: usize,
+    report_every: usize,
+    cfg: &LearnConfig,
+    rng: &mut Rng,
+    truth: Option<&Truth>,
+    mut source: Option<&mut super::learning::MovementSource<'_, E>>,
+    on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
+) -> Result<bool, E> {
+    let chunk = report_every.max(1);
+    let (mut done, mut seconds) = (0usize, 0.0);
+    while done < samples {
+        let n = chunk.min(samples - done);
+        let t0 = Instant::now();
+        match source.as_mut() {
+            Some(src) => babbler.babble_from(learner, n, rng, &mut **src)?,
+            None => babbler.babble(learner, n, cfg, rng, &mut |_| {})?,
+        }
+        seconds += t0.elapsed().as_secs_f64();
+        done += n;
+        let (command_error, speed_field_deg) = match truth {
+            Some(t) => {
+                let table = Arc::new(learner.commands(t.disc.as_ref()));
+                let e = command_error(t.disc.as_ref(), &t.space, t.plant.as_ref(), table.as_ref());
+                let s = if t.speed_field {
+                    Some(speed_field_difference(
+                        t.disc.clone(),
+                        t.plant.clone(),
+                        table,
+                        8,
+                    )?)
+                } else {
+                    None
+                };
+                (Some(e), s)
+            }
+            None => (None, None),
+        };
+        let p = LearnProgress {
+            samples_done: done as u64,
+            samples_total: samples as u64,
+            command_error,
+            speed_field_deg,
+            samples_per_second: done as f64 / seconds.max(1e-9),
+        };
+        if on_progress(&p).is_break() {
+            return Ok(done >= samples);
+        }
+    }
+    Ok(true)
+}

@@ -1,0 +1,60 @@
+//! Everything a request to the service can fail with. The gRPC adapter maps each variant to
+//! its status code, in one place ([`crate::grpc::status`]).
+
+use crate::layers::TickError;
+use crate::model::ModelError;
+use thiserror::Error;
+
+/// Everything a request can fail with.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ServiceError {
+    /// A model error (bad numbers, bad geometry, no path, ...).
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A request field is missing or malformed at the protocol level.
+    #[error("invalid request: {0}")]
+    InvalidRequest(String),
+    /// No session with this id.
+    #[error("session {0:?} not found")]
+    SessionNotFound(String),
+    /// A configured limit would be exceeded.
+    #[error("resource exhausted: {0}")]
+    Limit(String),
+    /// LEARNED commands without usable weights.
+    #[error("learned weights unavailable: {0}")]
+    NoWeights(String),
+    /// The session was closed while the request ran.
+    #[error("session {0:?} was closed")]
+    SessionClosed(String),
+    /// The server is shutting down.
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    /// A drive made no progress (stall, oscillation) or collided.
+    #[error("drive aborted: {0}")]
+    DriveAborted(String),
+    /// A drive ran out of steps.
+    #[error("drive ran out of steps: {0}")]
+    OutOfSteps(String),
+    /// A shared-memory plant cannot be driven (died, silent, stopped, not found, busy).
+    #[error("plant unavailable: {0}")]
+    PlantUnavailable(String),
+    /// Something that should not happen (a layer actor went away).
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    /// Shorthand for [`ServiceError::InvalidRequest`].
+    pub fn invalid(why: impl Into<String>) -> Self {
+        ServiceError::InvalidRequest(why.into())
+    }
+}
+
+impl From<TickError> for ServiceError {
+    fn from(e: TickError) -> Self {
+        match e {
+            TickError::Model(m) => ServiceError::Model(m),
+            e => ServiceError::Internal(e.to_string()),
+        }
+    }
+}

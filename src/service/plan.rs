@@ -1,0 +1,119 @@
+//! What a session is made of, checked and built: the lattice, the receptive fields, the plant,
+//! the controller's settings, the clearance and the obstacles. The gRPC adapter makes a plan from
+//! a `CreateSessionRequest` ([`crate::grpc::spec::plan`]); the registry makes a session from it.
+
+use crate::layers::adaptation::AdaptSettings;
+use crate::layers::commands::SharedCommands;
+use crate::model::closed_loop::{FieldMode, SpeedProfile};
+use crate::model::coding::CoarseCoder;
+use crate::model::control::CommandConnections;
+use crate::model::grid::Lattice;
+use crate::model::obstacles::{Obstacle, Obstacles};
+use crate::model::plant::Plant;
+use crate::model::relax::RelaxOptions;
+use std::sync::Arc;
+
+/// Estimated bytes a session holds for a lattice of `neurons` with `max_neighbours` each: the free
+/// space (slots, CSR adjacency, components), the field and the solver's vectors, the obstacle mask.
+pub fn estimate_session_bytes(neurons: usize, max_neighbours: usize) -> u64 {
+    const FIXED: u64 = 64 * 1024;
+    let per_neuron = 4 * (4 + max_neighbours as u64) + 8 * 8 + 1;
+    FIXED + per_neuron * neurons as u64
+}
+
+/// The shape of the occupancy grid among `obstacles`, if there is one.
+pub fn grid_shape_of(obstacles: &Obstacles) -> Option<Vec<usize>> {
+    obstacles.items().iter().find_map(|o| match o {
+        Obstacle::Grid(g) => Some(g.shape().to_vec()),
+        _ => None,
+    })
+}
+
+/// What a session's controller uses.
+pub struct ControllerSettings {
+    /// Command connections.
+    pub commands: Arc<dyn CommandConnections>,
+    /// Where they come from ("prewired", "learned:NAME").
+    pub source: String,
+    /// The store's slot of LEARNED weights, followed for later publishes.
+    pub follow: Option<Arc<dyn SharedCommands>>,
+    /// Online adaptation, when asked for.
+    pub adapt: Option<AdaptSettings>,
+    /// Tracked speed profile.
+    pub speed: SpeedProfile,
+    /// Reach tolerance.
+    pub tolerance: f64,
+    /// Solver name.
+    pub solver: String,
+    /// Relaxation options.
+    pub relax: RelaxOptions,
+    /// Which equilibrium the control follows.
+    pub field: FieldMode,
+}
+
+/// Everything a `CreateSessionRequest` asks for, checked and built: what the service makes a
+/// session from, and what `neuropilot scenarios` makes its library controller from, so that the
+/// two drive the same world with the same controller.
+pub struct SessionPlan {
+    /// The lattice.
+    pub lattice: Lattice,
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// The plant model.
+    pub plant: Arc<dyn Plant>,
+    /// The controller's settings.
+    pub settings: ControllerSettings,
+    /// Clearance from obstacles (state units; `None` = half a spacing).
+    pub clearance: Option<f64>,
+    /// The obstacles.
+    pub obstacles: Obstacles,
+}
+
+impl SessionPlan {
+    /// The library controller's configuration for this plan (the service's defaults: wall guard
+    /// on, signed flows, no per-neuron normalisation).
+    pub fn controller_config(&self) -> crate::model::closed_loop::ControllerConfig {
+        crate::model::closed_loop::ControllerConfig {
+            coder: self.coder,
+            clearance: self.clearance,
+            relax: self.settings.relax,
+            solver: self.settings.solver.clone(),
+            field: self.settings.field,
+            speed: Some(self.settings.speed),
+            tolerance: Some(self.settings.tolerance),
+            ..Default::default()
+        }
+    }
+}
+
+impl SessionPlan {
+    /// A plan with prewired commands and the library controller's defaults (the dipole field,
+    /// the `auto` solver, cruise speed 1, half a spacing of tolerance and of clearance): for
+    /// embedding the service without the gRPC adapter, and for tests.
+    pub fn prewired(
+        lattice: Lattice,
+        plant: Arc<dyn Plant>,
+        obstacles: Obstacles,
+    ) -> Result<Self, crate::model::ModelError> {
+        let (speed, tolerance) =
+            crate::model::closed_loop::speed_and_tolerance(&lattice, None, None)?;
+        Ok(SessionPlan {
+            settings: ControllerSettings {
+                commands: Arc::new(crate::model::control::PrewiredCommands::new(plant.clone())),
+                source: "prewired".into(),
+                follow: None,
+                adapt: None,
+                speed,
+                tolerance,
+                solver: "auto".into(),
+                relax: RelaxOptions::default(),
+                field: FieldMode::Dipole,
+            },
+            lattice,
+            coder: CoarseCoder::default(),
+            plant,
+            clearance: None,
+            obstacles,
+        })
+    }
+}

@@ -1,0 +1,424 @@
+//! The sessions of a server: a `DashMap` by id, limits and memory accounting (a reservation
+//! released when the session is dropped), creation from a [`SessionPlan`], closing (which cancels
+//! the session's token, so its streams end and drop their handles, and its actors stop once the
+//! last handle is gone) and the reaping of idle sessions.
+
+use super::config::ServiceConfig;
+use super::error::ServiceError;
+use super::plan::{estimate_session_bytes, grid_shape_of, SessionPlan};
+use super::session::{Session, World};
+use super::weights::WeightsStore;
+use crate::layers::adaptation::{AdaptationHandle, AdaptationInit};
+use crate::layers::commands::CommandCell;
+use crate::layers::control::ControlSettings;
+use crate::layers::discretizing::{DiscretizingHandle, LayersInit};
+use crate::layers::interneuron::InterneuronSettings;
+use crate::model::closed_loop::ControllerConfig;
+use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
+use crate::model::grid::Discretization;
+use crate::model::ModelError;
+use crate::telemetry::hub::Hub;
+use dashmap::DashMap;
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, RwLock};
+use std::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// Shared counters behind the limits.
+#[derive(Debug, Default)]
+pub struct Usage {
+    sessions: AtomicUsize,
+    bytes: AtomicU64,
+}
+
+/// A reservation of one session and some bytes, released on drop.
+#[derive(Debug)]
+pub struct Reservation {
+    usage: Arc<Usage>,
+    bytes: u64,
+}
+
+impl Reservation {
+    /// The bytes reserved.
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+}
+
+impl Drop for Reservation {
+    fn drop(&mut self) {
+        self.usage.sessions.fetch_sub(1, Ordering::AcqRel);
+        self.usage.bytes.fetch_sub(self.bytes, Ordering::AcqRel);
+    }
+}
+
+/// All sessions of a server.
+pub struct Registry {
+    sessions: DashMap<String, Arc<Session>>,
+    usage: Arc<Usage>,
+    /// The configuration.
+    pub config: ServiceConfig,
+    /// Learned weights.
+    pub weights: Arc<dyn WeightsStore>,
+    /// Cancelled at server shutdown.
+    pub shutdown: CancellationToken,
+    /// What the dashboard shows (disabled unless `telemetry.dashboard` is set).
+    pub hub: Arc<Hub>,
+    /// The runtime the sessions' layer actors run on (see [`crate::layers`]).
+    layers: Option<tokio::runtime::Runtime>,
+    next_id: AtomicU64,
+    seed: u64,
+}
+
+impl Drop for Registry {
+    fn drop(&mut self) {
+        // the registry may be dropped inside an async context, where a runtime must not block
+        if let Some(rt) = self.layers.take() {
+            rt.shutdown_background();
+        }
+    }
+}
+
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl Registry {
+    /// An empty registry, with its layers runtime. Fails only when the runtime's threads cannot
+    /// be started.
+    pub fn new(
+        config: ServiceConfig,
+        weights: Arc<dyn WeightsStore>,
+        shutdown: CancellationToken,
+    ) -> Result<Self, ServiceError> {
+        let layers = crate::layers::runtime()
+            .map_err(|e| ServiceError::Internal(format!("cannot start the layers runtime: {e}")))?;
+        let seed = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos() as u64)
+            .unwrap_or(0)
+            ^ (std::process::id() as u64) << 32;
+        let hub = Arc::new(Hub::new(
+            config.telemetry.dashboard.is_some(),
+            config.telemetry.dashboard_path_points,
+        ));
+        Ok(Registry {
+            sessions: DashMap::new(),
+            usage: Arc::new(Usage::default()),
+            hub,
+            config,
+            weights,
+            shutdown,
+            layers: Some(layers),
+            next_id: AtomicU64::new(1),
+            seed,
+        })
+    }
+
+    fn layers(&self) -> &tokio::runtime::Handle {
+        self.layers.as_ref().expect("held until drop").handle()
+    }
+
+    fn reserve(&self, bytes: u64) -> Result<Reservation, ServiceError> {
+        let limits = &self.config.limits;
+        let before = self.usage.sessions.fetch_add(1, Ordering::AcqRel);
+        let before_bytes = self.usage.bytes.fetch_add(bytes, Ordering::AcqRel);
+        let r = Reservation {
+            usage: self.usage.clone(),
+            bytes,
+        };
+        if before >= limits.max_sessions {
+            return Err(ServiceError::Limit(format!(
+                "{before} sessions are open (limit {})",
+                limits.max_sessions
+            )));
+        }
+        if before_bytes + bytes > limits.max_total_memory_bytes {
+            return Err(ServiceError::Limit(format!(
+                "this session needs about {bytes} bytes; {before_bytes} of {} are in use",
+                limits.max_total_memory_bytes
+            )));
+        }
+        Ok(r)
+    }
+
+    fn grow(&self, r: &mut Reservation, extra: u64) -> Result<(), ServiceError> {
+        let before = self.usage.bytes.fetch_add(extra, Ordering::AcqRel);
+        r.bytes += extra;
+        let max = self.config.limits.max_total_memory_bytes;
+        if before + extra > max {
+            return Err(ServiceError::Limit(format!(
+                "this session's solver needs {extra} more bytes; {before} of {max} are in use"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Creates a session from `plan` (the CPU-heavy parts on the layers runtime) and registers
+    /// it.
+    pub async fn create(self: &Arc<Self>, plan: SessionPlan) -> Result<Arc<Session>, ServiceError> {
+        if self.shutdown.is_cancelled() {
+            return Err(ServiceError::ShuttingDown);
+        }
+        let disc = Arc::new(plan.lattice);
+        let reservation =
+            self.reserve(estimate_session_bytes(disc.len(), disc.max_neighbours()))?;
+        let (coder, plant, settings, clearance, obstacles) = (
+            plan.coder,
+            plan.plant,
+            plan.settings,
+            plan.clearance,
+            plan.obstacles,
+        );
+        let grid_shape = grid_shape_of(&obstacles);
+        let d = disc.clone();
+        let layer_settings = LayerSettings {
+            coder,
+            field: settings.field,
+            wall_guard: ControllerConfig::default().wall_guard,
+            relax: settings.relax,
+            solver: settings.solver.clone(),
+        };
+        let (world, layer) = self
+            .layers()
+            .spawn(async move {
+                let world = World::build(&d, obstacles, clearance)?;
+                let mut layer = DiscretizingLayer::new(
+                    d,
+                    world.space.clone(),
+                    world.obstacles.clone(),
+                    layer_settings,
+                    None,
+                )?;
+                // per-layout work (a factorization, a hierarchy) now, so that its memory is counted
+                layer.prepare()?;
+                Ok::<_, ModelError>((world, layer))
+            })
+            .await
+            .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))??;
+        let mut reservation = reservation;
+        self.grow(&mut reservation, layer.solver_bytes() as u64)?;
+        let n = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
+        let cap = self.config.runtime.channel_capacity;
+        let commands = Arc::new(CommandCell::new(
+            settings.commands,
+            settings.source,
+            settings.follow,
+            disc.connection_ids(),
+            plant.controls(),
+        ));
+        let adapter = match settings.adapt {
+            Some(a) => Some(AdaptationHandle::spawn(
+                self.layers(),
+                AdaptationInit {
+                    session: id.clone(),
+                    disc: disc.clone(),
+                    coder,
+                    plant: plant.clone(),
+                    solver: settings.solver.clone(),
+                    relax: settings.relax,
+                    settings: a,
+                    commands: commands.clone(),
+                    capacity: 1024,
+                },
+            )?),
+            None => None,
+        };
+        let defaults = ControllerConfig::default();
+        let pipeline = DiscretizingHandle::spawn(
+            self.layers(),
+            LayersInit {
+                session: id.clone(),
+                layer,
+                interneuron: InterneuronSettings {
+                    rectification: defaults.rectification,
+                    normalise: defaults.normalise_flows,
+                },
+                control: ControlSettings {
+                    disc: disc.clone(),
+                    commands: commands.clone(),
+                    speed: settings.speed,
+                    tolerance: settings.tolerance,
+                },
+                capacity: cap,
+            },
+        );
+        let session = Arc::new(Session {
+            id: id.clone(),
+            disc,
+            coder,
+            plant,
+            speed: settings.speed,
+            tolerance: settings.tolerance,
+            solver: settings.solver,
+            relax: settings.relax,
+            field: settings.field,
+            clearance,
+            grid_shape,
+            commands,
+            adapter,
+            world: RwLock::new(world),
+            pipeline,
+            cancel: self.shutdown.child_token(),
+            streams: AtomicU32::new(0),
+            last_used: AtomicU64::new(0),
+            born: Instant::now(),
+            reservation,
+            span: tracing::info_span!(parent: None, "session", session = %id),
+            hub: self.hub.clone(),
+        });
+        self.sessions.insert(id.clone(), session.clone());
+        crate::telemetry::metrics::set_sessions(self.sessions.len());
+        tracing::info!(
+            session = %id,
+            neurons = session.disc.len(),
+            active = session.world().space.len(),
+            plant = %session.plant.describe(),
+            solver = %session.solver,
+            "session created"
+        );
+        Ok(session)
+    }
+
+    /// Runs long blocking work (a babbling run) on the layers runtime's blocking pool.
+    pub fn spawn_blocking(&self, work: impl FnOnce() + Send + 'static) {
+        self.layers().spawn_blocking(work);
+    }
+
+    /// Runs CPU-heavy work off the async workers (on the layers runtime) and waits for it.
+    pub async fn compute<T: Send + 'static>(
+        &self,
+        work: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        self.layers()
+            .spawn(async move { work() })
+            .await
+            .map_err(|e| ServiceError::Internal(format!("a computation failed: {e}")))
+    }
+
+    /// The session called `id`.
+    pub fn get(&self, id: &str) -> Result<Arc<Session>, ServiceError> {
+        if id.is_empty() {
+            return Err(ServiceError::invalid("session_id is required"));
+        }
+        let s = self
+            .sessions
+            .get(id)
+            .map(|s| s.clone())
+            .ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))?;
+        s.touch();
+        Ok(s)
+    }
+
+    /// All sessions, by id.
+    pub fn list(&self) -> Vec<Arc<Session>> {
+        let mut v: Vec<_> = self.sessions.iter().map(|e| e.value().clone()).collect();
+        v.sort_by(|a, b| a.id.cmp(&b.id));
+        v
+    }
+
+    /// Closes a session: removes it and ends its streams; its actors stop when the last handle goes.
+    pub fn close(&self, id: &str, why: &str) -> Result<Arc<Session>, ServiceError> {
+        if id.is_empty() {
+            return Err(ServiceError::invalid("session_id is required"));
+        }
+        let (_, s) = self
+            .sessions
+            .remove(id)
+            .ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))?;
+        s.cancel.cancel();
+        self.hub.remove(id);
+        crate::telemetry::metrics::set_sessions(self.sessions.len());
+        tracing::info!(session = %id, reason = why, "session closed");
+        Ok(s)
+    }
+
+    /// Closes sessions with no stream that have been idle longer than the configured timeout.
+    pub fn reap_idle(&self) -> usize {
+        let timeout = self.config.runtime.idle_timeout_secs;
+        if timeout == 0 {
+            return 0;
+        }
+        let idle: Vec<String> = self
+            .sessions
+            .iter()
+            .filter(|e| e.streams() == 0 && e.idle_ms() > timeout * 1000)
+            .map(|e| e.key().clone())
+            .collect();
+        idle.iter()
+            .filter(|id| self.close(id, "idle").is_ok())
+            .count()
+    }
+
+    /// Closes every session (server shutdown).
+    pub fn close_all(&self) {
+        let ids: Vec<String> = self.sessions.iter().map(|e| e.key().clone()).collect();
+        for id in ids {
+            let _ = self.close(&id, "server shutdown");
+        }
+    }
+
+    /// Number of open sessions.
+    pub fn len(&self) -> usize {
+        self.sessions.len()
+    }
+
+    /// True when no session is open.
+    pub fn is_empty(&self) -> bool {
+        self.sessions.is_empty()
+    }
+
+    /// Estimated bytes held by all sessions (including ones closed but still finishing a stream).
+    pub fn memory_bytes(&self) -> u64 {
+        self.usage.bytes.load(Ordering::Acquire)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::service::weights::NoWeights;
+
+    fn plan() -> SessionPlan {
+        let lattice = crate::model::grid::Lattice::unit(2, 8).unwrap();
+        let obstacles = crate::model::obstacles::Obstacles::none(&lattice);
+        let plant = Arc::new(crate::model::plant::LinearPlant::paper());
+        SessionPlan::prewired(lattice, plant, obstacles).unwrap()
+    }
+
+    #[tokio::test]
+    async fn closing_frees_the_session_and_its_memory() {
+        let reg = Arc::new(
+            Registry::new(
+                ServiceConfig::default(),
+                Arc::new(NoWeights),
+                CancellationToken::new(),
+            )
+            .unwrap(),
+        );
+        let s = reg.create(plan()).await.unwrap();
+        assert!(reg.memory_bytes() > 0);
+        let r = s.tick(0, vec![0.8, 0.8], vec![0.2, 0.2]).await.unwrap();
+        assert_eq!(r.control.len(), 4);
+        let weak = Arc::downgrade(&s);
+        let id = s.id.clone();
+        drop(s);
+        let closed = reg.close(&id, "test").unwrap();
+        assert!(closed.cancel.is_cancelled());
+        assert!(closed
+            .tick(1, vec![0.8, 0.8], vec![0.2, 0.2])
+            .await
+            .is_err());
+        drop(closed);
+        assert!(
+            weak.upgrade().is_none(),
+            "nothing holds the session any more"
+        );
+        assert_eq!(reg.memory_bytes(), 0);
+        assert!(reg.is_empty());
+    }
+}
