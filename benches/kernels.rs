@@ -4,11 +4,11 @@
 //! `cargo bench --bench kernels` (add `-- --quick` for a short run).
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use neuropilot::apps::bench::solve::Problem;
 use neuropilot::model::coding::{Blob, CoarseCoder};
 use neuropilot::model::field::ExternalFlow;
 use neuropilot::model::grid::Discretization;
 use neuropilot::model::interneuron::{InterneuronOutputs, Rectification};
+use neuropilot::model::relax::problem::Problem;
 use neuropilot::model::relax::{solver_by_name, RelaxOptions};
 use std::hint::black_box;
 

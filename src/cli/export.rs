@@ -28,8 +28,12 @@ pub fn run(what: What) -> Result<()> {
         out,
         ticks,
     } = what;
-    let p = solve::Problem::random(&problem.cells, problem.obstacles, problem.seed)
-        .map_err(|e| anyhow!(e))?;
+    let p = neuropilot::model::relax::problem::Problem::random(
+        &problem.cells,
+        problem.obstacles,
+        problem.seed,
+    )
+    .map_err(|e| anyhow!(e))?;
     let (n, nnz) = solve::export_laplacian(&p, ticks, &out).map_err(|e| anyhow!(e))?;
     println!(
         "{}",

@@ -30,6 +30,7 @@ mod direct;
 mod graph;
 mod multigrid;
 mod par;
+pub mod problem;
 mod recurrent;
 pub mod screened;
 mod stencil;

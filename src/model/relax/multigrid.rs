@@ -826,7 +826,7 @@ mod tests {
                 .min()
                 .expect("runs > 0")
         }
-        let p = crate::apps::bench::solve::Problem::random(&[10; 6], 0.2, 1).unwrap();
+        let p = crate::model::relax::problem::Problem::random(&[10; 6], 0.2, 1).unwrap();
         let f = &p.space;
         let n = f.len();
         let x: Vec<f64> = (0..n).map(|i| (i % 7) as f64).collect();
@@ -972,7 +972,7 @@ mod tests {
         let cells: Vec<usize> = std::env::var("MG_CELLS").map_or(vec![10; 6], |v| {
             v.split(',').map(|c| c.parse().unwrap()).collect()
         });
-        let p = crate::apps::bench::solve::Problem::random(&cells, 0.2, 1).unwrap();
+        let p = crate::model::relax::problem::Problem::random(&cells, 0.2, 1).unwrap();
         let coder = CoarseCoder::default();
         let mut flows = [ExternalFlow::default(), ExternalFlow::default()];
         p.flow_at(&coder, 0, &mut flows[0], true).unwrap();
@@ -1014,10 +1014,10 @@ mod tests {
             m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
             let warm_res = crate::model::relax::relative_residual(&p.space, &flows[1].rhs, &x);
             let w0 = std::time::Instant::now();
-            let c0 = crate::apps::bench::solve::process_cpu_seconds().unwrap();
+            let c0 = crate::model::relax::problem::process_cpu_seconds().unwrap();
             let st = m.relax(&p.space, &flows[1].rhs, &mut x, &opts).unwrap();
             let st2 = m.relax(&p.space, &flows[0].rhs, &mut x, &opts).unwrap();
-            let c1 = crate::apps::bench::solve::process_cpu_seconds().unwrap();
+            let c1 = crate::model::relax::problem::process_cpu_seconds().unwrap();
             let wall = w0.elapsed().as_secs_f64() / 2.0;
             eprintln!(
                 "fine {fine} sweeps {sweeps} alpha {alpha} strength {strength} threads {threads}: \
