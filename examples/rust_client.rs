@@ -9,12 +9,10 @@
 //! ```
 
 use clap::Parser;
-use neuropilot::grpc::proto::controller_client::ControllerClient;
-use neuropilot::grpc::proto::{self, plant_spec};
+use neuropilot::client::{rotation_plant, session, world, Client, LoopEnd};
+use neuropilot::grpc::proto;
 use std::f64::consts::FRAC_PI_2;
 use std::path::PathBuf;
-use tokio_stream::wrappers::ReceiverStream;
-use tokio_stream::StreamExt;
 
 #[derive(Parser)]
 struct Args {
@@ -56,68 +54,27 @@ fn rk4(q: [f64; 2], u: &[f64], dt: f64) -> [f64; 2] {
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let (start, target) = ([0.9, 0.9], [0.1, 0.1]);
-    let mut client = ControllerClient::connect(args.server.clone()).await?;
+    let mut client = Client::connect(&args.server).await?;
     let info = client
-        .create_session(proto::CreateSessionRequest {
-            world: Some(proto::WorldSpec {
-                lower: vec![0.0, 0.0],
-                upper: vec![1.0, 1.0],
-                cells: vec![args.cells, args.cells],
-                ..Default::default()
-            }),
-            plant: Some(proto::PlantSpec {
-                kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
-                    alpha_max: FRAC_PI_2,
-                })),
-            }),
-            controller: Some(proto::ControllerSpec {
-                commands: proto::CommandSource::Prewired as i32,
-                ..Default::default()
-            }),
-        })
-        .await?
-        .into_inner();
+        .create_session(session(
+            world(&[0.0, 0.0], &[1.0, 1.0], &[args.cells, args.cells], vec![]),
+            rotation_plant(FRAC_PI_2),
+        ))
+        .await?;
     eprintln!(
         "session {} ({} neurons, {} interneurons)",
         info.session_id, info.neurons, info.interneurons
     );
 
-    // the closed loop: one state out, one reply back
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let mut replies = client
-        .stream_control(ReceiverStream::new(rx))
-        .await?
-        .into_inner();
+    // the closed loop over StreamControl with this client's own RK4 steps
     let dt = 0.25 / args.cells as f64;
-    let mut q = start;
-    let mut path = vec![q];
-    let mut reached = false;
-    for seq in 0..5000u64 {
-        let first = seq == 0;
-        tx.send(proto::ControlRequest {
-            time: None,
-            session_id: if first {
-                info.session_id.clone()
-            } else {
-                String::new()
-            },
-            seq,
-            state: q.to_vec(),
-            target: if first { target.to_vec() } else { vec![] },
-        })
+    let step = |q: &[f64], u: &[f64], dt: f64| rk4([q[0], q[1]], u, dt).to_vec();
+    let run = client
+        .drive(&info.session_id, &start, &target, step, dt, 5000)
         .await?;
-        let reply = replies
-            .next()
-            .await
-            .ok_or_else(|| anyhow::anyhow!("the stream ended"))??;
-        if reply.reached {
-            reached = true;
-            break;
-        }
-        q = rk4(q, &reply.control, dt);
-        path.push(q);
-    }
-    drop(tx);
+    let reached = run.end == LoopEnd::Reached;
+    let path: Vec<[f64; 2]> = run.states.iter().map(|q| [q[0], q[1]]).collect();
+    let q = path.last().copied().unwrap_or(start);
     println!(
         "{{\"reached\": {reached}, \"steps\": {}, \"final_state\": [{}, {}]}}",
         path.len(),
@@ -127,6 +84,7 @@ async fn main() -> anyhow::Result<()> {
 
     if !args.out.as_os_str().is_empty() {
         let field = client
+            .raw()
             .get_field(proto::FieldRequest {
                 session_id: info.session_id.clone(),
                 state: start.to_vec(),
@@ -157,11 +115,7 @@ async fn main() -> anyhow::Result<()> {
         neuropilot::apps::plot::panels(&args.out, "neuropilot rust client", 1, 1, 500, &[panel])?;
         eprintln!("wrote {}", args.out.display());
     }
-    client
-        .close_session(proto::SessionRef {
-            session_id: info.session_id,
-        })
-        .await?;
+    client.close(&info.session_id).await?;
     anyhow::ensure!(reached, "the plant did not reach the target");
     Ok(())
 }

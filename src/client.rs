@@ -93,6 +93,12 @@ pub struct Client {
     inner: ControllerClient<Channel>,
 }
 
+impl From<ControllerClient<Channel>> for Client {
+    fn from(inner: ControllerClient<Channel>) -> Self {
+        Client { inner }
+    }
+}
+
 impl Client {
     /// Connects to `url` (e.g. `http://127.0.0.1:50051`).
     pub async fn connect(url: &str) -> Result<Self, ClientError> {
@@ -126,6 +132,22 @@ impl Client {
         Ok(self.inner.close_session(r).await?.into_inner())
     }
 
+    /// Opens a `StreamControl` stream on `session_id`.
+    pub async fn open_stream(&mut self, session_id: &str) -> Result<ControlStream, ClientError> {
+        let (tx, rx) = tokio::sync::mpsc::channel::<proto::ControlRequest>(2);
+        let replies = self
+            .inner
+            .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        Ok(ControlStream {
+            tx,
+            replies,
+            session_id: session_id.to_string(),
+            seq: 0,
+        })
+    }
+
     /// The closed loop over `StreamControl`: sends the state, applies the control it gets with
     /// `plant_step(state, control, dt)` and sends the next state, until the server says
     /// `reached` or `stalled`, or `max_steps` steps are taken.
@@ -138,12 +160,7 @@ impl Client {
         dt: f64,
         max_steps: usize,
     ) -> Result<ClosedLoop, ClientError> {
-        let (tx, rx) = tokio::sync::mpsc::channel::<proto::ControlRequest>(2);
-        let mut replies = self
-            .inner
-            .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await?
-            .into_inner();
+        let mut stream = self.open_stream(session_id).await?;
         let mut run = ClosedLoop {
             states: vec![start.to_vec()],
             end: LoopEnd::OutOfSteps,
@@ -151,30 +168,11 @@ impl Client {
             compute_ms: Vec::new(),
         };
         let mut q = start.to_vec();
-        for seq in 0..=max_steps as u64 {
-            let first = seq == 0;
+        for step in 0..=max_steps {
             let t0 = Instant::now();
-            let req = proto::ControlRequest {
-                session_id: if first {
-                    session_id.to_string()
-                } else {
-                    String::new()
-                },
-                seq,
-                state: q.clone(),
-                target: if first { target.to_vec() } else { Vec::new() },
-                time: None,
-            };
-            if tx.send(req).await.is_err() {
-                // the stream is gone: its status comes with the next reply
-                break;
-            }
-            let reply = replies.next().await.ok_or(ClientError::StreamEnded)??;
+            let reply = stream.tick(&q, (step == 0).then_some(target), None).await?;
             run.round_trip_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-            if let Some(t) = &reply.timings {
-                run.compute_ms
-                    .push((t.discretizing_ns + t.interneuron_ns + t.control_ns) as f64 / 1e6);
-            }
+            run.compute_ms.push(compute_ms(&reply));
             if reply.reached {
                 run.end = LoopEnd::Reached;
                 break;
@@ -183,13 +181,124 @@ impl Client {
                 run.end = LoopEnd::Stalled;
                 break;
             }
-            if seq as usize == max_steps {
+            if step == max_steps {
                 break;
             }
             q = plant_step(&q, &reply.control, dt);
             run.states.push(q.clone());
         }
         Ok(run)
+    }
+}
+
+/// The server's compute of one tick (the three layers), milliseconds.
+pub fn compute_ms(reply: &proto::ControlReply) -> f64 {
+    reply.timings.map_or(0.0, |t| {
+        (t.discretizing_ns + t.interneuron_ns + t.control_ns) as f64 / 1e6
+    })
+}
+
+/// An open `StreamControl` stream: one reply per state, in order.
+#[derive(Debug)]
+pub struct ControlStream {
+    tx: tokio::sync::mpsc::Sender<proto::ControlRequest>,
+    replies: tonic::Streaming<proto::ControlReply>,
+    session_id: String,
+    seq: u64,
+}
+
+impl ControlStream {
+    /// Sends `state` (with a new `target` when given; the first request must carry one, and
+    /// `time` for online adaptation) and waits for the reply.
+    pub async fn tick(
+        &mut self,
+        state: &[f64],
+        target: Option<&[f64]>,
+        time: Option<f64>,
+    ) -> Result<proto::ControlReply, ClientError> {
+        let first = self.seq == 0;
+        let req = proto::ControlRequest {
+            session_id: if first {
+                self.session_id.clone()
+            } else {
+                String::new()
+            },
+            seq: self.seq,
+            state: state.to_vec(),
+            target: target.map(<[f64]>::to_vec).unwrap_or_default(),
+            time,
+        };
+        self.seq += 1;
+        // a closed stream's status comes with the next reply
+        let _ = self.tx.send(req).await;
+        Ok(self
+            .replies
+            .next()
+            .await
+            .ok_or(ClientError::StreamEnded)??)
+    }
+}
+
+/// A world over the box `lower..upper` with `cells` neurons per axis and `obstacles`.
+pub fn world(
+    lower: &[f64],
+    upper: &[f64],
+    cells: &[u32],
+    obstacles: Vec<proto::Obstacle>,
+) -> proto::WorldSpec {
+    proto::WorldSpec {
+        lower: lower.to_vec(),
+        upper: upper.to_vec(),
+        cells: cells.to_vec(),
+        obstacles,
+        ..Default::default()
+    }
+}
+
+/// A ball obstacle.
+pub fn ball(center: &[f64], radius: f64) -> proto::Obstacle {
+    proto::Obstacle {
+        shape: Some(proto::obstacle::Shape::Ball(proto::Ball {
+            center: center.to_vec(),
+            radius,
+        })),
+    }
+}
+
+/// A box obstacle.
+pub fn boxed(lower: &[f64], upper: &[f64]) -> proto::Obstacle {
+    proto::Obstacle {
+        shape: Some(proto::obstacle::Shape::Box(proto::Box {
+            lower: lower.to_vec(),
+            upper: upper.to_vec(),
+        })),
+    }
+}
+
+/// The paper's rotation plant (Eq. 17).
+pub fn rotation_plant(alpha_max: f64) -> proto::PlantSpec {
+    proto::PlantSpec {
+        kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
+            alpha_max,
+        })),
+    }
+}
+
+/// The paper's linear plant f0 (n = 2, m = 4).
+pub fn paper_plant() -> proto::PlantSpec {
+    proto::PlantSpec {
+        kind: Some(proto::plant_spec::Kind::Linear(
+            proto::LinearPlant::default(),
+        )),
+    }
+}
+
+/// A session request with the default controller.
+pub fn session(world: proto::WorldSpec, plant: proto::PlantSpec) -> proto::CreateSessionRequest {
+    proto::CreateSessionRequest {
+        world: Some(world),
+        plant: Some(plant),
+        controller: None,
     }
 }
 

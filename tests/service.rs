@@ -5,14 +5,15 @@
 //! (replies, stream ends, the server task), or bounded polls of server state — never fixed sleeps.
 
 use neuropilot::grpc::proto::controller_client::ControllerClient;
-use neuropilot::grpc::proto::{self, plant_spec, ControlRequest};
-use neuropilot::grpc::RunningServer;
+use neuropilot::grpc::proto::{self, ControlRequest};
+mod common;
+
 use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions};
 use neuropilot::model::control::{CommandTable, PrewiredCommands};
 use neuropilot::model::grid::Lattice;
 use neuropilot::model::obstacles::Obstacles;
 use neuropilot::model::plant::{rk4_step, Plant, RotationPlant};
-use neuropilot::service::{MemoryWeights, NoWeights, ServiceConfig, WeightsStore};
+use neuropilot::service::{MemoryWeights, NoWeights, ServiceConfig};
 use std::f64::consts::FRAC_PI_2;
 use std::future::Future;
 use std::sync::Arc;
@@ -23,69 +24,25 @@ use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 use tonic::Code;
 
-type Client = ControllerClient<Channel>;
-
-async fn start(config: ServiceConfig, weights: Arc<dyn WeightsStore>) -> (RunningServer, Client) {
-    let server = RunningServer::start("127.0.0.1:0".parse().unwrap(), config, weights)
-        .await
-        .expect("server starts");
-    let client = ControllerClient::connect(server.url())
-        .await
-        .expect("connects");
-    (server, client)
-}
+use common::{start, Client};
 
 fn world(cells: u32) -> proto::WorldSpec {
-    proto::WorldSpec {
-        lower: vec![0.0, 0.0],
-        upper: vec![1.0, 1.0],
-        cells: vec![cells, cells],
-        ..Default::default()
-    }
+    neuropilot::client::world(&[0.0, 0.0], &[1.0, 1.0], &[cells, cells], vec![])
 }
 
 fn rotation() -> proto::PlantSpec {
-    proto::PlantSpec {
-        kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
-            alpha_max: FRAC_PI_2,
-        })),
-    }
+    neuropilot::client::rotation_plant(FRAC_PI_2)
 }
 
-fn linear() -> proto::PlantSpec {
-    proto::PlantSpec {
-        kind: Some(plant_spec::Kind::Linear(proto::LinearPlant {
-            controls: 0,
-            f: vec![],
-        })),
-    }
-}
-
-fn create_req(w: proto::WorldSpec, p: proto::PlantSpec) -> proto::CreateSessionRequest {
-    proto::CreateSessionRequest {
-        world: Some(w),
-        plant: Some(p),
-        controller: None,
-    }
-}
+use neuropilot::client::{paper_plant as linear, session as create_req};
 
 fn ball(center: [f64; 2], radius: f64) -> proto::Obstacle {
-    proto::Obstacle {
-        shape: Some(proto::obstacle::Shape::Ball(proto::Ball {
-            center: center.to_vec(),
-            radius,
-        })),
-    }
+    neuropilot::client::ball(&center, radius)
 }
 
 /// A wall at x in [0.45, 0.55] across the whole square: two components of free space.
 fn wall() -> proto::Obstacle {
-    proto::Obstacle {
-        shape: Some(proto::obstacle::Shape::Box(proto::Box {
-            lower: vec![0.45, -0.1],
-            upper: vec![0.55, 1.1],
-        })),
-    }
+    neuropilot::client::boxed(&[0.45, -0.1], &[0.55, 1.1])
 }
 
 fn sref(id: &str) -> proto::SessionRef {
@@ -167,18 +124,14 @@ async fn closed_loop_with(
     barrier: Option<Arc<tokio::sync::Barrier>>,
 ) -> usize {
     let plant = RotationPlant::new(FRAC_PI_2).unwrap();
-    let mut s = Stream::open(client).await;
+    let mut c = neuropilot::client::Client::from(client.clone());
+    let mut s = c.open_stream(id).await.expect("stream opens");
     let dt = 0.25 / cells as f64;
     let mut q = start.to_vec();
     let mut next = vec![0.0; 2];
     for seq in 0..2000u64 {
         let r = s
-            .ask(req(
-                if seq == 0 { id } else { "" },
-                seq,
-                &q,
-                if seq == 0 { &target } else { &[] },
-            ))
+            .tick(&q, (seq == 0).then_some(&target[..]), None)
             .await
             .expect("reply");
         assert_eq!(r.seq, seq, "replies come in order");

@@ -5,8 +5,8 @@
 //! The `tracing` subscriber and the `metrics` recorder are process-wide, so the tests share one
 //! subscriber (with the trace-file layer) and run one at a time.
 
+use neuropilot::grpc::proto;
 use neuropilot::grpc::proto::controller_client::ControllerClient;
-use neuropilot::grpc::proto::{self, plant_spec, ControlRequest};
 use neuropilot::grpc::RunningServer;
 use neuropilot::service::{NoWeights, ServiceConfig};
 use neuropilot::telemetry::{self, TelemetryConfig, TelemetryGuard};
@@ -16,8 +16,6 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio_stream::wrappers::ReceiverStream;
-use tokio_stream::StreamExt;
 
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 static TELEMETRY: OnceLock<Mutex<TelemetryGuard>> = OnceLock::new();
@@ -40,71 +38,33 @@ fn telemetry() -> &'static Mutex<TelemetryGuard> {
     })
 }
 
-fn world(cells: u32) -> proto::WorldSpec {
-    proto::WorldSpec {
-        lower: vec![0.0, 0.0],
-        upper: vec![1.0, 1.0],
-        cells: vec![cells, cells],
-        ..Default::default()
-    }
-}
-
-fn rotation() -> proto::PlantSpec {
-    proto::PlantSpec {
-        kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
-            alpha_max: std::f64::consts::FRAC_PI_2,
-        })),
-    }
-}
-
 /// Creates a session and runs `ticks` closed-loop ticks on one StreamControl stream; returns
-/// the session id. The state follows the control with Euler steps (any states do).
+/// the session id. The state follows the planned velocity with Euler steps (any states do).
 async fn run_ticks(url: String, ticks: u64) -> String {
-    let mut client = ControllerClient::connect(url).await.expect("connects");
+    use neuropilot::client::{rotation_plant, session, world, Client};
+    let mut client = Client::connect(&url).await.expect("connects");
     let info = client
-        .create_session(proto::CreateSessionRequest {
-            world: Some(world(16)),
-            plant: Some(rotation()),
-            controller: None,
-        })
+        .create_session(session(
+            world(&[0.0, 0.0], &[1.0, 1.0], &[16, 16], vec![]),
+            rotation_plant(std::f64::consts::FRAC_PI_2),
+        ))
         .await
-        .expect("session")
-        .into_inner();
-    let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let mut replies = client
-        .stream_control(ReceiverStream::new(rx))
-        .await
-        .expect("stream")
-        .into_inner();
+        .expect("session");
+    let mut stream = client.open_stream(&info.session_id).await.expect("stream");
     let mut q = vec![0.9, 0.9];
     for seq in 0..ticks {
-        tx.send(ControlRequest {
-            time: None,
-            session_id: if seq == 0 {
-                info.session_id.clone()
-            } else {
-                String::new()
-            },
-            seq,
-            state: q.clone(),
-            target: if seq == 0 { vec![0.1, 0.1] } else { vec![] },
-        })
-        .await
-        .expect("sent");
-        let r = replies.next().await.expect("reply").expect("ok");
+        let r = stream
+            .tick(&q, (seq == 0).then_some(&[0.1, 0.1][..]), None)
+            .await
+            .expect("reply");
         assert_eq!(r.seq, seq);
         if !r.reached {
             let v = &r.planned_velocity;
             q = vec![q[0] + 0.01 * v[0], q[1] + 0.01 * v[1]];
         }
     }
-    drop(tx);
-    client
-        .close_session(proto::SessionRef {
-            session_id: info.session_id.clone(),
-        })
-        .await
-        .expect("closed");
+    drop(stream);
+    client.close(&info.session_id).await.expect("closed");
     info.session_id
 }
 

@@ -3,8 +3,7 @@
 //! two round obstacles, over gRPC (StreamControl, client-side RK4), paced so that a person can
 //! watch the path on the page.
 
-use crate::grpc::proto;
-use crate::grpc::proto::controller_client::ControllerClient;
+use crate::client::{ball, rotation_plant, session, world, Client};
 use crate::grpc::RunningServer;
 use crate::model::plant::{rk4_step, RotationPlant};
 use crate::service::{NoWeights, ServiceConfig};
@@ -12,7 +11,6 @@ use crate::telemetry::TelemetryConfig;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
-use tokio_stream::StreamExt;
 use tokio_util::sync::CancellationToken;
 
 /// What the demo runs.
@@ -65,15 +63,6 @@ impl Demo {
     }
 }
 
-fn ball(center: [f64; 2], radius: f64) -> proto::Obstacle {
-    proto::Obstacle {
-        shape: Some(proto::obstacle::Shape::Ball(proto::Ball {
-            center: center.to_vec(),
-            radius,
-        })),
-    }
-}
-
 /// Starts the server and the driving client.
 pub async fn start(cfg: DemoConfig) -> Result<Demo, String> {
     let config = ServiceConfig {
@@ -112,35 +101,20 @@ async fn drive(
     pace: Duration,
     stop: CancellationToken,
 ) -> Result<(), String> {
-    let mut client = ControllerClient::connect(url)
+    let mut client = Client::connect(&url).await.map_err(|e| e.to_string())?;
+    let obstacles = vec![ball(&[0.35, 0.6], 0.13), ball(&[0.65, 0.35], 0.13)];
+    let info = client
+        .create_session(session(
+            world(&[0.0, 0.0], &[1.0, 1.0], &[cells, cells], obstacles),
+            rotation_plant(std::f64::consts::FRAC_PI_2),
+        ))
         .await
         .map_err(|e| e.to_string())?;
-    let info = client
-        .create_session(proto::CreateSessionRequest {
-            world: Some(proto::WorldSpec {
-                lower: vec![0.0, 0.0],
-                upper: vec![1.0, 1.0],
-                cells: vec![cells, cells],
-                obstacles: vec![ball([0.35, 0.6], 0.13), ball([0.65, 0.35], 0.13)],
-                ..Default::default()
-            }),
-            plant: Some(proto::PlantSpec {
-                kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
-                    alpha_max: std::f64::consts::FRAC_PI_2,
-                })),
-            }),
-            controller: None,
-        })
-        .await
-        .map_err(|e| e.to_string())?
-        .into_inner();
     let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?;
-    let (tx, rx) = tokio::sync::mpsc::channel::<proto::ControlRequest>(4);
-    let mut replies = client
-        .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
+    let mut stream = client
+        .open_stream(&info.session_id)
         .await
-        .map_err(|e| e.to_string())?
-        .into_inner();
+        .map_err(|e| e.to_string())?;
     let corners = [[0.9, 0.9], [0.1, 0.1]];
     let mut leg = 0usize;
     let dt = 0.25 / cells as f64;
@@ -148,33 +122,14 @@ async fn drive(
     let mut next = vec![0.0; 2];
     let mut new_target = true;
     let mut steps_this_leg = 0usize;
-    for seq in 0u64.. {
-        if stop.is_cancelled() {
-            break;
-        }
-        let target = corners[(leg + 1) % 2].to_vec();
-        let sent = tx
-            .send(proto::ControlRequest {
-                time: None,
-                session_id: if seq == 0 {
-                    info.session_id.clone()
-                } else {
-                    String::new()
-                },
-                seq,
-                state: q.clone(),
-                target: if new_target { target.clone() } else { vec![] },
-            })
-            .await;
-        if sent.is_err() {
-            break;
-        }
-        new_target = false;
+    while !stop.is_cancelled() {
+        let target = corners[(leg + 1) % 2];
         let r = tokio::select! {
-            r = replies.next() => r,
+            r = stream.tick(&q, new_target.then_some(&target[..]), None) => r,
             _ = stop.cancelled() => break,
         };
-        let Some(Ok(r)) = r else { break };
+        let Ok(r) = r else { break };
+        new_target = false;
         steps_this_leg += 1;
         if r.reached || steps_this_leg > 20_000 {
             leg += 1;
@@ -189,11 +144,7 @@ async fn drive(
             _ = stop.cancelled() => break,
         }
     }
-    drop(tx);
-    let _ = client
-        .close_session(proto::SessionRef {
-            session_id: info.session_id,
-        })
-        .await;
+    drop(stream);
+    let _ = client.close(&info.session_id).await;
     Ok(())
 }

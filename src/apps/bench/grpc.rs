@@ -3,8 +3,8 @@
 //! direct [`Controller::tick`] calls in the same process, so the cost of actors + gRPC is a
 //! measured difference and ratio.
 
+use crate::client::{compute_ms, rotation_plant, session, world, Client};
 use crate::grpc::proto;
-use crate::grpc::proto::controller_client::ControllerClient;
 use crate::grpc::RunningServer;
 use crate::model::closed_loop::{Controller, ControllerConfig};
 use crate::model::control::PrewiredCommands;
@@ -15,7 +15,6 @@ use crate::service::{NoWeights, ServiceConfig};
 use serde_json::{json, Value};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tokio_stream::StreamExt;
 
 const START: [f64; 2] = [0.9, 0.9];
 const TARGET: [f64; 2] = [0.1, 0.1];
@@ -23,20 +22,10 @@ const TARGET: [f64; 2] = [0.1, 0.1];
 /// A session on a `cells`² lattice over the unit square, no obstacles, driving the paper's
 /// rotation plant (α_max = π/2) with prewired commands: the benches' common world.
 pub fn rotation_session(cells: u32) -> proto::CreateSessionRequest {
-    proto::CreateSessionRequest {
-        world: Some(proto::WorldSpec {
-            lower: vec![0.0, 0.0],
-            upper: vec![1.0, 1.0],
-            cells: vec![cells, cells],
-            ..Default::default()
-        }),
-        plant: Some(proto::PlantSpec {
-            kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
-                alpha_max: std::f64::consts::FRAC_PI_2,
-            })),
-        }),
-        controller: None,
-    }
+    session(
+        world(&[0.0, 0.0], &[1.0, 1.0], &[cells, cells], vec![]),
+        rotation_plant(std::f64::consts::FRAC_PI_2),
+    )
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -96,21 +85,14 @@ struct StreamResult {
 }
 
 async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResult, String> {
-    let mut client = ControllerClient::connect(url)
-        .await
-        .map_err(|e| e.to_string())?;
+    let e = |e: crate::client::ClientError| e.to_string();
+    let mut client = Client::connect(&url).await.map_err(e)?;
     let info = client
         .create_session(rotation_session(cells))
         .await
-        .map_err(|e| e.to_string())?
-        .into_inner();
+        .map_err(e)?;
     let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?;
-    let (tx, rx) = tokio::sync::mpsc::channel::<proto::ControlRequest>(4);
-    let mut replies = client
-        .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
-        .await
-        .map_err(|e| e.to_string())?
-        .into_inner();
+    let mut stream = client.open_stream(&info.session_id).await.map_err(e)?;
     let dt = 0.25 / cells as f64;
     let mut q = START.to_vec();
     let mut next = vec![0.0; 2];
@@ -121,31 +103,14 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
         laps: 0,
     };
     let begin = Instant::now();
-    for seq in 0..ticks as u64 {
+    for seq in 0..ticks {
         let t0 = Instant::now();
-        tx.send(proto::ControlRequest {
-            time: None,
-            session_id: if seq == 0 {
-                info.session_id.clone()
-            } else {
-                String::new()
-            },
-            seq,
-            state: q.clone(),
-            target: if seq == 0 { TARGET.to_vec() } else { vec![] },
-        })
-        .await
-        .map_err(|e| e.to_string())?;
-        let r = replies
-            .next()
+        let r = stream
+            .tick(&q, (seq == 0).then_some(&TARGET[..]), None)
             .await
-            .ok_or("stream ended early")?
-            .map_err(|e| e.to_string())?;
+            .map_err(e)?;
         res.latency_us.push(t0.elapsed().as_secs_f64() * 1e6);
-        if let Some(t) = r.timings {
-            res.compute_us
-                .push((t.discretizing_ns + t.interneuron_ns + t.control_ns) as f64 / 1e3);
-        }
+        res.compute_us.push(compute_ms(&r) * 1e3);
         if r.reached {
             res.laps += 1;
             q = START.to_vec();
@@ -155,12 +120,8 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
         std::mem::swap(&mut q, &mut next);
     }
     res.wall = begin.elapsed();
-    drop(tx);
-    let _ = client
-        .close_session(proto::SessionRef {
-            session_id: info.session_id,
-        })
-        .await;
+    drop(stream);
+    let _ = client.close(&info.session_id).await;
     Ok(res)
 }
 
@@ -249,18 +210,18 @@ pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, Str
         )
         .await
         .map_err(|e| e.to_string())?;
-        let mut c = ControllerClient::connect(server.url())
+        let mut client = Client::connect(&server.url())
             .await
             .map_err(|e| e.to_string())?;
         let mut out = serde_json::Map::new();
         for (key, shm) in [("model_plant", ""), ("shm_plant", name.as_str())] {
-            let info = c
+            let info = client
                 .create_session(rotation_session(cells))
                 .await
-                .map_err(|e| e.to_string())?
-                .into_inner();
+                .map_err(|e| e.to_string())?;
             let t0 = Instant::now();
-            let mut s = c
+            let mut s = client
+                .raw()
                 .learn(proto::LearnRequest {
                     session_id: info.session_id,
                     samples,
