@@ -3,6 +3,7 @@
 //! two round obstacles, over gRPC (StreamControl, client-side RK4), paced so that a person can
 //! watch the path on the page.
 
+use crate::apps::AppError;
 use crate::client::{ball, rotation_plant, session, world, Client};
 use crate::grpc::RunningServer;
 use crate::model::plant::{rk4_step, RotationPlant};
@@ -45,7 +46,7 @@ pub struct Demo {
     /// Its server.
     pub server: RunningServer,
     stop: CancellationToken,
-    driver: tokio::task::JoinHandle<Result<(), String>>,
+    driver: tokio::task::JoinHandle<Result<(), AppError>>,
 }
 
 impl Demo {
@@ -55,23 +56,21 @@ impl Demo {
     }
 
     /// Stops the driving client and the server.
-    pub async fn stop(self) -> Result<(), String> {
+    pub async fn stop(self) -> Result<(), AppError> {
         self.stop.cancel();
-        let driven = self.driver.await.map_err(|e| e.to_string())?;
-        self.server.shutdown().await.map_err(|e| e.to_string())?;
+        let driven = self.driver.await?;
+        self.server.shutdown().await?;
         driven
     }
 }
 
 /// Starts the server and the driving client.
-pub async fn start(cfg: DemoConfig) -> Result<Demo, String> {
+pub async fn start(cfg: DemoConfig) -> Result<Demo, AppError> {
     let config = ServiceConfig {
         telemetry: cfg.telemetry.clone(),
         ..ServiceConfig::default()
     };
-    let server = RunningServer::start(cfg.listen, config, Arc::new(NoWeights))
-        .await
-        .map_err(|e| e.to_string())?;
+    let server = RunningServer::start(cfg.listen, config, Arc::new(NoWeights)).await?;
     let stop = CancellationToken::new();
     let driver = tokio::spawn(drive(server.url(), cfg.cells, cfg.pace, stop.clone()));
     Ok(Demo {
@@ -85,7 +84,7 @@ pub async fn start(cfg: DemoConfig) -> Result<Demo, String> {
 pub async fn run(
     cfg: DemoConfig,
     shutdown: impl std::future::Future<Output = ()>,
-) -> Result<(), String> {
+) -> Result<(), AppError> {
     let demo = start(cfg).await?;
     if let Some(url) = demo.dashboard_url() {
         tracing::info!(%url, "demo running: open the dashboard");
@@ -100,21 +99,17 @@ async fn drive(
     cells: u32,
     pace: Duration,
     stop: CancellationToken,
-) -> Result<(), String> {
-    let mut client = Client::connect(&url).await.map_err(|e| e.to_string())?;
+) -> Result<(), AppError> {
+    let mut client = Client::connect(&url).await?;
     let obstacles = vec![ball(&[0.35, 0.6], 0.13), ball(&[0.65, 0.35], 0.13)];
     let info = client
         .create_session(session(
             world(&[0.0, 0.0], &[1.0, 1.0], &[cells, cells], obstacles),
             rotation_plant(std::f64::consts::FRAC_PI_2),
         ))
-        .await
-        .map_err(|e| e.to_string())?;
-    let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?;
-    let mut stream = client
-        .open_stream(&info.session_id)
-        .await
-        .map_err(|e| e.to_string())?;
+        .await?;
+    let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2)?;
+    let mut stream = client.open_stream(&info.session_id).await?;
     let corners = [[0.9, 0.9], [0.1, 0.1]];
     let mut leg = 0usize;
     let dt = 0.25 / cells as f64;

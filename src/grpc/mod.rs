@@ -44,13 +44,16 @@ pub enum ServeError {
     Transport(#[from] tonic::transport::Error),
     /// Reflection could not be built from the descriptor set.
     #[error("reflection: {0}")]
-    Reflection(String),
+    Reflection(#[from] tonic_reflection::server::Error),
     /// The server task panicked or was cancelled.
     #[error("server task: {0}")]
     Task(String),
+    /// The service could not start (its layers runtime).
+    #[error(transparent)]
+    Service(#[from] crate::service::ServiceError),
     /// A telemetry exporter (metrics, dashboard) could not start.
     #[error("telemetry: {0}")]
-    Telemetry(String),
+    Telemetry(#[from] crate::telemetry::TelemetryError),
 }
 
 /// Serves `neuropilot.v1.Controller` (plus health and reflection) on `listener` until `shutdown`
@@ -103,8 +106,7 @@ pub async fn serve_bound(
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServeError::Reflection(e.to_string()))?;
+        .build_v1()?;
 
     // the caller's signal cancels the token: streams end with UNAVAILABLE, then tonic drains
     {

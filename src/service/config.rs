@@ -137,22 +137,50 @@ pub struct ServiceConfig {
     pub telemetry: crate::telemetry::TelemetryConfig,
 }
 
+/// Why a configuration was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{path}: {why}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        why: String,
+    },
+    /// The TOML does not parse, or names an unknown key.
+    #[error("{0}")]
+    Toml(String),
+    /// A value is out of range.
+    #[error("{0}")]
+    Invalid(String),
+}
+
 impl ServiceConfig {
     /// Parses TOML text (missing keys take their defaults; unknown keys are errors).
-    pub fn from_toml(text: &str) -> Result<Self, String> {
-        let cfg: ServiceConfig = toml::from_str(text).map_err(|e| e.to_string())?;
+    pub fn from_toml(text: &str) -> Result<Self, ConfigError> {
+        let cfg: ServiceConfig =
+            toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     /// Reads a TOML file.
-    pub fn from_file(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        Self::from_toml(&text).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn from_file(path: &Path) -> Result<Self, ConfigError> {
+        let io = |why: String| ConfigError::Io {
+            path: path.display().to_string(),
+            why,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
+        Self::from_toml(&text).map_err(|e| io(e.to_string()))
     }
 
     /// Checks that the numbers make sense.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.check().map_err(ConfigError::Invalid)
+    }
+
+    fn check(&self) -> Result<(), String> {
         if self.runtime.channel_capacity == 0 {
             return Err("runtime.channel_capacity must be at least 1".into());
         }

@@ -118,12 +118,12 @@ impl HttpListeners {
         self,
         registry: Arc<dyn Observatory>,
         token: CancellationToken,
-    ) -> Result<(), String> {
+    ) -> Result<(), super::TelemetryError> {
         let handle = if self.metrics.is_some() || self.dashboard.is_some() {
             // the dashboard's /metrics works when the recorder can be installed at all
             match super::metrics::install() {
                 Ok(h) => Some(h),
-                Err(e) if self.metrics.is_some() => return Err(format!("metrics: {e}")),
+                Err(e) if self.metrics.is_some() => return Err(e),
                 Err(_) => None,
             }
         } else {

@@ -31,7 +31,7 @@ pub const ITERATION_BUCKETS: [f64; 16] = [
 
 /// Installs the process-wide Prometheus recorder (once; later calls return the same handle).
 /// Fails when another `metrics` recorder was installed first.
-pub fn install() -> Result<PrometheusHandle, String> {
+pub fn install() -> Result<PrometheusHandle, super::TelemetryError> {
     HANDLE
         .get_or_init(|| {
             let recorder = PrometheusBuilder::new()
@@ -51,6 +51,7 @@ pub fn install() -> Result<PrometheusHandle, String> {
             Ok(handle)
         })
         .clone()
+        .map_err(super::TelemetryError::AlreadyInstalled)
 }
 
 /// True once [`install`] succeeded.

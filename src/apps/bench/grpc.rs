@@ -3,6 +3,7 @@
 //! direct [`Controller::tick`] calls in the same process, so the cost of actors + gRPC is a
 //! measured difference and ratio.
 
+use crate::apps::AppError;
 use crate::client::{compute_ms, rotation_plant, session, world, Client};
 use crate::grpc::proto;
 use crate::grpc::RunningServer;
@@ -43,29 +44,23 @@ fn summary(mut us: Vec<f64>) -> Value {
 }
 
 /// The corner-to-corner loop by direct library calls; returns per-tick latencies (µs).
-fn direct(cells: u32, ticks: usize) -> Result<Vec<f64>, String> {
+fn direct(cells: u32, ticks: usize) -> Result<Vec<f64>, AppError> {
     let k = cells as usize;
-    let disc = Arc::new(
-        Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[k, k], false).map_err(|e| e.to_string())?,
-    );
-    let plant: Arc<dyn Plant> =
-        Arc::new(RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?);
+    let disc = Arc::new(Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[k, k], false)?);
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(std::f64::consts::FRAC_PI_2)?);
     let mut c = Controller::new(
         disc.clone(),
         Obstacles::none(disc.as_ref()),
         Arc::new(PrewiredCommands::new(plant.clone())),
         ControllerConfig::default(),
-    )
-    .map_err(|e| e.to_string())?;
+    )?;
     let dt = 0.25 / k as f64;
     let mut q = START.to_vec();
     let mut next = vec![0.0; 2];
     let mut out = Vec::with_capacity(ticks);
     for i in 0..ticks {
         let t0 = Instant::now();
-        let tick = c
-            .tick(&q, if i == 0 { Some(&TARGET) } else { None })
-            .map_err(|e| e.to_string())?;
+        let tick = c.tick(&q, if i == 0 { Some(&TARGET) } else { None })?;
         out.push(t0.elapsed().as_secs_f64() * 1e6);
         if tick.reached {
             q = START.to_vec();
@@ -84,15 +79,11 @@ struct StreamResult {
     laps: usize,
 }
 
-async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResult, String> {
-    let e = |e: crate::client::ClientError| e.to_string();
-    let mut client = Client::connect(&url).await.map_err(e)?;
-    let info = client
-        .create_session(rotation_session(cells))
-        .await
-        .map_err(e)?;
-    let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2).map_err(|e| e.to_string())?;
-    let mut stream = client.open_stream(&info.session_id).await.map_err(e)?;
+async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResult, AppError> {
+    let mut client = Client::connect(&url).await?;
+    let info = client.create_session(rotation_session(cells)).await?;
+    let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2)?;
+    let mut stream = client.open_stream(&info.session_id).await?;
     let dt = 0.25 / cells as f64;
     let mut q = START.to_vec();
     let mut next = vec![0.0; 2];
@@ -107,8 +98,7 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
         let t0 = Instant::now();
         let r = stream
             .tick(&q, (seq == 0).then_some(&TARGET[..]), None)
-            .await
-            .map_err(e)?;
+            .await?;
         res.latency_us.push(t0.elapsed().as_secs_f64() * 1e6);
         res.compute_us.push(compute_ms(&r) * 1e3);
         if r.reached {
@@ -126,19 +116,16 @@ async fn one_stream(url: String, cells: u32, ticks: usize) -> Result<StreamResul
 }
 
 /// Runs the bench: `streams` concurrent closed loops of `ticks` ticks each on a `cells`² world.
-pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, String> {
+pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, AppError> {
     let ticks = ticks.max(10);
     let streams = streams.max(1);
-    let direct_us = tokio::task::spawn_blocking(move || direct(cells, ticks))
-        .await
-        .map_err(|e| e.to_string())??;
+    let direct_us = tokio::task::spawn_blocking(move || direct(cells, ticks)).await??;
     let server = RunningServer::start(
         "127.0.0.1:0".parse().expect("address"),
         ServiceConfig::default(),
         Arc::new(NoWeights),
     )
-    .await
-    .map_err(|e| e.to_string())?;
+    .await?;
     let url = server.url();
     let mut tasks = Vec::new();
     for _ in 0..streams {
@@ -146,9 +133,9 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, Str
     }
     let mut results = Vec::new();
     for t in tasks {
-        results.push(t.await.map_err(|e| e.to_string())??);
+        results.push(t.await??);
     }
-    server.shutdown().await.map_err(|e| e.to_string())?;
+    server.shutdown().await?;
     let mut lat = Vec::new();
     let mut compute = Vec::new();
     let mut per_tick_overhead = Vec::new();
@@ -192,33 +179,31 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, Str
 /// Babbling through the `Learn` RPC, side by side in one run: against the session's plant model
 /// and against a plant process over shared memory (the rotation plant, α_max = π/2, on a
 /// `cells`² unit square). Returns samples per second and the final errors of both.
-pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, String> {
+pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, AppError> {
     let name = format!("bench-learn-{}", std::process::id());
-    let exe = std::env::current_exe().map_err(|e| e.to_string())?;
+    let io = |what: &str| {
+        let what = what.to_string();
+        move |source| AppError::Io { what, source }
+    };
+    let exe = std::env::current_exe().map_err(io("finding this executable"))?;
     let mut plant = std::process::Command::new(exe)
         .args(["plant", "--name", &name, "--model", "rotation"])
         .args(["--start", "0.5,0.5", "--dt", "0.005"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
-        .map_err(|e| format!("spawning the plant process: {e}"))?;
+        .map_err(io("spawning the plant process"))?;
     let run = async {
         let server = RunningServer::start(
             "127.0.0.1:0".parse().expect("address"),
             ServiceConfig::default(),
             Arc::new(NoWeights),
         )
-        .await
-        .map_err(|e| e.to_string())?;
-        let mut client = Client::connect(&server.url())
-            .await
-            .map_err(|e| e.to_string())?;
+        .await?;
+        let mut client = Client::connect(&server.url()).await?;
         let mut out = serde_json::Map::new();
         for (key, shm) in [("model_plant", ""), ("shm_plant", name.as_str())] {
-            let info = client
-                .create_session(rotation_session(cells))
-                .await
-                .map_err(|e| e.to_string())?;
+            let info = client.create_session(rotation_session(cells)).await?;
             let t0 = Instant::now();
             let mut s = client
                 .raw()
@@ -230,14 +215,14 @@ pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, Str
                     report_every: samples,
                     ..Default::default()
                 })
-                .await
-                .map_err(|e| e.to_string())?
+                .await?
                 .into_inner();
             let mut last = None;
-            while let Some(p) = s.message().await.map_err(|e| e.to_string())? {
+            while let Some(p) = s.message().await? {
                 last = Some(p);
             }
-            let p = last.ok_or("no progress")?;
+            let p =
+                last.ok_or_else(|| AppError::Failed("the Learn RPC sent no progress".into()))?;
             out.insert(
                 key.into(),
                 json!({
@@ -251,7 +236,7 @@ pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, Str
             );
         }
         let _ = server.shutdown().await;
-        Ok::<_, String>(Value::Object(out))
+        Ok::<_, AppError>(Value::Object(out))
     };
     let r = run.await;
     let _ = plant.kill();

@@ -12,6 +12,7 @@
 //! switch the interest cache is rebuilt, so each phase pays exactly what a process configured
 //! that way pays.
 
+use crate::apps::AppError;
 use serde_json::{json, Value};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -82,11 +83,13 @@ pub async fn run(
     ticks: usize,
     rounds: usize,
     trace_file: &Path,
-) -> Result<Value, String> {
+) -> Result<Value, AppError> {
     let (chrome, guard) = tracing_chrome::ChromeLayerBuilder::new()
         .writer(
-            std::fs::File::create(trace_file)
-                .map_err(|e| format!("{}: {e}", trace_file.display()))?,
+            std::fs::File::create(trace_file).map_err(|source| AppError::Io {
+                what: trace_file.display().to_string(),
+                source,
+            })?,
         )
         .trace_style(tracing_chrome::TraceStyle::Async)
         .include_args(true)
@@ -108,7 +111,11 @@ pub async fn run(
         .with(trace)
         .with(logs)
         .try_init()
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| {
+            AppError::Telemetry(crate::telemetry::TelemetryError::AlreadyInstalled(
+                e.to_string(),
+            ))
+        })?;
     let phases = [
         ("none", false, false),
         ("exporters_off", true, false),
