@@ -646,54 +646,32 @@ async fn every_error_code() {
         target: vec![0.1, 0.1],
         samples_per_axis: k,
     };
-    assert_eq!(
-        c.get_field(f(&ok.session_id, vec![0.5], 0))
-            .await
-            .unwrap_err()
-            .code(),
-        Code::InvalidArgument
-    );
-    assert_eq!(
-        c.get_field(f(&walled.session_id, vec![0.9, 0.9], 0))
-            .await
-            .unwrap_err()
-            .code(),
-        Code::FailedPrecondition
-    );
-    assert_eq!(
-        c.get_field(f(&ok.session_id, vec![0.9, 0.9], 1000))
-            .await
-            .unwrap_err()
-            .code(),
-        Code::ResourceExhausted
-    );
-    assert_eq!(
-        c.get_field(f("nope", vec![0.9, 0.9], 0))
-            .await
-            .unwrap_err()
-            .code(),
-        Code::NotFound
-    );
+    for (r, want) in [
+        (f(&ok.session_id, vec![0.5], 0), Code::InvalidArgument),
+        (
+            f(&walled.session_id, vec![0.9, 0.9], 0),
+            Code::FailedPrecondition,
+        ),
+        (
+            f(&ok.session_id, vec![0.9, 0.9], 1000),
+            Code::ResourceExhausted,
+        ),
+        (f("nope", vec![0.9, 0.9], 0), Code::NotFound),
+    ] {
+        assert_eq!(c.get_field(r).await.unwrap_err().code(), want);
+    }
 
     // UpdateWorld: another lattice, an unknown session, obstacles covering everything
     let u = |id: &str, w: proto::WorldSpec| proto::UpdateWorldRequest {
         session_id: id.into(),
         world: Some(w),
     };
-    assert_eq!(
-        c.update_world(u(&ok.session_id, world(11)))
-            .await
-            .unwrap_err()
-            .code(),
-        Code::InvalidArgument
-    );
-    assert_eq!(
-        c.update_world(u("nope", world(10)))
-            .await
-            .unwrap_err()
-            .code(),
-        Code::NotFound
-    );
+    for (r, want) in [
+        (u(&ok.session_id, world(11)), Code::InvalidArgument),
+        (u("nope", world(10)), Code::NotFound),
+    ] {
+        assert_eq!(c.update_world(r).await.unwrap_err().code(), want);
+    }
     let all = proto::WorldSpec {
         obstacles: vec![ball([0.5, 0.5], 2.0)],
         ..Default::default()

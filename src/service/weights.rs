@@ -56,6 +56,16 @@ pub trait WeightsStore: Send + Sync {
     }
 }
 
+/// LEARNED commands must name their weights.
+fn check_named(name: &str) -> Result<(), ServiceError> {
+    if name.is_empty() {
+        return Err(ServiceError::NoWeights(
+            "LEARNED commands need ControllerSpec.weights to name the learned weights".into(),
+        ));
+    }
+    Ok(())
+}
+
 /// No learned weights at all.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct NoWeights;
@@ -102,11 +112,7 @@ impl WeightsStore for MemoryWeights {
         disc: &dyn Discretization,
         controls: usize,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError> {
-        if name.is_empty() {
-            return Err(ServiceError::NoWeights(
-                "LEARNED commands need ControllerSpec.weights to name the learned weights".into(),
-            ));
-        }
+        check_named(name)?;
         let Some(t) = self.tables.get(name).map(|t| t.clone()) else {
             let mut known = self.names();
             known.sort();
@@ -154,11 +160,7 @@ impl WeightsStore for crate::formats::weights::WeightsDir {
         disc: &dyn Discretization,
         controls: usize,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError> {
-        if name.is_empty() {
-            return Err(ServiceError::NoWeights(
-                "LEARNED commands need ControllerSpec.weights to name the learned weights".into(),
-            ));
-        }
+        check_named(name)?;
         let spec = crate::formats::weights::SessionSpec {
             lattice: crate::formats::weights::LatticeSpec::from_discretization(disc),
             controls,

@@ -398,7 +398,9 @@ impl ShmSource {
             }
         }
     }
+}
 
+impl MovementSource for ShmSource {
     fn movement(
         &mut self,
         rng: &mut Rng,
@@ -435,17 +437,6 @@ impl ShmSource {
             after: self.last.state().to_vec(),
             dt: self.last.time - s1.time,
         })
-    }
-}
-
-impl MovementSource for ShmSource {
-    fn movement(
-        &mut self,
-        rng: &mut Rng,
-        session: &Session,
-        amplitude: f64,
-    ) -> Result<Movement, ServiceError> {
-        ShmSource::movement(self, rng, session, amplitude)
     }
 }
 

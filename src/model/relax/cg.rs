@@ -1,9 +1,8 @@
 //! Conjugate gradients on the singular, consistent Neumann system: exact to the residual asked for,
 //! with no set-up, in about `√cond(L)` iterations (a few dozen on the paper's grids).
 
-use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
+use super::{Relaxation, Solve, SolveStats};
 use crate::model::error::ModelError;
-use crate::model::freespace::FreeSpace;
 
 /// Plain conjugate gradients, warm-started from the given σ.
 #[derive(Debug, Clone, Default)]
@@ -18,23 +17,9 @@ impl Relaxation for ConjugateGradient {
         "cg"
     }
 
-    fn relax(
-        &mut self,
-        space: &FreeSpace,
-        rhs: &[f64],
-        sigma: &mut [f64],
-        opts: &RelaxOptions,
-    ) -> Result<SolveStats, ModelError> {
-        let bnorm = check_rhs(space, rhs, sigma)?;
+    fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
+        let (space, rhs, sigma, opts, bnorm) = system.parts();
         let n = space.len();
-        if bnorm == 0.0 {
-            sigma.fill(0.0);
-            return Ok(SolveStats {
-                solver: self.name(),
-                iterations: 0,
-                residual: 0.0,
-            });
-        }
         self.r.resize(n, 0.0);
         self.p.resize(n, 0.0);
         self.q.resize(n, 0.0);

@@ -14,7 +14,7 @@
 //! are taken if rounding ever leaves it above the tolerance.
 
 use super::graph::{components, residual, Laplacian};
-use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
+use super::{Relaxation, Solve, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
 use faer::dyn_stack::{MemBuffer, MemStack};
@@ -376,22 +376,8 @@ impl Relaxation for Direct {
         "direct"
     }
 
-    fn relax(
-        &mut self,
-        space: &FreeSpace,
-        rhs: &[f64],
-        sigma: &mut [f64],
-        opts: &RelaxOptions,
-    ) -> Result<SolveStats, ModelError> {
-        let bnorm = check_rhs(space, rhs, sigma)?;
-        if bnorm == 0.0 {
-            sigma.fill(0.0);
-            return Ok(SolveStats {
-                solver: self.name(),
-                iterations: 0,
-                residual: 0.0,
-            });
-        }
+    fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
+        let (space, rhs, sigma, opts, bnorm) = system.parts();
         self.prepare_layout(space)?;
         let factor = self.factor.as_mut().expect("prepared");
         let n = space.len();
@@ -445,7 +431,7 @@ impl Relaxation for Direct {
 mod tests {
     use super::*;
     use crate::model::relax::tests::random_problem;
-    use crate::model::relax::ConjugateGradient;
+    use crate::model::relax::{ConjugateGradient, RelaxOptions};
 
     /// Grids large enough for a supernodal factor: the hand-written triangular solves agree with
     /// conjugate gradients, and a second solve with the same factor does too.

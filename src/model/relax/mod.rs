@@ -80,14 +80,35 @@ pub trait Relaxation: Send {
 
     /// Solves `L σ = rhs` on `space`. `rhs` must sum to zero on every component that it touches
     /// (see [`check_rhs`]); `sigma` holds a warm start on entry (zeros are fine) and the zero-mean
-    /// equilibrium on exit.
+    /// equilibrium on exit. A zero right-hand side has the zero equilibrium; every other one goes
+    /// to [`solve`](Self::solve).
     fn relax(
         &mut self,
         space: &FreeSpace,
         rhs: &[f64],
         sigma: &mut [f64],
         opts: &RelaxOptions,
-    ) -> Result<SolveStats, ModelError>;
+    ) -> Result<SolveStats, ModelError> {
+        let bnorm = check_rhs(space, rhs, sigma)?;
+        if bnorm == 0.0 {
+            sigma.fill(0.0);
+            return Ok(SolveStats {
+                solver: self.name(),
+                iterations: 0,
+                residual: 0.0,
+            });
+        }
+        self.solve(Solve {
+            space,
+            rhs,
+            sigma,
+            opts,
+            bnorm,
+        })
+    }
+
+    /// Solves a checked system with a nonzero right-hand side (see [`relax`](Self::relax)).
+    fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError>;
 
     /// Does the per-layout work (factorization, hierarchy) for `space` now, so that it can be
     /// timed apart; otherwise the first [`relax`](Self::relax) on a new layout does it. Solvers
@@ -104,6 +125,36 @@ pub trait Relaxation: Send {
     /// Heap bytes the solver holds (factor, hierarchy, work vectors), for the memory figures.
     fn heap_bytes(&self) -> usize {
         0
+    }
+}
+
+/// A checked system `L σ = rhs` for [`Relaxation::solve`].
+#[derive(Debug)]
+pub struct Solve<'a> {
+    /// The free space whose Laplacian L is.
+    pub space: &'a FreeSpace,
+    /// The right-hand side (sums to zero per component, not all zero).
+    pub rhs: &'a [f64],
+    /// Warm start on entry, the zero-mean equilibrium on exit.
+    pub sigma: &'a mut [f64],
+    /// Residual and budget.
+    pub opts: &'a RelaxOptions,
+    /// `‖rhs‖₂`.
+    pub bnorm: f64,
+}
+
+impl<'a> Solve<'a> {
+    /// The parts: space, right-hand side, solution, options and `‖rhs‖₂`.
+    pub fn parts(
+        self,
+    ) -> (
+        &'a FreeSpace,
+        &'a [f64],
+        &'a mut [f64],
+        &'a RelaxOptions,
+        f64,
+    ) {
+        (self.space, self.rhs, self.sigma, self.opts, self.bnorm)
     }
 }
 

@@ -53,7 +53,7 @@ use super::direct::GroundedCholesky;
 use super::graph::{apply, residual, Laplacian, WeightedGraph};
 use super::par;
 use super::stencil::Stencil;
-use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
+use super::{RelaxOptions, Relaxation, Solve, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
 
@@ -705,22 +705,8 @@ impl Relaxation for Multigrid {
         "multigrid"
     }
 
-    fn relax(
-        &mut self,
-        space: &FreeSpace,
-        rhs: &[f64],
-        sigma: &mut [f64],
-        opts: &RelaxOptions,
-    ) -> Result<SolveStats, ModelError> {
-        let bnorm = check_rhs(space, rhs, sigma)?;
-        if bnorm == 0.0 {
-            sigma.fill(0.0);
-            return Ok(SolveStats {
-                solver: self.name(),
-                iterations: 0,
-                residual: 0.0,
-            });
-        }
+    fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
+        let (space, rhs, sigma, opts, bnorm) = system.parts();
         self.prepare_layout(space)?;
         let cyc = Cycle {
             sweeps: self.sweeps.max(1),

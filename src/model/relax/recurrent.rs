@@ -1,8 +1,7 @@
 //! The paper's recurrent dynamics (Eq. 4), integrated with forward Euler: the reference solver.
 
-use super::{check_rhs, RelaxOptions, Relaxation, SolveStats};
+use super::{Relaxation, Solve, SolveStats};
 use crate::model::error::ModelError;
-use crate::model::freespace::FreeSpace;
 
 /// `σ_i ← σ_i + h (I_i + Σ_{k ∈ N_i ∩ F} (σ_k − σ_i))`, repeated until the residual is reached.
 ///
@@ -22,23 +21,9 @@ impl Relaxation for Recurrent {
         "recurrent"
     }
 
-    fn relax(
-        &mut self,
-        space: &FreeSpace,
-        rhs: &[f64],
-        sigma: &mut [f64],
-        opts: &RelaxOptions,
-    ) -> Result<SolveStats, ModelError> {
-        let bnorm = check_rhs(space, rhs, sigma)?;
+    fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
+        let (space, rhs, sigma, opts, bnorm) = system.parts();
         let n = space.len();
-        if bnorm == 0.0 {
-            sigma.fill(0.0);
-            return Ok(SolveStats {
-                solver: self.name(),
-                iterations: 0,
-                residual: 0.0,
-            });
-        }
         let h = 0.9 / space.max_degree().max(1) as f64;
         self.scratch.resize(n, 0.0);
         let offsets = space.offsets();
