@@ -87,32 +87,83 @@ impl ClosedLoop {
     }
 }
 
+/// How to reach a server that wants TLS or a token.
+#[derive(Debug, Clone, Default)]
+pub struct ClientOptions {
+    /// The bearer token to send with every request.
+    pub token: Option<String>,
+    /// PEM certificate of the CA that signed the server's certificate: connect over TLS.
+    pub root_cert: Option<Vec<u8>>,
+    /// PEM certificate and key of this client, for servers that want mutual TLS.
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+/// Adds `authorization: Bearer <token>` to every request.
+#[derive(Debug, Clone, Default)]
+pub struct AddToken(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for AddToken {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// The generated client with the token interceptor.
+pub type RawClient =
+    ControllerClient<tonic::service::interceptor::InterceptedService<Channel, AddToken>>;
+
 /// A connected client.
 #[derive(Debug, Clone)]
 pub struct Client {
-    inner: ControllerClient<Channel>,
-}
-
-impl From<ControllerClient<Channel>> for Client {
-    fn from(inner: ControllerClient<Channel>) -> Self {
-        Client { inner }
-    }
+    inner: RawClient,
 }
 
 impl Client {
     /// Connects to `url` (e.g. `http://127.0.0.1:50051`).
     pub async fn connect(url: &str) -> Result<Self, ClientError> {
-        let inner = ControllerClient::connect(url.to_string())
-            .await
-            .map_err(|e| ClientError::Connect {
-                url: url.to_string(),
-                why: e.to_string(),
-            })?;
-        Ok(Client { inner })
+        Client::connect_with(url, &ClientOptions::default()).await
+    }
+
+    /// Connects to `url` with a token and, with a root certificate, over TLS (`https://` is
+    /// implied then).
+    pub async fn connect_with(url: &str, opts: &ClientOptions) -> Result<Self, ClientError> {
+        let fail = |why: String| ClientError::Connect {
+            url: url.to_string(),
+            why,
+        };
+        let url = match (&opts.root_cert, url.strip_prefix("http://")) {
+            (Some(_), Some(rest)) => format!("https://{rest}"),
+            _ => url.to_string(),
+        };
+        let mut endpoint = tonic::transport::Endpoint::from_shared(url.clone())
+            .map_err(|e| fail(e.to_string()))?;
+        if let Some(ca) = &opts.root_cert {
+            let mut tls = tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(ca));
+            if let Some((cert, key)) = &opts.identity {
+                tls = tls.identity(tonic::transport::Identity::from_pem(cert, key));
+            }
+            endpoint = endpoint.tls_config(tls).map_err(|e| fail(e.to_string()))?;
+        }
+        let channel = endpoint.connect().await.map_err(|e| fail(e.to_string()))?;
+        let token = match &opts.token {
+            Some(t) => Some(
+                format!("Bearer {t}")
+                    .parse()
+                    .map_err(|_| fail("the token is not a valid header value".into()))?,
+            ),
+            None => None,
+        };
+        Ok(Client {
+            inner: ControllerClient::with_interceptor(channel, AddToken(token)),
+        })
     }
 
     /// The generated client, for every other RPC.
-    pub fn raw(&mut self) -> &mut ControllerClient<Channel> {
+    pub fn raw(&mut self) -> &mut RawClient {
         &mut self.inner
     }
 

@@ -104,19 +104,13 @@ where
 }
 
 /// Drives the rotation plant with client-side RK4 over one stream until reached.
-async fn closed_loop(
-    client: &mut Client,
-    id: &str,
-    cells: u32,
-    start: [f64; 2],
-    target: [f64; 2],
-) -> usize {
-    closed_loop_with(client, id, cells, start, target, None).await
+async fn closed_loop(url: &str, id: &str, cells: u32, start: [f64; 2], target: [f64; 2]) -> usize {
+    closed_loop_with(url, id, cells, start, target, None).await
 }
 
 /// [`closed_loop`], waiting at `barrier` after the first reply (so that many streams are open at once).
 async fn closed_loop_with(
-    client: &mut Client,
+    url: &str,
     id: &str,
     cells: u32,
     start: [f64; 2],
@@ -124,7 +118,9 @@ async fn closed_loop_with(
     barrier: Option<Arc<tokio::sync::Barrier>>,
 ) -> usize {
     let plant = RotationPlant::new(FRAC_PI_2).unwrap();
-    let mut c = neuropilot::client::Client::from(client.clone());
+    let mut c = neuropilot::client::Client::connect(url)
+        .await
+        .expect("connects");
     let mut s = c.open_stream(id).await.expect("stream opens");
     let dt = 0.25 / cells as f64;
     let mut q = start.to_vec();
@@ -267,7 +263,7 @@ async fn every_rpc_and_the_paper_closed_loop() {
     );
 
     // the client-side closed loop reaches too
-    closed_loop(&mut c, &info.session_id, 32, [0.9, 0.9], [0.1, 0.1]).await;
+    closed_loop(&server.url(), &info.session_id, 32, [0.9, 0.9], [0.1, 0.1]).await;
 
     // GetField: equilibrium with NaN at inactive neurons, planned speeds pointing at the target
     let upd = c
@@ -707,6 +703,7 @@ async fn sixty_four_concurrent_streaming_sessions() {
     for i in 0..64 {
         let mut c = c.clone();
         let barrier = barrier.clone();
+        let url = server.url();
         tasks.push(tokio::spawn(async move {
             let info = c
                 .create_session(create_req(world(12), rotation()))
@@ -715,7 +712,7 @@ async fn sixty_four_concurrent_streaming_sessions() {
                 .into_inner();
             let off = (i % 8) as f64 * 0.01;
             let steps = closed_loop_with(
-                &mut c,
+                &url,
                 &info.session_id,
                 12,
                 [0.9 - off, 0.9],
@@ -801,7 +798,7 @@ async fn disconnect_close_and_shutdown_while_streaming() {
     })
     .await;
     // the session still works after its client went away
-    closed_loop(&mut c, &a.session_id, 16, [0.9, 0.9], [0.1, 0.1]).await;
+    closed_loop(&server.url(), &a.session_id, 16, [0.9, 0.9], [0.1, 0.1]).await;
 
     // a session closed while streaming: the stream ends with ABORTED, the other session goes on
     let mut sa = Stream::open(&mut c).await;
@@ -883,7 +880,7 @@ async fn learned_weights_drive_like_prewired() {
         .await
         .unwrap()
         .into_inner();
-    closed_loop(&mut c, &info.session_id, 20, [0.9, 0.9], [0.1, 0.1]).await;
+    closed_loop(&server.url(), &info.session_id, 20, [0.9, 0.9], [0.1, 0.1]).await;
     server.shutdown().await.unwrap();
 }
 

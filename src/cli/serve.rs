@@ -20,6 +20,19 @@ pub struct Args {
     /// `ControllerSpec.weights` of LEARNED sessions; `Learn` with `save_as` saves here.
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// PEM certificate chain: serve over TLS (with `--tls-key`).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of the certificate.
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// PEM CA certificate: clients must present a certificate it signed (mutual TLS).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+    /// A file holding the bearer token every RPC but health must carry
+    /// (`authorization: Bearer <token>`).
+    #[arg(long, value_name = "FILE")]
+    auth_token_file: Option<PathBuf>,
     #[command(flatten)]
     telemetry: TelemetryArgs,
 }
@@ -40,6 +53,21 @@ pub fn run(a: Args) -> Result<()> {
         None => ServiceConfig::default(),
     };
     a.telemetry.apply(&mut config.telemetry);
+    let sec = &mut config.security;
+    for (flag, slot) in [
+        (a.tls_cert, &mut sec.tls_cert),
+        (a.tls_key, &mut sec.tls_key),
+        (a.tls_client_ca, &mut sec.tls_client_ca),
+        (a.auth_token_file, &mut sec.auth_token_file),
+    ] {
+        if flag.is_some() {
+            *slot = flag;
+        }
+    }
+    config
+        .validate()
+        .map_err(|e| anyhow!(e))
+        .context("the security flags")?;
     let listen = a.listen;
     super::block_on(async move {
         let _guard =

@@ -9,6 +9,7 @@
 //! [`serve`] runs the server until its shutdown future resolves; then every stream ends with
 //! UNAVAILABLE, every session closes, and the call returns.
 
+pub mod security;
 pub mod server;
 pub mod spec;
 pub mod status;
@@ -51,6 +52,9 @@ pub enum ServeError {
     /// The service could not start (its layers runtime).
     #[error(transparent)]
     Service(#[from] crate::service::ServiceError),
+    /// The TLS or token files could not be used.
+    #[error(transparent)]
+    Security(#[from] security::SecurityError),
     /// A telemetry exporter (metrics, dashboard) could not start.
     #[error("telemetry: {0}")]
     Telemetry(#[from] crate::telemetry::TelemetryError),
@@ -93,20 +97,33 @@ pub async fn serve_bound(
             .map_err(|e| ServeError::Task(e.to_string()))?,
     );
     let service = server::ControllerService::new(registry.clone());
-    http.spawn(
-        Arc::new(server::RegistryView(registry.clone())),
-        token.clone(),
-    )
-    .map_err(ServeError::Telemetry)?;
 
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<ControllerServer<server::ControllerService>>()
         .await;
-    let reflection = tonic_reflection::server::Builder::configure()
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let tls = security::tls(&registry.config.security)?;
+    let bearer = security::Bearer {
+        token: security::token(&registry.config.security)?,
+    };
+    let authorize: Option<crate::telemetry::dashboard::Authorize> = bearer.token.clone().map(|t| {
+        Arc::new(move |h: Option<&str>| security::bearer_matches(h, &t))
+            as crate::telemetry::dashboard::Authorize
+    });
+    http.spawn(
+        Arc::new(server::RegistryView(registry.clone())),
+        authorize,
+        token.clone(),
+    )?;
+    let grace = Duration::from_millis(registry.config.runtime.shutdown_grace_ms);
 
     // the caller's signal cancels the token: streams end with UNAVAILABLE, then tonic drains
     {
@@ -145,12 +162,35 @@ pub async fn serve_bound(
 
     tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let result = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(20)))
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)));
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    use tonic::service::interceptor::InterceptedService;
+    let serving = builder
         .add_service(health_service)
-        .add_service(reflection)
-        .add_service(ControllerServer::new(service))
-        .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned())
-        .await;
+        .add_service(InterceptedService::new(reflection_v1, bearer.clone()))
+        .add_service(InterceptedService::new(reflection_v1alpha, bearer.clone()))
+        .add_service(ControllerServer::with_interceptor(service, bearer.clone()))
+        .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned());
+    // after the shutdown signal, streams get `shutdown_grace_ms` to end; then the server stops
+    // whatever its clients do
+    let deadline = {
+        let token = token.clone();
+        async move {
+            token.cancelled().await;
+            tokio::time::sleep(grace).await;
+        }
+    };
+    let result = tokio::select! {
+        r = serving => r,
+        _ = deadline => {
+            tracing::warn!(?grace, "streams did not end within the grace period; stopping anyway");
+            Ok(())
+        }
+    };
     token.cancel();
     registry.close_all();
     tracing::info!(%addr, "server stopped");

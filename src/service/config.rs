@@ -22,6 +22,13 @@
 //! shm_fault_timeout_ms = 500       # shared-memory plant silent this long: UNAVAILABLE
 //! shm_liveness_ms = 50             # dead-process check interval
 //! shm_attach_timeout_ms = 3000
+//! shutdown_grace_ms = 5000         # SIGTERM: the process ends within this, whatever clients do
+//!
+//! [security]                       # all unset by default: plaintext, no token
+//! tls_cert = "server.pem"          # PEM certificate chain; with tls_key: TLS (rustls)
+//! tls_key = "server.key"           # PEM private key
+//! tls_client_ca = "ca.pem"         # PEM CA: clients must present a certificate it signed (mTLS)
+//! auth_token_file = "token"        # every RPC but grpc.health.v1 needs `authorization: Bearer <token>`
 //!
 //! [telemetry]                      # all off by default; see `crate::telemetry`
 //! log_format = "text"              # or "json"
@@ -109,6 +116,8 @@ pub struct Runtime {
     pub shm_liveness_ms: u64,
     /// How long attaching waits for a plant's first state.
     pub shm_attach_timeout_ms: u64,
+    /// After a shutdown signal, how long streams get to end before the server stops anyway.
+    pub shutdown_grace_ms: u64,
 }
 
 impl Default for Runtime {
@@ -119,6 +128,7 @@ impl Default for Runtime {
             shm_fault_timeout_ms: 500,
             shm_liveness_ms: 50,
             shm_attach_timeout_ms: 3000,
+            shutdown_grace_ms: 5000,
         }
     }
 }
@@ -135,6 +145,22 @@ pub struct ServiceConfig {
     pub runtime: Runtime,
     /// Logs, trace file, metrics, dashboard (all exporters off by default).
     pub telemetry: crate::telemetry::TelemetryConfig,
+    /// TLS and the bearer token.
+    pub security: Security,
+}
+
+/// The `[security]` table: TLS and the bearer token (all unset by default).
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Security {
+    /// PEM certificate chain of the server (TLS, with `tls_key`).
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// PEM private key of the server.
+    pub tls_key: Option<std::path::PathBuf>,
+    /// PEM certificate of the CA that signs client certificates (mutual TLS).
+    pub tls_client_ca: Option<std::path::PathBuf>,
+    /// A file holding the one bearer token (its content, surrounding whitespace trimmed).
+    pub auth_token_file: Option<std::path::PathBuf>,
 }
 
 /// Why a configuration was refused.
@@ -181,6 +207,13 @@ impl ServiceConfig {
     }
 
     fn check(&self) -> Result<(), String> {
+        let sec = &self.security;
+        if sec.tls_cert.is_some() != sec.tls_key.is_some() {
+            return Err("security: tls_cert and tls_key go together".into());
+        }
+        if sec.tls_client_ca.is_some() && sec.tls_cert.is_none() {
+            return Err("security: tls_client_ca needs tls_cert and tls_key".into());
+        }
         if self.runtime.channel_capacity == 0 {
             return Err("runtime.channel_capacity must be at least 1".into());
         }

@@ -114,9 +114,13 @@ impl HttpListeners {
     }
 
     /// Starts the servers in background tasks; they stop when `token` is cancelled.
+    /// With `authorize`, a request passes only when it says yes to the request's
+    /// `Authorization` header, or (for the page opened in a browser) to `Bearer <t>` for a
+    /// `token=<t>` query parameter.
     pub fn spawn(
         self,
         registry: Arc<dyn Observatory>,
+        authorize: Option<Authorize>,
         token: CancellationToken,
     ) -> Result<(), super::TelemetryError> {
         let handle = if self.metrics.is_some() || self.dashboard.is_some() {
@@ -151,7 +155,11 @@ impl HttpListeners {
             let app = Router::new()
                 .route("/metrics", get(metrics))
                 .route("/", get(|| async { "neuropilot: see /metrics\n" }))
-                .with_state(state.clone());
+                .with_state(state.clone())
+                .layer(axum::middleware::from_fn_with_state(
+                    authorize.clone(),
+                    check_token,
+                ));
             spawn_server("metrics", l, app, token.clone());
         }
         if let Some(l) = self.dashboard {
@@ -162,11 +170,38 @@ impl HttpListeners {
                 .route("/api/snapshot", get(snapshot_now))
                 .route("/api/field", get(field))
                 .route("/metrics", get(metrics))
-                .with_state(state);
+                .with_state(state)
+                .layer(axum::middleware::from_fn_with_state(authorize, check_token));
             spawn_server("dashboard", l, app, token);
         }
         Ok(())
     }
+}
+
+/// Says whether an `Authorization` value may see the telemetry (the server's token check).
+pub type Authorize = Arc<dyn Fn(Option<&str>) -> bool + Send + Sync>;
+
+/// Lets a request through when the server checks nothing or the request is authorized.
+async fn check_token(
+    State(authorize): State<Option<Authorize>>,
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    if let Some(ok) = &authorize {
+        let header = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok());
+        let in_query = req.uri().query().is_some_and(|q| {
+            q.split('&')
+                .filter_map(|kv| kv.strip_prefix("token="))
+                .any(|t| ok(Some(&format!("Bearer {t}"))))
+        });
+        if !(ok(header) || in_query) {
+            return (StatusCode::UNAUTHORIZED, "this server needs a token\n").into_response();
+        }
+    }
+    next.run(req).await
 }
 
 fn spawn_server(what: &'static str, l: TcpListener, app: Router, token: CancellationToken) {

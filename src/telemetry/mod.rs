@@ -148,8 +148,11 @@ pub enum TelemetryError {
 /// Must be called once, from inside a tokio runtime when `otlp_endpoint` or `console` is set.
 pub fn init(cfg: &TelemetryConfig) -> Result<TelemetryGuard, TelemetryError> {
     let env = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    // colour codes only for a terminal, never into a file or a pipe
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let fmt = match cfg.log_format {
         LogFormat::Text => tracing_subscriber::fmt::layer()
+            .with_ansi(ansi)
             .with_writer(std::io::stderr)
             .with_filter(env)
             .boxed(),
