@@ -75,7 +75,11 @@ impl Cli {
 /// The one async runtime of a command, built on demand.
 pub fn block_on<F: std::future::Future>(fut: F) -> Result<F::Output> {
     let rt = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    Ok(rt.block_on(fut))
+    let out = rt.block_on(fut);
+    // the future is done: blocking work still running (a plant link's join, a babbling run
+    // whose client left) must not keep the process alive
+    rt.shutdown_background();
+    Ok(out)
 }
 
 /// Resolves on SIGINT (Ctrl-C) or SIGTERM.

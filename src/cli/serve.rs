@@ -39,18 +39,19 @@ pub struct Args {
 
 /// Serves until a signal.
 pub fn run(a: Args) -> Result<()> {
-    let store: Arc<dyn WeightsStore> = match &a.weights {
-        Some(dir) => Arc::new(
-            WeightsDir::open(dir)
-                .with_context(|| format!("opening --weights {}", dir.display()))?,
-        ),
-        None => Arc::new(NoWeights),
-    };
     let mut config = match &a.config {
         Some(path) => ServiceConfig::from_file(path)
             .map_err(|e| anyhow!(e))
             .context("reading --config")?,
         None => ServiceConfig::default(),
+    };
+    let store: Arc<dyn WeightsStore> = match &a.weights {
+        Some(dir) => Arc::new(
+            WeightsDir::open(dir)
+                .with_context(|| format!("opening --weights {}", dir.display()))?
+                .with_max_bytes(config.limits.max_weights_bytes),
+        ),
+        None => Arc::new(NoWeights),
     };
     a.telemetry.apply(&mut config.telemetry);
     let sec = &mut config.security;

@@ -107,8 +107,18 @@ pub enum WeightsError {
         /// The names present.
         known: Vec<String>,
     },
+    /// A weights file, or weights to save, larger than the store allows.
+    #[error("{path}: {bytes} bytes of weights; this store allows {max}")]
+    TooLarge {
+        /// The file.
+        path: String,
+        /// Its size (or the size the weights would take).
+        bytes: u64,
+        /// The store's limit.
+        max: u64,
+    },
     /// A weights name that is not a plain file stem.
-    #[error("invalid weights name {name:?}: use letters, digits, '_', '-' and '.', not starting with '.'")]
+    #[error("invalid weights name {name:?}: use letters, digits, '_', '-' and '.', not starting with '.', at most 255 characters")]
     BadName {
         /// The name.
         name: String,
@@ -646,7 +656,26 @@ pub fn from_bytes(path: &str, bytes: &[u8]) -> Result<Weights, WeightsError> {
 
 /// Reads and verifies a weights file (checksum, format, shapes); does not check a session spec.
 pub fn read(path: &Path) -> Result<Weights, WeightsError> {
-    let bytes = std::fs::read(path).map_err(io(path))?;
+    read_at_most(path, u64::MAX)
+}
+
+/// [`read`], refusing a file of more than `max` bytes before reading it.
+pub fn read_at_most(path: &Path, max: u64) -> Result<Weights, WeightsError> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(io(path))?;
+    let len = file.metadata().map_err(io(path))?.len();
+    if len > max {
+        return Err(WeightsError::TooLarge {
+            path: path.display().to_string(),
+            bytes: len,
+            max,
+        });
+    }
+    // read no more than the limit even if the file grows meanwhile
+    let mut bytes = Vec::with_capacity(len as usize);
+    file.take(max.min(len.saturating_add(1)))
+        .read_to_end(&mut bytes)
+        .map_err(io(path))?;
     from_bytes(&path.display().to_string(), &bytes)
 }
 
@@ -742,6 +771,7 @@ pub fn save(dest: &Path, w: &Weights) -> Result<(), WeightsError> {
 /// Checks a weights name: a plain file stem.
 pub fn check_name(name: &str) -> Result<(), WeightsError> {
     let ok = !name.is_empty()
+        && name.len() <= 255
         && !name.starts_with('.')
         && name
             .chars()
@@ -750,7 +780,7 @@ pub fn check_name(name: &str) -> Result<(), WeightsError> {
         Ok(())
     } else {
         Err(WeightsError::BadName {
-            name: name.to_string(),
+            name: name.chars().take(64).collect(),
         })
     }
 }
@@ -799,6 +829,9 @@ impl WeightsSlot {
 pub struct WeightsDir {
     dir: PathBuf,
     slots: RwLock<HashMap<String, Arc<WeightsSlot>>>,
+    max_bytes: u64,
+    /// Held from a save through its publish, so that the files and the slots agree.
+    publishing: std::sync::Mutex<()>,
 }
 
 impl WeightsDir {
@@ -815,7 +848,15 @@ impl WeightsDir {
         Ok(WeightsDir {
             dir,
             slots: RwLock::new(HashMap::new()),
+            max_bytes: u64::MAX,
+            publishing: std::sync::Mutex::new(()),
         })
+    }
+
+    /// Refuses (with [`WeightsError::TooLarge`]) to read or save weights of more than `bytes`.
+    pub fn with_max_bytes(mut self, bytes: u64) -> Self {
+        self.max_bytes = bytes;
+        self
     }
 
     /// The directory.
@@ -862,7 +903,7 @@ impl WeightsDir {
             return Ok(s.clone());
         }
         let path = self.path_of(name);
-        let w = match read(&path) {
+        let w = match read_at_most(&path, self.max_bytes) {
             Ok(w) => w,
             Err(WeightsError::Io { source, .. })
                 if source.kind() == std::io::ErrorKind::NotFound =>
@@ -904,6 +945,15 @@ impl WeightsDir {
     /// the new version. If the save fails, nothing is published and the old file stays.
     pub fn publish(&self, name: &str, w: Weights) -> Result<u64, WeightsError> {
         check_name(name)?;
+        let bytes = 8 * (w.commands.values.len() + w.mass.as_ref().map_or(0, |m| m.len())) as u64;
+        if bytes > self.max_bytes {
+            return Err(WeightsError::TooLarge {
+                path: self.path_of(name).display().to_string(),
+                bytes,
+                max: self.max_bytes,
+            });
+        }
+        let _publishing = self.publishing.lock().unwrap_or_else(|e| e.into_inner());
         save(&self.path_of(name), &w)?;
         let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
         match slots.get(name) {

@@ -162,9 +162,13 @@ pub async fn serve_bound(
 
     tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let limits = registry.config.limits.clone();
+    // a silent peer is noticed within keepalive interval + timeout, and its streams end then;
+    // concurrency is bounded per connection, high enough for a fleet client's many streams
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(20)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(10)));
+        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+        .max_concurrent_streams(Some(limits.max_streams_per_connection));
     if let Some(tls) = tls {
         builder = builder.tls_config(tls)?;
     }
@@ -173,7 +177,12 @@ pub async fn serve_bound(
         .add_service(health_service)
         .add_service(InterceptedService::new(reflection_v1, bearer.clone()))
         .add_service(InterceptedService::new(reflection_v1alpha, bearer.clone()))
-        .add_service(ControllerServer::with_interceptor(service, bearer.clone()))
+        .add_service(InterceptedService::new(
+            ControllerServer::new(service)
+                .max_decoding_message_size(limits.max_request_bytes)
+                .max_encoding_message_size(limits.max_reply_bytes),
+            bearer.clone(),
+        ))
         .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned());
     // after the shutdown signal, streams get `shutdown_grace_ms` to end; then the server stops
     // whatever its clients do

@@ -109,6 +109,7 @@ pub fn report_to_proto(r: &LearnReport) -> proto::LearnProgress {
         done: r.done,
         saved_as,
         version,
+        save_error: r.save_error.clone().unwrap_or_default(),
     }
 }
 
@@ -230,7 +231,16 @@ impl ControllerService {
             .world()
             .check_point(&session.disc, "target", &req.target)
             .map_err(ServiceError::from)?;
+        spec::check_name_length("shm_plant", &req.shm_plant, &self.registry.config.limits)?;
         crate::shm::wire::validate_name(&req.shm_plant).map_err(ServiceError::from)?;
+        // the plant process owns its state and its clock
+        if !req.start.is_empty() || req.dt != 0.0 {
+            return Err(ServiceError::invalid(
+                "start and dt: a shared-memory Drive takes the plant's own state and clock; leave \
+                 them empty and 0 (reposition the plant in the simulator)",
+            )
+            .into());
+        }
         let max_steps = self.max_steps(req.max_steps)?;
         let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
         let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
@@ -275,11 +285,13 @@ impl Controller for ControllerService {
         &self,
         request: Request<proto::CreateSessionRequest>,
     ) -> Reply<proto::SessionInfo> {
-        let plan = spec::plan(
-            &request.into_inner(),
-            self.registry.weights.as_ref(),
-            &self.registry.config,
-        )?;
+        let req = request.into_inner();
+        // checking can load a weights file: off the async workers too
+        let registry = self.registry.clone();
+        let plan = self
+            .registry
+            .compute(move || spec::plan(&req, registry.weights.as_ref(), &registry.config))
+            .await??;
         let s = self.registry.create(plan).await?;
         Ok(Response::new(session_info(&s)))
     }
@@ -335,13 +347,14 @@ impl Controller for ControllerService {
         let world = req
             .world
             .ok_or_else(|| ServiceError::invalid("world is required"))?;
-        let (obstacles, clearance) = spec::update(&world, &session)?;
-        let disc = session.disc.clone();
+        let (s, limits) = (session.clone(), self.registry.config.limits.clone());
         let new = self
             .registry
-            .compute(move || World::build(&disc, obstacles, clearance))
-            .await?
-            .map_err(ServiceError::from)?;
+            .compute(move || {
+                let (obstacles, clearance) = spec::update(&world, &s, &limits)?;
+                World::build(&s.disc, obstacles, clearance).map_err(ServiceError::from)
+            })
+            .await??;
         session.set_world(new).await.map_err(|e| self.finish(e))?;
         tracing::info!(session = %session.id, active = session.world().space.len(), "world updated");
         Ok(Response::new(session_info(&session)))
@@ -413,7 +426,8 @@ impl Controller for ControllerService {
     async fn learn(&self, request: Request<proto::LearnRequest>) -> Reply<Self::LearnStream> {
         let req = request.into_inner();
         let session = self.registry.get(&req.session_id)?;
-        let plan = spec::learn_plan(&req)?;
+        let limits = &self.registry.config.limits;
+        let plan = spec::learn_plan(&req, limits)?.fit(&session, limits)?;
         if plan.save_as.is_some() && !self.registry.weights.can_publish() {
             return Err(ServiceError::NoWeights(
                 "save_as needs a weights directory: start the server with `neuropilot serve --weights DIR`"
@@ -468,17 +482,36 @@ impl Controller for ControllerService {
             .map_err(ServiceError::from)?;
         let k = req.samples_per_axis as usize;
         let samples = (k as u64).saturating_pow(session.disc.dim() as u32);
-        let max = self.registry.config.limits.max_field_samples as u64;
+        let limits = &self.registry.config.limits;
+        let max = limits.max_field_samples as u64;
         if k > 0 && samples > max {
             return Err(ServiceError::Limit(format!(
                 "samples_per_axis = {k} is {samples} sample points; this server allows {max}"
             ))
             .into());
         }
+        let work = (samples + 1).saturating_mul(session.disc.len() as u64);
+        if work > limits.max_field_work {
+            return Err(ServiceError::Limit(format!(
+                "samples_per_axis = {k}: {samples} sample points on {} neurons are {work} units \
+                 of work; this server allows {}",
+                session.disc.len(),
+                limits.max_field_work
+            ))
+            .into());
+        }
+        // stops between sample points once the client stops waiting
         let f = self
             .registry
-            .compute(move || {
-                crate::service::field::compute(&session, &world, &req.state, &req.target, k)
+            .compute_cancellable(move |cancel| {
+                crate::service::field::compute(
+                    &session,
+                    &world,
+                    &req.state,
+                    &req.target,
+                    k,
+                    &|| cancel.is_cancelled(),
+                )
             })
             .await??;
         Ok(Response::new(proto::Field {
@@ -522,7 +555,11 @@ impl Observatory for RegistryView {
             let (lower, upper) = (s.disc.lower().to_vec(), s.disc.upper().to_vec());
             let f = self
                 .0
-                .compute(move || crate::service::field::compute(&s, &world, &state, &target, 0))
+                .compute_cancellable(move |cancel| {
+                    crate::service::field::compute(&s, &world, &state, &target, 0, &|| {
+                        cancel.is_cancelled()
+                    })
+                })
                 .await
                 .map_err(|e| e.to_string())?
                 .map_err(|e| e.to_string())?;

@@ -15,7 +15,9 @@ use crate::model::relax::RelaxOptions;
 use crate::model::ModelError;
 use crate::service::config::{Limits, ServiceConfig};
 use crate::service::learning::{LearnPlan, MAX_SAMPLES};
-use crate::service::plan::{grid_shape_of, ControllerSettings, SessionPlan};
+use crate::service::plan::{
+    estimate_session_bytes, estimate_tables_bytes, grid_shape_of, ControllerSettings, SessionPlan,
+};
 use crate::service::session::Session;
 use crate::service::weights::WeightsStore;
 use crate::service::ServiceError;
@@ -55,6 +57,12 @@ pub fn cells_of(world: &proto::WorldSpec) -> Result<Vec<u32>, ServiceError> {
 pub fn lattice(world: &proto::WorldSpec, limits: &Limits) -> Result<Lattice, ServiceError> {
     let cells = cells_of(world)?;
     let n = cells.len();
+    if n > crate::model::grid::MAX_AXES {
+        return Err(ServiceError::invalid(format!(
+            "world.cells has {n} axes; at most {} are supported",
+            crate::model::grid::MAX_AXES
+        )));
+    }
     if world.lower.len() != n || world.upper.len() != n {
         return Err(ServiceError::invalid(format!(
             "world.lower ({}), world.upper ({}) and world.cells ({n}) must have one entry per axis",
@@ -97,20 +105,63 @@ pub fn clearance(world: &proto::WorldSpec) -> Result<Option<f64>, ServiceError> 
     }
 }
 
-/// The receptive fields of a world.
-pub fn coder(world: &proto::WorldSpec) -> Result<CoarseCoder, ServiceError> {
-    if world.receptive_field == 0.0 {
-        Ok(CoarseCoder::default())
+/// The receptive fields of a world on `disc`: the neurons one receptive field touches (every
+/// coding visits them) must be within `limits`.
+pub fn coder(
+    world: &proto::WorldSpec,
+    disc: &Lattice,
+    limits: &Limits,
+) -> Result<CoarseCoder, ServiceError> {
+    let coder = if world.receptive_field == 0.0 {
+        CoarseCoder::default()
     } else {
-        Ok(CoarseCoder::new(world.receptive_field, DEFAULT_CUTOFF)?)
+        CoarseCoder::new(world.receptive_field, DEFAULT_CUTOFF)?
+    };
+    let touched = coder.support_neurons(disc.cells());
+    if touched > limits.max_receptive_field_neurons {
+        return Err(ServiceError::Limit(format!(
+            "world.receptive_field = {} touches {touched} neurons per coding; this server allows {}",
+            world.receptive_field, limits.max_receptive_field_neurons
+        )));
     }
+    Ok(coder)
 }
 
-/// The obstacles of a world on `disc`'s box.
+/// Checks a name against the server's length limit (`what` names the field).
+pub fn check_name_length(what: &str, name: &str, limits: &Limits) -> Result<(), ServiceError> {
+    if name.chars().count() > limits.max_name_length {
+        return Err(ServiceError::invalid(format!(
+            "{what} is {} characters long; this server allows {}",
+            name.chars().count(),
+            limits.max_name_length
+        )));
+    }
+    Ok(())
+}
+
+/// The obstacles of a world on `disc`'s box, within `limits` (their number, and the obstacle
+/// tests of building the world: obstacles × neurons).
 pub fn obstacles(
     world: &proto::WorldSpec,
     disc: &dyn Discretization,
+    limits: &Limits,
 ) -> Result<Obstacles, ServiceError> {
+    let count = world.obstacles.len();
+    if count > limits.max_obstacles {
+        return Err(ServiceError::Limit(format!(
+            "world.obstacles has {count} obstacles; this server allows {}",
+            limits.max_obstacles
+        )));
+    }
+    let checks = (count as u64).saturating_mul(disc.len() as u64);
+    if checks > limits.max_obstacle_checks {
+        return Err(ServiceError::Limit(format!(
+            "world.obstacles: {count} obstacles on {} neurons are {checks} obstacle tests; this \
+             server allows {} (use an occupancy grid for many obstacles)",
+            disc.len(),
+            limits.max_obstacle_checks
+        )));
+    }
     let mut items = Vec::with_capacity(world.obstacles.len() + 1);
     for (i, o) in world.obstacles.iter().enumerate() {
         match &o.shape {
@@ -141,8 +192,12 @@ pub fn obstacles(
     Ok(Obstacles::new(disc.lower(), disc.upper(), items)?)
 }
 
-/// The plant of a session; its dimension must be the world's.
-pub fn plant(spec: Option<&proto::PlantSpec>, dim: usize) -> Result<Arc<dyn Plant>, ServiceError> {
+/// The plant of a session; its dimension must be the world's, its controls within `limits`.
+pub fn plant(
+    spec: Option<&proto::PlantSpec>,
+    dim: usize,
+    limits: &Limits,
+) -> Result<Arc<dyn Plant>, ServiceError> {
     let Some(kind) = spec.and_then(|p| p.kind.as_ref()) else {
         return Err(ServiceError::invalid(
             "plant is required (set plant.linear or plant.rotation)",
@@ -160,6 +215,14 @@ pub fn plant(spec: Option<&proto::PlantSpec>, dim: usize) -> Result<Arc<dyn Plan
                 Arc::new(LinearPlant::paper())
             } else {
                 let m = l.controls as usize;
+                if m > limits.max_controls || l.f.len() / dim.max(1) > limits.max_controls {
+                    return Err(ServiceError::Limit(format!(
+                        "plant.linear has {} controls ({} gain entries); this server allows {}",
+                        m.max(l.f.len() / dim.max(1)),
+                        l.f.len(),
+                        limits.max_controls
+                    )));
+                }
                 if m == 0 || l.f.len() % m != 0 {
                     return Err(ServiceError::invalid(format!(
                         "plant.linear.f has {} entries, not a multiple of controls = {m} (row-major n x m)",
@@ -202,6 +265,7 @@ pub fn controller(
             Arc::new(PrewiredCommands::new(plant.clone()))
         }
         Ok(proto::CommandSource::Learned) => {
+            check_name_length("controller.weights", &spec.weights, &config.limits)?;
             let c = weights.load(&spec.weights, disc, plant.controls())?;
             follow = weights.follow(&spec.weights);
             source = format!("learned:{}", spec.weights);
@@ -323,8 +387,28 @@ pub fn plan(
         .as_ref()
         .ok_or_else(|| ServiceError::invalid("world is required"))?;
     let lattice = self::lattice(world, &config.limits)?;
-    let coder = self::coder(world)?;
-    let plant = self::plant(req.plant.as_ref(), lattice.dim())?;
+    let coder = self::coder(world, &lattice, &config.limits)?;
+    let plant = self::plant(req.plant.as_ref(), lattice.dim(), &config.limits)?;
+    // the memory the session's tables need, before any is allocated (weights loading included)
+    let spec = req.controller.clone().unwrap_or_default();
+    let bytes = estimate_session_bytes(lattice.len(), lattice.max_neighbours()).saturating_add(
+        estimate_tables_bytes(
+            &lattice,
+            plant.controls(),
+            spec.commands == proto::CommandSource::Learned as i32,
+            spec.adapt,
+        ),
+    );
+    if bytes > config.limits.max_total_memory_bytes {
+        return Err(ServiceError::Limit(format!(
+            "this session needs about {bytes} bytes ({} neurons, {} controls{}); this server \
+             allows {} in all",
+            lattice.len(),
+            plant.controls(),
+            if spec.adapt { ", adapting" } else { "" },
+            config.limits.max_total_memory_bytes
+        )));
+    }
     let settings = self::controller(
         req.controller.as_ref(),
         &lattice,
@@ -334,7 +418,7 @@ pub fn plan(
         has_grid(world),
     )?;
     let clearance = self::clearance(world)?;
-    let obstacles = self::obstacles(world, &lattice)?;
+    let obstacles = self::obstacles(world, &lattice, &config.limits)?;
     Ok(SessionPlan {
         lattice,
         coder,
@@ -344,8 +428,9 @@ pub fn plan(
         obstacles,
     })
 }
-/// Checks a `LearnRequest` (INVALID_ARGUMENT naming the field otherwise).
-pub fn learn_plan(req: &proto::LearnRequest) -> Result<LearnPlan, ServiceError> {
+/// Checks a `LearnRequest` (INVALID_ARGUMENT naming the field otherwise); the session's own
+/// limits are fitted by [`LearnPlan::fit`].
+pub fn learn_plan(req: &proto::LearnRequest, limits: &Limits) -> Result<LearnPlan, ServiceError> {
     if req.samples == 0 || req.samples > MAX_SAMPLES {
         return Err(ServiceError::invalid(format!(
             "samples = {} (must be in 1..={MAX_SAMPLES})",
@@ -380,6 +465,8 @@ pub fn learn_plan(req: &proto::LearnRequest) -> Result<LearnPlan, ServiceError> 
         "" => Rule::Regression,
         name => crate::model::learning::parse_rule(name)?,
     };
+    check_name_length("save_as", &req.save_as, limits)?;
+    check_name_length("shm_plant", &req.shm_plant, limits)?;
     if !req.save_as.is_empty() {
         crate::formats::weights::check_name(&req.save_as)
             .map_err(|e| ServiceError::invalid(format!("save_as: {e}")))?;
@@ -401,6 +488,8 @@ pub fn learn_plan(req: &proto::LearnRequest) -> Result<LearnPlan, ServiceError> 
         },
         save_as: (!req.save_as.is_empty()).then(|| req.save_as.clone()),
         shm_plant: (!req.shm_plant.is_empty()).then(|| req.shm_plant.clone()),
+        report_every_asked: req.report_every != 0,
+        speed_field: true,
     })
 }
 
@@ -409,6 +498,7 @@ pub fn learn_plan(req: &proto::LearnRequest) -> Result<LearnPlan, ServiceError> 
 pub fn update(
     world: &proto::WorldSpec,
     session: &Session,
+    limits: &Limits,
 ) -> Result<(Obstacles, Option<f64>), ServiceError> {
     let disc = session.disc.as_ref();
     let same = |a: &[f64], b: &[f64]| a.is_empty() || a == b;
@@ -417,14 +507,12 @@ pub fn update(
         || !same(&world.upper, disc.upper())
         || !(cells.is_empty() || cells == disc.cells())
     {
-        return Err(ServiceError::invalid(format!(
-            "UpdateWorld keeps the lattice: lower/upper/cells must be empty or {:?}/{:?}/{:?}",
-            disc.lower(),
-            disc.upper(),
-            disc.cells()
-        )));
+        return Err(ServiceError::invalid(
+            "world: UpdateWorld keeps the lattice: lower, upper and cells must be empty or the \
+             session's (see SessionInfo)",
+        ));
     }
-    let obstacles = obstacles(world, disc)?;
+    let obstacles = obstacles(world, disc, limits)?;
     let shape = grid_shape_of(&obstacles);
     if let (Some(new), Some(old)) = (&shape, &session.grid_shape) {
         if new != old {

@@ -10,6 +10,7 @@
 //! | a drive ran out of steps | DEADLINE_EXCEEDED |
 //! | the server is shutting down; a shared-memory plant died, went silent, stopped, is absent or busy | UNAVAILABLE |
 //! | a relaxation that did not converge, I/O, a broken pipeline | INTERNAL |
+//! | the client stopped waiting | CANCELLED |
 
 use crate::model::ModelError;
 use crate::service::ServiceError;
@@ -36,13 +37,18 @@ pub fn code(e: &ServiceError) -> Code {
         ServiceError::ShuttingDown | ServiceError::PlantUnavailable(_) => Code::Unavailable,
         ServiceError::OutOfSteps(_) => Code::DeadlineExceeded,
         ServiceError::Internal(_) => Code::Internal,
+        ServiceError::Cancelled(_) => Code::Cancelled,
     }
 }
 
-/// The status of a service error (counted in the metrics): its code and its message.
+/// The status of a service error (counted in the metrics): its code and its message, cut to
+/// [`crate::service::error::MAX_MESSAGE_BYTES`].
 pub fn status(e: ServiceError) -> Status {
     crate::telemetry::metrics::record_error(code(&e));
-    Status::new(code(&e), e.to_string())
+    Status::new(
+        code(&e),
+        crate::service::error::short_message(&e.to_string()),
+    )
 }
 
 impl From<ServiceError> for Status {

@@ -118,8 +118,12 @@ pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
         .map(|n| n.get())
         .unwrap_or(2)
         .max(2);
+    // the blocking pool runs relaxation set-ups, fields and babbling: bounded, and its idle
+    // threads go soon, so a burst of requests leaves no threads behind
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(workers)
+        .max_blocking_threads(256)
+        .thread_keep_alive(std::time::Duration::from_secs(2))
         .thread_name("layers")
         .enable_time()
         .build()

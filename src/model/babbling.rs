@@ -43,14 +43,20 @@ pub struct Truth {
     pub speed_field: bool,
 }
 
+/// Most sample points of [`speed_field_difference`].
+pub const SPEED_FIELD_POINTS: usize = 64;
+
 /// Mean angle in degrees between the plant velocities that a controller with `learned` commands
-/// and one with the prewired commands produce, at an `k×k` grid of points over the middle 60% of
-/// the box, towards a target near the lower corner (the paper's Fig. 4 comparison).
+/// and one with the prewired commands produce, towards a target near the lower corner (the
+/// paper's Fig. 4 comparison), over the middle 60% of the box: at a `k^n` grid of points, `k` the
+/// largest (at least 2) with `k^n ≤ points`, or, when even `2^n` is more, at `points` points drawn
+/// with a fixed seed. Returns NaN when `stop` says so first (it is asked before every point).
 pub fn speed_field_difference(
     disc: Arc<dyn Discretization>,
     plant: Arc<dyn Plant>,
     learned: Arc<dyn CommandConnections>,
-    k: usize,
+    points: usize,
+    stop: &dyn Fn() -> bool,
 ) -> Result<f64, ModelError> {
     let n = disc.dim();
     let (lo, up) = (disc.lower().to_vec(), disc.upper().to_vec());
@@ -68,16 +74,31 @@ pub fn speed_field_difference(
     )))?;
     let target: Vec<f64> = (0..n).map(|i| lo[i] + 0.05 * (up[i] - lo[i])).collect();
     let (mut v1, mut v2) = (vec![0.0; n], vec![0.0; n]);
-    let k = k.max(2);
-    let total = k.pow(n as u32);
+    let points = points.max(1);
+    // the grid's k: the largest with k^n <= points (0 when even 2^n is too many)
+    let mut k = 0usize;
+    while (k + 1).checked_pow(n as u32).is_some_and(|p| p <= points) {
+        k += 1;
+    }
+    let grid = k >= 2;
+    let total = if grid { k.pow(n as u32) } else { points };
+    let mut rng = Rng::new(0x5eed);
     let mut sum = 0.0;
     for p in 0..total {
+        if stop() {
+            return Ok(f64::NAN);
+        }
         let mut rest = p;
         let q: Vec<f64> = (0..n)
             .map(|i| {
-                let c = rest % k;
-                rest /= k;
-                lo[i] + (0.2 + 0.6 * c as f64 / (k - 1) as f64) * (up[i] - lo[i])
+                let c = if grid {
+                    let c = rest % k;
+                    rest /= k;
+                    c as f64 / (k - 1) as f64
+                } else {
+                    rng.range(0.0, 1.0)
+                };
+                lo[i] + (0.2 + 0.6 * c) * (up[i] - lo[i])
             })
             .collect();
         let ta = a.tick(&q, Some(&target))?;
@@ -91,6 +112,27 @@ pub fn speed_field_difference(
         sum += cos.clamp(-1.0, 1.0).acos().to_degrees();
     }
     Ok(sum / total as f64)
+}
+
+/// Work of one progress report on `disc` with `controls` (command error over every connection;
+/// with the speed field, two relaxations per sample point), in the units of
+/// [`sample_work`].
+pub fn report_work(disc: &dyn Discretization, controls: usize, speed_field: bool) -> u64 {
+    let n = disc.dim() as u64;
+    let ids = disc.connection_ids() as u64;
+    let errors = ids.saturating_mul(n * controls as u64 + n);
+    let field = if speed_field {
+        (2 * SPEED_FIELD_POINTS as u64).saturating_mul(sample_work(disc, controls))
+    } else {
+        0
+    };
+    errors.saturating_add(field)
+}
+
+/// Work of one babbling sample on `disc` with `controls`: neurons × (dimensions + controls + 1),
+/// a relaxation and a Hebbian update.
+pub fn sample_work(disc: &dyn Discretization, controls: usize) -> u64 {
+    (disc.len() as u64).saturating_mul((disc.dim() + controls + 1) as u64)
 }
 
 /// Babbles `samples` times in chunks of `report_every`, calling `on_progress` after each chunk;
@@ -119,11 +161,13 @@ pub fn babble_reporting(
         truth,
         None,
         on_progress,
+        &|| false,
     )
 }
 
 /// [`babble_reporting`] with the movements drawn from `source` (a real plant) instead of the
-/// babbler's model plant when it is given.
+/// babbler's model plant when it is given, asking `stop` before every sample (true: the run ends
+/// there, with every sample seen in the learner, and returns false).
 #[allow(clippy::too_many_arguments)]
 pub fn babble_reporting_from<E: From<ModelError>>(
     babbler: &mut Babbler<'_>,
@@ -135,18 +179,23 @@ pub fn babble_reporting_from<E: From<ModelError>>(
     truth: Option<&Truth>,
     mut source: Option<&mut super::learning::MovementSource<'_, E>>,
     on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
+    stop: &dyn Fn() -> bool,
 ) -> Result<bool, E> {
     let chunk = report_every.max(1);
     let (mut done, mut seconds) = (0usize, 0.0);
     while done < samples {
         let n = chunk.min(samples - done);
         let t0 = Instant::now();
-        match source.as_mut() {
-            Some(src) => babbler.babble_from(learner, n, rng, &mut **src)?,
-            None => babbler.babble(learner, n, cfg, rng, &mut |_| {})?,
-        }
+        let learned = match source.as_mut() {
+            Some(src) => babbler.babble_from(learner, n, rng, &mut **src, stop)?,
+            None => babbler.babble_until(learner, n, cfg, rng, &mut |_| {}, stop)?,
+        };
         seconds += t0.elapsed().as_secs_f64();
-        done += n;
+        done += learned;
+        if learned < n {
+            // stopped between samples: every sample seen is in the learner
+            return Ok(false);
+        }
         let (command_error, speed_field_deg) = match truth {
             Some(t) => {
                 let table = Arc::new(learner.commands(t.disc.as_ref()));
@@ -156,8 +205,10 @@ pub fn babble_reporting_from<E: From<ModelError>>(
                         t.disc.clone(),
                         t.plant.clone(),
                         table,
-                        8,
+                        SPEED_FIELD_POINTS,
+                        stop,
                     )?)
+                    .filter(|d| !d.is_nan())
                 } else {
                     None
                 };

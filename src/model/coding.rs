@@ -85,6 +85,20 @@ impl CoarseCoder {
         self.width * self.cutoff
     }
 
+    /// The most neurons one coding visits on a lattice of `cells` per axis: the box around the
+    /// support, `2⌈radius⌉ + 1` neurons along each axis or the whole axis (saturating).
+    pub fn support_neurons(&self, cells: &[usize]) -> u64 {
+        let span = 2.0 * self.radius().ceil() + 1.0;
+        cells.iter().fold(1u64, |acc, &k| {
+            let along = if span >= k as f64 {
+                k as u64
+            } else {
+                span as u64
+            };
+            acc.saturating_mul(along)
+        })
+    }
+
     /// The response of a neuron at scaled squared distance `r2` (spacings²).
     pub fn response(&self, r2: f64) -> f64 {
         let w2 = 2.0 * self.width * self.width;

@@ -85,6 +85,31 @@ pub struct Lattice {
     diagonal: bool,
 }
 
+/// Most axes of a lattice.
+pub const MAX_AXES: usize = 16;
+
+/// Axes whose width (or spacing) squared overflows, or whose spacing is below the resolution of
+/// its coordinates, make distances infinite or neurons coincide: every tick would then fail.
+fn check_axis(a: usize, lower: f64, upper: f64, cells: usize) -> Result<(), ModelError> {
+    let width = upper - lower;
+    let h = width / cells as f64;
+    // distances over up to 16 axes stay finite: (4 w)^2 must be
+    let finite = width.is_finite() && (4.0 * width).powi(2).is_finite();
+    let resolved =
+        h * h >= f64::MIN_POSITIVE && h > 8.0 * f64::EPSILON * lower.abs().max(upper.abs());
+    if finite && resolved {
+        Ok(())
+    } else {
+        Err(ModelError::invalid(
+            "box",
+            format!(
+                "axis {a} from {lower:e} to {upper:e} with {cells} cells: the width must be at \
+                 most 1e150 and each spacing resolvable in its coordinates"
+            ),
+        ))
+    }
+}
+
 impl Lattice {
     /// A lattice with `cells[a]` neurons along axis `a` of the box `lower..upper`, with the 2n axis
     /// neighbours (or, with `diagonal`, all 3^n - 1 neighbours of the surrounding cube).
@@ -98,10 +123,10 @@ impl Lattice {
         if n == 0 {
             return Err(ModelError::invalid("cells", "need at least one axis"));
         }
-        if n > 16 {
+        if n > MAX_AXES {
             return Err(ModelError::invalid(
                 "cells",
-                format!("{n} axes; at most 16 are supported"),
+                format!("{n} axes; at most {MAX_AXES} are supported"),
             ));
         }
         check_vector("lower", lower, n)?;
@@ -132,6 +157,7 @@ impl Lattice {
                     ),
                 ));
             }
+            check_axis(a, lower[a], upper[a], k)?;
         }
         if diagonal && n > 8 {
             return Err(ModelError::invalid(

@@ -158,6 +158,22 @@ impl Learner {
         })
     }
 
+    /// Bytes a learner for `controls` on `disc` with `rule` allocates (its tables), computed
+    /// without allocating: what the service reserves before it makes one.
+    pub fn bytes_for(disc: &dyn Discretization, controls: usize, rule: Rule) -> u64 {
+        let (ids, n, m) = (
+            disc.connection_ids() as u64,
+            disc.dim() as u64,
+            controls as u64,
+        );
+        let moments = if rule == Rule::Regression {
+            m * n + n * n
+        } else {
+            0
+        };
+        ids.saturating_mul(m + n + 1 + moments).saturating_mul(8)
+    }
+
     fn moment_len(n: usize, m: usize) -> usize {
         m * n + n * n
     }
@@ -482,24 +498,21 @@ pub struct Movement {
 }
 
 impl Babbler<'_> {
-    /// Draws a random movement of the model plant from a random free state.
-    pub fn random_movement(&self, rng: &mut Rng, cfg: &LearnConfig) -> Movement {
+    /// Draws a random movement of the model plant from a random free state. Fails (naming the
+    /// amplitude) when [`MAX_DRAWS`] draws in a row all start in an obstacle or leave free space:
+    /// an amplitude that moves the plant out of the box in one babbling step, or a world with
+    /// (almost) no free space, cannot be babbled in.
+    pub fn random_movement(
+        &self,
+        rng: &mut Rng,
+        cfg: &LearnConfig,
+    ) -> Result<Movement, ModelError> {
         let n = self.disc.dim();
         let m = self.plant.controls();
-        let h = self
-            .disc
-            .spacing()
-            .iter()
-            .cloned()
-            .fold(f64::INFINITY, f64::min);
-        let dt = if cfg.babble_dt > 0.0 {
-            cfg.babble_dt
-        } else {
-            h
-        };
+        let dt = babble_dt(self.disc, cfg);
         let (lo, up) = (self.disc.lower(), self.disc.upper());
         let mut after = vec![0.0; n];
-        loop {
+        for _ in 0..MAX_DRAWS {
             let before: Vec<f64> = (0..n).map(|a| rng.range(lo[a], up[a])).collect();
             let control: Vec<f64> = (0..m)
                 .map(|_| rng.range(-cfg.amplitude, cfg.amplitude))
@@ -511,13 +524,21 @@ impl Babbler<'_> {
             if self.disc.check_point("after", &after).is_err() || self.obstacles.contains(&after) {
                 continue;
             }
-            return Movement {
+            return Ok(Movement {
                 before,
                 control,
                 after: after.clone(),
                 dt,
-            };
+            });
         }
+        Err(ModelError::invalid(
+            "amplitude",
+            format!(
+                "{}: none of {MAX_DRAWS} random movements of the plant stayed in free space \
+                 (lower the amplitude)",
+                cfg.amplitude
+            ),
+        ))
     }
 
     /// Learns from one observed movement (which may come from a real plant). Returns false when the
@@ -530,6 +551,19 @@ impl Babbler<'_> {
         sigma: &mut Vec<f64>,
         inter: &mut InterneuronOutputs,
     ) -> Result<bool, ModelError> {
+        // a movement from a real plant is evidence only with a clock that advanced and finite
+        // states: a frozen or NaN time would make the velocity infinite and poison the weights
+        if !(mv.dt.is_finite() && mv.dt > 0.0)
+            || mv.control.len() != learner.controls
+            || !mv
+                .before
+                .iter()
+                .chain(&mv.after)
+                .chain(&mv.control)
+                .all(|x| x.is_finite())
+        {
+            return Ok(false);
+        }
         match flow.update(
             self.disc,
             self.space,
@@ -566,35 +600,44 @@ impl Babbler<'_> {
     }
 
     /// Learns from `samples` usable movements drawn from `source` (e.g. a real plant process);
-    /// fails when more than `10 · samples + 1000` movements in a row could not be used.
+    /// fails when [`MAX_DRAWS`] movements in a row could not be used. Returns the samples learned
+    /// from: fewer than asked when `stop` said so (it is asked before every sample).
     pub fn babble_from<E: From<ModelError>>(
         &mut self,
         learner: &mut Learner,
         samples: usize,
         rng: &mut Rng,
         source: &mut MovementSource<'_, E>,
-    ) -> Result<(), E> {
+        stop: &dyn Fn() -> bool,
+    ) -> Result<usize, E> {
         let mut flow = ExternalFlow::default();
         let mut sigma = Vec::new();
         let mut inter = InterneuronOutputs::default();
         let (mut done, mut unused) = (0, 0);
         while done < samples {
+            if stop() {
+                break;
+            }
             let mv = source(rng)?;
             if self.learn_from(learner, &mv, &mut flow, &mut sigma, &mut inter)? {
                 done += 1;
                 unused = 0;
             } else {
                 unused += 1;
-                if unused > 10 * samples + 1000 {
+                if unused >= MAX_DRAWS {
                     return Err(ModelError::invalid(
                         "babbling",
-                        format!("{unused} movements in a row could not be learned from"),
+                        format!(
+                            "{unused} movements in a row could not be learned from (they left \
+                             free space, or the plant's clock did not advance): check the \
+                             amplitude and the plant"
+                        ),
                     )
                     .into());
                 }
             }
         }
-        Ok(())
+        Ok(done)
     }
 
     /// Babbles `samples` times against the model plant, calling `progress(done)` every so often.
@@ -606,12 +649,29 @@ impl Babbler<'_> {
         rng: &mut Rng,
         progress: &mut dyn FnMut(usize),
     ) -> Result<(), ModelError> {
+        self.babble_until(learner, samples, cfg, rng, progress, &|| false)
+            .map(|_| ())
+    }
+
+    /// [`Babbler::babble`], asking `stop` before every sample; returns the samples learned from.
+    pub fn babble_until(
+        &mut self,
+        learner: &mut Learner,
+        samples: usize,
+        cfg: &LearnConfig,
+        rng: &mut Rng,
+        progress: &mut dyn FnMut(usize),
+        stop: &dyn Fn() -> bool,
+    ) -> Result<usize, ModelError> {
         let mut flow = ExternalFlow::default();
         let mut sigma = Vec::new();
         let mut inter = InterneuronOutputs::default();
         let mut done = 0;
         while done < samples {
-            let mv = self.random_movement(rng, cfg);
+            if stop() {
+                break;
+            }
+            let mv = self.random_movement(rng, cfg)?;
             if self.learn_from(learner, &mv, &mut flow, &mut sigma, &mut inter)? {
                 done += 1;
                 if done % 256 == 0 || done == samples {
@@ -619,7 +679,20 @@ impl Babbler<'_> {
                 }
             }
         }
-        Ok(())
+        Ok(done)
+    }
+}
+
+/// Most draws in a row one babbling sample may take (movements that leave free space, or that
+/// a plant's clock makes unusable) before the run fails.
+pub const MAX_DRAWS: usize = 10_000;
+
+/// How long a babbling control is applied: `cfg.babble_dt`, or one smallest spacing.
+pub fn babble_dt(disc: &dyn Discretization, cfg: &LearnConfig) -> f64 {
+    if cfg.babble_dt > 0.0 {
+        cfg.babble_dt
+    } else {
+        disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min)
     }
 }
 

@@ -56,7 +56,14 @@ impl LinearPlant {
         if f.iter().any(|x| !x.is_finite()) {
             return Err(ModelError::invalid("plant gain", "non-finite entry"));
         }
-        if f.ncols() < f.nrows() || f.clone().svd(false, false).rank(1e-9) < f.nrows() {
+        // full row rank relative to the gain's own scale: a gain of 1e-12 f0 is as reachable
+        // as f0
+        let full = f.ncols() >= f.nrows() && {
+            let sv = f.clone().svd(false, false).singular_values;
+            let top = sv.iter().cloned().fold(0.0, f64::max);
+            top > 0.0 && sv.iter().filter(|&&s| s > 1e-9 * top).count() >= f.nrows()
+        };
+        if !full {
             return Err(ModelError::invalid(
                 "plant gain",
                 format!(

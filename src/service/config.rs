@@ -8,6 +8,18 @@
 //! max_streams_per_session = 64
 //! max_field_samples = 4096
 //! max_drive_steps = 1000000
+//! max_controls = 1024
+//! max_obstacles = 10000
+//! max_obstacle_checks = 1073741824        # obstacles x neurons
+//! max_receptive_field_neurons = 1048576   # neurons one state's receptive field touches
+//! max_field_work = 268435456              # GetField: sample points x neurons
+//! max_learn_work_per_sample = 67108864    # neurons x (dimensions + controls + 1)
+//! max_learn_work_per_report = 4294967296  # samples per report x work per sample + the report
+//! max_weights_bytes = 1073741824
+//! max_name_length = 128
+//! max_request_bytes = 16777216            # gRPC message size limits, both ways
+//! max_reply_bytes = 67108864
+//! max_streams_per_connection = 4096       # HTTP/2 concurrent streams per connection
 //!
 //! [defaults]
 //! solver = "auto"
@@ -38,11 +50,11 @@
 //! dashboard = "127.0.0.1:8080"     # live page
 //! ```
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// Limits past which requests get RESOURCE_EXHAUSTED.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Limits {
     /// Open sessions at once.
@@ -57,6 +69,32 @@ pub struct Limits {
     pub max_field_samples: usize,
     /// Largest `max_steps` of a Drive request.
     pub max_drive_steps: u32,
+    /// Controls of one plant (columns of `plant.linear.f`).
+    pub max_controls: usize,
+    /// Box and ball obstacles of one world.
+    pub max_obstacles: usize,
+    /// Obstacle tests of building one world: obstacles × neurons.
+    pub max_obstacle_checks: u64,
+    /// Neurons one receptive field touches (coding a state visits each of them).
+    pub max_receptive_field_neurons: u64,
+    /// Work of one GetField: sample points × neurons (every sample point relaxes a field).
+    pub max_field_work: u64,
+    /// Work of one Learn sample: neurons × (dimensions + controls + 1) (one relaxation and one
+    /// Hebbian update).
+    pub max_learn_work_per_sample: u64,
+    /// Work between two progress reports of a Learn: samples per report × the work per sample,
+    /// plus the report's own measures. A default `report_every` is lowered to fit.
+    pub max_learn_work_per_report: u64,
+    /// Bytes of one learned weights file (loading and saving).
+    pub max_weights_bytes: u64,
+    /// Characters of a name (weights, `save_as`, shared-memory plant).
+    pub max_name_length: usize,
+    /// Bytes of one request message (gRPC decoding limit).
+    pub max_request_bytes: usize,
+    /// Bytes of one reply message (gRPC encoding limit).
+    pub max_reply_bytes: usize,
+    /// Concurrent HTTP/2 streams on one connection (a fleet client multiplexes many).
+    pub max_streams_per_connection: u32,
 }
 
 impl Default for Limits {
@@ -68,12 +106,24 @@ impl Default for Limits {
             max_streams_per_session: 64,
             max_field_samples: 4096,
             max_drive_steps: 1_000_000,
+            max_controls: 1024,
+            max_obstacles: 10_000,
+            max_obstacle_checks: 1 << 30,
+            max_receptive_field_neurons: 1 << 20,
+            max_field_work: 1 << 28,
+            max_learn_work_per_sample: 1 << 26,
+            max_learn_work_per_report: 1 << 32,
+            max_weights_bytes: 1 << 30,
+            max_name_length: 128,
+            max_request_bytes: 16 << 20,
+            max_reply_bytes: 64 << 20,
+            max_streams_per_connection: 4096,
         }
     }
 }
 
 /// Defaults for what requests leave at 0 or empty.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Defaults {
     /// Relaxation solver when `ControllerSpec.solver` is empty.
@@ -101,7 +151,7 @@ impl Default for Defaults {
 }
 
 /// Runtime knobs.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Runtime {
     /// Capacity of every bounded channel between layers and towards a stream.
@@ -134,7 +184,7 @@ impl Default for Runtime {
 }
 
 /// The whole configuration.
-#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ServiceConfig {
     /// Resource limits.
@@ -150,7 +200,7 @@ pub struct ServiceConfig {
 }
 
 /// The `[security]` table: TLS and the bearer token (all unset by default).
-#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Security {
     /// PEM certificate chain of the server (TLS, with `tls_key`).

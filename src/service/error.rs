@@ -38,6 +38,9 @@ pub enum ServiceError {
     /// A shared-memory plant cannot be driven (died, silent, stopped, not found, busy).
     #[error("plant unavailable: {0}")]
     PlantUnavailable(String),
+    /// The caller stopped waiting (a cancelled request); nobody reads this but the logs.
+    #[error("cancelled: {0}")]
+    Cancelled(String),
     /// Something that should not happen (a layer actor went away).
     #[error("internal error: {0}")]
     Internal(String),
@@ -56,5 +59,36 @@ impl From<TickError> for ServiceError {
             TickError::Model(m) => ServiceError::Model(m),
             e => ServiceError::Internal(e.to_string()),
         }
+    }
+}
+
+/// Longest error message sent to a client, in bytes: a message that echoes a request (a whole
+/// vector, a long name) would make a trailer that clients refuse.
+pub const MAX_MESSAGE_BYTES: usize = 1000;
+
+/// `msg` cut to [`MAX_MESSAGE_BYTES`] at a character boundary, marked with an ellipsis when cut.
+pub fn short_message(msg: &str) -> String {
+    if msg.len() <= MAX_MESSAGE_BYTES {
+        return msg.to_string();
+    }
+    let mut end = MAX_MESSAGE_BYTES - '…'.len_utf8();
+    while !msg.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}…", &msg[..end])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_messages_are_cut_at_a_character_boundary() {
+        assert_eq!(short_message("short"), "short");
+        let long = "é".repeat(2000);
+        let cut = short_message(&long);
+        assert!(cut.len() <= MAX_MESSAGE_BYTES, "{}", cut.len());
+        assert!(cut.ends_with('…'));
+        assert!(long.starts_with(cut.trim_end_matches('…')));
     }
 }

@@ -28,14 +28,21 @@ pub struct FieldPicture {
 }
 
 /// The field of `session` in `world` for `state` and `target`, with planned velocities at the
-/// cell centres of a `k^n` grid of sample points (none for `k = 0`).
+/// cell centres of a `k^n` grid of sample points (none for `k = 0`). `stop` is asked before the
+/// relaxation and before every sample point: true ends the work with
+/// [`ServiceError::Cancelled`].
 pub fn compute(
     session: &Session,
     world: &World,
     state: &[f64],
     target: &[f64],
     k: usize,
+    stop: &dyn Fn() -> bool,
 ) -> Result<FieldPicture, ServiceError> {
+    let cancelled = || ServiceError::Cancelled("GetField".into());
+    if stop() {
+        return Err(cancelled());
+    }
     let disc: Arc<dyn Discretization> = session.disc.clone();
     let n = disc.dim();
     let defaults = ControllerConfig::default();
@@ -63,6 +70,9 @@ pub fn compute(
     let commands = session.commands.current();
     let (lo, up) = (disc.lower(), disc.upper());
     for s in 0..samples {
+        if stop() {
+            return Err(cancelled());
+        }
         let mut rest = s;
         for a in 0..n {
             let i = rest % k;

@@ -6,10 +6,13 @@
 //! process is driven through blocking calls); it reports after every chunk of samples and checks
 //! a cancel flag there, so a cancelled run stops at a sample boundary with consistent weights.
 
+use super::config::Limits;
 use super::error::ServiceError;
 use super::registry::Registry;
 use super::session::Session;
-use crate::model::babbling::{babble_reporting_from, LearnProgress, Truth};
+use crate::model::babbling::{
+    babble_reporting_from, report_work, sample_work, LearnProgress, Truth,
+};
 use crate::model::grid::Discretization;
 use crate::model::learning::{Babbler, LearnConfig, Learner, Movement};
 use crate::model::relax::solver_by_name;
@@ -36,6 +39,58 @@ pub struct LearnPlan {
     pub save_as: Option<String>,
     /// The plant process babbled against, if not the model (for the weights' description).
     pub shm_plant: Option<String>,
+    /// Whether `report_every` was asked for (else it is lowered to fit the work limit).
+    pub report_every_asked: bool,
+    /// Whether progress reports measure the speed field (set by [`LearnPlan::fit`]).
+    pub speed_field: bool,
+}
+
+/// Speed-field measures of a report cost at most this much work (in the units of
+/// [`sample_work`]); beyond, reports leave `speed_field_deg` out.
+const SPEED_FIELD_WORK: u64 = 1 << 24;
+
+impl LearnPlan {
+    /// Fits the plan to `session` and `limits` before any work starts: the work of one sample
+    /// and of one report must be within the limits (RESOURCE_EXHAUSTED otherwise; a default
+    /// `report_every` is lowered to fit), and the reports measure the speed field only when
+    /// that is cheap.
+    pub fn fit(mut self, session: &Session, limits: &Limits) -> Result<Self, ServiceError> {
+        let disc = session.disc.as_ref();
+        let m = session.plant.controls();
+        let per_sample = sample_work(disc, m);
+        if per_sample > limits.max_learn_work_per_sample {
+            return Err(ServiceError::Limit(format!(
+                "one Learn sample on this session is {per_sample} units of work (neurons x \
+                 (dimensions + controls + 1)); this server allows {}",
+                limits.max_learn_work_per_sample
+            )));
+        }
+        self.speed_field =
+            report_work(disc, m, true) - report_work(disc, m, false) <= SPEED_FIELD_WORK;
+        let report = report_work(disc, m, self.speed_field);
+        let budget = limits.max_learn_work_per_report;
+        let fits = |every: usize| {
+            (every as u64)
+                .saturating_mul(per_sample)
+                .saturating_add(report)
+                <= budget
+        };
+        if !fits(self.report_every) {
+            let room = budget.saturating_sub(report) / per_sample.max(1);
+            if self.report_every_asked || room == 0 {
+                return Err(ServiceError::Limit(format!(
+                    "report_every = {} is {} units of work per report on this session; this \
+                     server allows {budget} (at most {room} samples per report)",
+                    self.report_every,
+                    (self.report_every as u64)
+                        .saturating_mul(per_sample)
+                        .saturating_add(report)
+                )));
+            }
+            self.report_every = (room as usize).min(self.samples).max(1);
+        }
+        Ok(self)
+    }
 }
 
 /// Where babbled movements come from when not from the session's plant model.
@@ -64,6 +119,17 @@ pub struct LearnReport {
     pub done: bool,
     /// The last report with `save_as`: the name saved under and the published version.
     pub saved: Option<(String, u64)>,
+    /// The last report with `save_as` when saving failed: why (the weights are installed).
+    pub save_error: Option<String>,
+}
+
+/// Sets the babbling thread's cancel flag when dropped.
+struct StopOnDrop(Arc<AtomicBool>);
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
+    }
 }
 
 /// What the babbling thread hands back.
@@ -101,7 +167,7 @@ fn babble(
         disc: disc.clone() as Arc<dyn Discretization>,
         space: world.space.clone(),
         plant: session.plant.clone(),
-        speed_field: true,
+        speed_field: plan.speed_field,
     };
     let mut source = match source {
         Some(make) => Some(make(session)?),
@@ -139,6 +205,8 @@ fn babble(
                 ControlFlow::Continue(())
             }
         },
+        // asked before every sample, so a cancelled run stops within one sample
+        &|| cancel.load(Ordering::Acquire),
     )?;
     Ok(Learned { learner, last })
 }
@@ -159,7 +227,15 @@ where
     F: FnMut(LearnReport) -> Fut,
     Fut: Future<Output = bool>,
 {
+    // the learner's tables count against the server's memory while the job runs
+    let _reservation = registry.reserve_bytes(Learner::bytes_for(
+        session.disc.as_ref(),
+        session.plant.controls(),
+        plan.config.rule,
+    ))?;
     let cancel = Arc::new(AtomicBool::new(false));
+    // the thread stops at its next sample however this task ends (a dropped task included)
+    let _stop = StopOnDrop(cancel.clone());
     let (ptx, mut prx) = mpsc::channel::<LearnProgress>(4);
     let (done_tx, mut done_rx) = oneshot::channel();
     {
@@ -180,7 +256,7 @@ where
             p = prx.recv(), if progress_open => match p {
                 Some(_) if client_gone => {}
                 Some(progress) => {
-                    let report = LearnReport { progress, done: false, saved: None };
+                    let report = LearnReport { progress, done: false, saved: None, save_error: None };
                     if !emit(report).await {
                         client_gone = true;
                         cancel.store(true, Ordering::Release);
@@ -214,6 +290,7 @@ where
         }),
         done: true,
         saved: None,
+        save_error: None,
     };
     let mismatch =
         |e: crate::layers::commands::CommandsMismatch| ServiceError::Internal(e.to_string());
@@ -234,18 +311,35 @@ where
                 commands: table.clone(),
                 mass: Some(learned.learner.mass().to_vec()),
             };
+            // one save of a name at a time, from the file through the sessions' install, so
+            // the file on disk and what sessions use always agree
+            let lock = registry.save_lock(name);
+            let _saving = lock.lock().await;
             let store = registry.weights.clone();
             let n = name.clone();
-            let version = registry.compute(move || store.publish(&n, w)).await??;
-            session
-                .commands
-                .install(
-                    table,
-                    format!("learned:{name}"),
-                    registry.weights.follow(name),
-                )
-                .map_err(mismatch)?;
-            last.saved = Some((name.clone(), version));
+            match registry.compute(move || store.publish(&n, w)).await? {
+                Ok(version) => {
+                    session
+                        .commands
+                        .install(
+                            table,
+                            format!("learned:{name}"),
+                            registry.weights.follow(name),
+                        )
+                        .map_err(mismatch)?;
+                    last.saved = Some((name.clone(), version));
+                }
+                Err(e) => {
+                    // the learned weights stay installed; the final message says why they
+                    // were not saved
+                    session
+                        .commands
+                        .install(table, "learn-rpc", None)
+                        .map_err(mismatch)?;
+                    tracing::warn!(session = %session.id, name = %name, error = %e, "learned weights installed but not saved");
+                    last.save_error = Some(super::error::short_message(&e.to_string()));
+                }
+            }
         }
         None => {
             session

@@ -7,7 +7,8 @@ use crate::layers::commands::SharedCommands;
 use crate::model::closed_loop::{FieldMode, SpeedProfile};
 use crate::model::coding::CoarseCoder;
 use crate::model::control::CommandConnections;
-use crate::model::grid::Lattice;
+use crate::model::grid::{Discretization, Lattice};
+use crate::model::learning::{Learner, Rule};
 use crate::model::obstacles::{Obstacle, Obstacles};
 use crate::model::plant::Plant;
 use crate::model::relax::RelaxOptions;
@@ -15,10 +16,36 @@ use std::sync::Arc;
 
 /// Estimated bytes a session holds for a lattice of `neurons` with `max_neighbours` each: the free
 /// space (slots, CSR adjacency, components), the field and the solver's vectors, the obstacle mask.
+/// The solver's own set-up (a factorization) is measured once it is made and added then.
 pub fn estimate_session_bytes(neurons: usize, max_neighbours: usize) -> u64 {
     const FIXED: u64 = 64 * 1024;
     let per_neuron = 4 * (4 + max_neighbours as u64) + 8 * 8 + 1;
-    FIXED + per_neuron * neurons as u64
+    FIXED.saturating_add(per_neuron.saturating_mul(neurons as u64))
+}
+
+/// What a session's tables take besides its lattice, for `controls` on `disc`: the plant's gain,
+/// a table of learned command connections (one per connection, `learned`), and with online
+/// adaptation its learner and the table it refreshes.
+pub fn estimate_tables_bytes(
+    disc: &dyn Discretization,
+    controls: usize,
+    learned: bool,
+    adapt: bool,
+) -> u64 {
+    let table = (disc.connection_ids() as u64)
+        .saturating_mul(controls as u64)
+        .saturating_mul(8);
+    let gain = (disc.dim() as u64 * controls as u64).saturating_mul(8);
+    let mut bytes = gain;
+    if learned {
+        bytes = bytes.saturating_add(table);
+    }
+    if adapt {
+        bytes = bytes
+            .saturating_add(Learner::bytes_for(disc, controls, Rule::Regression))
+            .saturating_add(table.saturating_mul(2));
+    }
+    bytes
 }
 
 /// The shape of the occupancy grid among `obstacles`, if there is one.
@@ -70,6 +97,18 @@ pub struct SessionPlan {
 }
 
 impl SessionPlan {
+    /// Estimated bytes of the session this plan makes (everything but the solver's set-up).
+    pub fn estimated_bytes(&self) -> u64 {
+        estimate_session_bytes(self.lattice.len(), self.lattice.max_neighbours()).saturating_add(
+            estimate_tables_bytes(
+                &self.lattice,
+                self.plant.controls(),
+                self.settings.commands.table_ids().is_some(),
+                self.settings.adapt.is_some(),
+            ),
+        )
+    }
+
     /// The library controller's configuration for this plan (the service's defaults: wall guard
     /// on, signed flows, no per-neuron normalisation).
     pub fn controller_config(&self) -> crate::model::closed_loop::ControllerConfig {

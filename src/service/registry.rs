@@ -5,7 +5,7 @@
 
 use super::config::ServiceConfig;
 use super::error::ServiceError;
-use super::plan::{estimate_session_bytes, grid_shape_of, SessionPlan};
+use super::plan::{grid_shape_of, SessionPlan};
 use super::session::{Session, World};
 use super::weights::WeightsStore;
 use crate::layers::adaptation::{AdaptationHandle, AdaptationInit};
@@ -36,6 +36,8 @@ pub struct Usage {
 pub struct Reservation {
     usage: Arc<Usage>,
     bytes: u64,
+    /// Whether it holds a session's place too (else only bytes, for a job).
+    session: bool,
 }
 
 impl Reservation {
@@ -47,7 +49,9 @@ impl Reservation {
 
 impl Drop for Reservation {
     fn drop(&mut self) {
-        self.usage.sessions.fetch_sub(1, Ordering::AcqRel);
+        if self.session {
+            self.usage.sessions.fetch_sub(1, Ordering::AcqRel);
+        }
         self.usage.bytes.fetch_sub(self.bytes, Ordering::AcqRel);
     }
 }
@@ -66,6 +70,7 @@ pub struct Registry {
     pub hub: Arc<Hub>,
     /// The runtime the sessions' layer actors run on (see [`crate::layers`]).
     layers: Option<tokio::runtime::Runtime>,
+    save_locks: DashMap<String, Arc<tokio::sync::Mutex<()>>>,
     next_id: AtomicU64,
     seed: u64,
 }
@@ -113,6 +118,7 @@ impl Registry {
             weights,
             shutdown,
             layers: Some(layers),
+            save_locks: DashMap::new(),
             next_id: AtomicU64::new(1),
             seed,
         })
@@ -129,6 +135,7 @@ impl Registry {
         let r = Reservation {
             usage: self.usage.clone(),
             bytes,
+            session: true,
         };
         if before >= limits.max_sessions {
             return Err(ServiceError::Limit(format!(
@@ -136,13 +143,40 @@ impl Registry {
                 limits.max_sessions
             )));
         }
-        if before_bytes + bytes > limits.max_total_memory_bytes {
+        if before_bytes.saturating_add(bytes) > limits.max_total_memory_bytes {
             return Err(ServiceError::Limit(format!(
                 "this session needs about {bytes} bytes; {before_bytes} of {} are in use",
                 limits.max_total_memory_bytes
             )));
         }
         Ok(r)
+    }
+
+    /// Reserves `bytes` for a job (a Learn's learner) until the reservation is dropped;
+    /// RESOURCE_EXHAUSTED past `max_total_memory_bytes`.
+    pub fn reserve_bytes(&self, bytes: u64) -> Result<Reservation, ServiceError> {
+        let before = self.usage.bytes.fetch_add(bytes, Ordering::AcqRel);
+        let r = Reservation {
+            usage: self.usage.clone(),
+            bytes,
+            session: false,
+        };
+        let max = self.config.limits.max_total_memory_bytes;
+        if before.saturating_add(bytes) > max {
+            return Err(ServiceError::Limit(format!(
+                "this job needs about {bytes} bytes; {before} of {max} are in use"
+            )));
+        }
+        Ok(r)
+    }
+
+    /// The lock that serializes saves of the weights `name`.
+    pub fn save_lock(&self, name: &str) -> Arc<tokio::sync::Mutex<()>> {
+        self.save_locks
+            .entry(name.to_string())
+            .or_default()
+            .value()
+            .clone()
     }
 
     fn grow(&self, r: &mut Reservation, extra: u64) -> Result<(), ServiceError> {
@@ -163,9 +197,8 @@ impl Registry {
         if self.shutdown.is_cancelled() {
             return Err(ServiceError::ShuttingDown);
         }
+        let reservation = self.reserve(plan.estimated_bytes())?;
         let disc = Arc::new(plan.lattice);
-        let reservation =
-            self.reserve(estimate_session_bytes(disc.len(), disc.max_neighbours()))?;
         let (coder, plant, settings, clearance, obstacles) = (
             plan.coder,
             plan.plant,
@@ -184,7 +217,7 @@ impl Registry {
         };
         let (world, layer) = self
             .layers()
-            .spawn(async move {
+            .spawn_blocking(move || {
                 let world = World::build(&d, obstacles, clearance)?;
                 let mut layer = DiscretizingLayer::new(
                     d,
@@ -289,15 +322,28 @@ impl Registry {
         self.layers().spawn_blocking(work);
     }
 
-    /// Runs CPU-heavy work off the async workers (on the layers runtime) and waits for it.
+    /// Runs CPU-heavy work off every async worker (on the layers runtime's blocking pool, so
+    /// that neither gRPC nor the sessions' actors wait for it) and waits for it.
     pub async fn compute<T: Send + 'static>(
         &self,
         work: impl FnOnce() -> T + Send + 'static,
     ) -> Result<T, ServiceError> {
         self.layers()
-            .spawn(async move { work() })
+            .spawn_blocking(work)
             .await
             .map_err(|e| ServiceError::Internal(format!("a computation failed: {e}")))
+    }
+
+    /// [`Registry::compute`] for work that can stop early: `work` gets a token that is
+    /// cancelled when the caller stops waiting (a cancelled request, a closed connection) and
+    /// should ask it between its steps.
+    pub async fn compute_cancellable<T: Send + 'static>(
+        &self,
+        work: impl FnOnce(CancellationToken) -> T + Send + 'static,
+    ) -> Result<T, ServiceError> {
+        let token = self.shutdown.child_token();
+        let _cancel_on_drop = token.clone().drop_guard();
+        self.compute(move || work(token)).await
     }
 
     /// The session called `id`.

@@ -168,7 +168,12 @@ impl WeightsStore for crate::formats::weights::WeightsDir {
         };
         self.commands(name, &spec)
             .map(|t| t as Arc<dyn CommandConnections>)
-            .map_err(|e| ServiceError::NoWeights(e.to_string()))
+            .map_err(|e| match e {
+                crate::formats::weights::WeightsError::TooLarge { .. } => {
+                    ServiceError::Limit(e.to_string())
+                }
+                e => ServiceError::NoWeights(e.to_string()),
+            })
     }
 
     fn names(&self) -> Vec<String> {
@@ -188,7 +193,11 @@ impl WeightsStore for crate::formats::weights::WeightsDir {
         name: &str,
         weights: crate::formats::weights::Weights,
     ) -> Result<u64, ServiceError> {
-        crate::formats::weights::WeightsDir::publish(self, name, weights)
-            .map_err(|e| ServiceError::NoWeights(format!("saving weights {name:?}: {e}")))
+        crate::formats::weights::WeightsDir::publish(self, name, weights).map_err(|e| match e {
+            crate::formats::weights::WeightsError::TooLarge { .. } => {
+                ServiceError::Limit(format!("saving weights {name:?}: {e}"))
+            }
+            e => ServiceError::NoWeights(format!("saving weights {name:?}: {e}")),
+        })
     }
 }

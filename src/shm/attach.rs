@@ -47,6 +47,20 @@ struct SessionHandler {
 }
 
 impl SessionHandler {
+    /// Borrows the session's layer while this drive is the session's only stream, and gives it
+    /// back as soon as another stream starts (whose ticks wait for the layer meanwhile). Lent
+    /// only once the plant has published, so a plant that never comes holds up nobody.
+    fn follow_company(&mut self) {
+        let alone = self.session.streams() <= 1;
+        match (&self.lease, alone) {
+            (None, true) => {
+                self.lease = spin_then_block(&self.rt, self.session.lend_layers());
+            }
+            (Some(_), false) => self.lease = None,
+            _ => {}
+        }
+    }
+
     fn fail(&self, e: ServiceError) -> String {
         let msg = e.to_string();
         *self.error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
@@ -105,6 +119,7 @@ impl SessionHandler {
             round_trip_ns = s.round_trip_ns
         );
         let _entered = span.enter();
+        self.follow_company();
         let reply = match self.lease.as_mut() {
             Some(lease) => {
                 self.session
@@ -154,6 +169,9 @@ struct Watch {
     pending: Vec<DriveStep>,
     last_flush: Option<std::time::Instant>,
     skipped: Arc<AtomicU64>,
+    /// The last batch when the channel was full: the bridge thread never waits for a watcher
+    /// (one that stopped reading would wedge it), and the drive collects this at the end.
+    last: Arc<Mutex<Option<Vec<DriveStep>>>>,
 }
 
 /// Most steps in one batch for the watching stream.
@@ -165,9 +183,11 @@ impl Watch {
     fn push(&mut self, step: DriveStep, last: bool) {
         self.pending.push(step);
         if last {
-            // the last step is never skipped
+            // the last step is never skipped: sent now, or kept for the drive to collect
             let batch = std::mem::take(&mut self.pending);
-            let _ = self.tx.blocking_send(batch);
+            if let Err(mpsc::error::TrySendError::Full(batch)) = self.tx.try_send(batch) {
+                *self.last.lock().unwrap_or_else(|p| p.into_inner()) = Some(batch);
+            }
         } else if self.pending.len() >= WATCH_BATCH
             || self.last_flush.is_none_or(|t| t.elapsed() >= WATCH_FLUSH)
         {
@@ -244,11 +264,11 @@ where
     let (steps_tx, mut steps_rx) = mpsc::channel(1024);
     let error = Arc::new(Mutex::new(None));
     let skipped = Arc::new(AtomicU64::new(0));
-    let lease = session.lend_layers().await;
+    let last_batch = Arc::new(Mutex::new(None));
     let handler = SessionHandler {
         session: session.clone(),
         rt: tokio::runtime::Handle::current(),
-        lease,
+        lease: None,
         plant: plant.clone(),
         target,
         watch: Watch {
@@ -256,6 +276,7 @@ where
             pending: Vec::with_capacity(WATCH_BATCH),
             last_flush: None,
             skipped: skipped.clone(),
+            last: last_batch.clone(),
         },
         error: error.clone(),
         monitor: LoopMonitor::new(stall_window, 0.01 * h_min),
@@ -311,6 +332,10 @@ where
                         if !forward(batch).await.0 {
                             break;
                         }
+                    }
+                    let kept = last_batch.lock().unwrap_or_else(|p| p.into_inner()).take();
+                    if let Some(batch) = kept {
+                        forward(batch).await;
                     }
                     break match taken(&error) {
                         Some(e) => Err(e),
@@ -410,12 +435,17 @@ impl MovementSource for ShmSource {
         let disc = session.disc.as_ref();
         let world = session.world();
         let (lo, up) = (disc.lower(), disc.upper());
-        let before = loop {
+        let mut before = None;
+        for _ in 0..crate::model::learning::MAX_DRAWS {
             let q: Vec<f64> = (0..disc.dim()).map(|a| rng.range(lo[a], up[a])).collect();
             if !world.obstacles.contains(&q) {
-                break q;
+                before = Some(q);
+                break;
             }
-        };
+        }
+        let before = before.ok_or_else(|| {
+            ServiceError::invalid("babbling: no random state in free space was found")
+        })?;
         let u: Vec<f64> = (0..session.plant.controls())
             .map(|_| rng.range(-amplitude, amplitude))
             .collect();
@@ -425,8 +455,18 @@ impl MovementSource for ShmSource {
         // hold the control for about one smallest spacing at unit speed, as model babbling does
         let h = disc.spacing().iter().cloned().fold(f64::INFINITY, f64::min);
         for _ in 0..MAX_HOLD_STEPS {
+            let t = self.last.time;
             self.sender.send(self.last.seq, &u)?;
             self.last = self.next_state(self.last.seq)?;
+            // a movement is timed by the plant's clock: one that stands still or is not a
+            // number would make the velocity infinite and poison the weights
+            if !(self.last.time > t && self.last.time.is_finite()) {
+                return Err(ServiceError::PlantUnavailable(format!(
+                    "plant {:?}'s clock did not advance (time {} after {t}): its movements \
+                     cannot be learned from",
+                    self.name, self.last.time
+                )));
+            }
             if self.last.time - s1.time >= h * (1.0 - 1e-9) {
                 break;
             }
@@ -485,6 +525,7 @@ mod tests {
             pending: Vec::new(),
             last_flush: None,
             skipped: Arc::new(AtomicU64::new(0)),
+            last: Arc::new(Mutex::new(None)),
         };
         (w, rx)
     }
@@ -517,7 +558,6 @@ mod tests {
         }
         let skipped = w.skipped.load(Ordering::Relaxed);
         assert!(skipped > 0, "a channel of one batch must overflow");
-        // make room for the last step (blocking_send waits otherwise)
         let seen = rx.try_recv().unwrap();
         let last = 3 * WATCH_BATCH as u64;
         w.push(step(last, true), true);
@@ -528,5 +568,26 @@ mod tests {
             last + 1,
             "every step is either watched or counted as skipped"
         );
+    }
+
+    #[test]
+    fn a_watcher_that_stopped_reading_never_blocks_the_bridge() {
+        // the channel is full and nobody reads it: the last step must not wait for room
+        let (mut w, rx) = watch(1);
+        w.push(step(0, false), false);
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let last = w.last.clone();
+        let bridge = std::thread::spawn(move || {
+            w.push(step(1, true), true);
+            let _ = done_tx.send(());
+            w
+        });
+        done_rx
+            .recv_timeout(std::time::Duration::from_secs(10))
+            .expect("the bridge thread returned from the last step");
+        let w = bridge.join().unwrap();
+        let kept = last.lock().unwrap().take().expect("the last step is kept");
+        assert_eq!(kept.last().unwrap().step, 1);
+        drop((w, rx));
     }
 }
