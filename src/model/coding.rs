@@ -164,7 +164,11 @@ impl CoarseCoder {
             .filter_map(|&(i, s)| space.slot(i).map(|a| (a, s)))
             .collect();
         let mut taken = vec![false; cand.len()];
-        let pos = |a: usize| cand.iter().position(|c| c.0 == a);
+        // candidate index by slot: the fill is linear in the blob, not quadratic (a wide
+        // receptive field holds 10^5 neurons)
+        let index: std::collections::HashMap<usize, usize> =
+            cand.iter().enumerate().map(|(k, c)| (c.0, k)).collect();
+        let pos = |a: usize| index.get(&a).copied();
         let mut stack = vec![best_slot];
         if let Some(p) = pos(best_slot) {
             taken[p] = true;
