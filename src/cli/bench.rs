@@ -60,6 +60,33 @@ pub enum What {
         #[arg(long)]
         server: Option<String>,
     },
+    /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
+    /// plant processes killed) next to well-behaved clients; the server's threads, memory and
+    /// descriptors before and after, and health's p99 meanwhile.
+    Soak {
+        /// Clients at once (a fifth drive well, the rest make chaos).
+        #[arg(long, default_value_t = 50)]
+        sessions: usize,
+        /// Seconds the clients run.
+        #[arg(long, default_value_t = 300.0)]
+        seconds: f64,
+        /// A running `neuropilot serve` (default: one in this process on a free port).
+        #[arg(long)]
+        server: Option<String>,
+        /// The process id of `--server`, to report its threads, memory and descriptors.
+        #[arg(long, requires = "server")]
+        server_pid: Option<u32>,
+        /// Seed of the chaos.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Leave plant processes out (no `neuropilot plant` is started or killed).
+        #[arg(long)]
+        no_plants: bool,
+        /// Seconds of the same load before the start is measured (default: a tenth of
+        /// `--seconds`, at least 5).
+        #[arg(long)]
+        warmup: Option<f64>,
+    },
     /// Relax the field tick after tick as the plant moves one lattice step per tick.
     Solve {
         #[command(flatten)]
@@ -146,6 +173,26 @@ pub fn run(what: What) -> Result<()> {
         } => print(
             &super::block_on(bench::maps::run(&maps, limit, server.as_deref()))?
                 .with_context(|| format!("benchmarking the maps of {}", maps.display()))?,
+        ),
+        What::Soak {
+            sessions,
+            seconds,
+            server,
+            server_pid,
+            seed,
+            no_plants,
+            warmup,
+        } => print(
+            &super::block_on(bench::soak::run(&bench::soak::SoakOptions {
+                sessions,
+                seconds,
+                server,
+                server_pid,
+                seed,
+                plants: !no_plants,
+                warmup_seconds: warmup,
+            }))?
+            .context("the soak")?,
         ),
         What::Solve {
             problem,

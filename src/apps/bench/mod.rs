@@ -5,12 +5,15 @@
 //! - [`grpc`]: the closed loop over gRPC against direct library calls (`bench grpc`);
 //! - [`tracing`](mod@tracing): what telemetry costs in that loop (`bench tracing`);
 //! - [`shm`]: plant in the loop over shared memory (`bench shm`);
-//! - [`maps`]: every Moving AI map of a directory through the gRPC API (`bench maps`).
+//! - [`maps`]: every Moving AI map of a directory through the gRPC API (`bench maps`);
+//! - [`soak`]: hostile and faulty clients against well-behaved ones, and what the server's
+//!   threads, memory and descriptors do meanwhile (`bench soak`).
 //!
 //! The learning curves (`bench learn`) are in [`crate::apps::learn`].
 
 pub mod grpc;
 pub mod maps;
 pub mod shm;
+pub mod soak;
 pub mod solve;
 pub mod tracing;
