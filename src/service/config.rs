@@ -297,6 +297,30 @@ impl ServiceConfig {
 mod tests {
     use super::*;
 
+    /// The documented example (docs/service.md) parses, and shows every key the configuration
+    /// has.
+    #[test]
+    fn the_documented_example_shows_every_key() {
+        let doc = include_str!("../../docs/service.md");
+        let start = doc.find("```toml\n[limits]").expect("the example") + "```toml\n".len();
+        let block = &doc[start..start + doc[start..].find("```").unwrap()];
+        let parsed = ServiceConfig::from_toml(block).expect("the example parses");
+        let keys = |c: &ServiceConfig| -> Vec<String> {
+            let v = toml::Value::try_from(c).unwrap();
+            let mut out = vec![];
+            for (table, t) in v.as_table().unwrap() {
+                for key in t.as_table().unwrap().keys() {
+                    out.push(format!("{table}.{key}"));
+                }
+            }
+            out
+        };
+        let shown = keys(&parsed);
+        for key in keys(&ServiceConfig::default()) {
+            assert!(shown.contains(&key), "docs/service.md does not show {key}");
+        }
+    }
+
     #[test]
     fn toml_overrides_and_rejects() {
         let c = ServiceConfig::from_toml("[limits]\nmax_sessions = 3\n").unwrap();
