@@ -1325,7 +1325,7 @@ mod fuzz {
                 let _ = spec::plan(&req, &MemoryWeights::new(), &config());
             }
             if let Ok(req) = proto::LearnRequest::decode(bytes.as_slice()) {
-                let _ = spec::learn_plan(&req, &config().limits);
+                let _ = spec::learn_plan(&req, neuropilot::model::preset::Preset::Paper, &config().limits);
             }
             let _ = proto::ControlRequest::decode(bytes.as_slice());
             let _ = proto::DriveRequest::decode(bytes.as_slice());

@@ -24,6 +24,7 @@
 
 use crate::apps::plot::{self, Heat, Panel, Series};
 use crate::formats::table::Table;
+use crate::formats::weights::rule_name;
 use crate::model::closed_loop::{
     dist, drive, Controller, ControllerConfig, DriveOptions, Outcome, Trajectory,
 };
@@ -37,6 +38,7 @@ use crate::model::learning::{
 };
 use crate::model::obstacles::{Obstacle, Obstacles};
 use crate::model::plant::{LinearPlant, Plant, RotationPlant};
+use crate::model::preset::Preset;
 use crate::model::relax::{ConjugateGradient, RelaxOptions};
 use crate::model::rng::Rng;
 use crate::model::ModelError;
@@ -66,6 +68,10 @@ pub struct ReproduceConfig {
     pub fig9_samples: usize,
     /// Random maps in the completeness trial.
     pub trials: usize,
+    /// Checkpoints (samples) of the Hebbian learning curve.
+    pub hebbian_checkpoints: Vec<usize>,
+    /// The smaller of the two constant rates (a factor 2 apart) whose noise floors are compared.
+    pub noise_rate: f64,
 }
 
 impl ReproduceConfig {
@@ -80,6 +86,8 @@ impl ReproduceConfig {
             fig9_alphas: (0..=8).map(|k| k as f64 * PI / 8.0).collect(),
             fig9_samples: 10_000,
             trials: 20,
+            hebbian_checkpoints: vec![500, 2_000, 5_000, 20_000],
+            noise_rate: 0.02,
         }
     }
 
@@ -94,6 +102,8 @@ impl ReproduceConfig {
             fig9_alphas: vec![0.0, PI / 4.0, PI / 2.0, 3.0 * PI / 4.0],
             fig9_samples: 1_500,
             trials: 4,
+            hebbian_checkpoints: vec![300, 1_000, 3_000],
+            noise_rate: 0.02,
         }
     }
 }
@@ -134,15 +144,50 @@ fn relax_opts() -> RelaxOptions {
 /// A learning curve: (samples, error) at each checkpoint.
 type Curve = Vec<(usize, CommandError)>;
 
-/// A learner trained on `plant` with checkpoints: (samples, error) along the way.
+/// `k` checkpoints evenly spread over `samples`.
+fn even(samples: usize, k: usize) -> Vec<usize> {
+    let chunk = samples.div_ceil(k.max(1)).max(1);
+    (1..)
+        .map(|i| (i * chunk).min(samples))
+        .take_while(|&n| n < samples)
+        .chain([samples])
+        .collect()
+}
+
+/// A learner trained on `plant` for `samples`, with its error at each of `checkpoints` (sample
+/// counts) and at the end.
 fn train(
     lattice: &Lattice,
     space: &FreeSpace,
     plant: &dyn Plant,
     samples: usize,
-    checkpoints: usize,
+    checkpoints: &[usize],
     cfg: LearnConfig,
     bar: &ProgressBar,
+) -> Result<(Learner, Curve), ModelError> {
+    train_with(
+        lattice,
+        space,
+        plant,
+        samples,
+        checkpoints,
+        cfg,
+        bar,
+        &mut |_, _| {},
+    )
+}
+
+/// [`train`], calling `seen(samples, learner)` at every checkpoint.
+#[allow(clippy::too_many_arguments)]
+fn train_with(
+    lattice: &Lattice,
+    space: &FreeSpace,
+    plant: &dyn Plant,
+    samples: usize,
+    checkpoints: &[usize],
+    cfg: LearnConfig,
+    bar: &ProgressBar,
+    seen: &mut dyn FnMut(usize, &Learner),
 ) -> Result<(Learner, Curve), ModelError> {
     let obstacles = Obstacles::none(lattice);
     let mut solver = ConjugateGradient::default();
@@ -161,10 +206,17 @@ fn train(
     let mut learner = Learner::new(lattice, plant.controls(), cfg.rule, cfg.schedule)?;
     let mut rng = Rng::new(cfg.seed);
     let mut curve = Vec::new();
-    let chunk = samples.div_ceil(checkpoints.max(1));
+    let mut stops: Vec<usize> = checkpoints
+        .iter()
+        .copied()
+        .filter(|&c| c > 0 && c < samples)
+        .chain([samples])
+        .collect();
+    stops.sort_unstable();
+    stops.dedup();
     let mut done = 0;
-    while done < samples {
-        let n = chunk.min(samples - done);
+    for stop in stops {
+        let n = stop - done;
         let mut last = 0;
         babbler.babble(&mut learner, n, &cfg, &mut rng, &mut |k| {
             bar.inc((k - last) as u64);
@@ -173,6 +225,7 @@ fn train(
         done += n;
         let table = learner.commands(lattice);
         curve.push((done, command_error(lattice, space, plant, &table)));
+        seen(done, &learner);
     }
     Ok((learner, curve))
 }
@@ -181,11 +234,12 @@ fn controller(
     lattice: &Lattice,
     obstacles: Vec<Obstacle>,
     commands: Arc<dyn CommandConnections>,
+    preset: Preset,
 ) -> Result<Controller, ModelError> {
     let obs = Obstacles::new(lattice.lower(), lattice.upper(), obstacles)?;
     let config = ControllerConfig {
         relax: relax_opts(),
-        ..ControllerConfig::default()
+        ..preset.controller_config()
     };
     Controller::new(Arc::new(lattice.clone()), obs, commands, config)
 }
@@ -257,8 +311,108 @@ fn speed_field(
         .collect()
 }
 
-/// Runs every experiment into `out` and returns the summary (also written as `summary.json`).
+/// Runs every experiment into `out` and returns the summary (also written as `summary.json`):
+/// the engineered preset's figures in `out` and at the summary's top level, the paper preset's
+/// in `out/paper` and under `paper`, the learning rules side by side, and the Hebbian rule's
+/// learning curve and noise floor.
 pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, ReproduceError> {
+    let total = 2
+        * (cfg.samples * cfg.fig8_alphas.len() + cfg.fig9_samples * cfg.fig9_alphas.len())
+        + cfg.fig9_samples * RULES.len()
+        + 4 * cfg.samples;
+    let bar = if progress {
+        let b = ProgressBar::new(total as u64);
+        b.set_style(
+            ProgressStyle::with_template("{msg:>14} [{bar:40}] {pos}/{len} samples ({eta})")
+                .expect("static template")
+                .progress_chars("=> "),
+        );
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let lattice = Lattice::unit(2, cfg.cells)?;
+    let space = FreeSpace::all(&lattice)?;
+    let nonlinear = RotationPlant::new(PI / 2.0)?;
+    bar.set_message("learning rules");
+    let rule_errors = parallel_map(&RULES, |(_, rule, schedule)| {
+        let c = LearnConfig {
+            rule: *rule,
+            schedule: *schedule,
+            seed: cfg.seed,
+            ..LearnConfig::default()
+        };
+        let (_, curve) = train(&lattice, &space, &nonlinear, cfg.fig9_samples, &[], c, &bar)?;
+        Ok(curve.last().map(|x| x.1).unwrap_or_default())
+    })?;
+    let rules: serde_json::Map<String, Value> = RULES
+        .iter()
+        .zip(&rule_errors)
+        .map(|((name, _, _), e)| (name.to_string(), json!(e)))
+        .collect();
+    let hebbian = hebbian_figures(&lattice, &space, &nonlinear, cfg, &bar)?;
+    let mut summary = experiments(out, cfg, Preset::Engineered, &bar)?;
+    let mut paper = experiments(&out.join("paper"), cfg, Preset::Paper, &bar)?;
+    bar.finish_and_clear();
+    for s in [&mut summary, &mut paper] {
+        s["learning_rules"] = Value::Object(rules.clone());
+        s["fig8"]["hebbian_curve"] = hebbian["curve"].clone();
+        s["fig8"]["hebbian_noise_floor"] = hebbian["noise_floor"].clone();
+    }
+    summary["paper"] = paper;
+    write(
+        &out.join("summary.json"),
+        &serde_json::to_string_pretty(&summary).expect("json values serialise"),
+    )?;
+    Ok(summary)
+}
+
+/// The learning rules compared on identical samples of the nonlinear plant.
+const RULES: [(&str, Rule, Schedule); 7] = [
+    (
+        "hebbian_robbins_monro",
+        Rule::Hebbian,
+        Schedule::RobbinsMonro { n0: 0.0 },
+    ),
+    (
+        "hebbian_constant_0.02",
+        Rule::Hebbian,
+        Schedule::Constant { alpha: 0.02 },
+    ),
+    (
+        "printed_constant_0.01",
+        Rule::Printed,
+        Schedule::Constant { alpha: 0.01 },
+    ),
+    (
+        "gated_constant_0.05",
+        Rule::Gated,
+        Schedule::Constant { alpha: 0.05 },
+    ),
+    (
+        "gated_robbins_monro",
+        Rule::Gated,
+        Schedule::RobbinsMonro { n0: 0.0 },
+    ),
+    (
+        "regression_constant_0.01",
+        Rule::Regression,
+        Schedule::Constant { alpha: 0.01 },
+    ),
+    (
+        "regression_robbins_monro",
+        Rule::Regression,
+        Schedule::RobbinsMonro { n0: 0.0 },
+    ),
+];
+
+/// One preset's figures into `out`; the summary's keys.
+fn experiments(
+    out: &Path,
+    cfg: &ReproduceConfig,
+    preset: Preset,
+    bar: &ProgressBar,
+) -> Result<Value, ReproduceError> {
     std::fs::create_dir_all(out).map_err(|e| ReproduceError::Io {
         path: out.display().to_string(),
         why: e.to_string(),
@@ -272,27 +426,9 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let corner_hi = [1.0 - h / 2.0, 1.0 - h / 2.0];
     let corner_lo = [h / 2.0, h / 2.0];
 
-    let total = (cfg.samples * cfg.fig8_alphas.len()
-        + cfg.fig9_samples * (cfg.fig9_alphas.len() + 5)) as u64;
-    let bar = if progress {
-        let b = ProgressBar::new(total);
-        b.set_style(
-            ProgressStyle::with_template("{msg:>14} [{bar:40}] {pos}/{len} samples ({eta})")
-                .expect("static template")
-                .progress_chars("=> "),
-        );
-        b
-    } else {
-        ProgressBar::hidden()
-    };
-
     // --- learning: Fig. 8 curves (α = 0 is f0 itself: the linear plant) and Fig. 9 -------------
-    bar.set_message("babbling");
-    let seed = cfg.seed;
-    let learn = LearnConfig {
-        seed,
-        ..LearnConfig::default()
-    };
+    bar.set_message(format!("{} babbling", preset.name()));
+    let learn = preset.learn_config(cfg.seed);
     let fig8: Vec<(f64, Learner, Curve)> = parallel_map(&cfg.fig8_alphas, |&a| {
         let plant: Box<dyn Plant> = if a == 0.0 {
             Box::new(LinearPlant::paper())
@@ -304,61 +440,16 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
             &space,
             plant.as_ref(),
             cfg.samples,
-            cfg.checkpoints,
+            &even(cfg.samples, cfg.checkpoints),
             learn,
-            &bar,
+            bar,
         )?;
         Ok((a, l, c))
     })?;
     let fig9: Vec<(f64, CommandError)> = parallel_map(&cfg.fig9_alphas, |&a| {
         let plant = RotationPlant::new(a)?;
-        let (_, c) = train(&lattice, &space, &plant, cfg.fig9_samples, 1, learn, &bar)?;
+        let (_, c) = train(&lattice, &space, &plant, cfg.fig9_samples, &[], learn, bar)?;
         Ok((a, c.last().map(|x| x.1).unwrap_or_default()))
-    })?;
-    // the rule as printed against the gated variants, identical samples, on the nonlinear plant
-    let rules = [
-        (
-            "printed_constant_0.01",
-            Rule::Printed,
-            Schedule::Constant { alpha: 0.01 },
-        ),
-        (
-            "gated_constant_0.05",
-            Rule::Gated,
-            Schedule::Constant { alpha: 0.05 },
-        ),
-        (
-            "gated_robbins_monro",
-            Rule::Gated,
-            Schedule::RobbinsMonro { n0: 0.0 },
-        ),
-        (
-            "regression_constant_0.01",
-            Rule::Regression,
-            Schedule::Constant { alpha: 0.01 },
-        ),
-        (
-            "regression_robbins_monro",
-            Rule::Regression,
-            Schedule::RobbinsMonro { n0: 0.0 },
-        ),
-    ];
-    let rule_errors = parallel_map(&rules, |(_, rule, schedule)| {
-        let c = LearnConfig {
-            rule: *rule,
-            schedule: *schedule,
-            ..learn
-        };
-        let (_, curve) = train(
-            &lattice,
-            &space,
-            nonlinear.as_ref(),
-            cfg.fig9_samples,
-            1,
-            c,
-            &bar,
-        )?;
-        Ok(curve.last().map(|x| x.1).unwrap_or_default())
     })?;
     let learned_of = |alpha: f64| -> Result<CommandTable, ModelError> {
         fig8.iter()
@@ -368,7 +459,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     };
     let linear_learned: Arc<dyn CommandConnections> = Arc::new(learned_of(0.0)?);
     let nonlinear_learned: Arc<dyn CommandConnections> = Arc::new(learned_of(PI / 2.0)?);
-    bar.set_message("figures");
+    bar.set_message(format!("{} figures", preset.name()));
 
     // --- Fig. 2 and 3: external flow and equilibrium -------------------------------------------
     let coder = CoarseCoder::default();
@@ -465,16 +556,36 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         ("nonlinear_prewired", &nonlinear, &prewired_non),
         ("nonlinear_learned", &nonlinear, &nonlinear_learned),
     ];
+    // the whole square, border band included (the paper discusses the border), but for the
+    // points within a spacing of the target, where the direction to it is not defined
+    let whole: Vec<[f64; 2]> = (0..m * m)
+        .map(|p| {
+            let step = (1.0 - h) / (m - 1) as f64;
+            [
+                h / 2.0 + (p % m) as f64 * step,
+                h / 2.0 + (p / m) as f64 * step,
+            ]
+        })
+        .filter(|q| dist(q, &corner_lo) > h)
+        .collect();
+    let to_target =
+        |q: &[f64; 2], v: &[f64; 2]| angle(v, &[corner_lo[0] - q[0], corner_lo[1] - q[1]]);
     let mut fields = Vec::new();
     let mut csv4 = Table::new(&["case", "x", "y", "vx", "vy", "angle_to_target_deg"]);
     let mut fig4 = serde_json::Map::new();
     for (name, plant, cmds) in cases {
-        let mut ctl = controller(&lattice, vec![], cmds.clone())?;
+        let mut ctl = controller(&lattice, vec![], cmds.clone(), preset)?;
         let v = speed_field(&mut ctl, plant.as_ref(), &points, &corner_lo)?;
         let angles: Vec<f64> = points
             .iter()
             .zip(&v)
-            .map(|(q, v)| angle(v, &[corner_lo[0] - q[0], corner_lo[1] - q[1]]))
+            .map(|(q, v)| to_target(q, v))
+            .collect();
+        let vw = speed_field(&mut ctl, plant.as_ref(), &whole, &corner_lo)?;
+        let whole_angles: Vec<f64> = whole
+            .iter()
+            .zip(&vw)
+            .map(|(q, v)| to_target(q, v))
             .collect();
         for ((q, v), a) in points.iter().zip(&v).zip(&angles) {
             csv4.row(&[&name, &q[0], &q[1], &v[0], &v[1], &a]);
@@ -482,7 +593,10 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         fig4.insert(
             name.to_string(),
             json!({"mean_angle_deg": mean(&angles), "p90_angle_deg": percentile(&angles, 0.9),
-                   "max_angle_deg": percentile(&angles, 1.0), "points": points.len()}),
+                   "max_angle_deg": percentile(&angles, 1.0), "points": points.len(),
+                   "whole_square_mean_angle_deg": mean(&whole_angles),
+                   "whole_square_p90_angle_deg": percentile(&whole_angles, 0.9),
+                   "whole_square_points": whole.len()}),
         );
         fields.push((name, v));
     }
@@ -502,14 +616,16 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     let fig4_panels: Vec<Panel> = fields
         .iter()
         .map(|(name, v)| {
+            // one scale for all arrows of a panel: the longest is a grid step, the others keep
+            // their lengths (a slow-down shows)
+            let top = v
+                .iter()
+                .map(|v| (v[0] * v[0] + v[1] * v[1]).sqrt())
+                .fold(1e-300, f64::max);
             let arrows = points
                 .iter()
                 .zip(v)
-                .map(|(q, v)| {
-                    let n = (v[0] * v[0] + v[1] * v[1]).sqrt().max(1e-300);
-                    // arrows to a common length: the tracked speed is nearly constant by design
-                    (*q, [v[0] / n * arrow_scale, v[1] / n * arrow_scale])
-                })
+                .map(|(q, v)| (*q, [v[0] / top * arrow_scale, v[1] / top * arrow_scale]))
                 .collect();
             Panel {
                 arrows,
@@ -533,7 +649,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     )?;
 
     // --- Fig. 5 and 6: the learned controller on the nonlinear plant, corner to corner ----------
-    let mut ctl = controller(&lattice, vec![], nonlinear_learned.clone())?;
+    let mut ctl = controller(&lattice, vec![], nonlinear_learned.clone(), preset)?;
     let traj = drive(
         &mut ctl,
         nonlinear.as_ref(),
@@ -714,10 +830,16 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     )?;
 
     // --- completeness on random obstacle maps ---------------------------------------------------
-    bar.set_message("completeness");
-    let (comp_pre, comp_paths) = completeness(&lattice, cfg, nonlinear.as_ref(), &prewired_non)?;
-    let (comp_learned, learned_paths) =
-        completeness(&lattice, cfg, nonlinear.as_ref(), &nonlinear_learned)?;
+    bar.set_message(format!("{} completeness", preset.name()));
+    let (comp_pre, comp_paths) =
+        completeness(&lattice, cfg, nonlinear.as_ref(), &prewired_non, preset)?;
+    let (comp_learned, learned_paths) = completeness(
+        &lattice,
+        cfg,
+        nonlinear.as_ref(),
+        &nonlinear_learned,
+        preset,
+    )?;
     for (file, what, paths) in [
         ("completeness.png", "prewired", comp_paths),
         ("completeness_learned.png", "learned", learned_paths),
@@ -733,8 +855,6 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
             &failures_first(paths, 4),
         )?;
     }
-    bar.finish_and_clear();
-
     let fig8_json = json!({
         "alpha_max": cfg.fig8_alphas,
         "final_error": fig8.iter().map(|(_, _, c)| c.last().map_or(0.0, |x| x.1.max)).collect::<Vec<_>>(),
@@ -750,16 +870,107 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
                  "samples": cfg.fig9_samples, "error_definition": "mean over connections of |f(c_i) u_ij - g_ij| / |g_ij|"},
         "completeness": comp_pre,
         "completeness_learned": comp_learned,
-        "learning_rules": rules.iter().zip(&rule_errors).map(|((name, _, _), e)| (name.to_string(), json!(e)))
-            .collect::<serde_json::Map<String, Value>>(),
         "config": {"cells": k, "samples": cfg.samples, "seed": cfg.seed, "receptive_field_width": coder.width(),
-                   "rule": "regression (activity-gated control/movement correlation), Robbins-Monro"},
+                   "preset": preset.name(), "rule": rule_name(learn.rule), "schedule": "robbins_monro",
+                   "wall_guard": preset.wall_guard(), "clearance": preset.default_clearance()},
     });
-    write(
-        &out.join("summary.json"),
-        &serde_json::to_string_pretty(&summary).expect("json values serialise"),
-    )?;
     Ok(summary)
+}
+
+/// The Hebbian rule of the paper preset on the nonlinear plant: its learning curve (direction,
+/// the length of the commands as used and as the rule holds them) and the noise floor of two
+/// constant rates a factor 2 apart, against g_ij and against the Robbins–Monro average of the
+/// same samples (which takes the bias both share out of the comparison).
+fn hebbian_figures(
+    lattice: &Lattice,
+    space: &FreeSpace,
+    plant: &dyn Plant,
+    cfg: &ReproduceConfig,
+    bar: &ProgressBar,
+) -> Result<Value, ModelError> {
+    bar.set_message("hebbian");
+    let paper = Preset::Paper.learn_config(cfg.seed);
+    let mut raw_scale = Vec::new();
+    let (average, curve) = train_with(
+        lattice,
+        space,
+        plant,
+        cfg.samples,
+        &cfg.hebbian_checkpoints,
+        paper,
+        bar,
+        &mut |_, l| {
+            let raw = l.raw_commands(lattice);
+            raw_scale.push(command_error(lattice, space, plant, &raw).median_scale);
+        },
+    )?;
+    let reference = average.commands(lattice);
+    let rates = [cfg.noise_rate, 2.0 * cfg.noise_rate];
+    let floors = parallel_map(&rates, |&alpha| {
+        let c = LearnConfig {
+            schedule: Schedule::Constant { alpha },
+            ..paper
+        };
+        let (l, curve) = train(lattice, space, plant, cfg.samples, &[], c, bar)?;
+        let e = curve.last().map(|x| x.1).unwrap_or_default();
+        let vs = mean_speed_angle(lattice, space, plant, &l.commands(lattice), &reference);
+        Ok((e.mean_angle_deg, vs))
+    })?;
+    Ok(json!({
+        "curve": {
+            "samples": curve.iter().map(|c| c.0).collect::<Vec<_>>(),
+            "mean_angle_deg": curve.iter().map(|c| c.1.mean_angle_deg).collect::<Vec<_>>(),
+            "scale": curve.iter().map(|c| c.1.median_scale).collect::<Vec<_>>(),
+            "raw_scale": raw_scale,
+            "mean_error": curve.iter().map(|c| c.1.mean).collect::<Vec<_>>(),
+            "max_error": curve.iter().map(|c| c.1.max).collect::<Vec<_>>(),
+            "alpha_max": PI / 2.0,
+            "schedule": "robbins_monro per interneuron",
+        },
+        "noise_floor": {
+            "alpha": rates,
+            "samples": cfg.samples,
+            "mean_angle_deg": floors.iter().map(|f| f.0).collect::<Vec<_>>(),
+            "ratio": floors[1].0 / floors[0].0,
+            "vs_average_deg": floors.iter().map(|f| f.1).collect::<Vec<_>>(),
+            "vs_average_ratio": floors[1].1 / floors[0].1,
+            "sqrt_2": std::f64::consts::SQRT_2,
+        },
+    }))
+}
+
+/// Mean angle (degrees) between the speeds `f(c_i) u_ij` of two command tables, over the
+/// connections of `space`.
+fn mean_speed_angle(
+    lattice: &Lattice,
+    space: &FreeSpace,
+    plant: &dyn Plant,
+    a: &dyn CommandConnections,
+    b: &dyn CommandConnections,
+) -> f64 {
+    let m = plant.controls();
+    let mut f = DMatrix::zeros(2, m);
+    let (mut ua, mut ub) = (vec![0.0; m], vec![0.0; m]);
+    let mut angles = Vec::new();
+    for s in 0..space.len() {
+        let i = space.neuron(s);
+        plant.gain(&lattice.centre_vec(i), &mut f);
+        lattice.for_each_connection(i, &mut |j, id| {
+            if space.slot(j).is_none() {
+                return;
+            }
+            a.command(lattice, i, j, id, &mut ua);
+            b.command(lattice, i, j, id, &mut ub);
+            let speed = |u: &[f64]| {
+                [
+                    (0..m).map(|c| f[(0, c)] * u[c]).sum::<f64>(),
+                    (0..m).map(|c| f[(1, c)] * u[c]).sum::<f64>(),
+                ]
+            };
+            angles.push(angle(&speed(&ua), &speed(&ub)));
+        });
+    }
+    mean(&angles)
 }
 
 fn trajectory_figures(
@@ -848,6 +1059,7 @@ fn completeness(
     cfg: &ReproduceConfig,
     plant: &dyn Plant,
     commands: &Arc<dyn CommandConnections>,
+    preset: Preset,
 ) -> Result<(Value, Vec<Panel>), ModelError> {
     let mut rng = Rng::new(cfg.seed ^ 0xC0_FFEE);
     let (mut reached, mut collisions, mut trials) = (0, 0, 0);
@@ -856,7 +1068,7 @@ fn completeness(
     let mut ratios = Vec::new();
     while trials < cfg.trials {
         let obstacles = random_boxes(&mut rng);
-        let mut ctl = controller(lattice, obstacles.clone(), commands.clone())?;
+        let mut ctl = controller(lattice, obstacles.clone(), commands.clone(), preset)?;
         let free = |rng: &mut Rng, ctl: &Controller| loop {
             let q = [rng.range(0.03, 0.97), rng.range(0.03, 0.97)];
             let slot = ctl.free_space().slot(lattice.nearest(&q));

@@ -13,7 +13,9 @@ pub enum RuleArg {
     Regression,
     /// Activity-gated running average with scale normalisation.
     Gated,
-    /// The rule as printed, Δu_ij = α (s_i I_ij u − u_ij).
+    /// Sec. 3.4's Hebbian rule, Δu_ij = α_ij (s_i I_ij u − u_ij), a rate per interneuron.
+    Hebbian,
+    /// The rule as printed with one global rate, every interneuron updated.
     Printed,
 }
 
@@ -105,6 +107,7 @@ pub fn run(a: Args) -> Result<()> {
             rule: match a.rule {
                 RuleArg::Regression => Rule::Regression,
                 RuleArg::Gated => Rule::Gated,
+                RuleArg::Hebbian => Rule::Hebbian,
                 RuleArg::Printed => Rule::Printed,
             },
             schedule: match a.schedule {

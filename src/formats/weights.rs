@@ -229,7 +229,7 @@ pub struct WeightsMeta {
     pub plant: String,
     /// Babbling samples seen.
     pub samples: u64,
-    /// The learning rule (`regression`, `gated`, `printed`).
+    /// The learning rule (`hebbian`, `regression`, `gated`, `printed`).
     pub rule: String,
     /// The schedule as JSON (e.g. `{"kind":"robbins_monro","n0":0.0}`).
     pub schedule: String,
@@ -420,6 +420,7 @@ fn close(a: &[f64], b: &[f64]) -> bool {
 /// The name of a rule as stored.
 pub fn rule_name(rule: Rule) -> &'static str {
     match rule {
+        Rule::Hebbian => "hebbian",
         Rule::Printed => "printed",
         Rule::Gated => "gated",
         Rule::Regression => "regression",

@@ -134,6 +134,7 @@ pub fn session_info(s: &Session) -> proto::SessionInfo {
         memory_bytes: s.memory_bytes(),
         plant: s.plant.describe(),
         field: s.field.name().into(),
+        preset: s.preset.name().into(),
         commands,
         commands_version,
         adapted_movements: s.adapted_movements(),
@@ -427,7 +428,7 @@ impl Controller for ControllerService {
         let req = request.into_inner();
         let session = self.registry.get(&req.session_id)?;
         let limits = &self.registry.config.limits;
-        let plan = spec::learn_plan(&req, limits)?.fit(&session, limits)?;
+        let plan = spec::learn_plan(&req, session.preset, limits)?.fit(&session, limits)?;
         if plan.save_as.is_some() && !self.registry.weights.can_publish() {
             return Err(ServiceError::NoWeights(
                 "save_as needs a weights directory: start the server with `neuropilot serve --weights DIR`"

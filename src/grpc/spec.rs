@@ -8,9 +8,10 @@ use crate::model::coding::{CoarseCoder, DEFAULT_CUTOFF};
 use crate::model::control::{CommandConnections, PrewiredCommands};
 use crate::model::error::check_finite;
 use crate::model::grid::{Discretization, Lattice};
-use crate::model::learning::{LearnConfig, Rule, Schedule};
+use crate::model::learning::{LearnConfig, Schedule};
 use crate::model::obstacles::{Obstacle, Obstacles, OccupancyGrid};
 use crate::model::plant::{LinearPlant, Plant, RotationPlant};
+use crate::model::preset::Preset;
 use crate::model::relax::RelaxOptions;
 use crate::model::ModelError;
 use crate::service::config::{Limits, ServiceConfig};
@@ -257,6 +258,13 @@ pub fn controller(
 ) -> Result<ControllerSettings, ServiceError> {
     let default = proto::ControllerSpec::default();
     let spec = spec.unwrap_or(&default);
+    check_name_length("controller.preset", &spec.preset, &config.limits)?;
+    let preset = Preset::from_name(&spec.preset).map_err(|_| {
+        ModelError::invalid(
+            "controller.preset",
+            format!("{:?} (\"\" or \"engineered\", or \"paper\")", spec.preset),
+        )
+    })?;
     let mut follow = None;
     let mut source = "prewired".to_string();
     let commands: Arc<dyn CommandConnections> = match proto::CommandSource::try_from(spec.commands)
@@ -327,7 +335,7 @@ pub fn controller(
         .into());
     }
     let field = match spec.field.as_str() {
-        "" if grid => FieldMode::Descent,
+        "" if grid && preset.descent_on_grids() => FieldMode::Descent,
         "" => FieldMode::Dipole,
         other => FieldMode::from_name(other).ok_or_else(|| {
             ModelError::invalid(
@@ -371,6 +379,7 @@ pub fn controller(
             tolerance: config.defaults.relax_tolerance,
             max_iterations: config.defaults.relax_max_iterations,
         },
+        preset,
     })
 }
 
@@ -417,7 +426,8 @@ pub fn plan(
         config,
         has_grid(world),
     )?;
-    let clearance = self::clearance(world)?;
+    // a world that leaves its clearance unset gets the preset's
+    let clearance = self::clearance(world)?.or(settings.preset.default_clearance());
     let obstacles = self::obstacles(world, &lattice, &config.limits)?;
     Ok(SessionPlan {
         lattice,
@@ -430,7 +440,11 @@ pub fn plan(
 }
 /// Checks a `LearnRequest` (INVALID_ARGUMENT naming the field otherwise); the session's own
 /// limits are fitted by [`LearnPlan::fit`].
-pub fn learn_plan(req: &proto::LearnRequest, limits: &Limits) -> Result<LearnPlan, ServiceError> {
+pub fn learn_plan(
+    req: &proto::LearnRequest,
+    preset: Preset,
+    limits: &Limits,
+) -> Result<LearnPlan, ServiceError> {
     if req.samples == 0 || req.samples > MAX_SAMPLES {
         return Err(ServiceError::invalid(format!(
             "samples = {} (must be in 1..={MAX_SAMPLES})",
@@ -462,7 +476,7 @@ pub fn learn_plan(req: &proto::LearnRequest, limits: &Limits) -> Result<LearnPla
         }
     }
     let rule = match req.rule.as_str() {
-        "" => Rule::Regression,
+        "" => preset.rule(),
         name => crate::model::learning::parse_rule(name)?,
     };
     check_name_length("save_as", &req.save_as, limits)?;

@@ -222,3 +222,138 @@ impl CommandConnections for CommandTable {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::grid::Lattice;
+    use crate::model::plant::{f0, RotationPlant};
+
+    /// f0 with a constant drift: Eq. 14 must take the drift out.
+    struct Drifting;
+    impl Plant for Drifting {
+        fn dim(&self) -> usize {
+            2
+        }
+        fn controls(&self) -> usize {
+            4
+        }
+        fn drift(&self, _q: &[f64], out: &mut [f64]) {
+            out.copy_from_slice(&[0.5, -0.25]);
+        }
+        fn gain(&self, _q: &[f64], out: &mut DMatrix<f64>) {
+            out.copy_from(&f0());
+        }
+        fn describe(&self) -> String {
+            "drifting f0".into()
+        }
+    }
+
+    fn lattice() -> Lattice {
+        Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], true).unwrap()
+    }
+
+    fn unit(l: &Lattice, i: usize, j: usize, weight: f64, flow: f64) -> Interneuron {
+        let mut id = None;
+        l.for_each_connection(i, &mut |k, c| {
+            if k == j {
+                id = Some(c);
+            }
+        });
+        Interneuron {
+            from: i as u32,
+            to: j as u32,
+            connection: id.expect("neighbours") as u32,
+            flow,
+            weight,
+        }
+    }
+
+    #[test]
+    fn prewired_commands_satisfy_eq_14_with_the_minimum_norm() {
+        let l = lattice();
+        let cmds = PrewiredCommands::new(Arc::new(Drifting));
+        let mut u = vec![0.0; 4];
+        let mut checked = 0;
+        for i in 0..l.len() {
+            let ci = l.centre_vec(i);
+            l.for_each_connection(i, &mut |j, id| {
+                let cj = l.centre_vec(j);
+                cmds.command(&l, i, j, id, &mut u);
+                // g(c_i) + f0 u = c_j − c_i
+                let v = [0.5 + u[0] - u[2], -0.25 + u[1] - u[3]];
+                assert!((v[0] - (cj[0] - ci[0])).abs() < 1e-12, "{v:?}");
+                assert!((v[1] - (cj[1] - ci[1])).abs() < 1e-12, "{v:?}");
+                // no component along f0's null space (1, 1, 1, 1) nor (1, 0, 1, 0) − (0, 1, 0, 1)
+                assert!(
+                    (u[0] + u[2]).abs() < 1e-12 && (u[1] + u[3]).abs() < 1e-12,
+                    "{u:?}"
+                );
+                checked += 1;
+            });
+        }
+        // 3×3 with diagonals: 6 + 6 + 8 undirected connections
+        assert_eq!(checked, 40);
+    }
+
+    #[test]
+    fn the_control_layer_sums_interneuron_outputs_through_each_neurons_commands() {
+        // the rotation plant's gain differs from neuron to neuron, so each run of units must be
+        // inverted at its own neuron
+        let l = lattice();
+        let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(1.0).unwrap());
+        let cmds = PrewiredCommands::new(plant);
+        let units = vec![
+            unit(&l, 4, 5, 0.5, 2.0),
+            unit(&l, 4, 8, 0.5, -0.5),
+            unit(&l, 0, 1, 0.25, 1.0),
+            unit(&l, 0, 3, 0.25, 3.0),
+        ];
+        let inter = InterneuronOutputs {
+            units: units.clone(),
+            ..InterneuronOutputs::default()
+        };
+        let mut got = Vec::new();
+        control_vector(&l, &inter, &cmds, &mut got);
+        let mut want = [0.0; 4];
+        let mut u = vec![0.0; 4];
+        for x in &units {
+            cmds.command(
+                &l,
+                x.from as usize,
+                x.to as usize,
+                x.connection as usize,
+                &mut u,
+            );
+            for k in 0..4 {
+                want[k] += x.weight * x.flow * u[k];
+            }
+        }
+        for k in 0..4 {
+            assert!((got[k] - want[k]).abs() < 1e-12, "{got:?} vs {want:?}");
+        }
+        // a table holding the same commands gives the same control
+        let table = CommandTable::materialize(&l, &cmds);
+        let mut from_table = Vec::new();
+        control_vector(&l, &inter, &table, &mut from_table);
+        for k in 0..4 {
+            assert!((from_table[k] - want[k]).abs() < 1e-12);
+        }
+        // no interneuron output, no control
+        control_vector(&l, &InterneuronOutputs::default(), &table, &mut got);
+        assert_eq!(got, vec![0.0; 4]);
+    }
+
+    #[test]
+    fn a_command_table_checks_its_shape_and_values() {
+        assert!(CommandTable::from_values(3, 2, vec![0.0; 5]).is_err());
+        assert!(CommandTable::from_values(3, 0, vec![]).is_err());
+        assert!(CommandTable::from_values(1, 2, vec![1.0, f64::NAN]).is_err());
+        let mut t = CommandTable::from_values(3, 2, (0..6).map(f64::from).collect()).unwrap();
+        assert_eq!((t.ids(), t.controls(), t.table_ids()), (3, 2, Some(3)));
+        assert_eq!(t.get(1), &[2.0, 3.0]);
+        t.get_mut(2)[0] = -1.0;
+        assert_eq!(t.get(2), &[-1.0, 5.0]);
+        assert_eq!(CommandTable::zeros(4, 3).values, vec![0.0; 12]);
+    }
+}

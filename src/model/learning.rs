@@ -2,13 +2,26 @@
 //!
 //! One sample: code the plant's state (start activities), apply a random control u for a short
 //! time, code the resulting state (target activities), relax, and associate u with the interneurons
-//! by their outputs. Two rules:
+//! by their outputs. Four rules:
+//!
+//! - [`Rule::Hebbian`] (the `paper` preset's): Step 5 as printed, `Δu_ij = α_ij (s_i I_ij u − u_ij)`,
+//!   with a rate per interneuron. An interneuron whose output `s_i I_ij` is zero takes no part in
+//!   the association (Step 5 "weights by interneuron outputs"), so its rate is zero on that sample;
+//!   under Robbins–Monro `α_ij = 1/(n0 + n_ij)`, `n_ij` the samples it took part in, and `u_ij` is
+//!   exactly the average of `s_i I_ij u` over them, the paper's "time-averaged values of the
+//!   learning samples"; a constant `α_ij = α` keeps a noise floor ∝ √α. The signed flow matters: a
+//!   movement from j to i gives a negative `I_ij` and a control that points the other way, so
+//!   both directions add up. The paper leaves the commands' *length* open (the field's scale is
+//!   arbitrary; READING-NOTES question 2): the observed movement is associated by the same rule,
+//!   `v_ij` the average of `s_i I_ij v`, and a command is used at the length that makes it move
+//!   the plant by `g_ij` along the connection, `u_ij |g_ij| / (v_ij · ĝ_ij)`. That rescales each
+//!   command by a positive number and leaves its direction, which is what the rule learned, as is.
 //!
 //! - [`Rule::Printed`]: the rule as printed, `Δu_ij = α (s_i I_ij u − u_ij)` for every interneuron.
 //!   It pulls every command towards `s_i I_ij u`, including those whose interneuron is silent, so
 //!   commands shrink towards zero away from recent samples and their scale follows the field's
 //!   arbitrary scale (READING-NOTES question 2). Kept for comparison; `reproduce` measures it.
-//! - [`Rule::Gated`] (the default): an activity-gated running average. The gate of interneuron
+//! - [`Rule::Gated`]: an activity-gated running average. The gate of interneuron
 //!   (i, j) is its rectified output `(s_i/s)·max(I_ij, 0)`, normalised by the sample's largest one;
 //!   the command moves towards the control u, `Δu_ij = η a_ij (u − u_ij)`, and the observed velocity
 //!   `v_ij` is averaged alongside it. With symmetric babbling the flow-weighted mean control
@@ -16,7 +29,7 @@
 //!   recovered by *scale normalisation*: `u_ij = ū_ij · |g_ij| / (v̄_ij · ĝ_ij)`, which makes
 //!   `f u_ij ≈ g_ij` without knowing f. With the Robbins–Monro schedule `η = 1/Σa` the average is
 //!   exact; with a constant rate it keeps a noise floor ∝ √α and stays adaptive.
-//! - [`Rule::Regression`] (the default): the same gate, but each interneuron accumulates the
+//! - [`Rule::Regression`] (the `engineered` preset's): the same gate, but each interneuron accumulates the
 //!   Hebbian correlations of the control with the observed movement, `C_uv += a u vᵀ` and
 //!   `C_vv += a v vᵀ`, and its command is the local least-squares inverse `u_ij = C_uv C_vv⁻¹ g_ij`. Regressing u on the movement is unbiased where the average is
 //!   not: near walls and obstacles, movements that would leave free space are rejected, which skews
@@ -63,7 +76,10 @@ pub enum Schedule {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Rule {
-    /// `Δu_ij = α (s_i I_ij u − u_ij)` for every interneuron, as printed.
+    /// Sec. 3.4's rule with a rate per interneuron, `Δu_ij = α_ij (s_i I_ij u − u_ij)` for the
+    /// interneurons that take part in a sample (see the module docs).
+    Hebbian,
+    /// `Δu_ij = α (s_i I_ij u − u_ij)` for every interneuron with one global rate.
     Printed,
     /// Activity-gated running average with scale normalisation.
     Gated,
@@ -106,11 +122,13 @@ pub struct Learner {
     schedule: Schedule,
     dim: usize,
     controls: usize,
-    /// Running mean control (Gated) or the command itself (Printed), per connection id.
+    /// Running mean control (Gated), the command itself (Printed, Hebbian), per connection id.
     mean_control: Vec<f64>,
-    /// Running mean observed velocity per connection id (Gated).
+    /// Running mean observed velocity (Gated) or its Hebbian association (Hebbian), per
+    /// connection id.
     mean_velocity: Vec<f64>,
-    /// Accumulated gate per connection id.
+    /// Accumulated gate (Gated, Regression, Printed) or samples taken part in (Hebbian), per
+    /// connection id.
     mass: Vec<f64>,
     /// Regression moments per connection id: C_uv (m × n) then C_vv (n × n), row-major.
     moments: Vec<f64>,
@@ -190,7 +208,8 @@ impl Learner {
     pub fn schedule(&self) -> Schedule {
         self.schedule
     }
-    /// Accumulated gate per connection id.
+    /// Accumulated gate per connection id (for [`Rule::Hebbian`], the samples each interneuron
+    /// took part in).
     pub fn mass(&self) -> &[f64] {
         &self.mass
     }
@@ -202,6 +221,28 @@ impl Learner {
         let m = self.controls;
         let n = self.dim;
         match self.rule {
+            Rule::Hebbian => {
+                for unit in &inter.units {
+                    let out = unit.weight * unit.flow;
+                    if out == 0.0 || !out.is_finite() {
+                        continue;
+                    }
+                    let id = unit.connection as usize;
+                    self.mass[id] += 1.0;
+                    let alpha = match self.schedule {
+                        Schedule::Constant { alpha } => alpha,
+                        Schedule::RobbinsMonro { n0 } => 1.0 / (n0 + self.mass[id]),
+                    };
+                    for k in 0..m {
+                        let c = &mut self.mean_control[id * m + k];
+                        *c += alpha * (out * u[k] - *c);
+                    }
+                    for k in 0..n {
+                        let v = &mut self.mean_velocity[id * n + k];
+                        *v += alpha * (out * velocity[k] - *v);
+                    }
+                }
+            }
             Rule::Printed => {
                 let alpha = match self.schedule {
                     Schedule::Constant { alpha } => alpha,
@@ -280,8 +321,9 @@ impl Learner {
         }
     }
 
-    /// The learned command connections on `disc` (scale-normalised for [`Rule::Gated`]; a
-    /// connection never trained, or whose mean movement does not go its way, gets zero).
+    /// The learned command connections on `disc` (scale-normalised for [`Rule::Gated`] and
+    /// [`Rule::Hebbian`]; a connection never trained, or whose mean movement does not go its way,
+    /// gets zero).
     pub fn commands(&self, disc: &dyn Discretization) -> CommandTable {
         let m = self.controls;
         let n = self.dim;
@@ -322,6 +364,21 @@ impl Learner {
 }
 
 impl Learner {
+    /// The commands as the rule holds them, before any scale normalisation: the `u_ij` of
+    /// [`Rule::Hebbian`] and [`Rule::Printed`], the mean controls of [`Rule::Gated`]; for
+    /// [`Rule::Regression`], whose moments are not commands, the fitted commands.
+    pub fn raw_commands(&self, disc: &dyn Discretization) -> CommandTable {
+        if self.rule == Rule::Regression {
+            return self.commands(disc);
+        }
+        CommandTable::from_values(
+            disc.connection_ids(),
+            self.controls,
+            self.mean_control.clone(),
+        )
+        .expect("the learner's table has one command per connection id")
+    }
+
     /// The learned connections where the learner has seen at least `min_mass` of gated activity,
     /// `base` elsewhere: online adaptation refines a controller's commands where the plant went
     /// and leaves the rest as they were (a fresh learner alone would zero every connection it has
@@ -397,6 +454,8 @@ pub struct CommandError {
     pub p90: f64,
     /// Mean angle between v_ij and g_ij, degrees.
     pub mean_angle_deg: f64,
+    /// Median of `|v_ij| / |g_ij|`: the commands' length against Eq. 14's (1 = exact).
+    pub median_scale: f64,
     /// Connections compared.
     pub connections: usize,
 }
@@ -416,6 +475,7 @@ pub fn command_error(
     let mut cj = vec![0.0; n];
     let mut u = vec![0.0; m];
     let mut errs = Vec::new();
+    let mut scales = Vec::new();
     let mut angle_sum = 0.0;
     for a in 0..space.len() {
         let i = space.neuron(a);
@@ -440,6 +500,7 @@ pub fn command_error(
                 v2 += v * v;
             }
             errs.push((e2 / g2).sqrt());
+            scales.push((v2 / g2).sqrt());
             let cos = if v2 > 0.0 {
                 dot / (v2 * g2).sqrt()
             } else {
@@ -454,7 +515,9 @@ pub fn command_error(
     let count = errs.len();
     let mean = errs.iter().sum::<f64>() / count as f64;
     errs.sort_by(f64::total_cmp);
+    scales.sort_by(f64::total_cmp);
     CommandError {
+        median_scale: scales[count / 2],
         max: errs[count - 1],
         mean,
         p90: errs[(count * 9 / 10).min(count - 1)],
@@ -708,15 +771,230 @@ pub fn parse_schedule(name: &str, alpha: f64, n0: f64) -> Result<Schedule, Model
     }
 }
 
-/// Parses a rule name: `regression`, `gated` or `printed`.
+/// Parses a rule name: `hebbian`, `regression`, `gated` or `printed`.
 pub fn parse_rule(name: &str) -> Result<Rule, ModelError> {
     match name {
+        "hebbian" => Ok(Rule::Hebbian),
         "regression" => Ok(Rule::Regression),
         "gated" => Ok(Rule::Gated),
         "printed" => Ok(Rule::Printed),
         other => Err(ModelError::invalid(
             "rule",
-            format!("{other:?} (regression, gated or printed)"),
+            format!("{other:?} (hebbian, regression, gated or printed)"),
         )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::grid::Lattice;
+    use crate::model::interneuron::Interneuron;
+    use crate::model::plant::LinearPlant;
+
+    /// A 3×3 lattice over [0, 3]² (spacing 1, neuron (x, y) at x + 3y).
+    fn lattice() -> Lattice {
+        Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap()
+    }
+
+    /// The id of connection i → j on `l`.
+    fn id_of(l: &Lattice, i: usize, j: usize) -> usize {
+        let mut found = None;
+        l.for_each_connection(i, &mut |k, id| {
+            if k == j {
+                found = Some(id);
+            }
+        });
+        found.expect("neighbours")
+    }
+
+    /// Interneuron outputs with the given (from, to, weight, flow).
+    fn outputs(l: &Lattice, units: &[(usize, usize, f64, f64)]) -> InterneuronOutputs {
+        InterneuronOutputs {
+            units: units
+                .iter()
+                .map(|&(i, j, weight, flow)| Interneuron {
+                    from: i as u32,
+                    to: j as u32,
+                    connection: id_of(l, i, j) as u32,
+                    flow,
+                    weight,
+                })
+                .collect(),
+            ..InterneuronOutputs::default()
+        }
+    }
+
+    fn hebbian(l: &Lattice, schedule: Schedule) -> Learner {
+        Learner::new(l, 2, Rule::Hebbian, schedule).unwrap()
+    }
+
+    #[test]
+    fn hebbian_robbins_monro_is_the_average_of_the_samples_an_interneuron_took_part_in() {
+        let l = lattice();
+        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
+        // sample 1: both take part; sample 2: only 4 → 5; sample 3: 4 → 7 silent (zero flow)
+        let samples = [
+            (
+                outputs(&l, &[(4, 5, 0.5, 2.0), (4, 7, 0.5, -1.0)]),
+                [1.0, 2.0],
+            ),
+            (outputs(&l, &[(4, 5, 0.25, 4.0)]), [3.0, -1.0]),
+            (
+                outputs(&l, &[(4, 5, 1.0, 1.0), (4, 7, 1.0, 0.0)]),
+                [-2.0, 0.5],
+            ),
+        ];
+        for (inter, u) in &samples {
+            learner.observe(inter, u, &[1.0, 0.0]);
+        }
+        let raw = learner.raw_commands(&l);
+        // 4 → 5: outputs 1, 1, 1 with controls (1,2), (3,−1), (−2,0.5): mean (2/3, 1.5/3)
+        let ua = raw.get(a);
+        assert!(
+            (ua[0] - 2.0 / 3.0).abs() < 1e-12 && (ua[1] - 0.5).abs() < 1e-12,
+            "{ua:?}"
+        );
+        // 4 → 7: one sample, output −0.5, control (1, 2); the silent one does not count
+        let ub = raw.get(b);
+        assert!(
+            (ub[0] + 0.5).abs() < 1e-12 && (ub[1] + 1.0).abs() < 1e-12,
+            "{ub:?}"
+        );
+        assert_eq!(learner.mass()[a], 3.0);
+        assert_eq!(learner.mass()[b], 1.0);
+        // an interneuron that never took part keeps a zero command
+        assert!(raw.get(id_of(&l, 4, 3)).iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn hebbian_constant_rate_moves_a_fraction_alpha_towards_the_sample() {
+        let l = lattice();
+        let mut learner = hebbian(&l, Schedule::Constant { alpha: 0.25 });
+        let id = id_of(&l, 4, 5);
+        let inter = outputs(&l, &[(4, 5, 1.0, 2.0)]);
+        learner.observe(&inter, &[1.0, -1.0], &[0.0, 0.0]);
+        assert_eq!(learner.raw_commands(&l).get(id), &[0.5, -0.5]);
+        learner.observe(&inter, &[1.0, -1.0], &[0.0, 0.0]);
+        // 0.5 + 0.25 (2 − 0.5)
+        assert_eq!(learner.raw_commands(&l).get(id), &[0.875, -0.875]);
+    }
+
+    #[test]
+    fn hebbian_commands_move_the_plant_by_g_ij_along_the_connection() {
+        let l = lattice();
+        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let id = id_of(&l, 4, 5); // g = (1, 0)
+                                  // the control (2, 1) moved the plant at (0.5, 0.3): used at the length that makes the
+                                  // associated movement's component along g equal to |g|, i.e. times 1 / 0.5
+        let inter = outputs(&l, &[(4, 5, 1.0, 0.1)]);
+        learner.observe(&inter, &[2.0, 1.0], &[0.5, 0.3]);
+        let c = learner.commands(&l);
+        let u = c.get(id);
+        assert!(
+            (u[0] - 4.0).abs() < 1e-12 && (u[1] - 2.0).abs() < 1e-12,
+            "{u:?}"
+        );
+        // a movement against the connection gives no command (not a reversed one)
+        let mut back = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        back.observe(&inter, &[2.0, 1.0], &[-0.5, 0.3]);
+        assert!(back.commands(&l).get(id).iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn the_printed_rule_decays_every_command_with_one_global_rate() {
+        let l = lattice();
+        let mut learner =
+            Learner::new(&l, 2, Rule::Printed, Schedule::Constant { alpha: 0.5 }).unwrap();
+        let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[2.0, 0.0], &[0.0, 0.0]);
+        assert_eq!(learner.raw_commands(&l).get(a), &[1.0, 0.0]);
+        // a sample in which 4 → 5 is silent still halves it
+        learner.observe(&outputs(&l, &[(4, 7, 1.0, 1.0)]), &[0.0, 2.0], &[0.0, 0.0]);
+        assert_eq!(learner.raw_commands(&l).get(a), &[0.5, 0.0]);
+        assert_eq!(learner.raw_commands(&l).get(b), &[0.0, 1.0]);
+    }
+
+    #[test]
+    fn regression_recovers_the_inverse_of_a_linear_plant_from_its_movements() {
+        let l = lattice();
+        let mut learner =
+            Learner::new(&l, 2, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        // plant v = F u with F = [[2, 0], [1, 1]]: the command for g = (1, 0) is F⁻¹ g = (0.5, −0.5)
+        let f = |u: [f64; 2]| [2.0 * u[0], u[0] + u[1]];
+        let inter = outputs(&l, &[(4, 5, 1.0, 1.0)]);
+        for u in [[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [-1.0, 2.0]] {
+            learner.observe(&inter, &u, &f(u));
+        }
+        let c = learner.commands(&l);
+        let u = c.get(id_of(&l, 4, 5));
+        assert!(
+            (u[0] - 0.5).abs() < 1e-6 && (u[1] + 0.5).abs() < 1e-6,
+            "{u:?}"
+        );
+    }
+
+    #[test]
+    fn gated_average_ignores_negative_flows_and_normalises_the_length() {
+        let l = lattice();
+        let mut learner =
+            Learner::new(&l, 2, Rule::Gated, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let id = id_of(&l, 4, 5);
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.0, 1.0], &[0.5, 0.0]);
+        // a negative flow does not gate 4 → 5
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, -1.0)]), &[9.0, 9.0], &[9.0, 0.0]);
+        let u = learner.commands(&l).get(id).to_vec();
+        assert!(
+            (u[0] - 2.0).abs() < 1e-12 && (u[1] - 2.0).abs() < 1e-12,
+            "{u:?}"
+        );
+        assert_eq!(learner.mass()[id], 1.0);
+    }
+
+    #[test]
+    fn bad_rates_and_empty_controls_are_refused() {
+        let l = lattice();
+        for alpha in [0.0, 1.0, -0.1, f64::NAN] {
+            assert!(Learner::new(&l, 2, Rule::Hebbian, Schedule::Constant { alpha }).is_err());
+        }
+        assert!(Learner::new(&l, 2, Rule::Hebbian, Schedule::RobbinsMonro { n0: -1.0 }).is_err());
+        assert!(Learner::new(&l, 0, Rule::Hebbian, Schedule::RobbinsMonro { n0: 0.0 }).is_err());
+        assert_eq!(parse_rule("hebbian").unwrap(), Rule::Hebbian);
+        assert!(parse_rule("hebb")
+            .unwrap_err()
+            .to_string()
+            .contains("hebbian"));
+    }
+
+    #[test]
+    fn command_error_is_zero_for_the_exact_inverse_and_measures_scale_and_angle() {
+        let l = lattice();
+        let space = FreeSpace::all(&l).unwrap();
+        let plant = LinearPlant::new(DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 1.0])).unwrap();
+        let mut exact = CommandTable::zeros(l.connection_ids(), 2);
+        let mut half_rotated = CommandTable::zeros(l.connection_ids(), 2);
+        let (mut ci, mut cj) = (vec![0.0; 2], vec![0.0; 2]);
+        for i in 0..l.len() {
+            l.centre(i, &mut ci);
+            l.for_each_connection(i, &mut |j, id| {
+                l.centre(j, &mut cj);
+                let g = [cj[0] - ci[0], cj[1] - ci[1]];
+                exact.get_mut(id).copy_from_slice(&[g[0] / 2.0, g[1]]);
+                // half the length, rotated by 90°: v = (−g_y, g_x) / 2
+                half_rotated
+                    .get_mut(id)
+                    .copy_from_slice(&[-g[1] / 4.0, g[0] / 2.0]);
+            });
+        }
+        let e = command_error(&l, &space, &plant, &exact);
+        assert!(e.max < 1e-12 && e.mean_angle_deg < 1e-6, "{e:?}");
+        assert!((e.median_scale - 1.0).abs() < 1e-12);
+        assert_eq!(e.connections, 24);
+        let r = command_error(&l, &space, &plant, &half_rotated);
+        assert!((r.mean_angle_deg - 90.0).abs() < 1e-9, "{r:?}");
+        assert!((r.median_scale - 0.5).abs() < 1e-12);
+        // |v − g| / |g| = |(−g_y/2 − g_x, g_x/2 − g_y)| / |g| = √1.25
+        assert!((r.mean - 1.25f64.sqrt()).abs() < 1e-12, "{r:?}");
     }
 }

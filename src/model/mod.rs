@@ -12,6 +12,7 @@
 //! | Hebbian learning from motor babbling (Sec. 3.4), runs with progress | [`learning`], [`babbling`] |
 //! | plants, Eq. 1 and Eq. 17 | [`plant`] |
 //! | the closed loop (Sec. 3.3, Steps 1–4) | [`closed_loop`] |
+//! | the paper as printed, or the engineered defaults | [`preset`] |
 
 pub mod babbling;
 pub mod closed_loop;
@@ -26,6 +27,7 @@ pub mod interneuron;
 pub mod learning;
 pub mod obstacles;
 pub mod plant;
+pub mod preset;
 pub mod relax;
 pub mod rng;
 

@@ -53,7 +53,7 @@ pub fn compute(
         LayerSettings {
             coder: session.coder,
             field: session.field,
-            wall_guard: defaults.wall_guard,
+            wall_guard: session.preset.wall_guard(),
             relax: session.relax,
             solver: session.solver.clone(),
         },

@@ -11,6 +11,7 @@ use crate::model::grid::{Discretization, Lattice};
 use crate::model::learning::{Learner, Rule};
 use crate::model::obstacles::{Obstacle, Obstacles};
 use crate::model::plant::Plant;
+use crate::model::preset::Preset;
 use crate::model::relax::RelaxOptions;
 use std::sync::Arc;
 
@@ -76,6 +77,8 @@ pub struct ControllerSettings {
     pub relax: RelaxOptions,
     /// Which equilibrium the control follows.
     pub field: FieldMode,
+    /// The preset the defaults came from (wall guard, clearance, field, learning rule).
+    pub preset: Preset,
 }
 
 /// Everything a `CreateSessionRequest` asks for, checked and built: what the service makes a
@@ -109,10 +112,11 @@ impl SessionPlan {
         )
     }
 
-    /// The library controller's configuration for this plan (the service's defaults: wall guard
-    /// on, signed flows, no per-neuron normalisation).
+    /// The library controller's configuration for this plan (its preset's wall guard, signed
+    /// flows, no per-neuron normalisation).
     pub fn controller_config(&self) -> crate::model::closed_loop::ControllerConfig {
         crate::model::closed_loop::ControllerConfig {
+            wall_guard: self.settings.preset.wall_guard(),
             coder: self.coder,
             clearance: self.clearance,
             relax: self.settings.relax,
@@ -147,6 +151,7 @@ impl SessionPlan {
                 solver: "auto".into(),
                 relax: RelaxOptions::default(),
                 field: FieldMode::Dipole,
+                preset: Preset::Engineered,
             },
             lattice,
             coder: CoarseCoder::default(),

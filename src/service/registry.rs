@@ -211,7 +211,7 @@ impl Registry {
         let layer_settings = LayerSettings {
             coder,
             field: settings.field,
-            wall_guard: ControllerConfig::default().wall_guard,
+            wall_guard: settings.preset.wall_guard(),
             relax: settings.relax,
             solver: settings.solver.clone(),
         };
@@ -290,6 +290,7 @@ impl Registry {
             solver: settings.solver,
             relax: settings.relax,
             field: settings.field,
+            preset: settings.preset,
             clearance,
             grid_shape,
             commands,

@@ -109,6 +109,8 @@ pub struct Session {
     pub field: FieldMode,
     /// The world's clearance from obstacles (state units; `None` = half a spacing).
     pub clearance: Option<f64>,
+    /// The preset of the session's defaults (its wall guard, its default learning rule).
+    pub preset: crate::model::preset::Preset,
     /// The shape of the world's occupancy grid, when it has one (UpdateWorld keeps it).
     pub grid_shape: Option<Vec<usize>>,
     /// The command connections in use (read by the control layer every tick).

@@ -370,7 +370,10 @@ impl PlantLink {
                     .map_err(|e| wire::ipc_err("spawning the bridge thread", e))?,
             );
         }
-        let info = match ready_rx.recv() {
+        // the thread's own deadline counts from the end of its set-up, and opening a service
+        // whose creator died half-way can keep iceoryx2 waiting: so the wait for the first
+        // state is bounded here too, and a thread still setting up is left to end by itself
+        let info = match ready_rx.recv_timeout(cfg.attach_timeout + cfg.liveness_interval) {
             Ok(Ok(info)) => info,
             Ok(Err(e)) => {
                 for t in threads {
@@ -378,7 +381,15 @@ impl PlantLink {
                 }
                 return Err(e);
             }
-            Err(_) => {
+            Err(std_mpsc::RecvTimeoutError::Timeout) => {
+                shared.stop.store(true, Ordering::Release);
+                shared.closed.store(true, Ordering::Release);
+                return Err(ShmError::PlantNotFound {
+                    name: name.to_string(),
+                    waited: cfg.attach_timeout,
+                });
+            }
+            Err(std_mpsc::RecvTimeoutError::Disconnected) => {
                 return Err(ShmError::LinkClosed {
                     name: name.to_string(),
                 })
