@@ -15,6 +15,7 @@ use neuropilot::model::learning::{
 };
 use neuropilot::model::obstacles::{Obstacle, Obstacles};
 use neuropilot::model::plant::{LinearPlant, Plant, RotationPlant};
+use neuropilot::model::preset::Preset;
 use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
 use neuropilot::model::rng::Rng;
 use neuropilot::model::ModelError;
@@ -465,6 +466,92 @@ fn learned_commands_match_the_prewired_ones() {
 }
 
 #[test]
+fn hebbian_commands_point_along_their_connections_for_both_plants() {
+    // Under the paper's rule the learned direction comes from the field of the observed
+    // movement, not from an identity: checked in task space against the true gain f(c_i).
+    let k = 12;
+    let l = lattice(k);
+    for plant in plants() {
+        let (table, err) = learn(
+            k,
+            plant.as_ref(),
+            3000,
+            Rule::Hebbian,
+            Schedule::RobbinsMonro { n0: 0.0 },
+            5,
+        );
+        assert!(
+            err.mean_angle_deg > 0.5 && err.mean_angle_deg < 9.0,
+            "{}: {err:?}",
+            plant.describe()
+        );
+        assert!((err.median_scale - 1.0).abs() < 0.05, "{err:?}");
+        // and the learned controller drives the plant home under the paper preset
+        let mut c = controller_with(
+            &l,
+            Arc::new(table),
+            vec![],
+            Preset::Paper.controller_config(),
+        );
+        let t = drive(
+            &mut c,
+            plant.as_ref(),
+            &[0.95, 0.95],
+            &[0.05, 0.05],
+            &DriveOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(t.outcome, Some(Outcome::Reached), "{}", plant.describe());
+    }
+}
+
+#[test]
+fn the_speed_field_points_at_a_corner_target_as_in_fig_4() {
+    // Fig. 4's set-up: the target at the lower-left corner neuron of a 20 × 20 lattice, the
+    // plant's speed sampled over the square. No speed may point away from the target, and the
+    // mean deviation from the straight direction stays small, border band included.
+    let k = 20;
+    let l = lattice(k);
+    let h = 1.0 / k as f64;
+    let target = [h / 2.0, h / 2.0];
+    for preset in [Preset::Engineered, Preset::Paper] {
+        for plant in plants() {
+            let mut c = controller_with(
+                &l,
+                Arc::new(PrewiredCommands::new(plant.clone())),
+                vec![],
+                preset.controller_config(),
+            );
+            let (mut interior, mut whole) = (vec![], vec![]);
+            let mut v = [0.0; 2];
+            for p in 0..15 * 15 {
+                let q = [
+                    h / 2.0 + (p % 15) as f64 * (1.0 - h) / 14.0,
+                    h / 2.0 + (p / 15) as f64 * (1.0 - h) / 14.0,
+                ];
+                let to = [target[0] - q[0], target[1] - q[1]];
+                if (to[0] * to[0] + to[1] * to[1]).sqrt() <= h {
+                    continue;
+                }
+                let tick = c.tick(&q, Some(&target)).unwrap();
+                plant.velocity(&q, &tick.control, &mut v);
+                let a = angle_deg(&v, &to);
+                whole.push(a);
+                if q.iter().all(|&x| x >= 2.0 * h && x <= 1.0 - 2.0 * h) {
+                    interior.push(a);
+                }
+            }
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+            let worst = whole.iter().cloned().fold(0.0, f64::max);
+            let what = format!("{preset:?} {}", plant.describe());
+            assert!(worst < 90.0, "{what}: a speed points away ({worst}°)");
+            assert!(mean(&interior) < 22.0, "{what}: {}", mean(&interior));
+            assert!(mean(&whole) < 26.0, "{what}: {}", mean(&whole));
+        }
+    }
+}
+
+#[test]
 fn the_printed_rule_shrinks_commands_and_the_gated_rules_do_not() {
     let plant = LinearPlant::paper();
     let (_, printed) = learn(
@@ -491,8 +578,14 @@ fn the_printed_rule_shrinks_commands_and_the_gated_rules_do_not() {
         Schedule::Constant { alpha: 0.02 },
         2,
     );
-    // as printed, commands are pulled towards s_i I_ij u: their speed is a fraction of |g_ij|
+    // as printed, commands are pulled towards s_i I_ij u: short (a few per cent of |g_ij|) but
+    // pointing roughly along the connection (an all-zero or random table would be 90° off)
     assert!(printed.mean > 0.8, "{printed:?}");
+    assert!(
+        printed.median_scale > 1e-3 && printed.median_scale < 0.2,
+        "{printed:?}"
+    );
+    assert!(printed.mean_angle_deg < 40.0, "{printed:?}");
     assert!(gated.mean < 0.3 && gated.mean_angle_deg < 15.0, "{gated:?}");
     assert!(regression.mean < 1e-3, "{regression:?}");
 }
@@ -501,25 +594,38 @@ fn the_printed_rule_shrinks_commands_and_the_gated_rules_do_not() {
 fn learning_curves_fall_and_error_grows_with_nonlinearity() {
     // Fig. 8: more samples, less error; Fig. 9: after identical training the error grows with
     // alpha_max, close to linearly.
+    // The curve is measured past the point where every connection has been trained (an
+    // untrained connection's zero command alone would make any curve fall), under the paper's
+    // Hebbian rule, whose Robbins–Monro average sheds its noise like 1/√n.
     let rotation = |a: f64| RotationPlant::new(a).unwrap();
-    let (_, early) = learn(
+    let (early_table, early) = learn(
         10,
         &rotation(FRAC_PI_2),
-        150,
-        Rule::Regression,
+        1000,
+        Rule::Hebbian,
         Schedule::RobbinsMonro { n0: 0.0 },
         3,
     );
     let (_, late) = learn(
         10,
         &rotation(FRAC_PI_2),
-        2000,
-        Rule::Regression,
+        6000,
+        Rule::Hebbian,
         Schedule::RobbinsMonro { n0: 0.0 },
         3,
     );
+    let l = Lattice::unit(2, 10).unwrap();
+    let mut untrained = 0;
+    for i in 0..l.len() {
+        l.for_each_connection(i, &mut |_, id| {
+            if early_table.get(id).iter().all(|&x| x == 0.0) {
+                untrained += 1;
+            }
+        });
+    }
+    assert_eq!(untrained, 0, "every connection is trained by 1000 samples");
     assert!(
-        late.max < early.max && late.mean < early.mean,
+        late.mean_angle_deg < 0.8 * early.mean_angle_deg && late.mean < early.mean,
         "{early:?} -> {late:?}"
     );
     let alphas = [0.0, FRAC_PI_2 / 2.0, FRAC_PI_2, 1.5 * FRAC_PI_2];
@@ -687,7 +793,7 @@ fn bad_input_gets_a_typed_error() {
 fn reproduce_quick_writes_every_figure_and_the_summary() {
     let out =
         std::env::temp_dir().join(format!("neuropilot-reproduce-test-{}", std::process::id()));
-    let summary = neuropilot::apps::reproduce::run(
+    neuropilot::apps::reproduce::run(
         &out,
         &neuropilot::apps::reproduce::ReproduceConfig::quick(1),
         false,
@@ -707,7 +813,63 @@ fn reproduce_quick_writes_every_figure_and_the_summary() {
     }
     let text = std::fs::read_to_string(out.join("summary.json")).unwrap();
     let s: serde_json::Value = serde_json::from_str(&text).unwrap();
-    assert_eq!(s["fig5"]["steps"], summary["fig5"]["steps"]);
+    // the paper preset's run: its own figures, every key of the engineered run, its settings
+    for k in 2..=9 {
+        assert!(out.join("paper").join(format!("fig{k}.png")).exists());
+    }
+    let keys = |v: &serde_json::Value| -> Vec<String> {
+        let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+        k.retain(|k| k != "paper");
+        k.sort();
+        k
+    };
+    let paper = &s["paper"];
+    assert_eq!(keys(paper), keys(&s));
+    assert_eq!(keys(&paper["fig4"]), keys(&s["fig4"]));
+    assert_eq!(paper["config"]["preset"], "paper");
+    assert_eq!(paper["config"]["rule"], "hebbian");
+    assert_eq!(paper["config"]["wall_guard"], false);
+    assert_eq!(s["config"]["rule"], "regression");
+    // the paper's learned commands are not the prewired ones by construction
+    assert!(
+        paper["fig4"]["linear_learned_vs_prewired_deg"]
+            .as_f64()
+            .unwrap()
+            > 0.1
+    );
+    // the Hebbian curve falls at every checkpoint, its commands at the length of Eq. 14
+    let curve = &s["fig8"]["hebbian_curve"];
+    let angles: Vec<f64> = curve["mean_angle_deg"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(angles.len(), curve["samples"].as_array().unwrap().len());
+    assert!(angles.windows(2).all(|w| w[1] < w[0]), "{angles:?}");
+    for x in curve["scale"].as_array().unwrap() {
+        assert!((x.as_f64().unwrap() - 1.0).abs() < 0.1, "{curve}");
+    }
+    // a constant rate twice as large: a noise floor √2 as high (within 25 %)
+    let floor = &s["fig8"]["hebbian_noise_floor"];
+    for key in ["ratio", "vs_average_ratio"] {
+        let r = floor[key].as_f64().unwrap();
+        assert!(
+            (r / std::f64::consts::SQRT_2 - 1.0).abs() < 0.25,
+            "{key} {floor}"
+        );
+    }
+    for key in [
+        "linear_prewired",
+        "linear_learned",
+        "nonlinear_prewired",
+        "nonlinear_learned",
+    ] {
+        let w = s["fig4"][key]["whole_square_mean_angle_deg"]
+            .as_f64()
+            .unwrap();
+        assert!(w >= s["fig4"][key]["mean_angle_deg"].as_f64().unwrap() && w < 30.0);
+    }
     for key in [
         "linear_prewired",
         "linear_learned",

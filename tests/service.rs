@@ -970,3 +970,100 @@ async fn target_field_mode_matches_the_library() {
     assert!(steps.last().unwrap().reply.as_ref().unwrap().reached);
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn presets_choose_the_defaults_and_explicit_fields_win() {
+    let (server, mut c) = common::start_default().await;
+    let grid = |cells: u32| {
+        let mut w = world(cells);
+        w.occupancy = Some(proto::OccupancyGrid {
+            shape: vec![cells, cells],
+            occupied: (0..cells * cells).map(|i| u8::from(i % 7 == 3)).collect(),
+        });
+        w.cells = vec![];
+        w
+    };
+    let with = |world: proto::WorldSpec, preset: &str, field: &str| proto::CreateSessionRequest {
+        controller: Some(proto::ControllerSpec {
+            preset: preset.into(),
+            field: field.into(),
+            ..Default::default()
+        }),
+        ..create_req(world, linear())
+    };
+    let mut balls = world(10);
+    balls.obstacles = vec![ball([0.5, 0.5], 0.1)];
+    // (world, preset, field) → (preset, field, clearance) in use
+    let cases: Vec<(proto::CreateSessionRequest, &str, &str, f64)> = vec![
+        (with(balls.clone(), "", ""), "engineered", "dipole", 0.05),
+        (
+            with(balls.clone(), "engineered", ""),
+            "engineered",
+            "dipole",
+            0.05,
+        ),
+        (with(balls.clone(), "paper", ""), "paper", "dipole", 0.0),
+        (with(grid(10), "", ""), "engineered", "descent", 0.0),
+        (with(grid(10), "paper", ""), "paper", "dipole", 0.0),
+        (with(grid(10), "paper", "descent"), "paper", "descent", 0.0),
+        (
+            {
+                let mut w = balls.clone();
+                w.clearance = Some(0.02);
+                with(w, "paper", "target")
+            },
+            "paper",
+            "target",
+            0.02,
+        ),
+    ];
+    for (req, preset, field, clearance) in cases {
+        let info = c.create_session(req).await.unwrap().into_inner();
+        assert_eq!(
+            (info.preset.as_str(), info.field.as_str()),
+            (preset, field),
+            "{info:?}"
+        );
+        assert!((info.clearance - clearance).abs() < 1e-12, "{info:?}");
+    }
+    for bad in ["Paper", "printed", "x".repeat(200).as_str()] {
+        let e = c
+            .create_session(with(balls.clone(), bad, ""))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{bad}: {e:?}");
+        assert!(e.message().contains("controller.preset"), "{e:?}");
+    }
+    // a paper session learns by the Hebbian rule unless asked otherwise: the same samples give
+    // the same commands as an explicit "hebbian", and other ones than "regression"
+    let paper = c
+        .create_session(with(world(10), "paper", ""))
+        .await
+        .unwrap()
+        .into_inner()
+        .session_id;
+    let mut learned = vec![];
+    for rule in ["", "hebbian", "regression"] {
+        let mut s = c
+            .learn(proto::LearnRequest {
+                session_id: paper.clone(),
+                samples: 400,
+                seed: 9,
+                rule: rule.into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let mut last = None;
+        while let Some(p) = s.message().await.unwrap() {
+            last = Some(p);
+        }
+        let last = last.unwrap();
+        assert!(last.done);
+        learned.push(last.error_mean);
+    }
+    assert_eq!(learned[0], learned[1], "{learned:?}");
+    assert_ne!(learned[0], learned[2], "{learned:?}");
+    server.shutdown().await.unwrap();
+}

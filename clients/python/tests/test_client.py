@@ -17,7 +17,7 @@ from pathlib import Path
 import grpc
 import pytest
 
-from neuropilot_client import Client, stubs
+from neuropilot_client import Client, RotationPlant, stubs
 
 HERE = Path(__file__).resolve().parent
 CLIENT = HERE.parent
@@ -107,6 +107,25 @@ def test_error_codes(server):
         steps = list(stub.Drive(pb2.DriveRequest(session_id=info.session_id, start=[0.9, 0.9], target=[0.7, 0.1])))
         assert steps[-1].reply.reached
         stub.CloseSession(pb2.SessionRef(session_id=info.session_id))
+
+
+def test_paper_preset_drives_the_rotation_plant_home(server):
+    """ControllerSpec.preset: "paper" turns the wall guard and the clearance off; the session says
+    so, and the plant still reaches the corner; an unknown preset is INVALID_ARGUMENT."""
+    addr, _ = server
+    world = pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[16, 16],
+                          obstacles=[pb2.Obstacle(ball=pb2.Ball(center=[0.5, 0.5], radius=0.15))])
+    plant = pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=1.5707963))
+    with Client(addr) as client:
+        with pytest.raises(grpc.RpcError) as e:
+            client.create_session(world, plant, pb2.ControllerSpec(preset="papers"))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "controller.preset" in e.value.details()
+        info = client.create_session(world, plant, pb2.ControllerSpec(preset="paper"))
+        assert info.preset == "paper" and info.clearance == 0.0 and info.field == "dipole"
+        result = client.drive(info.session_id, [0.9, 0.9], [0.1, 0.1],
+                              RotationPlant().rk4, 0.01, 2000)
+        assert result.reached, result.final_distance
 
 
 def test_moving_ai_map_scenarios_are_reached_through_stream_control(server):
