@@ -355,5 +355,8 @@ mod tests {
         t.get_mut(2)[0] = -1.0;
         assert_eq!(t.get(2), &[-1.0, 5.0]);
         assert_eq!(CommandTable::zeros(4, 3).values, vec![0.0; 12]);
+        // commands computed on demand hold no table to check against a lattice
+        let prewired = PrewiredCommands::new(Arc::new(Drifting));
+        assert_eq!((prewired.table_ids(), prewired.controls()), (None, 4));
     }
 }
