@@ -503,10 +503,10 @@ fn rx_thread(
     };
     let mut ready = Some(ready);
     let setup = (|| {
-        let node = wire::create_node(&names.link_nodes[0], false)?;
+        let node = wire::create_node(&format!("neuropilot-link/{}", names.plant), false)?;
         if commanding {
             // one commanding link per plant; a killed server's stale publisher does not count
-            wire::remove_dead_nodes(&names.node_names())?;
+            node.try_cleanup_dead_nodes();
             let control = wire::pubsub::<ControlMsg>(&node, &names.control)?;
             if control.dynamic_config().number_of_publishers() > 0 {
                 return Err(ShmError::PlantBusy {
@@ -719,7 +719,7 @@ fn tx_thread(
     rx: std_mpsc::Receiver<TxMsg>,
 ) {
     let ports = (|| {
-        let node = wire::create_node(&names.link_nodes[1], false)?;
+        let node = wire::create_node(&format!("neuropilot-link-tx/{}", names.plant), false)?;
         let publisher = wire::publisher::<ControlMsg>(&node, &names.control)?;
         let notifier = wire::notifier(&node, &names.to_plant)?;
         Ok::<_, ShmError>((node, publisher, notifier))

@@ -197,7 +197,7 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
     cfg.validate(plant.as_ref())?;
     let names = ServiceNames::new(&cfg.name)?;
     let node = wire::create_node(&names.plant_node, true)?;
-    let cleanup = wire::remove_dead_nodes(&names.node_names())?;
+    let cleanup = node.try_cleanup_dead_nodes();
     let me = std::process::id();
     if let Some(pid) = wire::live_nodes_named(&names.plant_node)?
         .into_iter()
@@ -246,7 +246,7 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
         active_seconds: 0.0,
         loop_hz: 0.0,
         round_trip: None,
-        stale_nodes_removed: cleanup,
+        stale_nodes_removed: cleanup.cleanups,
     };
     let mut rtt = Vec::new();
     let period = cfg.rate.map(|r| Duration::from_secs_f64(1.0 / r));
@@ -259,7 +259,7 @@ pub fn run_plant(cfg: &PlantConfig) -> Result<PlantReport, ShmError> {
 
     eprintln!(
         "neuropilot plant {:?}: {} ({}), pid {me}, services neuropilot/{}/*, {} stale node(s) removed",
-        cfg.name, report.model, report.mode, cfg.name, cleanup
+        cfg.name, report.model, report.mode, cfg.name, cleanup.cleanups
     );
     let publish = |msg: &mut PlantState, at: &mut Instant| -> Result<(), ShmError> {
         msg.timestamp_ns = wire::monotonic_ns();

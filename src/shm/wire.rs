@@ -210,15 +210,6 @@ pub struct ServiceNames {
     pub pong: String,
     /// The iceoryx2 node name of the plant process: `neuropilot-plant/<name>`.
     pub plant_node: String,
-    /// The node names of a server's link to the plant (receiving, sending).
-    pub link_nodes: [String; 2],
-}
-
-impl ServiceNames {
-    /// Every node name that takes part in this plant's services: the plant's and the links'.
-    pub fn node_names(&self) -> [&str; 3] {
-        [&self.plant_node, &self.link_nodes[0], &self.link_nodes[1]]
-    }
 }
 
 impl ServiceNames {
@@ -235,10 +226,6 @@ impl ServiceNames {
             ping: s("ping"),
             pong: s("pong"),
             plant_node: format!("neuropilot-plant/{name}"),
-            link_nodes: [
-                format!("neuropilot-link/{name}"),
-                format!("neuropilot-link-tx/{name}"),
-            ],
         })
     }
 }
@@ -261,16 +248,8 @@ pub fn create_node(name: &str, handle_signals: bool) -> Result<Node<Ipc>, ShmErr
     // unless the user asks for more with IOX2_LOG_LEVEL
     QUIET.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error));
     let node_name = NodeName::new(name).map_err(|e| ipc_err(format!("node name {name:?}"), e))?;
-    // iceoryx2 cleans up after every dead node on the machine when a node is made and dropped;
-    // a process killed while it created a service leaves one that every such cleanup waits on,
-    // so a few hundred killed plants made each new node wait for seconds. Cleanup is ours:
-    // `remove_dead_nodes`, limited to the nodes of one plant.
-    let mut config = Config::global_config().clone();
-    config.global.node.cleanup_dead_nodes_on_creation = false;
-    config.global.node.cleanup_dead_nodes_on_destruction = false;
     NodeBuilder::new()
         .name(&node_name)
-        .config(&config)
         .signal_handling_mode(if handle_signals {
             SignalHandlingMode::HandleTerminationRequests
         } else {
@@ -439,33 +418,6 @@ pub fn node_liveness(
     })
     .map_err(|e| ipc_err("listing iceoryx2 nodes", e))?;
     Ok(found)
-}
-
-/// Removes the stale resources of the dead nodes called one of `names` (a plant's, see
-/// [`ServiceNames::node_names`]); returns how many were removed. Others' dead nodes are left
-/// alone: their cleanup is not this plant's to wait on.
-pub fn remove_dead_nodes(names: &[&str]) -> Result<u64, ShmError> {
-    let mut dead = vec![];
-    Node::<Ipc>::list(Config::global_config(), |state| {
-        if let NodeState::Dead(view) = state {
-            if view
-                .details()
-                .as_ref()
-                .is_some_and(|d| names.contains(&d.name().as_str()))
-            {
-                dead.push(view);
-            }
-        }
-        CallbackProgression::Continue
-    })
-    .map_err(|e| ipc_err("listing iceoryx2 nodes", e))?;
-    let mut removed = 0;
-    for view in dead {
-        if view.try_remove_stale_resources().is_ok() {
-            removed += 1;
-        }
-    }
-    Ok(removed)
 }
 
 /// Process ids of live nodes called `node_name`.
