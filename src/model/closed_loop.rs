@@ -730,3 +730,85 @@ pub fn drive(
     traj.outcome = Some(Outcome::OutOfSteps);
     Ok(traj)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::control::CommandTable;
+    use crate::model::grid::Lattice;
+    use crate::model::interneuron::Interneuron;
+
+    #[test]
+    fn the_speed_profile_slows_linearly_near_the_target_and_never_overshoots_the_reach() {
+        let p = SpeedProfile {
+            speed: 2.0,
+            slow_radius: 0.5,
+            min_fraction: 0.1,
+        };
+        assert_eq!(p.at(10.0), 2.0);
+        assert!((p.at(0.25) - 1.0).abs() < 1e-12);
+        assert!((p.at(0.0) - 0.2).abs() < 1e-12);
+        // a step of speed × dt ≤ tolerance at cruise must not pass a point 0.05 away
+        assert!((p.tracked(10.0, Some(0.05), 0.1) - 1.0).abs() < 1e-12);
+        assert_eq!(p.tracked(10.0, Some(5.0), 0.1), 2.0);
+        assert_eq!(p.tracked(10.0, None, 0.1), 2.0);
+        assert_eq!(p.tracked(10.0, Some(0.05), 0.0), 2.0);
+    }
+
+    #[test]
+    fn the_control_is_scaled_so_that_the_planned_speed_has_the_tracked_speed() {
+        let l = Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap();
+        let mut id = 0;
+        l.for_each_connection(4, &mut |j, c| {
+            if j == 5 {
+                id = c;
+            }
+        });
+        let mut table = CommandTable::zeros(l.connection_ids(), 2);
+        table.get_mut(id).copy_from_slice(&[3.0, -1.0]);
+        let inter = InterneuronOutputs {
+            units: vec![Interneuron {
+                from: 4,
+                to: 5,
+                connection: id as u32,
+                flow: 0.5,
+                weight: 1.0,
+            }],
+            planned: vec![0.5, 0.0],
+            ..InterneuronOutputs::default()
+        };
+        let t = tracked_control(&l, &inter, &table, 2.0);
+        assert_eq!(t.raw, vec![1.5, -0.5]);
+        // |d| = 0.5 scaled to 2: a gain of 4 on the control and on d
+        assert_eq!(t.control, vec![6.0, -2.0]);
+        assert_eq!(t.planned_velocity, vec![2.0, 0.0]);
+        // no planned speed, no control
+        let none = tracked_control(&l, &InterneuronOutputs::default(), &table, 2.0);
+        assert_eq!(none.control, vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_loop_monitor_tells_a_stall_from_an_oscillation() {
+        let mut m = LoopMonitor::new(3, 0.01);
+        assert_eq!(m.observe(&[0.0], &[0.1], 1.0), None);
+        // progress resets the window
+        assert_eq!(m.observe(&[0.1], &[0.2], 0.9), None);
+        // barely moving for a window: a stall
+        let mut verdict = None;
+        for _ in 0..3 {
+            verdict = m.observe(&[0.2], &[0.2001], 0.9);
+        }
+        assert_eq!(verdict, Some(Outcome::Stalled));
+        // moving back and forth for a window: an oscillation
+        let mut m = LoopMonitor::new(4, 0.01);
+        m.observe(&[0.0], &[0.0], 1.0);
+        let mut verdict = None;
+        for k in 0..4 {
+            let (a, b) = if k % 2 == 0 { (0.0, 0.3) } else { (0.3, 0.0) };
+            verdict = m.observe(&[a], &[b], 1.0);
+        }
+        assert_eq!(verdict, Some(Outcome::Oscillating));
+        assert!((dist(&[0.0, 3.0], &[4.0, 0.0]) - 5.0).abs() < 1e-12);
+        assert!((norm(&[3.0, 4.0]) - 5.0).abs() < 1e-12);
+    }
+}

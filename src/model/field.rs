@@ -161,3 +161,132 @@ pub fn full_field(space: &FreeSpace, sigma: &[f64]) -> Vec<f64> {
     }
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::grid::Lattice;
+    use crate::model::relax::ConjugateGradient;
+
+    fn setup(mask: &[bool]) -> (Lattice, FreeSpace) {
+        let l = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[8, 8], false).unwrap();
+        let space = FreeSpace::new(&l, mask).unwrap();
+        (l, space)
+    }
+
+    #[test]
+    fn the_external_flow_is_a_unit_source_at_the_plant_and_a_unit_sink_at_the_target() {
+        let (l, space) = setup(&[true; 64]);
+        let f = ExternalFlow::build(
+            &l,
+            &space,
+            &CoarseCoder::default(),
+            &[0.8, 0.8],
+            &[0.2, 0.1],
+        )
+        .unwrap();
+        let at = |slots: &[u32]| slots.iter().map(|&a| f.rhs[a as usize]).sum::<f64>();
+        assert!((at(&f.start.slots) - 1.0).abs() < 1e-12);
+        assert!((at(&f.target.slots) + 1.0).abs() < 1e-12);
+        assert!(f.rhs.iter().sum::<f64>().abs() < 1e-12);
+        assert!(f.start.slots.iter().all(|a| !f.target.slots.contains(a)));
+    }
+
+    #[test]
+    fn the_equilibrium_solves_eq_4_and_falls_from_the_plant_to_the_target() {
+        let (l, space) = setup(&[true; 64]);
+        let f = ExternalFlow::build(
+            &l,
+            &space,
+            &CoarseCoder::default(),
+            &[0.8, 0.8],
+            &[0.2, 0.1],
+        )
+        .unwrap();
+        let mut sigma = vec![];
+        let opts = RelaxOptions {
+            tolerance: 1e-10,
+            max_iterations: 10_000,
+        };
+        equilibrium(
+            &mut ConjugateGradient::default(),
+            &space,
+            &f,
+            &mut sigma,
+            &opts,
+        )
+        .unwrap();
+        // Eq. 4 at rest: I_i + Σ_{k ∈ N_i ∩ F} (σ_k − σ_i) = 0 for every active neuron
+        for a in 0..space.len() {
+            let lap: f64 = space
+                .neighbours(a)
+                .iter()
+                .map(|&k| sigma[k as usize] - sigma[a])
+                .sum();
+            assert!(
+                (f.rhs[a] + lap).abs() < 1e-7,
+                "neuron {a}: {}",
+                f.rhs[a] + lap
+            );
+        }
+        let mean = |slots: &[u32]| {
+            slots.iter().map(|&a| sigma[a as usize]).sum::<f64>() / slots.len() as f64
+        };
+        assert!(mean(&f.start.slots) > mean(&f.target.slots));
+        let full = full_field(&space, &sigma);
+        assert_eq!(full.len(), 64);
+        assert!(full.iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn start_and_target_in_different_components_have_no_path() {
+        // a silent column x = 3 splits the 8 × 8 square in two
+        let mask: Vec<bool> = (0..64).map(|i| i % 8 != 3).collect();
+        let (l, space) = setup(&mask);
+        let e = ExternalFlow::build(
+            &l,
+            &space,
+            &CoarseCoder::default(),
+            &[0.1, 0.5],
+            &[0.9, 0.5],
+        )
+        .unwrap_err();
+        assert!(matches!(e, ModelError::NoPath { .. }), "{e}");
+        let ok = ExternalFlow::build(
+            &l,
+            &space,
+            &CoarseCoder::default(),
+            &[0.1, 0.5],
+            &[0.2, 0.9],
+        );
+        assert!(ok.is_ok());
+    }
+
+    #[test]
+    fn the_target_field_has_a_compensating_source_over_its_component_only() {
+        let mask: Vec<bool> = (0..64).map(|i| i % 8 != 3).collect();
+        let (l, space) = setup(&mask);
+        let f = ExternalFlow::build(
+            &l,
+            &space,
+            &CoarseCoder::default(),
+            &[0.9, 0.9],
+            &[0.9, 0.1],
+        )
+        .unwrap();
+        let rhs = target_rhs(&space, &f);
+        assert!(rhs.iter().sum::<f64>().abs() < 1e-12);
+        let comp = f.target.component;
+        for (a, r) in rhs.iter().enumerate() {
+            if space.component(a) != comp {
+                assert_eq!(*r, 0.0);
+            } else if !f.target.slots.contains(&(a as u32)) {
+                assert!((r - 1.0 / space.component_sizes()[comp] as f64).abs() < 1e-15);
+            }
+        }
+        for m in [FieldMode::Dipole, FieldMode::Target, FieldMode::Descent] {
+            assert_eq!(FieldMode::from_name(m.name()), Some(m));
+        }
+        assert_eq!(FieldMode::from_name("Dipole"), None);
+    }
+}
