@@ -486,6 +486,27 @@ fn hebbian_commands_point_along_their_connections_for_both_plants() {
             plant.describe()
         );
         assert!((err.median_scale - 1.0).abs() < 0.05, "{err:?}");
+        // in control space, against the prewired minimum-norm commands: symmetric babbling puts
+        // no component in f's null space, so the averages point where f⁺ g_ij does
+        let prewired = PrewiredCommands::new(plant.clone());
+        let (mut a, mut b) = (vec![0.0; 4], vec![0.0; 4]);
+        let mut angles = vec![];
+        for i in 0..l.len() {
+            l.for_each_connection(i, &mut |j, id| {
+                table.command(l.as_ref(), i, j, id, &mut a);
+                prewired.command(l.as_ref(), i, j, id, &mut b);
+                let dot: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+                let na = a.iter().map(|x| x * x).sum::<f64>().sqrt();
+                let nb = b.iter().map(|x| x * x).sum::<f64>().sqrt();
+                angles.push((dot / (na * nb)).clamp(-1.0, 1.0).acos().to_degrees());
+            });
+        }
+        let control_angle = angles.iter().sum::<f64>() / angles.len() as f64;
+        assert!(
+            control_angle < 15.0,
+            "{}: {control_angle}",
+            plant.describe()
+        );
         // and the learned controller drives the plant home under the paper preset
         let mut c = controller_with(
             &l,

@@ -358,5 +358,6 @@ mod tests {
         // commands computed on demand hold no table to check against a lattice
         let prewired = PrewiredCommands::new(Arc::new(Drifting));
         assert_eq!((prewired.table_ids(), prewired.controls()), (None, 4));
+        assert_eq!(format!("{prewired:?}"), "PrewiredCommands(drifting f0)");
     }
 }
