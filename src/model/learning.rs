@@ -791,6 +791,7 @@ mod tests {
     use crate::model::grid::Lattice;
     use crate::model::interneuron::Interneuron;
     use crate::model::plant::LinearPlant;
+    use crate::model::rng::Rng;
 
     /// A 3×3 lattice over [0, 3]² (spacing 1, neuron (x, y) at x + 3y).
     fn lattice() -> Lattice {
@@ -996,5 +997,253 @@ mod tests {
         assert!((r.median_scale - 0.5).abs() < 1e-12);
         // |v − g| / |g| = |(−g_y/2 − g_x, g_x/2 − g_y)| / |g| = √1.25
         assert!((r.mean - 1.25f64.sqrt()).abs() < 1e-12, "{r:?}");
+    }
+
+    fn unit_square(k: usize) -> (Lattice, FreeSpace) {
+        let l = Lattice::unit(2, k).unwrap();
+        let space = FreeSpace::all(&l).unwrap();
+        (l, space)
+    }
+
+    fn babbler<'a>(
+        l: &'a Lattice,
+        space: &'a FreeSpace,
+        obstacles: &'a Obstacles,
+        plant: &'a dyn Plant,
+        solver: &'a mut crate::model::relax::ConjugateGradient,
+    ) -> Babbler<'a> {
+        Babbler {
+            disc: l,
+            space,
+            obstacles,
+            coder: CoarseCoder::default(),
+            plant,
+            solver,
+            relax: RelaxOptions {
+                tolerance: 1e-8,
+                max_iterations: 10_000,
+            },
+        }
+    }
+
+    #[test]
+    fn random_movements_stay_in_free_space_and_move_by_the_plant() {
+        let (l, space) = unit_square(8);
+        let obstacles = Obstacles::new(
+            &[0.0, 0.0],
+            &[1.0, 1.0],
+            vec![crate::model::obstacles::Obstacle::Ball {
+                center: vec![0.5, 0.5],
+                radius: 0.3,
+            }],
+        )
+        .unwrap();
+        let plant = LinearPlant::paper();
+        let mut solver = crate::model::relax::ConjugateGradient::default();
+        let b = babbler(&l, &space, &obstacles, &plant, &mut solver);
+        let cfg = LearnConfig {
+            amplitude: 0.5,
+            ..LearnConfig::default()
+        };
+        assert_eq!(babble_dt(&l, &cfg), 0.125);
+        assert_eq!(
+            babble_dt(
+                &l,
+                &LearnConfig {
+                    babble_dt: 0.3,
+                    ..cfg
+                }
+            ),
+            0.3
+        );
+        let mut rng = Rng::new(4);
+        for _ in 0..200 {
+            let mv = b.random_movement(&mut rng, &cfg).unwrap();
+            assert!(!obstacles.contains(&mv.before) && !obstacles.contains(&mv.after));
+            assert!(mv.control.iter().all(|u| u.abs() <= 0.5));
+            // f0 is linear: after = before + dt f0 u exactly
+            let v = [mv.control[0] - mv.control[2], mv.control[1] - mv.control[3]];
+            for k in 0..2 {
+                assert!((mv.after[k] - mv.before[k] - mv.dt * v[k]).abs() < 1e-12);
+                assert!((0.0..=1.0).contains(&mv.after[k]));
+            }
+        }
+        // an amplitude that leaves the box in one step cannot be babbled with
+        let huge = LearnConfig {
+            amplitude: 1e9,
+            ..cfg
+        };
+        let e = b.random_movement(&mut rng, &huge).unwrap_err().to_string();
+        assert!(e.contains("amplitude"), "{e}");
+    }
+
+    #[test]
+    fn learning_from_a_movement_refuses_broken_clocks_and_counts_samples() {
+        let (l, space) = unit_square(8);
+        let obstacles = Obstacles::none(&l);
+        let plant = LinearPlant::paper();
+        let mut solver = crate::model::relax::ConjugateGradient::default();
+        let mut b = babbler(&l, &space, &obstacles, &plant, &mut solver);
+        let mut learner =
+            Learner::new(&l, 4, Rule::Hebbian, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let (mut flow, mut sigma, mut inter) = (
+            ExternalFlow::default(),
+            Vec::new(),
+            InterneuronOutputs::default(),
+        );
+        let good = Movement {
+            before: vec![0.5, 0.5],
+            control: vec![1.0, 0.0, 0.0, 0.0],
+            after: vec![0.625, 0.5],
+            dt: 0.125,
+        };
+        let bad = [
+            Movement {
+                dt: 0.0,
+                ..good.clone()
+            },
+            Movement {
+                dt: f64::NAN,
+                ..good.clone()
+            },
+            Movement {
+                dt: -1.0,
+                ..good.clone()
+            },
+            Movement {
+                after: vec![f64::NAN, 0.5],
+                ..good.clone()
+            },
+            Movement {
+                control: vec![1.0, 0.0],
+                ..good.clone()
+            },
+            Movement {
+                control: vec![f64::INFINITY, 0.0, 0.0, 0.0],
+                ..good.clone()
+            },
+            Movement {
+                after: vec![1.5, 0.5],
+                ..good.clone()
+            },
+        ];
+        for mv in &bad {
+            assert!(!b
+                .learn_from(&mut learner, mv, &mut flow, &mut sigma, &mut inter)
+                .unwrap());
+        }
+        assert_eq!(learner.samples(), 0);
+        assert!(b
+            .learn_from(&mut learner, &good, &mut flow, &mut sigma, &mut inter)
+            .unwrap());
+        assert_eq!(learner.samples(), 1);
+        // the movement went east: the east connections of the start's neurons learned a command
+        // that moves the plant east
+        let c = learner.commands(&l);
+        let e = command_error(&l, &space, &plant, &c);
+        assert!(e.connections > 0);
+        let mut east = 0;
+        for i in 0..l.len() {
+            l.for_each_connection(i, &mut |j, id| {
+                let u = c.get(id);
+                if j == i + 1 && u.iter().any(|&x| x != 0.0) {
+                    assert!(u[0] - u[2] > 0.0, "{u:?}");
+                    east += 1;
+                }
+            });
+        }
+        assert!(east > 0);
+    }
+
+    #[test]
+    fn babbling_stops_when_asked_and_reports_progress() {
+        let (l, space) = unit_square(6);
+        let obstacles = Obstacles::none(&l);
+        let plant = LinearPlant::paper();
+        let mut solver = crate::model::relax::ConjugateGradient::default();
+        let mut b = babbler(&l, &space, &obstacles, &plant, &mut solver);
+        let cfg = LearnConfig::default();
+        let mut learner = Learner::new(&l, 4, cfg.rule, cfg.schedule).unwrap();
+        let asked = std::cell::Cell::new(0);
+        let stop = || {
+            asked.set(asked.get() + 1);
+            asked.get() > 300
+        };
+        let mut reports = vec![];
+        let done = b
+            .babble_until(
+                &mut learner,
+                1000,
+                &cfg,
+                &mut Rng::new(2),
+                &mut |k| reports.push(k),
+                &stop,
+            )
+            .unwrap();
+        assert_eq!(done, 300);
+        assert_eq!(learner.samples(), 300);
+        assert_eq!(reports, vec![256]);
+        // to the end: the last sample is reported
+        let mut all = Learner::new(&l, 4, cfg.rule, cfg.schedule).unwrap();
+        let mut reports = vec![];
+        b.babble(&mut all, 300, &cfg, &mut Rng::new(2), &mut |k| {
+            reports.push(k)
+        })
+        .unwrap();
+        assert_eq!(reports, vec![256, 300]);
+        // the same seed, the same samples: the stopped run learned what the full one did
+        assert_eq!(all.commands(&l), learner.commands(&l));
+        // a source whose movements are never usable fails after MAX_DRAWS of them
+        let mut broken = Learner::new(&l, 4, cfg.rule, cfg.schedule).unwrap();
+        let mut source = |_: &mut Rng| -> Result<Movement, ModelError> {
+            Ok(Movement {
+                before: vec![0.5, 0.5],
+                control: vec![0.0; 4],
+                after: vec![0.5, 0.5],
+                dt: 0.0,
+            })
+        };
+        let e = b
+            .babble_from(&mut broken, 5, &mut Rng::new(1), &mut source, &|| false)
+            .unwrap_err();
+        assert!(e.to_string().contains("babbling"), "{e}");
+    }
+
+    #[test]
+    fn adaptation_keeps_the_base_commands_where_the_learner_saw_too_little() {
+        let l = lattice();
+        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let id = id_of(&l, 4, 5);
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[2.0, 0.0], &[1.0, 0.0]);
+        let mut base = CommandTable::zeros(l.connection_ids(), 2);
+        for v in base.values.iter_mut() {
+            *v = 7.0;
+        }
+        let t = learner.commands_over(&l, &base, 1.0);
+        assert_eq!(t.get(id), &[2.0, 0.0]);
+        assert_eq!(t.get(id_of(&l, 4, 7)), &[7.0, 7.0]);
+        let t = learner.commands_over(&l, &base, 2.0);
+        assert_eq!(t.get(id), &[7.0, 7.0]);
+        // what a learner allocates, computed without allocating
+        let ids = l.connection_ids() as u64;
+        assert_eq!(
+            Learner::bytes_for(&l, 2, Rule::Hebbian),
+            ids * (2 + 2 + 1) * 8
+        );
+        assert_eq!(
+            Learner::bytes_for(&l, 2, Rule::Regression),
+            ids * (2 + 2 + 1 + 4 + 4) * 8
+        );
+        assert_eq!(
+            parse_schedule("constant", 0.1, 0.0).unwrap(),
+            Schedule::Constant { alpha: 0.1 }
+        );
+        assert_eq!(
+            parse_schedule("robbins-monro", 0.1, 2.0).unwrap(),
+            Schedule::RobbinsMonro { n0: 2.0 }
+        );
+        assert!(parse_schedule("adam", 0.1, 0.0).is_err());
+        assert_eq!(learner.rule(), Rule::Hebbian);
+        assert_eq!(learner.schedule(), Schedule::RobbinsMonro { n0: 0.0 });
     }
 }
