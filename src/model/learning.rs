@@ -1224,16 +1224,27 @@ mod tests {
         assert_eq!(t.get(id_of(&l, 4, 7)), &[7.0, 7.0]);
         let t = learner.commands_over(&l, &base, 2.0);
         assert_eq!(t.get(id), &[7.0, 7.0]);
-        // what a learner allocates, computed without allocating
-        let ids = l.connection_ids() as u64;
+        // what a learner allocates, computed without allocating (3-D, 5 controls: no two of
+        // n·m, n + m, n·n, n + n coincide)
+        let cube = Lattice::new(&[0.0; 3], &[1.0; 3], &[3, 3, 3], false).unwrap();
+        let ids = cube.connection_ids() as u64;
+        for rule in [Rule::Hebbian, Rule::Printed, Rule::Gated, Rule::Regression] {
+            let made = Learner::new(&cube, 5, rule, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+            let held = made.mean_control.len()
+                + made.mean_velocity.len()
+                + made.mass.len()
+                + made.moments.len();
+            assert_eq!(
+                Learner::bytes_for(&cube, 5, rule),
+                8 * held as u64,
+                "{rule:?}"
+            );
+        }
         assert_eq!(
-            Learner::bytes_for(&l, 2, Rule::Hebbian),
-            ids * (2 + 2 + 1) * 8
+            Learner::bytes_for(&cube, 5, Rule::Regression),
+            ids * (5 + 3 + 1 + 15 + 9) * 8
         );
-        assert_eq!(
-            Learner::bytes_for(&l, 2, Rule::Regression),
-            ids * (2 + 2 + 1 + 4 + 4) * 8
-        );
+        assert_eq!(Learner::bytes_for(&cube, 5, Rule::Hebbian), ids * 9 * 8);
         assert_eq!(
             parse_schedule("constant", 0.1, 0.0).unwrap(),
             Schedule::Constant { alpha: 0.1 }
