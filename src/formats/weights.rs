@@ -3,7 +3,7 @@
 //!
 //! ## File format
 //!
-//! A weights file is a [safetensors](https://huggingface.co/docs/safetensors) file, readable with
+//! A weights file is a [safetensors](https://github.com/huggingface/safetensors) file, readable with
 //! `safetensors.numpy.load_file(path)`: an 8-byte little-endian header length, a JSON header, then
 //! the raw tensor bytes. Tensors:
 //!
