@@ -1257,4 +1257,75 @@ mod tests {
         assert_eq!(learner.rule(), Rule::Hebbian);
         assert_eq!(learner.schedule(), Schedule::RobbinsMonro { n0: 0.0 });
     }
+
+    #[test]
+    fn hebbian_lengths_come_from_the_average_of_the_associated_movements() {
+        let l = lattice();
+        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 1.0 });
+        let id = id_of(&l, 4, 5); // g = (1, 0)
+                                  // outputs 1 and 2, controls (1, 0) and (0, 1), movements (0.5, 0) and (0.25, 0.5);
+                                  // with n0 = 1: u = (1·(1,0)/2 after one, then + (2·(0,1) − u)/3)
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.0, 0.0], &[0.5, 0.0]);
+        learner.observe(&outputs(&l, &[(4, 5, 0.5, 4.0)]), &[0.0, 1.0], &[0.25, 0.5]);
+        let u = [0.5 + (0.0 - 0.5) / 3.0, (2.0 - 0.0) / 3.0];
+        let v = [0.25 + (0.5 - 0.25) / 3.0, (1.0 - 0.0) / 3.0];
+        let raw = learner.raw_commands(&l);
+        assert!((raw.get(id)[0] - u[0]).abs() < 1e-12 && (raw.get(id)[1] - u[1]).abs() < 1e-12);
+        let c = learner.commands(&l);
+        for k in 0..2 {
+            assert!(
+                (c.get(id)[k] - u[k] / v[0]).abs() < 1e-12,
+                "{:?}",
+                c.get(id)
+            );
+        }
+    }
+
+    #[test]
+    fn the_printed_rule_under_robbins_monro_uses_the_global_sample_count() {
+        let l = lattice();
+        let mut learner =
+            Learner::new(&l, 1, Rule::Printed, Schedule::RobbinsMonro { n0: 1.0 }).unwrap();
+        let id = id_of(&l, 4, 5);
+        // output 0.5 · 4 = 2 with u = 1: α = 1/2 then 1/3
+        learner.observe(&outputs(&l, &[(4, 5, 0.5, 4.0)]), &[1.0], &[0.0, 0.0]);
+        assert!((learner.raw_commands(&l).get(id)[0] - 1.0).abs() < 1e-12);
+        learner.observe(&outputs(&l, &[(4, 5, 0.5, -4.0)]), &[1.0], &[0.0, 0.0]);
+        // (1 − 1/3) · 1 + (1/3) · (−2)
+        assert!((learner.raw_commands(&l).get(id)[0] - 0.0).abs() < 1e-12);
+        assert_eq!(learner.mass()[id], 4.0);
+    }
+
+    #[test]
+    fn regression_moments_are_gated_and_forget_at_a_constant_rate() {
+        let l = lattice();
+        let mut learner =
+            Learner::new(&l, 1, Rule::Regression, Schedule::Constant { alpha: 0.5 }).unwrap();
+        let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
+        // outputs 2 (the top) and 0.5: gates 1 and 0.25
+        let inter = outputs(&l, &[(4, 5, 0.5, 4.0), (4, 7, 0.5, 1.0)]);
+        learner.observe(&inter, &[1.0], &[2.0, 1.0]);
+        learner.observe(&inter, &[3.0], &[1.0, -1.0]);
+        let len = Learner::moment_len(2, 1);
+        // for b: keep 1 − 0.5·0.25 = 0.875, add 0.125
+        let mom = &learner.moments[b * len..(b + 1) * len];
+        let want_cuv = [
+            0.875 * 0.125 * 2.0 + 0.125 * 3.0,
+            0.875 * 0.125 + 0.125 * -3.0,
+        ];
+        let want_cvv = [
+            0.875 * 0.125 * 4.0 + 0.125,
+            0.875 * 0.125 * 2.0 - 0.125,
+            0.875 * 0.125 * 2.0 - 0.125,
+            0.875 * 0.125 + 0.125,
+        ];
+        for (got, want) in mom.iter().zip(want_cuv.iter().chain(&want_cvv)) {
+            assert!((got - want).abs() < 1e-12, "{mom:?}");
+        }
+        assert!((learner.mass()[b] - 0.5).abs() < 1e-12);
+        assert!((learner.mass()[a] - 2.0).abs() < 1e-12);
+        // for a: keep 0.5, add 0.5
+        let mom = &learner.moments[a * len..(a + 1) * len];
+        assert!((mom[0] - (0.25 * 2.0 + 0.5 * 3.0)).abs() < 1e-12, "{mom:?}");
+    }
 }
