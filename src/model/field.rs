@@ -174,17 +174,21 @@ mod tests {
         (l, space)
     }
 
+    /// The external flow from `state` to `target` on the 8 × 8 square with `mask`.
+    fn coded(
+        mask: &[bool],
+        state: &[f64],
+        target: &[f64],
+    ) -> (FreeSpace, Result<ExternalFlow, ModelError>) {
+        let (l, space) = setup(mask);
+        let f = ExternalFlow::build(&l, &space, &CoarseCoder::default(), state, target);
+        (space, f)
+    }
+
     #[test]
     fn the_external_flow_is_a_unit_source_at_the_plant_and_a_unit_sink_at_the_target() {
-        let (l, space) = setup(&[true; 64]);
-        let f = ExternalFlow::build(
-            &l,
-            &space,
-            &CoarseCoder::default(),
-            &[0.8, 0.8],
-            &[0.2, 0.1],
-        )
-        .unwrap();
+        let (_, f) = coded(&[true; 64], &[0.8, 0.8], &[0.2, 0.1]);
+        let f = f.unwrap();
         let at = |slots: &[u32]| slots.iter().map(|&a| f.rhs[a as usize]).sum::<f64>();
         assert!((at(&f.start.slots) - 1.0).abs() < 1e-12);
         assert!((at(&f.target.slots) + 1.0).abs() < 1e-12);
@@ -194,15 +198,8 @@ mod tests {
 
     #[test]
     fn the_equilibrium_solves_eq_4_and_falls_from_the_plant_to_the_target() {
-        let (l, space) = setup(&[true; 64]);
-        let f = ExternalFlow::build(
-            &l,
-            &space,
-            &CoarseCoder::default(),
-            &[0.8, 0.8],
-            &[0.2, 0.1],
-        )
-        .unwrap();
+        let (space, f) = coded(&[true; 64], &[0.8, 0.8], &[0.2, 0.1]);
+        let f = f.unwrap();
         let mut sigma = vec![];
         let opts = RelaxOptions {
             tolerance: 1e-10,
@@ -242,38 +239,18 @@ mod tests {
     fn start_and_target_in_different_components_have_no_path() {
         // a silent column x = 3 splits the 8 × 8 square in two
         let mask: Vec<bool> = (0..64).map(|i| i % 8 != 3).collect();
-        let (l, space) = setup(&mask);
-        let e = ExternalFlow::build(
-            &l,
-            &space,
-            &CoarseCoder::default(),
-            &[0.1, 0.5],
-            &[0.9, 0.5],
-        )
-        .unwrap_err();
+        let (_, e) = coded(&mask, &[0.1, 0.5], &[0.9, 0.5]);
+        let e = e.unwrap_err();
         assert!(matches!(e, ModelError::NoPath { .. }), "{e}");
-        let ok = ExternalFlow::build(
-            &l,
-            &space,
-            &CoarseCoder::default(),
-            &[0.1, 0.5],
-            &[0.2, 0.9],
-        );
+        let (_, ok) = coded(&mask, &[0.1, 0.5], &[0.2, 0.9]);
         assert!(ok.is_ok());
     }
 
     #[test]
     fn the_target_field_has_a_compensating_source_over_its_component_only() {
         let mask: Vec<bool> = (0..64).map(|i| i % 8 != 3).collect();
-        let (l, space) = setup(&mask);
-        let f = ExternalFlow::build(
-            &l,
-            &space,
-            &CoarseCoder::default(),
-            &[0.9, 0.9],
-            &[0.9, 0.1],
-        )
-        .unwrap();
+        let (space, f) = coded(&mask, &[0.9, 0.9], &[0.9, 0.1]);
+        let f = f.unwrap();
         let rhs = target_rhs(&space, &f);
         assert!(rhs.iter().sum::<f64>().abs() < 1e-12);
         let comp = f.target.component;
