@@ -818,15 +818,18 @@ async fn absurd_vectors_and_ids_get_short_messages() {
     assert_eq!(e.code(), Code::InvalidArgument);
     assert_short_naming(e.message(), "target", "a stream without a target");
     // a drive of u32::MAX steps and one with a NaN dt
+    let drive = proto::DriveRequest {
+        session_id: id.clone(),
+        start: vec![0.8, 0.8],
+        target: vec![0.2, 0.2],
+        ..Default::default()
+    };
     for (what, req, want, field) in [
         (
             "u32::MAX steps",
             proto::DriveRequest {
-                session_id: id.clone(),
-                start: vec![0.8, 0.8],
-                target: vec![0.2, 0.2],
                 max_steps: u32::MAX,
-                ..Default::default()
+                ..drive.clone()
             },
             Code::ResourceExhausted,
             "max_steps",
@@ -834,11 +837,8 @@ async fn absurd_vectors_and_ids_get_short_messages() {
         (
             "a NaN dt",
             proto::DriveRequest {
-                session_id: id.clone(),
-                start: vec![0.8, 0.8],
-                target: vec![0.2, 0.2],
                 dt: f64::NAN,
-                ..Default::default()
+                ..drive.clone()
             },
             Code::InvalidArgument,
             "dt",
@@ -846,11 +846,8 @@ async fn absurd_vectors_and_ids_get_short_messages() {
         (
             "a shared-memory drive with a start",
             proto::DriveRequest {
-                session_id: id.clone(),
-                start: vec![0.8, 0.8],
-                target: vec![0.2, 0.2],
                 shm_plant: "somebody".into(),
-                ..Default::default()
+                ..drive.clone()
             },
             Code::InvalidArgument,
             "start",
