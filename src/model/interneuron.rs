@@ -695,4 +695,328 @@ mod tests {
         }
         assert!((v[0] - out.planned[0]).abs() < 1e-12 && (v[1] - out.planned[1]).abs() < 1e-12);
     }
+
+    /// The id of connection i → j on `disc`.
+    fn id_of(disc: &dyn Discretization, i: usize, j: usize) -> u32 {
+        let mut found = None;
+        disc.for_each_connection(i, &mut |k, id| {
+            if k == j {
+                found = Some(id as u32);
+            }
+        });
+        found.expect("neighbours")
+    }
+
+    #[test]
+    fn the_guard_blocks_the_box_within_half_a_spacing_and_withdraws_in_proportion() {
+        let (l, f) = space(&[]);
+        // 0.2 from the west edge: only west is blocked; the plant is 0.3 past its home 3's
+        // centre (0.5, 1.5) towards the wall, 0.6 half spacings
+        let g = Guard::at(&l, &f, &[0.2, 1.5]);
+        assert_eq!(g.blocked, vec![vec![-1.0, 0.0]]);
+        assert_eq!(
+            g.withdrawals,
+            vec![Withdrawal {
+                from: 3,
+                to: 4,
+                connection: id_of(&l, 3, 4),
+                along: 1.0,
+                fraction: 0.6,
+            }]
+        );
+        // half a spacing and a little from the edge: nothing blocked, nothing withdrawn
+        assert_eq!(Guard::at(&l, &f, &[0.55, 1.5]), Guard::default());
+        // the north-east corner: both blocked, each withdrawal capped at one half spacing
+        let g = Guard::at(&l, &f, &[2.8, 2.99]);
+        assert_eq!(g.blocked, vec![vec![1.0, 0.0], vec![0.0, 1.0]]);
+        let w: Vec<(u32, u32, f64)> = g
+            .withdrawals
+            .iter()
+            .map(|w| (w.from, w.to, w.fraction))
+            .collect();
+        assert_eq!(w.len(), 2);
+        assert_eq!((w[0].0, w[0].1), (8, 7));
+        assert!((w[0].2 - 0.6).abs() < 1e-12, "{w:?}");
+        assert_eq!((w[1].0, w[1].1), (8, 5));
+        assert!((w[1].2 - 0.98).abs() < 1e-12, "{w:?}");
+    }
+
+    #[test]
+    fn the_guard_blocks_silent_neighbours_and_withdraws_only_from_a_real_wall() {
+        // neuron 5 = (2, 1) silent: east of the centre neuron 4 is a wall
+        let (l, f) = space(&[5]);
+        let g = Guard::at(&l, &f, &[1.8, 1.5]);
+        assert_eq!(g.blocked, vec![vec![1.0, 0.0]]);
+        assert_eq!(g.withdrawals.len(), 1);
+        let w = g.withdrawals[0];
+        // the reflex rides the connection away from the wall, 4 → 3
+        assert_eq!((w.from, w.to, w.connection), (4, 3, id_of(&l, 4, 3)));
+        assert!((w.along - 1.0).abs() < 1e-12 && (w.fraction - 0.6).abs() < 1e-12);
+        // 5 and 8 silent, the plant drifted into 5's cell: home is 4; east is a wall (capped
+        // at 1), south and north probes land in silent cells but beyond 4 to the north lies the
+        // active 7, and the plant is not past 4's centre southwards: one withdrawal only
+        let (l, f) = space(&[5, 8]);
+        let g = Guard::at(&l, &f, &[2.2, 1.7]);
+        assert_eq!(
+            g.blocked,
+            vec![vec![1.0, 0.0], vec![0.0, -1.0], vec![0.0, 1.0]]
+        );
+        assert_eq!(g.withdrawals.len(), 1, "{:?}", g.withdrawals);
+        assert_eq!((g.withdrawals[0].from, g.withdrawals[0].to), (4, 3));
+        assert_eq!(g.withdrawals[0].fraction, 1.0);
+    }
+
+    #[test]
+    fn a_blocked_direction_silences_only_flows_that_move_along_it() {
+        let g = Guard {
+            blocked: vec![vec![1.0, 0.0]],
+            withdrawals: Vec::new(),
+        };
+        let o = [0.0, 0.0];
+        assert!(g.blocks(0.5, &o, &[1.0, 0.0]));
+        assert!(g.blocks(-0.5, &o, &[-1.0, 0.0]));
+        assert!(!g.blocks(-0.5, &o, &[1.0, 0.0]));
+        assert!(!g.blocks(0.0, &o, &[1.0, 0.0]));
+        assert!(!g.blocks(0.5, &o, &[0.0, 1.0]));
+        assert!(g.blocks(0.5, &o, &[1.0, 1.0]));
+        // perpendicular up to rounding is never blocked, a real component is
+        assert!(!g.blocks(0.5, &o, &[1e-12, 1.0]));
+        assert!(g.blocks(0.5, &o, &[1e-6, 1.0]));
+        assert!(!Guard::default().blocks(0.5, &o, &[1.0, 0.0]));
+    }
+
+    #[test]
+    fn home_is_the_own_neuron_or_the_nearest_active_neighbour() {
+        let (l, f) = space(&[5]);
+        assert_eq!(home(&l, &f, &[1.4, 1.6]), Some(4));
+        // in 5's cell, nearer to 8's centre (2.5, 2.5) than to 4's (1.5, 1.5)
+        assert_eq!(home(&l, &f, &[2.4, 1.9]), Some(8));
+        assert_eq!(home(&l, &f, &[2.0, 1.5]), Some(4));
+        // every neighbour of the corner neuron 0 silent: no home
+        let (l, f) = space(&[0, 1, 3]);
+        assert_eq!(home(&l, &f, &[0.5, 0.5]), None);
+        let mut out = InterneuronOutputs::default();
+        out.compute_descent(&l, &f, &[0.0; 6], &[0.5, 0.5], &[2.5, 2.5], 5);
+        assert!(out.stalled && out.units.is_empty() && out.reach == Some(0.0));
+    }
+
+    /// A 3×3 lattice over [0, 1.5] × [0, 6]: spacings 0.5 and 2, so that flows and lengths differ.
+    fn uneven(silent: &[usize]) -> (Lattice, FreeSpace) {
+        let l = Lattice::new(&[0.0, 0.0], &[1.5, 6.0], &[3, 3], false).unwrap();
+        let mut mask = vec![true; 9];
+        for &i in silent {
+            mask[i] = false;
+        }
+        let f = FreeSpace::new(&l, &mask).unwrap();
+        (l, f)
+    }
+
+    /// A blob on neurons 4 and 5 with activities 3 and 1.
+    fn blob(f: &FreeSpace) -> Blob {
+        Blob {
+            slots: vec![f.slot(4).unwrap() as u32, f.slot(5).unwrap() as u32],
+            activity: vec![3.0, 1.0],
+            component: 0,
+        }
+    }
+
+    /// (to, flow, weight) of the units leaving `from`.
+    fn units_of(out: &InterneuronOutputs, from: u32) -> Vec<(u32, f64, f64)> {
+        let mut v: Vec<_> = out
+            .units
+            .iter()
+            .filter(|u| u.from == from)
+            .map(|u| (u.to, u.flow, u.weight))
+            .collect();
+        v.sort_by_key(|x| x.0);
+        v
+    }
+
+    fn close(a: f64, b: f64) -> bool {
+        (a - b).abs() < 1e-12
+    }
+
+    #[test]
+    fn the_blob_reading_weights_each_flow_by_its_neurons_share_of_the_code() {
+        // neuron 3 silent: 4's interneurons go to 1, 5, 7 only
+        let (l, f) = uneven(&[3]);
+        let s = sigma_of(&l, &f, &[0.0, 6.0, 0.0, 0.0, 10.0, 8.0, 0.0, 9.0, 4.0]);
+        let mut out = InterneuronOutputs::default();
+        out.compute(&l, &f, &s, &blob(&f), Rectification::Signed);
+        // I_ij = (σ_i − σ_j) / |c_j − c_i|: along x the spacing is 0.5, along y 2
+        let u4 = units_of(&out, 4);
+        assert_eq!(u4.iter().map(|u| u.0).collect::<Vec<_>>(), vec![1, 5, 7]);
+        for (u, want) in u4
+            .iter()
+            .zip([(10.0 - 6.0) / 2.0, (10.0 - 8.0) / 0.5, (10.0 - 9.0) / 2.0])
+        {
+            assert!(close(u.1, want) && close(u.2, 0.75), "{u4:?}");
+        }
+        // 5 → 2, 4, 8 with weight 1/4; 5 → 4 flows back (negative)
+        let u5 = units_of(&out, 5);
+        assert_eq!(u5.iter().map(|u| u.0).collect::<Vec<_>>(), vec![2, 4, 8]);
+        for (u, want) in u5
+            .iter()
+            .zip([(8.0 - 0.0) / 2.0, (8.0 - 10.0) / 0.5, (8.0 - 4.0) / 2.0])
+        {
+            assert!(close(u.1, want) && close(u.2, 0.25), "{u5:?}");
+        }
+        // d = Σ_i (s_i / s) Σ_j I_ij g_ij
+        let d = [
+            0.75 * (4.0 * 0.5) + 0.25 * (-4.0 * -0.5),
+            0.75 * (-2.0 * 2.0 + 0.5 * 2.0) + 0.25 * (-4.0 * 2.0 + 2.0 * 2.0),
+        ];
+        assert!(
+            close(out.planned[0], d[0]) && close(out.planned[1], d[1]),
+            "{:?}",
+            out.planned
+        );
+        assert!(out.reach.is_none() && !out.stalled && out.withdrawal.is_empty());
+        // rectified: only flows in the interneuron's own direction pass
+        out.compute(&l, &f, &s, &blob(&f), Rectification::Rectified);
+        assert!(close(units_of(&out, 5)[1].1, 0.0));
+        assert!(close(units_of(&out, 4)[1].1, 4.0));
+        assert!(close(out.planned[0], 0.75 * 4.0 * 0.5), "{:?}", out.planned);
+        // an empty blob reads nothing, and clears the last reading
+        let empty = Blob {
+            slots: vec![],
+            activity: vec![],
+            component: 0,
+        };
+        out.compute(&l, &f, &s, &empty, Rectification::Signed);
+        assert!(out.units.is_empty() && out.planned == vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn normalisation_gives_each_neuron_one_unit_of_output_and_the_guard_silences() {
+        let (l, f) = uneven(&[3]);
+        let s = sigma_of(&l, &f, &[0.0, 6.0, 0.0, 0.0, 10.0, 8.0, 0.0, 9.0, 4.0]);
+        let guard = Guard {
+            blocked: vec![vec![1.0, 0.0]],
+            withdrawals: vec![Withdrawal {
+                from: 4,
+                to: 3,
+                connection: id_of(&l, 4, 3),
+                along: 0.5,
+                fraction: 0.25,
+            }],
+        };
+        let settings = ReadSettings {
+            rectification: Rectification::Signed,
+            normalise: true,
+            guard: &guard,
+        };
+        let mut out = InterneuronOutputs::default();
+        out.compute_guarded(&l, &f, &s, &blob(&f), &settings);
+        // 4's activity Σ |I_ij| |g_ij| = 4 + 2 + 1 = 7 (counted before the guard silences 4 → 5)
+        let u4 = units_of(&out, 4);
+        assert!(close(u4[0].1, 4.0 / 2.0 / 7.0), "{u4:?}");
+        assert!(close(u4[1].1, 0.0), "{u4:?}");
+        assert!(close(u4[2].1, 0.5 / 7.0), "{u4:?}");
+        // 5: 8 + 2 + 4 = 14; the negative flow on 5 → 4 would move the plant east: silenced
+        let u5 = units_of(&out, 5);
+        assert!(close(u5[0].1, 4.0 / 14.0) && close(u5[1].1, 0.0), "{u5:?}");
+        assert!(close(u5[2].1, 2.0 / 14.0), "{u5:?}");
+        // the withdrawal: flow fraction / along, velocity fraction along −x, outside d
+        assert_eq!(out.withdrawal.len(), 1);
+        assert!(close(out.withdrawal[0].flow, 0.5) && out.withdrawal[0].weight == 1.0);
+        assert!(close(out.withdrawal_velocity[0], -0.25) && close(out.withdrawal_velocity[1], 0.0));
+        let d1 = 0.75 * (2.0 / 7.0 * -2.0 + 0.5 / 7.0 * 2.0)
+            + 0.25 * (4.0 / 14.0 * -2.0 + 2.0 / 14.0 * 2.0);
+        assert!(
+            close(out.planned[0], 0.0) && close(out.planned[1], d1),
+            "{:?}",
+            out.planned
+        );
+        // a withdrawal of no length is ignored
+        let flat = Guard {
+            blocked: Vec::new(),
+            withdrawals: vec![Withdrawal {
+                along: 0.0,
+                ..guard.withdrawals[0]
+            }],
+        };
+        let settings = ReadSettings {
+            guard: &flat,
+            ..settings
+        };
+        out.compute_guarded(&l, &f, &s, &blob(&f), &settings);
+        assert!(out.withdrawal.is_empty() && out.withdrawal_velocity == vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn a_reading_is_the_descent_with_a_sink_and_the_blob_reading_without() {
+        let (l, f) = space(&[]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let b = Blob {
+            slots: vec![f.slot(4).unwrap() as u32],
+            activity: vec![1.0],
+            component: 0,
+        };
+        let guard = Guard::default();
+        let settings = ReadSettings {
+            rectification: Rectification::Signed,
+            normalise: false,
+            guard: &guard,
+        };
+        let mut reading = Reading {
+            disc: &l,
+            space: &f,
+            sigma: &s,
+            blob: &b,
+            state: &[1.5, 1.5],
+            target: &[2.5, 2.5],
+            sink: None,
+        };
+        let mut out = InterneuronOutputs::default();
+        out.read(&reading, &settings);
+        assert_eq!(out.units.len(), 4);
+        assert!(out.reach.is_none());
+        reading.sink = f.slot(8);
+        out.read(&reading, &settings);
+        assert_eq!(out.planned, vec![1.0, 0.5]);
+        assert!(out.reach.is_some());
+        let disc: &dyn Discretization = &l;
+        assert_eq!(
+            format!("{disc:?}"),
+            "Discretization(9 neurons in 2 dimensions)"
+        );
+    }
+
+    #[test]
+    fn descent_from_a_silent_cell_heads_for_the_home_centre_first() {
+        let (l, f) = space(&[5]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        out.compute_descent(&l, &f, &s, &[2.2, 1.4], &[2.5, 2.5], f.slot(8).unwrap());
+        assert!(
+            close(out.planned[0], -0.7) && close(out.planned[1], 0.1),
+            "{:?}",
+            out.planned
+        );
+        // the x-step rides 4 → 3 (its eastern neighbour is silent), the y-step 4 → 7
+        let u: Vec<(u32, u32)> = out.units.iter().map(|u| (u.from, u.to)).collect();
+        assert_eq!(u, vec![(4, 3), (4, 7)]);
+        assert!(close(out.units[0].flow, 0.7) && close(out.units[1].flow, 0.1));
+        assert!(close(out.reach.unwrap(), (0.49f64 + 0.01).sqrt()));
+    }
+
+    #[test]
+    fn descent_joins_at_most_twelve_axes() {
+        // 13 axes of two neurons: from the all-low corner every neighbour is lower, so without
+        // the bound the plant would be steered along all 13 at a cost of 2^13 cell checks
+        let n = 13;
+        let l = Lattice::new(&[0.0; 13], &[2.0; 13], &[2; 13], false).unwrap();
+        let f = FreeSpace::new(&l, &vec![true; l.len()]).unwrap();
+        let s: Vec<f64> = (0..f.len())
+            .map(|a| -(f.neuron(a).count_ones() as f64))
+            .collect();
+        let mut out = InterneuronOutputs::default();
+        let q = vec![0.5; n];
+        out.compute_descent(&l, &f, &s, &q, &[1.5; 13], f.slot(l.len() - 1).unwrap());
+        assert!(!out.stalled);
+        let moved = out.planned.iter().filter(|&&d| d != 0.0).count();
+        assert_eq!(moved, 12, "{:?}", out.planned);
+        assert!(out.planned.iter().all(|&d| d == 0.0 || close(d, 1.0)));
+    }
 }

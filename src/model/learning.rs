@@ -1328,4 +1328,71 @@ mod tests {
         let mom = &learner.moments[a * len..(a + 1) * len];
         assert!((mom[0] - (0.25 * 2.0 + 0.5 * 3.0)).abs() < 1e-12, "{mom:?}");
     }
+
+    #[test]
+    fn gated_rates_follow_the_gate_under_both_schedules() {
+        let l = lattice();
+        let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
+        // outputs 2 (the top) and 0.5: gates 1 and 0.25
+        let inter = outputs(&l, &[(4, 5, 0.5, 4.0), (4, 7, 0.5, 1.0)]);
+        let samples = [([2.0], [1.0, 0.5]), ([4.0], [3.0, 1.5])];
+        // constant α = 0.5: steps α·gate = 0.5 and 0.125
+        let mut constant =
+            Learner::new(&l, 1, Rule::Gated, Schedule::Constant { alpha: 0.5 }).unwrap();
+        // Robbins–Monro, n0 = 1: steps gate / (1 + mass so far, this sample included)
+        let mut rm = Learner::new(&l, 1, Rule::Gated, Schedule::RobbinsMonro { n0: 1.0 }).unwrap();
+        for (u, v) in &samples {
+            constant.observe(&inter, u, v);
+            rm.observe(&inter, u, v);
+        }
+        let step = |x: f64, eta: f64, s: f64| x + eta * (s - x);
+        let cases = [
+            (&constant, a, [0.5, 0.5]),
+            (&constant, b, [0.125, 0.125]),
+            (&rm, a, [1.0 / 2.0, 1.0 / 3.0]),
+            (&rm, b, [0.25 / 1.25, 0.25 / 1.5]),
+        ];
+        for (learner, id, eta) in cases {
+            let want_u = step(step(0.0, eta[0], 2.0), eta[1], 4.0);
+            let want_v = [
+                step(step(0.0, eta[0], 1.0), eta[1], 3.0),
+                step(step(0.0, eta[0], 0.5), eta[1], 1.5),
+            ];
+            let raw = learner.raw_commands(&l);
+            assert!((raw.get(id)[0] - want_u).abs() < 1e-12, "{:?}", raw.get(id));
+            // 4 → 5 runs along x, 4 → 7 along y: the command is scaled by |g| / (v · ĝ), |g| = 1
+            let along = if id == a { want_v[0] } else { want_v[1] };
+            let c = learner.commands(&l);
+            assert!(
+                (c.get(id)[0] - want_u / along).abs() < 1e-12,
+                "{:?} vs {}",
+                c.get(id),
+                want_u / along
+            );
+        }
+        assert!((constant.mass()[b] - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn command_lengths_follow_the_connection_length_on_an_uneven_lattice() {
+        // spacing 0.5 along x, 2 along y
+        let l = Lattice::new(&[0.0, 0.0], &[1.5, 6.0], &[3, 3], false).unwrap();
+        let (x, y) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
+        for rule in [Rule::Hebbian, Rule::Gated] {
+            let mut learner =
+                Learner::new(&l, 2, rule, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+            // one sample each; the movement (0.25, 0.1) resp. (0.1, 0.5) per control (2, 1)
+            learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[2.0, 1.0], &[0.25, 0.1]);
+            learner.observe(&outputs(&l, &[(4, 7, 1.0, 1.0)]), &[2.0, 1.0], &[0.1, 0.5]);
+            let c = learner.commands(&l);
+            // used at |g| / (v · ĝ): 0.5 / 0.25 = 2 along x, 2 / 0.5 = 4 along y
+            for (id, scale) in [(x, 2.0), (y, 4.0)] {
+                let u = c.get(id);
+                assert!(
+                    (u[0] - 2.0 * scale).abs() < 1e-12 && (u[1] - scale).abs() < 1e-12,
+                    "{rule:?}: {u:?}"
+                );
+            }
+        }
+    }
 }
