@@ -172,6 +172,9 @@ impl Registry {
 
     /// The lock that serializes saves of the weights `name`.
     pub fn save_lock(&self, name: &str) -> Arc<tokio::sync::Mutex<()>> {
+        // forget the locks no save holds, so that many names do not pile up locks
+        self.save_locks
+            .retain(|k, v| k == name || Arc::strong_count(v) > 1);
         self.save_locks
             .entry(name.to_string())
             .or_default()
@@ -305,6 +308,7 @@ impl Registry {
             span: tracing::info_span!(parent: None, "session", session = %id),
             hub: self.hub.clone(),
         });
+        self.hub.open(&id);
         self.sessions.insert(id.clone(), session.clone());
         crate::telemetry::metrics::set_sessions(self.sessions.len());
         tracing::info!(

@@ -112,7 +112,11 @@ impl Hub {
         }
         t.tick_ns += r.tick_ns;
         t.iterations += r.iterations as u64;
-        let track = st.sessions.entry(r.session.to_string()).or_default();
+        // a tick that lands after its session closed must not bring the track back: only
+        // sessions opened by [`Hub::open`] and not yet removed are tracked
+        let Some(track) = st.sessions.get_mut(r.session) else {
+            return;
+        };
         track.ticks += 1;
         track.seq = r.seq;
         if track.target != r.target {
@@ -128,6 +132,17 @@ impl Hub {
         }
         track.iterations = r.iterations;
         track.distance = r.distance;
+    }
+
+    /// Starts tracking a new session (before its first tick).
+    pub fn open(&self, session: &str) {
+        if self.enabled {
+            self.state
+                .lock()
+                .expect("hub lock")
+                .sessions
+                .insert(session.to_string(), Track::default());
+        }
     }
 
     /// Forgets a closed session.
@@ -170,5 +185,46 @@ impl Hub {
             .collect();
         v.sort();
         v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick(session: &str, seq: u64) -> TickRecord<'_> {
+        TickRecord {
+            session,
+            seq,
+            state: &[1.0, 2.0],
+            target: &[0.0, 0.0],
+            layer_ns: [1, 2, 3],
+            tick_ns: 10,
+            solver: "cg",
+            iterations: 4,
+            distance: 2.0,
+        }
+    }
+
+    #[test]
+    fn a_tick_after_its_session_closed_does_not_bring_the_track_back() {
+        let hub = Hub::new(true, 3);
+        hub.open("a");
+        for seq in 0..5 {
+            hub.record(tick("a", seq));
+        }
+        let t = hub.track("a").expect("tracked");
+        assert_eq!((t.ticks, t.seq, t.path.len()), (5, 4, 3));
+        hub.remove("a");
+        // a tick in flight when the session closed, and one of a session never opened
+        hub.record(tick("a", 5));
+        hub.record(tick("b", 0));
+        assert!(hub.sessions().is_empty());
+        assert_eq!(hub.totals().ticks, 7);
+        // disabled: nothing is tracked or counted
+        let off = Hub::new(false, 3);
+        off.open("a");
+        off.record(tick("a", 0));
+        assert!(off.sessions().is_empty() && off.totals().ticks == 0);
     }
 }
