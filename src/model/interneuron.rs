@@ -724,8 +724,17 @@ mod tests {
                 fraction: 0.6,
             }]
         );
-        // half a spacing and a little from the edge: nothing blocked, nothing withdrawn
+        // half a spacing and a little from the edge, or exactly half a spacing (the probe on
+        // the box's face is inside): nothing blocked, nothing withdrawn
         assert_eq!(Guard::at(&l, &f, &[0.55, 1.5]), Guard::default());
+        assert_eq!(Guard::at(&l, &f, &[0.5, 1.5]), Guard::default());
+        assert_eq!(Guard::at(&l, &f, &[2.5, 1.5]), Guard::default());
+        // the probes reach half a spacing along each axis: 0.25 along x, 1 along y here
+        let (l2, f2) = uneven(&[]);
+        let g = Guard::at(&l2, &f2, &[0.3, 0.5]);
+        assert_eq!(g.blocked, vec![vec![0.0, -1.0]]);
+        let g = Guard::at(&l2, &f2, &[1.3, 3.0]);
+        assert_eq!(g.blocked, vec![vec![1.0, 0.0]]);
         // the north-east corner: both blocked, each withdrawal capped at one half spacing
         let g = Guard::at(&l, &f, &[2.8, 2.99]);
         assert_eq!(g.blocked, vec![vec![1.0, 0.0], vec![0.0, 1.0]]);

@@ -460,6 +460,105 @@ async fn probe(
     out
 }
 
+/// How long the server takes to stop work whose client went away: on a session of its own, a
+/// Learn of many samples is started, its first message awaited, then its stream dropped (or,
+/// every third time, its whole connection); the time until ListSessions
+/// shows the session with no stream running is the time the work took to stop (polled every
+/// millisecond, so an upper bound). Millisecond figures, as many as fit until `stop`.
+async fn cancels(
+    url: String,
+    stop: tokio_util::sync::CancellationToken,
+    tally: Arc<Tally>,
+) -> Vec<f64> {
+    let mut out = Vec::new();
+    let Ok(mut c) = Client::connect(&url).await else {
+        tally.unexpected("the canceller could not connect".into());
+        return out;
+    };
+    let req = session(
+        world(&[0.0, 0.0], &[1.0, 1.0], &[16, 16], vec![]),
+        rotation_plant(std::f64::consts::FRAC_PI_2),
+    );
+    let Some(info) = tally.expect(
+        "canceller CreateSession",
+        c.create_session(req).await.map_err(status),
+        &[],
+    ) else {
+        return out;
+    };
+    let id = info.session_id;
+    let learn = proto::LearnRequest {
+        session_id: id.clone(),
+        samples: 50_000_000,
+        // a first report soon, then the babbling goes on
+        report_every: 200,
+        ..Default::default()
+    };
+    let mut k = 0u64;
+    while !stop.is_cancelled() {
+        k += 1;
+        let mut own = if k % 3 == 0 {
+            match Client::connect(&url).await {
+                Ok(x) => Some(x),
+                Err(e) => {
+                    tally.unexpected(format!("the canceller could not connect: {e}"));
+                    break;
+                }
+            }
+        } else {
+            None
+        };
+        let mut raw = match own.as_mut() {
+            Some(x) => x.raw().clone(),
+            None => c.raw().clone(),
+        };
+        // the first message says the babbling runs; then the client goes away (its stream
+        // dropped, and every third time its connection too)
+        let r = raw.learn(learn.clone()).await;
+        let (started, t0) = match tally.expect("canceller Learn", r, &[]) {
+            Some(s) => {
+                let mut s = s.into_inner();
+                let ok = matches!(s.message().await, Ok(Some(_)));
+                (ok, Instant::now())
+            }
+            None => (false, Instant::now()),
+        };
+        drop(raw);
+        drop(own);
+        if !started {
+            tally.unexpected("the canceller's work ended before it was cancelled".into());
+            continue;
+        }
+        loop {
+            let r = c.raw().list_sessions(proto::ListSessionsRequest {}).await;
+            let Some(list) = tally.expect("canceller ListSessions", r, &[]) else {
+                break;
+            };
+            let running = list
+                .into_inner()
+                .sessions
+                .iter()
+                .any(|x| x.session_id == id && x.active_streams > 0);
+            if !running {
+                out.push(t0.elapsed().as_secs_f64() * 1e3);
+                break;
+            }
+            if t0.elapsed() > Duration::from_secs(30) {
+                tally.unexpected("cancelled work did not stop within 30 s".into());
+                out.push(t0.elapsed().as_secs_f64() * 1e3);
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+            _ = stop.cancelled() => {}
+        }
+    }
+    let _ = c.close(&id).await;
+    out
+}
+
 /// Waits up to `within` for the threads and descriptors of `pid` to come back to `start`'s
 /// (idle blocking threads leave after their keep-alive); the stats then.
 async fn settle(pid: Option<u32>, start: ProcessStats, within: Duration) -> Option<ProcessStats> {
@@ -533,13 +632,14 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
     let until = Instant::now() + Duration::from_secs_f64(o.seconds.max(0.0));
     let stop = tokio_util::sync::CancellationToken::new();
     let prober = tokio::spawn(probe(url.clone(), stop.clone(), tally.clone()));
+    let canceller = tokio::spawn(cancels(url.clone(), stop.clone(), tally.clone()));
     load(&url, sessions, drivers, until, o, &tally).await?;
     stop.cancel();
     let mut health = prober.await?;
-    health.sort_by(f64::total_cmp);
-    let p99 = health
-        .get(((health.len().max(1) - 1) as f64 * 0.99).round() as usize)
-        .copied();
+    let mut cancelled = canceller.await?;
+    let p99 = percentile(&mut health, 0.99);
+    let cancel_p99 = percentile(&mut cancelled, 0.99);
+    let cancel_max = cancelled.last().copied();
     let end = match start {
         Some(s) => settle(pid, s, Duration::from_secs(30)).await,
         None => None,
@@ -564,6 +664,9 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
         "ticks": tally.ticks.load(Ordering::Relaxed),
         "health_p99_ms": p99,
         "health_checks": health.len(),
+        "cancel_p99_ms": cancel_p99,
+        "cancel_max_ms": cancel_max,
+        "cancels": cancelled.len(),
         "chaos_actions": tally.actions.load(Ordering::Relaxed),
         "plants_killed": tally.plants_killed.load(Ordering::Relaxed),
         "errors_during_warmup": warm_errors,
@@ -575,4 +678,11 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
         "seed": o.seed,
         "server": o.server.clone().unwrap_or_else(|| "in-process".into()),
     }))
+}
+
+/// The `q` quantile of `v` (sorted in place), nearest rank; `None` for no values.
+fn percentile(v: &mut [f64], q: f64) -> Option<f64> {
+    v.sort_by(f64::total_cmp);
+    v.get(((v.len().max(1) - 1) as f64 * q).round() as usize)
+        .copied()
 }
