@@ -1028,4 +1028,97 @@ mod tests {
         assert_eq!(moved, 12, "{:?}", out.planned);
         assert!(out.planned.iter().all(|&d| d == 0.0 || close(d, 1.0)));
     }
+
+    #[test]
+    fn withdrawals_measure_depth_in_half_spacings_of_their_own_axis() {
+        // spacings 0.5 and 2; the plant in the north-west corner neuron 6 at (0.25, 5)
+        let (l, f) = uneven(&[]);
+        let g = Guard::at(&l, &f, &[0.1, 5.5]);
+        assert_eq!(g.blocked, vec![vec![-1.0, 0.0], vec![0.0, 1.0]]);
+        let w: Vec<(u32, u32, f64, f64)> = g
+            .withdrawals
+            .iter()
+            .map(|w| (w.from, w.to, w.along, w.fraction))
+            .collect();
+        // west: 0.15 past the centre of a half spacing of 0.25; north: 0.5 of 1
+        assert_eq!(w.len(), 2, "{w:?}");
+        assert_eq!((w[0].0, w[0].1), (6, 7));
+        assert!(close(w[0].2, 0.5) && close(w[0].3, 0.6), "{w:?}");
+        assert_eq!((w[1].0, w[1].1), (6, 3));
+        assert!(close(w[1].2, 2.0) && close(w[1].3, 0.5), "{w:?}");
+    }
+
+    #[test]
+    fn a_withdrawal_needs_a_wall_and_the_plant_past_the_centre_and_rides_away_from_it() {
+        // neuron 1 silent, the plant in its cell: home is 0; east and south probes are blocked,
+        // the plant is past 0's centre eastwards but not southwards: one withdrawal, along 0 → 1
+        // (the only x-connection of 0), pushing west
+        let (l, f) = space(&[1]);
+        let g = Guard::at(&l, &f, &[1.3, 0.6]);
+        assert_eq!(g.blocked, vec![vec![1.0, 0.0], vec![0.0, -1.0]]);
+        assert_eq!(g.withdrawals.len(), 1, "{:?}", g.withdrawals);
+        let w = g.withdrawals[0];
+        assert_eq!((w.from, w.to, w.along, w.fraction), (0, 1, -1.0, 1.0));
+        // a wall to the west (3 silent): of 4's two x-connections the one pointing away, 4 → 5
+        let (l, f) = space(&[3]);
+        let g = Guard::at(&l, &f, &[1.2, 1.5]);
+        assert_eq!(g.blocked, vec![vec![-1.0, 0.0]]);
+        let w = g.withdrawals[0];
+        assert_eq!((w.from, w.to, w.along), (4, 5, 1.0));
+        assert!(close(w.fraction, 0.6));
+    }
+
+    #[test]
+    fn with_diagonal_neighbours_only_axis_connections_say_whether_there_is_a_wall() {
+        // 5 silent; 4's diagonal neighbours 2 and 8 east of it are active, but the wall east of 4
+        // is a wall all the same, and the reflex rides the axis connection 4 → 3
+        let l = Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], true).unwrap();
+        let mut mask = vec![true; 9];
+        mask[5] = false;
+        let f = FreeSpace::new(&l, &mask).unwrap();
+        let g = Guard::at(&l, &f, &[1.8, 1.5]);
+        assert_eq!(g.blocked, vec![vec![1.0, 0.0]]);
+        assert_eq!(g.withdrawals.len(), 1, "{:?}", g.withdrawals);
+        assert_eq!((g.withdrawals[0].from, g.withdrawals[0].to), (4, 3));
+        assert_eq!(g.withdrawals[0].along, 1.0);
+    }
+
+    #[test]
+    fn axis_alignment_is_judged_relative_to_the_connection_length() {
+        // two neurons 1e5 apart, off the x axis by 0.0447: |g| exceeds its x component by 1e-8,
+        // far below 1e-9 of the length: an x connection
+        let d = crate::model::grid::GraphDiscretization::new(
+            2,
+            vec![0.0, 0.0, 1e5, 0.0447],
+            vec![vec![1], vec![0]],
+            &[-1.0, -1.0],
+            &[1e5 + 1.0, 1.0],
+            &[1.0, 1.0],
+        )
+        .unwrap();
+        let f = FreeSpace::new(&d, &[true, true]).unwrap();
+        let w = withdrawals(&d, &f, &[-0.1, 0.0], 0, &[vec![-1.0, 0.0]]);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(close(w[0].fraction, 0.2) && w[0].to == 1);
+        // the guard's tolerance likewise: a component along the normal of 5e-7 on a connection
+        // of length 1e-3 blocks, on one of length 1e3 it does not (wherever the neuron sits)
+        let g = Guard {
+            blocked: vec![vec![1.0, 0.0]],
+            withdrawals: Vec::new(),
+        };
+        let c = [1000.0, 1000.0];
+        assert!(g.blocks(1.0, &c, &[1000.0 + 5e-7, 1000.001]));
+        assert!(!g.blocks(1.0, &[0.0, 0.0], &[5e-7, 1000.0]));
+    }
+
+    #[test]
+    fn ties_for_the_home_go_to_the_first_neighbour() {
+        // the plant on the centre of the silent 4: 3, 5, 1 and 7 are all one spacing away
+        let (l, f) = space(&[4]);
+        let mut first = None;
+        l.for_each_neighbour(4, &mut |j| {
+            first.get_or_insert(j);
+        });
+        assert_eq!(home(&l, &f, &[1.5, 1.5]), first);
+    }
 }
