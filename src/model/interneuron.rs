@@ -1121,4 +1121,204 @@ mod tests {
         });
         assert_eq!(home(&l, &f, &[1.5, 1.5]), first);
     }
+
+    #[test]
+    fn descent_flows_and_steps_follow_each_axis_spacing() {
+        // spacings 0.5 and 2; from neuron 4 at (0.75, 3): east falls by 1 (flow 2), north by 2
+        // (flow 1), the corner 8 lowest
+        let (l, f) = uneven(&[]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 5.0, 7.0, 4.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        // 0.9 north of the centre is still inside 4's cell (half a spacing is 1 along y)
+        let q = [0.75, 3.9];
+        out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
+        // P = c_H + (2/2)·0.5 e_x + (1/2)·2 e_y = (1.25, 4)
+        assert!(
+            close(out.planned[0], 0.5) && close(out.planned[1], 0.1),
+            "{:?}",
+            out.planned
+        );
+        let q = [0.75, 3.5];
+        out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
+        assert!(
+            close(out.planned[0], 0.5) && close(out.planned[1], 0.5),
+            "{:?}",
+            out.planned
+        );
+        // each unit's flow is the displacement over its connection's length
+        let flows: Vec<(u32, f64)> = out.units.iter().map(|u| (u.to, u.flow)).collect();
+        assert_eq!(flows.len(), 2);
+        assert!(flows[0].0 == 5 && close(flows[0].1, 0.5 / 0.5), "{flows:?}");
+        assert!(flows[1].0 == 7 && close(flows[1].1, 0.5 / 2.0), "{flows:?}");
+    }
+
+    #[test]
+    fn descent_from_a_face_of_the_home_cell_is_the_descent_from_inside() {
+        let (l, f) = space(&[]);
+        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let mut out = InterneuronOutputs::default();
+        // (1, 1.5) lies on the face between 3 and 4 and belongs to 4
+        assert_eq!(l.nearest(&[1.0, 1.5]), 4);
+        out.compute_descent(&l, &f, &s, &[1.0, 1.5], &[2.5, 2.5], f.slot(8).unwrap());
+        // steered at P = (2.5, 2.0), not at 4's centre
+        assert!(
+            close(out.planned[0], 1.5) && close(out.planned[1], 0.5),
+            "{:?}",
+            out.planned
+        );
+    }
+
+    #[test]
+    fn descent_steps_towards_lower_coordinates_with_the_right_signs() {
+        // west (3) falls by 2, south (1) by 1, the south-west corner (0) lowest; everything on
+        // the other sides is higher than the home neuron 4
+        let (l, f) = space(&[]);
+        let s = sigma_of(&l, &f, &[0.0, 5.0, 20.0, 4.0, 6.0, 20.0, 20.0, 20.0, 20.0]);
+        let mut out = InterneuronOutputs::default();
+        out.compute_descent(&l, &f, &s, &[1.5, 1.5], &[0.5, 0.5], f.slot(0).unwrap());
+        assert!(!out.stalled);
+        assert!(
+            close(out.planned[0], -1.0) && close(out.planned[1], -0.5),
+            "{:?}",
+            out.planned
+        );
+    }
+
+    #[test]
+    fn each_axis_offers_its_steeper_downhill_side_ties_to_the_lower_side() {
+        let (l, f) = space(&[]);
+        let mut out = InterneuronOutputs::default();
+        let sink = f.slot(0).unwrap();
+        // along x both sides fall; along y both rise
+        for (west, east, want) in [(3.0, 5.0, -1.0), (5.0, 3.0, 1.0), (4.0, 4.0, -1.0)] {
+            let s = sigma_of(&l, &f, &[0.0, 9.0, 9.0, west, 6.0, east, 9.0, 9.0, 9.0]);
+            out.compute_descent(&l, &f, &s, &[1.5, 1.5], &[0.5, 0.5], sink);
+            assert_eq!(out.planned, vec![want, 0.0], "west {west}, east {east}");
+        }
+    }
+
+    #[test]
+    fn normalising_a_flat_field_reads_no_flow() {
+        let (l, f) = space(&[]);
+        let s = vec![1.0; f.len()];
+        let guard = Guard::default();
+        let settings = ReadSettings {
+            rectification: Rectification::Signed,
+            normalise: true,
+            guard: &guard,
+        };
+        let b = Blob {
+            slots: vec![f.slot(4).unwrap() as u32],
+            activity: vec![1.0],
+            component: 0,
+        };
+        let mut out = InterneuronOutputs::default();
+        out.compute_guarded(&l, &f, &s, &b, &settings);
+        assert_eq!(out.units.len(), 4);
+        assert!(out.units.iter().all(|u| u.flow == 0.0));
+        assert_eq!(out.planned, vec![0.0, 0.0]);
+    }
+
+    /// A 3ⁿ lattice over [0, 3]ⁿ, all active, with σ = 10 at the centre, falling by `fall[a]`
+    /// for a step up along axis a and rising by 1 for a step down, except at the cells of
+    /// `high` (offsets from the centre), which are above the centre.
+    fn cube(fall: &[f64], high: &[Vec<i32>]) -> (Lattice, FreeSpace, Vec<f64>, usize) {
+        let n = fall.len();
+        let l = Lattice::new(&vec![0.0; n], &vec![3.0; n], &vec![3; n], false).unwrap();
+        let f = FreeSpace::new(&l, &vec![true; l.len()]).unwrap();
+        let mut s = vec![0.0; f.len()];
+        let mut c = vec![0.0; n];
+        for (a, x) in s.iter_mut().enumerate() {
+            l.centre(f.neuron(a), &mut c);
+            let o: Vec<i32> = c.iter().map(|x| (x - 1.5).round() as i32).collect();
+            *x = 10.0;
+            for k in 0..n {
+                *x += match o[k] {
+                    1 => -fall[k],
+                    -1 => 1.0,
+                    _ => 0.0,
+                };
+            }
+            if high.contains(&o) {
+                *x = 20.0;
+            }
+        }
+        let centre = l.nearest(&vec![1.5; n]);
+        (l, f, s, centre)
+    }
+
+    #[test]
+    fn an_axis_joins_only_if_every_cell_of_the_box_it_spans_with_the_joined_ones_is_lower() {
+        // 3-D: x (fall 5) and y (4) join; z (3) would span the cell x0 y+ z+, which is high
+        let (l, f, s, centre) = cube(&[5.0, 4.0, 3.0], &[vec![0, 1, 1]]);
+        let q = l.centre_vec(centre);
+        let sink = f.slot(l.nearest(&[2.5, 2.5, 2.5])).unwrap();
+        let mut out = InterneuronOutputs::default();
+        out.compute_descent(&l, &f, &s, &q, &[2.5; 3], sink);
+        assert!(
+            close(out.planned[0], 1.0) && close(out.planned[1], 0.8),
+            "{:?}",
+            out.planned
+        );
+        assert!(close(out.planned[2], 0.0), "{:?}", out.planned);
+        // 4-D: the fourth axis would span the cell with only the first and itself stepped
+        let (l, f, s, centre) = cube(&[5.0, 4.0, 3.0, 2.0], &[vec![1, 0, 0, 1]]);
+        let q = l.centre_vec(centre);
+        let sink = f.slot(l.nearest(&[2.5; 4])).unwrap();
+        out.compute_descent(&l, &f, &s, &q, &[2.5; 4], sink);
+        let want = [1.0, 0.8, 0.6, 0.0];
+        for k in 0..4 {
+            assert!(close(out.planned[k], want[k]), "{:?}", out.planned);
+        }
+    }
+
+    #[test]
+    fn axis_connections_judge_alignment_relative_to_the_spacing() {
+        // the neighbour 1000 away along x is off the axis by 5e-8, far below 1e-9 of the spacing
+        let d = crate::model::grid::GraphDiscretization::new(
+            2,
+            vec![0.0, 0.0, 1000.0, 5e-8],
+            vec![vec![1], vec![0]],
+            &[-500.0, -500.0],
+            &[1500.0, 500.0],
+            &[1000.0, 1000.0],
+        )
+        .unwrap();
+        let axes = axis_connections(&d, 0);
+        assert_eq!(axes[0][1].map(|(j, _)| j), Some(1));
+        assert!(axes[1].iter().all(|c| c.is_none()));
+    }
+
+    #[test]
+    fn a_lower_active_cell_is_an_active_neuron_centred_on_the_point_inside_the_box_and_lower() {
+        // neurons on the box's faces and one outside it, spacing 100
+        let d = crate::model::grid::GraphDiscretization::new(
+            2,
+            vec![0.0, 0.0, 200.0, 0.0, 300.0, 0.0, 100.0, 100.0],
+            vec![vec![1, 3], vec![0, 2], vec![1], vec![0]],
+            &[0.0, 0.0],
+            &[200.0, 100.0],
+            &[100.0, 100.0],
+        )
+        .unwrap();
+        let f = FreeSpace::new(&d, &[true; 4]).unwrap();
+        let s = [1.0, 1.0, 1.0, 5.0];
+        let lower = |p: &[f64], than: f64| lower_active_cell(&d, &f, &s, p, than);
+        // on the lower and the upper face of the box: inside
+        assert!(lower(&[0.0, 0.0], 2.0));
+        assert!(lower(&[200.0, 0.0], 2.0));
+        assert!(lower(&[100.0, 100.0], 6.0));
+        // a neuron outside the box along one axis only: not a cell of the box
+        assert!(!lower(&[300.0, 0.0], 2.0));
+        // off a centre by 1e-7 of the spacing: the centre; by 1e-5: not a centre
+        assert!(lower(&[1e-5, 0.0], 2.0));
+        assert!(!lower(&[1e-3, 0.0], 2.0));
+        // not lower: equal, or higher
+        assert!(!lower(&[0.0, 0.0], 1.0));
+        assert!(!lower(&[100.0, 100.0], 5.0));
+        // a silent neuron is not a lower cell
+        let silent = FreeSpace::new(&d, &[false, true, true, true]).unwrap();
+        let s = [1.0, 1.0, 5.0];
+        assert!(!lower_active_cell(&d, &silent, &s, &[0.0, 0.0], 9.0));
+    }
 }
