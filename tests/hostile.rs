@@ -32,10 +32,12 @@ struct Harness {
 }
 
 fn good_session() -> proto::CreateSessionRequest {
-    session(
-        world(&[0.0, 0.0], &[1.0, 1.0], &[10, 10], vec![]),
-        rotation_plant(1.0),
-    )
+    session(common::square(10), rotation_plant(1.0))
+}
+
+/// A tick of the well-behaved session's kind: from the upper right towards the lower left.
+fn good_tick(id: &str, seq: u64) -> proto::ControlRequest {
+    common::tick(id, seq, &[0.8, 0.8], &[0.2, 0.2])
 }
 
 impl Harness {
@@ -51,28 +53,8 @@ impl Harness {
             .await
             .unwrap();
         let health = tonic_health::pb::health_client::HealthClient::new(channel);
-        let id = client
-            .create_session(good_session())
-            .await
-            .unwrap()
-            .into_inner()
-            .session_id;
-        let (good_tx, rx) = mpsc::channel(4);
-        good_tx
-            .send(proto::ControlRequest {
-                session_id: id,
-                seq: 0,
-                state: vec![0.8, 0.8],
-                target: vec![0.2, 0.2],
-                time: None,
-            })
-            .await
-            .unwrap();
-        let mut good_rx = client
-            .stream_control(ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let id = common::create(&mut client, good_session()).await.session_id;
+        let (good_tx, mut good_rx) = common::open_control(&mut client, good_tick(&id, 0), 4).await;
         good_rx.message().await.unwrap().expect("a first reply");
         Harness {
             server,
@@ -117,22 +99,11 @@ impl Harness {
 
     /// Creates a session (panics on failure).
     async fn create(&mut self, req: proto::CreateSessionRequest) -> String {
-        self.client
-            .create_session(req)
-            .await
-            .unwrap()
-            .into_inner()
-            .session_id
+        common::create(&mut self.client, req).await.session_id
     }
 
     async fn info(&mut self, id: &str) -> proto::SessionInfo {
-        self.client
-            .get_session(proto::SessionRef {
-                session_id: id.into(),
-            })
-            .await
-            .unwrap()
-            .into_inner()
+        common::info(&mut self.client, id).await
     }
 
     /// Waits (bounded by [`ENDS`]) until `id` has no running stream or job.
@@ -163,6 +134,13 @@ fn code_of<T>(r: Result<T, tonic::Status>) -> (Code, String) {
         Ok(_) => (Code::Ok, String::new()),
         Err(s) => (s.code(), s.message().to_string()),
     }
+}
+
+/// A refusal with code `want` whose message is short and names `field`.
+fn assert_refused<T>(r: Result<T, tonic::Status>, want: Code, field: &str, what: &str) {
+    let (code, msg) = code_of(r);
+    assert_eq!(code, want, "{what}: {msg}");
+    assert_short_naming(&msg, field, what);
 }
 
 /// A message that is short and names `field`.
@@ -353,14 +331,7 @@ async fn hostile_sessions_are_refused_before_any_work() {
         ),
         (
             "a 100000-character weights name",
-            proto::CreateSessionRequest {
-                controller: Some(proto::ControllerSpec {
-                    commands: proto::CommandSource::Learned as i32,
-                    weights: long.clone(),
-                    ..Default::default()
-                }),
-                ..good_session()
-            },
+            common::learned(&long, good_session()),
             Code::InvalidArgument,
             "controller.weights",
         ),
@@ -452,9 +423,7 @@ async fn hostile_sessions_are_refused_before_any_work() {
     ];
     assert!(cases.len() >= 20);
     for (what, req, want, field) in cases {
-        let (code, msg) = code_of(h.client.create_session(req).await);
-        assert_eq!(code, want, "{what}: {msg}");
-        assert_short_naming(&msg, field, what);
+        assert_refused(h.client.create_session(req).await, want, field, what);
         h.alive(what).await;
     }
     // what was refused holds no memory
@@ -572,33 +541,23 @@ async fn hostile_learning_ends_or_is_refused() {
         ),
     ];
     for (what, req, want, field) in refused {
-        let (code, msg) = code_of(h.client.learn(req).await);
-        assert_eq!(code, want, "{what}: {msg}");
-        assert_short_naming(&msg, field, what);
+        assert_refused(h.client.learn(req).await, want, field, what);
         h.alive(what).await;
     }
 
     // an amplitude that leaves the box at every babbled move: INVALID_ARGUMENT, not a spin
-    let mut s = h
-        .client
-        .learn(proto::LearnRequest {
+    let mut s = common::learn(
+        &mut h.client,
+        proto::LearnRequest {
             amplitude: 1e9,
             ..learn(100)
-        })
+        },
+    )
+    .await;
+    let e = tokio::time::timeout(ENDS, common::end_of(&mut s))
         .await
-        .unwrap()
-        .into_inner();
-    let end = tokio::time::timeout(ENDS, async {
-        loop {
-            match s.message().await {
-                Ok(Some(_)) => continue,
-                other => break other,
-            }
-        }
-    })
-    .await
-    .expect("an amplitude of 1e9 ends");
-    let e = end.expect_err("an amplitude of 1e9 fails");
+        .expect("an amplitude of 1e9 ends")
+        .expect("an amplitude of 1e9 fails");
     assert_eq!(e.code(), Code::InvalidArgument, "{e}");
     assert_short_naming(e.message(), "amplitude", "amplitude 1e9");
     h.until_idle(&id, "amplitude 1e9").await;
@@ -606,12 +565,7 @@ async fn hostile_learning_ends_or_is_refused() {
 
     // 50M samples, cancelled: the babbling stops (the session's job ends) and the weights seen
     // so far are installed
-    let mut s = h
-        .client
-        .learn(learn(50_000_000))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut s = common::learn(&mut h.client, learn(50_000_000)).await;
     h.alive("while 50M samples run").await;
     let _ = tokio::time::timeout(Duration::from_millis(300), s.message()).await;
     drop(s);
@@ -620,29 +574,17 @@ async fn hostile_learning_ends_or_is_refused() {
     h.alive("after 50M samples were cancelled").await;
 
     // closing the session mid-learn ends the stream with ABORTED and the job with it
-    let mut s = h
-        .client
-        .learn(learn(50_000_000))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut s = common::learn(&mut h.client, learn(50_000_000)).await;
     h.client
         .close_session(proto::SessionRef {
             session_id: id.clone(),
         })
         .await
         .unwrap();
-    let end = tokio::time::timeout(ENDS, async {
-        loop {
-            match s.message().await {
-                Ok(Some(_)) => continue,
-                other => break other,
-            }
-        }
-    })
-    .await
-    .expect("a learn on a closed session ends");
-    assert_eq!(end.expect_err("aborted").code(), Code::Aborted);
+    let end = tokio::time::timeout(ENDS, common::end_of(&mut s))
+        .await
+        .expect("a learn on a closed session ends");
+    assert_eq!(end.expect("aborted").code(), Code::Aborted);
     h.alive("after closing a learning session").await;
     h.server.shutdown().await.unwrap();
 }
@@ -653,27 +595,21 @@ async fn hostile_learning_ends_or_is_refused() {
 async fn one_sample_on_a_ten_dimensional_session_ends() {
     let mut h = Harness::new().await;
     let id = h.create(session(unit_world(10, 2), identity(10))).await;
-    let mut s = h
-        .client
-        .learn(proto::LearnRequest {
+    let mut s = common::learn(
+        &mut h.client,
+        proto::LearnRequest {
             session_id: id.clone(),
             samples: 1,
             ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+        },
+    )
+    .await;
     h.alive("while a 10-D sample runs").await;
-    let last = tokio::time::timeout(ENDS, async {
-        let mut last = None;
-        while let Some(p) = s.message().await.unwrap() {
-            last = Some(p);
-        }
-        last
-    })
-    .await
-    .expect("one 10-D sample ends")
-    .expect("progress");
+    let last = tokio::time::timeout(ENDS, common::progress(&mut s))
+        .await
+        .expect("one 10-D sample ends")
+        .pop()
+        .expect("progress");
     assert!(last.done);
     assert_eq!(last.samples_done, 1);
     h.server.shutdown().await.unwrap();
@@ -693,6 +629,7 @@ async fn a_heavy_field_does_not_block_the_server() {
         target: vec![0.1, 0.1],
         samples_per_axis: 0,
     };
+    let req_again = req.clone();
     let mut c = h.client.clone();
     let field = tokio::spawn(async move { c.get_field(req).await });
     h.alive("while a wide field is computed").await;
@@ -705,18 +642,17 @@ async fn a_heavy_field_does_not_block_the_server() {
     assert_eq!(f.activity.len(), 400 * 400);
 
     // samples x neurons past the limit
-    let (code, msg) = code_of(
+    assert_refused(
         h.client
             .get_field(proto::FieldRequest {
-                session_id: id.clone(),
-                state: vec![0.5, 0.5],
-                target: vec![0.1, 0.1],
                 samples_per_axis: 64,
+                ..req_again
             })
             .await,
+        Code::ResourceExhausted,
+        "samples_per_axis",
+        "a field of 4096 points on 400^2",
     );
-    assert_eq!(code, Code::ResourceExhausted, "{msg}");
-    assert_short_naming(&msg, "samples_per_axis", "a field of 4096 points on 400^2");
     h.alive("after the refused field").await;
     h.server.shutdown().await.unwrap();
 }
@@ -774,46 +710,18 @@ async fn absurd_vectors_and_ids_get_short_messages() {
         ),
     ];
     for (what, req, want, field) in cases {
-        let (code, msg) = code_of(h.client.get_field(req).await);
-        assert_eq!(code, want, "{what}: {msg}");
-        assert_short_naming(&msg, field, what);
+        assert_refused(h.client.get_field(req).await, want, field, what);
         h.alive(what).await;
     }
     // a control stream whose first state is 100000 numbers long
-    let (tx, rx) = mpsc::channel(2);
-    tx.send(proto::ControlRequest {
-        session_id: id.clone(),
-        seq: 0,
-        state: huge.clone(),
-        target: vec![0.1, 0.1],
-        time: None,
-    })
-    .await
-    .unwrap();
-    let mut s = h
-        .client
-        .stream_control(ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (_tx, mut s) =
+        common::open_control(&mut h.client, common::tick(&id, 0, &huge, &[0.1, 0.1]), 2).await;
     let e = s.message().await.expect_err("refused");
     assert_eq!(e.code(), Code::InvalidArgument);
     assert_short_naming(e.message(), "state", "a stream's 100000-entry state");
     // a stream whose first message has no target
-    let (tx2, rx2) = mpsc::channel(2);
-    tx2.send(proto::ControlRequest {
-        session_id: id.clone(),
-        state: vec![0.5, 0.5],
-        ..Default::default()
-    })
-    .await
-    .unwrap();
-    let mut s = h
-        .client
-        .stream_control(ReceiverStream::new(rx2))
-        .await
-        .unwrap()
-        .into_inner();
+    let (_tx2, mut s) =
+        common::open_control(&mut h.client, common::tick(&id, 0, &[0.5, 0.5], &[]), 2).await;
     let e = s.message().await.expect_err("refused");
     assert_eq!(e.code(), Code::InvalidArgument);
     assert_short_naming(e.message(), "target", "a stream without a target");
@@ -880,22 +788,21 @@ async fn absurd_vectors_and_ids_get_short_messages() {
             Ok(s) => s.into_inner().message().await.map(|_| ()),
             Err(e) => Err(e),
         };
-        let (code, msg) = code_of(r);
-        assert_eq!(code, want, "{what}: {msg}");
-        assert_short_naming(&msg, field, what);
+        assert_refused(r, want, field, what);
         h.alive(what).await;
     }
     // an UpdateWorld that changes the lattice
-    let (code, msg) = code_of(
+    assert_refused(
         h.client
             .update_world(proto::UpdateWorldRequest {
                 session_id: id.clone(),
                 world: Some(unit_world(2, 9)),
             })
             .await,
+        Code::InvalidArgument,
+        "world",
+        "an UpdateWorld of another lattice",
     );
-    assert_eq!(code, Code::InvalidArgument, "{msg}");
-    assert_short_naming(&msg, "world", "an UpdateWorld of another lattice");
     h.alive("after the bad UpdateWorld").await;
     h.server.shutdown().await.unwrap();
 }
@@ -909,34 +816,18 @@ async fn an_absent_plant_stalls_nobody() {
     config.runtime.shm_attach_timeout_ms = 4000;
     let mut h = Harness::with(config, Arc::new(NoWeights)).await;
     let id = h.create(good_session()).await;
-    let mut drive = h
-        .client
-        .drive(proto::DriveRequest {
+    let mut drive = common::drive(
+        &mut h.client,
+        proto::DriveRequest {
             session_id: id.clone(),
             target: vec![0.2, 0.2],
             shm_plant: format!("nobody-{}", std::process::id()),
             ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+        },
+    )
+    .await;
     // a tick on the same session answers while the drive is still waiting for its plant
-    let (tx, rx) = mpsc::channel(2);
-    tx.send(proto::ControlRequest {
-        session_id: id.clone(),
-        seq: 1,
-        state: vec![0.8, 0.8],
-        target: vec![0.2, 0.2],
-        time: None,
-    })
-    .await
-    .unwrap();
-    let mut s = h
-        .client
-        .stream_control(ReceiverStream::new(rx))
-        .await
-        .unwrap()
-        .into_inner();
+    let (_tx, mut s) = common::open_control(&mut h.client, good_tick(&id, 1), 2).await;
     let reply = tokio::time::timeout(ENDS, s.message())
         .await
         .expect("the tick answers")
@@ -970,28 +861,16 @@ async fn session_and_stream_limits_hold() {
     let mut h = Harness::with(config, Arc::new(NoWeights)).await;
     let a = h.create(good_session()).await;
     h.create(good_session()).await;
-    let (code, msg) = code_of(h.client.create_session(good_session()).await);
-    assert_eq!(code, Code::ResourceExhausted, "{msg}");
-    assert_short_naming(&msg, "sessions", "a fourth session");
+    assert_refused(
+        h.client.create_session(good_session()).await,
+        Code::ResourceExhausted,
+        "sessions",
+        "a fourth session",
+    );
     h.alive("after the session limit").await;
     let mut held = Vec::new();
     for k in 0..3 {
-        let (tx, rx) = mpsc::channel(2);
-        tx.send(proto::ControlRequest {
-            session_id: a.clone(),
-            seq: 0,
-            state: vec![0.8, 0.8],
-            target: vec![0.2, 0.2],
-            time: None,
-        })
-        .await
-        .unwrap();
-        let mut s = h
-            .client
-            .stream_control(ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
+        let (tx, mut s) = common::open_control(&mut h.client, good_tick(&a, 0), 2).await;
         let r = s.message().await;
         if k < 2 {
             r.unwrap().expect("a reply");
@@ -1017,16 +896,12 @@ async fn learn_to_the_end(
     c: &mut common::Client,
     req: proto::LearnRequest,
 ) -> proto::LearnProgress {
-    let mut s = c.learn(req).await.unwrap().into_inner();
-    tokio::time::timeout(ENDS, async {
-        let mut last = None;
-        while let Some(p) = s.message().await.unwrap() {
-            last = Some(p);
-        }
-        last.expect("progress")
-    })
-    .await
-    .expect("learning ends")
+    let mut s = common::learn(c, req).await;
+    tokio::time::timeout(ENDS, common::progress(&mut s))
+        .await
+        .expect("learning ends")
+        .pop()
+        .expect("progress")
 }
 
 /// A save that fails (the weights exceed the store's size limit) keeps the learned weights
@@ -1070,20 +945,17 @@ async fn a_failed_save_keeps_the_learned_weights() {
     // a file past the limit: RESOURCE_EXHAUSTED before it is read
     // past the limit its contents do not matter: it is refused before it is read
     std::fs::write(dir.join("huge.safetensors"), vec![0u8; 10_000]).unwrap();
-    let (code, msg) = code_of(
+    assert_refused(
         h.client
-            .create_session(proto::CreateSessionRequest {
-                controller: Some(proto::ControllerSpec {
-                    commands: proto::CommandSource::Learned as i32,
-                    weights: "huge".into(),
-                    ..Default::default()
-                }),
-                ..session(unit_world(2, 8), paper_plant())
-            })
+            .create_session(common::learned(
+                "huge",
+                session(unit_world(2, 8), paper_plant()),
+            ))
             .await,
+        Code::ResourceExhausted,
+        "bytes",
+        "a weights file past the limit",
     );
-    assert_eq!(code, Code::ResourceExhausted, "{msg}");
-    assert_short_naming(&msg, "bytes", "a weights file past the limit");
     h.alive("after the large weights file").await;
     h.server.shutdown().await.unwrap();
 }
@@ -1239,41 +1111,14 @@ async fn sigterm_ends_the_server_whatever_the_clients_do() {
     let mut c = common::Client::connect(format!("http://{addr}"))
         .await
         .unwrap();
-    let id = c
-        .create_session(good_session())
-        .await
-        .unwrap()
-        .into_inner()
-        .session_id;
+    let id = common::create(&mut c, good_session()).await.session_id;
     // a stream that is fed but never read, and one that reads
     let (tx, rx) = mpsc::channel(64);
     for seq in 0..64 {
-        let _ = tx
-            .send(proto::ControlRequest {
-                session_id: id.clone(),
-                seq,
-                state: vec![0.8, 0.8],
-                target: vec![0.2, 0.2],
-                time: None,
-            })
-            .await;
+        let _ = tx.send(good_tick(&id, seq)).await;
     }
     let _unread = c.stream_control(ReceiverStream::new(rx)).await.unwrap();
-    let (tx2, rx2) = mpsc::channel(2);
-    tx2.send(proto::ControlRequest {
-        session_id: id.clone(),
-        seq: 0,
-        state: vec![0.8, 0.8],
-        target: vec![0.2, 0.2],
-        time: None,
-    })
-    .await
-    .unwrap();
-    let mut reading = c
-        .stream_control(ReceiverStream::new(rx2))
-        .await
-        .unwrap()
-        .into_inner();
+    let (tx2, mut reading) = common::open_control(&mut c, good_tick(&id, 0), 2).await;
     reading.message().await.unwrap().expect("a first reply");
     let pid = child.id().to_string();
     assert!(Command::new("kill")

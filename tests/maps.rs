@@ -8,7 +8,9 @@ mod common;
 
 use neuropilot::apps::bench::maps::{bench_map, maps_in, request, step_collides, DT};
 use neuropilot::apps::scenarios::{parse_scen, spread};
-use neuropilot::client::{holonomic_plant, world_from_grid, world_from_ros, Client, LoopEnd};
+use neuropilot::client::{
+    holonomic_plant, world_from_grid, world_from_ros, Client, ClientError, ClosedLoop, LoopEnd,
+};
 use neuropilot::grpc::proto;
 use neuropilot::model::obstacles::OccupancyGrid;
 use neuropilot::service::{NoWeights, ServiceConfig};
@@ -78,12 +80,17 @@ fn session(g: &OccupancyGrid, clearance: Option<f64>) -> proto::CreateSessionReq
     let (w, h) = (g.shape()[0] as f64, g.shape()[1] as f64);
     let mut world = world_from_grid(g, &[0.0, 0.0], &[w, h]);
     world.clearance = clearance;
+    holonomic(world, 4.0, 0.5)
+}
+
+/// A session of the planar holonomic plant in `world` at `speed`, done within `tolerance`.
+fn holonomic(world: proto::WorldSpec, speed: f64, tolerance: f64) -> proto::CreateSessionRequest {
     proto::CreateSessionRequest {
         world: Some(world),
         plant: Some(holonomic_plant(2)),
         controller: Some(proto::ControllerSpec {
-            speed: 4.0,
-            tolerance: 0.5,
+            speed,
+            tolerance,
             ..Default::default()
         }),
     }
@@ -91,6 +98,18 @@ fn session(g: &OccupancyGrid, clearance: Option<f64>) -> proto::CreateSessionReq
 
 fn euler(q: &[f64], u: &[f64], dt: f64) -> Vec<f64> {
     q.iter().zip(u).map(|(x, v)| x + dt * v).collect()
+}
+
+/// A client-side closed loop of session `id`: the holonomic plant integrated by [`euler`] with
+/// step [`DT`].
+async fn euler_drive(
+    client: &mut Client,
+    id: &str,
+    start: &[f64],
+    target: &[f64],
+    max_steps: usize,
+) -> Result<ClosedLoop, ClientError> {
+    client.drive(id, start, target, euler, DT, max_steps).await
 }
 
 /// A staircase corridor one cell wide (cells joined through their sides only) and a pair of
@@ -114,18 +133,22 @@ async fn one_cell_corridors_stay_open_under_any_clearance_and_corners_do_not_con
         );
         assert_eq!(info.field, "descent");
         neurons.push(info.active_neurons);
-        let run = client
-            .drive(&info.session_id, &[0.5, 0.5], &[7.5, 6.5], euler, DT, 2_000)
-            .await
-            .unwrap();
+        let run = euler_drive(
+            &mut client,
+            &info.session_id,
+            &[0.5, 0.5],
+            &[7.5, 6.5],
+            2_000,
+        )
+        .await
+        .unwrap();
         assert_eq!(run.end, LoopEnd::Reached, "clearance {clearance:?}");
         assert!(!run
             .states
             .windows(2)
             .any(|w| step_collides(&g, &w[0], &w[1])));
         // (5, 7) touches the corridor's (6, 6) only at a corner, both side cells blocked: no path
-        let e = client
-            .drive(&info.session_id, &[5.5, 7.5], &[0.5, 0.5], euler, DT, 100)
+        let e = euler_drive(&mut client, &info.session_id, &[5.5, 7.5], &[0.5, 0.5], 100)
             .await
             .unwrap_err();
         match e {
@@ -154,17 +177,15 @@ async fn a_clearance_keeps_the_plant_off_walls_in_open_space_but_closes_no_passa
     assert!(clear.active_neurons < plain.active_neurons);
     assert_eq!(clear.clearance, 1.0);
     for info in [&plain, &clear] {
-        let run = client
-            .drive(
-                &info.session_id,
-                &[1.5, 7.5],
-                &[19.5, 1.5],
-                euler,
-                DT,
-                2_000,
-            )
-            .await
-            .unwrap();
+        let run = euler_drive(
+            &mut client,
+            &info.session_id,
+            &[1.5, 7.5],
+            &[19.5, 1.5],
+            2_000,
+        )
+        .await
+        .unwrap();
         assert_eq!(run.end, LoopEnd::Reached);
         assert!(!run
             .states
@@ -188,8 +209,7 @@ async fn update_world_takes_a_grid_of_the_sessions_shape() {
     };
     let after = client.raw().update_world(up).await.unwrap().into_inner();
     assert_eq!(after.active_neurons, info.active_neurons - 3);
-    let e = client
-        .drive(&info.session_id, &[0.5, 0.5], &[5.5, 0.5], euler, DT, 100)
+    let e = euler_drive(&mut client, &info.session_id, &[0.5, 0.5], &[5.5, 0.5], 100)
         .await
         .unwrap_err();
     assert!(
@@ -229,8 +249,7 @@ async fn a_client_that_does_not_move_is_told_it_stalled() {
         run.states.len()
     );
     // a moving plant on the same session is not
-    let run = client
-        .drive(&info.session_id, &[0.5, 0.5], &[7.5, 1.5], euler, DT, 100)
+    let run = euler_drive(&mut client, &info.session_id, &[0.5, 0.5], &[7.5, 1.5], 100)
         .await
         .unwrap();
     assert_eq!(run.end, LoopEnd::Reached);
@@ -263,30 +282,20 @@ async fn a_ros_map_is_driven_like_a_moving_ai_map() {
     let (server, _) = common::start_default().await;
     let mut client = Client::connect(&server.url()).await.unwrap();
     let info = client
-        .create_session(proto::CreateSessionRequest {
-            world: Some(world),
-            plant: Some(holonomic_plant(2)),
-            controller: Some(proto::ControllerSpec {
-                speed: 0.4,
-                tolerance: 0.05,
-                ..Default::default()
-            }),
-        })
+        .create_session(holonomic(world, 0.4, 0.05))
         .await
         .unwrap();
     assert_eq!(info.cells, vec![10, 5]);
     // from the bottom left to the bottom right: up through the gap at the top (y row 4)
-    let run = client
-        .drive(
-            &info.session_id,
-            &[2.05, -0.95],
-            &[2.95, -0.95],
-            euler,
-            DT,
-            2_000,
-        )
-        .await
-        .unwrap();
+    let run = euler_drive(
+        &mut client,
+        &info.session_id,
+        &[2.05, -0.95],
+        &[2.95, -0.95],
+        2_000,
+    )
+    .await
+    .unwrap();
     assert_eq!(run.end, LoopEnd::Reached);
     assert!(
         run.states.iter().any(|q| q[1] > -0.6),

@@ -2,6 +2,8 @@
 //! everywhere and around obstacles, the field points at the target, learned commands match the
 //! prewired ones, the Fig. 8/9 trends, the no-path case, and every bad input gets a typed error.
 
+mod common;
+
 use neuropilot::model::closed_loop::{
     drive, Controller, ControllerConfig, DriveOptions, FieldMode, Outcome,
 };
@@ -27,23 +29,52 @@ fn lattice(k: usize) -> Arc<Lattice> {
     Arc::new(Lattice::unit(2, k).unwrap())
 }
 
+/// `list` over the lattice's box.
+fn obstacles(l: &Lattice, list: Vec<Obstacle>) -> Obstacles {
+    Obstacles::new(l.lower(), l.upper(), list).unwrap()
+}
+
+/// A wall at x in [0.45, 0.55] from the bottom of the unit square up to y = `top`.
+fn wall(top: f64) -> Obstacle {
+    Obstacle::Box {
+        lower: vec![0.45, 0.0],
+        upper: vec![0.55, top],
+    }
+}
+
 fn controller_with(
     l: &Arc<Lattice>,
     commands: Arc<dyn CommandConnections>,
-    obstacles: Vec<Obstacle>,
+    list: Vec<Obstacle>,
     config: ControllerConfig,
 ) -> Controller {
-    let obs = Obstacles::new(l.lower(), l.upper(), obstacles).unwrap();
-    Controller::new(l.clone(), obs, commands, config).unwrap()
+    Controller::new(l.clone(), obstacles(l, list), commands, config).unwrap()
 }
 
 fn prewired(l: &Arc<Lattice>, plant: &Arc<dyn Plant>, obstacles: Vec<Obstacle>) -> Controller {
+    prewired_with(l, plant, obstacles, ControllerConfig::default())
+}
+
+fn prewired_with(
+    l: &Arc<Lattice>,
+    plant: &Arc<dyn Plant>,
+    obstacles: Vec<Obstacle>,
+    config: ControllerConfig,
+) -> Controller {
     controller_with(
         l,
         Arc::new(PrewiredCommands::new(plant.clone())),
         obstacles,
-        ControllerConfig::default(),
+        config,
     )
+}
+
+/// The default controller settings but for the external flow `field`.
+fn with_field(field: FieldMode) -> ControllerConfig {
+    ControllerConfig {
+        field,
+        ..ControllerConfig::default()
+    }
 }
 
 fn plants() -> Vec<Arc<dyn Plant>> {
@@ -74,14 +105,7 @@ fn reaches_the_target_from_everywhere_in_the_free_square() {
                     {
                         continue;
                     }
-                    let t = drive(
-                        &mut c,
-                        plant.as_ref(),
-                        &start,
-                        &target,
-                        &DriveOptions::default(),
-                    )
-                    .unwrap();
+                    let t = common::drive_library(&mut c, plant.as_ref(), &start, &target);
                     assert_eq!(
                         t.outcome,
                         Some(Outcome::Reached),
@@ -127,24 +151,8 @@ fn goes_around_obstacles_and_out_of_a_u_shaped_trap() {
     ];
     for plant in plants() {
         for field in [FieldMode::Dipole, FieldMode::Target] {
-            let config = ControllerConfig {
-                field,
-                ..ControllerConfig::default()
-            };
-            let mut c = controller_with(
-                &l,
-                Arc::new(PrewiredCommands::new(plant.clone())),
-                u.clone(),
-                config,
-            );
-            let t = drive(
-                &mut c,
-                plant.as_ref(),
-                &[0.5, 0.5],
-                &[0.9, 0.5],
-                &DriveOptions::default(),
-            )
-            .unwrap();
+            let mut c = prewired_with(&l, &plant, u.clone(), with_field(field));
+            let t = common::drive_library(&mut c, plant.as_ref(), &[0.5, 0.5], &[0.9, 0.5]);
             assert_eq!(
                 t.outcome,
                 Some(Outcome::Reached),
@@ -256,7 +264,7 @@ fn one_neuron_corridor_along_the_border_is_passed_despite_command_errors() {
         let rot = nalgebra::DMatrix::from_row_slice(2, 2, &[co, -s, s, co]);
         let plant = LinearPlant::new(rot * neuropilot::model::plant::f0()).unwrap();
         let mut c = prewired(&l, &model, obstacles.clone());
-        let t = drive(&mut c, &plant, &start, &target, &DriveOptions::default()).unwrap();
+        let t = common::drive_library(&mut c, &plant, &start, &target);
         assert_eq!(t.outcome, Some(Outcome::Reached), "rotation {eps}");
         for q in &t.states {
             assert!(!c.obstacles().contains(q) && q.iter().all(|x| (0.0..=1.0).contains(x)));
@@ -366,6 +374,9 @@ fn the_field_points_at_the_target_away_from_the_edges() {
     assert!(worst < 25.0, "worst angle {worst}");
 }
 
+/// The Robbins–Monro schedule without a prior: the exact running average.
+const AVERAGE: Schedule = Schedule::RobbinsMonro { n0: 0.0 };
+
 /// Babbles `samples` times on `plant` with the given rule on a k×k lattice.
 fn learn(
     k: usize,
@@ -419,48 +430,21 @@ fn learned_commands_match_the_prewired_ones() {
         (Arc::new(LinearPlant::paper()) as Arc<dyn Plant>, 1e-4, 0.5),
         (Arc::new(RotationPlant::new(FRAC_PI_2).unwrap()), 0.15, 6.0),
     ] {
-        let (table, err) = learn(
-            k,
-            plant.as_ref(),
-            2500,
-            Rule::Regression,
-            Schedule::RobbinsMonro { n0: 0.0 },
-            5,
-        );
+        let (table, err) = learn(k, plant.as_ref(), 2500, Rule::Regression, AVERAGE, 5);
         assert!(err.mean < tol_mean, "{}: {err:?}", plant.describe());
         // the speed fields of learned and prewired controllers agree
         let mut learned = controller_with(&l, Arc::new(table), vec![], ControllerConfig::default());
         let mut wired = prewired(&l, &plant, vec![]);
         let target = [0.05, 0.05];
-        let mut diffs = vec![];
-        let mut v1 = [0.0; 2];
-        let mut v2 = [0.0; 2];
-        for p in 0..64 {
-            let q = [
-                0.2 + 0.6 * (p % 8) as f64 / 7.0,
-                0.2 + 0.6 * (p / 8) as f64 / 7.0,
-            ];
-            let a = learned.tick(&q, Some(&target)).unwrap();
-            let b = wired.tick(&q, Some(&target)).unwrap();
-            plant.velocity(&q, &a.control, &mut v1);
-            plant.velocity(&q, &b.control, &mut v2);
-            diffs.push(angle_deg(&v1, &v2));
-        }
-        let mean = diffs.iter().sum::<f64>() / diffs.len() as f64;
+        let mean =
+            common::mean_speed_field_angle(plant.as_ref(), &mut learned, &mut wired, &target);
         assert!(
             mean < tol_angle,
             "{}: mean speed-field difference {mean} deg",
             plant.describe()
         );
         // and the learned controller drives the plant home
-        let t = drive(
-            &mut learned,
-            plant.as_ref(),
-            &[0.95, 0.95],
-            &target,
-            &DriveOptions::default(),
-        )
-        .unwrap();
+        let t = common::drive_library(&mut learned, plant.as_ref(), &[0.95, 0.95], &target);
         assert_eq!(t.outcome, Some(Outcome::Reached));
     }
 }
@@ -472,14 +456,7 @@ fn hebbian_commands_point_along_their_connections_for_both_plants() {
     let k = 12;
     let l = lattice(k);
     for plant in plants() {
-        let (table, err) = learn(
-            k,
-            plant.as_ref(),
-            3000,
-            Rule::Hebbian,
-            Schedule::RobbinsMonro { n0: 0.0 },
-            5,
-        );
+        let (table, err) = learn(k, plant.as_ref(), 3000, Rule::Hebbian, AVERAGE, 5);
         assert!(
             err.mean_angle_deg > 0.5 && err.mean_angle_deg < 9.0,
             "{}: {err:?}",
@@ -514,14 +491,7 @@ fn hebbian_commands_point_along_their_connections_for_both_plants() {
             vec![],
             Preset::Paper.controller_config(),
         );
-        let t = drive(
-            &mut c,
-            plant.as_ref(),
-            &[0.95, 0.95],
-            &[0.05, 0.05],
-            &DriveOptions::default(),
-        )
-        .unwrap();
+        let t = common::drive_library(&mut c, plant.as_ref(), &[0.95, 0.95], &[0.05, 0.05]);
         assert_eq!(t.outcome, Some(Outcome::Reached), "{}", plant.describe());
     }
 }
@@ -537,12 +507,7 @@ fn the_speed_field_points_at_a_corner_target_as_in_fig_4() {
     let target = [h / 2.0, h / 2.0];
     for preset in [Preset::Engineered, Preset::Paper] {
         for plant in plants() {
-            let mut c = controller_with(
-                &l,
-                Arc::new(PrewiredCommands::new(plant.clone())),
-                vec![],
-                preset.controller_config(),
-            );
+            let mut c = prewired_with(&l, &plant, vec![], preset.controller_config());
             let (mut interior, mut whole) = (vec![], vec![]);
             let mut v = [0.0; 2];
             for p in 0..15 * 15 {
@@ -575,30 +540,13 @@ fn the_speed_field_points_at_a_corner_target_as_in_fig_4() {
 #[test]
 fn the_printed_rule_shrinks_commands_and_the_gated_rules_do_not() {
     let plant = LinearPlant::paper();
-    let (_, printed) = learn(
-        10,
-        &plant,
-        1500,
-        Rule::Printed,
-        Schedule::Constant { alpha: 0.01 },
-        2,
-    );
-    let (_, gated) = learn(
-        10,
-        &plant,
-        1500,
-        Rule::Gated,
-        Schedule::RobbinsMonro { n0: 0.0 },
-        2,
-    );
-    let (_, regression) = learn(
-        10,
-        &plant,
-        1500,
-        Rule::Regression,
-        Schedule::Constant { alpha: 0.02 },
-        2,
-    );
+    // the same babbling under each rule
+    let [printed, gated, regression] = [
+        (Rule::Printed, Schedule::Constant { alpha: 0.01 }),
+        (Rule::Gated, AVERAGE),
+        (Rule::Regression, Schedule::Constant { alpha: 0.02 }),
+    ]
+    .map(|(rule, schedule)| learn(10, &plant, 1500, rule, schedule, 2).1);
     // as printed, commands are pulled towards s_i I_ij u: short (a few per cent of |g_ij|) but
     // pointing roughly along the connection (an all-zero or random table would be 90° off)
     assert!(printed.mean > 0.8, "{printed:?}");
@@ -619,22 +567,8 @@ fn learning_curves_fall_and_error_grows_with_nonlinearity() {
     // untrained connection's zero command alone would make any curve fall), under the paper's
     // Hebbian rule, whose Robbins–Monro average sheds its noise like 1/√n.
     let rotation = |a: f64| RotationPlant::new(a).unwrap();
-    let (early_table, early) = learn(
-        10,
-        &rotation(FRAC_PI_2),
-        1000,
-        Rule::Hebbian,
-        Schedule::RobbinsMonro { n0: 0.0 },
-        3,
-    );
-    let (_, late) = learn(
-        10,
-        &rotation(FRAC_PI_2),
-        6000,
-        Rule::Hebbian,
-        Schedule::RobbinsMonro { n0: 0.0 },
-        3,
-    );
+    let (early_table, early) = learn(10, &rotation(FRAC_PI_2), 1000, Rule::Hebbian, AVERAGE, 3);
+    let (_, late) = learn(10, &rotation(FRAC_PI_2), 6000, Rule::Hebbian, AVERAGE, 3);
     let l = Lattice::unit(2, 10).unwrap();
     let mut untrained = 0;
     for i in 0..l.len() {
@@ -653,16 +587,9 @@ fn learning_curves_fall_and_error_grows_with_nonlinearity() {
     let errors: Vec<f64> = alphas
         .iter()
         .map(|a| {
-            learn(
-                10,
-                &rotation(*a),
-                1200,
-                Rule::Regression,
-                Schedule::RobbinsMonro { n0: 0.0 },
-                4,
-            )
-            .1
-            .mean
+            learn(10, &rotation(*a), 1200, Rule::Regression, AVERAGE, 4)
+                .1
+                .mean
         })
         .collect();
     assert!(errors.windows(2).all(|w| w[1] > w[0]), "{errors:?}");
@@ -674,21 +601,9 @@ fn learning_curves_fall_and_error_grows_with_nonlinearity() {
 fn no_path_is_an_error_not_a_hang() {
     let l = lattice(16);
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
-    let wall = vec![Obstacle::Box {
-        lower: vec![0.45, 0.0],
-        upper: vec![0.55, 1.0],
-    }];
+    let wall = vec![wall(1.0)];
     for field in [FieldMode::Dipole, FieldMode::Target] {
-        let config = ControllerConfig {
-            field,
-            ..ControllerConfig::default()
-        };
-        let mut c = controller_with(
-            &l,
-            Arc::new(PrewiredCommands::new(plant.clone())),
-            wall.clone(),
-            config,
-        );
+        let mut c = prewired_with(&l, &plant, wall.clone(), with_field(field));
         let e = c.tick(&[0.2, 0.5], Some(&[0.8, 0.5])).unwrap_err();
         assert!(matches!(e, ModelError::NoPath { .. }), "{e}");
         assert!(e.to_string().contains("no path"));
@@ -701,39 +616,14 @@ fn obstacles_replaced_at_run_time_are_used_from_the_next_tick() {
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
     let mut c = prewired(&l, &plant, vec![]);
     assert!(c.tick(&[0.2, 0.5], Some(&[0.8, 0.5])).is_ok());
-    let wall = Obstacles::new(
-        l.lower(),
-        l.upper(),
-        vec![Obstacle::Box {
-            lower: vec![0.45, 0.0],
-            upper: vec![0.55, 1.0],
-        }],
-    )
-    .unwrap();
-    c.set_obstacles(wall).unwrap();
+    c.set_obstacles(obstacles(&l, vec![wall(1.0)])).unwrap();
     assert!(matches!(
         c.tick(&[0.2, 0.5], None),
         Err(ModelError::NoPath { .. })
     ));
     // a gap opens: the plant must go through it (up to y ≈ 0.85)
-    let gap = Obstacles::new(
-        l.lower(),
-        l.upper(),
-        vec![Obstacle::Box {
-            lower: vec![0.45, 0.0],
-            upper: vec![0.55, 0.75],
-        }],
-    )
-    .unwrap();
-    c.set_obstacles(gap).unwrap();
-    let t = drive(
-        &mut c,
-        plant.as_ref(),
-        &[0.2, 0.3],
-        &[0.8, 0.3],
-        &DriveOptions::default(),
-    )
-    .unwrap();
+    c.set_obstacles(obstacles(&l, vec![wall(0.75)])).unwrap();
+    let t = common::drive_library(&mut c, plant.as_ref(), &[0.2, 0.3], &[0.8, 0.3]);
     assert_eq!(t.outcome, Some(Outcome::Reached));
     assert!(t.states.iter().any(|q| q[1] > 0.75));
 }
@@ -744,14 +634,7 @@ fn a_controller_without_commands_is_reported_stalled() {
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
     let zero = CommandTable::zeros(l.connection_ids(), 4);
     let mut c = controller_with(&l, Arc::new(zero), vec![], ControllerConfig::default());
-    let t = drive(
-        &mut c,
-        plant.as_ref(),
-        &[0.9, 0.9],
-        &[0.1, 0.1],
-        &DriveOptions::default(),
-    )
-    .unwrap();
+    let t = common::drive_library(&mut c, plant.as_ref(), &[0.9, 0.9], &[0.1, 0.1]);
     assert_eq!(t.outcome, Some(Outcome::Stalled));
     assert!(t.steps() < 1000, "stall noticed after {} steps", t.steps());
 }

@@ -3,6 +3,8 @@
 //! counter), so the tests run in parallel. Nothing here sleeps to synchronise: every wait is on an
 //! event with a deadline.
 
+mod common;
+
 use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions, Outcome};
 use neuropilot::model::control::PrewiredCommands;
 use neuropilot::model::grid::{Discretization, Lattice};
@@ -418,8 +420,9 @@ fn the_demo_reaches_the_target_around_the_obstacle_and_writes_its_files() {
 
 mod through_the_service {
     use super::*;
-    use neuropilot::grpc::proto::controller_client::ControllerClient;
-    use neuropilot::grpc::proto::{self, plant_spec};
+    use common::Client;
+    use neuropilot::client::{rotation_plant, session};
+    use neuropilot::grpc::proto;
     use neuropilot::grpc::RunningServer;
     use neuropilot::service::{MemoryWeights, ServiceConfig};
     use tonic::Code;
@@ -432,35 +435,17 @@ mod through_the_service {
         c
     }
 
-    async fn server() -> (RunningServer, ControllerClient<tonic::transport::Channel>) {
-        let s = RunningServer::start(
-            "127.0.0.1:0".parse().unwrap(),
-            config(),
-            Arc::new(MemoryWeights::new()),
-        )
-        .await
-        .unwrap();
-        let c = ControllerClient::connect(s.url()).await.unwrap();
-        (s, c)
+    async fn server() -> (RunningServer, Client) {
+        common::start(config(), Arc::new(MemoryWeights::new())).await
     }
 
     fn create(cells: u32, adapt: bool) -> proto::CreateSessionRequest {
         proto::CreateSessionRequest {
-            world: Some(proto::WorldSpec {
-                lower: vec![0.0, 0.0],
-                upper: vec![1.0, 1.0],
-                cells: vec![cells, cells],
-                ..Default::default()
-            }),
-            plant: Some(proto::PlantSpec {
-                kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
-                    alpha_max: FRAC_PI_2,
-                })),
-            }),
             controller: Some(proto::ControllerSpec {
                 adapt,
                 ..Default::default()
             }),
+            ..session(common::square(cells), rotation_plant(FRAC_PI_2))
         }
     }
 
@@ -474,16 +459,8 @@ mod through_the_service {
     }
 
     /// Drives the plant process to the end of the stream; whether the last step reached.
-    async fn drive_to_the_end(
-        c: &mut ControllerClient<tonic::transport::Channel>,
-        session: &str,
-        plant: &str,
-    ) -> bool {
-        let mut stream = c
-            .drive(drive_req(session, plant))
-            .await
-            .unwrap()
-            .into_inner();
+    async fn drive_to_the_end(c: &mut Client, session: &str, plant: &str) -> bool {
+        let mut stream = common::drive(c, drive_req(session, plant)).await;
         let mut reached = false;
         while let Some(step) = stream.message().await.unwrap() {
             reached = step.reply.unwrap().reached;
@@ -498,23 +475,15 @@ mod through_the_service {
     ) -> (
         PlantProc,
         RunningServer,
-        ControllerClient<tonic::transport::Channel>,
+        Client,
         String,
         tonic::Streaming<proto::DriveStep>,
     ) {
         let name = unique(tag);
         let plant = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
         let (server, mut c) = server().await;
-        let info = c
-            .create_session(create(20, false))
-            .await
-            .unwrap()
-            .into_inner();
-        let stream = c
-            .drive(drive_req(&info.session_id, &name))
-            .await
-            .unwrap()
-            .into_inner();
+        let info = common::create(&mut c, create(20, false)).await;
+        let stream = common::drive(&mut c, drive_req(&info.session_id, &name)).await;
         (plant, server, c, info.session_id, stream)
     }
 
@@ -547,23 +516,13 @@ mod through_the_service {
         // the link is up once the first step arrives
         let first = drive.message().await.unwrap().expect("a first step");
         assert!(first.shm_published_ns > 0);
-        let (tx, rx) = tokio::sync::mpsc::channel(4);
-        let mut replies = c
-            .clone()
-            .stream_control(tokio_stream::wrappers::ReceiverStream::new(rx))
-            .await
-            .unwrap()
-            .into_inner();
         let state = [0.5, 0.8];
-        tx.send(proto::ControlRequest {
-            session_id: session.clone(),
-            seq: 7,
-            state: state.to_vec(),
-            target: TARGET.to_vec(),
-            time: None,
-        })
-        .await
-        .unwrap();
+        let (tx, mut replies) = common::open_control(
+            &mut c.clone(),
+            common::tick(&session, 7, &state, &TARGET),
+            4,
+        )
+        .await;
         // a guard against a hang, not a synchronisation: the reply comes within a few ticks
         let reply = tokio::time::timeout(Duration::from_secs(30), replies.message())
             .await
@@ -595,34 +554,18 @@ mod through_the_service {
         let name = unique("grpc-kill");
         let mut proc_ = PlantProc::spawn(&name, &START, &[]);
         let (server, mut c) = server().await;
-        let info = c
-            .create_session(create(20, false))
-            .await
-            .unwrap()
-            .into_inner();
-        let other = c
-            .create_session(create(12, false))
-            .await
-            .unwrap()
-            .into_inner();
-        let mut stream = c
-            .drive(drive_req(&info.session_id, &name))
-            .await
-            .unwrap()
-            .into_inner();
+        let info = common::create(&mut c, create(20, false)).await;
+        let other = common::create(&mut c, create(12, false)).await;
+        let mut stream = common::drive(&mut c, drive_req(&info.session_id, &name)).await;
         // a few steps, then the plant dies mid-run
         for _ in 0..5 {
             stream.message().await.unwrap().expect("a step");
         }
         proc_.kill();
         let t0 = Instant::now();
-        let err = loop {
-            match stream.message().await {
-                Ok(Some(_)) => continue,
-                Ok(None) => panic!("the stream ended without an error"),
-                Err(s) => break s,
-            }
-        };
+        let err = common::end_of(&mut stream)
+            .await
+            .expect("the stream ended with an error");
         assert_eq!(err.code(), Code::Unavailable, "{err:?}");
         assert!(
             t0.elapsed() < Duration::from_secs(5),
@@ -630,13 +573,7 @@ mod through_the_service {
             t0.elapsed()
         );
         // the server keeps serving others
-        let r = c
-            .get_session(proto::SessionRef {
-                session_id: other.session_id.clone(),
-            })
-            .await
-            .unwrap()
-            .into_inner();
+        let r = common::info(&mut c, &other.session_id).await;
         assert_eq!(r.session_id, other.session_id);
         // restart the plant, attach again, reach the target
         let again = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
@@ -649,11 +586,7 @@ mod through_the_service {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn bad_shm_requests_are_typed_errors() {
         let (server, mut c) = server().await;
-        let info = c
-            .create_session(create(12, false))
-            .await
-            .unwrap()
-            .into_inner();
+        let info = common::create(&mut c, create(12, false)).await;
         let mut bad = drive_req(&info.session_id, "no/such plant");
         let e = c.drive(bad.clone()).await.unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
@@ -669,40 +602,27 @@ mod through_the_service {
         let name = unique("grpc-learn");
         let proc_ = PlantProc::spawn(&name, &START, &[]);
         let (server, mut c) = server().await;
-        let info = c
-            .create_session(create(10, false))
-            .await
-            .unwrap()
-            .into_inner();
-        let mut progress = c
-            .learn(proto::LearnRequest {
+        let info = common::create(&mut c, create(10, false)).await;
+        let mut progress = common::learn(
+            &mut c,
+            proto::LearnRequest {
                 session_id: info.session_id.clone(),
                 samples: 1500,
                 seed: 3,
                 shm_plant: name.clone(),
                 report_every: 500,
                 ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        let mut reports = vec![];
-        while let Some(p) = progress.message().await.unwrap() {
-            reports.push(p);
-        }
+            },
+        )
+        .await;
+        let reports = common::progress(&mut progress).await;
         let last = reports.last().unwrap();
         assert!(last.done);
         assert_eq!(last.samples_done, 1500);
         assert!(reports[0].error_mean > last.error_mean, "{reports:?}");
         // the tolerance: the speed fields of learned and prewired agree within 10 degrees
         assert!(last.speed_field_deg < 10.0, "{} deg", last.speed_field_deg);
-        let s = c
-            .get_session(proto::SessionRef {
-                session_id: info.session_id.clone(),
-            })
-            .await
-            .unwrap()
-            .into_inner();
+        let s = common::info(&mut c, &info.session_id).await;
         assert_eq!(s.commands, "learn-rpc");
         assert!(s.command_error.unwrap() < 0.2, "{:?}", s.command_error);
         drop(proc_);

@@ -116,18 +116,7 @@ async fn over_tls_every_rpc_but_health_needs_the_token() {
         .connect()
         .await
         .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-    let h = health
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: String::new(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(
-        h.status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    common::assert_serving(channel.clone(), "").await;
     // a plaintext client gets nowhere
     let plain = Client::connect(&format!("http://127.0.0.1:{}", server.addr.port())).await;
     if let Ok(mut p) = plain {

@@ -8,7 +8,7 @@ use neuropilot::grpc::proto::controller_client::ControllerClient;
 use neuropilot::grpc::proto::{self, ControlRequest};
 mod common;
 
-use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions};
+use neuropilot::model::closed_loop::{Controller, ControllerConfig, Tick};
 use neuropilot::model::control::{CommandTable, PrewiredCommands};
 use neuropilot::model::grid::Lattice;
 use neuropilot::model::obstacles::Obstacles;
@@ -24,11 +24,9 @@ use tokio_stream::StreamExt;
 use tonic::transport::Channel;
 use tonic::Code;
 
-use common::{start, Client};
+use common::{start, tick, Client};
 
-fn world(cells: u32) -> proto::WorldSpec {
-    neuropilot::client::world(&[0.0, 0.0], &[1.0, 1.0], &[cells, cells], vec![])
-}
+use common::square as world;
 
 fn rotation() -> proto::PlantSpec {
     neuropilot::client::rotation_plant(FRAC_PI_2)
@@ -77,14 +75,36 @@ impl Stream {
     }
 }
 
-fn req(id: &str, seq: u64, state: &[f64], target: &[f64]) -> ControlRequest {
-    ControlRequest {
-        time: None,
-        session_id: id.into(),
-        seq,
-        state: state.to_vec(),
-        target: target.to_vec(),
+/// Ticks `lib` and the stream's session (whose controller is meant to be the same) through
+/// `states` towards `target` (sent with the first tick only); their controls agree. The replies
+/// and the library's ticks, for further checks.
+async fn ticks_like_the_library(
+    s: &mut Stream,
+    lib: &mut Controller,
+    id: &str,
+    states: &[[f64; 2]],
+    target: [f64; 2],
+) -> Vec<(proto::ControlReply, Tick)> {
+    let mut out = vec![];
+    for (seq, q) in states.iter().enumerate() {
+        let first = seq == 0;
+        let r = s
+            .ask(tick(id, seq as u64, q, if first { &target } else { &[] }))
+            .await
+            .unwrap();
+        let t = lib.tick(q, first.then_some(&target[..])).unwrap();
+        assert_eq!(r.seq, seq as u64);
+        for (a, b) in r.control.iter().zip(&t.control) {
+            assert!(
+                (a - b).abs() < 1e-6 * (1.0 + b.abs()),
+                "{:?} vs {:?}",
+                r.control,
+                t.control
+            );
+        }
+        out.push((r, t));
     }
+    out
 }
 
 /// Polls `check` until true, failing after 20 s (waits on server state, not on time).
@@ -150,21 +170,13 @@ async fn every_rpc_and_the_paper_closed_loop() {
     let (server, mut c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
 
     // CreateSession / GetSession / ListSessions
-    let info = c
-        .create_session(create_req(world(32), rotation()))
-        .await
-        .unwrap()
-        .into_inner();
+    let info = common::create(&mut c, create_req(world(32), rotation())).await;
     assert_eq!(info.dimensions, 2);
     assert_eq!(info.controls, 4);
     assert_eq!(info.neurons, 1024);
     assert_eq!(info.active_neurons, 1024);
     assert_eq!(info.interneurons, 2 * (2 * 32 * 31));
-    let got = c
-        .get_session(sref(&info.session_id))
-        .await
-        .unwrap()
-        .into_inner();
+    let got = common::info(&mut c, &info.session_id).await;
     assert_eq!(got.session_id, info.session_id);
     let list = c
         .list_sessions(proto::ListSessionsRequest {})
@@ -184,30 +196,10 @@ async fn every_rpc_and_the_paper_closed_loop() {
     )
     .unwrap();
     let mut s = Stream::open(&mut c).await;
-    for (seq, q) in [[0.9, 0.9], [0.8, 0.85], [0.5, 0.4], [0.12, 0.11]]
-        .iter()
-        .enumerate()
+    let states = [[0.9, 0.9], [0.8, 0.85], [0.5, 0.4], [0.12, 0.11]];
+    for (r, t) in
+        ticks_like_the_library(&mut s, &mut lib, &info.session_id, &states, [0.1, 0.1]).await
     {
-        let first = seq == 0;
-        let r = s
-            .ask(req(
-                &info.session_id,
-                seq as u64,
-                q,
-                if first { &[0.1, 0.1] } else { &[] },
-            ))
-            .await
-            .unwrap();
-        let t = lib.tick(q, first.then_some(&[0.1, 0.1][..])).unwrap();
-        assert_eq!(r.seq, seq as u64);
-        for (a, b) in r.control.iter().zip(&t.control) {
-            assert!(
-                (a - b).abs() < 1e-6 * (1.0 + b.abs()),
-                "{:?} vs {:?}",
-                r.control,
-                t.control
-            );
-        }
         for (a, b) in r.planned_velocity.iter().zip(&t.planned_velocity) {
             assert!((a - b).abs() < 1e-6 * (1.0 + b.abs()));
         }
@@ -220,31 +212,17 @@ async fn every_rpc_and_the_paper_closed_loop() {
     drop(s);
 
     // Drive: the paper's rotation plant, corner to corner, like the library's closed loop
-    let lib_run = drive(
-        &mut lib,
-        plant.as_ref(),
-        &[0.9, 0.9],
-        &[0.1, 0.1],
-        &DriveOptions::default(),
-    )
-    .unwrap();
+    let lib_run = common::drive_library(&mut lib, plant.as_ref(), &[0.9, 0.9], &[0.1, 0.1]);
     assert!(
         lib_run.reached(),
         "the library reaches the target: {:?}",
         lib_run.outcome
     );
-    let mut steps = c
-        .drive(proto::DriveRequest {
-            session_id: info.session_id.clone(),
-            start: vec![0.9, 0.9],
-            target: vec![0.1, 0.1],
-            dt: 0.0,
-            max_steps: 0,
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let mut steps = common::drive(
+        &mut c,
+        common::drive_request(&info.session_id, &[0.9, 0.9], &[0.1, 0.1]),
+    )
+    .await;
     let mut last = None;
     let mut n = 0;
     while let Some(step) = steps.next().await {
@@ -305,7 +283,7 @@ async fn every_rpc_and_the_paper_closed_loop() {
     // UpdateWorld took effect for the stream's next tick: a state inside the new ball is refused
     let mut s = Stream::open(&mut c).await;
     let e = s
-        .ask(req(&info.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]))
+        .ask(tick(&info.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]))
         .await
         .unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
@@ -317,18 +295,7 @@ async fn every_rpc_and_the_paper_closed_loop() {
         .connect()
         .await
         .unwrap();
-    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
-    let h = health
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: "neuropilot.v1.Controller".into(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(
-        h.status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    common::assert_serving(channel.clone(), "neuropilot.v1.Controller").await;
     let mut refl =
         tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient::new(channel);
     let (rtx, rrx) = mpsc::channel(1);
@@ -445,25 +412,11 @@ async fn every_error_code() {
 
     // FAILED_PRECONDITION: LEARNED without (fitting) weights
     for name in ["", "nonexistent"] {
-        let r = proto::CreateSessionRequest {
-            controller: Some(proto::ControllerSpec {
-                commands: proto::CommandSource::Learned as i32,
-                weights: name.into(),
-                ..Default::default()
-            }),
-            ..create_req(world(10), rotation())
-        };
+        let r = common::learned(name, create_req(world(10), rotation()));
         let e = c.create_session(r).await.unwrap_err();
         assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
     }
-    let wrong_lattice = proto::CreateSessionRequest {
-        controller: Some(proto::ControllerSpec {
-            commands: proto::CommandSource::Learned as i32,
-            weights: "zeros".into(),
-            ..Default::default()
-        }),
-        ..create_req(world(12), rotation())
-    };
+    let wrong_lattice = common::learned("zeros", create_req(world(12), rotation()));
     assert_eq!(
         code(c.create_session(wrong_lattice).await),
         Code::FailedPrecondition
@@ -484,28 +437,13 @@ async fn every_error_code() {
     // a session with a wall, one with zero learned commands
     let mut w = world(10);
     w.obstacles = vec![wall()];
-    let walled = c
-        .create_session(create_req(w, linear()))
-        .await
-        .unwrap()
-        .into_inner();
-    let zeros = c
-        .create_session(proto::CreateSessionRequest {
-            controller: Some(proto::ControllerSpec {
-                commands: proto::CommandSource::Learned as i32,
-                weights: "zeros".into(),
-                ..Default::default()
-            }),
-            ..create_req(world(10), rotation())
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    let ok = c
-        .create_session(create_req(world(10), rotation()))
-        .await
-        .unwrap()
-        .into_inner();
+    let walled = common::create(&mut c, create_req(w, linear())).await;
+    let zeros = common::create(
+        &mut c,
+        common::learned("zeros", create_req(world(10), rotation())),
+    )
+    .await;
+    let ok = common::create(&mut c, create_req(world(10), rotation())).await;
     // RESOURCE_EXHAUSTED: sessions
     assert_eq!(
         code(c.create_session(create_req(world(10), rotation())).await),
@@ -523,7 +461,7 @@ async fn every_error_code() {
     );
     let mut s = Stream::open(&mut c).await;
     assert_eq!(
-        s.ask(req("nope", 0, &[0.5, 0.5], &[0.1, 0.1]))
+        s.ask(tick("nope", 0, &[0.5, 0.5], &[0.1, 0.1]))
             .await
             .unwrap_err()
             .code(),
@@ -532,36 +470,36 @@ async fn every_error_code() {
 
     // stream errors: each ends only its own stream
     let mut good = Stream::open(&mut c).await;
-    good.ask(req(&ok.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+    good.ask(tick(&ok.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
         .await
         .unwrap();
     let cases: Vec<(ControlRequest, Code)> = vec![
         (
-            req(&ok.session_id, 0, &[0.5, 0.5], &[]),
+            tick(&ok.session_id, 0, &[0.5, 0.5], &[]),
             Code::InvalidArgument,
         ), // no target
         (
-            req(&ok.session_id, 0, &[0.5], &[0.1, 0.1]),
+            tick(&ok.session_id, 0, &[0.5], &[0.1, 0.1]),
             Code::InvalidArgument,
         ), // dimension
         (
-            req(&ok.session_id, 0, &[f64::NAN, 0.5], &[0.1, 0.1]),
+            tick(&ok.session_id, 0, &[f64::NAN, 0.5], &[0.1, 0.1]),
             Code::InvalidArgument,
         ),
         (
-            req(&ok.session_id, 0, &[1.5, 0.5], &[0.1, 0.1]),
+            tick(&ok.session_id, 0, &[1.5, 0.5], &[0.1, 0.1]),
             Code::InvalidArgument,
         ), // outside
         (
-            req(&ok.session_id, 0, &[0.5, 0.5], &[0.1, f64::INFINITY]),
+            tick(&ok.session_id, 0, &[0.5, 0.5], &[0.1, f64::INFINITY]),
             Code::InvalidArgument,
         ),
         (
-            req(&walled.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]),
+            tick(&walled.session_id, 0, &[0.5, 0.5], &[0.1, 0.1]),
             Code::InvalidArgument,
         ), // in obstacle
         (
-            req(&walled.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]),
+            tick(&walled.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]),
             Code::FailedPrecondition,
         ), // no path
     ];
@@ -571,18 +509,15 @@ async fn every_error_code() {
         assert_eq!(e.code(), want, "{e:?}");
         assert!(!e.message().is_empty());
         // the other session's stream goes on
-        good.ask(req("", 1, &[0.85, 0.85], &[])).await.unwrap();
+        good.ask(tick("", 1, &[0.85, 0.85], &[])).await.unwrap();
     }
 
     // Drive: FAILED_PRECONDITION (no path), INVALID_ARGUMENT (start in obstacle, bad dt),
     // ABORTED (stall with zero commands), DEADLINE_EXCEEDED (out of steps), RESOURCE_EXHAUSTED
     let d = |id: &str, start: [f64; 2], dt: f64, max_steps: u32| proto::DriveRequest {
-        session_id: id.into(),
-        start: start.to_vec(),
-        target: vec![0.1, 0.1],
         dt,
         max_steps,
-        ..Default::default()
+        ..common::drive_request(id, &start, &[0.1, 0.1])
     };
     let drive_code = |r: Result<
         tonic::Response<tonic::Streaming<proto::DriveStep>>,
@@ -590,50 +525,39 @@ async fn every_error_code() {
     >| async move {
         match r {
             Err(e) => e.code(),
-            Ok(s) => {
-                let mut s = s.into_inner();
-                loop {
-                    match s.next().await {
-                        Some(Ok(_)) => continue,
-                        Some(Err(e)) => return e.code(),
-                        None => return Code::Ok,
-                    }
-                }
-            }
+            Ok(s) => common::end_of(&mut s.into_inner())
+                .await
+                .map_or(Code::Ok, |e| e.code()),
         }
     };
-    assert_eq!(
-        drive_code(c.drive(d(&walled.session_id, [0.9, 0.9], 0.0, 0)).await).await,
-        Code::FailedPrecondition
-    );
-    assert_eq!(
-        drive_code(c.drive(d(&walled.session_id, [0.5, 0.5], 0.0, 0)).await).await,
-        Code::InvalidArgument
-    );
-    assert_eq!(
-        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], -1.0, 0)).await).await,
-        Code::InvalidArgument
-    );
-    assert_eq!(
-        drive_code(c.drive(d("nope", [0.9, 0.9], 0.0, 0)).await).await,
-        Code::NotFound
-    );
-    assert_eq!(
-        drive_code(c.drive(d(&zeros.session_id, [0.9, 0.9], 0.0, 0)).await).await,
-        Code::Aborted
-    );
-    assert_eq!(
-        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 5)).await).await,
-        Code::DeadlineExceeded
-    );
-    assert_eq!(
-        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 2_000_000)).await).await,
-        Code::ResourceExhausted
-    );
-    assert_eq!(
-        drive_code(c.drive(d(&ok.session_id, [0.9, 0.9], 0.0, 0)).await).await,
-        Code::Ok
-    );
+    for (r, want) in [
+        (
+            d(&walled.session_id, [0.9, 0.9], 0.0, 0),
+            Code::FailedPrecondition,
+        ),
+        (
+            d(&walled.session_id, [0.5, 0.5], 0.0, 0),
+            Code::InvalidArgument,
+        ),
+        (
+            d(&ok.session_id, [0.9, 0.9], -1.0, 0),
+            Code::InvalidArgument,
+        ),
+        (d("nope", [0.9, 0.9], 0.0, 0), Code::NotFound),
+        (d(&zeros.session_id, [0.9, 0.9], 0.0, 0), Code::Aborted),
+        (
+            d(&ok.session_id, [0.9, 0.9], 0.0, 5),
+            Code::DeadlineExceeded,
+        ),
+        (
+            d(&ok.session_id, [0.9, 0.9], 0.0, 2_000_000),
+            Code::ResourceExhausted,
+        ),
+        (d(&ok.session_id, [0.9, 0.9], 0.0, 0), Code::Ok),
+    ] {
+        let what = format!("{r:?}");
+        assert_eq!(drive_code(c.drive(r).await).await, want, "{what}");
+    }
 
     // GetField: errors
     let f = |id: &str, state: Vec<f64>, k: u32| proto::FieldRequest {
@@ -681,7 +605,7 @@ async fn every_error_code() {
     );
 
     // the server and the good stream survived all of it
-    good.ask(req("", 2, &[0.8, 0.8], &[])).await.unwrap();
+    good.ask(tick("", 2, &[0.8, 0.8], &[])).await.unwrap();
     assert_eq!(
         c.list_sessions(proto::ListSessionsRequest {})
             .await
@@ -705,11 +629,7 @@ async fn sixty_four_concurrent_streaming_sessions() {
         let barrier = barrier.clone();
         let url = server.url();
         tasks.push(tokio::spawn(async move {
-            let info = c
-                .create_session(create_req(world(12), rotation()))
-                .await
-                .unwrap()
-                .into_inner();
+            let info = common::create(&mut c, create_req(world(12), rotation())).await;
             let off = (i % 8) as f64 * 0.01;
             let steps = closed_loop_with(
                 &url,
@@ -752,33 +672,18 @@ async fn sixty_four_concurrent_streaming_sessions() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn disconnect_close_and_shutdown_while_streaming() {
     let (server, mut c) = start(ServiceConfig::default(), Arc::new(NoWeights)).await;
-    let a = c
-        .create_session(create_req(world(16), rotation()))
-        .await
-        .unwrap()
-        .into_inner();
-    let b = c
-        .create_session(create_req(world(16), rotation()))
-        .await
-        .unwrap()
-        .into_inner();
+    let a = common::create(&mut c, create_req(world(16), rotation())).await;
+    let b = common::create(&mut c, create_req(world(16), rotation())).await;
 
     // a client that disconnects mid-stream: its own connection, dropped after two replies
     {
         let mut other = ControllerClient::connect(server.url()).await.unwrap();
         let mut s = Stream::open(&mut other).await;
-        s.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+        s.ask(tick(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
             .await
             .unwrap();
-        s.ask(req("", 1, &[0.88, 0.88], &[])).await.unwrap();
-        assert_eq!(
-            c.get_session(sref(&a.session_id))
-                .await
-                .unwrap()
-                .into_inner()
-                .active_streams,
-            1
-        );
+        s.ask(tick("", 1, &[0.88, 0.88], &[])).await.unwrap();
+        assert_eq!(common::info(&mut c, &a.session_id).await.active_streams, 1);
         drop(s);
         drop(other);
     }
@@ -787,14 +692,7 @@ async fn disconnect_close_and_shutdown_while_streaming() {
     eventually(move || {
         let mut cc = cc.clone();
         let id = id.clone();
-        async move {
-            cc.get_session(sref(&id))
-                .await
-                .unwrap()
-                .into_inner()
-                .active_streams
-                == 0
-        }
+        async move { common::info(&mut cc, &id).await.active_streams == 0 }
     })
     .await;
     // the session still works after its client went away
@@ -802,32 +700,25 @@ async fn disconnect_close_and_shutdown_while_streaming() {
 
     // a session closed while streaming: the stream ends with ABORTED, the other session goes on
     let mut sa = Stream::open(&mut c).await;
-    sa.ask(req(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+    sa.ask(tick(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
         .await
         .unwrap();
     let mut sb = Stream::open(&mut c).await;
-    sb.ask(req(&b.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+    sb.ask(tick(&b.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
         .await
         .unwrap();
     c.close_session(sref(&a.session_id)).await.unwrap();
     let end = sa.rx.next().await.expect("a final status").unwrap_err();
     assert_eq!(end.code(), Code::Aborted, "{end:?}");
     assert!(end.message().contains("closed"));
-    sb.ask(req("", 1, &[0.85, 0.85], &[])).await.unwrap();
+    sb.ask(tick("", 1, &[0.85, 0.85], &[])).await.unwrap();
     // a server-side drive on the other session runs meanwhile
     cc = c.clone();
-    let mut drive = cc
-        .drive(proto::DriveRequest {
-            session_id: b.session_id.clone(),
-            start: vec![0.9, 0.9],
-            target: vec![0.1, 0.1],
-            dt: 0.0,
-            max_steps: 0,
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let mut drive = common::drive(
+        &mut cc,
+        common::drive_request(&b.session_id, &[0.9, 0.9], &[0.1, 0.1]),
+    )
+    .await;
     drive.next().await.unwrap().unwrap();
 
     // shutdown while streaming: both streams get a final status, nothing hangs
@@ -868,18 +759,11 @@ async fn learned_weights_drive_like_prewired() {
         CommandTable::materialize(&disc, &PrewiredCommands::new(plant)),
     );
     let (server, mut c) = start(ServiceConfig::default(), weights).await;
-    let info = c
-        .create_session(proto::CreateSessionRequest {
-            controller: Some(proto::ControllerSpec {
-                commands: proto::CommandSource::Learned as i32,
-                weights: "prewired-table".into(),
-                ..Default::default()
-            }),
-            ..create_req(world(20), rotation())
-        })
-        .await
-        .unwrap()
-        .into_inner();
+    let info = common::create(
+        &mut c,
+        common::learned("prewired-table", create_req(world(20), rotation())),
+    )
+    .await;
     closed_loop(&server.url(), &info.session_id, 20, [0.9, 0.9], [0.1, 0.1]).await;
     server.shutdown().await.unwrap();
 }
@@ -904,7 +788,7 @@ async fn target_field_mode_matches_the_library() {
     };
     let e = c.create_session(spec("bogus")).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument);
-    let info = c.create_session(spec("target")).await.unwrap().into_inner();
+    let info = common::create(&mut c, spec("target")).await;
     assert_eq!(info.field, "target");
     let disc = Arc::new(Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[24, 24], false).unwrap());
     let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
@@ -928,45 +812,22 @@ async fn target_field_mode_matches_the_library() {
     )
     .unwrap();
     let mut s = Stream::open(&mut c).await;
-    for (seq, q) in [[0.9, 0.9], [0.85, 0.8], [0.3, 0.7]].iter().enumerate() {
-        let first = seq == 0;
-        let r = s
-            .ask(req(
-                &info.session_id,
-                seq as u64,
-                q,
-                if first { &[0.1, 0.1] } else { &[] },
-            ))
-            .await
-            .unwrap();
-        let t = lib.tick(q, first.then_some(&[0.1, 0.1][..])).unwrap();
-        for (a, b) in r.control.iter().zip(&t.control) {
-            assert!(
-                (a - b).abs() < 1e-6 * (1.0 + b.abs()),
-                "{:?} vs {:?}",
-                r.control,
-                t.control
-            );
-        }
+    let states = [[0.9, 0.9], [0.85, 0.8], [0.3, 0.7]];
+    let ticks =
+        ticks_like_the_library(&mut s, &mut lib, &info.session_id, &states, [0.1, 0.1]).await;
+    for (seq, (r, _)) in ticks.into_iter().enumerate() {
         // relaxed once per target: later ticks do no iterations
-        assert_eq!(r.solve.unwrap().iterations == 0, !first);
+        assert_eq!(r.solve.unwrap().iterations == 0, seq != 0);
     }
     drop(s);
-    let steps: Vec<_> = c
-        .drive(proto::DriveRequest {
-            session_id: info.session_id.clone(),
-            start: vec![0.9, 0.9],
-            target: vec![0.1, 0.1],
-            dt: 0.0,
-            max_steps: 0,
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .collect::<Result<Vec<_>, _>>()
-        .await
-        .unwrap();
+    let steps: Vec<_> = common::drive(
+        &mut c,
+        common::drive_request(&info.session_id, &[0.9, 0.9], &[0.1, 0.1]),
+    )
+    .await
+    .collect::<Result<Vec<_>, _>>()
+    .await
+    .unwrap();
     assert!(steps.last().unwrap().reply.as_ref().unwrap().reached);
     server.shutdown().await.unwrap();
 }
@@ -1018,7 +879,7 @@ async fn presets_choose_the_defaults_and_explicit_fields_win() {
         ),
     ];
     for (req, preset, field, clearance) in cases {
-        let info = c.create_session(req).await.unwrap().into_inner();
+        let info = common::create(&mut c, req).await;
         assert_eq!(
             (info.preset.as_str(), info.field.as_str()),
             (preset, field),
@@ -1036,30 +897,23 @@ async fn presets_choose_the_defaults_and_explicit_fields_win() {
     }
     // a paper session learns by the Hebbian rule unless asked otherwise: the same samples give
     // the same commands as an explicit "hebbian", and other ones than "regression"
-    let paper = c
-        .create_session(with(world(10), "paper", ""))
+    let paper = common::create(&mut c, with(world(10), "paper", ""))
         .await
-        .unwrap()
-        .into_inner()
         .session_id;
     let mut learned = vec![];
     for rule in ["", "hebbian", "regression"] {
-        let mut s = c
-            .learn(proto::LearnRequest {
+        let mut s = common::learn(
+            &mut c,
+            proto::LearnRequest {
                 session_id: paper.clone(),
                 samples: 400,
                 seed: 9,
                 rule: rule.into(),
                 ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        let mut last = None;
-        while let Some(p) = s.message().await.unwrap() {
-            last = Some(p);
-        }
-        let last = last.unwrap();
+            },
+        )
+        .await;
+        let last = common::progress(&mut s).await.pop().unwrap();
         assert!(last.done);
         learned.push(last.error_mean);
     }

@@ -1,13 +1,15 @@
 //! Weights files: round trip, checksum, spec mismatch, crash mid-save, the registry,
 //! learned weights driving the rotation plant, and online adaptation. Fixed seeds throughout.
 
+mod common;
+
 use neuropilot::apps::learn::{
     adapt_linear_to_rotation, learn_to_file, AdaptOptions, LearnOptions, PlantChoice,
 };
 use neuropilot::formats::weights::{
     self, LatticeSpec, PendingSave, SessionSpec, WeightsDir, WeightsError,
 };
-use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions, Outcome};
+use neuropilot::model::closed_loop::{Controller, ControllerConfig, Outcome};
 use neuropilot::model::coding::CoarseCoder;
 use neuropilot::model::control::{CommandConnections, PrewiredCommands};
 use neuropilot::model::grid::Lattice;
@@ -209,32 +211,10 @@ fn learned_weights_from_a_file_drive_the_rotation_plant_like_the_prewired_ones()
     let mut learned = make(table);
     let mut wired = make(Arc::new(PrewiredCommands::new(plant.clone())));
     let target = [0.05, 0.05];
-    let (mut v1, mut v2) = ([0.0; 2], [0.0; 2]);
-    let mut sum = 0.0;
-    for p in 0..64 {
-        let q = [
-            0.2 + 0.6 * (p % 8) as f64 / 7.0,
-            0.2 + 0.6 * (p / 8) as f64 / 7.0,
-        ];
-        let a = learned.tick(&q, Some(&target)).unwrap();
-        let b = wired.tick(&q, Some(&target)).unwrap();
-        plant.velocity(&q, &a.control, &mut v1);
-        plant.velocity(&q, &b.control, &mut v2);
-        let cos = (v1[0] * v2[0] + v1[1] * v2[1])
-            / ((v1[0].hypot(v1[1])) * (v2[0].hypot(v2[1]))).max(1e-300);
-        sum += cos.clamp(-1.0, 1.0).acos().to_degrees();
-    }
-    let mean = sum / 64.0;
+    let mean = common::mean_speed_field_angle(plant.as_ref(), &mut learned, &mut wired, &target);
     // tolerance: 6 degrees mean speed-field difference (as for in-memory learned weights)
     assert!(mean < 6.0, "mean speed-field difference {mean} deg");
-    let t = drive(
-        &mut learned,
-        plant.as_ref(),
-        &[0.95, 0.95],
-        &target,
-        &DriveOptions::default(),
-    )
-    .unwrap();
+    let t = common::drive_library(&mut learned, plant.as_ref(), &[0.95, 0.95], &target);
     assert_eq!(t.outcome, Some(Outcome::Reached));
 }
 
@@ -323,11 +303,11 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
 
 mod through_the_service {
     use super::*;
-    use neuropilot::grpc::proto::controller_client::ControllerClient;
-    use neuropilot::grpc::proto::{self, plant_spec};
+    use common::{info, Client};
+    use neuropilot::client::{paper_plant, rotation_plant};
+    use neuropilot::grpc::proto;
     use neuropilot::grpc::RunningServer;
     use neuropilot::service::ServiceConfig;
-    use tonic::transport::Channel;
     use tonic::Code;
 
     fn session(
@@ -336,80 +316,54 @@ mod through_the_service {
         learned: &str,
         adapt: bool,
     ) -> proto::CreateSessionRequest {
-        proto::CreateSessionRequest {
-            world: Some(proto::WorldSpec {
-                lower: vec![0.0, 0.0],
-                upper: vec![1.0, 1.0],
-                cells: vec![cells, cells],
-                ..Default::default()
-            }),
-            plant: Some(proto::PlantSpec {
-                kind: Some(if rotation {
-                    plant_spec::Kind::Rotation(proto::RotationPlant {
-                        alpha_max: FRAC_PI_2,
-                    })
-                } else {
-                    plant_spec::Kind::Linear(proto::LinearPlant::default())
-                }),
-            }),
-            controller: Some(proto::ControllerSpec {
-                commands: if learned.is_empty() {
-                    proto::CommandSource::Prewired as i32
-                } else {
-                    proto::CommandSource::Learned as i32
-                },
-                weights: learned.into(),
-                adapt,
-                ..Default::default()
-            }),
+        let plant = if rotation {
+            rotation_plant(FRAC_PI_2)
+        } else {
+            paper_plant()
+        };
+        let mut req = common::learned(
+            learned,
+            neuropilot::client::session(common::square(cells), plant),
+        );
+        let controller = req.controller.as_mut().unwrap();
+        if learned.is_empty() {
+            controller.commands = proto::CommandSource::Prewired as i32;
         }
+        controller.adapt = adapt;
+        req
     }
 
-    async fn start(dir: &Path) -> (RunningServer, ControllerClient<Channel>) {
+    async fn start(dir: &Path) -> (RunningServer, Client) {
         let store = Arc::new(WeightsDir::open(dir).unwrap());
-        let server = RunningServer::start(
-            "127.0.0.1:0".parse().unwrap(),
-            ServiceConfig::default(),
-            store,
-        )
-        .await
-        .unwrap();
-        let c = ControllerClient::connect(server.url()).await.unwrap();
-        (server, c)
+        common::start(ServiceConfig::default(), store).await
     }
 
-    async fn info(c: &mut ControllerClient<Channel>, id: &str) -> proto::SessionInfo {
-        c.get_session(proto::SessionRef {
-            session_id: id.into(),
-        })
-        .await
-        .unwrap()
-        .into_inner()
+    /// A fresh scratch directory `name` and a server storing its weights there.
+    async fn start_in(name: &str) -> (PathBuf, RunningServer, Client) {
+        let dir = scratch(name);
+        let (server, c) = start(&dir).await;
+        (dir, server, c)
     }
 
     async fn learn(
-        c: &mut ControllerClient<Channel>,
+        c: &mut Client,
         id: &str,
         samples: u64,
         save_as: &str,
     ) -> Vec<proto::LearnProgress> {
-        let mut s = c
-            .learn(proto::LearnRequest {
+        let mut s = common::learn(
+            c,
+            proto::LearnRequest {
                 session_id: id.into(),
                 samples,
                 seed: 5,
                 save_as: save_as.into(),
                 report_every: samples / 4,
                 ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        let mut out = vec![];
-        while let Some(p) = s.message().await.unwrap() {
-            out.push(p);
-        }
-        out
+            },
+        )
+        .await;
+        common::progress(&mut s).await
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -425,11 +379,7 @@ mod through_the_service {
         bytes[last] ^= 1;
         std::fs::write(dir.join("bad.safetensors"), bytes).unwrap();
         let (server, mut c) = start(&dir).await;
-        let info = c
-            .create_session(session(10, true, "rot", false))
-            .await
-            .unwrap()
-            .into_inner();
+        let info = common::create(&mut c, session(10, true, "rot", false)).await;
         assert_eq!(info.controls, 4);
         assert_eq!(info.commands, "learned:rot");
         for (cells, name, says) in [
@@ -449,13 +399,8 @@ mod through_the_service {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn learn_streams_progress_saves_and_publishes_to_sessions_sharing_the_name() {
-        let dir = scratch("service-learn");
-        let (server, mut c) = start(&dir).await;
-        let a = c
-            .create_session(session(10, true, "", false))
-            .await
-            .unwrap()
-            .into_inner();
+        let (dir, server, mut c) = start_in("service-learn").await;
+        let a = common::create(&mut c, session(10, true, "", false)).await;
         let p = learn(&mut c, &a.session_id, 2000, "shared").await;
         assert_eq!(p.len(), 5, "4 progress messages and the final one");
         let last = p.last().unwrap();
@@ -466,75 +411,61 @@ mod through_the_service {
         // the file is there, loadable, and a second session reads the same weights by name
         let w = weights::read(&dir.join("shared.safetensors")).unwrap();
         assert_eq!(w.meta.samples, 2000);
-        let b = c
-            .create_session(session(10, true, "shared", false))
-            .await
-            .unwrap()
-            .into_inner();
+        let b = common::create(&mut c, session(10, true, "shared", false)).await;
         assert_eq!(b.commands, "learned:shared");
         let before = info(&mut c, &b.session_id).await;
         // a second learning run on session a publishes version 2: b follows at its next tick
         let p = learn(&mut c, &a.session_id, 400, "shared").await;
         assert_eq!(p.last().unwrap().version, 2);
-        let mut s = c
-            .drive(proto::DriveRequest {
-                session_id: b.session_id.clone(),
-                start: vec![0.8, 0.8],
-                target: vec![0.2, 0.2],
+        let mut s = common::drive(
+            &mut c,
+            proto::DriveRequest {
                 max_steps: 1,
-                ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
+                ..common::drive_request(&b.session_id, &[0.8, 0.8], &[0.2, 0.2])
+            },
+        )
+        .await;
         while let Ok(Some(_)) = s.message().await {}
         let after = info(&mut c, &b.session_id).await;
         assert_eq!(after.commands_version, before.commands_version + 1);
         assert_ne!(after.command_error, before.command_error);
         // save_as with a bad name is refused up front
-        let e = c
-            .learn(proto::LearnRequest {
-                session_id: a.session_id.clone(),
-                samples: 10,
-                save_as: "../escape".into(),
-                ..Default::default()
-            })
-            .await
-            .unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
-        let e = c
-            .learn(proto::LearnRequest {
-                session_id: a.session_id.clone(),
-                samples: 0,
-                ..Default::default()
-            })
-            .await
-            .unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        // and so are no samples
+        for (samples, save_as) in [(10, "../escape"), (0, "")] {
+            let e = c
+                .learn(proto::LearnRequest {
+                    session_id: a.session_id.clone(),
+                    samples,
+                    save_as: save_as.into(),
+                    ..Default::default()
+                })
+                .await
+                .unwrap_err();
+            assert_eq!(
+                e.code(),
+                Code::InvalidArgument,
+                "{save_as:?}, {samples}: {e:?}"
+            );
+        }
         server.shutdown().await.unwrap();
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn cancelling_learn_keeps_the_weights_learned_so_far() {
-        let dir = scratch("service-cancel");
-        let (server, mut c) = start(&dir).await;
-        let a = c
-            .create_session(session(10, true, "", false))
-            .await
-            .unwrap()
-            .into_inner();
-        let mut s = c
-            .learn(proto::LearnRequest {
+        let (dir, server, mut c) = start_in("service-cancel").await;
+        let a = common::create(&mut c, session(10, true, "", false)).await;
+        let mut s = common::learn(
+            &mut c,
+            proto::LearnRequest {
                 session_id: a.session_id.clone(),
                 samples: 1_000_000,
                 seed: 1,
                 save_as: "partial".into(),
                 report_every: 200,
                 ..Default::default()
-            })
-            .await
-            .unwrap()
-            .into_inner();
+            },
+        )
+        .await;
         let first = s.message().await.unwrap().unwrap();
         assert_eq!(first.samples_done, 200);
         drop(s); // cancel
@@ -561,37 +492,25 @@ mod through_the_service {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn online_adaptation_follows_the_switch_from_the_linear_to_the_rotation_plant() {
-        let dir = scratch("service-adapt");
-        let (server, mut c) = start(&dir).await;
+        let (_dir, server, mut c) = start_in("service-adapt").await;
         // weights learned on the linear plant...
-        let lin = c
-            .create_session(session(12, false, "", false))
-            .await
-            .unwrap()
-            .into_inner();
+        let lin = common::create(&mut c, session(12, false, "", false)).await;
         learn(&mut c, &lin.session_id, 2000, "linear").await;
         // ...drive the rotation plant, adapting while they control
-        let rot = c
-            .create_session(session(12, true, "linear", true))
-            .await
-            .unwrap()
-            .into_inner();
+        let rot = common::create(&mut c, session(12, true, "linear", true)).await;
         let e0 = info(&mut c, &rot.session_id).await.command_error.unwrap();
         let corners = [[0.15, 0.15], [0.85, 0.85], [0.15, 0.85], [0.85, 0.15]];
         let mut q = [0.5, 0.5];
         for k in 0..16 {
             let target = corners[k % 4];
-            let mut s = c
-                .drive(proto::DriveRequest {
-                    session_id: rot.session_id.clone(),
-                    start: q.to_vec(),
-                    target: target.to_vec(),
+            let mut s = common::drive(
+                &mut c,
+                proto::DriveRequest {
                     max_steps: 400,
-                    ..Default::default()
-                })
-                .await
-                .unwrap()
-                .into_inner();
+                    ..common::drive_request(&rot.session_id, &q, &target)
+                },
+            )
+            .await;
             // a drive may stall while the commands are wrong; the movements still teach
             while let Ok(Some(step)) = s.message().await {
                 q = [step.state[0], step.state[1]];
