@@ -367,43 +367,23 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     Ok(summary)
 }
 
+/// The Robbins–Monro schedule without a prior weight: the exact running average.
+const AVERAGE: Schedule = Schedule::RobbinsMonro { n0: 0.0 };
+
+/// The constant schedule at rate `alpha`.
+const fn constant(alpha: f64) -> Schedule {
+    Schedule::Constant { alpha }
+}
+
 /// The learning rules compared on identical samples of the nonlinear plant.
 const RULES: [(&str, Rule, Schedule); 7] = [
-    (
-        "hebbian_robbins_monro",
-        Rule::Hebbian,
-        Schedule::RobbinsMonro { n0: 0.0 },
-    ),
-    (
-        "hebbian_constant_0.02",
-        Rule::Hebbian,
-        Schedule::Constant { alpha: 0.02 },
-    ),
-    (
-        "printed_constant_0.01",
-        Rule::Printed,
-        Schedule::Constant { alpha: 0.01 },
-    ),
-    (
-        "gated_constant_0.05",
-        Rule::Gated,
-        Schedule::Constant { alpha: 0.05 },
-    ),
-    (
-        "gated_robbins_monro",
-        Rule::Gated,
-        Schedule::RobbinsMonro { n0: 0.0 },
-    ),
-    (
-        "regression_constant_0.01",
-        Rule::Regression,
-        Schedule::Constant { alpha: 0.01 },
-    ),
-    (
-        "regression_robbins_monro",
-        Rule::Regression,
-        Schedule::RobbinsMonro { n0: 0.0 },
-    ),
+    ("hebbian_robbins_monro", Rule::Hebbian, AVERAGE),
+    ("hebbian_constant_0.02", Rule::Hebbian, constant(0.02)),
+    ("printed_constant_0.01", Rule::Printed, constant(0.01)),
+    ("gated_constant_0.05", Rule::Gated, constant(0.05)),
+    ("gated_robbins_monro", Rule::Gated, AVERAGE),
+    ("regression_constant_0.01", Rule::Regression, constant(0.01)),
+    ("regression_robbins_monro", Rule::Regression, AVERAGE),
 ];
 
 /// One preset's figures into `out`; the summary's keys.

@@ -45,6 +45,24 @@ impl ControllerService {
         }
     }
 
+    /// A server-streaming reply fed by `work` on a task of its own (given this service and the
+    /// stream's sender); when `work` fails, the stream ends with its status.
+    fn spawn_stream<T, F, Fut>(&self, work: F) -> Response<ReceiverStream<Result<T, Status>>>
+    where
+        T: Send + 'static,
+        F: FnOnce(Self, mpsc::Sender<Result<T, Status>>) -> Fut + Send + 'static,
+        Fut: std::future::Future<Output = Result<(), ServiceError>> + Send + 'static,
+    {
+        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
+        let this = self.clone();
+        tokio::spawn(async move {
+            if let Err(e) = work(this.clone(), tx.clone()).await {
+                let _ = tx.send(Err(this.finish(e))).await;
+            }
+        });
+        Response::new(ReceiverStream::new(rx))
+    }
+
     fn max_steps(&self, asked: u32) -> Result<u32, ServiceError> {
         let max_steps = if asked == 0 {
             self.registry.config.defaults.drive_max_steps
@@ -244,13 +262,11 @@ impl ControllerService {
         }
         let max_steps = self.max_steps(req.max_steps)?;
         let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
-        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
-        let this = self.clone();
-        tokio::spawn(async move {
+        Ok(self.spawn_stream(move |this, tx| async move {
             let _guard = guard;
             tracing::info!(session = %session.id, plant = %req.shm_plant, max_steps, "shared-memory drive started");
             let out = tx.clone();
-            let r = crate::shm::attach::drive(
+            crate::shm::attach::drive(
                 session,
                 req.shm_plant,
                 req.target,
@@ -270,13 +286,9 @@ impl ControllerService {
                 },
                 tx.closed(),
             )
-            .await;
-            if let Err(e) = r {
-                tracing::info!(error = %e, "shared-memory drive ended with an error");
-                let _ = tx.send(Err(this.finish(e))).await;
-            }
-        });
-        Ok(Response::new(ReceiverStream::new(rx)))
+            .await
+            .inspect_err(|e| tracing::info!(error = %e, "shared-memory drive ended with an error"))
+        }))
     }
 }
 
@@ -368,18 +380,14 @@ impl Controller for ControllerService {
         request: Request<Streaming<proto::ControlRequest>>,
     ) -> Reply<Self::StreamControlStream> {
         let inbound = request.into_inner();
-        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
-        let this = self.clone();
-        tokio::spawn(async move {
-            match this.run_stream(inbound, &tx).await {
+        Ok(self.spawn_stream(|this, tx| async move {
+            let r = this.run_stream(inbound, &tx).await;
+            match &r {
                 Ok(()) => tracing::info!("control stream ended"),
-                Err(e) => {
-                    tracing::info!(error = %e, "control stream ended with an error");
-                    let _ = tx.send(Err(this.finish(e))).await;
-                }
+                Err(e) => tracing::info!(error = %e, "control stream ended with an error"),
             }
-        });
-        Ok(Response::new(ReceiverStream::new(rx)))
+            r
+        }))
     }
 
     type DriveStream = ReceiverStream<Result<proto::DriveStep, Status>>;
@@ -399,9 +407,7 @@ impl Controller for ControllerService {
             self.registry.config.defaults.stall_window,
         )?;
         let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
-        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
-        let this = self.clone();
-        tokio::spawn(async move {
+        Ok(self.spawn_stream(move |_, tx| async move {
             let _guard = guard;
             tracing::info!(session = %session.id, max_steps = plan.max_steps, "drive started");
             let s = session.clone();
@@ -414,12 +420,8 @@ impl Controller for ControllerService {
                 r = r => r,
                 _ = tx.closed() => Ok(()),
             };
-            if let Err(e) = r {
-                tracing::debug!(error = %e, "drive ended with an error");
-                let _ = tx.send(Err(this.finish(e))).await;
-            }
-        });
-        Ok(Response::new(ReceiverStream::new(rx)))
+            r.inspect_err(|e| tracing::debug!(error = %e, "drive ended with an error"))
+        }))
     }
 
     type LearnStream = ReceiverStream<Result<proto::LearnProgress, Status>>;
@@ -443,12 +445,10 @@ impl Controller for ControllerService {
             )
         });
         let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
-        let (tx, rx) = mpsc::channel(self.registry.config.runtime.channel_capacity);
-        let this = self.clone();
-        tokio::spawn(async move {
+        Ok(self.spawn_stream(move |this, tx| async move {
             let _guard = guard;
             let out = tx.clone();
-            let r = crate::service::learning::run(
+            crate::service::learning::run(
                 this.registry.clone(),
                 session,
                 plan,
@@ -459,13 +459,9 @@ impl Controller for ControllerService {
                 },
                 tx.closed(),
             )
-            .await;
-            if let Err(e) = r {
-                tracing::info!(error = %e, "learning ended with an error");
-                let _ = tx.send(Err(this.finish(e))).await;
-            }
-        });
-        Ok(Response::new(ReceiverStream::new(rx)))
+            .await
+            .inspect_err(|e| tracing::info!(error = %e, "learning ended with an error"))
+        }))
     }
 
     async fn get_field(&self, request: Request<proto::FieldRequest>) -> Reply<proto::Field> {

@@ -47,22 +47,12 @@ impl Relaxation for ConjugateGradient {
                 });
             }
             if it >= opts.max_iterations {
-                return Err(ModelError::NotConverged {
-                    solver: self.name().into(),
-                    iterations: it,
-                    residual: res,
-                    tolerance: opts.tolerance,
-                });
+                return Err(opts.not_converged(self.name(), it, res));
             }
             space.laplacian_apply(&self.p, &mut self.q);
             let pq: f64 = self.p.iter().zip(&self.q).map(|(a, b)| a * b).sum();
             if pq <= 0.0 {
-                return Err(ModelError::NotConverged {
-                    solver: self.name().into(),
-                    iterations: it,
-                    residual: res,
-                    tolerance: opts.tolerance,
-                });
+                return Err(opts.not_converged(self.name(), it, res));
             }
             let alpha = rr / pq;
             for a in 0..n {

@@ -396,12 +396,7 @@ impl Relaxation for Direct {
                 });
             }
             if it > MAX_REFINEMENTS || it >= opts.max_iterations.max(1) {
-                return Err(ModelError::NotConverged {
-                    solver: "direct".into(),
-                    iterations: it,
-                    residual: res,
-                    tolerance: opts.tolerance,
-                });
+                return Err(opts.not_converged("direct", it, res));
             }
             // iterative refinement: the residual is consistent up to rounding; project it
             space.zero_mean(&mut self.r);
@@ -430,7 +425,7 @@ impl Relaxation for Direct {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::relax::tests::random_problem;
+    use crate::model::relax::tests::{max_diff, random_problem, range};
     use crate::model::relax::{ConjugateGradient, RelaxOptions};
 
     /// Grids large enough for a supernodal factor: the hand-written triangular solves agree with
@@ -452,13 +447,7 @@ mod tests {
             ConjugateGradient::default()
                 .relax(&f, &rhs, &mut b, &opts)
                 .unwrap();
-            let range = b.iter().cloned().fold(f64::MIN, f64::max)
-                - b.iter().cloned().fold(f64::MAX, f64::min);
-            let diff = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0, f64::max);
+            let (range, diff) = (range(&b), max_diff(&a, &b));
             assert!(diff < 1e-8 * range, "dim {dim}: {diff} vs {range}");
             let st = d.relax(&f, &rhs, &mut a, &opts).unwrap();
             assert_eq!(st.iterations, 1);

@@ -62,6 +62,23 @@ impl Default for RelaxOptions {
     }
 }
 
+impl RelaxOptions {
+    /// The error of `solver` stopping at `residual` after `iterations`, short of the tolerance.
+    pub(crate) fn not_converged(
+        &self,
+        solver: &str,
+        iterations: usize,
+        residual: f64,
+    ) -> ModelError {
+        ModelError::NotConverged {
+            solver: solver.into(),
+            iterations,
+            residual,
+            tolerance: self.tolerance,
+        }
+    }
+}
+
 /// What a solve did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolveStats {
@@ -308,23 +325,19 @@ pub(crate) mod tests {
                 .relax(&f, &rhs, &mut b, &opts)
                 .unwrap();
             assert!(sa.residual <= 1e-10 && sb.residual <= 1e-10);
-            let range = b.iter().cloned().fold(f64::MIN, f64::max)
-                - b.iter().cloned().fold(f64::MAX, f64::min);
-            let diff = a
-                .iter()
-                .zip(&b)
-                .map(|(x, y)| (x - y).abs())
-                .fold(0.0, f64::max);
+            let (range, diff) = (range(&b), max_diff(&a, &b));
             assert!(diff < 1e-6 * range, "dim {dim}: diff {diff} range {range}");
             assert!(sa.iterations > 10 * sb.iterations);
         }
     }
 
-    fn range(v: &[f64]) -> f64 {
+    /// The largest entry of `v` minus its smallest.
+    pub(crate) fn range(v: &[f64]) -> f64 {
         v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
     }
 
-    fn max_diff(a: &[f64], b: &[f64]) -> f64 {
+    /// The largest difference between entries of `a` and `b`.
+    pub(crate) fn max_diff(a: &[f64], b: &[f64]) -> f64 {
         a.iter()
             .zip(b)
             .map(|(x, y)| (x - y).abs())

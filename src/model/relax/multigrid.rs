@@ -638,12 +638,8 @@ fn pcg<F: FineLevel>(
 ) -> Result<SolveStats, ModelError> {
     let Work { r, z, p, q } = w;
     let threads = fine.threads();
-    let not_converged = |iterations, residual| ModelError::NotConverged {
-        solver: "multigrid".into(),
-        iterations,
-        residual,
-        tolerance: opts.tolerance,
-    };
+    let not_converged =
+        |iterations, residual| opts.not_converged("multigrid", iterations, residual);
     let mut it = 0;
     let mut restarts = 0;
     'restart: loop {

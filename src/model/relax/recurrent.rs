@@ -33,13 +33,7 @@ impl Relaxation for Recurrent {
             // residual r = rhs - Lσ, then σ += h r
             let mut rnorm2 = 0.0;
             for a in 0..n {
-                let lo = offsets[a] as usize;
-                let hi = offsets[a + 1] as usize;
-                let mut lap = (hi - lo) as f64 * sigma[a];
-                for &b in &adj[lo..hi] {
-                    lap -= sigma[b as usize];
-                }
-                let r = rhs[a] - lap;
+                let r = residual_at(offsets, adj, rhs, sigma, a);
                 rnorm2 += r * r;
                 self.scratch[a] = r;
             }
@@ -53,12 +47,7 @@ impl Relaxation for Recurrent {
                 });
             }
             if sweeps >= opts.max_iterations {
-                return Err(ModelError::NotConverged {
-                    solver: self.name().into(),
-                    iterations: sweeps,
-                    residual: res,
-                    tolerance: opts.tolerance,
-                });
+                return Err(opts.not_converged(self.name(), sweeps, res));
             }
             for (s, r) in sigma.iter_mut().zip(&self.scratch) {
                 *s += h * r;
@@ -67,13 +56,7 @@ impl Relaxation for Recurrent {
             // the remaining sweeps of this block skip the residual norm
             for _ in 1..CHECK_EVERY.min(opts.max_iterations - sweeps + 1) {
                 for a in 0..n {
-                    let lo = offsets[a] as usize;
-                    let hi = offsets[a + 1] as usize;
-                    let mut lap = (hi - lo) as f64 * sigma[a];
-                    for &b in &adj[lo..hi] {
-                        lap -= sigma[b as usize];
-                    }
-                    self.scratch[a] = rhs[a] - lap;
+                    self.scratch[a] = residual_at(offsets, adj, rhs, sigma, a);
                 }
                 for (s, r) in sigma.iter_mut().zip(&self.scratch) {
                     *s += h * r;
@@ -82,4 +65,16 @@ impl Relaxation for Recurrent {
             }
         }
     }
+}
+
+/// `I_a − (Lσ)_a`: neuron `a`'s residual on the graph given by `offsets` and `adj`.
+#[inline]
+fn residual_at(offsets: &[u32], adj: &[u32], rhs: &[f64], sigma: &[f64], a: usize) -> f64 {
+    let lo = offsets[a] as usize;
+    let hi = offsets[a + 1] as usize;
+    let mut lap = (hi - lo) as f64 * sigma[a];
+    for &b in &adj[lo..hi] {
+        lap -= sigma[b as usize];
+    }
+    rhs[a] - lap
 }

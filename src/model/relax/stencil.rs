@@ -602,18 +602,10 @@ fn residual_k<const K: usize>(
     y: &mut [f64],
     base: usize,
 ) -> f64 {
-    let off = offsets::<K>(s);
-    let p = s.pad;
-    let mut rr = 0.0;
-    for i in range {
-        let m = s.masks[i];
-        let c = p + i;
-        let sum = masked_sum(&off, m, x, c, 0);
-        let r = b[c] - (m.count_ones() as f64 * x[c] - sum);
-        y[c - base] = r;
-        rr += r * r;
-    }
-    rr
+    map_laplacian_k::<K>(s, range, x, y, base, |c, lx| {
+        let r = b[c] - lx;
+        (r, r * r)
+    })
 }
 
 fn apply_k<const K: usize>(
@@ -623,18 +615,31 @@ fn apply_k<const K: usize>(
     y: &mut [f64],
     base: usize,
 ) -> f64 {
+    map_laplacian_k::<K>(s, range, x, y, base, |c, lx| (lx, x[c] * lx))
+}
+
+/// Over neurons `range`: `(y[c − base], term) = f(c, (L x)_c)`, returning the sum of the terms.
+#[inline(always)]
+fn map_laplacian_k<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+    f: impl Fn(usize, f64) -> (f64, f64),
+) -> f64 {
     let off = offsets::<K>(s);
     let p = s.pad;
-    let mut xy = 0.0;
+    let mut total = 0.0;
     for i in range {
         let m = s.masks[i];
         let c = p + i;
         let sum = masked_sum(&off, m, x, c, 0);
-        let v = m.count_ones() as f64 * x[c] - sum;
+        let (v, term) = f(c, m.count_ones() as f64 * x[c] - sum);
         y[c - base] = v;
-        xy += x[c] * v;
+        total += term;
     }
-    xy
+    total
 }
 
 /// The field shared by the two threads of a red-black half-sweep: each writes only its own
