@@ -519,6 +519,22 @@ pub fn adapt_linear_to_rotation(opts: &AdaptOptions) -> Result<AdaptReport, Lear
     })
 }
 
+/// The points `(x, mean error)` of a curve in a [`bench_learn`] result, `x` read from key `x`
+/// (missing numbers read as 0).
+fn curve_points(curve: &Value, x: &str) -> Vec<(f64, f64)> {
+    curve
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|c| {
+            (
+                c[x].as_f64().unwrap_or(0.0),
+                c["mean"].as_f64().unwrap_or(0.0),
+            )
+        })
+        .collect()
+}
+
 /// Draws the learning curves of a [`bench_learn`] result (mean relative error vs samples, one
 /// line per α_max, and the online-adaptation curve against ticks) into a PNG.
 pub fn plot_bench(
@@ -534,33 +550,13 @@ pub fn plot_bench(
                 "babbling, alpha_max = {}",
                 r["alpha_max"].as_str().unwrap_or("?")
             ),
-            points: r["curve"]
-                .as_array()
-                .into_iter()
-                .flatten()
-                .map(|c| {
-                    (
-                        c["samples"].as_f64().unwrap_or(0.0),
-                        c["mean"].as_f64().unwrap_or(0.0),
-                    )
-                })
-                .collect(),
+            points: curve_points(&r["curve"], "samples"),
             markers: false,
         })
         .collect();
     series.push(crate::apps::plot::Series {
         name: "online adaptation f0 -> pi/2 (x = ticks driven)".into(),
-        points: bench["online_adaptation"]["curve"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .map(|c| {
-                (
-                    c["ticks"].as_f64().unwrap_or(0.0),
-                    c["mean"].as_f64().unwrap_or(0.0),
-                )
-            })
-            .collect(),
+        points: curve_points(&bench["online_adaptation"]["curve"], "ticks"),
         markers: true,
     });
     crate::apps::plot::line_chart(

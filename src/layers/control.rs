@@ -4,7 +4,7 @@
 //! `Learn` RPC, online adaptation and publishes of shared weights take effect at the next tick.
 
 use super::commands::CommandCell;
-use super::{elapsed_ns, Routed, TickData, TickError, TickReply};
+use super::{elapsed_ns, LayerTx, Routed, TickData, TickError, TickReply};
 use crate::model::closed_loop::{tracked_control, SpeedProfile, TrackedControl};
 use crate::model::grid::Discretization;
 use crate::model::interneuron::InterneuronOutputs;
@@ -86,23 +86,20 @@ pub fn stage(settings: &ControlSettings, msg: InterneuronActivity) -> TickReply 
 /// Handle to a session's control actor.
 #[derive(Debug, Clone)]
 pub struct ControlHandle {
-    tx: mpsc::Sender<Routed<InterneuronActivity>>,
+    tx: LayerTx<Routed<InterneuronActivity>>,
 }
 
 impl ControlHandle {
     /// Spawns the actor on `rt`.
     pub fn spawn(rt: &tokio::runtime::Handle, settings: ControlSettings, capacity: usize) -> Self {
-        let (tx, rx) = mpsc::channel(capacity.max(1));
+        let (tx, rx) = LayerTx::channel(capacity, "control");
         rt.spawn(Control { settings }.run(rx));
         ControlHandle { tx }
     }
 
     /// Sends a message (waits while the queue is full). Fails when the actor is gone.
     pub async fn send(&self, msg: Routed<InterneuronActivity>) -> Result<(), TickError> {
-        self.tx
-            .send(msg)
-            .await
-            .map_err(|_| TickError::Stopped("control"))
+        self.tx.send(msg).await
     }
 }
 

@@ -4,7 +4,7 @@
 
 use super::control::{self, ControlSettings};
 use super::interneuron::{self, BlobActivity, FieldValues, InterneuronHandle, InterneuronSettings};
-use super::{elapsed_ns, ReplyTx, Routed, TickData, TickError, TickReply};
+use super::{elapsed_ns, LayerTx, ReplyTx, Routed, TickData, TickError, TickReply};
 use crate::model::closed_loop::FieldMode;
 use crate::model::discretizing::DiscretizingLayer;
 use crate::model::freespace::FreeSpace;
@@ -113,7 +113,7 @@ pub fn stage(
 /// Handle to a session's discretizing actor (the head of its layer pipeline).
 #[derive(Debug, Clone)]
 pub struct DiscretizingHandle {
-    tx: mpsc::Sender<DiscretizingMsg>,
+    tx: LayerTx<DiscretizingMsg>,
 }
 
 /// What a session's layer pipeline starts with.
@@ -136,7 +136,7 @@ impl DiscretizingHandle {
         let disc = init.layer.discretization().clone();
         let control = control::ControlHandle::spawn(rt, init.control.clone(), init.capacity);
         let next = InterneuronHandle::spawn(rt, disc, init.interneuron, init.capacity, control);
-        let (tx, rx) = mpsc::channel(init.capacity.max(1));
+        let (tx, rx) = LayerTx::channel(init.capacity, "discretizing");
         let actor = Discretizing {
             session: init.session.into(),
             layer: Some(init.layer),
@@ -150,10 +150,7 @@ impl DiscretizingHandle {
 
     /// Sends a message (waits while the layer's queue is full). Fails when the actor is gone.
     pub async fn send(&self, msg: DiscretizingMsg) -> Result<(), TickError> {
-        self.tx
-            .send(msg)
-            .await
-            .map_err(|_| TickError::Stopped("discretizing"))
+        self.tx.send(msg).await
     }
 
     /// Borrows the session's layer (see [`LentLayers`]); `None` when another borrower holds it or

@@ -7,7 +7,7 @@
 //! is shared instead, never copied.
 
 use super::control::{ControlHandle, InterneuronActivity};
-use super::{elapsed_ns, Routed, TickError};
+use super::{elapsed_ns, LayerTx, Routed, TickError};
 use crate::model::coding::Blob;
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::Discretization;
@@ -127,7 +127,7 @@ impl Reader {
 /// Handle to a session's interneuron actor.
 #[derive(Debug, Clone)]
 pub struct InterneuronHandle {
-    tx: mpsc::Sender<Routed<BlobActivity>>,
+    tx: LayerTx<Routed<BlobActivity>>,
 }
 
 impl InterneuronHandle {
@@ -139,7 +139,7 @@ impl InterneuronHandle {
         capacity: usize,
         next: ControlHandle,
     ) -> Self {
-        let (tx, rx) = mpsc::channel(capacity.max(1));
+        let (tx, rx) = LayerTx::channel(capacity, "interneuron");
         let actor = Interneuron {
             disc,
             reader: Reader::new(settings),
@@ -151,10 +151,7 @@ impl InterneuronHandle {
 
     /// Sends (waits while the layer's queue is full). Fails when the actor is gone.
     pub async fn send(&self, msg: Routed<BlobActivity>) -> Result<(), TickError> {
-        self.tx
-            .send(msg)
-            .await
-            .map_err(|_| TickError::Stopped("interneuron"))
+        self.tx.send(msg).await
     }
 }
 

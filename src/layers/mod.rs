@@ -75,6 +75,50 @@ pub enum TickError {
     Stopped(&'static str),
 }
 
+/// The sending end of a layer actor's queue.
+pub struct LayerTx<M> {
+    tx: tokio::sync::mpsc::Sender<M>,
+    layer: &'static str,
+}
+
+impl<M> Clone for LayerTx<M> {
+    fn clone(&self) -> Self {
+        LayerTx {
+            tx: self.tx.clone(),
+            layer: self.layer,
+        }
+    }
+}
+
+impl<M> std::fmt::Debug for LayerTx<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LayerTx")
+            .field("tx", &self.tx)
+            .field("layer", &self.layer)
+            .finish()
+    }
+}
+
+impl<M> LayerTx<M> {
+    /// A queue of `capacity` messages (at least one) into the actor of `layer`: its sending end
+    /// and the actor's receiving end.
+    pub(crate) fn channel(
+        capacity: usize,
+        layer: &'static str,
+    ) -> (Self, tokio::sync::mpsc::Receiver<M>) {
+        let (tx, rx) = tokio::sync::mpsc::channel(capacity.max(1));
+        (LayerTx { tx, layer }, rx)
+    }
+
+    /// Sends a message (waits while the layer's queue is full). Fails when the actor is gone.
+    pub async fn send(&self, msg: M) -> Result<(), TickError> {
+        self.tx
+            .send(msg)
+            .await
+            .map_err(|_| TickError::Stopped(self.layer))
+    }
+}
+
 /// Where a tick's answer goes.
 pub type ReplyTx = tokio::sync::oneshot::Sender<Result<TickReply, TickError>>;
 
