@@ -16,12 +16,10 @@ use crate::grpc::proto::{self, plant_spec};
 use crate::grpc::RunningServer;
 use crate::model::closed_loop::dist;
 use crate::model::obstacles::{Obstacle, Obstacles};
-use crate::service::{NoWeights, ServiceConfig};
 use anyhow::{Context, Result};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// Settings of `neuropilot demo`.
@@ -82,13 +80,9 @@ async fn drive_through_the_service(
     plant_name: &str,
     bar: &indicatif::ProgressBar,
 ) -> Result<Watched> {
-    let server = RunningServer::start(
-        "127.0.0.1:0".parse().expect("address"),
-        ServiceConfig::default(),
-        Arc::new(NoWeights),
-    )
-    .await
-    .context("starting the in-process service")?;
+    let server = RunningServer::start_local()
+        .await
+        .context("starting the in-process service")?;
     let mut client = ControllerClient::connect(server.url())
         .await
         .context("connecting to the in-process service")?;

@@ -219,6 +219,13 @@ pub struct RunningServer {
 }
 
 impl RunningServer {
+    /// A server on a free loopback port with the default configuration and no weights directory
+    /// (the in-process server of demos and benches).
+    pub async fn start_local() -> Result<Self, ServeError> {
+        let addr = SocketAddr::from(([127, 0, 0, 1], 0));
+        Self::start(addr, ServiceConfig::default(), Arc::new(NoWeights)).await
+    }
+
     /// Binds `addr` (port 0 = any free port) and serves in a background task.
     pub async fn start(
         addr: SocketAddr,

@@ -12,7 +12,6 @@ use crate::model::control::PrewiredCommands;
 use crate::model::grid::Lattice;
 use crate::model::obstacles::Obstacles;
 use crate::model::plant::{rk4_step, Plant, RotationPlant};
-use crate::service::{NoWeights, ServiceConfig};
 use serde_json::{json, Value};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -120,12 +119,7 @@ pub async fn grpc(cells: u32, ticks: usize, streams: usize) -> Result<Value, App
     let ticks = ticks.max(10);
     let streams = streams.max(1);
     let direct_us = tokio::task::spawn_blocking(move || direct(cells, ticks)).await??;
-    let server = RunningServer::start(
-        "127.0.0.1:0".parse().expect("address"),
-        ServiceConfig::default(),
-        Arc::new(NoWeights),
-    )
-    .await?;
+    let server = RunningServer::start_local().await?;
     let url = server.url();
     let mut tasks = Vec::new();
     for _ in 0..streams {
@@ -194,12 +188,7 @@ pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, App
         .spawn()
         .map_err(io("spawning the plant process"))?;
     let run = async {
-        let server = RunningServer::start(
-            "127.0.0.1:0".parse().expect("address"),
-            ServiceConfig::default(),
-            Arc::new(NoWeights),
-        )
-        .await?;
+        let server = RunningServer::start_local().await?;
         let mut client = Client::connect(&server.url()).await?;
         let mut out = serde_json::Map::new();
         for (key, shm) in [("model_plant", ""), ("shm_plant", name.as_str())] {

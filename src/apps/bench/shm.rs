@@ -360,13 +360,9 @@ fn service_phase(name: &str, args: &BenchOptions) -> Result<Phase, ShmError> {
         .map_err(|e| wire::ipc_err("tokio runtime", e))?;
     let k = args.cells as u32;
     rt.block_on(async {
-        let server = crate::grpc::RunningServer::start(
-            "127.0.0.1:0".parse().expect("address"),
-            crate::service::ServiceConfig::default(),
-            Arc::new(crate::service::NoWeights),
-        )
-        .await
-        .map_err(|e| err("starting the service", e.to_string()))?;
+        let server = crate::grpc::RunningServer::start_local()
+            .await
+            .map_err(|e| err("starting the service", e.to_string()))?;
         let mut c = ControllerClient::connect(server.url())
             .await
             .map_err(|e| err("connecting", e.to_string()))?;

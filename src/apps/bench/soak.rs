@@ -11,7 +11,6 @@ use crate::grpc::proto;
 use crate::grpc::RunningServer;
 use crate::model::plant::{rk4_step, RotationPlant};
 use crate::model::rng::Rng;
-use crate::service::{NoWeights, ServiceConfig};
 use serde_json::{json, Value};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -504,12 +503,7 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
         Some(a) if a.contains("://") => (None, a.clone()),
         Some(a) => (None, format!("http://{a}")),
         None => {
-            let s = RunningServer::start(
-                "127.0.0.1:0".parse().expect("an address"),
-                ServiceConfig::default(),
-                Arc::new(NoWeights),
-            )
-            .await?;
+            let s = RunningServer::start_local().await?;
             let url = s.url();
             (Some(s), url)
         }
