@@ -68,15 +68,19 @@ unsafe fn hsum(v: __m256d) -> f64 {
     (t[0] + t[1]) + (t[2] + t[3])
 }
 
-/// `y[c − base] = L x` over neurons `range`, returning `x · L x`.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn apply<const K: usize>(
+/// Over neurons `range`, four at a time while four remain: `(v, w) = f(c, d, x_c, sum)` for the
+/// lanes of neurons at `c..c + 4` (`d` their degrees, `sum` their active neighbours' `x`), `v`
+/// stored at `y[c − base..]`. Returns `Σ w · v` over those lanes and the first neuron left over
+/// (for the scalar kernel).
+#[inline(always)]
+unsafe fn map_laplacian4<const K: usize>(
     s: &Stencil,
     range: std::ops::Range<usize>,
     x: &[f64],
     y: &mut [f64],
     base: usize,
-) -> f64 {
+    f: impl Fn(usize, __m256d, __m256d, __m256d) -> (__m256d, __m256d),
+) -> (f64, usize) {
     let off = super::offsets::<K>(s);
     let p = s.pad;
     let (xp, yp) = (x.as_ptr(), y.as_mut_ptr());
@@ -87,12 +91,28 @@ pub(super) unsafe fn apply<const K: usize>(
         let m = masks4(s, i);
         let xc = _mm256_loadu_pd(xp.add(c));
         let sum = msum(&off, m, xp, c, 0..K, usize::MAX);
-        let v = _mm256_fmsub_pd(by_degree4(s, i, &DEGREE), xc, sum);
+        let (v, w) = f(c, by_degree4(s, i, &DEGREE), xc, sum);
         _mm256_storeu_pd(yp.add(c - base), v);
-        acc = _mm256_fmadd_pd(xc, v, acc);
+        acc = _mm256_fmadd_pd(w, v, acc);
         i += 4;
     }
-    hsum(acc) + super::apply_k::<K>(s, i..range.end, x, y, base)
+    (hsum(acc), i)
+}
+
+/// `y[c − base] = L x` over neurons `range`, returning `x · L x`.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn apply<const K: usize>(
+    s: &Stencil,
+    range: std::ops::Range<usize>,
+    x: &[f64],
+    y: &mut [f64],
+    base: usize,
+) -> f64 {
+    let end = range.end;
+    let (head, i) = map_laplacian4::<K>(s, range, x, y, base, |_, d, xc, sum| {
+        (_mm256_fmsub_pd(d, xc, sum), xc)
+    });
+    head + super::apply_k::<K>(s, i..end, x, y, base)
 }
 
 /// `y[c − base] = b − L x` over neurons `range`, returning `‖y‖²`.
@@ -105,24 +125,14 @@ pub(super) unsafe fn residual<const K: usize>(
     y: &mut [f64],
     base: usize,
 ) -> f64 {
-    let off = super::offsets::<K>(s);
-    let p = s.pad;
-    let (xp, yp) = (x.as_ptr(), y.as_mut_ptr());
-    let mut acc = _mm256_setzero_pd();
-    let mut i = range.start;
-    while i + 4 <= range.end {
-        let c = p + i;
-        let m = masks4(s, i);
-        let xc = _mm256_loadu_pd(xp.add(c));
-        let sum = msum(&off, m, xp, c, 0..K, usize::MAX);
+    let end = range.end;
+    let (head, i) = map_laplacian4::<K>(s, range, x, y, base, |c, d, xc, sum| {
         // b − (d x − sum) = (b + sum) − d x
         let bs = _mm256_add_pd(_mm256_loadu_pd(b.as_ptr().add(c)), sum);
-        let r = _mm256_fnmadd_pd(by_degree4(s, i, &DEGREE), xc, bs);
-        _mm256_storeu_pd(yp.add(c - base), r);
-        acc = _mm256_fmadd_pd(r, r, acc);
-        i += 4;
-    }
-    hsum(acc) + super::residual_k::<K>(s, i..range.end, b, x, y, base)
+        let r = _mm256_fnmadd_pd(d, xc, bs);
+        (r, r)
+    });
+    head + super::residual_k::<K>(s, i..end, b, x, y, base)
 }
 
 /// `coarse[agg[i]] += (U x)_i` at every neuron (`coarse` zeroed by the caller).
