@@ -617,13 +617,39 @@ mod tests {
 
     /// A 3×3 lattice over [0, 3]², σ chosen by hand, neuron (x, y) at index x + 3y.
     fn space(silent: &[usize]) -> (Lattice, FreeSpace) {
-        let l = Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap();
+        masked(&[3.0, 3.0], silent)
+    }
+
+    /// A 3×3 lattice over [0, upper] with the neurons `silent` inactive.
+    fn masked(upper: &[f64], silent: &[usize]) -> (Lattice, FreeSpace) {
+        let l = Lattice::new(&[0.0, 0.0], upper, &[3, 3], false).unwrap();
         let mut mask = vec![true; 9];
         for &i in silent {
             mask[i] = false;
         }
         let f = FreeSpace::new(&l, &mask).unwrap();
         (l, f)
+    }
+
+    /// Read settings: signed flows, `normalise`, `guard`.
+    fn read_settings(guard: &Guard, normalise: bool) -> ReadSettings<'_> {
+        ReadSettings {
+            rectification: Rectification::Signed,
+            normalise,
+            guard,
+        }
+    }
+
+    /// A blob of the given (neuron, activity) pairs.
+    fn blob_of(f: &FreeSpace, neurons: &[(usize, f64)]) -> Blob {
+        Blob {
+            slots: neurons
+                .iter()
+                .map(|&(i, _)| f.slot(i).unwrap() as u32)
+                .collect(),
+            activity: neurons.iter().map(|&(_, s)| s).collect(),
+            component: 0,
+        }
     }
 
     fn sigma_of(l: &Lattice, f: &FreeSpace, by_neuron: &[f64; 9]) -> Vec<f64> {
@@ -811,22 +837,12 @@ mod tests {
 
     /// A 3×3 lattice over [0, 1.5] × [0, 6]: spacings 0.5 and 2, so that flows and lengths differ.
     fn uneven(silent: &[usize]) -> (Lattice, FreeSpace) {
-        let l = Lattice::new(&[0.0, 0.0], &[1.5, 6.0], &[3, 3], false).unwrap();
-        let mut mask = vec![true; 9];
-        for &i in silent {
-            mask[i] = false;
-        }
-        let f = FreeSpace::new(&l, &mask).unwrap();
-        (l, f)
+        masked(&[1.5, 6.0], silent)
     }
 
     /// A blob on neurons 4 and 5 with activities 3 and 1.
     fn blob(f: &FreeSpace) -> Blob {
-        Blob {
-            slots: vec![f.slot(4).unwrap() as u32, f.slot(5).unwrap() as u32],
-            activity: vec![3.0, 1.0],
-            component: 0,
-        }
+        blob_of(f, &[(4, 3.0), (5, 1.0)])
     }
 
     /// (to, flow, weight) of the units leaving `from`.
@@ -887,11 +903,7 @@ mod tests {
         assert!(close(units_of(&out, 4)[1].1, 4.0));
         assert!(close(out.planned[0], 0.75 * 4.0 * 0.5), "{:?}", out.planned);
         // an empty blob reads nothing, and clears the last reading
-        let empty = Blob {
-            slots: vec![],
-            activity: vec![],
-            component: 0,
-        };
+        let empty = blob_of(&f, &[]);
         out.compute(&l, &f, &s, &empty, Rectification::Signed);
         assert!(out.units.is_empty() && out.planned == vec![0.0, 0.0]);
     }
@@ -910,11 +922,7 @@ mod tests {
                 fraction: 0.25,
             }],
         };
-        let settings = ReadSettings {
-            rectification: Rectification::Signed,
-            normalise: true,
-            guard: &guard,
-        };
+        let settings = read_settings(&guard, true);
         let mut out = InterneuronOutputs::default();
         out.compute_guarded(&l, &f, &s, &blob(&f), &settings);
         // 4's activity Σ |I_ij| |g_ij| = 4 + 2 + 1 = 7 (counted before the guard silences 4 → 5)
@@ -945,11 +953,7 @@ mod tests {
                 ..guard.withdrawals[0]
             }],
         };
-        let settings = ReadSettings {
-            guard: &flat,
-            ..settings
-        };
-        out.compute_guarded(&l, &f, &s, &blob(&f), &settings);
+        out.compute_guarded(&l, &f, &s, &blob(&f), &read_settings(&flat, true));
         assert!(out.withdrawal.is_empty() && out.withdrawal_velocity == vec![0.0, 0.0]);
     }
 
@@ -957,17 +961,9 @@ mod tests {
     fn a_reading_is_the_descent_with_a_sink_and_the_blob_reading_without() {
         let (l, f) = space(&[]);
         let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
-        let b = Blob {
-            slots: vec![f.slot(4).unwrap() as u32],
-            activity: vec![1.0],
-            component: 0,
-        };
+        let b = blob_of(&f, &[(4, 1.0)]);
         let guard = Guard::default();
-        let settings = ReadSettings {
-            rectification: Rectification::Signed,
-            normalise: false,
-            guard: &guard,
-        };
+        let settings = read_settings(&guard, false);
         let mut reading = Reading {
             disc: &l,
             space: &f,
@@ -1202,16 +1198,8 @@ mod tests {
         let (l, f) = space(&[]);
         let s = vec![1.0; f.len()];
         let guard = Guard::default();
-        let settings = ReadSettings {
-            rectification: Rectification::Signed,
-            normalise: true,
-            guard: &guard,
-        };
-        let b = Blob {
-            slots: vec![f.slot(4).unwrap() as u32],
-            activity: vec![1.0],
-            component: 0,
-        };
+        let settings = read_settings(&guard, true);
+        let b = blob_of(&f, &[(4, 1.0)]);
         let mut out = InterneuronOutputs::default();
         out.compute_guarded(&l, &f, &s, &b, &settings);
         assert_eq!(out.units.len(), 4);
