@@ -1395,4 +1395,18 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn a_connection_seen_moving_one_way_gets_the_least_squares_command_through_a_small_ridge() {
+        // one movement (0.01, 0) under the control 1: the moments are singular; the ridge of
+        // 1e-9 of their trace makes the command 0.01 / (1e-4 (1 + 1e-9)) along g = (1, 0)
+        let l = lattice();
+        let mut learner =
+            Learner::new(&l, 1, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let id = id_of(&l, 4, 5);
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.0], &[0.01, 0.0]);
+        let u = learner.commands(&l).get(id)[0];
+        let want = 100.0 / (1.0 + 1e-9);
+        assert!((u - want).abs() < 1e-10, "{u} vs {want}");
+    }
 }
