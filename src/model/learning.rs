@@ -970,7 +970,8 @@ mod tests {
 
     #[test]
     fn command_error_is_zero_for_the_exact_inverse_and_measures_scale_and_angle() {
-        let l = lattice();
+        // spacings 0.5 and 2: the measures are relative to each connection's length
+        let l = Lattice::new(&[0.0, 0.0], &[1.5, 6.0], &[3, 3], false).unwrap();
         let space = FreeSpace::all(&l).unwrap();
         let plant = LinearPlant::new(DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 1.0])).unwrap();
         let mut exact = CommandTable::zeros(l.connection_ids(), 2);
@@ -997,6 +998,13 @@ mod tests {
         assert!((r.median_scale - 0.5).abs() < 1e-12);
         // |v − g| / |g| = |(−g_y/2 − g_x, g_x/2 − g_y)| / |g| = √1.25
         assert!((r.mean - 1.25f64.sqrt()).abs() < 1e-12, "{r:?}");
+        // no command at all: no speed, 90° by convention, the whole length wrong
+        let none = CommandTable::zeros(l.connection_ids(), 2);
+        let z = command_error(&l, &space, &plant, &none);
+        assert!((z.mean_angle_deg - 90.0).abs() < 1e-12, "{z:?}");
+        assert!(
+            z.median_scale == 0.0 && (z.mean - 1.0).abs() < 1e-12 && (z.max - 1.0).abs() < 1e-12
+        );
     }
 
     fn unit_square(k: usize) -> (Lattice, FreeSpace) {
