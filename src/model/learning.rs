@@ -1417,4 +1417,78 @@ mod tests {
         let want = 100.0 / (1.0 + 1e-9);
         assert!((u - want).abs() < 1e-10, "{u} vs {want}");
     }
+
+    #[test]
+    fn command_error_takes_the_median_length_and_the_90th_percentile_error() {
+        // the exact commands of the identity plant, connection k stretched by 1 + k/10: errors
+        // 0, 0.1, …, 2.3 and lengths 1, 1.1, …, 3.3 over the 24 connections
+        let l = lattice();
+        let space = FreeSpace::all(&l).unwrap();
+        let plant = LinearPlant::new(DMatrix::identity(2, 2)).unwrap();
+        let mut t = CommandTable::zeros(l.connection_ids(), 2);
+        let (mut ci, mut cj) = (vec![0.0; 2], vec![0.0; 2]);
+        let mut k = 0.0;
+        for i in 0..l.len() {
+            l.centre(i, &mut ci);
+            l.for_each_connection(i, &mut |j, id| {
+                l.centre(j, &mut cj);
+                let s = 1.0 + k / 10.0;
+                t.get_mut(id)
+                    .copy_from_slice(&[s * (cj[0] - ci[0]), s * (cj[1] - ci[1])]);
+                k += 1.0;
+            });
+        }
+        let e = command_error(&l, &space, &plant, &t);
+        assert_eq!(e.connections, 24);
+        assert!((e.median_scale - 2.2).abs() < 1e-12, "{e:?}");
+        assert!((e.p90 - 2.1).abs() < 1e-12, "{e:?}");
+        assert!(
+            (e.max - 2.3).abs() < 1e-12 && (e.mean - 1.15).abs() < 1e-12,
+            "{e:?}"
+        );
+        assert!(e.mean_angle_deg < 1e-6);
+    }
+
+    #[test]
+    fn a_movement_is_learned_at_its_velocity_and_a_source_gives_as_many_samples_as_asked() {
+        // the identity plant: a movement east at (0.5, 0) per second makes every trained east or
+        // west connection's command exactly its g_ij (f u = g), and no north or south one
+        let (l, space) = unit_square(8);
+        let obstacles = Obstacles::none(&l);
+        let plant = LinearPlant::new(DMatrix::identity(2, 2)).unwrap();
+        let mut solver = crate::model::relax::ConjugateGradient::default();
+        let mut b = babbler(&l, &space, &obstacles, &plant, &mut solver);
+        let mut learner =
+            Learner::new(&l, 2, Rule::Hebbian, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let good = Movement {
+            before: vec![0.5, 0.5],
+            control: vec![0.5, 0.0],
+            after: vec![0.5625, 0.5],
+            dt: 0.125,
+        };
+        let mut source = |_: &mut Rng| -> Result<Movement, ModelError> { Ok(good.clone()) };
+        let done = b
+            .babble_from(&mut learner, 3, &mut Rng::new(1), &mut source, &|| false)
+            .unwrap();
+        assert_eq!((done, learner.samples()), (3, 3));
+        let c = learner.commands(&l);
+        let (mut ci, mut cj) = (vec![0.0; 2], vec![0.0; 2]);
+        let mut trained = 0;
+        for i in 0..l.len() {
+            l.centre(i, &mut ci);
+            l.for_each_connection(i, &mut |j, id| {
+                l.centre(j, &mut cj);
+                let u = c.get(id);
+                if u.iter().all(|&x| x == 0.0) {
+                    return;
+                }
+                trained += 1;
+                assert!(
+                    (u[0] - (cj[0] - ci[0])).abs() < 1e-9 && (u[1] - (cj[1] - ci[1])).abs() < 1e-9,
+                    "{i} → {j}: {u:?}"
+                );
+            });
+        }
+        assert!(trained >= 4, "{trained}");
+    }
 }
