@@ -1466,7 +1466,13 @@ mod tests {
             after: vec![0.5625, 0.5],
             dt: 0.125,
         };
-        let mut source = |_: &mut Rng| -> Result<Movement, ModelError> { Ok(good.clone()) };
+        // every other movement unusable (a stopped clock): skipped, not fatal
+        let mut k = 0;
+        let mut source = |_: &mut Rng| -> Result<Movement, ModelError> {
+            k += 1;
+            let dt = if k % 2 == 1 { 0.0 } else { good.dt };
+            Ok(Movement { dt, ..good.clone() })
+        };
         let done = b
             .babble_from(&mut learner, 3, &mut Rng::new(1), &mut source, &|| false)
             .unwrap();
