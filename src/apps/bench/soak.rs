@@ -112,22 +112,29 @@ fn status(e: ClientError) -> tonic::Status {
     }
 }
 
-/// The well-behaved client: its own session, corner to corner and back in closed loop (RK4 of
-/// the rotation plant on the client), every failure unexpected.
-async fn drive_well(url: String, until: Instant, tally: Arc<Tally>) {
-    let Ok(mut c) = Client::connect(&url).await else {
-        tally.unexpected("a driver could not connect".into());
-        return;
+/// A client of its own with a session of its own (16² unit square, rotation plant), every
+/// failure counted as unexpected for `who`.
+async fn own_session(url: &str, who: &str, tally: &Tally) -> Option<(Client, proto::SessionInfo)> {
+    let Ok(mut c) = Client::connect(url).await else {
+        tally.unexpected(format!("the {who} could not connect"));
+        return None;
     };
     let req = session(
         world(&[0.0, 0.0], &[1.0, 1.0], &[16, 16], vec![]),
         rotation_plant(std::f64::consts::FRAC_PI_2),
     );
-    let Some(info) = tally.expect(
-        "driver CreateSession",
+    let info = tally.expect(
+        &format!("{who} CreateSession"),
         c.create_session(req).await.map_err(status),
         &[],
-    ) else {
+    )?;
+    Some((c, info))
+}
+
+/// The well-behaved client: its own session, corner to corner and back in closed loop (RK4 of
+/// the rotation plant on the client), every failure unexpected.
+async fn drive_well(url: String, until: Instant, tally: Arc<Tally>) {
+    let Some((mut c, info)) = own_session(&url, "driver", &tally).await else {
         return;
     };
     let plant = RotationPlant::new(std::f64::consts::FRAC_PI_2).expect("a valid plant");
@@ -470,19 +477,7 @@ async fn cancels(
     tally: Arc<Tally>,
 ) -> Vec<f64> {
     let mut out = Vec::new();
-    let Ok(mut c) = Client::connect(&url).await else {
-        tally.unexpected("the canceller could not connect".into());
-        return out;
-    };
-    let req = session(
-        world(&[0.0, 0.0], &[1.0, 1.0], &[16, 16], vec![]),
-        rotation_plant(std::f64::consts::FRAC_PI_2),
-    );
-    let Some(info) = tally.expect(
-        "canceller CreateSession",
-        c.create_session(req).await.map_err(status),
-        &[],
-    ) else {
+    let Some((mut c, info)) = own_session(&url, "canceller", &tally).await else {
         return out;
     };
     let id = info.session_id;
