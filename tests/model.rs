@@ -415,6 +415,7 @@ fn learn(
         &cfg,
         &mut Rng::new(seed),
         &mut |_| {},
+        &|| false,
     )
     .unwrap();
     let table = learner.commands(&l);

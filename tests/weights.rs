@@ -268,7 +268,7 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
         speed_field: true,
     };
     let mut reports = vec![];
-    let finished = babble_reporting(
+    let finished = babble_reporting::<neuropilot::model::ModelError>(
         &mut b,
         &mut learner,
         10_000,
@@ -276,6 +276,7 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
         &cfg,
         &mut Rng::new(2),
         Some(&truth),
+        None,
         &mut |p| {
             reports.push(p.clone());
             if reports.len() == 3 {
@@ -284,6 +285,7 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
                 ControlFlow::Continue(())
             }
         },
+        &|| false,
     )
     .unwrap();
     assert!(!finished);

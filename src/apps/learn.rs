@@ -178,7 +178,14 @@ pub fn learn_to_file(
     while done < opts.samples {
         let n = chunk.min(opts.samples - done);
         let t0 = Instant::now();
-        babbler.babble(&mut learner, n, &cfg, &mut rng, &mut |k| progress(done + k))?;
+        babbler.babble(
+            &mut learner,
+            n,
+            &cfg,
+            &mut rng,
+            &mut |k| progress(done + k),
+            &|| false,
+        )?;
         seconds += t0.elapsed().as_secs_f64();
         done += n;
         let w = snapshot(&learner);
@@ -245,7 +252,7 @@ pub fn bench_learn(
         while done < samples {
             let n = chunk.min(samples - done);
             let t0 = Instant::now();
-            babbler.babble(&mut learner, n, &cfg, &mut rng, &mut |_| {})?;
+            babbler.babble(&mut learner, n, &cfg, &mut rng, &mut |_| {}, &|| false)?;
             seconds += t0.elapsed().as_secs_f64();
             done += n;
             let e = command_error(&lattice, &space, &plant, &learner.commands(&lattice));
@@ -437,7 +444,14 @@ pub fn adapt_linear_to_rotation(opts: &AdaptOptions) -> Result<AdaptReport, Lear
             solver: &mut solver,
             relax: relax(),
         };
-        b.babble(&mut learner, opts.pre_samples, &cfg, &mut rng, &mut |_| {})?;
+        b.babble(
+            &mut learner,
+            opts.pre_samples,
+            &cfg,
+            &mut rng,
+            &mut |_| {},
+            &|| false,
+        )?;
     }
     let table = Arc::new(learner.commands(lattice.as_ref()));
     let linear_error = command_error(lattice.as_ref(), &space, &linear, table.as_ref());

@@ -154,80 +154,74 @@ fn even(samples: usize, k: usize) -> Vec<usize> {
         .collect()
 }
 
-/// A learner trained on `plant` for `samples`, with its error at each of `checkpoints` (sample
-/// counts) and at the end.
-fn train(
-    lattice: &Lattice,
-    space: &FreeSpace,
-    plant: &dyn Plant,
-    samples: usize,
-    checkpoints: &[usize],
-    cfg: LearnConfig,
-    bar: &ProgressBar,
-) -> Result<(Learner, Curve), ModelError> {
-    train_with(
-        lattice,
-        space,
-        plant,
-        samples,
-        checkpoints,
-        cfg,
-        bar,
-        &mut |_, _| {},
-    )
+/// What every training run of the figures shares: the lattice and free space it babbles on and
+/// the progress bar it advances.
+#[derive(Clone, Copy)]
+struct Training<'a> {
+    lattice: &'a Lattice,
+    space: &'a FreeSpace,
+    bar: &'a ProgressBar,
 }
 
-/// [`train`], calling `seen(samples, learner)` at every checkpoint.
-#[allow(clippy::too_many_arguments)]
-fn train_with(
-    lattice: &Lattice,
-    space: &FreeSpace,
-    plant: &dyn Plant,
-    samples: usize,
-    checkpoints: &[usize],
-    cfg: LearnConfig,
-    bar: &ProgressBar,
-    seen: &mut dyn FnMut(usize, &Learner),
-) -> Result<(Learner, Curve), ModelError> {
-    let obstacles = Obstacles::none(lattice);
-    let mut solver = ConjugateGradient::default();
-    let mut babbler = Babbler {
-        disc: lattice,
-        space,
-        obstacles: &obstacles,
-        coder: CoarseCoder::default(),
-        plant,
-        solver: &mut solver,
-        relax: RelaxOptions {
-            tolerance: 1e-6,
-            max_iterations: 100_000,
-        },
-    };
-    let mut learner = Learner::new(lattice, plant.controls(), cfg.rule, cfg.schedule)?;
-    let mut rng = Rng::new(cfg.seed);
-    let mut curve = Vec::new();
-    let mut stops: Vec<usize> = checkpoints
-        .iter()
-        .copied()
-        .filter(|&c| c > 0 && c < samples)
-        .chain([samples])
-        .collect();
-    stops.sort_unstable();
-    stops.dedup();
-    let mut done = 0;
-    for stop in stops {
-        let n = stop - done;
-        let mut last = 0;
-        babbler.babble(&mut learner, n, &cfg, &mut rng, &mut |k| {
-            bar.inc((k - last) as u64);
-            last = k;
-        })?;
-        done += n;
-        let table = learner.commands(lattice);
-        curve.push((done, command_error(lattice, space, plant, &table)));
-        seen(done, &learner);
+impl Training<'_> {
+    /// A learner trained on `plant` for `samples`, with its error at each of `checkpoints`
+    /// (sample counts) and at the end; `seen(samples, learner)` is called at every checkpoint.
+    fn train(
+        self,
+        plant: &dyn Plant,
+        samples: usize,
+        checkpoints: &[usize],
+        cfg: LearnConfig,
+        mut seen: Option<&mut dyn FnMut(usize, &Learner)>,
+    ) -> Result<(Learner, Curve), ModelError> {
+        let Training {
+            lattice,
+            space,
+            bar,
+        } = self;
+        let obstacles = Obstacles::none(lattice);
+        let mut solver = ConjugateGradient::default();
+        let mut babbler = Babbler {
+            disc: lattice,
+            space,
+            obstacles: &obstacles,
+            coder: CoarseCoder::default(),
+            plant,
+            solver: &mut solver,
+            relax: RelaxOptions {
+                tolerance: 1e-6,
+                max_iterations: 100_000,
+            },
+        };
+        let mut learner = Learner::new(lattice, plant.controls(), cfg.rule, cfg.schedule)?;
+        let mut rng = Rng::new(cfg.seed);
+        let mut curve = Vec::new();
+        let mut stops: Vec<usize> = checkpoints
+            .iter()
+            .copied()
+            .filter(|&c| c > 0 && c < samples)
+            .chain([samples])
+            .collect();
+        stops.sort_unstable();
+        stops.dedup();
+        let mut done = 0;
+        for stop in stops {
+            let n = stop - done;
+            let mut last = 0;
+            let mut progress = |k| {
+                bar.inc((k - last) as u64);
+                last = k;
+            };
+            babbler.babble(&mut learner, n, &cfg, &mut rng, &mut progress, &|| false)?;
+            done += n;
+            let table = learner.commands(lattice);
+            curve.push((done, command_error(lattice, space, plant, &table)));
+            if let Some(seen) = seen.as_mut() {
+                seen(done, &learner);
+            }
+        }
+        Ok((learner, curve))
     }
-    Ok((learner, curve))
 }
 
 fn controller(
@@ -333,6 +327,11 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
     };
     let lattice = Lattice::unit(2, cfg.cells)?;
     let space = FreeSpace::all(&lattice)?;
+    let training = Training {
+        lattice: &lattice,
+        space: &space,
+        bar: &bar,
+    };
     let nonlinear = RotationPlant::new(PI / 2.0)?;
     bar.set_message("learning rules");
     let rule_errors = parallel_map(&RULES, |(_, rule, schedule)| {
@@ -342,7 +341,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
             seed: cfg.seed,
             ..LearnConfig::default()
         };
-        let (_, curve) = train(&lattice, &space, &nonlinear, cfg.fig9_samples, &[], c, &bar)?;
+        let (_, curve) = training.train(&nonlinear, cfg.fig9_samples, &[], c, None)?;
         Ok(curve.last().map(|x| x.1).unwrap_or_default())
     })?;
     let rules: serde_json::Map<String, Value> = RULES
@@ -350,7 +349,7 @@ pub fn run(out: &Path, cfg: &ReproduceConfig, progress: bool) -> Result<Value, R
         .zip(&rule_errors)
         .map(|((name, _, _), e)| (name.to_string(), json!(e)))
         .collect();
-    let hebbian = hebbian_figures(&lattice, &space, &nonlinear, cfg, &bar)?;
+    let hebbian = hebbian_figures(training, &nonlinear, cfg)?;
     let mut summary = experiments(out, cfg, Preset::Engineered, &bar)?;
     let mut paper = experiments(&out.join("paper"), cfg, Preset::Paper, &bar)?;
     bar.finish_and_clear();
@@ -401,6 +400,11 @@ fn experiments(
     let lattice = Lattice::unit(2, k)?;
     let h = 1.0 / k as f64;
     let space = FreeSpace::all(&lattice)?;
+    let training = Training {
+        lattice: &lattice,
+        space: &space,
+        bar,
+    };
     let linear: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
     let nonlinear: Arc<dyn Plant> = Arc::new(RotationPlant::new(PI / 2.0)?);
     let corner_hi = [1.0 - h / 2.0, 1.0 - h / 2.0];
@@ -415,20 +419,13 @@ fn experiments(
         } else {
             Box::new(RotationPlant::new(a)?)
         };
-        let (l, c) = train(
-            &lattice,
-            &space,
-            plant.as_ref(),
-            cfg.samples,
-            &even(cfg.samples, cfg.checkpoints),
-            learn,
-            bar,
-        )?;
+        let checkpoints = even(cfg.samples, cfg.checkpoints);
+        let (l, c) = training.train(plant.as_ref(), cfg.samples, &checkpoints, learn, None)?;
         Ok((a, l, c))
     })?;
     let fig9: Vec<(f64, CommandError)> = parallel_map(&cfg.fig9_alphas, |&a| {
         let plant = RotationPlant::new(a)?;
-        let (_, c) = train(&lattice, &space, &plant, cfg.fig9_samples, &[], learn, bar)?;
+        let (_, c) = training.train(&plant, cfg.fig9_samples, &[], learn, None)?;
         Ok((a, c.last().map(|x| x.1).unwrap_or_default()))
     })?;
     let learned_of = |alpha: f64| -> Result<CommandTable, ModelError> {
@@ -548,25 +545,24 @@ fn experiments(
         })
         .filter(|q| dist(q, &corner_lo) > h)
         .collect();
-    let to_target =
-        |q: &[f64; 2], v: &[f64; 2]| angle(v, &[corner_lo[0] - q[0], corner_lo[1] - q[1]]);
+    // the angle of each point's speed to the direction from it to the target
+    let angles_to_target = |points: &[[f64; 2]], v: &[[f64; 2]]| -> Vec<f64> {
+        let to_target = |q: &[f64; 2]| [corner_lo[0] - q[0], corner_lo[1] - q[1]];
+        points
+            .iter()
+            .zip(v)
+            .map(|(q, v)| angle(v, &to_target(q)))
+            .collect()
+    };
     let mut fields = Vec::new();
     let mut csv4 = Table::new(&["case", "x", "y", "vx", "vy", "angle_to_target_deg"]);
     let mut fig4 = serde_json::Map::new();
     for (name, plant, cmds) in cases {
         let mut ctl = controller(&lattice, vec![], cmds.clone(), preset)?;
         let v = speed_field(&mut ctl, plant.as_ref(), &points, &corner_lo)?;
-        let angles: Vec<f64> = points
-            .iter()
-            .zip(&v)
-            .map(|(q, v)| to_target(q, v))
-            .collect();
+        let angles = angles_to_target(&points, &v);
         let vw = speed_field(&mut ctl, plant.as_ref(), &whole, &corner_lo)?;
-        let whole_angles: Vec<f64> = whole
-            .iter()
-            .zip(&vw)
-            .map(|(q, v)| to_target(q, v))
-            .collect();
+        let whole_angles = angles_to_target(&whole, &vw);
         for ((q, v), a) in points.iter().zip(&v).zip(&angles) {
             csv4.row(&[&name, &q[0], &q[1], &v[0], &v[1], &a]);
         }
@@ -862,28 +858,25 @@ fn experiments(
 /// constant rates a factor 2 apart, against g_ij and against the Robbins–Monro average of the
 /// same samples (which takes the bias both share out of the comparison).
 fn hebbian_figures(
-    lattice: &Lattice,
-    space: &FreeSpace,
+    training: Training<'_>,
     plant: &dyn Plant,
     cfg: &ReproduceConfig,
-    bar: &ProgressBar,
 ) -> Result<Value, ModelError> {
+    let Training {
+        lattice,
+        space,
+        bar,
+    } = training;
     bar.set_message("hebbian");
     let paper = Preset::Paper.learn_config(cfg.seed);
     let mut raw_scale = Vec::new();
-    let (average, curve) = train_with(
-        lattice,
-        space,
-        plant,
-        cfg.samples,
-        &cfg.hebbian_checkpoints,
-        paper,
-        bar,
-        &mut |_, l| {
-            let raw = l.raw_commands(lattice);
-            raw_scale.push(command_error(lattice, space, plant, &raw).median_scale);
-        },
-    )?;
+    let mut scale_of = |_, l: &Learner| {
+        let raw = l.raw_commands(lattice);
+        raw_scale.push(command_error(lattice, space, plant, &raw).median_scale);
+    };
+    let checkpoints = &cfg.hebbian_checkpoints;
+    let (average, curve) =
+        training.train(plant, cfg.samples, checkpoints, paper, Some(&mut scale_of))?;
     let reference = average.commands(lattice);
     let rates = [cfg.noise_rate, 2.0 * cfg.noise_rate];
     let floors = parallel_map(&rates, |&alpha| {
@@ -891,7 +884,7 @@ fn hebbian_figures(
             schedule: Schedule::Constant { alpha },
             ..paper
         };
-        let (l, curve) = train(lattice, space, plant, cfg.samples, &[], c, bar)?;
+        let (l, curve) = training.train(plant, cfg.samples, &[], c, None)?;
         let e = curve.last().map(|x| x.1).unwrap_or_default();
         let vs = mean_speed_angle(lattice, space, plant, &l.commands(lattice), &reference);
         Ok((e.mean_angle_deg, vs))

@@ -139,37 +139,11 @@ pub fn sample_work(disc: &dyn Discretization, controls: usize) -> u64 {
 /// returning [`std::ops::ControlFlow::Break`] stops the run. The learner is updated one whole
 /// sample at a time, so when the run stops (cancelled or done) it holds every sample seen so far
 /// and `learner.commands(disc)` are the last consistent weights. Returns true when all samples
-/// were done, false when cancelled. This is the core of the `Learn` RPC.
+/// were done, false when cancelled. The movements are drawn from `source` (a real plant) when it is given, else from the
+/// babbler's model plant; `stop` is asked before every sample (true: the run ends there, with
+/// every sample seen in the learner, and returns false). This is the core of the `Learn` RPC.
 #[allow(clippy::too_many_arguments)]
-pub fn babble_reporting(
-    babbler: &mut Babbler<'_>,
-    learner: &mut Learner,
-    samples: usize,
-    report_every: usize,
-    cfg: &LearnConfig,
-    rng: &mut Rng,
-    truth: Option<&Truth>,
-    on_progress: &mut dyn FnMut(&LearnProgress) -> std::ops::ControlFlow<()>,
-) -> Result<bool, ModelError> {
-    babble_reporting_from::<ModelError>(
-        babbler,
-        learner,
-        samples,
-        report_every,
-        cfg,
-        rng,
-        truth,
-        None,
-        on_progress,
-        &|| false,
-    )
-}
-
-/// [`babble_reporting`] with the movements drawn from `source` (a real plant) instead of the
-/// babbler's model plant when it is given, asking `stop` before every sample (true: the run ends
-/// there, with every sample seen in the learner, and returns false).
-#[allow(clippy::too_many_arguments)]
-pub fn babble_reporting_from<E: From<ModelError>>(
+pub fn babble_reporting<E: From<ModelError>>(
     babbler: &mut Babbler<'_>,
     learner: &mut Learner,
     samples: usize,
@@ -188,7 +162,7 @@ pub fn babble_reporting_from<E: From<ModelError>>(
         let t0 = Instant::now();
         let learned = match source.as_mut() {
             Some(src) => babbler.babble_from(learner, n, rng, &mut **src, stop)?,
-            None => babbler.babble_until(learner, n, cfg, rng, &mut |_| {}, stop)?,
+            None => babbler.babble(learner, n, cfg, rng, &mut |_| {}, stop)?,
         };
         seconds += t0.elapsed().as_secs_f64();
         done += learned;

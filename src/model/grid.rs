@@ -19,12 +19,20 @@ pub trait Discretization: Send + Sync {
     fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// The box the neurons cover and their spacing.
+    fn extent(&self) -> &Extent;
     /// Lower corner of the box the neurons cover.
-    fn lower(&self) -> &[f64];
+    fn lower(&self) -> &[f64] {
+        &self.extent().lower
+    }
     /// Upper corner of the box the neurons cover.
-    fn upper(&self) -> &[f64];
+    fn upper(&self) -> &[f64] {
+        &self.extent().upper
+    }
     /// Characteristic neuron spacing along each axis; receptive-field widths are measured in it.
-    fn spacing(&self) -> &[f64];
+    fn spacing(&self) -> &[f64] {
+        &self.extent().spacing
+    }
     /// Writes the centre `c_i` of neuron `i` into `out` (length [`dim`](Self::dim)).
     fn centre(&self, i: usize, out: &mut [f64]);
     /// Calls `f(j, id)` for every neighbour j of neuron i (the set N_i), where `id` numbers the
@@ -33,6 +41,22 @@ pub trait Discretization: Send + Sync {
     fn for_each_connection(&self, i: usize, f: &mut dyn FnMut(usize, usize));
     /// Size of the directed-connection id space (ids may be sparse, e.g. at lattice borders).
     fn connection_ids(&self) -> usize;
+    /// Calls `f(i, j, id, g_ij)` for every directed connection (i, j), `g_ij = c_j − c_i` its
+    /// geometry vector (the direction its command connection should move the plant).
+    fn for_each_connection_vector(&self, f: &mut dyn FnMut(usize, usize, usize, &[f64])) {
+        let n = self.dim();
+        let (mut ci, mut cj, mut g) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        for i in 0..self.len() {
+            self.centre(i, &mut ci);
+            self.for_each_connection(i, &mut |j, id| {
+                self.centre(j, &mut cj);
+                for k in 0..n {
+                    g[k] = cj[k] - ci[k];
+                }
+                f(i, j, id, &g);
+            });
+        }
+    }
     /// Calls `f(j)` for every neighbour j of neuron i.
     fn for_each_neighbour(&self, i: usize, f: &mut dyn FnMut(usize)) {
         self.for_each_connection(i, &mut |j, _| f(j));
@@ -71,15 +95,25 @@ pub trait Discretization: Send + Sync {
     }
 }
 
+/// The box `lower..upper` a discretization covers and the characteristic spacing of its neurons
+/// per axis.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Extent {
+    /// Lower corner.
+    pub lower: Vec<f64>,
+    /// Upper corner.
+    pub upper: Vec<f64>,
+    /// Spacing per axis.
+    pub spacing: Vec<f64>,
+}
+
 /// A regular lattice of neurons over a box: along an axis with k cells, neuron i sits at
 /// `lower + (i + 0.5)(upper - lower)/k`, so a k-cell occupancy map and the lattice line up one to one.
 /// Neurons are numbered with axis 0 varying fastest.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lattice {
-    lower: Vec<f64>,
-    upper: Vec<f64>,
+    extent: Extent,
     cells: Vec<usize>,
-    spacing: Vec<f64>,
     strides: Vec<usize>,
     len: usize,
     diagonal: bool,
@@ -173,10 +207,12 @@ impl Lattice {
             strides[a] = strides[a - 1] * cells[a - 1];
         }
         Ok(Lattice {
-            lower: lower.to_vec(),
-            upper: upper.to_vec(),
+            extent: Extent {
+                lower: lower.to_vec(),
+                upper: upper.to_vec(),
+                spacing,
+            },
             cells: cells.to_vec(),
-            spacing,
             strides,
             len,
             diagonal,
@@ -218,7 +254,7 @@ impl Lattice {
 
     /// Continuous lattice coordinate of `x` along axis `a` (neuron centres at integers).
     fn lattice_coord(&self, a: usize, x: f64) -> f64 {
-        (x - self.lower[a]) / self.spacing[a] - 0.5
+        (x - self.extent.lower[a]) / self.extent.spacing[a] - 0.5
     }
 }
 
@@ -229,20 +265,14 @@ impl Discretization for Lattice {
     fn len(&self) -> usize {
         self.len
     }
-    fn lower(&self) -> &[f64] {
-        &self.lower
-    }
-    fn upper(&self) -> &[f64] {
-        &self.upper
-    }
-    fn spacing(&self) -> &[f64] {
-        &self.spacing
+    fn extent(&self) -> &Extent {
+        &self.extent
     }
     fn centre(&self, mut i: usize, out: &mut [f64]) {
         for (a, o) in out.iter_mut().enumerate() {
             let k = i % self.cells[a];
             i /= self.cells[a];
-            *o = self.lower[a] + (k as f64 + 0.5) * self.spacing[a];
+            *o = self.extent.lower[a] + (k as f64 + 0.5) * self.extent.spacing[a];
         }
     }
     fn for_each_connection(&self, i: usize, f: &mut dyn FnMut(usize, usize)) {
@@ -352,9 +382,7 @@ pub struct GraphDiscretization {
     centres: Vec<f64>,
     offsets: Vec<usize>,
     neighbours: Vec<usize>,
-    lower: Vec<f64>,
-    upper: Vec<f64>,
-    spacing: Vec<f64>,
+    extent: Extent,
 }
 
 impl GraphDiscretization {
@@ -420,9 +448,11 @@ impl GraphDiscretization {
             centres,
             offsets,
             neighbours: flat,
-            lower: lower.to_vec(),
-            upper: upper.to_vec(),
-            spacing: spacing.to_vec(),
+            extent: Extent {
+                lower: lower.to_vec(),
+                upper: upper.to_vec(),
+                spacing: spacing.to_vec(),
+            },
         })
     }
 
@@ -445,7 +475,7 @@ impl GraphDiscretization {
         let c = &self.centres[i * self.dim..(i + 1) * self.dim];
         c.iter()
             .zip(q)
-            .zip(&self.spacing)
+            .zip(&self.extent.spacing)
             .map(|((c, q), h)| ((c - q) / h).powi(2))
             .sum()
     }
@@ -458,14 +488,8 @@ impl Discretization for GraphDiscretization {
     fn len(&self) -> usize {
         self.offsets.len() - 1
     }
-    fn lower(&self) -> &[f64] {
-        &self.lower
-    }
-    fn upper(&self) -> &[f64] {
-        &self.upper
-    }
-    fn spacing(&self) -> &[f64] {
-        &self.spacing
+    fn extent(&self) -> &Extent {
+        &self.extent
     }
     fn centre(&self, i: usize, out: &mut [f64]) {
         out.copy_from_slice(&self.centres[i * self.dim..(i + 1) * self.dim]);

@@ -292,6 +292,18 @@ pub enum Rectification {
 }
 
 impl InterneuronOutputs {
+    /// Empties every reading for an `n`-D plant, keeping the buffers; `reach` starts at `reach`.
+    fn reset(&mut self, n: usize, reach: Option<f64>) {
+        self.units.clear();
+        self.planned.clear();
+        self.planned.resize(n, 0.0);
+        self.withdrawal.clear();
+        self.withdrawal_velocity.clear();
+        self.withdrawal_velocity.resize(n, 0.0);
+        self.reach = reach;
+        self.stalled = false;
+    }
+
     /// One tick of the interneuron layer: the descent reading when `reading.sink` is set, else
     /// the blob reading with `settings`.
     pub fn read(&mut self, reading: &Reading, settings: &ReadSettings) {
@@ -344,14 +356,7 @@ impl InterneuronOutputs {
     ) {
         let (rect, normalise, guard) = (settings.rectification, settings.normalise, settings.guard);
         let n = disc.dim();
-        self.units.clear();
-        self.planned.clear();
-        self.planned.resize(n, 0.0);
-        self.withdrawal.clear();
-        self.withdrawal_velocity.clear();
-        self.withdrawal_velocity.resize(n, 0.0);
-        self.reach = None;
-        self.stalled = false;
+        self.reset(n, None);
         let total = blob.total();
         if total <= 0.0 {
             return;
@@ -485,14 +490,7 @@ impl InterneuronOutputs {
         sink: usize,
     ) {
         let n = disc.dim();
-        self.units.clear();
-        self.planned.clear();
-        self.planned.resize(n, 0.0);
-        self.withdrawal.clear();
-        self.withdrawal_velocity.clear();
-        self.withdrawal_velocity.resize(n, 0.0);
-        self.stalled = false;
-        self.reach = Some(0.0);
+        self.reset(n, Some(0.0));
         let Some(home) = home(disc, space, q) else {
             self.stalled = true;
             return;
@@ -657,15 +655,31 @@ mod tests {
         (0..f.len()).map(|a| by_neuron[f.neuron(a)]).collect()
     }
 
+    /// A field over the 3×3 lattice falling towards the corner neuron 8.
+    const FALLING: [f64; 9] = [9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0];
+
+    /// The descent from `q` towards `target` on the field `by_neuron` over `space(silent)`, the
+    /// sink on neuron `sink`; the lattice, free space and field are returned for further readings.
+    fn descend(
+        silent: &[usize],
+        by_neuron: &[f64; 9],
+        q: &[f64],
+        target: &[f64],
+        sink: usize,
+    ) -> (Lattice, FreeSpace, Vec<f64>, InterneuronOutputs) {
+        let (l, f) = space(silent);
+        let s = sigma_of(&l, &f, by_neuron);
+        let mut out = InterneuronOutputs::default();
+        out.compute_descent(&l, &f, &s, q, target, f.slot(sink).unwrap());
+        (l, f, s, out)
+    }
+
     #[test]
     fn descent_blends_the_lower_neighbours_into_a_point_past_the_face() {
-        let (l, f) = space(&[]);
         // from the centre (1, 1) = neuron 4: east (5) falls by 2, north (7) by 1, the corner (8)
         // lowest; the sink elsewhere (neuron 8)
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
-        let mut out = InterneuronOutputs::default();
         let q = [1.5, 1.5];
-        out.compute_descent(&l, &f, &s, &q, &[2.5, 2.5], f.slot(8).unwrap());
+        let (_, _, _, out) = descend(&[], &FALLING, &q, &[2.5, 2.5], 8);
         assert!(!out.stalled);
         // P = c_H + (f_e / f_max) e_x + (f_n / f_max) e_y = (2.5, 2.0): the steps are 1 spacing
         assert!((out.planned[0] - 1.0).abs() < 1e-12, "{:?}", out.planned);
@@ -677,10 +691,7 @@ mod tests {
     fn descent_never_cuts_the_corner_of_a_silent_cell() {
         // the corner (2, 2) is silent: east and north are both lower, but the plant must not
         // head between them across the silent cell's corner; it takes the stronger one alone
-        let (l, f) = space(&[8]);
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
-        let mut out = InterneuronOutputs::default();
-        out.compute_descent(&l, &f, &s, &[1.5, 1.5], &[2.5, 0.5], f.slot(2).unwrap());
+        let (l, f, s, mut out) = descend(&[8], &FALLING, &[1.5, 1.5], &[2.5, 0.5], 2);
         assert_eq!(out.planned, vec![1.0, 0.0]);
         // off the centre line the plant is steered back to it on the way: at the neighbour's
         // centre line half a spacing past the face
@@ -690,11 +701,8 @@ mod tests {
 
     #[test]
     fn descent_heads_for_the_target_on_its_neuron_and_stalls_only_at_a_false_minimum() {
-        let (l, f) = space(&[]);
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
-        let mut out = InterneuronOutputs::default();
         // on the sink's neuron: straight at the target
-        out.compute_descent(&l, &f, &s, &[2.2, 2.9], &[2.6, 2.5], f.slot(8).unwrap());
+        let (l, f, _, mut out) = descend(&[], &FALLING, &[2.2, 2.9], &[2.6, 2.5], 8);
         assert!((out.planned[0] - 0.4).abs() < 1e-12 && (out.planned[1] + 0.4).abs() < 1e-12);
         assert!(!out.stalled);
         // neuron 0 made a local minimum that is not the sink: the layer says it is stalled
@@ -706,11 +714,8 @@ mod tests {
 
     #[test]
     fn descent_units_carry_the_displacement_through_the_home_neurons_connections() {
-        let (l, f) = space(&[]);
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
-        let mut out = InterneuronOutputs::default();
         let q = [1.3, 1.6];
-        out.compute_descent(&l, &f, &s, &q, &[2.5, 2.5], f.slot(8).unwrap());
+        let (l, _, _, out) = descend(&[], &FALLING, &q, &[2.5, 2.5], 8);
         let mut v = [0.0; 2];
         for u in &out.units {
             assert_eq!(u.from, 4);
@@ -960,7 +965,7 @@ mod tests {
     #[test]
     fn a_reading_is_the_descent_with_a_sink_and_the_blob_reading_without() {
         let (l, f) = space(&[]);
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let s = sigma_of(&l, &f, &FALLING);
         let b = blob_of(&f, &[(4, 1.0)]);
         let guard = Guard::default();
         let settings = read_settings(&guard, false);
@@ -990,10 +995,7 @@ mod tests {
 
     #[test]
     fn descent_from_a_silent_cell_heads_for_the_home_centre_first() {
-        let (l, f) = space(&[5]);
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
-        let mut out = InterneuronOutputs::default();
-        out.compute_descent(&l, &f, &s, &[2.2, 1.4], &[2.5, 2.5], f.slot(8).unwrap());
+        let (_, _, _, out) = descend(&[5], &FALLING, &[2.2, 1.4], &[2.5, 2.5], 8);
         assert!(
             close(out.planned[0], -0.7) && close(out.planned[1], 0.1),
             "{:?}",
@@ -1151,7 +1153,7 @@ mod tests {
     #[test]
     fn descent_from_a_face_of_the_home_cell_is_the_descent_from_inside() {
         let (l, f) = space(&[]);
-        let s = sigma_of(&l, &f, &[9.0, 8.0, 7.0, 8.0, 6.0, 4.0, 7.0, 5.0, 0.0]);
+        let s = sigma_of(&l, &f, &FALLING);
         let mut out = InterneuronOutputs::default();
         // (1, 1.5) lies on the face between 3 and 4 and belongs to 4
         assert_eq!(l.nearest(&[1.0, 1.5]), 4);
@@ -1168,10 +1170,13 @@ mod tests {
     fn descent_steps_towards_lower_coordinates_with_the_right_signs() {
         // west (3) falls by 2, south (1) by 1, the south-west corner (0) lowest; everything on
         // the other sides is higher than the home neuron 4
-        let (l, f) = space(&[]);
-        let s = sigma_of(&l, &f, &[0.0, 5.0, 20.0, 4.0, 6.0, 20.0, 20.0, 20.0, 20.0]);
-        let mut out = InterneuronOutputs::default();
-        out.compute_descent(&l, &f, &s, &[1.5, 1.5], &[0.5, 0.5], f.slot(0).unwrap());
+        let (_, _, _, out) = descend(
+            &[],
+            &[0.0, 5.0, 20.0, 4.0, 6.0, 20.0, 20.0, 20.0, 20.0],
+            &[1.5, 1.5],
+            &[0.5, 0.5],
+            0,
+        );
         assert!(!out.stalled);
         assert!(
             close(out.planned[0], -1.0) && close(out.planned[1], -0.5),

@@ -233,14 +233,13 @@ impl Learner {
                         Schedule::Constant { alpha } => alpha,
                         Schedule::RobbinsMonro { n0 } => 1.0 / (n0 + self.mass[id]),
                     };
-                    for k in 0..m {
-                        let c = &mut self.mean_control[id * m + k];
-                        *c += alpha * (out * u[k] - *c);
-                    }
-                    for k in 0..n {
-                        let v = &mut self.mean_velocity[id * n + k];
-                        *v += alpha * (out * velocity[k] - *v);
-                    }
+                    pull(&mut self.mean_control[id * m..(id + 1) * m], u, out, alpha);
+                    pull(
+                        &mut self.mean_velocity[id * n..(id + 1) * n],
+                        velocity,
+                        out,
+                        alpha,
+                    );
                 }
             }
             Rule::Printed => {
@@ -262,16 +261,8 @@ impl Learner {
                 }
             }
             Rule::Regression => {
-                let Some(top) = top_gate(inter) else {
-                    return;
-                };
                 let len = Self::moment_len(n, m);
-                for unit in &inter.units {
-                    let a = unit.weight * unit.flow.max(0.0) / top;
-                    if a <= 0.0 {
-                        continue;
-                    }
-                    let id = unit.connection as usize;
+                for (id, a) in gates(inter) {
                     self.mass[id] += a;
                     let (keep, add) = match self.schedule {
                         Schedule::Constant { alpha } => (1.0 - alpha * a, alpha * a),
@@ -294,28 +285,19 @@ impl Learner {
                 }
             }
             Rule::Gated => {
-                let Some(top) = top_gate(inter) else {
-                    return;
-                };
-                for unit in &inter.units {
-                    let a = unit.weight * unit.flow.max(0.0) / top;
-                    if a <= 0.0 {
-                        continue;
-                    }
-                    let id = unit.connection as usize;
+                for (id, a) in gates(inter) {
                     self.mass[id] += a;
                     let eta = match self.schedule {
                         Schedule::Constant { alpha } => alpha * a,
                         Schedule::RobbinsMonro { n0 } => a / (n0 + self.mass[id]),
                     };
-                    for k in 0..m {
-                        let c = &mut self.mean_control[id * m + k];
-                        *c += eta * (u[k] - *c);
-                    }
-                    for k in 0..n {
-                        let v = &mut self.mean_velocity[id * n + k];
-                        *v += eta * (velocity[k] - *v);
-                    }
+                    pull(&mut self.mean_control[id * m..(id + 1) * m], u, 1.0, eta);
+                    pull(
+                        &mut self.mean_velocity[id * n..(id + 1) * n],
+                        velocity,
+                        1.0,
+                        eta,
+                    );
                 }
             }
         }
@@ -336,30 +318,30 @@ impl Learner {
             self.regression_commands(disc, &mut t);
             return t;
         }
-        let mut ci = vec![0.0; n];
-        let mut cj = vec![0.0; n];
-        for i in 0..disc.len() {
-            disc.centre(i, &mut ci);
-            disc.for_each_connection(i, &mut |j, id| {
-                if self.mass[id] <= 0.0 {
-                    return;
-                }
-                disc.centre(j, &mut cj);
-                let g: Vec<f64> = (0..n).map(|k| cj[k] - ci[k]).collect();
-                let len = g.iter().map(|x| x * x).sum::<f64>().sqrt();
-                let along: f64 = (0..n)
-                    .map(|k| self.mean_velocity[id * n + k] * g[k] / len)
-                    .sum();
-                if along <= 1e-12 {
-                    return;
-                }
-                let scale = len / along;
-                for k in 0..m {
-                    t.values[id * m + k] = self.mean_control[id * m + k] * scale;
-                }
-            });
-        }
+        self.for_each_trained(disc, &mut |id, g| {
+            let len = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+            let along: f64 = (0..n)
+                .map(|k| self.mean_velocity[id * n + k] * g[k] / len)
+                .sum();
+            if along <= 1e-12 {
+                return;
+            }
+            let scale = len / along;
+            for k in 0..m {
+                t.values[id * m + k] = self.mean_control[id * m + k] * scale;
+            }
+        });
         t
+    }
+
+    /// Calls `f(id, g)` for every connection the learner has seen gated activity on, `g` the
+    /// connection vector from its source's centre to its target's.
+    fn for_each_trained(&self, disc: &dyn Discretization, f: &mut dyn FnMut(usize, &[f64])) {
+        disc.for_each_connection_vector(&mut |_, _, id, g| {
+            if self.mass[id] > 0.0 {
+                f(id, g);
+            }
+        });
     }
 }
 
@@ -400,6 +382,23 @@ impl Learner {
     }
 }
 
+/// The gated connections of a sample and their gates: each interneuron's rectified output
+/// `(s_i/s)·max(I_ij, 0)` over the largest of them, where positive.
+fn gates(inter: &InterneuronOutputs) -> impl Iterator<Item = (usize, f64)> + '_ {
+    let top = top_gate(inter);
+    inter.units.iter().filter_map(move |unit| {
+        let a = unit.weight * unit.flow.max(0.0) / top?;
+        (a > 0.0).then_some((unit.connection as usize, a))
+    })
+}
+
+/// Moves each running mean `mean[k]` a step `rate` towards `scale · target[k]`.
+fn pull(mean: &mut [f64], target: &[f64], scale: f64, rate: f64) {
+    for (c, &x) in mean.iter_mut().zip(target) {
+        *c += rate * (scale * x - *c);
+    }
+}
+
 /// The largest rectified interneuron output `(s_i/s)·max(I_ij, 0)` of a sample, which normalises
 /// the gates; `None` when no interneuron carries flow.
 fn top_gate(inter: &InterneuronOutputs) -> Option<f64> {
@@ -415,29 +414,19 @@ impl Learner {
     fn regression_commands(&self, disc: &dyn Discretization, t: &mut CommandTable) {
         let (n, m) = (self.dim, self.controls);
         let len = Self::moment_len(n, m);
-        let mut ci = vec![0.0; n];
-        let mut cj = vec![0.0; n];
-        for i in 0..disc.len() {
-            disc.centre(i, &mut ci);
-            disc.for_each_connection(i, &mut |j, id| {
-                if self.mass[id] <= 0.0 {
-                    return;
-                }
-                disc.centre(j, &mut cj);
-                let mom = &self.moments[id * len..(id + 1) * len];
-                let cuv = DMatrix::from_row_slice(m, n, &mom[..m * n]);
-                let cvv = DMatrix::from_row_slice(n, n, &mom[m * n..]);
-                // a ridge of 1e-9 of the trace keeps a barely-trained connection finite
-                let ridge = 1e-9 * cvv.trace().max(1e-300);
-                let reg = cvv + DMatrix::identity(n, n) * ridge;
-                let Some(inv) = reg.try_inverse() else { return };
-                let g = nalgebra::DVector::from_iterator(n, (0..n).map(|k| cj[k] - ci[k]));
-                let u = cuv * inv * g;
-                if u.iter().all(|x| x.is_finite()) {
-                    t.values[id * m..(id + 1) * m].copy_from_slice(u.as_slice());
-                }
-            });
-        }
+        self.for_each_trained(disc, &mut |id, g| {
+            let mom = &self.moments[id * len..(id + 1) * len];
+            let cuv = DMatrix::from_row_slice(m, n, &mom[..m * n]);
+            let cvv = DMatrix::from_row_slice(n, n, &mom[m * n..]);
+            // a ridge of 1e-9 of the trace keeps a barely-trained connection finite
+            let ridge = 1e-9 * cvv.trace().max(1e-300);
+            let reg = cvv + DMatrix::identity(n, n) * ridge;
+            let Some(inv) = reg.try_inverse() else { return };
+            let u = cuv * inv * nalgebra::DVector::from_column_slice(g);
+            if u.iter().all(|x| x.is_finite()) {
+                t.values[id * m..(id + 1) * m].copy_from_slice(u.as_slice());
+            }
+        });
     }
 }
 
@@ -703,21 +692,9 @@ impl Babbler<'_> {
         Ok(done)
     }
 
-    /// Babbles `samples` times against the model plant, calling `progress(done)` every so often.
+    /// Babbles `samples` times against the model plant, calling `progress(done)` every so often
+    /// and asking `stop` before every sample; returns the samples learned from.
     pub fn babble(
-        &mut self,
-        learner: &mut Learner,
-        samples: usize,
-        cfg: &LearnConfig,
-        rng: &mut Rng,
-        progress: &mut dyn FnMut(usize),
-    ) -> Result<(), ModelError> {
-        self.babble_until(learner, samples, cfg, rng, progress, &|| false)
-            .map(|_| ())
-    }
-
-    /// [`Babbler::babble`], asking `stop` before every sample; returns the samples learned from.
-    pub fn babble_until(
         &mut self,
         learner: &mut Learner,
         samples: usize,
@@ -798,6 +775,22 @@ mod tests {
         Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap()
     }
 
+    /// The Robbins–Monro schedule from the first sample on.
+    const RM0: Schedule = Schedule::RobbinsMonro { n0: 0.0 };
+
+    /// A learner on `l` (the tests' settings are always valid).
+    fn new_learner(l: &Lattice, controls: usize, rule: Rule, schedule: Schedule) -> Learner {
+        Learner::new(l, controls, rule, schedule).unwrap()
+    }
+
+    /// Asserts `got` equals `want` component by component within `tol`.
+    fn assert_near(got: &[f64], want: &[f64], tol: f64) {
+        assert_eq!(got.len(), want.len(), "{got:?} vs {want:?}");
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < tol, "{got:?} vs {want:?}");
+        }
+    }
+
     /// The id of connection i → j on `l`.
     fn id_of(l: &Lattice, i: usize, j: usize) -> usize {
         let mut found = None;
@@ -833,7 +826,7 @@ mod tests {
     #[test]
     fn hebbian_robbins_monro_is_the_average_of_the_samples_an_interneuron_took_part_in() {
         let l = lattice();
-        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let mut learner = hebbian(&l, RM0);
         let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
         // sample 1: both take part; sample 2: only 4 → 5; sample 3: 4 → 7 silent (zero flow)
         let samples = [
@@ -853,16 +846,10 @@ mod tests {
         let raw = learner.raw_commands(&l);
         // 4 → 5: outputs 1, 1, 1 with controls (1,2), (3,−1), (−2,0.5): mean (2/3, 1.5/3)
         let ua = raw.get(a);
-        assert!(
-            (ua[0] - 2.0 / 3.0).abs() < 1e-12 && (ua[1] - 0.5).abs() < 1e-12,
-            "{ua:?}"
-        );
+        assert_near(ua, &[2.0 / 3.0, 0.5], 1e-12);
         // 4 → 7: one sample, output −0.5, control (1, 2); the silent one does not count
         let ub = raw.get(b);
-        assert!(
-            (ub[0] + 0.5).abs() < 1e-12 && (ub[1] + 1.0).abs() < 1e-12,
-            "{ub:?}"
-        );
+        assert_near(ub, &[-0.5, -1.0], 1e-12);
         assert_eq!(learner.mass()[a], 3.0);
         assert_eq!(learner.mass()[b], 1.0);
         // an interneuron that never took part keeps a zero command
@@ -885,7 +872,7 @@ mod tests {
     #[test]
     fn hebbian_commands_move_the_plant_by_g_ij_along_the_connection() {
         let l = lattice();
-        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let mut learner = hebbian(&l, RM0);
         let id = id_of(&l, 4, 5); // g = (1, 0)
                                   // the control (2, 1) moved the plant at (0.5, 0.3): used at the length that makes the
                                   // associated movement's component along g equal to |g|, i.e. times 1 / 0.5
@@ -893,12 +880,9 @@ mod tests {
         learner.observe(&inter, &[2.0, 1.0], &[0.5, 0.3]);
         let c = learner.commands(&l);
         let u = c.get(id);
-        assert!(
-            (u[0] - 4.0).abs() < 1e-12 && (u[1] - 2.0).abs() < 1e-12,
-            "{u:?}"
-        );
+        assert_near(u, &[4.0, 2.0], 1e-12);
         // a movement against the connection gives no command (not a reversed one)
-        let mut back = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let mut back = hebbian(&l, RM0);
         back.observe(&inter, &[2.0, 1.0], &[-0.5, 0.3]);
         assert!(back.commands(&l).get(id).iter().all(|&x| x == 0.0));
     }
@@ -906,8 +890,7 @@ mod tests {
     #[test]
     fn the_printed_rule_decays_every_command_with_one_global_rate() {
         let l = lattice();
-        let mut learner =
-            Learner::new(&l, 2, Rule::Printed, Schedule::Constant { alpha: 0.5 }).unwrap();
+        let mut learner = new_learner(&l, 2, Rule::Printed, Schedule::Constant { alpha: 0.5 });
         let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
         learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[2.0, 0.0], &[0.0, 0.0]);
         assert_eq!(learner.raw_commands(&l).get(a), &[1.0, 0.0]);
@@ -920,8 +903,7 @@ mod tests {
     #[test]
     fn regression_recovers_the_inverse_of_a_linear_plant_from_its_movements() {
         let l = lattice();
-        let mut learner =
-            Learner::new(&l, 2, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let mut learner = new_learner(&l, 2, Rule::Regression, RM0);
         // plant v = F u with F = [[2, 0], [1, 1]]: the command for g = (1, 0) is F⁻¹ g = (0.5, −0.5)
         let f = |u: [f64; 2]| [2.0 * u[0], u[0] + u[1]];
         let inter = outputs(&l, &[(4, 5, 1.0, 1.0)]);
@@ -930,26 +912,19 @@ mod tests {
         }
         let c = learner.commands(&l);
         let u = c.get(id_of(&l, 4, 5));
-        assert!(
-            (u[0] - 0.5).abs() < 1e-6 && (u[1] + 0.5).abs() < 1e-6,
-            "{u:?}"
-        );
+        assert_near(u, &[0.5, -0.5], 1e-6);
     }
 
     #[test]
     fn gated_average_ignores_negative_flows_and_normalises_the_length() {
         let l = lattice();
-        let mut learner =
-            Learner::new(&l, 2, Rule::Gated, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let mut learner = new_learner(&l, 2, Rule::Gated, RM0);
         let id = id_of(&l, 4, 5);
         learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.0, 1.0], &[0.5, 0.0]);
         // a negative flow does not gate 4 → 5
         learner.observe(&outputs(&l, &[(4, 5, 1.0, -1.0)]), &[9.0, 9.0], &[9.0, 0.0]);
         let u = learner.commands(&l).get(id).to_vec();
-        assert!(
-            (u[0] - 2.0).abs() < 1e-12 && (u[1] - 2.0).abs() < 1e-12,
-            "{u:?}"
-        );
+        assert_near(&u, &[2.0, 2.0], 1e-12);
         assert_eq!(learner.mass()[id], 1.0);
     }
 
@@ -960,7 +935,7 @@ mod tests {
             assert!(Learner::new(&l, 2, Rule::Hebbian, Schedule::Constant { alpha }).is_err());
         }
         assert!(Learner::new(&l, 2, Rule::Hebbian, Schedule::RobbinsMonro { n0: -1.0 }).is_err());
-        assert!(Learner::new(&l, 0, Rule::Hebbian, Schedule::RobbinsMonro { n0: 0.0 }).is_err());
+        assert!(Learner::new(&l, 0, Rule::Hebbian, RM0).is_err());
         assert_eq!(parse_rule("hebbian").unwrap(), Rule::Hebbian);
         assert!(parse_rule("hebb")
             .unwrap_err()
@@ -976,19 +951,13 @@ mod tests {
         let plant = LinearPlant::new(DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 1.0])).unwrap();
         let mut exact = CommandTable::zeros(l.connection_ids(), 2);
         let mut half_rotated = CommandTable::zeros(l.connection_ids(), 2);
-        let (mut ci, mut cj) = (vec![0.0; 2], vec![0.0; 2]);
-        for i in 0..l.len() {
-            l.centre(i, &mut ci);
-            l.for_each_connection(i, &mut |j, id| {
-                l.centre(j, &mut cj);
-                let g = [cj[0] - ci[0], cj[1] - ci[1]];
-                exact.get_mut(id).copy_from_slice(&[g[0] / 2.0, g[1]]);
-                // half the length, rotated by 90°: v = (−g_y, g_x) / 2
-                half_rotated
-                    .get_mut(id)
-                    .copy_from_slice(&[-g[1] / 4.0, g[0] / 2.0]);
-            });
-        }
+        l.for_each_connection_vector(&mut |_, _, id, g| {
+            exact.get_mut(id).copy_from_slice(&[g[0] / 2.0, g[1]]);
+            // half the length, rotated by 90°: v = (−g_y, g_x) / 2
+            half_rotated
+                .get_mut(id)
+                .copy_from_slice(&[-g[1] / 4.0, g[0] / 2.0]);
+        });
         let e = command_error(&l, &space, &plant, &exact);
         assert!(e.max < 1e-12 && e.mean_angle_deg < 1e-6, "{e:?}");
         assert!((e.median_scale - 1.0).abs() < 1e-12);
@@ -1013,31 +982,50 @@ mod tests {
         (l, space)
     }
 
-    fn babbler<'a>(
-        l: &'a Lattice,
-        space: &'a FreeSpace,
-        obstacles: &'a Obstacles,
-        plant: &'a dyn Plant,
-        solver: &'a mut crate::model::relax::ConjugateGradient,
-    ) -> Babbler<'a> {
-        Babbler {
-            disc: l,
+    /// What a babbler borrows: the unit square of k² neurons, its obstacles, a plant, a solver.
+    struct Rig<P> {
+        l: Lattice,
+        space: FreeSpace,
+        obstacles: Obstacles,
+        plant: P,
+        solver: crate::model::relax::ConjugateGradient,
+    }
+
+    /// The rig of `k²` neurons on the unit square without obstacles.
+    fn rig<P: Plant>(k: usize, plant: P) -> Rig<P> {
+        let (l, space) = unit_square(k);
+        let obstacles = Obstacles::none(&l);
+        let solver = crate::model::relax::ConjugateGradient::default();
+        Rig {
+            l,
             space,
             obstacles,
-            coder: CoarseCoder::default(),
             plant,
             solver,
-            relax: RelaxOptions {
-                tolerance: 1e-8,
-                max_iterations: 10_000,
-            },
+        }
+    }
+
+    impl<P: Plant> Rig<P> {
+        fn babbler(&mut self) -> Babbler<'_> {
+            Babbler {
+                disc: &self.l,
+                space: &self.space,
+                obstacles: &self.obstacles,
+                coder: CoarseCoder::default(),
+                plant: &self.plant,
+                solver: &mut self.solver,
+                relax: RelaxOptions {
+                    tolerance: 1e-8,
+                    max_iterations: 10_000,
+                },
+            }
         }
     }
 
     #[test]
     fn random_movements_stay_in_free_space_and_move_by_the_plant() {
-        let (l, space) = unit_square(8);
-        let obstacles = Obstacles::new(
+        let mut rig = rig(8, LinearPlant::paper());
+        rig.obstacles = Obstacles::new(
             &[0.0, 0.0],
             &[1.0, 1.0],
             vec![crate::model::obstacles::Obstacle::Ball {
@@ -1046,9 +1034,8 @@ mod tests {
             }],
         )
         .unwrap();
-        let plant = LinearPlant::paper();
-        let mut solver = crate::model::relax::ConjugateGradient::default();
-        let b = babbler(&l, &space, &obstacles, &plant, &mut solver);
+        let l = rig.l.clone();
+        let b = rig.babbler();
         let cfg = LearnConfig {
             amplitude: 0.5,
             ..LearnConfig::default()
@@ -1067,7 +1054,7 @@ mod tests {
         let mut rng = Rng::new(4);
         for _ in 0..200 {
             let mv = b.random_movement(&mut rng, &cfg).unwrap();
-            assert!(!obstacles.contains(&mv.before) && !obstacles.contains(&mv.after));
+            assert!(!b.obstacles.contains(&mv.before) && !b.obstacles.contains(&mv.after));
             assert!(mv.control.iter().all(|u| u.abs() <= 0.5));
             // f0 is linear: after = before + dt f0 u exactly
             let v = [mv.control[0] - mv.control[2], mv.control[1] - mv.control[3]];
@@ -1087,13 +1074,10 @@ mod tests {
 
     #[test]
     fn learning_from_a_movement_refuses_broken_clocks_and_counts_samples() {
-        let (l, space) = unit_square(8);
-        let obstacles = Obstacles::none(&l);
-        let plant = LinearPlant::paper();
-        let mut solver = crate::model::relax::ConjugateGradient::default();
-        let mut b = babbler(&l, &space, &obstacles, &plant, &mut solver);
-        let mut learner =
-            Learner::new(&l, 4, Rule::Hebbian, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let mut rig = rig(8, LinearPlant::paper());
+        let l = rig.l.clone();
+        let mut b = rig.babbler();
+        let mut learner = new_learner(&l, 4, Rule::Hebbian, RM0);
         let (mut flow, mut sigma, mut inter) = (
             ExternalFlow::default(),
             Vec::new(),
@@ -1148,7 +1132,7 @@ mod tests {
         // the movement went east: the east connections of the start's neurons learned a command
         // that moves the plant east
         let c = learner.commands(&l);
-        let e = command_error(&l, &space, &plant, &c);
+        let e = command_error(&l, b.space, b.plant, &c);
         assert!(e.connections > 0);
         let mut east = 0;
         for i in 0..l.len() {
@@ -1165,13 +1149,11 @@ mod tests {
 
     #[test]
     fn babbling_stops_when_asked_and_reports_progress() {
-        let (l, space) = unit_square(6);
-        let obstacles = Obstacles::none(&l);
-        let plant = LinearPlant::paper();
-        let mut solver = crate::model::relax::ConjugateGradient::default();
-        let mut b = babbler(&l, &space, &obstacles, &plant, &mut solver);
+        let mut rig = rig(6, LinearPlant::paper());
+        let l = rig.l.clone();
+        let mut b = rig.babbler();
         let cfg = LearnConfig::default();
-        let mut learner = Learner::new(&l, 4, cfg.rule, cfg.schedule).unwrap();
+        let mut learner = new_learner(&l, 4, cfg.rule, cfg.schedule);
         let asked = std::cell::Cell::new(0);
         let stop = || {
             asked.set(asked.get() + 1);
@@ -1179,7 +1161,7 @@ mod tests {
         };
         let mut reports = vec![];
         let done = b
-            .babble_until(
+            .babble(
                 &mut learner,
                 1000,
                 &cfg,
@@ -1192,17 +1174,22 @@ mod tests {
         assert_eq!(learner.samples(), 300);
         assert_eq!(reports, vec![256]);
         // to the end: the last sample is reported
-        let mut all = Learner::new(&l, 4, cfg.rule, cfg.schedule).unwrap();
+        let mut all = new_learner(&l, 4, cfg.rule, cfg.schedule);
         let mut reports = vec![];
-        b.babble(&mut all, 300, &cfg, &mut Rng::new(2), &mut |k| {
-            reports.push(k)
-        })
+        b.babble(
+            &mut all,
+            300,
+            &cfg,
+            &mut Rng::new(2),
+            &mut |k| reports.push(k),
+            &|| false,
+        )
         .unwrap();
         assert_eq!(reports, vec![256, 300]);
         // the same seed, the same samples: the stopped run learned what the full one did
         assert_eq!(all.commands(&l), learner.commands(&l));
         // a source whose movements are never usable fails after MAX_DRAWS of them
-        let mut broken = Learner::new(&l, 4, cfg.rule, cfg.schedule).unwrap();
+        let mut broken = new_learner(&l, 4, cfg.rule, cfg.schedule);
         let mut source = |_: &mut Rng| -> Result<Movement, ModelError> {
             Ok(Movement {
                 before: vec![0.5, 0.5],
@@ -1220,7 +1207,7 @@ mod tests {
     #[test]
     fn adaptation_keeps_the_base_commands_where_the_learner_saw_too_little() {
         let l = lattice();
-        let mut learner = hebbian(&l, Schedule::RobbinsMonro { n0: 0.0 });
+        let mut learner = hebbian(&l, RM0);
         let id = id_of(&l, 4, 5);
         learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[2.0, 0.0], &[1.0, 0.0]);
         let mut base = CommandTable::zeros(l.connection_ids(), 2);
@@ -1237,7 +1224,7 @@ mod tests {
         let cube = Lattice::new(&[0.0; 3], &[1.0; 3], &[3, 3, 3], false).unwrap();
         let ids = cube.connection_ids() as u64;
         for rule in [Rule::Hebbian, Rule::Printed, Rule::Gated, Rule::Regression] {
-            let made = Learner::new(&cube, 5, rule, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+            let made = Learner::new(&cube, 5, rule, RM0).unwrap();
             let held = made.mean_control.len()
                 + made.mean_velocity.len()
                 + made.mass.len()
@@ -1263,7 +1250,7 @@ mod tests {
         );
         assert!(parse_schedule("adam", 0.1, 0.0).is_err());
         assert_eq!(learner.rule(), Rule::Hebbian);
-        assert_eq!(learner.schedule(), Schedule::RobbinsMonro { n0: 0.0 });
+        assert_eq!(learner.schedule(), RM0);
     }
 
     #[test]
@@ -1292,8 +1279,7 @@ mod tests {
     #[test]
     fn the_printed_rule_under_robbins_monro_uses_the_global_sample_count() {
         let l = lattice();
-        let mut learner =
-            Learner::new(&l, 1, Rule::Printed, Schedule::RobbinsMonro { n0: 1.0 }).unwrap();
+        let mut learner = new_learner(&l, 1, Rule::Printed, Schedule::RobbinsMonro { n0: 1.0 });
         let id = id_of(&l, 4, 5);
         // output 0.5 · 4 = 2 with u = 1: α = 1/2 then 1/3
         learner.observe(&outputs(&l, &[(4, 5, 0.5, 4.0)]), &[1.0], &[0.0, 0.0]);
@@ -1307,8 +1293,7 @@ mod tests {
     #[test]
     fn regression_moments_are_gated_and_forget_at_a_constant_rate() {
         let l = lattice();
-        let mut learner =
-            Learner::new(&l, 1, Rule::Regression, Schedule::Constant { alpha: 0.5 }).unwrap();
+        let mut learner = new_learner(&l, 1, Rule::Regression, Schedule::Constant { alpha: 0.5 });
         let (a, b) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
         // outputs 2 (the top) and 0.5: gates 1 and 0.25
         let inter = outputs(&l, &[(4, 5, 0.5, 4.0), (4, 7, 0.5, 1.0)]);
@@ -1345,10 +1330,9 @@ mod tests {
         let inter = outputs(&l, &[(4, 5, 0.5, 4.0), (4, 7, 0.5, 1.0)]);
         let samples = [([2.0], [1.0, 0.5]), ([4.0], [3.0, 1.5])];
         // constant α = 0.5: steps α·gate = 0.5 and 0.125
-        let mut constant =
-            Learner::new(&l, 1, Rule::Gated, Schedule::Constant { alpha: 0.5 }).unwrap();
+        let mut constant = new_learner(&l, 1, Rule::Gated, Schedule::Constant { alpha: 0.5 });
         // Robbins–Monro, n0 = 1: steps gate / (1 + mass so far, this sample included)
-        let mut rm = Learner::new(&l, 1, Rule::Gated, Schedule::RobbinsMonro { n0: 1.0 }).unwrap();
+        let mut rm = new_learner(&l, 1, Rule::Gated, Schedule::RobbinsMonro { n0: 1.0 });
         for (u, v) in &samples {
             constant.observe(&inter, u, v);
             rm.observe(&inter, u, v);
@@ -1387,8 +1371,7 @@ mod tests {
         let l = Lattice::new(&[0.0, 0.0], &[1.5, 6.0], &[3, 3], false).unwrap();
         let (x, y) = (id_of(&l, 4, 5), id_of(&l, 4, 7));
         for rule in [Rule::Hebbian, Rule::Gated] {
-            let mut learner =
-                Learner::new(&l, 2, rule, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+            let mut learner = new_learner(&l, 2, rule, RM0);
             // one sample each; the movement (0.25, 0.1) resp. (0.1, 0.5) per control (2, 1)
             learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[2.0, 1.0], &[0.25, 0.1]);
             learner.observe(&outputs(&l, &[(4, 7, 1.0, 1.0)]), &[2.0, 1.0], &[0.1, 0.5]);
@@ -1396,10 +1379,7 @@ mod tests {
             // used at |g| / (v · ĝ): 0.5 / 0.25 = 2 along x, 2 / 0.5 = 4 along y
             for (id, scale) in [(x, 2.0), (y, 4.0)] {
                 let u = c.get(id);
-                assert!(
-                    (u[0] - 2.0 * scale).abs() < 1e-12 && (u[1] - scale).abs() < 1e-12,
-                    "{rule:?}: {u:?}"
-                );
+                assert_near(u, &[2.0 * scale, scale], 1e-12);
             }
         }
     }
@@ -1409,8 +1389,7 @@ mod tests {
         // one movement (0.01, 0) under the control 1: the moments are singular; the ridge of
         // 1e-9 of their trace makes the command 0.01 / (1e-4 (1 + 1e-9)) along g = (1, 0)
         let l = lattice();
-        let mut learner =
-            Learner::new(&l, 1, Rule::Regression, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let mut learner = new_learner(&l, 1, Rule::Regression, RM0);
         let id = id_of(&l, 4, 5);
         learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.0], &[0.01, 0.0]);
         let u = learner.commands(&l).get(id)[0];
@@ -1426,18 +1405,12 @@ mod tests {
         let space = FreeSpace::all(&l).unwrap();
         let plant = LinearPlant::new(DMatrix::identity(2, 2)).unwrap();
         let mut t = CommandTable::zeros(l.connection_ids(), 2);
-        let (mut ci, mut cj) = (vec![0.0; 2], vec![0.0; 2]);
         let mut k = 0.0;
-        for i in 0..l.len() {
-            l.centre(i, &mut ci);
-            l.for_each_connection(i, &mut |j, id| {
-                l.centre(j, &mut cj);
-                let s = 1.0 + k / 10.0;
-                t.get_mut(id)
-                    .copy_from_slice(&[s * (cj[0] - ci[0]), s * (cj[1] - ci[1])]);
-                k += 1.0;
-            });
-        }
+        l.for_each_connection_vector(&mut |_, _, id, g| {
+            let s = 1.0 + k / 10.0;
+            t.get_mut(id).copy_from_slice(&[s * g[0], s * g[1]]);
+            k += 1.0;
+        });
         let e = command_error(&l, &space, &plant, &t);
         assert_eq!(e.connections, 24);
         assert!((e.median_scale - 2.2).abs() < 1e-12, "{e:?}");
@@ -1453,13 +1426,10 @@ mod tests {
     fn a_movement_is_learned_at_its_velocity_and_a_source_gives_as_many_samples_as_asked() {
         // the identity plant: a movement east at (0.5, 0) per second makes every trained east or
         // west connection's command exactly its g_ij (f u = g), and no north or south one
-        let (l, space) = unit_square(8);
-        let obstacles = Obstacles::none(&l);
-        let plant = LinearPlant::new(DMatrix::identity(2, 2)).unwrap();
-        let mut solver = crate::model::relax::ConjugateGradient::default();
-        let mut b = babbler(&l, &space, &obstacles, &plant, &mut solver);
-        let mut learner =
-            Learner::new(&l, 2, Rule::Hebbian, Schedule::RobbinsMonro { n0: 0.0 }).unwrap();
+        let mut rig = rig(8, LinearPlant::new(DMatrix::identity(2, 2)).unwrap());
+        let l = rig.l.clone();
+        let mut b = rig.babbler();
+        let mut learner = new_learner(&l, 2, Rule::Hebbian, RM0);
         let good = Movement {
             before: vec![0.5, 0.5],
             control: vec![0.5, 0.0],
@@ -1478,23 +1448,15 @@ mod tests {
             .unwrap();
         assert_eq!((done, learner.samples()), (3, 3));
         let c = learner.commands(&l);
-        let (mut ci, mut cj) = (vec![0.0; 2], vec![0.0; 2]);
         let mut trained = 0;
-        for i in 0..l.len() {
-            l.centre(i, &mut ci);
-            l.for_each_connection(i, &mut |j, id| {
-                l.centre(j, &mut cj);
-                let u = c.get(id);
-                if u.iter().all(|&x| x == 0.0) {
-                    return;
-                }
-                trained += 1;
-                assert!(
-                    (u[0] - (cj[0] - ci[0])).abs() < 1e-9 && (u[1] - (cj[1] - ci[1])).abs() < 1e-9,
-                    "{i} → {j}: {u:?}"
-                );
-            });
-        }
+        l.for_each_connection_vector(&mut |_, _, id, g| {
+            let u = c.get(id);
+            if u.iter().all(|&x| x == 0.0) {
+                return;
+            }
+            trained += 1;
+            assert_near(u, g, 1e-9);
+        });
         assert!(trained >= 4, "{trained}");
     }
 }

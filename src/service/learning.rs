@@ -10,9 +10,7 @@ use super::config::Limits;
 use super::error::ServiceError;
 use super::registry::Registry;
 use super::session::Session;
-use crate::model::babbling::{
-    babble_reporting_from, report_work, sample_work, LearnProgress, Truth,
-};
+use crate::model::babbling::{babble_reporting, report_work, sample_work, LearnProgress, Truth};
 use crate::model::grid::Discretization;
 use crate::model::learning::{Babbler, LearnConfig, Learner, Movement};
 use crate::model::relax::solver_by_name;
@@ -188,7 +186,7 @@ fn babble(
         };
     let mut last = None;
     let mut rng = Rng::new(plan.config.seed);
-    babble_reporting_from::<ServiceError>(
+    babble_reporting::<ServiceError>(
         &mut babbler,
         &mut learner,
         plan.samples,
