@@ -633,3 +633,50 @@ mod through_the_service {
         server.shutdown().await.unwrap();
     }
 }
+
+#[test]
+fn a_handler_stuck_in_a_call_shows_as_a_wedged_link() {
+    // the handler answers for a while (the link is alive), then blocks until released: the link
+    // must say it is stuck, which is what lets a drive end without the bridge's last event
+    let name = unique("stuck");
+    let _proc = PlantProc::spawn(&name, &START, &["--rate", "200"]);
+    let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+    let (stuck_tx, stuck_rx) = std::sync::mpsc::channel::<()>();
+    let (alive_tx, alive_rx) = std::sync::mpsc::channel::<()>();
+    let started = Instant::now();
+    let mut answered = 0u32;
+    let handler = move |state: &wire::PlantState| -> Result<neuropilot::shm::Reply, String> {
+        answered += 1;
+        if answered == 50 {
+            let _ = alive_tx.send(());
+        }
+        if started.elapsed() < Duration::from_millis(1500) || answered < 100 {
+            return Ok(neuropilot::shm::Reply {
+                control: vec![0.0; state.controls as usize],
+                reached: false,
+                finish: false,
+                distance: 1.0,
+                layers_ns: [0; 3],
+            });
+        }
+        let _ = stuck_tx.send(());
+        let _ = release_rx.recv();
+        Err("released".into())
+    };
+    let link = PlantLink::attach_with_handler(&name, cfg(), handler).unwrap();
+    alive_rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the handler answered 50 states");
+    // answering states at 200 Hz for over a second: not stuck by any bound over a second
+    assert!(!link.wedged(Duration::from_secs(1)), "a working link");
+    stuck_rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("the handler got stuck");
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !link.wedged(Duration::from_millis(300)) {
+        assert!(Instant::now() < deadline, "a stuck handler never showed");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    release_tx.send(()).unwrap();
+    drop(link);
+}

@@ -13,6 +13,7 @@
 
 use super::link::{BridgeConfig, ControlSender, Reply};
 use super::wire::PlantState;
+use super::ShmError;
 use super::{ControlHandler, LinkEvent, PlantLink};
 use crate::layers::discretizing::LentLayers;
 use crate::model::closed_loop::{dist, LoopMonitor};
@@ -354,12 +355,29 @@ where
             },
             _ = &mut gone => break Ok(()),
             _ = session.cancel.cancelled() => break Err(ServiceError::SessionClosed(session.id.clone())),
+            // a bridge thread stuck in a call never sends its last event: end the drive without it
+            _ = tokio::time::sleep(cfg.fault_timeout) => {
+                if link.wedged(cfg.wedge_timeout()) {
+                    break Err(ShmError::LinkStuck {
+                        name: plant.clone(),
+                        waited: cfg.wedge_timeout(),
+                    }
+                    .into());
+                }
+            }
         }
     };
     let skipped = skipped.load(Ordering::Relaxed);
     tracing::info!(session = %session.id, plant = %plant, skipped, ok = result.is_ok(), "detached from the shared-memory plant");
-    // joining the link's threads takes up to one liveness interval: not on a runtime worker
-    let _ = tokio::task::spawn_blocking(move || drop(link)).await;
+    // joining the link's threads takes up to one liveness interval, not on a runtime worker; a
+    // stuck thread is left to end by itself rather than holding the drive's answer back
+    let join = tokio::task::spawn_blocking(move || drop(link));
+    if tokio::time::timeout(cfg.wedge_timeout(), join)
+        .await
+        .is_err()
+    {
+        tracing::warn!(session = %session.id, plant = %plant, "the plant link's threads did not stop; left to end by themselves");
+    }
     result
 }
 

@@ -108,6 +108,15 @@ pub enum ShmError {
         /// The plant's name.
         name: String,
     },
+    /// The link's receiving thread made no progress for `waited` (stuck in a call): the drive
+    /// ended without it.
+    #[error("the link to plant {name:?} made no progress for {waited:?}")]
+    LinkStuck {
+        /// The plant's name.
+        name: String,
+        /// How long it was stuck when given up.
+        waited: Duration,
+    },
     /// The controller failed on a state.
     #[error("controller: {0}")]
     Controller(String),
@@ -129,6 +138,7 @@ impl ShmError {
                 | ShmError::PlantStopped { .. }
                 | ShmError::PlantReplaced { .. }
                 | ShmError::LinkClosed { .. }
+                | ShmError::LinkStuck { .. }
                 | ShmError::Ipc { .. }
         )
     }

@@ -81,6 +81,13 @@ impl Default for BridgeConfig {
 }
 
 impl BridgeConfig {
+    /// A bridge thread that has not come round its loop for this long is stuck (inside a call
+    /// to iceoryx2 or to the controller): the drive ends without it. Far longer than any wait
+    /// the loop makes on its own, so that a slow but working tick is never taken for a stuck one.
+    pub fn wedge_timeout(&self) -> Duration {
+        self.attach_timeout + 10 * self.fault_timeout
+    }
+
     fn validate(&self) -> Result<(), ShmError> {
         if self.liveness_interval.is_zero()
             || self.fault_timeout < self.liveness_interval
@@ -232,6 +239,8 @@ struct Shared {
     closed: AtomicBool,
     dropped: AtomicU64,
     sent: AtomicU64,
+    /// [`wire::monotonic_ns`] when the receiving thread last came round its loop (0: not yet).
+    alive_ns: AtomicU64,
 }
 
 enum TxMsg {
@@ -428,6 +437,14 @@ impl PlantLink {
         &self.info
     }
 
+    /// Whether the receiving thread has been stuck for at least `bound` (see
+    /// [`BridgeConfig::wedge_timeout`]); a thread that ended is not stuck.
+    pub fn wedged(&self, bound: Duration) -> bool {
+        let alive = self.shared.alive_ns.load(Ordering::Acquire);
+        !self.threads.iter().all(|t| t.is_finished())
+            && wire::monotonic_ns().saturating_sub(alive) >= bound.as_nanos() as u64
+    }
+
     /// The control sender ([`PlantLink::attach`] only).
     pub fn control_sender(&self) -> Option<ControlSender> {
         self.sender.clone()
@@ -502,6 +519,9 @@ fn rx_thread(
         }
     };
     let mut ready = Some(ready);
+    shared
+        .alive_ns
+        .store(wire::monotonic_ns(), Ordering::Release);
     let setup = (|| {
         let node = wire::create_node(&format!("neuropilot-link/{}", names.plant), false)?;
         if commanding {
@@ -545,6 +565,9 @@ fn rx_thread(
     let mut steps = 0u64;
     let fault = |f: ShmError| Some(LinkEvent::Fault(f));
     loop {
+        shared
+            .alive_ns
+            .store(wire::monotonic_ns(), Ordering::Release);
         if shared.stop.load(Ordering::Acquire) {
             return end(None);
         }
@@ -565,6 +588,9 @@ fn rx_thread(
                 Ok(None) => break,
                 Err(e) => return end(fault(wire::ipc_err("receiving a state", e))),
             };
+            shared
+                .alive_ns
+                .store(wire::monotonic_ns(), Ordering::Release);
             let now = Instant::now();
             let Some(i) = &info else {
                 if s.has(status::STOPPING) {

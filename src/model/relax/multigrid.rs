@@ -238,18 +238,47 @@ struct Cycle {
     threads: usize,
 }
 
-/// One V-cycle on `a` for `b` into `x` (x is overwritten), `r` scratch.
-#[allow(clippy::too_many_arguments)]
-fn vcycle<A: Laplacian>(
-    a: &A,
-    agg: &[u32],
-    b: &[f64],
-    x: &mut [f64],
-    r: &mut [f64],
-    coarse: &mut [CoarseLevel],
-    bottom: &mut GroundedCholesky,
+/// The levels below the one a V-cycle smooths: the coarse ones in order, the exact solve at the
+/// bottom, and the cycle's settings.
+struct Below<'a> {
+    levels: &'a mut [CoarseLevel],
+    bottom: &'a mut GroundedCholesky,
     cyc: Cycle,
-) {
+}
+
+impl<'a> Below<'a> {
+    fn new(levels: &'a mut [CoarseLevel], bottom: &'a mut GroundedCholesky, cyc: Cycle) -> Self {
+        Below {
+            levels,
+            bottom,
+            cyc,
+        }
+    }
+
+    /// The coarse-grid correction: `restrict` writes the restricted residual into the next
+    /// level's right-hand side; that level is solved (exactly at the bottom, else by a V-cycle of
+    /// its own) and its solution returned for the prolongation.
+    fn correct(self, restrict: impl FnOnce(&mut [f64])) -> &'a [f64] {
+        let (next, rest) = self.levels.split_first_mut().expect("a coarse level");
+        let CoarseLevel { a, agg, b, x, r } = next;
+        restrict(b);
+        if rest.is_empty() {
+            self.bottom.solve(b, x);
+        } else {
+            let below = Below {
+                levels: rest,
+                bottom: self.bottom,
+                cyc: self.cyc,
+            };
+            vcycle(&*a, agg, b, x, r, below);
+        }
+        x
+    }
+}
+
+/// One V-cycle on `a` for `b` into `x` (x is overwritten), `r` scratch.
+fn vcycle<A: Laplacian>(a: &A, agg: &[u32], b: &[f64], x: &mut [f64], r: &mut [f64], below: Below) {
+    let cyc = below.cyc;
     if cyc.sweeps == 1 {
         a.gs_forward_from_zero_residual(b, x, r);
     } else {
@@ -259,23 +288,12 @@ fn vcycle<A: Laplacian>(
         }
         residual(a, b, x, r);
     }
-    let (next, rest) = coarse.split_first_mut().expect("a coarse level");
-    let CoarseLevel {
-        a: ca,
-        agg: cagg,
-        b: cb,
-        x: cx,
-        r: cr,
-    } = next;
-    cb.fill(0.0);
-    for (ri, &g) in r.iter().zip(agg) {
-        cb[g as usize] += ri;
-    }
-    if rest.is_empty() {
-        bottom.solve(cb, cx);
-    } else {
-        vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
-    }
+    let cx = below.correct(|cb| {
+        cb.fill(0.0);
+        for (ri, &g) in r.iter().zip(agg) {
+            cb[g as usize] += ri;
+        }
+    });
     for (xi, &g) in x.iter_mut().zip(agg) {
         *xi += cyc.alpha * cx[g as usize];
     }
@@ -285,52 +303,40 @@ fn vcycle<A: Laplacian>(
 }
 
 /// The V-cycle of [`vcycle`] with the finest level smoothed on the stencil (`b`, `x`, `r` in the
-/// stencil layout, `agg` the aggregates by neuron); the coarse levels are the same. Returns `b · x` (the conjugate-gradient step's
-/// `r · z`, computed in the last sweep where both are streamed anyway).
-#[allow(clippy::too_many_arguments)]
+/// stencil layout, `agg` the aggregates by neuron); the coarse levels are the same. Returns `b · x`
+/// (the conjugate-gradient step's `r · z`, computed in the last sweep where both are streamed
+/// anyway).
 fn vcycle_stencil(
     st: &Stencil,
     agg: &[u32],
     b: &[f64],
     x: &mut [f64],
     r: &mut [f64],
-    coarse: &mut [CoarseLevel],
-    bottom: &mut GroundedCholesky,
-    cyc: Cycle,
+    below: Below,
 ) -> f64 {
+    let cyc = below.cyc;
     let red_black = cyc.red_black && st.has_colours();
     // both first sweeps write every active neuron from zero (no fill needed)
-    let (next, rest) = coarse.split_first_mut().expect("a coarse level");
-    let CoarseLevel {
-        a: ca,
-        agg: cagg,
-        b: cb,
-        x: cx,
-        r: cr,
-    } = next;
-    for sweep in 0..cyc.sweeps {
-        if red_black {
-            st.red_black_forward(cyc.threads, b, x, sweep == 0);
-        } else if sweep == 0 && cyc.sweeps == 1 {
-            st.gs_forward_from_zero_restrict(b, x, agg, cb);
-        } else if sweep == 0 {
-            st.gs_forward_from_zero(b, x);
-        } else {
-            st.gs_forward(b, x);
+    let cx = below.correct(|cb| {
+        for sweep in 0..cyc.sweeps {
+            if red_black {
+                st.red_black_forward(cyc.threads, b, x, sweep == 0);
+            } else if sweep == 0 && cyc.sweeps == 1 {
+                st.gs_forward_from_zero_restrict(b, x, agg, cb);
+            } else if sweep == 0 {
+                st.gs_forward_from_zero(b, x);
+            } else {
+                st.gs_forward(b, x);
+            }
         }
-    }
-    if red_black {
-        st.residual_after_red_black(cyc.threads, b, x, r);
-        st.restrict(agg, r, cb);
-    } else if cyc.sweeps > 1 {
-        st.residual(cyc.threads, b, x, r);
-        st.restrict(agg, r, cb);
-    } // else restricted in the sweep
-    if rest.is_empty() {
-        bottom.solve(cb, cx);
-    } else {
-        vcycle(&*ca, cagg, cb, cx, cr, rest, bottom, cyc);
-    }
+        if red_black {
+            st.residual_after_red_black(cyc.threads, b, x, r);
+            st.restrict(agg, r, cb);
+        } else if cyc.sweeps > 1 {
+            st.residual(cyc.threads, b, x, r);
+            st.restrict(agg, r, cb);
+        } // else restricted in the sweep
+    });
     st.prolong_add(agg, cyc.alpha, cx, x);
     if red_black {
         for _ in 0..cyc.sweeps {
@@ -431,16 +437,8 @@ impl Hierarchy {
         if self.coarse.is_empty() {
             self.bottom.solve(r, z);
         } else {
-            vcycle(
-                space,
-                &self.fine_agg,
-                r,
-                z,
-                t,
-                &mut self.coarse,
-                &mut self.bottom,
-                c,
-            );
+            let below = Below::new(&mut self.coarse, &mut self.bottom, c);
+            vcycle(space, &self.fine_agg, r, z, t, below);
         }
     }
 
@@ -748,7 +746,10 @@ impl Relaxation for Multigrid {
             bnorm,
             opts,
             w,
-            |r, z, t| vcycle_stencil(st, agg, r, z, t, coarse, bottom, cyc),
+            |r, z, t| {
+                let below = Below::new(&mut coarse[..], &mut *bottom, cyc);
+                vcycle_stencil(st, agg, r, z, t, below)
+            },
         );
         st.gather(space, &self.full_sigma, sigma);
         out
@@ -894,30 +895,14 @@ mod tests {
         let mut zf = vec![0.0; nf];
         let mut tf = vec![0.0; nf];
         let t = min_of(10, || {
-            vcycle_stencil(
-                &st,
-                &h.stencil_agg,
-                &xf,
-                &mut zf,
-                &mut tf,
-                &mut h.coarse,
-                &mut h.bottom,
-                c,
-            );
+            let below = Below::new(&mut h.coarse, &mut h.bottom, c);
+            vcycle_stencil(&st, &h.stencil_agg, &xf, &mut zf, &mut tf, below);
         });
         eprintln!("stencil vcycle {t:?}");
         let (l1, rest) = h.coarse.split_first_mut().unwrap();
         let t = min_of(10, || {
-            vcycle(
-                &l1.a,
-                &l1.agg,
-                &l1.b,
-                &mut l1.x,
-                &mut l1.r,
-                rest,
-                &mut h.bottom,
-                c,
-            );
+            let below = Below::new(rest, &mut h.bottom, c);
+            vcycle(&l1.a, &l1.agg, &l1.b, &mut l1.x, &mut l1.r, below);
         });
         eprintln!("coarse vcycle {t:?}");
         let t = min_of(10, || {
@@ -936,9 +921,7 @@ mod tests {
                 &l2.b,
                 &mut l2.x,
                 &mut l2.r,
-                rest2,
-                &mut h.bottom,
-                c,
+                Below::new(rest2, &mut h.bottom, c),
             );
         });
         eprintln!("level-2 vcycle {t:?}");
