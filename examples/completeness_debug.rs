@@ -56,7 +56,7 @@ fn main() {
         while done < samples {
             let n = chunk.min(samples - done);
             babbler
-                .babble(&mut learner, n, &cfg, &mut rng, &mut |_| {})
+                .babble(&mut learner, n, &cfg, &mut rng, &mut |_| {}, &|| false)
                 .unwrap();
             done += n;
         }

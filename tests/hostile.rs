@@ -180,11 +180,11 @@ fn unit_world(n: usize, cells: u32) -> proto::WorldSpec {
     world(&vec![0.0; n], &vec![1.0; n], &vec![cells; n], vec![])
 }
 
-/// Every CreateSession built to abort, exhaust or confuse the server gets its status, in turn,
-/// on one server that keeps serving.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn hostile_sessions_are_refused_before_any_work() {
-    let mut h = Harness::new().await;
+/// A hostile request, the status it must get and the field its message must name.
+type Case<R> = (&'static str, R, Code, &'static str);
+
+/// Every CreateSession built to abort, exhaust or confuse the server.
+fn hostile_sessions() -> Vec<Case<proto::CreateSessionRequest>> {
     let ball = |c: [f64; 2], r: f64| neuropilot::client::ball(&c, r);
     let many_balls: Vec<proto::Obstacle> = (0..100_000)
         .map(|k| {
@@ -202,7 +202,7 @@ async fn hostile_sessions_are_refused_before_any_work() {
         r
     };
     let long = "w".repeat(100_000);
-    let cases: Vec<(&str, proto::CreateSessionRequest, Code, &str)> = vec![
+    vec![
         (
             // the learner's table is cells x controls: 2e6 x 2e5 doubles
             "1-D, 2M cells, 200000 controls, adapting",
@@ -420,7 +420,15 @@ async fn hostile_sessions_are_refused_before_any_work() {
             Code::InvalidArgument,
             "plant",
         ),
-    ];
+    ]
+}
+
+/// Every CreateSession built to abort, exhaust or confuse the server gets its status, in turn,
+/// on one server that keeps serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_sessions_are_refused_before_any_work() {
+    let mut h = Harness::new().await;
+    let cases = hostile_sessions();
     assert!(cases.len() >= 20);
     for (what, req, want, field) in cases {
         assert_refused(h.client.create_session(req).await, want, field, what);
@@ -1209,4 +1217,121 @@ mod fuzz {
             prop_assert!(t0.elapsed() < Duration::from_secs(20), "a check took {:?}", t0.elapsed());
         }
     }
+}
+
+/// A `neuropilot serve` of another build on a free port, restarted when a case has killed it.
+struct OtherServer {
+    bin: String,
+    child: Option<std::process::Child>,
+    url: String,
+}
+
+impl OtherServer {
+    /// A client of the running server, starting it (again) when it is not running.
+    async fn client(&mut self) -> common::Client {
+        if let Some(c) = self.child.as_mut() {
+            if c.try_wait().unwrap().is_some() {
+                self.child = None;
+            }
+        }
+        if self.child.is_none() {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")
+                .unwrap()
+                .local_addr()
+                .unwrap()
+                .port();
+            let child = std::process::Command::new(&self.bin)
+                .args(["serve", "--listen", &format!("127.0.0.1:{port}")])
+                .stdout(std::process::Stdio::null())
+                .stderr(std::process::Stdio::null())
+                .spawn()
+                .expect("the other build's server starts");
+            self.child = Some(child);
+            self.url = format!("http://127.0.0.1:{port}");
+        }
+        let deadline = tokio::time::Instant::now() + ENDS;
+        loop {
+            if let Ok(c) =
+                proto::controller_client::ControllerClient::connect(self.url.clone()).await
+            {
+                return c;
+            }
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "the other server never listened"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    /// Whether the process is still running.
+    fn alive(&mut self) -> bool {
+        matches!(self.child.as_mut().map(|c| c.try_wait()), Some(Ok(None)))
+    }
+}
+
+impl Drop for OtherServer {
+    fn drop(&mut self) {
+        if let Some(c) = self.child.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The hostile sessions against another build's server (`NEUROPILOT_REPLAY_BIN`, a `neuropilot`
+/// binary, e.g. one built from the code before the limits): one JSON line per case with the
+/// status it got, its message's size, whether the message names the field, whether a good tick
+/// and health answered within [`ANSWERS`] afterwards and whether the process survived. A record,
+/// not a check: it asserts nothing about the other build.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "NEUROPILOT_REPLAY_BIN=path cargo test --test hostile replay -- --ignored --nocapture"]
+async fn replay_hostile_sessions_against_another_build() {
+    let bin = std::env::var("NEUROPILOT_REPLAY_BIN").expect("NEUROPILOT_REPLAY_BIN");
+    let mut other = OtherServer {
+        bin,
+        child: None,
+        url: String::new(),
+    };
+    let (mut held, mut total) = (0, 0);
+    for (what, req, want, field) in hostile_sessions() {
+        let mut c = other.client().await;
+        let t0 = std::time::Instant::now();
+        let r = tokio::time::timeout(ENDS, c.create_session(req)).await;
+        let seconds = t0.elapsed().as_secs_f64();
+        let (code, msg) = match r {
+            Ok(r) => code_of(r),
+            Err(_) => (Code::DeadlineExceeded, "no answer within the bound".into()),
+        };
+        // afterwards: a good session created and ticked, all within ANSWERS
+        let good = tokio::time::timeout(ANSWERS, async {
+            let id = c
+                .create_session(good_session())
+                .await?
+                .into_inner()
+                .session_id;
+            let (tx, rx) = mpsc::channel(4);
+            let _ = tx.send(good_tick(&id, 0)).await;
+            let mut replies = c
+                .stream_control(ReceiverStream::new(rx))
+                .await?
+                .into_inner();
+            replies.message().await
+        })
+        .await;
+        let ticked = matches!(good, Ok(Ok(Some(_))));
+        let alive = other.alive();
+        let ok = code == want && msg.len() <= 1024 && msg.contains(field) && ticked && alive;
+        held += ok as usize;
+        total += 1;
+        println!(
+            "{}",
+            serde_json::json!({
+                "case": what, "want": format!("{want:?}"), "got": format!("{code:?}"),
+                "seconds": seconds, "message_bytes": msg.len(), "names_field": msg.contains(field),
+                "good_session_ticked": ticked, "server_alive": alive, "as_required": ok,
+            })
+        );
+    }
+    println!("{held} of {total} cases as required");
 }

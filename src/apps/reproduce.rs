@@ -154,6 +154,9 @@ fn even(samples: usize, k: usize) -> Vec<usize> {
         .collect()
 }
 
+/// Called with the samples so far and the learner at each checkpoint of a training run.
+type Checkpoint<'a> = &'a mut dyn FnMut(usize, &Learner);
+
 /// What every training run of the figures shares: the lattice and free space it babbles on and
 /// the progress bar it advances.
 #[derive(Clone, Copy)]
@@ -172,7 +175,7 @@ impl Training<'_> {
         samples: usize,
         checkpoints: &[usize],
         cfg: LearnConfig,
-        mut seen: Option<&mut dyn FnMut(usize, &Learner)>,
+        mut seen: Option<Checkpoint<'_>>,
     ) -> Result<(Learner, Curve), ModelError> {
         let Training {
             lattice,

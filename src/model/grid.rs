@@ -41,9 +41,9 @@ pub trait Discretization: Send + Sync {
     fn for_each_connection(&self, i: usize, f: &mut dyn FnMut(usize, usize));
     /// Size of the directed-connection id space (ids may be sparse, e.g. at lattice borders).
     fn connection_ids(&self) -> usize;
-    /// Calls `f(i, j, id, g_ij)` for every directed connection (i, j), `g_ij = c_j − c_i` its
-    /// geometry vector (the direction its command connection should move the plant).
-    fn for_each_connection_vector(&self, f: &mut dyn FnMut(usize, usize, usize, &[f64])) {
+    /// Calls `f(id, g_ij)` for every directed connection (i, j) with id `id`, `g_ij = c_j − c_i`
+    /// its geometry vector (the direction its command connection should move the plant).
+    fn for_each_connection_vector(&self, f: &mut dyn FnMut(usize, &[f64])) {
         let n = self.dim();
         let (mut ci, mut cj, mut g) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         for i in 0..self.len() {
@@ -53,7 +53,7 @@ pub trait Discretization: Send + Sync {
                 for k in 0..n {
                     g[k] = cj[k] - ci[k];
                 }
-                f(i, j, id, &g);
+                f(id, &g);
             });
         }
     }

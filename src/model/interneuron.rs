@@ -851,6 +851,15 @@ mod tests {
     }
 
     /// (to, flow, weight) of the units leaving `from`.
+    /// Asserts neuron `from`'s interneurons lead to `to` (in order) with `flows`, all of `weight`.
+    fn assert_units(out: &InterneuronOutputs, from: u32, to: &[u32], flows: &[f64], weight: f64) {
+        let u = units_of(out, from);
+        assert_eq!(u.iter().map(|u| u.0).collect::<Vec<_>>(), to, "{u:?}");
+        for (u, &want) in u.iter().zip(flows) {
+            assert!(close(u.1, want) && close(u.2, weight), "{u:?}");
+        }
+    }
+
     fn units_of(out: &InterneuronOutputs, from: u32) -> Vec<(u32, f64, f64)> {
         let mut v: Vec<_> = out
             .units
@@ -874,23 +883,21 @@ mod tests {
         let mut out = InterneuronOutputs::default();
         out.compute(&l, &f, &s, &blob(&f), Rectification::Signed);
         // I_ij = (σ_i − σ_j) / |c_j − c_i|: along x the spacing is 0.5, along y 2
-        let u4 = units_of(&out, 4);
-        assert_eq!(u4.iter().map(|u| u.0).collect::<Vec<_>>(), vec![1, 5, 7]);
-        for (u, want) in u4
-            .iter()
-            .zip([(10.0 - 6.0) / 2.0, (10.0 - 8.0) / 0.5, (10.0 - 9.0) / 2.0])
-        {
-            assert!(close(u.1, want) && close(u.2, 0.75), "{u4:?}");
-        }
+        assert_units(
+            &out,
+            4,
+            &[1, 5, 7],
+            &[(10.0 - 6.0) / 2.0, (10.0 - 8.0) / 0.5, (10.0 - 9.0) / 2.0],
+            0.75,
+        );
         // 5 → 2, 4, 8 with weight 1/4; 5 → 4 flows back (negative)
-        let u5 = units_of(&out, 5);
-        assert_eq!(u5.iter().map(|u| u.0).collect::<Vec<_>>(), vec![2, 4, 8]);
-        for (u, want) in u5
-            .iter()
-            .zip([(8.0 - 0.0) / 2.0, (8.0 - 10.0) / 0.5, (8.0 - 4.0) / 2.0])
-        {
-            assert!(close(u.1, want) && close(u.2, 0.25), "{u5:?}");
-        }
+        assert_units(
+            &out,
+            5,
+            &[2, 4, 8],
+            &[(8.0 - 0.0) / 2.0, (8.0 - 10.0) / 0.5, (8.0 - 4.0) / 2.0],
+            0.25,
+        );
         // d = Σ_i (s_i / s) Σ_j I_ij g_ij
         let d = [
             0.75 * (4.0 * 0.5) + 0.25 * (-4.0 * -0.5),

@@ -337,7 +337,7 @@ impl Learner {
     /// Calls `f(id, g)` for every connection the learner has seen gated activity on, `g` the
     /// connection vector from its source's centre to its target's.
     fn for_each_trained(&self, disc: &dyn Discretization, f: &mut dyn FnMut(usize, &[f64])) {
-        disc.for_each_connection_vector(&mut |_, _, id, g| {
+        disc.for_each_connection_vector(&mut |id, g| {
             if self.mass[id] > 0.0 {
                 f(id, g);
             }
@@ -951,7 +951,7 @@ mod tests {
         let plant = LinearPlant::new(DMatrix::from_row_slice(2, 2, &[2.0, 0.0, 0.0, 1.0])).unwrap();
         let mut exact = CommandTable::zeros(l.connection_ids(), 2);
         let mut half_rotated = CommandTable::zeros(l.connection_ids(), 2);
-        l.for_each_connection_vector(&mut |_, _, id, g| {
+        l.for_each_connection_vector(&mut |id, g| {
             exact.get_mut(id).copy_from_slice(&[g[0] / 2.0, g[1]]);
             // half the length, rotated by 90°: v = (−g_y, g_x) / 2
             half_rotated
@@ -1406,7 +1406,7 @@ mod tests {
         let plant = LinearPlant::new(DMatrix::identity(2, 2)).unwrap();
         let mut t = CommandTable::zeros(l.connection_ids(), 2);
         let mut k = 0.0;
-        l.for_each_connection_vector(&mut |_, _, id, g| {
+        l.for_each_connection_vector(&mut |id, g| {
             let s = 1.0 + k / 10.0;
             t.get_mut(id).copy_from_slice(&[s * g[0], s * g[1]]);
             k += 1.0;
@@ -1449,7 +1449,7 @@ mod tests {
         assert_eq!((done, learner.samples()), (3, 3));
         let c = learner.commands(&l);
         let mut trained = 0;
-        l.for_each_connection_vector(&mut |_, _, id, g| {
+        l.for_each_connection_vector(&mut |id, g| {
             let u = c.get(id);
             if u.iter().all(|&x| x == 0.0) {
                 return;
