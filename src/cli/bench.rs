@@ -82,7 +82,7 @@ pub enum What {
         /// Leave plant processes out (no `neuropilot plant` is started or killed).
         #[arg(long)]
         no_plants: bool,
-        /// Seconds of the same load before the start is measured (default: a tenth of
+        /// Seconds of the same load before the start is measured (default: as long as
         /// `--seconds`, at least 5).
         #[arg(long)]
         warmup: Option<f64>,

@@ -512,9 +512,9 @@ impl Controller for ControllerService {
             })
             .await??;
         Ok(Response::new(proto::Field {
-            cells: f.cells,
-            activity: f.activity,
-            active: f.active,
+            cells: f.map.cells,
+            activity: f.map.activity,
+            active: f.map.active,
             points: f.points,
             velocities: f.velocities,
             centres: Vec::new(),
@@ -561,9 +561,7 @@ impl Observatory for RegistryView {
                 .map_err(|e| e.to_string())?
                 .map_err(|e| e.to_string())?;
             Ok(FieldView {
-                cells: f.cells,
-                activity: f.activity,
-                active: f.active,
+                map: f.map,
                 lower,
                 upper,
             })

@@ -2,7 +2,7 @@
 //! space, the external flow `I_i = s_i/s − t_i/t` (Sec. 3.1) and its equilibrium.
 //!
 //! **Sign convention** (READING-NOTES, "Sign convention"): the source (+) is at the plant and the sink
-//! (−) at the target, as Sec. 2 and the issue state Eq. 4; the equilibrium is highest at the plant,
+//! (−) at the target, as Sec. 2 states Eq. 4; the equilibrium is highest at the plant,
 //! activity flows from the plant to the target, and the interneuron on connection (i, j) reads the
 //! flow from i to j, `I_ij = w_ij (σ_i − σ_j)`, positive when j lies downstream, i.e. towards the
 //! target. The planned speed `d_i = Σ_j I_ij g_ij` (Eq. 5) therefore points at the target.
@@ -160,6 +160,19 @@ pub fn full_field(space: &FreeSpace, sigma: &[f64]) -> Vec<f64> {
         out[space.neuron(a)] = *v;
     }
     out
+}
+
+/// An equilibrium over a lattice's neurons, as it is pictured: neurons per axis (axis 0 fastest
+/// in the other two), the activity per neuron (NaN at inactive neurons) and whether each neuron
+/// is in free space.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EquilibriumMap {
+    /// Neurons per axis.
+    pub cells: Vec<u32>,
+    /// Equilibrium activity per neuron, NaN at inactive neurons.
+    pub activity: Vec<f64>,
+    /// Whether each neuron is in free space.
+    pub active: Vec<bool>,
 }
 
 #[cfg(test)]

@@ -851,6 +851,15 @@ mod tests {
     }
 
     /// (to, flow, weight) of the units leaving `from`.
+    /// Asserts the planned speed vector of a 2-D reading.
+    fn assert_planned(out: &InterneuronOutputs, want: [f64; 2]) {
+        assert!(
+            close(out.planned[0], want[0]) && close(out.planned[1], want[1]),
+            "{:?} vs {want:?}",
+            out.planned
+        );
+    }
+
     /// Asserts neuron `from`'s interneurons lead to `to` (in order) with `flows`, all of `weight`.
     fn assert_units(out: &InterneuronOutputs, from: u32, to: &[u32], flows: &[f64], weight: f64) {
         let u = units_of(out, from);
@@ -903,11 +912,7 @@ mod tests {
             0.75 * (4.0 * 0.5) + 0.25 * (-4.0 * -0.5),
             0.75 * (-2.0 * 2.0 + 0.5 * 2.0) + 0.25 * (-4.0 * 2.0 + 2.0 * 2.0),
         ];
-        assert!(
-            close(out.planned[0], d[0]) && close(out.planned[1], d[1]),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [d[0], d[1]]);
         assert!(out.reach.is_none() && !out.stalled && out.withdrawal.is_empty());
         // rectified: only flows in the interneuron's own direction pass
         out.compute(&l, &f, &s, &blob(&f), Rectification::Rectified);
@@ -952,11 +957,7 @@ mod tests {
         assert!(close(out.withdrawal_velocity[0], -0.25) && close(out.withdrawal_velocity[1], 0.0));
         let d1 = 0.75 * (2.0 / 7.0 * -2.0 + 0.5 / 7.0 * 2.0)
             + 0.25 * (4.0 / 14.0 * -2.0 + 2.0 / 14.0 * 2.0);
-        assert!(
-            close(out.planned[0], 0.0) && close(out.planned[1], d1),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [0.0, d1]);
         // a withdrawal of no length is ignored
         let flat = Guard {
             blocked: Vec::new(),
@@ -1003,11 +1004,7 @@ mod tests {
     #[test]
     fn descent_from_a_silent_cell_heads_for_the_home_centre_first() {
         let (_, _, _, out) = descend(&[5], &FALLING, &[2.2, 1.4], &[2.5, 2.5], 8);
-        assert!(
-            close(out.planned[0], -0.7) && close(out.planned[1], 0.1),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [-0.7, 0.1]);
         // the x-step rides 4 → 3 (its eastern neighbour is silent), the y-step 4 → 7
         let u: Vec<(u32, u32)> = out.units.iter().map(|u| (u.from, u.to)).collect();
         assert_eq!(u, vec![(4, 3), (4, 7)]);
@@ -1138,18 +1135,10 @@ mod tests {
         let q = [0.75, 3.9];
         out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
         // P = c_H + (2/2)·0.5 e_x + (1/2)·2 e_y = (1.25, 4)
-        assert!(
-            close(out.planned[0], 0.5) && close(out.planned[1], 0.1),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [0.5, 0.1]);
         let q = [0.75, 3.5];
         out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
-        assert!(
-            close(out.planned[0], 0.5) && close(out.planned[1], 0.5),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [0.5, 0.5]);
         // each unit's flow is the displacement over its connection's length
         let flows: Vec<(u32, f64)> = out.units.iter().map(|u| (u.to, u.flow)).collect();
         assert_eq!(flows.len(), 2);
@@ -1166,11 +1155,7 @@ mod tests {
         assert_eq!(l.nearest(&[1.0, 1.5]), 4);
         out.compute_descent(&l, &f, &s, &[1.0, 1.5], &[2.5, 2.5], f.slot(8).unwrap());
         // steered at P = (2.5, 2.0), not at 4's centre
-        assert!(
-            close(out.planned[0], 1.5) && close(out.planned[1], 0.5),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [1.5, 0.5]);
     }
 
     #[test]
@@ -1185,11 +1170,7 @@ mod tests {
             0,
         );
         assert!(!out.stalled);
-        assert!(
-            close(out.planned[0], -1.0) && close(out.planned[1], -0.5),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [-1.0, -0.5]);
     }
 
     #[test]
@@ -1255,11 +1236,7 @@ mod tests {
         let sink = f.slot(l.nearest(&[2.5, 2.5, 2.5])).unwrap();
         let mut out = InterneuronOutputs::default();
         out.compute_descent(&l, &f, &s, &q, &[2.5; 3], sink);
-        assert!(
-            close(out.planned[0], 1.0) && close(out.planned[1], 0.8),
-            "{:?}",
-            out.planned
-        );
+        assert_planned(&out, [1.0, 0.8]);
         assert!(close(out.planned[2], 0.0), "{:?}", out.planned);
         // 4-D: the fourth axis would span the cell with only the first and itself stepped
         let (l, f, s, centre) = cube(&[5.0, 4.0, 3.0, 2.0], &[vec![1, 0, 0, 1]]);

@@ -7,6 +7,7 @@ use super::session::{Session, World};
 use crate::model::closed_loop::{tracked_control, ControllerConfig};
 use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
 use crate::model::field::full_field;
+use crate::model::field::EquilibriumMap;
 use crate::model::grid::Discretization;
 use crate::model::interneuron::{InterneuronOutputs, ReadSettings, Reading};
 use std::sync::Arc;
@@ -14,12 +15,8 @@ use std::sync::Arc;
 /// The equilibrium and planned speeds of one state and target.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FieldPicture {
-    /// Neurons per axis (axis 0 fastest in `activity` and `active`).
-    pub cells: Vec<u32>,
-    /// Equilibrium activity per neuron, NaN at inactive neurons.
-    pub activity: Vec<f64>,
-    /// Whether each neuron is in free space.
-    pub active: Vec<bool>,
+    /// The equilibrium.
+    pub map: EquilibriumMap,
     /// Sample points, flattened k × n (cell centres of a `k^n` grid, axis 0 fastest).
     pub points: Vec<f64>,
     /// Planned velocity at each sample point, flattened k × n; NaN where the point lies in an
@@ -109,9 +106,11 @@ pub fn compute(
         velocities.extend(tracked.planned_velocity);
     }
     Ok(FieldPicture {
-        cells: session.disc.cells().iter().map(|&c| c as u32).collect(),
-        activity,
-        active,
+        map: EquilibriumMap {
+            cells: session.disc.cells().iter().map(|&c| c as u32).collect(),
+            activity,
+            active,
+        },
         points,
         velocities,
     })

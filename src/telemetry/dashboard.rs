@@ -14,6 +14,7 @@
 //!   (activity with `null` at inactive neurons = obstacles), box, path and target (JSON);
 //! - `GET /metrics` — also served here when metrics are on.
 
+use crate::model::field::EquilibriumMap;
 use crate::telemetry::hub::Hub;
 use crate::telemetry::TelemetryConfig;
 use axum::extract::{Query, State};
@@ -51,12 +52,8 @@ pub struct SessionSummary {
 /// A session's equilibrium, as the dashboard draws it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FieldView {
-    /// Neurons per axis.
-    pub cells: Vec<u32>,
-    /// Equilibrium per neuron, NaN at inactive neurons.
-    pub activity: Vec<f64>,
-    /// Whether each neuron is active.
-    pub active: Vec<bool>,
+    /// The equilibrium.
+    pub map: EquilibriumMap,
     /// Box lower corner.
     pub lower: Vec<f64>,
     /// Box upper corner.
@@ -311,9 +308,9 @@ async fn field(State(s): State<DashState>, Query(w): Query<Which>) -> Response {
     match s.registry.field(&id, state, track.target.clone()).await {
         Ok(f) => Json(json!({
             "session": id,
-            "cells": f.cells,
-            "activity": f.activity,
-            "active": f.active,
+            "cells": f.map.cells,
+            "activity": f.map.activity,
+            "active": f.map.active,
             "lower": f.lower,
             "upper": f.upper,
             "path": track.path,

@@ -32,7 +32,7 @@ pub struct SoakOptions {
     pub seed: u64,
     /// Whether chaos clients also start and kill plant processes (`neuropilot plant`).
     pub plants: bool,
-    /// Seconds of the same load before the start is measured (default: a tenth of `seconds`,
+    /// Seconds of the same load before the start is measured (default: as long as `seconds`,
     /// at least 5).
     pub warmup_seconds: Option<f64>,
 }
@@ -606,11 +606,13 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
     let measured = server.is_some() || o.server_pid.is_some();
     let stats = || if measured { process_stats(pid) } else { None };
     // the same load for a while first, so that what is made once (pools, lazily started
-    // threads, the allocator's arenas) is there before the start is measured
+    // threads, the allocator's arenas) is there before the start is measured: with plants,
+    // memory reaches its working set only after minutes (+16 % over a first five minutes, +3 %
+    // over the next five), so by default the warm-up is as long as the measured run
     let tally = Arc::new(Tally::default());
     let sessions = o.sessions.max(2);
     let drivers = (sessions / 5).max(1);
-    let warmup = o.warmup_seconds.unwrap_or((o.seconds / 10.0).max(5.0));
+    let warmup = o.warmup_seconds.unwrap_or(o.seconds.max(5.0));
     let warm = Instant::now() + Duration::from_secs_f64(warmup.min(o.seconds));
     load(&url, sessions, drivers, warm, o, &tally).await?;
     let warm_errors = tally.unexpected.load(Ordering::Relaxed);

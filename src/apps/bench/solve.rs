@@ -242,6 +242,27 @@ pub fn rhs_path(out: &Path) -> std::path::PathBuf {
     s.into()
 }
 
+/// Writes a MatrixMarket file of the given `kind` to `path`: the header, a comment, the size line,
+/// then what `body` writes.
+fn write_matrix_market(
+    path: &Path,
+    kind: &str,
+    comment: &str,
+    size: &str,
+    body: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> Result<(), ModelError> {
+    let f = std::fs::File::create(path).map_err(|e| io_err(path, e))?;
+    let mut w = std::io::BufWriter::new(f);
+    (|| -> std::io::Result<()> {
+        writeln!(w, "%%MatrixMarket matrix {kind}")?;
+        writeln!(w, "% neuropilot {comment}")?;
+        writeln!(w, "{size}")?;
+        body(&mut w)?;
+        w.flush()
+    })()
+    .map_err(|e| io_err(path, e))
+}
+
 /// Writes the free-space Laplacian of `problem` to `out` (MatrixMarket coordinate real symmetric,
 /// lower triangle, 1-based, active slots in order) and the right-hand sides of ticks `0..ticks`
 /// to [`rhs_path`]`(out)` (MatrixMarket array real general, `active × ticks`, column-major).
@@ -254,27 +275,24 @@ pub fn export_laplacian(
     let space = &problem.space;
     let n = space.len();
     let nnz = n + space.connections() / 2;
-    let f = std::fs::File::create(out).map_err(|e| io_err(out, e))?;
-    let mut w = std::io::BufWriter::new(f);
     let cells = problem.lattice.cells();
-    (|| -> std::io::Result<()> {
-        writeln!(w, "%%MatrixMarket matrix coordinate real symmetric")?;
-        writeln!(
-            w,
-            "% neuropilot free-space graph Laplacian: cells {cells:?}, unit weights; rows = active slots"
-        )?;
-        writeln!(w, "{n} {n} {nnz}")?;
-        for a in 0..n {
-            writeln!(w, "{} {} {}", a + 1, a + 1, space.degree(a))?;
-            for &b in space.neighbours(a) {
-                if (b as usize) < a {
-                    writeln!(w, "{} {} -1", a + 1, b + 1)?;
+    write_matrix_market(
+        out,
+        "coordinate real symmetric",
+        &format!("free-space graph Laplacian: cells {cells:?}, unit weights; rows = active slots"),
+        &format!("{n} {n} {nnz}"),
+        |w| {
+            for a in 0..n {
+                writeln!(w, "{} {} {}", a + 1, a + 1, space.degree(a))?;
+                for &b in space.neighbours(a) {
+                    if (b as usize) < a {
+                        writeln!(w, "{} {} -1", a + 1, b + 1)?;
+                    }
                 }
             }
-        }
-        w.flush()
-    })()
-    .map_err(|e| io_err(out, e))?;
+            Ok(())
+        },
+    )?;
     let coder = CoarseCoder::default();
     let mut flow = ExternalFlow::default();
     let ticks = ticks.max(1);
@@ -283,24 +301,18 @@ pub fn export_laplacian(
         problem.flow_at(&coder, k, &mut flow, k == 0)?;
         cols.push(flow.rhs.clone());
     }
-    let rp = rhs_path(out);
-    let f = std::fs::File::create(&rp).map_err(|e| io_err(&rp, e))?;
-    let mut w = std::io::BufWriter::new(f);
-    (|| -> std::io::Result<()> {
-        writeln!(w, "%%MatrixMarket matrix array real general")?;
-        writeln!(
-            w,
-            "% neuropilot external flow I = s/|s| - t/|t|, one column per tick (plant moved one step)"
-        )?;
-        writeln!(w, "{n} {ticks}")?;
-        for c in &cols {
-            for v in c {
+    write_matrix_market(
+        &rhs_path(out),
+        "array real general",
+        "external flow I = s/|s| - t/|t|, one column per tick (plant moved one step)",
+        &format!("{n} {ticks}"),
+        |w| {
+            for v in cols.iter().flatten() {
                 writeln!(w, "{v:e}")?;
             }
-        }
-        w.flush()
-    })()
-    .map_err(|e| io_err(&rp, e))?;
+            Ok(())
+        },
+    )?;
     Ok((n, nnz))
 }
 

@@ -440,14 +440,7 @@ pub(crate) mod tests {
             let mut rhs = vec![0.0; f.len()];
             rhs[a] = 1.0;
             rhs[b] = -1.0;
-            for name in SOLVER_NAMES {
-                let mut s = solver_by_name(name, &f, dim).unwrap();
-                let mut x = vec![0.0; f.len()];
-                let e = s
-                    .relax(&f, &rhs, &mut x, &RelaxOptions::default())
-                    .unwrap_err();
-                assert!(e.to_string().contains("component"), "{name}: {e}");
-            }
+            every_solver_refuses_across_components(&f, &rhs, dim);
         }
     }
 
@@ -537,18 +530,18 @@ pub(crate) mod tests {
         let l = Lattice::unit(1, 6).unwrap();
         let mask = [true, true, false, true, true, true];
         let f = FreeSpace::new(&l, &mask).unwrap();
-        let rhs = [1.0, 0.0, 0.0, -1.0, 0.0];
-        let mut s = vec![0.0; 5];
-        for solver in [
-            &mut Recurrent::default() as &mut dyn Relaxation,
-            &mut ConjugateGradient::default(),
-            &mut Direct::default(),
-            &mut Multigrid::default(),
-        ] {
-            let e = solver
-                .relax(&f, &rhs, &mut s, &RelaxOptions::default())
+        every_solver_refuses_across_components(&f, &[1.0, 0.0, 0.0, -1.0, 0.0], 1);
+    }
+
+    /// Every solver refuses `rhs`, which does not sum to zero on some component of `f`.
+    fn every_solver_refuses_across_components(f: &FreeSpace, rhs: &[f64], dim: usize) {
+        for name in SOLVER_NAMES {
+            let mut s = solver_by_name(name, f, dim).unwrap();
+            let mut x = vec![0.0; f.len()];
+            let e = s
+                .relax(f, rhs, &mut x, &RelaxOptions::default())
                 .unwrap_err();
-            assert!(e.to_string().contains("component"), "{e}");
+            assert!(e.to_string().contains("component"), "{name}: {e}");
         }
     }
 
