@@ -523,14 +523,7 @@ pub fn segment_hits(obstacles: &Obstacles, a: &[f64], b: &[f64]) -> bool {
     })
 }
 
-/// Euclidean distance.
-pub fn dist(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).powi(2))
-        .sum::<f64>()
-        .sqrt()
-}
+pub use super::grid::dist;
 
 /// Euclidean norm.
 pub fn norm(a: &[f64]) -> f64 {

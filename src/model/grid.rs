@@ -107,6 +107,15 @@ pub struct Extent {
     pub spacing: Vec<f64>,
 }
 
+/// Euclidean distance.
+pub fn dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
 /// A regular lattice of neurons over a box: along an axis with k cells, neuron i sits at
 /// `lower + (i + 0.5)(upper - lower)/k`, so a k-cell occupancy map and the lattice line up one to one.
 /// Neurons are numbered with axis 0 varying fastest.

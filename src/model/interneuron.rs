@@ -6,7 +6,7 @@
 
 use super::coding::Blob;
 use super::freespace::FreeSpace;
-use super::grid::Discretization;
+use super::grid::{dist, Discretization};
 
 /// The output of one interneuron around the plant.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -180,12 +180,7 @@ impl Guard {
         if flow == 0.0 || self.blocked.is_empty() {
             return false;
         }
-        let glen = ci
-            .iter()
-            .zip(cj)
-            .map(|(x, y)| (y - x).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let glen = dist(ci, cj);
         self.blocked.iter().any(|b| {
             let along: f64 = b
                 .iter()
@@ -373,12 +368,7 @@ impl InterneuronOutputs {
             disc.for_each_connection(i, &mut |j, id| {
                 let Some(b) = space.slot(j) else { return };
                 disc.centre(j, &mut cj);
-                let len = ci
-                    .iter()
-                    .zip(&cj)
-                    .map(|(x, y)| (y - x).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
+                let len = dist(&ci, &cj);
                 let mut flow = (sigma_i - sigma[b]) / len;
                 if rect == Rectification::Rectified {
                     flow = flow.max(0.0);

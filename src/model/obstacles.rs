@@ -303,12 +303,7 @@ impl Obstacles {
                 if near2 >= radius * radius {
                     return 0.0;
                 }
-                let d = c
-                    .iter()
-                    .zip(center)
-                    .map(|(a, b)| (a - b).powi(2))
-                    .sum::<f64>()
-                    .sqrt();
+                let d = super::grid::dist(c, center);
                 ((radius - d) / (2.0 * half_diag) + 0.5).clamp(1e-6, 1.0)
             }
             Obstacle::Grid(g) => {
