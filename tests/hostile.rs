@@ -665,13 +665,11 @@ async fn a_heavy_field_does_not_block_the_server() {
     h.server.shutdown().await.unwrap();
 }
 
-/// Requests on streams and fields with absurd vectors and ids: short messages naming the field.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn absurd_vectors_and_ids_get_short_messages() {
-    let mut h = Harness::new().await;
-    let id = h.create(good_session()).await;
+/// GetFields with absurd vectors, ids and sample counts on session `id`.
+fn hostile_fields(id: &str) -> Vec<Case<proto::FieldRequest>> {
+    let id = id.to_string();
     let huge = vec![0.5; 100_000];
-    let cases: Vec<(&str, proto::FieldRequest, Code, &str)> = vec![
+    vec![
         (
             "a state of 100000 entries",
             proto::FieldRequest {
@@ -716,31 +714,19 @@ async fn absurd_vectors_and_ids_get_short_messages() {
             Code::ResourceExhausted,
             "samples_per_axis",
         ),
-    ];
-    for (what, req, want, field) in cases {
-        assert_refused(h.client.get_field(req).await, want, field, what);
-        h.alive(what).await;
-    }
-    // a control stream whose first state is 100000 numbers long
-    let (_tx, mut s) =
-        common::open_control(&mut h.client, common::tick(&id, 0, &huge, &[0.1, 0.1]), 2).await;
-    let e = s.message().await.expect_err("refused");
-    assert_eq!(e.code(), Code::InvalidArgument);
-    assert_short_naming(e.message(), "state", "a stream's 100000-entry state");
-    // a stream whose first message has no target
-    let (_tx2, mut s) =
-        common::open_control(&mut h.client, common::tick(&id, 0, &[0.5, 0.5], &[]), 2).await;
-    let e = s.message().await.expect_err("refused");
-    assert_eq!(e.code(), Code::InvalidArgument);
-    assert_short_naming(e.message(), "target", "a stream without a target");
-    // a drive of u32::MAX steps and one with a NaN dt
+    ]
+}
+
+/// Drives of absurd length or step, and shared-memory drives with what the plant owns, on `id`.
+fn hostile_drives(id: &str) -> Vec<Case<proto::DriveRequest>> {
+    let id = id.to_string();
     let drive = proto::DriveRequest {
         session_id: id.clone(),
         start: vec![0.8, 0.8],
         target: vec![0.2, 0.2],
         ..Default::default()
     };
-    for (what, req, want, field) in [
+    vec![
         (
             "u32::MAX steps",
             proto::DriveRequest {
@@ -791,7 +777,33 @@ async fn absurd_vectors_and_ids_get_short_messages() {
             Code::InvalidArgument,
             "shm_plant",
         ),
-    ] {
+    ]
+}
+
+/// Requests on streams and fields with absurd vectors and ids: short messages naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn absurd_vectors_and_ids_get_short_messages() {
+    let mut h = Harness::new().await;
+    let id = h.create(good_session()).await;
+    let huge = vec![0.5; 100_000];
+    let cases = hostile_fields(&id);
+    for (what, req, want, field) in cases {
+        assert_refused(h.client.get_field(req).await, want, field, what);
+        h.alive(what).await;
+    }
+    // a control stream whose first state is 100000 numbers long
+    let (_tx, mut s) =
+        common::open_control(&mut h.client, common::tick(&id, 0, &huge, &[0.1, 0.1]), 2).await;
+    let e = s.message().await.expect_err("refused");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_short_naming(e.message(), "state", "a stream's 100000-entry state");
+    // a stream whose first message has no target
+    let (_tx2, mut s) =
+        common::open_control(&mut h.client, common::tick(&id, 0, &[0.5, 0.5], &[]), 2).await;
+    let e = s.message().await.expect_err("refused");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert_short_naming(e.message(), "target", "a stream without a target");
+    for (what, req, want, field) in hostile_drives(&id) {
         let r = match h.client.drive(req).await {
             Ok(s) => s.into_inner().message().await.map(|_| ()),
             Err(e) => Err(e),
@@ -1279,30 +1291,85 @@ impl Drop for OtherServer {
     }
 }
 
-/// The hostile sessions against another build's server (`NEUROPILOT_REPLAY_BIN`, a `neuropilot`
-/// binary, e.g. one built from the code before the limits): one JSON line per case with the
-/// status it got, its message's size, whether the message names the field, whether a good tick
-/// and health answered within [`ANSWERS`] afterwards and whether the process survived. A record,
-/// not a check: it asserts nothing about the other build.
+/// The status and message a request got from `c` within [`ENDS`]: a session, a field or a
+/// drive's first message.
+async fn outcome(c: &mut common::Client, kind: &str, id: &str, k: usize) -> (String, Code, String) {
+    let r = tokio::time::timeout(ENDS, async {
+        match kind {
+            "session" => {
+                let (what, req, ..) = hostile_sessions().swap_remove(k);
+                (what, code_of(c.create_session(req).await))
+            }
+            "field" => {
+                let (what, req, ..) = hostile_fields(id).swap_remove(k);
+                (what, code_of(c.get_field(req).await))
+            }
+            _ => {
+                let (what, req, ..) = hostile_drives(id).swap_remove(k);
+                let r = match c.drive(req).await {
+                    Ok(s) => s.into_inner().message().await.map(|_| ()),
+                    Err(e) => Err(e),
+                };
+                (what, code_of(r))
+            }
+        }
+    })
+    .await;
+    match r {
+        Ok((what, (code, msg))) => (what.to_string(), code, msg),
+        Err(_) => (
+            format!("{kind} case {k}"),
+            Code::DeadlineExceeded,
+            "no answer within the bound".into(),
+        ),
+    }
+}
+
+/// The hostile sessions, fields and drives against another build's server
+/// (`NEUROPILOT_REPLAY_BIN`, a `neuropilot` binary, e.g. one built from the code before the
+/// limits): one JSON line per case with the status it got, its message's size, whether the
+/// message names the field, whether a good session could then be created and ticked within
+/// [`ANSWERS`] and whether the process survived. A record, not a check: it asserts nothing about
+/// the other build.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "NEUROPILOT_REPLAY_BIN=path cargo test --test hostile replay -- --ignored --nocapture"]
-async fn replay_hostile_sessions_against_another_build() {
+async fn replay_hostile_requests_against_another_build() {
     let bin = std::env::var("NEUROPILOT_REPLAY_BIN").expect("NEUROPILOT_REPLAY_BIN");
     let mut other = OtherServer {
         bin,
         child: None,
         url: String::new(),
     };
-    let (mut held, mut total) = (0, 0);
-    for (what, req, want, field) in hostile_sessions() {
+    let expected: Vec<(&str, Code, &str)> = (hostile_sessions().into_iter())
+        .map(|(_, _, want, field)| ("session", want, field))
+        .chain(
+            hostile_fields("x")
+                .into_iter()
+                .map(|(_, _, want, field)| ("field", want, field)),
+        )
+        .chain(
+            hostile_drives("x")
+                .into_iter()
+                .map(|(_, _, want, field)| ("drive", want, field)),
+        )
+        .collect();
+    let (mut held, mut total, mut index) = (0, 0, [0usize; 3]);
+    for (kind, want, field) in expected {
+        let slot = ["session", "field", "drive"]
+            .iter()
+            .position(|k| *k == kind)
+            .unwrap();
+        let k = index[slot];
+        index[slot] += 1;
         let mut c = other.client().await;
-        let t0 = std::time::Instant::now();
-        let r = tokio::time::timeout(ENDS, c.create_session(req)).await;
-        let seconds = t0.elapsed().as_secs_f64();
-        let (code, msg) = match r {
-            Ok(r) => code_of(r),
-            Err(_) => (Code::DeadlineExceeded, "no answer within the bound".into()),
+        // a session of the other server's for the fields and drives to name
+        let id = match c.create_session(good_session()).await {
+            Ok(r) => r.into_inner().session_id,
+            Err(_) => String::new(),
         };
+        let t0 = std::time::Instant::now();
+        let (what, code, msg) = outcome(&mut c, kind, &id, k).await;
+        let seconds = t0.elapsed().as_secs_f64();
         // afterwards: a good session created and ticked, all within ANSWERS
         let good = tokio::time::timeout(ANSWERS, async {
             let id = c
@@ -1327,7 +1394,7 @@ async fn replay_hostile_sessions_against_another_build() {
         println!(
             "{}",
             serde_json::json!({
-                "case": what, "want": format!("{want:?}"), "got": format!("{code:?}"),
+                "kind": kind, "case": what, "want": format!("{want:?}"), "got": format!("{code:?}"),
                 "seconds": seconds, "message_bytes": msg.len(), "names_field": msg.contains(field),
                 "good_session_ticked": ticked, "server_alive": alive, "as_required": ok,
             })
