@@ -461,21 +461,21 @@ async fn a_tiny_full_rank_gain_is_accepted() {
     h.server.shutdown().await.unwrap();
 }
 
-/// Learn requests built never to end, or to cost without bound, end (or are refused) and leave
-/// the server serving.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn hostile_learning_ends_or_is_refused() {
-    let mut h = Harness::new().await;
-    let id = h.create(session(unit_world(2, 12), paper_plant())).await;
+/// The session the hostile Learns run on.
+fn learning_session() -> proto::CreateSessionRequest {
+    session(unit_world(2, 12), paper_plant())
+}
+
+/// Learns refused before any work on session `id` (of [`learning_session`]'s kind).
+fn hostile_learns(id: &str) -> Vec<Case<proto::LearnRequest>> {
     let learn = |samples: u64| proto::LearnRequest {
-        session_id: id.clone(),
+        session_id: id.to_string(),
         samples,
         seed: 3,
         ..Default::default()
     };
-    // refused before any work: each names its field
     let long = "n".repeat(10_000);
-    let refused: Vec<(&str, proto::LearnRequest, Code, &str)> = vec![
+    vec![
         ("no samples", learn(0), Code::InvalidArgument, "samples"),
         (
             "more samples than allowed",
@@ -547,7 +547,23 @@ async fn hostile_learning_ends_or_is_refused() {
             Code::ResourceExhausted,
             "report_every",
         ),
-    ];
+    ]
+}
+
+/// Learn requests built never to end, or to cost without bound, end (or are refused) and leave
+/// the server serving.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_learning_ends_or_is_refused() {
+    let mut h = Harness::new().await;
+    let id = h.create(learning_session()).await;
+    let learn = |samples: u64| proto::LearnRequest {
+        session_id: id.clone(),
+        samples,
+        seed: 3,
+        ..Default::default()
+    };
+    // refused before any work: each names its field
+    let refused = hostile_learns(&id);
     for (what, req, want, field) in refused {
         assert_refused(h.client.learn(req).await, want, field, what);
         h.alive(what).await;
@@ -1276,6 +1292,14 @@ impl OtherServer {
         }
     }
 
+    /// Kills the process; the next [`OtherServer::client`] starts a new one.
+    fn stop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
     /// Whether the process is still running.
     fn alive(&mut self) -> bool {
         matches!(self.child.as_mut().map(|c| c.try_wait()), Some(Ok(None)))
@@ -1291,38 +1315,55 @@ impl Drop for OtherServer {
     }
 }
 
-/// The status and message a request got from `c` within [`ENDS`]: a session, a field or a
-/// drive's first message.
-async fn outcome(c: &mut common::Client, kind: &str, id: &str, k: usize) -> (String, Code, String) {
+/// The status and message the `k`-th hostile request of `kind` got from `c` within [`ENDS`]: a
+/// session, a field, a drive's first message or how a Learn ended.
+async fn outcome(c: &mut common::Client, kind: &str, id: &str, k: usize) -> (Code, String) {
     let r = tokio::time::timeout(ENDS, async {
         match kind {
             "session" => {
-                let (what, req, ..) = hostile_sessions().swap_remove(k);
-                (what, code_of(c.create_session(req).await))
+                let req = hostile_sessions().swap_remove(k).1;
+                code_of(c.create_session(req).await)
             }
             "field" => {
-                let (what, req, ..) = hostile_fields(id).swap_remove(k);
-                (what, code_of(c.get_field(req).await))
+                let req = hostile_fields(id).swap_remove(k).1;
+                code_of(c.get_field(req).await)
+            }
+            "learn" => {
+                // the suite's refusals, then a Learn whose every babbled move leaves the box
+                let mut cases = hostile_learns(id);
+                cases.push((
+                    "an amplitude of 1e9",
+                    proto::LearnRequest {
+                        session_id: id.to_string(),
+                        samples: 100,
+                        amplitude: 1e9,
+                        ..Default::default()
+                    },
+                    Code::InvalidArgument,
+                    "amplitude",
+                ));
+                let req = cases.swap_remove(k).1;
+                let r = match c.learn(req).await {
+                    Ok(s) => match common::end_of(&mut s.into_inner()).await {
+                        Some(e) => Err(e),
+                        None => Ok(()),
+                    },
+                    Err(e) => Err(e),
+                };
+                code_of(r)
             }
             _ => {
-                let (what, req, ..) = hostile_drives(id).swap_remove(k);
+                let req = hostile_drives(id).swap_remove(k).1;
                 let r = match c.drive(req).await {
                     Ok(s) => s.into_inner().message().await.map(|_| ()),
                     Err(e) => Err(e),
                 };
-                (what, code_of(r))
+                code_of(r)
             }
         }
     })
     .await;
-    match r {
-        Ok((what, (code, msg))) => (what.to_string(), code, msg),
-        Err(_) => (
-            format!("{kind} case {k}"),
-            Code::DeadlineExceeded,
-            "no answer within the bound".into(),
-        ),
-    }
+    r.unwrap_or_else(|_| (Code::DeadlineExceeded, "no answer within the bound".into()))
 }
 
 /// The hostile sessions, fields and drives against another build's server
@@ -1340,35 +1381,50 @@ async fn replay_hostile_requests_against_another_build() {
         child: None,
         url: String::new(),
     };
-    let expected: Vec<(&str, Code, &str)> = (hostile_sessions().into_iter())
-        .map(|(_, _, want, field)| ("session", want, field))
+    let expected: Vec<(&str, &str, Code, &str)> = (hostile_sessions().into_iter())
+        .map(|(what, _, want, field)| ("session", what, want, field))
         .chain(
             hostile_fields("x")
                 .into_iter()
-                .map(|(_, _, want, field)| ("field", want, field)),
+                .map(|(what, _, want, field)| ("field", what, want, field)),
         )
         .chain(
             hostile_drives("x")
                 .into_iter()
-                .map(|(_, _, want, field)| ("drive", want, field)),
+                .map(|(what, _, want, field)| ("drive", what, want, field)),
         )
+        .chain(
+            hostile_learns("x")
+                .into_iter()
+                .map(|(what, _, want, field)| ("learn", what, want, field)),
+        )
+        .chain([(
+            "learn",
+            "an amplitude of 1e9",
+            Code::InvalidArgument,
+            "amplitude",
+        )])
         .collect();
-    let (mut held, mut total, mut index) = (0, 0, [0usize; 3]);
-    for (kind, want, field) in expected {
-        let slot = ["session", "field", "drive"]
+    let (mut held, mut total, mut index) = (0, 0, [0usize; 4]);
+    for (kind, what, want, field) in expected {
+        let slot = ["session", "field", "drive", "learn"]
             .iter()
             .position(|k| *k == kind)
             .unwrap();
         let k = index[slot];
         index[slot] += 1;
         let mut c = other.client().await;
-        // a session of the other server's for the fields and drives to name
-        let id = match c.create_session(good_session()).await {
+        // a session of the other server's for the fields, drives and learns to name
+        let spec = match kind {
+            "learn" => learning_session(),
+            _ => good_session(),
+        };
+        let id = match c.create_session(spec).await {
             Ok(r) => r.into_inner().session_id,
             Err(_) => String::new(),
         };
         let t0 = std::time::Instant::now();
-        let (what, code, msg) = outcome(&mut c, kind, &id, k).await;
+        let (code, msg) = outcome(&mut c, kind, &id, k).await;
         let seconds = t0.elapsed().as_secs_f64();
         // afterwards: a good session created and ticked, all within ANSWERS
         let good = tokio::time::timeout(ANSWERS, async {
@@ -1391,6 +1447,10 @@ async fn replay_hostile_requests_against_another_build() {
         let ok = code == want && msg.len() <= 1024 && msg.contains(field) && ticked && alive;
         held += ok as usize;
         total += 1;
+        if !ok {
+            // whatever the case left running (a Learn that never ends) stops with the process
+            other.stop();
+        }
         println!(
             "{}",
             serde_json::json!({
