@@ -34,6 +34,10 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
+/// How often the server gives freed memory back to the system (glibc).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const TRIM_EVERY: Duration = Duration::from_secs(10);
+
 /// Failure to run the server at all.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
@@ -158,6 +162,28 @@ pub async fn serve_bound(
                 }
             });
         }
+    }
+
+    // memory that finished requests and plant links freed goes back to the system now and then:
+    // glibc keeps it in its per-thread arenas otherwise, and RSS climbs with the threads that come
+    // and go (each plant link has its own); a trim takes the arenas' locks briefly
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let token = token.clone();
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(TRIM_EVERY);
+            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
+                tokio::select! {
+                    _ = every.tick() => {
+                        // SAFETY: malloc_trim only gives free memory back; no pointer is involved
+                        let trim = tokio::task::spawn_blocking(|| unsafe { libc::malloc_trim(0) });
+                        let _ = trim.await;
+                    }
+                    _ = token.cancelled() => break,
+                }
+            }
+        });
     }
 
     tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
