@@ -58,7 +58,6 @@ enum Command {
 impl Cli {
     /// Runs the chosen subcommand.
     pub fn run(self) -> Result<()> {
-        limit_malloc_arenas();
         match self.command {
             Command::Reproduce(a) => reproduce::run(a),
             Command::Scenarios(a) => scenarios::run(a),
@@ -70,19 +69,6 @@ impl Cli {
             Command::Bench { what } => bench::run(what),
             Command::Export { what } => export::run(what),
         }
-    }
-}
-
-/// Caps glibc's malloc arenas at two, before any other thread starts. By default glibc gives
-/// each new thread an arena of its own up to eight per core, and memory that the threads which
-/// come and go (plant links, blocking work) freed stays spread over them: the server's RSS then
-/// climbs with every plant attached. With two, and the server's periodic trim, it stays flat
-/// (docs/security.md). A `MALLOC_ARENA_MAX` in the environment wins.
-fn limit_malloc_arenas() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
-        // SAFETY: mallopt only sets a limit of the allocator's; no pointer is involved
-        unsafe { libc::mallopt(libc::M_ARENA_MAX, 2) };
     }
 }
 
