@@ -308,6 +308,9 @@ where
     // the handler's channel closes when the link's thread ends; the link's last event (fault or
     // finish) says why, so keep reading that
     let mut handler_gone = false;
+    // one timer for the whole drive, not one per batch
+    let mut stuck_check = tokio::time::interval(cfg.fault_timeout);
+    stuck_check.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let result = loop {
         tokio::select! {
             biased;
@@ -356,7 +359,7 @@ where
             _ = &mut gone => break Ok(()),
             _ = session.cancel.cancelled() => break Err(ServiceError::SessionClosed(session.id.clone())),
             // a bridge thread stuck in a call never sends its last event: end the drive without it
-            _ = tokio::time::sleep(cfg.fault_timeout) => {
+            _ = stuck_check.tick() => {
                 if link.wedged(cfg.wedge_timeout()) {
                     break Err(ShmError::LinkStuck {
                         name: plant.clone(),
