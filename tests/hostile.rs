@@ -1052,28 +1052,19 @@ async fn two_learns_with_one_name_agree_with_the_file() {
 /// draws, and the weights stay finite.
 #[test]
 fn babbling_distrusts_a_broken_clock() {
-    use neuropilot::model::coding::CoarseCoder;
     use neuropilot::model::freespace::FreeSpace;
     use neuropilot::model::grid::Lattice;
     use neuropilot::model::learning::{Babbler, Learner, Movement, Rule, Schedule};
     use neuropilot::model::obstacles::Obstacles;
     use neuropilot::model::plant::LinearPlant;
-    use neuropilot::model::relax::{solver_by_name, RelaxOptions};
+    use neuropilot::model::relax::solver_by_name;
     use neuropilot::model::rng::Rng;
     let lattice = Lattice::unit(2, 8).unwrap();
     let space = FreeSpace::all(&lattice).unwrap();
     let obstacles = Obstacles::none(&lattice);
     let plant = LinearPlant::paper();
     let mut solver = solver_by_name("auto", &space, 2).unwrap();
-    let mut babbler = Babbler {
-        disc: &lattice,
-        space: &space,
-        obstacles: &obstacles,
-        coder: CoarseCoder::default(),
-        plant: &plant,
-        solver: solver.as_mut(),
-        relax: RelaxOptions::default(),
-    };
+    let mut babbler = Babbler::new(&lattice, &space, &obstacles, &plant, solver.as_mut());
     let mut learner = Learner::new(
         &lattice,
         4,

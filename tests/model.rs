@@ -36,10 +36,7 @@ fn obstacles(l: &Lattice, list: Vec<Obstacle>) -> Obstacles {
 
 /// A wall at x in [0.45, 0.55] from the bottom of the unit square up to y = `top`.
 fn wall(top: f64) -> Obstacle {
-    Obstacle::Box {
-        lower: vec![0.45, 0.0],
-        upper: vec![0.55, top],
-    }
+    Obstacle::cuboid(&[0.45, 0.0], &[0.55, top])
 }
 
 fn controller_with(
@@ -132,22 +129,10 @@ fn goes_around_obstacles_and_out_of_a_u_shaped_trap() {
     // a U open to the left, the plant inside it, the target behind it to the right: a potential
     // field with local minima would trap it, the harmonic equilibrium has none
     let u = vec![
-        Obstacle::Box {
-            lower: vec![0.35, 0.25],
-            upper: vec![0.65, 0.32],
-        },
-        Obstacle::Box {
-            lower: vec![0.35, 0.68],
-            upper: vec![0.65, 0.75],
-        },
-        Obstacle::Box {
-            lower: vec![0.58, 0.25],
-            upper: vec![0.65, 0.75],
-        },
-        Obstacle::Ball {
-            center: vec![0.2, 0.85],
-            radius: 0.07,
-        },
+        Obstacle::cuboid(&[0.35, 0.25], &[0.65, 0.32]),
+        Obstacle::cuboid(&[0.35, 0.68], &[0.65, 0.75]),
+        Obstacle::cuboid(&[0.58, 0.25], &[0.65, 0.75]),
+        Obstacle::ball(&[0.2, 0.85], 0.07),
     ];
     for plant in plants() {
         for field in [FieldMode::Dipole, FieldMode::Target] {
@@ -178,10 +163,7 @@ fn completeness_on_random_box_maps() {
             .map(|_| {
                 let (w, h) = (rng.range(0.1, 0.3), rng.range(0.1, 0.3));
                 let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - h));
-                Obstacle::Box {
-                    lower: vec![x, y],
-                    upper: vec![x + w, y + h],
-                }
+                Obstacle::cuboid(&[x, y], &[x + w, y + h])
             })
             .collect();
         let mut c = prewired(&l, &plant, boxes);
@@ -207,10 +189,7 @@ fn completeness_on_random_box_maps() {
 /// The map of `reproduce`'s completeness trial that failed before the guard withdrew: the only way
 /// to the target is a corridor one neuron wide along the box's left border.
 fn border_corridor() -> (Vec<Obstacle>, [f64; 2], [f64; 2]) {
-    let b = |lower: [f64; 2], upper: [f64; 2]| Obstacle::Box {
-        lower: lower.to_vec(),
-        upper: upper.to_vec(),
-    };
+    let b = |lower: [f64; 2], upper: [f64; 2]| Obstacle::cuboid(&lower, &upper);
     (
         vec![
             b([0.1844, 0.0680], [0.3090, 0.3223]),
@@ -390,18 +369,10 @@ fn learn(
     let space = FreeSpace::all(&l).unwrap();
     let obstacles = Obstacles::none(&l);
     let mut solver = ConjugateGradient::default();
-    let mut b = Babbler {
-        disc: &l,
-        space: &space,
-        obstacles: &obstacles,
-        coder: CoarseCoder::default(),
-        plant,
-        solver: &mut solver,
-        relax: RelaxOptions {
-            tolerance: 1e-6,
-            max_iterations: 10_000,
-        },
-    };
+    let mut b = Babbler::new(&l, &space, &obstacles, plant, &mut solver).relaxing(RelaxOptions {
+        tolerance: 1e-6,
+        max_iterations: 10_000,
+    });
     let cfg = LearnConfig {
         rule,
         schedule,
@@ -644,10 +615,7 @@ fn a_controller_without_commands_is_reported_stalled() {
 fn bad_input_gets_a_typed_error() {
     let l = lattice(8);
     let plant: Arc<dyn Plant> = Arc::new(LinearPlant::paper());
-    let ball = vec![Obstacle::Ball {
-        center: vec![0.5, 0.5],
-        radius: 0.15,
-    }];
+    let ball = vec![Obstacle::ball(&[0.5, 0.5], 0.15)];
     let mut c = prewired(&l, &plant, ball);
     let cases: Vec<(&str, Vec<f64>, Vec<f64>)> = vec![
         ("nan", vec![f64::NAN, 0.2], vec![0.8, 0.8]),

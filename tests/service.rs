@@ -795,10 +795,7 @@ async fn target_field_mode_matches_the_library() {
     let obstacles = Obstacles::new(
         &[0.0, 0.0],
         &[1.0, 1.0],
-        vec![Obstacle::Ball {
-            center: vec![0.5, 0.5],
-            radius: 0.12,
-        }],
+        vec![Obstacle::ball(&[0.5, 0.5], 0.12)],
     )
     .unwrap();
     let mut lib = Controller::new(

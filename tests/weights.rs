@@ -241,7 +241,7 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
     use neuropilot::model::babbling::{babble_reporting, Truth};
     use neuropilot::model::freespace::FreeSpace;
     use neuropilot::model::learning::{Babbler, Learner};
-    use neuropilot::model::relax::{ConjugateGradient, RelaxOptions};
+    use neuropilot::model::relax::ConjugateGradient;
     use neuropilot::model::rng::Rng;
     use std::ops::ControlFlow;
     let k = 10;
@@ -250,15 +250,13 @@ fn cancelling_a_reporting_run_keeps_the_last_consistent_weights() {
     let obstacles = Obstacles::none(lattice.as_ref());
     let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
     let mut solver = ConjugateGradient::default();
-    let mut b = Babbler {
-        disc: lattice.as_ref(),
-        space: &space,
-        obstacles: &obstacles,
-        coder: CoarseCoder::default(),
-        plant: plant.as_ref(),
-        solver: &mut solver,
-        relax: RelaxOptions::default(),
-    };
+    let mut b = Babbler::new(
+        lattice.as_ref(),
+        &space,
+        &obstacles,
+        plant.as_ref(),
+        &mut solver,
+    );
     let cfg = LearnConfig::default();
     let mut learner = Learner::new(lattice.as_ref(), 4, cfg.rule, cfg.schedule).unwrap();
     let truth = Truth {

@@ -211,10 +211,7 @@ pub fn run(args: &DemoOptions) -> Result<serde_json::Value> {
     let obstacles = Obstacles::new(
         &[0.0, 0.0],
         &[1.0, 1.0],
-        vec![Obstacle::Box {
-            lower: OBSTACLE.0.to_vec(),
-            upper: OBSTACLE.1.to_vec(),
-        }],
+        vec![Obstacle::cuboid(&OBSTACLE.0, &OBSTACLE.1)],
     )?;
     let collided = path.iter().any(|q| obstacles.contains(q));
     let n = steps.len().max(1) as f64;

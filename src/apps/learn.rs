@@ -142,15 +142,9 @@ pub fn learn_to_file(
     let space = FreeSpace::all(&lattice)?;
     let obstacles = Obstacles::none(&lattice);
     let mut solver = ConjugateGradient::default();
-    let mut babbler = Babbler {
-        disc: &lattice,
-        space: &space,
-        obstacles: &obstacles,
-        coder: opts.coder,
-        plant: plant.as_ref(),
-        solver: &mut solver,
-        relax: relax(),
-    };
+    let mut babbler = Babbler::new(&lattice, &space, &obstacles, plant.as_ref(), &mut solver)
+        .coding(opts.coder)
+        .relaxing(relax());
     let cfg = opts.learn;
     let mut learner = Learner::new(&lattice, plant.controls(), cfg.rule, cfg.schedule)?;
     let mut rng = Rng::new(cfg.seed);
@@ -232,15 +226,8 @@ pub fn bench_learn(
     for (label, alpha) in [("0", 0.0), ("pi/4", FRAC_PI_4), ("pi/2", FRAC_PI_2)] {
         let plant = RotationPlant::new(alpha)?;
         let mut solver = ConjugateGradient::default();
-        let mut babbler = Babbler {
-            disc: &lattice,
-            space: &space,
-            obstacles: &obstacles,
-            coder: CoarseCoder::default(),
-            plant: &plant,
-            solver: &mut solver,
-            relax: relax(),
-        };
+        let mut babbler =
+            Babbler::new(&lattice, &space, &obstacles, &plant, &mut solver).relaxing(relax());
         let cfg = LearnConfig {
             seed,
             ..LearnConfig::default()
@@ -435,15 +422,8 @@ pub fn adapt_linear_to_rotation(opts: &AdaptOptions) -> Result<AdaptReport, Lear
     let mut rng = Rng::new(opts.seed);
     let mut solver = ConjugateGradient::default();
     {
-        let mut b = Babbler {
-            disc: lattice.as_ref(),
-            space: &space,
-            obstacles: &obstacles,
-            coder: CoarseCoder::default(),
-            plant: &linear,
-            solver: &mut solver,
-            relax: relax(),
-        };
+        let mut b = Babbler::new(lattice.as_ref(), &space, &obstacles, &linear, &mut solver)
+            .relaxing(relax());
         b.babble(
             &mut learner,
             opts.pre_samples,
@@ -460,15 +440,8 @@ pub fn adapt_linear_to_rotation(opts: &AdaptOptions) -> Result<AdaptReport, Lear
         ..ControllerConfig::default()
     };
     let mut ctl = Controller::new(lattice.clone(), obstacles.clone(), table, config)?;
-    let mut b = Babbler {
-        disc: lattice.as_ref(),
-        space: &space,
-        obstacles: &obstacles,
-        coder: CoarseCoder::default(),
-        plant: &rotation,
-        solver: &mut solver,
-        relax: relax(),
-    };
+    let mut b = Babbler::new(lattice.as_ref(), &space, &obstacles, &rotation, &mut solver)
+        .relaxing(relax());
     let mut adapter = OnlineAdapter::new(learner, opts.refresh_every);
     let err_now = |ctl: &Controller| {
         command_error(

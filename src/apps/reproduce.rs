@@ -184,18 +184,11 @@ impl Training<'_> {
         } = self;
         let obstacles = Obstacles::none(lattice);
         let mut solver = ConjugateGradient::default();
-        let mut babbler = Babbler {
-            disc: lattice,
-            space,
-            obstacles: &obstacles,
-            coder: CoarseCoder::default(),
-            plant,
-            solver: &mut solver,
-            relax: RelaxOptions {
+        let mut babbler =
+            Babbler::new(lattice, space, &obstacles, plant, &mut solver).relaxing(RelaxOptions {
                 tolerance: 1e-6,
                 max_iterations: 100_000,
-            },
-        };
+            });
         let mut learner = Learner::new(lattice, plant.controls(), cfg.rule, cfg.schedule)?;
         let mut rng = Rng::new(cfg.seed);
         let mut curve = Vec::new();
@@ -1021,28 +1014,42 @@ pub fn random_boxes(rng: &mut Rng) -> Vec<Obstacle> {
         .map(|_| {
             let (w, hgt) = (rng.range(0.08, 0.35), rng.range(0.08, 0.35));
             let (x, y) = (rng.range(0.0, 1.0 - w), rng.range(0.0, 1.0 - hgt));
-            Obstacle::Box {
-                lower: vec![x, y],
-                upper: vec![x + w, y + hgt],
-            }
+            Obstacle::cuboid(&[x, y], &[x + w, y + hgt])
         })
         .collect()
 }
 
-/// Random box maps on which start and target are connected; drives each and counts.
-fn completeness(
+/// One trial of the completeness experiment, as [`completeness_trials`] hands it on.
+pub struct Trial<'a> {
+    /// Its number, from 1.
+    pub number: usize,
+    /// The map's boxes.
+    pub obstacles: &'a [Obstacle],
+    /// Where the plant started.
+    pub start: [f64; 2],
+    /// The target.
+    pub target: [f64; 2],
+    /// The drive.
+    pub trajectory: &'a Trajectory,
+    /// The controller that drove it (its free space is the map as the lattice sees it).
+    pub controller: &'a Controller,
+}
+
+/// The completeness experiment's trials: random box maps ([`random_boxes`], drawn from `seed`)
+/// with a free start and target at least 0.3 apart and a path between them (maps without one are
+/// drawn again), `trials` of them, each driven and handed to `each`.
+pub fn completeness_trials(
     lattice: &Lattice,
-    cfg: &ReproduceConfig,
+    seed: u64,
+    trials: usize,
     plant: &dyn Plant,
     commands: &Arc<dyn CommandConnections>,
     preset: Preset,
-) -> Result<(Value, Vec<Panel>), ModelError> {
-    let mut rng = Rng::new(cfg.seed ^ 0xC0_FFEE);
-    let (mut reached, mut collisions, mut trials) = (0, 0, 0);
-    let mut outcomes = Vec::new();
-    let mut panels = Vec::new();
-    let mut ratios = Vec::new();
-    while trials < cfg.trials {
+    each: &mut dyn FnMut(Trial<'_>),
+) -> Result<(), ModelError> {
+    let mut rng = Rng::new(seed ^ 0xC0_FFEE);
+    let mut number = 0;
+    while number < trials {
         let obstacles = random_boxes(&mut rng);
         let mut ctl = controller(lattice, obstacles.clone(), commands.clone(), preset)?;
         let free = |rng: &mut Rng, ctl: &Controller| loop {
@@ -1057,44 +1064,80 @@ fn completeness(
         if dist(&start, &target) < 0.3 {
             continue;
         }
-        let traj = match drive(&mut ctl, plant, &start, &target, &DriveOptions::default()) {
+        let trajectory = match drive(&mut ctl, plant, &start, &target, &DriveOptions::default()) {
             Ok(t) => t,
             Err(ModelError::NoPath { .. }) => continue, // the map must have a path
             Err(e) => return Err(e),
         };
-        trials += 1;
-        if traj.reached() {
-            reached += 1;
-            ratios.push(traj.path_length() / dist(&start, &target));
-        }
-        if traj.outcome == Some(Outcome::Collision) {
-            collisions += 1;
-        }
-        outcomes.push(traj.outcome);
-        let mut mask_field = vec![0.0; lattice.len()];
-        for (i, v) in mask_field.iter_mut().enumerate() {
-            if ctl.free_space().slot(i).is_none() {
-                *v = f64::NAN;
-            }
-        }
-        panels.push(Panel {
-            title: format!(
-                "trial {trials}: {:?}",
-                traj.outcome.unwrap_or(Outcome::OutOfSteps)
-            ),
-            lower: [0.0, 0.0],
-            upper: [1.0, 1.0],
-            heat: Some(Heat {
-                cells: [lattice.cells()[0], lattice.cells()[1]],
-                values: mask_field,
-            }),
-            paths: vec![traj.states.iter().map(|q| [q[0], q[1]]).collect()],
-            points: vec![(start, "S".into()), (target, "T".into())],
-            arrows: vec![],
+        number += 1;
+        each(Trial {
+            number,
+            obstacles: &obstacles,
+            start,
+            target,
+            trajectory: &trajectory,
+            controller: &ctl,
         });
     }
+    Ok(())
+}
+
+/// Random box maps on which start and target are connected; drives each and counts.
+fn completeness(
+    lattice: &Lattice,
+    cfg: &ReproduceConfig,
+    plant: &dyn Plant,
+    commands: &Arc<dyn CommandConnections>,
+    preset: Preset,
+) -> Result<(Value, Vec<Panel>), ModelError> {
+    let (mut reached, mut collisions) = (0, 0);
+    let mut outcomes = Vec::new();
+    let mut panels = Vec::new();
+    let mut ratios = Vec::new();
+    completeness_trials(
+        lattice,
+        cfg.seed,
+        cfg.trials,
+        plant,
+        commands,
+        preset,
+        &mut |trial| {
+            let traj = trial.trajectory;
+            let (start, target) = (trial.start, trial.target);
+            if traj.reached() {
+                reached += 1;
+                ratios.push(traj.path_length() / dist(&start, &target));
+            }
+            if traj.outcome == Some(Outcome::Collision) {
+                collisions += 1;
+            }
+            outcomes.push(traj.outcome);
+            let mut mask_field = vec![0.0; lattice.len()];
+            for (i, v) in mask_field.iter_mut().enumerate() {
+                if trial.controller.free_space().slot(i).is_none() {
+                    *v = f64::NAN;
+                }
+            }
+            panels.push(Panel {
+                title: format!(
+                    "trial {}: {:?}",
+                    trial.number,
+                    traj.outcome.unwrap_or(Outcome::OutOfSteps)
+                ),
+                lower: [0.0, 0.0],
+                upper: [1.0, 1.0],
+                heat: Some(Heat {
+                    cells: [lattice.cells()[0], lattice.cells()[1]],
+                    values: mask_field,
+                }),
+                paths: vec![traj.states.iter().map(|q| [q[0], q[1]]).collect()],
+                points: vec![(start, "S".into()), (target, "T".into())],
+                arrows: vec![],
+            });
+        },
+    )?;
     Ok((
-        json!({"trials": trials, "reached": reached, "collisions": collisions,
+        json!({"trials": outcomes.len(), "reached": reached, "collisions": collisions,
                "outcomes": outcomes, "mean_path_over_straight": mean(&ratios)}),
         panels,
     ))

@@ -137,20 +137,20 @@ pub fn session_info(s: &Session) -> proto::SessionInfo {
     let (commands, commands_version) = s.commands_source();
     proto::SessionInfo {
         session_id: s.id.clone(),
-        dimensions: s.disc.dim() as u32,
-        controls: s.plant.controls() as u32,
-        neurons: s.disc.len() as u64,
+        dimensions: s.net.disc.dim() as u32,
+        controls: s.net.plant.controls() as u32,
+        neurons: s.net.disc.len() as u64,
         active_neurons: w.space.len() as u64,
         interneurons: w.space.connections() as u64,
-        solver: s.solver.clone(),
+        solver: s.net.solver.clone(),
         tolerance: s.tolerance,
         speed: s.speed.speed,
-        lower: s.disc.lower().to_vec(),
-        upper: s.disc.upper().to_vec(),
-        cells: s.disc.cells().iter().map(|&k| k as u32).collect(),
+        lower: s.net.disc.lower().to_vec(),
+        upper: s.net.disc.upper().to_vec(),
+        cells: s.net.disc.cells().iter().map(|&k| k as u32).collect(),
         active_streams: s.streams(),
         memory_bytes: s.memory_bytes(),
-        plant: s.plant.describe(),
+        plant: s.net.plant.describe(),
         field: s.field.name().into(),
         preset: s.preset.name().into(),
         commands,
@@ -159,7 +159,7 @@ pub fn session_info(s: &Session) -> proto::SessionInfo {
         command_error: None,
         clearance: s
             .clearance
-            .unwrap_or_else(|| 0.5 * s.disc.spacing().iter().cloned().fold(0.0, f64::max)),
+            .unwrap_or_else(|| 0.5 * s.net.disc.spacing().iter().cloned().fold(0.0, f64::max)),
     }
 }
 
@@ -244,11 +244,11 @@ impl ControllerService {
         session: Arc<Session>,
         req: proto::DriveRequest,
     ) -> Reply<ReceiverStream<Result<proto::DriveStep, Status>>> {
-        let n = session.disc.dim();
+        let n = session.net.disc.dim();
         crate::model::error::check_vector("target", &req.target, n).map_err(ServiceError::from)?;
         session
             .world()
-            .check_point(&session.disc, "target", &req.target)
+            .check_point(&session.net.disc, "target", &req.target)
             .map_err(ServiceError::from)?;
         spec::check_name_length("shm_plant", &req.shm_plant, &self.registry.config.limits)?;
         crate::shm::wire::validate_name(&req.shm_plant).map_err(ServiceError::from)?;
@@ -317,9 +317,9 @@ impl Controller for ControllerService {
             .compute(move || {
                 let w = s.world();
                 command_error(
-                    s.disc.as_ref(),
+                    s.net.disc.as_ref(),
                     &w.space,
-                    s.plant.as_ref(),
+                    s.net.plant.as_ref(),
                     s.commands.current().as_ref(),
                 )
             })
@@ -365,7 +365,7 @@ impl Controller for ControllerService {
             .registry
             .compute(move || {
                 let (obstacles, clearance) = spec::update(&world, &s, &limits)?;
-                World::build(&s.disc, obstacles, clearance).map_err(ServiceError::from)
+                World::build(&s.net.disc, obstacles, clearance).map_err(ServiceError::from)
             })
             .await??;
         session.set_world(new).await.map_err(|e| self.finish(e))?;
@@ -470,15 +470,15 @@ impl Controller for ControllerService {
         let world = session.world();
         world
             .check_pair(
-                &session.disc,
-                &session.coder,
+                &session.net.disc,
+                &session.net.coder,
                 "state",
                 &req.state,
                 &req.target,
             )
             .map_err(ServiceError::from)?;
         let k = req.samples_per_axis as usize;
-        let samples = (k as u64).saturating_pow(session.disc.dim() as u32);
+        let samples = (k as u64).saturating_pow(session.net.disc.dim() as u32);
         let limits = &self.registry.config.limits;
         let max = limits.max_field_samples as u64;
         if k > 0 && samples > max {
@@ -487,12 +487,12 @@ impl Controller for ControllerService {
             ))
             .into());
         }
-        let work = (samples + 1).saturating_mul(session.disc.len() as u64);
+        let work = (samples + 1).saturating_mul(session.net.disc.len() as u64);
         if work > limits.max_field_work {
             return Err(ServiceError::Limit(format!(
                 "samples_per_axis = {k}: {samples} sample points on {} neurons are {work} units \
                  of work; this server allows {}",
-                session.disc.len(),
+                session.net.disc.len(),
                 limits.max_field_work
             ))
             .into());
@@ -536,9 +536,9 @@ impl Observatory for RegistryView {
             .iter()
             .map(|s| SessionSummary {
                 id: s.id.clone(),
-                dimensions: s.disc.dim(),
-                neurons: s.disc.len(),
-                solver: s.solver.clone(),
+                dimensions: s.net.disc.dim(),
+                neurons: s.net.disc.len(),
+                solver: s.net.solver.clone(),
                 streams: s.streams(),
             })
             .collect()
@@ -549,7 +549,7 @@ impl Observatory for RegistryView {
         Box::pin(async move {
             let s = self.0.get(&id).map_err(|e| e.to_string())?;
             let world = s.world();
-            let (lower, upper) = (s.disc.lower().to_vec(), s.disc.upper().to_vec());
+            let (lower, upper) = (s.net.disc.lower().to_vec(), s.net.disc.upper().to_vec());
             let f = self
                 .0
                 .compute_cancellable(move |cancel| {

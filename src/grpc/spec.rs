@@ -514,7 +514,7 @@ pub fn update(
     session: &Session,
     limits: &Limits,
 ) -> Result<(Obstacles, Option<f64>), ServiceError> {
-    let disc = session.disc.as_ref();
+    let disc = session.net.disc.as_ref();
     let same = |a: &[f64], b: &[f64]| a.is_empty() || a == b;
     let cells: Vec<usize> = world.cells.iter().map(|&c| c as usize).collect();
     if !same(&world.lower, disc.lower())

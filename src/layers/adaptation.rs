@@ -10,15 +10,14 @@
 //! never the control loop slowed.
 
 use super::commands::CommandCell;
-use crate::model::coding::CoarseCoder;
+use crate::model::babbling::Network;
 use crate::model::field::ExternalFlow;
 use crate::model::freespace::FreeSpace;
-use crate::model::grid::{Discretization, Lattice};
+use crate::model::grid::Discretization;
 use crate::model::interneuron::InterneuronOutputs;
-use crate::model::learning::{Babbler, Learner, Movement, Rule, Schedule};
+use crate::model::learning::{Learner, Movement, Rule, Schedule};
 use crate::model::obstacles::Obstacles;
-use crate::model::plant::Plant;
-use crate::model::relax::{solver_by_name, RelaxOptions, Relaxation};
+use crate::model::relax::{solver_by_name, Relaxation};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use tokio::sync::mpsc;
@@ -56,16 +55,9 @@ pub struct AdaptStats {
 pub struct AdaptationInit {
     /// Session id (logs).
     pub session: String,
-    /// The lattice.
-    pub disc: Arc<Lattice>,
-    /// Receptive fields.
-    pub coder: CoarseCoder,
-    /// The plant model (only its control dimension is used: the movements are observed).
-    pub plant: Arc<dyn Plant>,
-    /// Solver name for the learning relaxations.
-    pub solver: String,
-    /// Relaxation options.
-    pub relax: RelaxOptions,
+    /// The session's network (its plant model gives only the control dimension: the movements are
+    /// observed).
+    pub net: Network,
     /// Rate and refresh interval.
     pub settings: AdaptSettings,
     /// Where refreshed commands go.
@@ -87,8 +79,8 @@ impl AdaptationHandle {
         init: AdaptationInit,
     ) -> Result<Self, crate::model::ModelError> {
         let learner = Learner::new(
-            init.disc.as_ref(),
-            init.plant.controls(),
+            init.net.disc.as_ref(),
+            init.net.plant.controls(),
             Rule::Regression,
             Schedule::Constant {
                 alpha: init.settings.rate,
@@ -129,7 +121,7 @@ impl Adaptation {
             mut learner,
             stats,
         } = self;
-        let n = init.disc.dim();
+        let n = init.net.disc.dim();
         let mut flow = ExternalFlow::default();
         let mut sigma = Vec::new();
         let mut inter = InterneuronOutputs::default();
@@ -143,7 +135,7 @@ impl Adaptation {
                 .as_ref()
                 .is_none_or(|(s, _)| !Arc::ptr_eq(s, &obs.space));
             if stale {
-                match solver_by_name(&init.solver, &obs.space, n) {
+                match solver_by_name(&init.net.solver, &obs.space, n) {
                     Ok(s) => solver = Some((obs.space.clone(), s)),
                     Err(e) => {
                         tracing::warn!(session = %init.session, error = %e, "adaptation: no solver");
@@ -154,15 +146,7 @@ impl Adaptation {
             let Some((_, s)) = solver.as_mut() else {
                 continue;
             };
-            let mut babbler = Babbler {
-                disc: init.disc.as_ref(),
-                space: &obs.space,
-                obstacles: &obs.obstacles,
-                coder: init.coder,
-                plant: init.plant.as_ref(),
-                solver: s.as_mut(),
-                relax: init.relax,
-            };
+            let mut babbler = init.net.babbler(&obs.space, &obs.obstacles, s.as_mut());
             match babbler.learn_from(
                 &mut learner,
                 &obs.movement,
@@ -182,7 +166,8 @@ impl Adaptation {
             if since >= init.settings.refresh {
                 since = 0;
                 let current = init.commands.current();
-                let table = learner.commands_over(init.disc.as_ref(), current.as_ref(), MIN_MASS);
+                let table =
+                    learner.commands_over(init.net.disc.as_ref(), current.as_ref(), MIN_MASS);
                 match init.commands.install(Arc::new(table), source.clone(), None) {
                     Ok(v) => {
                         tracing::debug!(session = %init.session, version = v, samples = learner.samples(), "adapted commands installed");

@@ -4,16 +4,55 @@
 //! a learning curve (Fig. 8) falls out of any run.
 
 use super::closed_loop::{Controller, ControllerConfig};
+use super::coding::CoarseCoder;
 use super::control::CommandConnections;
 use super::freespace::FreeSpace;
-use super::grid::Discretization;
+use super::grid::{Discretization, Lattice};
 use super::learning::{command_error, Babbler, CommandError, LearnConfig, Learner};
 use super::obstacles::Obstacles;
 use super::plant::Plant;
+use super::relax::{RelaxOptions, Relaxation};
 use super::rng::Rng;
 use super::ModelError;
 use std::sync::Arc;
 use std::time::Instant;
+
+/// The fixed parts of one session's network: its discretizing neurons, their receptive fields,
+/// the plant model the command connections are for, and the relaxation the spreading activation
+/// runs with (solver name and residual). A session and its learners share one.
+#[derive(Clone)]
+pub struct Network {
+    /// The lattice of discretizing neurons.
+    pub disc: Arc<Lattice>,
+    /// Receptive fields.
+    pub coder: CoarseCoder,
+    /// The plant model.
+    pub plant: Arc<dyn Plant>,
+    /// Solver name.
+    pub solver: String,
+    /// Relaxation options.
+    pub relax: RelaxOptions,
+}
+
+impl Network {
+    /// A babbler of this network in `space` (without `obstacles`), relaxing with `solver`.
+    pub fn babbler<'a>(
+        &'a self,
+        space: &'a FreeSpace,
+        obstacles: &'a Obstacles,
+        solver: &'a mut dyn Relaxation,
+    ) -> Babbler<'a> {
+        Babbler::new(
+            self.disc.as_ref(),
+            space,
+            obstacles,
+            self.plant.as_ref(),
+            solver,
+        )
+        .coding(self.coder)
+        .relaxing(self.relax)
+    }
+}
 
 /// One progress report of a babbling run (what the `Learn` RPC streams).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]

@@ -549,7 +549,37 @@ pub struct Movement {
     pub dt: f64,
 }
 
-impl Babbler<'_> {
+impl<'a> Babbler<'a> {
+    /// A babbler in `space` (without the points inside `obstacles`) with the default receptive
+    /// fields and relaxation residual ([`Babbler::coding`] and [`Babbler::relaxing`] change them).
+    pub fn new(
+        disc: &'a dyn Discretization,
+        space: &'a FreeSpace,
+        obstacles: &'a Obstacles,
+        plant: &'a dyn Plant,
+        solver: &'a mut dyn Relaxation,
+    ) -> Self {
+        Babbler {
+            disc,
+            space,
+            obstacles,
+            coder: CoarseCoder::default(),
+            plant,
+            solver,
+            relax: RelaxOptions::default(),
+        }
+    }
+
+    /// The same babbler with other receptive fields.
+    pub fn coding(self, coder: CoarseCoder) -> Self {
+        Babbler { coder, ..self }
+    }
+
+    /// The same babbler relaxing to another residual.
+    pub fn relaxing(self, relax: RelaxOptions) -> Self {
+        Babbler { relax, ..self }
+    }
+
     /// Draws a random movement of the model plant from a random free state. Fails (naming the
     /// amplitude) when [`MAX_DRAWS`] draws in a row all start in an obstacle or leave free space:
     /// an amplitude that moves the plant out of the box in one babbling step, or a world with
@@ -1007,18 +1037,17 @@ mod tests {
 
     impl<P: Plant> Rig<P> {
         fn babbler(&mut self) -> Babbler<'_> {
-            Babbler {
-                disc: &self.l,
-                space: &self.space,
-                obstacles: &self.obstacles,
-                coder: CoarseCoder::default(),
-                plant: &self.plant,
-                solver: &mut self.solver,
-                relax: RelaxOptions {
-                    tolerance: 1e-8,
-                    max_iterations: 10_000,
-                },
-            }
+            Babbler::new(
+                &self.l,
+                &self.space,
+                &self.obstacles,
+                &self.plant,
+                &mut self.solver,
+            )
+            .relaxing(RelaxOptions {
+                tolerance: 1e-8,
+                max_iterations: 10_000,
+            })
         }
     }
 
@@ -1028,10 +1057,7 @@ mod tests {
         rig.obstacles = Obstacles::new(
             &[0.0, 0.0],
             &[1.0, 1.0],
-            vec![crate::model::obstacles::Obstacle::Ball {
-                center: vec![0.5, 0.5],
-                radius: 0.3,
-            }],
+            vec![crate::model::obstacles::Obstacle::ball(&[0.5, 0.5], 0.3)],
         )
         .unwrap();
         let l = rig.l.clone();

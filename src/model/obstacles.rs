@@ -94,6 +94,22 @@ pub enum Obstacle {
 }
 
 impl Obstacle {
+    /// The axis-aligned box `lower..upper`.
+    pub fn cuboid(lower: &[f64], upper: &[f64]) -> Obstacle {
+        Obstacle::Box {
+            lower: lower.to_vec(),
+            upper: upper.to_vec(),
+        }
+    }
+
+    /// The ball of `radius` about `center`.
+    pub fn ball(center: &[f64], radius: f64) -> Obstacle {
+        Obstacle::Ball {
+            center: center.to_vec(),
+            radius,
+        }
+    }
+
     /// Checks the obstacle's numbers against dimension `n`.
     pub fn validate(&self, n: usize) -> Result<(), ModelError> {
         match self {
@@ -457,14 +473,8 @@ mod tests {
             l.lower(),
             l.upper(),
             vec![
-                Obstacle::Box {
-                    lower: vec![0.4, 0.4],
-                    upper: vec![0.6, 0.6],
-                },
-                Obstacle::Ball {
-                    center: vec![0.15, 0.85],
-                    radius: 0.01,
-                },
+                Obstacle::cuboid(&[0.4, 0.4], &[0.6, 0.6]),
+                Obstacle::ball(&[0.15, 0.85], 0.01),
             ],
         )
         .unwrap();
@@ -476,10 +486,7 @@ mod tests {
         assert!(Obstacles::new(
             l.lower(),
             l.upper(),
-            vec![Obstacle::Ball {
-                center: vec![0.0, 0.0],
-                radius: f64::NAN
-            }]
+            vec![Obstacle::ball(&[0.0, 0.0], f64::NAN)]
         )
         .is_err());
     }

@@ -56,12 +56,16 @@ impl DrivePlan {
         max_steps: u32,
         stall_window: usize,
     ) -> Result<Self, ServiceError> {
-        let n = session.disc.dim();
+        let n = session.net.disc.dim();
         check_vector("start", &start, n)?;
         check_vector("target", &target, n)?;
-        session
-            .world()
-            .check_pair(&session.disc, &session.coder, "start", &start, &target)?;
+        session.world().check_pair(
+            &session.net.disc,
+            &session.net.coder,
+            "start",
+            &start,
+            &target,
+        )?;
         if !(dt.is_finite() && dt >= 0.0) {
             return Err(ServiceError::invalid(format!(
                 "dt = {dt} (0 = default, or positive)"
@@ -96,7 +100,7 @@ where
     F: FnMut(DriveStep) -> Fut,
     Fut: Future<Output = Result<bool, ServiceError>>,
 {
-    let disc = session.disc.clone();
+    let disc = session.net.disc.clone();
     let h_min = session.h_min();
     let mut monitor = LoopMonitor::new(plan.stall_window, 0.01 * h_min);
     let target = plan.target;
@@ -135,7 +139,7 @@ where
                 dist(&q, &target)
             )));
         }
-        rk4_step(session.plant.as_ref(), &q, &control, plan.dt, &mut next);
+        rk4_step(session.net.plant.as_ref(), &q, &control, plan.dt, &mut next);
         session.observe_movement(&q, &control, &next, plan.dt);
         t += plan.dt;
         let world = session.world();

@@ -40,7 +40,7 @@ pub fn compute(
     if stop() {
         return Err(cancelled());
     }
-    let disc: Arc<dyn Discretization> = session.disc.clone();
+    let disc: Arc<dyn Discretization> = session.net.disc.clone();
     let n = disc.dim();
     let defaults = ControllerConfig::default();
     let mut layer = DiscretizingLayer::new(
@@ -48,11 +48,11 @@ pub fn compute(
         world.space.clone(),
         world.obstacles.clone(),
         LayerSettings {
-            coder: session.coder,
+            coder: session.net.coder,
             field: session.field,
             wall_guard: session.preset.wall_guard(),
-            relax: session.relax,
-            solver: session.solver.clone(),
+            relax: session.net.relax,
+            solver: session.net.solver.clone(),
         },
         None,
     )?;
@@ -107,7 +107,7 @@ pub fn compute(
     }
     Ok(FieldPicture {
         map: EquilibriumMap {
-            cells: session.disc.cells().iter().map(|&c| c as u32).collect(),
+            cells: session.net.disc.cells().iter().map(|&c| c as u32).collect(),
             activity,
             active,
         },

@@ -12,7 +12,7 @@ use super::registry::Registry;
 use super::session::Session;
 use crate::model::babbling::{babble_reporting, report_work, sample_work, LearnProgress, Truth};
 use crate::model::grid::Discretization;
-use crate::model::learning::{Babbler, LearnConfig, Learner, Movement};
+use crate::model::learning::{LearnConfig, Learner, Movement};
 use crate::model::relax::solver_by_name;
 use crate::model::rng::Rng;
 use std::future::Future;
@@ -53,8 +53,8 @@ impl LearnPlan {
     /// `report_every` is lowered to fit), and the reports measure the speed field only when
     /// that is cheap.
     pub fn fit(mut self, session: &Session, limits: &Limits) -> Result<Self, ServiceError> {
-        let disc = session.disc.as_ref();
-        let m = session.plant.controls();
+        let disc = session.net.disc.as_ref();
+        let m = session.net.plant.controls();
         let per_sample = sample_work(disc, m);
         if per_sample > limits.max_learn_work_per_sample {
             return Err(ServiceError::Limit(format!(
@@ -144,27 +144,21 @@ fn babble(
     progress: &mpsc::Sender<LearnProgress>,
 ) -> Result<Learned, ServiceError> {
     let world = session.world();
-    let disc = session.disc.clone();
-    let mut solver = solver_by_name(&session.solver, &world.space, disc.dim())?;
+    let disc = session.net.disc.clone();
+    let mut solver = solver_by_name(&session.net.solver, &world.space, disc.dim())?;
     let mut learner = Learner::new(
         disc.as_ref(),
-        session.plant.controls(),
+        session.net.plant.controls(),
         plan.config.rule,
         plan.config.schedule,
     )?;
-    let mut babbler = Babbler {
-        disc: disc.as_ref(),
-        space: &world.space,
-        obstacles: &world.obstacles,
-        coder: session.coder,
-        plant: session.plant.as_ref(),
-        solver: solver.as_mut(),
-        relax: session.relax,
-    };
+    let mut babbler = session
+        .net
+        .babbler(&world.space, &world.obstacles, solver.as_mut());
     let truth = Truth {
         disc: disc.clone() as Arc<dyn Discretization>,
         space: world.space.clone(),
-        plant: session.plant.clone(),
+        plant: session.net.plant.clone(),
         speed_field: plan.speed_field,
     };
     let mut source = match source {
@@ -227,8 +221,8 @@ where
 {
     // the learner's tables count against the server's memory while the job runs
     let _reservation = registry.reserve_bytes(Learner::bytes_for(
-        session.disc.as_ref(),
-        session.plant.controls(),
+        session.net.disc.as_ref(),
+        session.net.plant.controls(),
         plan.config.rule,
     ))?;
     let cancel = Arc::new(AtomicBool::new(false));
@@ -276,7 +270,7 @@ where
         }
     };
     // every sample seen is in the learner: these are the last consistent weights
-    let disc = session.disc.clone();
+    let disc = session.net.disc.clone();
     let table = Arc::new(learned.learner.commands(disc.as_ref()));
     let mut last = LearnReport {
         progress: learned.last.clone().unwrap_or(LearnProgress {
@@ -297,12 +291,14 @@ where
             let w = crate::formats::weights::Weights {
                 meta: crate::formats::weights::WeightsMeta::for_learner(
                     &disc,
-                    &session.coder,
+                    &session.net.coder,
                     &learned.learner,
-                    session.plant.controls(),
+                    session.net.plant.controls(),
                     &match &plan.shm_plant {
-                        Some(p) => format!("shm plant {p:?} (model: {})", session.plant.describe()),
-                        None => session.plant.describe(),
+                        Some(p) => {
+                            format!("shm plant {p:?} (model: {})", session.net.plant.describe())
+                        }
+                        None => session.net.plant.describe(),
                     },
                     plan.config.seed,
                 ),

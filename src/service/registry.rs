@@ -13,6 +13,7 @@ use crate::layers::commands::CommandCell;
 use crate::layers::control::ControlSettings;
 use crate::layers::discretizing::{DiscretizingHandle, LayersInit};
 use crate::layers::interneuron::InterneuronSettings;
+use crate::model::babbling::Network;
 use crate::model::closed_loop::ControllerConfig;
 use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
 use crate::model::grid::Discretization;
@@ -247,16 +248,19 @@ impl Registry {
             disc.connection_ids(),
             plant.controls(),
         ));
+        let net = Network {
+            disc: disc.clone(),
+            coder,
+            plant: plant.clone(),
+            solver: settings.solver.clone(),
+            relax: settings.relax,
+        };
         let adapter = match settings.adapt {
             Some(a) => Some(AdaptationHandle::spawn(
                 self.layers(),
                 AdaptationInit {
                     session: id.clone(),
-                    disc: disc.clone(),
-                    coder,
-                    plant: plant.clone(),
-                    solver: settings.solver.clone(),
-                    relax: settings.relax,
+                    net: net.clone(),
                     settings: a,
                     commands: commands.clone(),
                     capacity: 1024,
@@ -285,13 +289,9 @@ impl Registry {
         );
         let session = Arc::new(Session {
             id: id.clone(),
-            disc,
-            coder,
-            plant,
+            net,
             speed: settings.speed,
             tolerance: settings.tolerance,
-            solver: settings.solver,
-            relax: settings.relax,
             field: settings.field,
             preset: settings.preset,
             clearance,
@@ -313,10 +313,10 @@ impl Registry {
         crate::telemetry::metrics::set_sessions(self.sessions.len());
         tracing::info!(
             session = %id,
-            neurons = session.disc.len(),
+            neurons = session.net.disc.len(),
             active = session.world().space.len(),
-            plant = %session.plant.describe(),
-            solver = %session.solver,
+            plant = %session.net.plant.describe(),
+            solver = %session.net.solver,
             "session created"
         );
         Ok(session)

@@ -8,13 +8,12 @@ use crate::layers::adaptation::{AdaptationHandle, Observed};
 use crate::layers::commands::CommandCell;
 use crate::layers::discretizing::{DiscretizingHandle, DiscretizingMsg, LentLayers};
 use crate::layers::TickReply;
+use crate::model::babbling::Network;
 use crate::model::closed_loop::{free_mask, ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::obstacles::Obstacles;
-use crate::model::plant::Plant;
-use crate::model::relax::RelaxOptions;
 use crate::model::ModelError;
 use crate::telemetry::hub::{Hub, TickRecord};
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
@@ -91,20 +90,12 @@ impl World {
 pub struct Session {
     /// Its id.
     pub id: String,
-    /// The lattice.
-    pub disc: Arc<Lattice>,
-    /// Receptive fields.
-    pub coder: CoarseCoder,
-    /// The plant model (for Drive and prewired commands).
-    pub plant: Arc<dyn Plant>,
+    /// Its network (lattice, receptive fields, plant model, relaxation).
+    pub net: Network,
     /// Tracked speed.
     pub speed: SpeedProfile,
     /// Reach tolerance.
     pub tolerance: f64,
-    /// Solver name.
-    pub solver: String,
-    /// Relaxation options.
-    pub relax: RelaxOptions,
     /// Which equilibrium the control follows.
     pub field: FieldMode,
     /// The world's clearance from obstacles (state units; `None` = half a spacing).
@@ -150,7 +141,8 @@ impl Drop for StreamGuard {
 impl Session {
     /// The smallest lattice spacing.
     pub fn h_min(&self) -> f64 {
-        self.disc
+        self.net
+            .disc
             .spacing()
             .iter()
             .cloned()
@@ -220,12 +212,12 @@ impl Session {
     /// adapts); never blocks. Movements that leave free space are not learned from.
     pub fn observe_movement(&self, before: &[f64], control: &[f64], after: &[f64], dt: f64) {
         let Some(a) = &self.adapter else { return };
-        if !(dt > 0.0 && dt.is_finite()) || control.len() != self.plant.controls() {
+        if !(dt > 0.0 && dt.is_finite()) || control.len() != self.net.plant.controls() {
             return;
         }
         let w = self.world();
-        if w.check_point(&self.disc, "after", after).is_err()
-            || w.check_point(&self.disc, "before", before).is_err()
+        if w.check_point(&self.net.disc, "after", after).is_err()
+            || w.check_point(&self.net.disc, "before", before).is_err()
         {
             return;
         }

@@ -69,8 +69,9 @@ impl SessionHandler {
     }
 
     fn answer(&mut self, s: &PlantState) -> Result<Reply, ServiceError> {
-        let disc = self.session.disc.clone();
-        if s.dim as usize != disc.dim() || s.controls as usize != self.session.plant.controls() {
+        let disc = self.session.net.disc.clone();
+        if s.dim as usize != disc.dim() || s.controls as usize != self.session.net.plant.controls()
+        {
             return Err(ServiceError::invalid(format!(
                 "plant {:?} has {} states and {} controls; session {} has {} and {}",
                 self.plant,
@@ -78,7 +79,7 @@ impl SessionHandler {
                 s.controls,
                 self.session.id,
                 disc.dim(),
-                self.session.plant.controls()
+                self.session.net.plant.controls()
             )));
         }
         let q = s.state().to_vec();
@@ -401,14 +402,14 @@ impl ShmSource {
     fn attach(name: &str, cfg: BridgeConfig, session: &Session) -> Result<ShmSource, ServiceError> {
         let link = PlantLink::attach(name, cfg)?;
         let info = link.info().clone();
-        if info.dim != session.disc.dim() || info.controls != session.plant.controls() {
+        if info.dim != session.net.disc.dim() || info.controls != session.net.plant.controls() {
             return Err(ServiceError::invalid(format!(
                 "plant {name:?} has {} states and {} controls; session {} has {} and {}",
                 info.dim,
                 info.controls,
                 session.id,
-                session.disc.dim(),
-                session.plant.controls()
+                session.net.disc.dim(),
+                session.net.plant.controls()
             )));
         }
         let sender = link
@@ -453,7 +454,7 @@ impl MovementSource for ShmSource {
         session: &Session,
         amplitude: f64,
     ) -> Result<Movement, ServiceError> {
-        let disc = session.disc.as_ref();
+        let disc = session.net.disc.as_ref();
         let world = session.world();
         let (lo, up) = (disc.lower(), disc.upper());
         let mut before = None;
@@ -467,7 +468,7 @@ impl MovementSource for ShmSource {
         let before = before.ok_or_else(|| {
             ServiceError::invalid("babbling: no random state in free space was found")
         })?;
-        let u: Vec<f64> = (0..session.plant.controls())
+        let u: Vec<f64> = (0..session.net.plant.controls())
             .map(|_| rng.range(-amplitude, amplitude))
             .collect();
         self.sender.reset(self.last.seq, &before)?;

@@ -377,20 +377,10 @@ fn select(m: u16, k: usize, v: f64) -> f64 {
     f64::from_bits(v.to_bits() & 0u64.wrapping_sub(((m >> k) & 1) as u64))
 }
 
-/// `Σ_k [bit k of m] x[c + off[k]]` over the offsets `lo..hi` (four partial sums, no branches: a
-/// cleared bit selects zero).
+/// `Σ_k [bit k of m] x[c + off[k]]` over the offsets `ks` (four partial sums, no branches: a
+/// cleared bit selects zero, so clearing bits leaves offsets out).
 #[inline(always)]
-fn masked_sum<const K: usize>(off: &[isize; K], m: u16, x: &[f64], c: usize, k0: usize) -> f64 {
-    let mut s = [0.0f64; 4];
-    for k in k0..K {
-        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
-    }
-    (s[0] + s[1]) + (s[2] + s[3])
-}
-
-/// `Σ_k [bit k of m] x[c + off[k]]` over the offsets `ks` (the lower ones of a sweep from zero).
-#[inline(always)]
-fn masked_sum_in<const K: usize>(
+fn masked_sum<const K: usize>(
     off: &[isize; K],
     m: u16,
     x: &[f64],
@@ -411,25 +401,6 @@ fn offsets<const K: usize>(s: &Stencil) -> [isize; K] {
     let mut o = [0isize; K];
     o[..s.offsets.len().min(K)].copy_from_slice(&s.offsets[..s.offsets.len().min(K)]);
     o
-}
-
-/// `Σ_k [bit k of m] x[c + off[k]]` over all offsets but `skip`.
-#[inline(always)]
-fn masked_sum_but<const K: usize>(
-    off: &[isize; K],
-    m: u16,
-    x: &[f64],
-    c: usize,
-    skip: usize,
-) -> f64 {
-    let mut s = [0.0f64; 4];
-    for k in 0..K {
-        if k == skip {
-            continue;
-        }
-        s[k & 3] += select(m, k, x[(c as isize + off[k]) as usize]);
-    }
-    (s[0] + s[1]) + (s[2] + s[3])
 }
 
 /// One Gauss–Seidel sweep, forward or backward; returns `b · x` after a backward one (zero after
@@ -455,9 +426,9 @@ fn gs_sweep_k<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>(
             let m = s.masks[i];
             let c = p + i;
             let sum = if FROM_ZERO {
-                masked_sum_in(&off, m, x, c, 0..w / 2)
+                masked_sum(&off, m, x, c, 0..w / 2)
             } else {
-                masked_sum(&off, m, x, c, 0)
+                masked_sum(&off, m, x, c, 0..K)
             };
             x[c] = (b[c] + sum) * INV_DEGREE[m.count_ones() as usize];
             if !FORWARD {
@@ -475,9 +446,9 @@ fn gs_sweep_k<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>(
         let m = s.masks[i];
         let c = p + i;
         let sum = if FROM_ZERO {
-            masked_sum_in(&off, m, x, c, 0..near)
+            masked_sum(&off, m, x, c, 0..near)
         } else {
-            masked_sum_but(&off, m, x, c, near)
+            masked_sum(&off, m & !(1 << near), x, c, 0..K)
         };
         let v = (b[c] + sum + select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
         x[c] = v;
@@ -557,72 +528,49 @@ fn upper_restrict_k<const K: usize>(s: &Stencil, agg: &[u32], x: &[f64], coarse:
     let off = offsets::<K>(s);
     let first_up = s.offsets.len() / 2;
     for (i, (&m, &g)) in s.masks.iter().zip(agg).enumerate() {
-        coarse[g as usize] += masked_sum(&off, m, x, s.pad + i, first_up);
+        coarse[g as usize] += masked_sum(&off, m, x, s.pad + i, first_up..K);
     }
 }
 
-/// [`residual_k`], vectorized when the CPU allows.
-fn residual_d<const K: usize>(
+/// What one pass over the Laplacian writes at each neuron `c`: the residual `b − L x` (summing
+/// its squares) or the product `L x` (summing `x_c (L x)_c`).
+#[derive(Clone, Copy)]
+pub(super) enum Pass<'a> {
+    /// `b − L x`, returning `‖b − L x‖²`.
+    Residual(&'a [f64]),
+    /// `L x`, returning `x · L x`.
+    Apply,
+}
+
+/// The pass over neurons `range` (`y[c − base]` written), vectorized when the CPU allows.
+fn pass_k<const K: usize>(
     s: &Stencil,
+    pass: Pass<'_>,
     range: std::ops::Range<usize>,
-    b: &[f64],
     x: &[f64],
     y: &mut [f64],
     base: usize,
 ) -> f64 {
+    // the vector pass leaves fewer than four neurons to this one, which then runs scalar
     #[cfg(target_arch = "x86_64")]
-    if s.simd {
+    if s.simd && range.len() >= 4 {
         // SAFETY: as in `gs_forward_k`; `y` covers `range` shifted by `base` (the callers split)
-        return unsafe { avx2::residual::<K>(s, range, b, x, y, base) };
+        return unsafe { avx2::pass::<K>(s, pass, range, x, y, base) };
     }
-    residual_k::<K>(s, range, b, x, y, base)
-}
-
-/// [`apply_k`], vectorized when the CPU allows.
-fn apply_d<const K: usize>(
-    s: &Stencil,
-    range: std::ops::Range<usize>,
-    x: &[f64],
-    y: &mut [f64],
-    base: usize,
-) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    if s.simd {
-        // SAFETY: as in `residual_d`
-        return unsafe { avx2::apply::<K>(s, range, x, y, base) };
+    match pass {
+        Pass::Residual(b) => map_laplacian_k::<K>(s, range, x, y, base, |c, lx| {
+            let r = b[c] - lx;
+            (r, r * r)
+        }),
+        Pass::Apply => map_laplacian_k::<K>(s, range, x, y, base, |c, lx| (lx, x[c] * lx)),
     }
-    apply_k::<K>(s, range, x, y, base)
-}
-
-fn residual_k<const K: usize>(
-    s: &Stencil,
-    range: std::ops::Range<usize>,
-    b: &[f64],
-    x: &[f64],
-    y: &mut [f64],
-    base: usize,
-) -> f64 {
-    map_laplacian_k::<K>(s, range, x, y, base, |c, lx| {
-        let r = b[c] - lx;
-        (r, r * r)
-    })
-}
-
-fn apply_k<const K: usize>(
-    s: &Stencil,
-    range: std::ops::Range<usize>,
-    x: &[f64],
-    y: &mut [f64],
-    base: usize,
-) -> f64 {
-    map_laplacian_k::<K>(s, range, x, y, base, |c, lx| (lx, x[c] * lx))
 }
 
 /// Over neurons `range`: `(y[c − base], term) = f(c, (L x)_c)`, returning the sum of the terms.
 #[inline(always)]
 fn map_laplacian_k<const K: usize>(
     s: &Stencil,
-    range: std::ops::Range<usize>,
+    range: impl Iterator<Item = usize>,
     x: &[f64],
     y: &mut [f64],
     base: usize,
@@ -634,7 +582,7 @@ fn map_laplacian_k<const K: usize>(
     for i in range {
         let m = s.masks[i];
         let c = p + i;
-        let sum = masked_sum(&off, m, x, c, 0);
+        let sum = masked_sum(&off, m, x, c, 0..K);
         let (v, term) = f(c, m.count_ones() as f64 * x[c] - sum);
         y[c - base] = v;
         total += term;
@@ -707,14 +655,8 @@ fn residual_on_k<const K: usize>(
     y: &mut [f64],
     base: usize,
 ) {
-    let off = offsets::<K>(s);
-    let p = s.pad;
-    for &i in list {
-        let m = s.masks[i as usize];
-        let c = p + i as usize;
-        let sum = masked_sum(&off, m, x, c, 0);
-        y[c - base] = b[c] - (m.count_ones() as f64 * x[c] - sum);
-    }
+    let neurons = list.iter().map(|&i| i as usize);
+    map_laplacian_k::<K>(s, neurons, x, y, base, |c, lx| (b[c] - lx, 0.0));
 }
 
 impl Stencil {
@@ -835,24 +777,15 @@ impl Stencil {
     /// `y = b − L x`, returning `‖y‖²`, split over `threads`.
     pub fn residual(&self, threads: usize, b: &[f64], x: &[f64], y: &mut [f64]) -> f64 {
         self.check(b, x);
-        self.check(x, y);
-        let n = self.masks.len();
-        if split(threads, n) {
-            let m = n / 2;
-            let (y0, y1) = y.split_at_mut(self.pad + m);
-            let base = self.pad + m;
-            let (a, c) = join(
-                || by_width!(self, residual_d(0..m, b, x, y0, 0)),
-                || by_width!(self, residual_d(m..n, b, x, y1, base)),
-            );
-            a + c
-        } else {
-            by_width!(self, residual_d(0..n, b, x, y, 0))
-        }
+        self.pass(threads, Pass::Residual(b), x, y)
     }
 
     /// `y = L x`, split over `threads`; returns `x · y` (the conjugate-gradient step needs it).
     pub fn apply(&self, threads: usize, x: &[f64], y: &mut [f64]) -> f64 {
+        self.pass(threads, Pass::Apply, x, y)
+    }
+
+    fn pass(&self, threads: usize, pass: Pass<'_>, x: &[f64], y: &mut [f64]) -> f64 {
         self.check(x, y);
         let n = self.masks.len();
         if split(threads, n) {
@@ -860,12 +793,12 @@ impl Stencil {
             let (y0, y1) = y.split_at_mut(self.pad + m);
             let base = self.pad + m;
             let (a, c) = join(
-                || by_width!(self, apply_d(0..m, x, y0, 0)),
-                || by_width!(self, apply_d(m..n, x, y1, base)),
+                || by_width!(self, pass_k(pass, 0..m, x, y0, 0)),
+                || by_width!(self, pass_k(pass, m..n, x, y1, base)),
             );
             a + c
         } else {
-            by_width!(self, apply_d(0..n, x, y, 0))
+            by_width!(self, pass_k(pass, 0..n, x, y, 0))
         }
     }
 }

@@ -11,7 +11,7 @@
 //! Every function here is `unsafe`: it must only be called when the CPU has AVX2 and FMA
 //! ([`available`]), with vectors of [`Stencil::vec_len`] entries (asserted by the callers).
 
-use super::{Stencil, DEGREE, INV_DEGREE};
+use super::{Pass, Stencil, DEGREE, INV_DEGREE};
 use std::arch::x86_64::*;
 
 /// Whether the CPU has AVX2 and FMA (the detection is cached by the standard library).
@@ -99,40 +99,29 @@ unsafe fn map_laplacian4<const K: usize>(
     (hsum(acc), i)
 }
 
-/// `y[c − base] = L x` over neurons `range`, returning `x · L x`.
+/// [`super::pass_k`] four neurons at a time (the last few scalar).
 #[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn apply<const K: usize>(
+pub(super) unsafe fn pass<const K: usize>(
     s: &Stencil,
+    pass: Pass<'_>,
     range: std::ops::Range<usize>,
     x: &[f64],
     y: &mut [f64],
     base: usize,
 ) -> f64 {
     let end = range.end;
-    let (head, i) = map_laplacian4::<K>(s, range, x, y, base, |_, d, xc, sum| {
-        (_mm256_fmsub_pd(d, xc, sum), xc)
-    });
-    head + super::apply_k::<K>(s, i..end, x, y, base)
-}
-
-/// `y[c − base] = b − L x` over neurons `range`, returning `‖y‖²`.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn residual<const K: usize>(
-    s: &Stencil,
-    range: std::ops::Range<usize>,
-    b: &[f64],
-    x: &[f64],
-    y: &mut [f64],
-    base: usize,
-) -> f64 {
-    let end = range.end;
-    let (head, i) = map_laplacian4::<K>(s, range, x, y, base, |c, d, xc, sum| {
-        // b − (d x − sum) = (b + sum) − d x
-        let bs = _mm256_add_pd(_mm256_loadu_pd(b.as_ptr().add(c)), sum);
-        let r = _mm256_fnmadd_pd(d, xc, bs);
-        (r, r)
-    });
-    head + super::residual_k::<K>(s, i..end, b, x, y, base)
+    let (head, i) = match pass {
+        Pass::Residual(b) => map_laplacian4::<K>(s, range, x, y, base, |c, d, xc, sum| {
+            // b − (d x − sum) = (b + sum) − d x
+            let bs = _mm256_add_pd(_mm256_loadu_pd(b.as_ptr().add(c)), sum);
+            let r = _mm256_fnmadd_pd(d, xc, bs);
+            (r, r)
+        }),
+        Pass::Apply => map_laplacian4::<K>(s, range, x, y, base, |_, d, xc, sum| {
+            (_mm256_fmsub_pd(d, xc, sum), xc)
+        }),
+    };
+    head + super::pass_k::<K>(s, pass, i..end, x, y, base)
 }
 
 /// `coarse[agg[i]] += (U x)_i` at every neuron (`coarse` zeroed by the caller).
@@ -159,7 +148,7 @@ pub(super) unsafe fn upper_restrict<const K: usize>(
         i += 4;
     }
     for i in i..n {
-        coarse[agg[i] as usize] += super::masked_sum(&off, s.masks[i], x, p + i, first_up);
+        coarse[agg[i] as usize] += super::masked_sum(&off, s.masks[i], x, p + i, first_up..K);
     }
 }
 
@@ -288,9 +277,9 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
         let m = s.masks[i];
         let c = p + i;
         let sum = if FROM_ZERO {
-            super::masked_sum_in(&off, m, x, c, 0..near)
+            super::masked_sum(&off, m, x, c, 0..near)
         } else {
-            super::masked_sum_but(&off, m, x, c, near)
+            super::masked_sum(&off, m & !(1 << near), x, c, 0..K)
         };
         let v = (b[c] + sum + super::select(m, near, prev)) * INV_DEGREE[m.count_ones() as usize];
         x[c] = v;
@@ -387,7 +376,7 @@ unsafe fn gs_blocked<const K: usize, const FORWARD: bool, const FROM_ZERO: bool>
             i += 4;
         }
         for i in i..n {
-            let u = super::masked_sum(&off, s.masks[i], x, p + i, K / 2);
+            let u = super::masked_sum(&off, s.masks[i], x, p + i, K / 2..K);
             coarse[agg[i] as usize] += u;
         }
     }
