@@ -166,7 +166,9 @@ pub async fn serve_bound(
 
     // memory that finished requests and plant links freed goes back to the system now and then:
     // glibc keeps it in its per-thread arenas otherwise, and RSS climbs with the threads that come
-    // and go (each plant link has its own); a trim takes the arenas' locks briefly
+    // and go (each plant link has its own); a trim takes the arenas' locks briefly. The binary
+    // allocates with mimalloc, which gives memory back itself; this serves programs that embed
+    // the server on glibc's allocator (and what C code allocates)
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         let token = token.clone();

@@ -44,6 +44,10 @@ pub struct ProcessStats {
     pub threads: u64,
     /// Resident set, bytes.
     pub rss: u64,
+    /// Of it, anonymous memory (the heap, stacks), bytes.
+    pub rss_anon: u64,
+    /// Of it, shared memory mapped (the shared-memory links' segments), bytes.
+    pub rss_shmem: u64,
     /// Open file descriptors.
     pub fds: u64,
 }
@@ -61,14 +65,18 @@ pub fn process_stats(pid: Option<u32>) -> Option<ProcessStats> {
             .map(|d| d.count() as u64)
     };
     let status = std::fs::read_to_string(format!("{base}/status")).ok()?;
-    let rss_kb: u64 = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.split_whitespace().next())
-        .and_then(|v| v.parse().ok())?;
+    let kb = |key: &str| -> Option<u64> {
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix(key))
+            .and_then(|v| v.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+    };
     Some(ProcessStats {
         threads: count("task")?,
-        rss: rss_kb * 1024,
+        rss: kb("VmRSS:")? * 1024,
+        rss_anon: kb("RssAnon:").unwrap_or(0) * 1024,
+        rss_shmem: kb("RssShmem:").unwrap_or(0) * 1024,
         fds: count("fd")?,
     })
 }
@@ -650,6 +658,10 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
         "threads_end": f(end, |s| s.threads),
         "rss_start": f(start, |s| s.rss),
         "rss_end": f(end, |s| s.rss),
+        "rss_anon_start": f(start, |s| s.rss_anon),
+        "rss_anon_end": f(end, |s| s.rss_anon),
+        "rss_shmem_start": f(start, |s| s.rss_shmem),
+        "rss_shmem_end": f(end, |s| s.rss_shmem),
         "fds_start": f(start, |s| s.fds),
         "fds_end": f(end, |s| s.fds),
         "ticks": tally.ticks.load(Ordering::Relaxed),
