@@ -833,10 +833,20 @@ mod tests {
     }
 
     /// The vector kernels (when the CPU has them) agree with the scalar ones to rounding, in 1–6
-    /// D, blockable lattices (every offset but ±1 at least 4) and not.
+    /// D, blockable lattices (every offset but ±1 at least 4) and not, and on fewer neurons than one
+    /// vector holds (the scalar tail alone).
     #[test]
     fn vector_kernels_match_scalar() {
-        for (dim, k) in [(1, 37), (2, 13), (3, 7), (4, 5), (5, 4), (6, 4), (6, 3)] {
+        for (dim, k) in [
+            (1, 3),
+            (1, 37),
+            (2, 13),
+            (3, 7),
+            (4, 5),
+            (5, 4),
+            (6, 4),
+            (6, 3),
+        ] {
             let (f, _) = random_problem(60 + dim as u64, dim, k);
             let v = Stencil::detect(&f, false).unwrap();
             let mut s = v.clone();
