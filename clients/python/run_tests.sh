@@ -22,7 +22,10 @@ rm -rf "$here/build" "$here"/*.egg-info
 PYTHON="$venv/bin/python" bash "$here/check_stubs.sh"
 if [ -z "${NEUROPILOT_BIN:-}" ]; then
   (cd "$repo" && cargo build --quiet --bin neuropilot)
-  export NEUROPILOT_BIN="$repo/target/debug/neuropilot"
+  # where cargo put it: the target directory honours CARGO_TARGET_DIR and cargo's config
+  target="$(cd "$repo" && cargo metadata --format-version 1 --no-deps \
+    | "$venv/bin/python" -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
+  export NEUROPILOT_BIN="$target/debug/neuropilot"
 fi
 scratch="$(mktemp -d)"
 trap 'rm -rf "$scratch"' EXIT
