@@ -2,6 +2,7 @@
 //! with every check that the model does not do itself.
 
 use super::proto;
+use crate::formats::weights::{LatticeSpec, SessionSpec};
 use crate::layers::adaptation::AdaptSettings;
 use crate::model::closed_loop::{FieldMode, SpeedProfile};
 use crate::model::coding::{CoarseCoder, DEFAULT_CUTOFF};
@@ -274,7 +275,19 @@ pub fn controller(
         }
         Ok(proto::CommandSource::Learned) => {
             check_name_length("controller.weights", &spec.weights, &config.limits)?;
-            let c = weights.load(&spec.weights, disc, plant.controls())?;
+            if spec.weights.is_empty() {
+                return Err(ServiceError::NoWeights(
+                    "LEARNED commands need ControllerSpec.weights to name the learned weights"
+                        .into(),
+                ));
+            }
+            // weights learned with one receptive field may drive sessions with another
+            let need = SessionSpec {
+                lattice: LatticeSpec::from_discretization(disc),
+                controls: plant.controls(),
+                receptive_field: None,
+            };
+            let c = weights.load(&spec.weights, &need)?;
             follow = weights.follow(&spec.weights);
             source = format!("learned:{}", spec.weights);
             c

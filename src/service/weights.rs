@@ -11,6 +11,7 @@
 //! learner reaches every session using it at its next tick.
 
 use super::error::ServiceError;
+use crate::formats::weights::SessionSpec;
 use crate::layers::commands::SharedCommands;
 use crate::model::control::{CommandConnections, CommandTable};
 use crate::model::grid::Discretization;
@@ -19,14 +20,13 @@ use std::sync::Arc;
 
 /// Resolves learned weights by name.
 pub trait WeightsStore: Send + Sync {
-    /// The command connections called `name` for a lattice `disc` and `controls` control neurons.
-    /// Fails with [`ServiceError::NoWeights`] (FAILED_PRECONDITION) when there are none or they
-    /// do not fit.
+    /// The command connections called `name` for a session of shape `need` (its lattice and
+    /// control neurons; the receptive field is checked when `need` gives one). Fails with
+    /// [`ServiceError::NoWeights`] (FAILED_PRECONDITION) when there are none or they do not fit.
     fn load(
         &self,
         name: &str,
-        disc: &dyn Discretization,
-        controls: usize,
+        need: &SessionSpec,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError>;
 
     /// The names this store knows (for messages and listings).
@@ -56,16 +56,6 @@ pub trait WeightsStore: Send + Sync {
     }
 }
 
-/// LEARNED commands must name their weights.
-fn check_named(name: &str) -> Result<(), ServiceError> {
-    if name.is_empty() {
-        return Err(ServiceError::NoWeights(
-            "LEARNED commands need ControllerSpec.weights to name the learned weights".into(),
-        ));
-    }
-    Ok(())
-}
-
 /// No learned weights at all.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct NoWeights;
@@ -74,8 +64,7 @@ impl WeightsStore for NoWeights {
     fn load(
         &self,
         name: &str,
-        _disc: &dyn Discretization,
-        _controls: usize,
+        _: &SessionSpec,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError> {
         Err(ServiceError::NoWeights(format!(
             "LEARNED commands need learned weights, but this server has no weights store (asked for {name:?})"
@@ -109,10 +98,8 @@ impl WeightsStore for MemoryWeights {
     fn load(
         &self,
         name: &str,
-        disc: &dyn Discretization,
-        controls: usize,
+        need: &SessionSpec,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError> {
-        check_named(name)?;
         let Some(t) = self.tables.get(name).map(|t| t.clone()) else {
             let mut known = self.names();
             known.sort();
@@ -120,12 +107,17 @@ impl WeightsStore for MemoryWeights {
                 "no learned weights called {name:?} (known: {known:?})"
             )));
         };
-        if t.controls() != controls || t.ids() != disc.connection_ids() {
+        let ids = need
+            .lattice
+            .lattice()
+            .map_err(|e| ServiceError::NoWeights(format!("weights {name:?}: {e}")))?
+            .connection_ids();
+        if t.controls() != need.controls || t.ids() != ids {
             return Err(ServiceError::NoWeights(format!(
-                "weights {name:?} have {} connections x {} controls; this session needs {} x {controls}",
+                "weights {name:?} have {} connections x {} controls; this session needs {ids} x {}",
                 t.ids(),
                 t.controls(),
-                disc.connection_ids()
+                need.controls
             )));
         }
         Ok(t)
@@ -149,24 +141,17 @@ impl WeightsStore for MemoryWeights {
     }
 }
 
-/// The weights files of a directory (`neuropilot serve --weights DIR`): names are file stems; the
-/// session's lattice is recovered from its discretization (the receptive field is not checked: the
-/// trait does not carry it); every error of loading or checking becomes FAILED_PRECONDITION with
-/// the weights module's message (checksum, mismatched field, unknown name).
+/// The weights files of a directory (`neuropilot serve --weights DIR`): names are file stems; a
+/// file's header is checked against the session's shape; every error of loading or checking
+/// becomes FAILED_PRECONDITION with the weights module's message (checksum, mismatched field,
+/// unknown name), but a file over the size limit RESOURCE_EXHAUSTED.
 impl WeightsStore for crate::formats::weights::WeightsDir {
     fn load(
         &self,
         name: &str,
-        disc: &dyn Discretization,
-        controls: usize,
+        need: &SessionSpec,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError> {
-        check_named(name)?;
-        let spec = crate::formats::weights::SessionSpec {
-            lattice: crate::formats::weights::LatticeSpec::from_discretization(disc),
-            controls,
-            receptive_field: None,
-        };
-        self.commands(name, &spec)
+        self.commands(name, need)
             .map(|t| t as Arc<dyn CommandConnections>)
             .map_err(|e| match e {
                 crate::formats::weights::WeightsError::TooLarge { .. } => {

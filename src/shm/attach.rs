@@ -529,11 +529,7 @@ mod tests {
                 reached,
                 stalled: false,
                 timings_ns: [0; 3],
-                solve: crate::model::relax::SolveStats {
-                    solver: "none",
-                    iterations: 0,
-                    residual: 0.0,
-                },
+                solve: crate::model::relax::SolveStats::new("none", 0, 0.0),
             },
             shm_round_trip_ns: 0,
             shm_published_ns: 0,

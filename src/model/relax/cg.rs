@@ -40,11 +40,7 @@ impl Relaxation for ConjugateGradient {
                 space.zero_mean(sigma);
                 // report the true residual, not the recursive one
                 let true_res = super::relative_residual(space, rhs, sigma);
-                return Ok(SolveStats {
-                    solver: self.name(),
-                    iterations: it,
-                    residual: true_res,
-                });
+                return Ok(SolveStats::new(self.name(), it, true_res));
             }
             if it >= opts.max_iterations {
                 return Err(opts.not_converged(self.name(), it, res));

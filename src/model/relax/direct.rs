@@ -344,17 +344,6 @@ pub struct Direct {
 const MAX_REFINEMENTS: usize = 3;
 
 impl Direct {
-    /// Builds the per-layout work for `space` unless it is already built for its generation.
-    fn prepare_layout(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        if self.factor.is_none() || self.generation != space.generation() {
-            self.factor = None; // free the old factor before making the new one
-            self.factor = Some(GroundedCholesky::new(space)?);
-            self.generation = space.generation();
-            self.factorizations += 1;
-        }
-        Ok(())
-    }
-
     /// How many factorizations this solver has made (one per layout it has seen).
     pub fn factorizations(&self) -> usize {
         self.factorizations
@@ -378,7 +367,6 @@ impl Relaxation for Direct {
 
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
         let (space, rhs, sigma, opts, bnorm) = system.parts();
-        self.prepare_layout(space)?;
         let factor = self.factor.as_mut().expect("prepared");
         let n = space.len();
         self.r.resize(n, 0.0);
@@ -389,11 +377,7 @@ impl Relaxation for Direct {
             let res = residual(space, rhs, sigma, &mut self.r).sqrt() / bnorm;
             if res <= opts.tolerance {
                 space.zero_mean(sigma);
-                return Ok(SolveStats {
-                    solver: "direct",
-                    iterations: it,
-                    residual: res,
-                });
+                return Ok(SolveStats::new("direct", it, res));
             }
             if it > MAX_REFINEMENTS || it >= opts.max_iterations.max(1) {
                 return Err(opts.not_converged("direct", it, res));
@@ -409,7 +393,13 @@ impl Relaxation for Direct {
     }
 
     fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        self.prepare_layout(space)
+        if self.factor.is_none() || self.generation != space.generation() {
+            self.factor = None; // free the old factor before making the new one
+            self.factor = Some(GroundedCholesky::new(space)?);
+            self.generation = space.generation();
+            self.factorizations += 1;
+        }
+        Ok(())
     }
 
     fn describe(&self) -> String {

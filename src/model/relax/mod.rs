@@ -90,6 +90,17 @@ pub struct SolveStats {
     pub residual: f64,
 }
 
+impl SolveStats {
+    /// What `solver` did: `iterations` spent, relative residual `residual` reached.
+    pub fn new(solver: &'static str, iterations: usize, residual: f64) -> Self {
+        SolveStats {
+            solver,
+            iterations,
+            residual,
+        }
+    }
+}
+
 /// A way to relax spreading activation to its equilibrium.
 pub trait Relaxation: Send {
     /// The solver's name (`recurrent`, `cg`, `direct`, `multigrid`, ...).
@@ -98,7 +109,7 @@ pub trait Relaxation: Send {
     /// Solves `L σ = rhs` on `space`. `rhs` must sum to zero on every component that it touches
     /// (see [`check_rhs`]); `sigma` holds a warm start on entry (zeros are fine) and the zero-mean
     /// equilibrium on exit. A zero right-hand side has the zero equilibrium; every other one goes
-    /// to [`solve`](Self::solve).
+    /// to [`solve`](Self::solve) once [`prepare`](Self::prepare) has made the per-layout work.
     fn relax(
         &mut self,
         space: &FreeSpace,
@@ -109,12 +120,9 @@ pub trait Relaxation: Send {
         let bnorm = check_rhs(space, rhs, sigma)?;
         if bnorm == 0.0 {
             sigma.fill(0.0);
-            return Ok(SolveStats {
-                solver: self.name(),
-                iterations: 0,
-                residual: 0.0,
-            });
+            return Ok(SolveStats::new(self.name(), 0, 0.0));
         }
+        self.prepare(space)?;
         self.solve(Solve {
             space,
             rhs,
@@ -124,12 +132,13 @@ pub trait Relaxation: Send {
         })
     }
 
-    /// Solves a checked system with a nonzero right-hand side (see [`relax`](Self::relax)).
+    /// Solves a checked system with a nonzero right-hand side, whose layout
+    /// [`prepare`](Self::prepare) has just seen: only [`relax`](Self::relax) makes a [`Solve`].
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError>;
 
-    /// Does the per-layout work (factorization, hierarchy) for `space` now, so that it can be
-    /// timed apart; otherwise the first [`relax`](Self::relax) on a new layout does it. Solvers
-    /// without such work do nothing.
+    /// Does the per-layout work (factorization, hierarchy) for `space` unless it is done for
+    /// `space`'s generation. [`relax`](Self::relax) calls it before every solve; calling it ahead
+    /// lets the set-up be timed apart. Solvers without such work do nothing.
     fn prepare(&mut self, _space: &FreeSpace) -> Result<(), ModelError> {
         Ok(())
     }
@@ -145,19 +154,21 @@ pub trait Relaxation: Send {
     }
 }
 
-/// A checked system `L σ = rhs` for [`Relaxation::solve`].
+/// A checked system `L σ = rhs` for [`Relaxation::solve`], made only by
+/// [`Relaxation::relax`] (the fields are private), so that a solver can rely on its checks and
+/// on its layout being prepared.
 #[derive(Debug)]
 pub struct Solve<'a> {
     /// The free space whose Laplacian L is.
-    pub space: &'a FreeSpace,
+    space: &'a FreeSpace,
     /// The right-hand side (sums to zero per component, not all zero).
-    pub rhs: &'a [f64],
+    rhs: &'a [f64],
     /// Warm start on entry, the zero-mean equilibrium on exit.
-    pub sigma: &'a mut [f64],
+    sigma: &'a mut [f64],
     /// Residual and budget.
-    pub opts: &'a RelaxOptions,
+    opts: &'a RelaxOptions,
     /// `‖rhs‖₂`.
-    pub bnorm: f64,
+    bnorm: f64,
 }
 
 impl<'a> Solve<'a> {

@@ -533,27 +533,6 @@ impl Default for Multigrid {
 }
 
 impl Multigrid {
-    /// Builds the per-layout work for `space` unless it is already built for its generation.
-    fn prepare_layout(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        if self
-            .hierarchy
-            .as_ref()
-            .is_none_or(|h| h.generation != space.generation())
-        {
-            self.hierarchy = None;
-            self.hierarchy = Some(Hierarchy::build(
-                space,
-                self.coarsest.max(1),
-                self.strength,
-                self.matrix_free,
-                self.red_black,
-                self.box_aggregation,
-            )?);
-            self.setups += 1;
-        }
-        Ok(())
-    }
-
     /// Hierarchies built so far (one per layout seen).
     pub fn setups(&self) -> usize {
         self.setups
@@ -646,11 +625,7 @@ fn pcg<F: FineLevel>(
         let mut res = rr.sqrt() / bnorm;
         if res <= opts.tolerance {
             fine.zero_mean(sigma);
-            return Ok(SolveStats {
-                solver: "multigrid",
-                iterations: it,
-                residual: res,
-            });
+            return Ok(SolveStats::new("multigrid", it, res));
         }
         let mut rz = precondition(r, z, q);
         p.copy_from_slice(z);
@@ -676,11 +651,7 @@ fn pcg<F: FineLevel>(
                     let true_res = fine.residual(rhs, sigma, q).sqrt() / bnorm;
                     fine.zero_mean(sigma);
                     if true_res <= opts.tolerance {
-                        return Ok(SolveStats {
-                            solver: "multigrid",
-                            iterations: it,
-                            residual: true_res,
-                        });
+                        return Ok(SolveStats::new("multigrid", it, true_res));
                     }
                     return Err(not_converged(it, true_res));
                 }
@@ -701,7 +672,6 @@ impl Relaxation for Multigrid {
 
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
         let (space, rhs, sigma, opts, bnorm) = system.parts();
-        self.prepare_layout(space)?;
         let cyc = Cycle {
             sweeps: self.sweeps.max(1),
             alpha: self.over_correction,
@@ -756,7 +726,23 @@ impl Relaxation for Multigrid {
     }
 
     fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        self.prepare_layout(space)
+        if self
+            .hierarchy
+            .as_ref()
+            .is_none_or(|h| h.generation != space.generation())
+        {
+            self.hierarchy = None;
+            self.hierarchy = Some(Hierarchy::build(
+                space,
+                self.coarsest.max(1),
+                self.strength,
+                self.matrix_free,
+                self.red_black,
+                self.box_aggregation,
+            )?);
+            self.setups += 1;
+        }
+        Ok(())
     }
 
     fn describe(&self) -> String {
@@ -829,7 +815,7 @@ mod tests {
         });
         eprintln!("gs from zero + residual {t:?}");
         let mut m = Multigrid::default();
-        m.prepare_layout(f).unwrap();
+        m.prepare(f).unwrap();
         let h = m.hierarchy.as_mut().unwrap();
         let mut t2 = vec![0.0; n];
         let c = Cycle {

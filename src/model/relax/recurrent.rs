@@ -40,11 +40,7 @@ impl Relaxation for Recurrent {
             let res = rnorm2.sqrt() / bnorm;
             if res <= opts.tolerance {
                 space.zero_mean(sigma);
-                return Ok(SolveStats {
-                    solver: self.name(),
-                    iterations: sweeps,
-                    residual: res,
-                });
+                return Ok(SolveStats::new(self.name(), sweeps, res));
             }
             if sweeps >= opts.max_iterations {
                 return Err(opts.not_converged(self.name(), sweeps, res));

@@ -183,11 +183,7 @@ impl Screened {
         for v in sigma.iter_mut() {
             *v = -*v / top;
         }
-        Ok(SolveStats {
-            solver: "screened",
-            iterations: 1,
-            residual: worst,
-        })
+        Ok(SolveStats::new("screened", 1, worst))
     }
 
     /// Bytes held.
