@@ -645,7 +645,7 @@ fn a_handler_stuck_in_a_call_shows_as_a_wedged_link() {
     let (alive_tx, alive_rx) = std::sync::mpsc::channel::<()>();
     let started = Instant::now();
     let mut answered = 0u32;
-    let handler = move |state: &wire::PlantState| -> Result<neuropilot::shm::Reply, String> {
+    let handler = move |state: &wire::PlantState| -> Result<neuropilot::shm::Reply, neuropilot::shm::HandlerError> {
         answered += 1;
         if answered == 50 {
             let _ = alive_tx.send(());

@@ -547,7 +547,7 @@ impl Observatory for RegistryView {
     fn field(&self, session: &str, state: Vec<f64>, target: Vec<f64>) -> FieldFuture<'_> {
         let id = session.to_string();
         Box::pin(async move {
-            let s = self.0.get(&id).map_err(|e| e.to_string())?;
+            let s = self.0.get(&id)?;
             let world = s.world();
             let (lower, upper) = (s.net.disc.lower().to_vec(), s.net.disc.upper().to_vec());
             let f = self
@@ -557,9 +557,7 @@ impl Observatory for RegistryView {
                         cancel.is_cancelled()
                     })
                 })
-                .await
-                .map_err(|e| e.to_string())?
-                .map_err(|e| e.to_string())?;
+                .await??;
             Ok(FieldView {
                 map: f.map,
                 lower,

@@ -14,7 +14,7 @@
 use super::link::{BridgeConfig, ControlSender, Reply};
 use super::wire::PlantState;
 use super::ShmError;
-use super::{ControlHandler, LinkEvent, PlantLink};
+use super::{ControlHandler, HandlerError, LinkEvent, PlantLink};
 use crate::layers::discretizing::LentLayers;
 use crate::model::closed_loop::{dist, LoopMonitor};
 use crate::model::grid::Discretization;
@@ -62,10 +62,10 @@ impl SessionHandler {
         }
     }
 
-    fn fail(&self, e: ServiceError) -> String {
+    fn fail(&self, e: ServiceError) -> HandlerError {
         let msg = e.to_string();
         *self.error.lock().unwrap_or_else(|p| p.into_inner()) = Some(e);
-        msg
+        msg.into()
     }
 
     fn answer(&mut self, s: &PlantState) -> Result<Reply, ServiceError> {
@@ -219,7 +219,7 @@ impl Drop for Watch {
 }
 
 impl ControlHandler for SessionHandler {
-    fn on_state(&mut self, s: &PlantState) -> Result<Reply, String> {
+    fn on_state(&mut self, s: &PlantState) -> Result<Reply, HandlerError> {
         self.answer(s).map_err(|e| self.fail(e))
     }
 }

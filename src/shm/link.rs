@@ -134,14 +134,19 @@ pub struct Reply {
     pub layers_ns: [u64; 3],
 }
 
+/// Why a [`ControlHandler`] could not answer a state: any error (`?` converts one, or a
+/// message).
+pub type HandlerError = Box<dyn std::error::Error + Send + Sync>;
+
 /// Computes the control for each state on the bridge's own thread.
 pub trait ControlHandler: Send + 'static {
-    /// The reply to `state`; an error ends the link with [`ShmError::Controller`] and sends nothing.
-    fn on_state(&mut self, state: &PlantState) -> Result<Reply, String>;
+    /// The reply to `state`; an error ends the link with [`ShmError::Controller`] (carrying its
+    /// message) and sends nothing.
+    fn on_state(&mut self, state: &PlantState) -> Result<Reply, HandlerError>;
 }
 
-impl<F: FnMut(&PlantState) -> Result<Reply, String> + Send + 'static> ControlHandler for F {
-    fn on_state(&mut self, state: &PlantState) -> Result<Reply, String> {
+impl<F: FnMut(&PlantState) -> Result<Reply, HandlerError> + Send + 'static> ControlHandler for F {
+    fn on_state(&mut self, state: &PlantState) -> Result<Reply, HandlerError> {
         self(state)
     }
 }
@@ -176,11 +181,8 @@ impl ControllerHandler {
 }
 
 impl ControlHandler for ControllerHandler {
-    fn on_state(&mut self, state: &PlantState) -> Result<Reply, String> {
-        let tick = self
-            .controller
-            .tick(state.state(), None)
-            .map_err(|e| e.to_string())?;
+    fn on_state(&mut self, state: &PlantState) -> Result<Reply, HandlerError> {
+        let tick = self.controller.tick(state.state(), None)?;
         let finish = tick.reached && self.finish_when_reached;
         Ok(Reply {
             control: if finish {
@@ -661,7 +663,7 @@ fn rx_thread(
                     let t0 = Instant::now();
                     let reply = match h.on_state(&s) {
                         Ok(r) => r,
-                        Err(e) => return end(fault(ShmError::Controller(e))),
+                        Err(e) => return end(fault(ShmError::Controller(e.to_string()))),
                     };
                     let handler_ns = t0.elapsed().as_nanos() as u64;
                     if reply.control.len() != i.controls {

@@ -24,5 +24,7 @@ pub mod stats;
 pub mod wire;
 
 pub use error::ShmError;
-pub use link::{BridgeConfig, ControlHandler, ControllerHandler, LinkEvent, PlantLink, Reply};
+pub use link::{
+    BridgeConfig, ControlHandler, ControllerHandler, HandlerError, LinkEvent, PlantLink, Reply,
+};
 pub use plant::{run_plant, PlantConfig, PlantModel};

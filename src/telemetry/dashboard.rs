@@ -60,9 +60,12 @@ pub struct FieldView {
     pub upper: Vec<f64>,
 }
 
+/// Why the field of a session could not be computed (the server's own error).
+pub type FieldError = Box<dyn std::error::Error + Send + Sync>;
+
 /// The field of a session, computed off the async workers.
 pub type FieldFuture<'a> =
-    std::pin::Pin<Box<dyn std::future::Future<Output = Result<FieldView, String>> + Send + 'a>>;
+    std::pin::Pin<Box<dyn std::future::Future<Output = Result<FieldView, FieldError>> + Send + 'a>>;
 
 /// What the dashboard reads of a server: the narrow interface the server implements over its
 /// sessions, so that telemetry depends on nothing above it.

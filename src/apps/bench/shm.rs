@@ -31,8 +31,9 @@ use crate::model::control::PrewiredCommands;
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::obstacles::Obstacles;
 use crate::model::plant::{Plant, RotationPlant};
+use crate::model::ModelError;
 use crate::shm::error::ShmError;
-use crate::shm::link::{BridgeConfig, ControlHandler, LinkEvent, PlantLink, Reply};
+use crate::shm::link::{BridgeConfig, ControlHandler, HandlerError, LinkEvent, PlantLink, Reply};
 use crate::shm::stats::LatencyStats;
 use crate::shm::wire::{self, PlantState, ServiceNames};
 use serde::Serialize;
@@ -100,7 +101,7 @@ struct Samples {
 }
 
 impl Recorder {
-    fn tick(&mut self, s: &PlantState) -> Result<(Vec<f64>, u64), String> {
+    fn tick(&mut self, s: &PlantState) -> Result<(Vec<f64>, u64), ModelError> {
         let t0 = Instant::now();
         let control = if self.noop {
             let spin = Duration::from_micros(self.busy_us);
@@ -109,16 +110,12 @@ impl Recorder {
             }
             vec![0.0; 4]
         } else {
-            let mut tick = self
-                .controller
-                .tick(s.state(), None)
-                .map_err(|e| e.to_string())?;
+            let mut tick = self.controller.tick(s.state(), None)?;
             if tick.reached {
                 self.corner ^= 1;
                 tick = self
                     .controller
-                    .tick(s.state(), Some(&CORNERS[self.corner]))
-                    .map_err(|e| e.to_string())?;
+                    .tick(s.state(), Some(&CORNERS[self.corner]))?;
             }
             tick.control
         };
@@ -142,7 +139,7 @@ impl Recorder {
 }
 
 impl ControlHandler for Recorder {
-    fn on_state(&mut self, s: &PlantState) -> Result<Reply, String> {
+    fn on_state(&mut self, s: &PlantState) -> Result<Reply, HandlerError> {
         let (control, _) = self.tick(s)?;
         Ok(Reply {
             control,
@@ -306,7 +303,7 @@ fn channel_phase(name: &str, args: &BenchOptions, cfg: BridgeConfig) -> Result<P
                 Ok(Some(_)) => continue,
                 Ok(None) | Err(_) => return Err(ShmError::LinkClosed { name: name.clone() }),
             };
-            let (control, ns) = rec.tick(&s).map_err(ShmError::Controller)?;
+            let (control, ns) = rec.tick(&s)?;
             if rec.seen > rec.limit {
                 return Ok(Instant::now());
             }
