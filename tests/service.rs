@@ -347,6 +347,13 @@ async fn every_error_code() {
             4,
         ),
     );
+    weights.insert(
+        "three-controls",
+        CommandTable::zeros(
+            neuropilot::model::grid::Discretization::connection_ids(&disc),
+            3,
+        ),
+    );
     let (server, mut c) = start(config, weights).await;
     let code =
         |r: Result<tonic::Response<proto::SessionInfo>, tonic::Status>| r.unwrap_err().code();
@@ -410,17 +417,18 @@ async fn every_error_code() {
     };
     assert_eq!(code(c.create_session(bad_ctl).await), Code::InvalidArgument);
 
-    // FAILED_PRECONDITION: LEARNED without (fitting) weights
-    for name in ["", "nonexistent"] {
-        let r = common::learned(name, create_req(world(10), rotation()));
+    // FAILED_PRECONDITION: LEARNED without (fitting) weights, each saying what is wrong
+    for (name, cells, says) in [
+        ("", 10, "ControllerSpec.weights"),
+        ("nonexistent", 10, "no learned weights called"),
+        ("zeros", 12, "this session needs 576 x 4"), // 12² neurons, 4 neighbours each
+        ("three-controls", 10, "x 3 controls"),
+    ] {
+        let r = common::learned(name, create_req(world(cells), rotation()));
         let e = c.create_session(r).await.unwrap_err();
         assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert!(e.message().contains(says), "{name:?}: {}", e.message());
     }
-    let wrong_lattice = common::learned("zeros", create_req(world(12), rotation()));
-    assert_eq!(
-        code(c.create_session(wrong_lattice).await),
-        Code::FailedPrecondition
-    );
 
     // RESOURCE_EXHAUSTED: neurons per session, total memory
     assert_eq!(
