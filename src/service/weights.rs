@@ -20,8 +20,9 @@ use std::sync::Arc;
 
 /// Resolves learned weights by name.
 pub trait WeightsStore: Send + Sync {
-    /// The command connections called `name` for a session of shape `need` (its lattice and
-    /// control neurons; the receptive field is checked when `need` gives one). Fails with
+    /// The command connections called `name` for a session of shape `need`: its lattice and
+    /// control neurons, and its receptive field when `need` gives one and the store records the
+    /// one the weights were learned with (weights files do). Fails with
     /// [`ServiceError::NoWeights`] (FAILED_PRECONDITION) when there are none or they do not fit.
     fn load(
         &self,
