@@ -9,7 +9,7 @@
 //! learning) never runs on the workers that serve gRPC and health checks.
 //!
 //! **One tick.** Each actor wraps a numerics unit and applies one *stage* of the tick
-//! ([`discretizing::stage`], [`interneuron::stage`], [`control::stage`]); the stages are the only
+//! ([`discretizing::stage`], [`interneuron::Reader::stage`], [`control::stage`]); the stages are the only
 //! implementation of a tick in the service. The pipeline is forward-only:
 //!
 //! ```text

@@ -11,7 +11,7 @@
 //! 3. **bridge, handler**: [`PlantLink::attach_with_handler`] with a prewired [`Controller`] on a
 //!    k×k world ticking on the bridge's thread (no async hop in the loop).
 //! 4. **bridge, channels**: [`PlantLink::attach`]; a tokio task receives each state from the
-//!    bounded channel, ticks, and sends the control back through the [`ControlSender`](super::bridge::ControlSender) (the path
+//!    bounded channel, ticks, and sends the control back through the [`ControlSender`](crate::shm::link::ControlSender) (the path
 //!    the service's layer actors take).
 //!
 //! 5. **service**: the path users take: an in-process gRPC server, a session's layer actors,
