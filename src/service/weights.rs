@@ -30,9 +30,6 @@ pub trait WeightsStore: Send + Sync {
         need: &SessionSpec,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError>;
 
-    /// The names this store knows (for messages and listings).
-    fn names(&self) -> Vec<String>;
-
     /// Where later publishes of `name` appear, for sessions that follow it.
     fn follow(&self, _name: &str) -> Option<Arc<dyn SharedCommands>> {
         None
@@ -71,10 +68,6 @@ impl WeightsStore for NoWeights {
             "LEARNED commands need learned weights, but this server has no weights store (asked for {name:?})"
         )))
     }
-
-    fn names(&self) -> Vec<String> {
-        vec![]
-    }
 }
 
 /// Learned weights held in memory, registered by name.
@@ -93,6 +86,13 @@ impl MemoryWeights {
     pub fn insert(&self, name: impl Into<String>, table: CommandTable) {
         self.tables.insert(name.into(), Arc::new(table));
     }
+
+    /// The names of the tables held, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut known: Vec<String> = self.tables.iter().map(|e| e.key().clone()).collect();
+        known.sort();
+        known
+    }
 }
 
 impl WeightsStore for MemoryWeights {
@@ -102,10 +102,9 @@ impl WeightsStore for MemoryWeights {
         need: &SessionSpec,
     ) -> Result<Arc<dyn CommandConnections>, ServiceError> {
         let Some(t) = self.tables.get(name).map(|t| t.clone()) else {
-            let mut known = self.names();
-            known.sort();
             return Err(ServiceError::NoWeights(format!(
-                "no learned weights called {name:?} (known: {known:?})"
+                "no learned weights called {name:?} (known: {:?})",
+                self.names()
             )));
         };
         let ids = need
@@ -122,10 +121,6 @@ impl WeightsStore for MemoryWeights {
             )));
         }
         Ok(t)
-    }
-
-    fn names(&self) -> Vec<String> {
-        self.tables.iter().map(|e| e.key().clone()).collect()
     }
 
     fn can_publish(&self) -> bool {
@@ -162,10 +157,6 @@ impl WeightsStore for crate::formats::weights::WeightsDir {
             })
     }
 
-    fn names(&self) -> Vec<String> {
-        crate::formats::weights::WeightsDir::names(self)
-    }
-
     fn can_publish(&self) -> bool {
         true
     }
@@ -185,5 +176,69 @@ impl WeightsStore for crate::formats::weights::WeightsDir {
             }
             e => ServiceError::NoWeights(format!("saving weights {name:?}: {e}")),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formats::weights::{LatticeSpec, Weights, WeightsMeta};
+    use crate::model::grid::Lattice;
+
+    fn need(controls: usize) -> SessionSpec {
+        let lattice = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[4, 4], false).unwrap();
+        SessionSpec {
+            lattice: LatticeSpec::of(&lattice),
+            controls,
+            receptive_field: None,
+        }
+    }
+
+    /// Weights of zeros for `need`: 16 neurons, 4 neighbour ids each.
+    fn zeros(need: &SessionSpec) -> Weights {
+        Weights {
+            meta: WeightsMeta {
+                lattice: need.lattice.clone(),
+                rf_width: 1.0,
+                rf_cutoff: 3.0,
+                controls: need.controls,
+                plant: "test".into(),
+                samples: 0,
+                rule: "hebbian".into(),
+                schedule: "{}".into(),
+                seed: 0,
+                created_unix: 0,
+            },
+            commands: Arc::new(CommandTable::zeros(16 * 4, need.controls)),
+            mass: None,
+        }
+    }
+
+    #[test]
+    fn without_a_store_nothing_loads_or_saves() {
+        let s = NoWeights;
+        assert!(!s.can_publish());
+        let e = s.publish("w", zeros(&need(2))).unwrap_err();
+        assert!(e.to_string().contains("--weights DIR"), "{e}");
+        let e = s.load("w", &need(2)).err().unwrap();
+        assert!(e.to_string().contains("\"w\""), "{e}");
+        assert!(s.follow("w").is_none());
+    }
+
+    #[test]
+    fn memory_weights_publish_what_later_sessions_load() {
+        let s = MemoryWeights::new();
+        assert!(s.can_publish());
+        assert!(s.load("w", &need(2)).is_err());
+        assert_eq!(s.publish("w", zeros(&need(2))).unwrap(), 1);
+        let t = s.load("w", &need(2)).unwrap();
+        assert_eq!(t.controls(), 2);
+        s.insert("a", CommandTable::zeros(16 * 4, 2));
+        assert_eq!(s.names(), ["a", "w"]);
+        let e = s.load("b", &need(2)).err().unwrap();
+        assert!(e.to_string().contains(r#"(known: ["a", "w"])"#), "{e}");
+        // the table fits the lattice but not a plant of three controls
+        let e = s.load("w", &need(3)).err().unwrap();
+        assert!(e.to_string().contains("needs 64 x 3"), "{e}");
     }
 }
