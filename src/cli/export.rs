@@ -19,15 +19,25 @@ pub enum What {
         #[arg(long, default_value_t = 10)]
         ticks: usize,
     },
+    /// Print the shared-memory protocol as JSON (payload sizes, offsets and type names, service
+    /// names and settings, event ids, status and flag bits), for plant adapters in other languages.
+    Wire,
 }
 
 /// Writes the export and prints what was written.
 pub fn run(what: What) -> Result<()> {
-    let What::Laplacian {
-        problem,
-        out,
-        ticks,
-    } = what;
+    let (problem, out, ticks) = match what {
+        What::Laplacian {
+            problem,
+            out,
+            ticks,
+        } => (problem, out, ticks),
+        What::Wire => {
+            let layout = neuropilot::shm::wire::layout();
+            println!("{}", serde_json::to_string_pretty(&layout)?);
+            return Ok(());
+        }
+    };
     let p = neuropilot::model::relax::problem::Problem::random(
         &problem.cells,
         problem.obstacles,

@@ -128,6 +128,8 @@ pub fn report_to_proto(r: &LearnReport) -> proto::LearnProgress {
         saved_as,
         version,
         save_error: r.save_error.clone().unwrap_or_default(),
+        // before any movement every connection is untrained: 90 by the field's definition
+        observed_error_deg: p.observed_error_deg.unwrap_or(90.0),
     }
 }
 

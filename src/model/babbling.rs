@@ -68,6 +68,12 @@ pub struct LearnProgress {
     pub speed_field_deg: Option<f64>,
     /// Babbling rate so far (samples per second of babbling, reporting excluded).
     pub samples_per_second: f64,
+    /// Learning measured on the movements themselves, plant model or not: the mean angle
+    /// (degrees) between the control that produced each movement babbled since the previous
+    /// report and the control the commands learned until then give for it (prequential, see
+    /// [`Learner::record_prediction`]); the previous report's value when no movement was learned
+    /// from since, `None` before any.
+    pub observed_error_deg: Option<f64>,
 }
 
 /// The true plant of a babbling run, for progress measures.
@@ -196,6 +202,7 @@ pub fn babble_reporting<E: From<ModelError>>(
 ) -> Result<bool, E> {
     let chunk = report_every.max(1);
     let (mut done, mut seconds) = (0usize, 0.0);
+    let mut observed = None;
     while done < samples {
         let n = chunk.min(samples - done);
         let t0 = Instant::now();
@@ -205,6 +212,7 @@ pub fn babble_reporting<E: From<ModelError>>(
         };
         seconds += t0.elapsed().as_secs_f64();
         done += learned;
+        observed = learner.take_observed_error_deg().or(observed);
         if learned < n {
             // stopped between samples: every sample seen is in the learner
             return Ok(false);
@@ -235,6 +243,7 @@ pub fn babble_reporting<E: From<ModelError>>(
             command_error,
             speed_field_deg,
             samples_per_second: done as f64 / seconds.max(1e-9),
+            observed_error_deg: observed,
         };
         if on_progress(&p).is_break() {
             return Ok(done >= samples);

@@ -133,6 +133,9 @@ pub struct Learner {
     /// Regression moments per connection id: C_uv (m × n) then C_vv (n × n), row-major.
     moments: Vec<f64>,
     samples: u64,
+    /// Prequential error of the commands on the movements seen since it was last taken: the
+    /// sum of the angles (degrees) and their number.
+    observed: (f64, u64),
 }
 
 impl Learner {
@@ -173,6 +176,7 @@ impl Learner {
                 vec![]
             },
             samples: 0,
+            observed: (0.0, 0),
         })
     }
 
@@ -308,30 +312,128 @@ impl Learner {
     /// gets zero).
     pub fn commands(&self, disc: &dyn Discretization) -> CommandTable {
         let m = self.controls;
-        let n = self.dim;
         let mut t = CommandTable::zeros(disc.connection_ids(), m);
         if self.rule == Rule::Printed {
             t.values.copy_from_slice(&self.mean_control);
             return t;
         }
-        if self.rule == Rule::Regression {
-            self.regression_commands(disc, &mut t);
-            return t;
-        }
         self.for_each_trained(disc, &mut |id, g| {
-            let len = g.iter().map(|x| x * x).sum::<f64>().sqrt();
-            let along: f64 = (0..n)
-                .map(|k| self.mean_velocity[id * n + k] * g[k] / len)
-                .sum();
-            if along <= 1e-12 {
-                return;
-            }
-            let scale = len / along;
-            for k in 0..m {
-                t.values[id * m + k] = self.mean_control[id * m + k] * scale;
-            }
+            self.command_of(id, g, &mut t.values[id * m..(id + 1) * m]);
         });
         t
+    }
+
+    /// The learned command of connection `id` with geometry vector `g` into `out` (left as it
+    /// is when the connection has none yet); false when it has none: never trained, its mean
+    /// movement does not go its way, or its fit is not finite.
+    fn command_of(&self, id: usize, g: &[f64], out: &mut [f64]) -> bool {
+        let (n, m) = (self.dim, self.controls);
+        if self.mass[id] <= 0.0 {
+            return false;
+        }
+        match self.rule {
+            Rule::Printed => {
+                out.copy_from_slice(&self.mean_control[id * m..(id + 1) * m]);
+                true
+            }
+            Rule::Regression => {
+                let len = Self::moment_len(n, m);
+                let mom = &self.moments[id * len..(id + 1) * len];
+                let cuv = DMatrix::from_row_slice(m, n, &mom[..m * n]);
+                let cvv = DMatrix::from_row_slice(n, n, &mom[m * n..]);
+                // a ridge of 1e-9 of the trace keeps a barely-trained connection finite
+                let ridge = 1e-9 * cvv.trace().max(1e-300);
+                let reg = cvv + DMatrix::identity(n, n) * ridge;
+                let Some(inv) = reg.try_inverse() else {
+                    return false;
+                };
+                let u = cuv * inv * nalgebra::DVector::from_column_slice(g);
+                if !u.iter().all(|x| x.is_finite()) {
+                    return false;
+                }
+                out.copy_from_slice(u.as_slice());
+                true
+            }
+            Rule::Hebbian | Rule::Gated => {
+                let len = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+                let along: f64 = (0..n)
+                    .map(|k| self.mean_velocity[id * n + k] * g[k] / len)
+                    .sum();
+                if along <= 1e-12 {
+                    return false;
+                }
+                let scale = len / along;
+                for k in 0..m {
+                    out[k] = self.mean_control[id * m + k] * scale;
+                }
+                true
+            }
+        }
+    }
+
+    /// The control layer's output for the interneuron outputs `inter` with the commands learned
+    /// so far, `û = Σ (s_i/s) I_ij u_ij` (Eq. 15–16), into `out`; false when every connection of
+    /// `inter` is still untrained (then `out` is zero).
+    pub fn predict(
+        &self,
+        disc: &dyn Discretization,
+        inter: &InterneuronOutputs,
+        out: &mut Vec<f64>,
+    ) -> bool {
+        let (n, m) = (self.dim, self.controls);
+        out.clear();
+        out.resize(m, 0.0);
+        let (mut ci, mut cj, mut g) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut cmd = vec![0.0; m];
+        let mut any = false;
+        let mut from = usize::MAX;
+        for unit in &inter.units {
+            let coeff = unit.weight * unit.flow;
+            if coeff == 0.0 || !coeff.is_finite() {
+                continue;
+            }
+            if unit.from as usize != from {
+                from = unit.from as usize;
+                disc.centre(from, &mut ci);
+            }
+            disc.centre(unit.to as usize, &mut cj);
+            for k in 0..n {
+                g[k] = cj[k] - ci[k];
+            }
+            if self.command_of(unit.connection as usize, &g, &mut cmd) {
+                any = true;
+                for k in 0..m {
+                    out[k] += coeff * cmd[k];
+                }
+            }
+        }
+        any
+    }
+
+    /// Records the prequential error of one sample before it is learned from: the angle between
+    /// the control `u` that produced the movement and the control [`Learner::predict`] gives for
+    /// its interneuron outputs (90° when its connections are all untrained).
+    pub fn record_prediction(
+        &mut self,
+        disc: &dyn Discretization,
+        inter: &InterneuronOutputs,
+        u: &[f64],
+    ) {
+        let mut uhat = Vec::with_capacity(self.controls);
+        let deg = if self.predict(disc, inter, &mut uhat) {
+            angle_deg(u, &uhat)
+        } else {
+            90.0
+        };
+        self.observed.0 += deg;
+        self.observed.1 += 1;
+    }
+
+    /// The mean prequential error (degrees) of the samples recorded since the last call, and
+    /// resets it; `None` when none was recorded.
+    pub fn take_observed_error_deg(&mut self) -> Option<f64> {
+        let (sum, count) = std::mem::take(&mut self.observed);
+        (count > 0).then(|| sum / count as f64)
     }
 
     /// Calls `f(id, g)` for every connection the learner has seen gated activity on, `g` the
@@ -410,24 +512,14 @@ fn top_gate(inter: &InterneuronOutputs) -> Option<f64> {
     (top > 0.0).then_some(top)
 }
 
-impl Learner {
-    fn regression_commands(&self, disc: &dyn Discretization, t: &mut CommandTable) {
-        let (n, m) = (self.dim, self.controls);
-        let len = Self::moment_len(n, m);
-        self.for_each_trained(disc, &mut |id, g| {
-            let mom = &self.moments[id * len..(id + 1) * len];
-            let cuv = DMatrix::from_row_slice(m, n, &mom[..m * n]);
-            let cvv = DMatrix::from_row_slice(n, n, &mom[m * n..]);
-            // a ridge of 1e-9 of the trace keeps a barely-trained connection finite
-            let ridge = 1e-9 * cvv.trace().max(1e-300);
-            let reg = cvv + DMatrix::identity(n, n) * ridge;
-            let Some(inv) = reg.try_inverse() else { return };
-            let u = cuv * inv * nalgebra::DVector::from_column_slice(g);
-            if u.iter().all(|x| x.is_finite()) {
-                t.values[id * m..(id + 1) * m].copy_from_slice(u.as_slice());
-            }
-        });
+/// The angle in degrees between two vectors; 90° when either is zero (no direction to agree with).
+pub fn angle_deg(a: &[f64], b: &[f64]) -> f64 {
+    let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+    let den = (a.iter().map(|x| x * x).sum::<f64>() * b.iter().map(|x| x * x).sum::<f64>()).sqrt();
+    if !(den > 0.0 && den.is_finite()) {
+        return 90.0;
     }
+    (dot / den).clamp(-1.0, 1.0).acos().to_degrees()
 }
 
 /// Accuracy of command connections against the plant: for every connection between active
@@ -677,6 +769,8 @@ impl<'a> Babbler<'a> {
             .zip(&mv.before)
             .map(|(a, b)| (a - b) / mv.dt)
             .collect();
+        // prequential: the commands as they were before this sample predict its control
+        learner.record_prediction(self.disc, inter, &mv.control);
         learner.observe(inter, &mv.control, &velocity);
         Ok(true)
     }
@@ -1484,5 +1578,158 @@ mod tests {
             assert_near(u, g, 1e-9);
         });
         assert!(trained >= 4, "{trained}");
+    }
+
+    /// Model movements of `plant` from random states of the inner unit square, with controls
+    /// uniform in [−1, 1]^m held for `dt`, and for each the floor of any prediction: the angle
+    /// between u and its part `f⁺ f u` outside f's null space (0 for a square plant).
+    fn movements_of<'p>(
+        plant: &'p dyn Plant,
+        dt: f64,
+        floors: &'p std::cell::RefCell<Vec<f64>>,
+    ) -> impl FnMut(&mut Rng) -> Result<Movement, ModelError> + 'p {
+        move |rng: &mut Rng| {
+            let before: Vec<f64> = (0..2).map(|_| rng.range(0.1, 0.9)).collect();
+            let control: Vec<f64> = (0..plant.controls())
+                .map(|_| rng.range(-1.0, 1.0))
+                .collect();
+            let mut after = vec![0.0; 2];
+            rk4_step(plant, &before, &control, dt, &mut after);
+            let mut f = DMatrix::zeros(2, plant.controls());
+            plant.gain(&before, &mut f);
+            let u = nalgebra::DVector::from_column_slice(&control);
+            let seen = crate::model::plant::right_inverse(&f) * (&f * &u);
+            floors
+                .borrow_mut()
+                .push(angle_deg(&control, seen.as_slice()));
+            Ok(Movement {
+                before,
+                control,
+                after,
+                dt,
+            })
+        }
+    }
+
+    /// Babbles chunks of the given sizes from `source`, returning each chunk's prequential
+    /// error.
+    fn observed_errors(
+        b: &mut Babbler<'_>,
+        learner: &mut Learner,
+        chunks: &[usize],
+        source: &mut MovementSource<'_, ModelError>,
+    ) -> Vec<f64> {
+        let mut rng = Rng::new(7);
+        chunks
+            .iter()
+            .map(|&per| {
+                let done = b
+                    .babble_from(learner, per, &mut rng, source, &|| false)
+                    .unwrap();
+                assert_eq!(done, per);
+                learner.take_observed_error_deg().unwrap()
+            })
+            .collect()
+    }
+
+    fn mean(x: &[f64]) -> f64 {
+        x.iter().sum::<f64>() / x.len() as f64
+    }
+
+    #[test]
+    fn observed_error_falls_to_the_null_space_floor_on_the_rotation_plant() {
+        let alpha = std::f64::consts::FRAC_PI_2;
+        let plant = crate::model::plant::RotationPlant::new(alpha).unwrap();
+        let mut rig = rig(12, crate::model::plant::RotationPlant::new(alpha).unwrap());
+        let l = rig.l.clone();
+        let mut b = rig.babbler();
+        let mut learner = new_learner(&l, 4, Rule::Regression, RM0);
+        let floors = std::cell::RefCell::new(vec![]);
+        let mut source = movements_of(&plant, 1.0 / 12.0, &floors);
+        let errs = observed_errors(
+            &mut b,
+            &mut learner,
+            &[5, 20, 100, 200, 200, 200],
+            &mut source,
+        );
+        // the first movements meet untrained connections
+        assert!(errs[0] > 70.0, "{errs:?}");
+        // the rotation plant is redundant (2 states, 4 controls): no prediction sees the
+        // null-space half of a babbled control; the learned one falls to that floor, computed
+        // from the plant independently of the learner
+        let late = &floors.borrow()[325..];
+        let floor = mean(late);
+        assert!(floor > 30.0 && floor < 60.0, "floor {floor}");
+        let last = mean(&errs[3..]);
+        assert!(errs[1] < errs[0] && errs[2] < errs[1], "{errs:?}");
+        assert!(last < errs[0] - 20.0, "{errs:?}");
+        assert!(
+            last > floor - 3.0 && last < floor + 8.0,
+            "{errs:?} floor {floor}"
+        );
+    }
+
+    #[test]
+    fn observed_error_falls_near_zero_on_a_square_plant_and_stays_large_for_another_plants_commands(
+    ) {
+        let rot = |deg: f64| {
+            let (s, c) = deg.to_radians().sin_cos();
+            LinearPlant::new(DMatrix::from_row_slice(2, 2, &[c, -s, s, c])).unwrap()
+        };
+        let (a, other) = (rot(20.0), rot(140.0));
+        let mut rig = rig(10, rot(20.0));
+        let l = rig.l.clone();
+        let mut b = rig.babbler();
+        let mut learner = new_learner(&l, 2, Rule::Regression, RM0);
+        let floors = std::cell::RefCell::new(vec![]);
+        let errs = observed_errors(
+            &mut b,
+            &mut learner,
+            &[5, 100, 200, 200],
+            &mut movements_of(&a, 0.1, &floors),
+        );
+        assert!(errs[0] > 60.0, "{errs:?}");
+        // what is left is the lattice's resolution of directions, a few degrees
+        assert!(errs[3] < 5.0, "{errs:?}");
+        // the same commands predicting the movements of a plant turned 120° further: each
+        // control is off by about that angle (the learner barely moves in 20 samples after 500)
+        let mut on_other = learner.clone();
+        let errs_other = observed_errors(
+            &mut b,
+            &mut on_other,
+            &[20],
+            &mut movements_of(&other, 0.1, &floors),
+        );
+        assert!(errs_other[0] > 100.0, "{errs_other:?}");
+        let errs_same = observed_errors(
+            &mut b,
+            &mut learner,
+            &[20],
+            &mut movements_of(&a, 0.1, &floors),
+        );
+        assert!(errs_same[0] < 5.0, "{errs_same:?}");
+    }
+
+    #[test]
+    fn a_prediction_sums_the_trained_commands_by_the_interneuron_outputs() {
+        let l = lattice();
+        let mut learner = new_learner(&l, 2, Rule::Hebbian, RM0);
+        // neuron 4 is the middle of the 3 x 3 lattice, 5 its neighbour along axis 0
+        let inter = outputs(&l, &[(4, 5, 1.0, 0.5)]);
+        let mut out = vec![];
+        assert!(!learner.predict(&l, &inter, &mut out));
+        assert_eq!(out, vec![0.0, 0.0]);
+        learner.record_prediction(&l, &inter, &[1.0, 0.0]);
+        assert_eq!(learner.take_observed_error_deg(), Some(90.0));
+        assert_eq!(learner.take_observed_error_deg(), None);
+        // trained by a movement along the connection (u = v, the identity plant), the command
+        // is g_ij = (1, 0) and the prediction is the interneuron output times it
+        learner.observe(&inter, &[2.0, 0.0], &[2.0, 0.0]);
+        assert!(learner.predict(&l, &inter, &mut out));
+        assert_near(&out, &[0.5, 0.0], 1e-12);
+        learner.record_prediction(&l, &inter, &[3.0, 3.0]);
+        assert!((learner.take_observed_error_deg().unwrap() - 45.0).abs() < 1e-9);
+        assert_eq!(angle_deg(&[1.0, 0.0], &[0.0, 2.0]), 90.0);
+        assert!((angle_deg(&[1.0, 0.0], &[-1.0, 0.0]) - 180.0).abs() < 1e-9);
     }
 }

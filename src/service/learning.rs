@@ -279,6 +279,7 @@ where
             command_error: None,
             speed_field_deg: None,
             samples_per_second: 0.0,
+            observed_error_deg: None,
         }),
         done: true,
         saved: None,

@@ -8,6 +8,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use serde::Serialize;
 use std::time::Duration;
 
 /// Largest state dimension a shared-memory plant can have.
@@ -16,6 +17,11 @@ pub const MAX_DIM: usize = 8;
 pub const MAX_CONTROLS: usize = 16;
 /// Longest plant name (the service names add a prefix and a suffix to it).
 pub const MAX_NAME_LEN: usize = 64;
+
+/// A plant process's default interval between heartbeats while nothing else is published.
+pub const DEFAULT_HEARTBEAT: Duration = Duration::from_millis(10);
+/// A plant process's default silence of the controller after which it holds still.
+pub const DEFAULT_CONTROLLER_TIMEOUT: Duration = Duration::from_millis(250);
 
 /// Event id on `…/to_plant`: a control vector was published.
 pub const EVENT_CONTROL: usize = 1;
@@ -118,6 +124,16 @@ pub struct ControlMsg {
 }
 
 impl ControlMsg {
+    /// An all-zero message.
+    pub const ZERO: ControlMsg = ControlMsg {
+        seq: 0,
+        timestamp_ns: 0,
+        tick_ns: 0,
+        dim: 0,
+        flags: 0,
+        control: [0.0; MAX_CONTROLS],
+    };
+
     /// A control message answering `seq` (checked: dimension and finiteness).
     pub fn new(seq: u64, control: &[f64], flags: u32, tick_ns: u64) -> Result<Self, ShmError> {
         if control.len() > MAX_CONTROLS {
@@ -216,8 +232,17 @@ impl ServiceNames {
     /// The names for plant `name` (validated).
     pub fn new(name: &str) -> Result<Self, ShmError> {
         validate_name(name)?;
+        Ok(Self::derive(name))
+    }
+
+    /// The names with `{name}` where the plant's name goes (for other languages' adapters).
+    pub fn template() -> Self {
+        Self::derive("{name}")
+    }
+
+    fn derive(name: &str) -> Self {
         let s = |suffix: &str| format!("neuropilot/{name}/{suffix}");
-        Ok(ServiceNames {
+        ServiceNames {
             plant: name.to_string(),
             state: s("state"),
             control: s("control"),
@@ -226,7 +251,221 @@ impl ServiceNames {
             ping: s("ping"),
             pong: s("pong"),
             plant_node: format!("neuropilot-plant/{name}"),
-        })
+        }
+    }
+}
+
+/// Settings of every publish-subscribe service (both sides open with these, so they match).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct PubSubSettings {
+    /// A full subscriber buffer drops the oldest sample rather than blocking the publisher.
+    pub enable_safe_overflow: bool,
+    /// Samples a subscriber buffers.
+    pub subscriber_max_buffer_size: usize,
+    /// Samples a late subscriber receives on connecting.
+    pub history_size: usize,
+    /// Publishers at most.
+    pub max_publishers: usize,
+    /// Subscribers at most.
+    pub max_subscribers: usize,
+    /// Nodes at most.
+    pub max_nodes: usize,
+}
+
+/// The publish-subscribe settings in use.
+pub const PUBSUB: PubSubSettings = PubSubSettings {
+    enable_safe_overflow: true,
+    subscriber_max_buffer_size: 4,
+    history_size: 0,
+    max_publishers: 4,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+/// Settings of every event service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct EventSettings {
+    /// Notifiers at most.
+    pub max_notifiers: usize,
+    /// Listeners at most.
+    pub max_listeners: usize,
+    /// Nodes at most.
+    pub max_nodes: usize,
+    /// Largest event id.
+    pub event_id_max_value: usize,
+}
+
+/// The event settings in use.
+pub const EVENT: EventSettings = EventSettings {
+    max_notifiers: 8,
+    max_listeners: 8,
+    max_nodes: 16,
+    event_id_max_value: 8,
+};
+
+/// One field of a payload: where it lies and what it holds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct FieldLayout {
+    /// The field's name.
+    pub name: &'static str,
+    /// Byte offset in the payload.
+    pub offset: usize,
+    /// Bytes it takes.
+    pub size: usize,
+    /// Element type (`u32`, `u64`, `f64`).
+    #[serde(rename = "type")]
+    pub ty: &'static str,
+    /// Elements (1 for a scalar).
+    pub count: usize,
+}
+
+/// A payload's layout and its iceoryx2 type name.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct PayloadLayout {
+    /// The type name both sides register (`#[type_name]`).
+    pub type_name: &'static str,
+    /// `size_of`.
+    pub size: usize,
+    /// `align_of`.
+    pub align: usize,
+    /// The fields in order.
+    pub fields: Vec<FieldLayout>,
+}
+
+/// Everything another language's adapter must agree on, generated from the definitions here
+/// (what `neuropilot export wire` prints).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WireLayout {
+    /// `PlantState` and `ControlMsg`.
+    pub payloads: std::collections::BTreeMap<&'static str, PayloadLayout>,
+    /// Service and node names, `{name}` standing for the plant's name.
+    pub services: ServiceNamesJson,
+    /// Publish-subscribe settings.
+    pub pubsub: PubSubSettings,
+    /// Event settings.
+    pub event: EventSettings,
+    /// Event ids, per event service.
+    pub events: serde_json::Value,
+    /// [`status`] bits.
+    pub status: serde_json::Value,
+    /// [`flags`] bits.
+    pub flags: serde_json::Value,
+    /// Size limits: `max_dim`, `max_controls`, `max_name_len`.
+    pub limits: serde_json::Value,
+    /// The name rule.
+    pub name_rule: &'static str,
+    /// A plant process's defaults: `heartbeat_ms`, `controller_timeout_ms`.
+    pub plant_defaults: serde_json::Value,
+}
+
+/// [`ServiceNames`] as JSON.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct ServiceNamesJson {
+    /// `neuropilot/{name}/state`.
+    pub state: String,
+    /// `neuropilot/{name}/control`.
+    pub control: String,
+    /// `neuropilot/{name}/to_plant`.
+    pub to_plant: String,
+    /// `neuropilot/{name}/from_plant`.
+    pub from_plant: String,
+    /// `neuropilot/{name}/ping`.
+    pub ping: String,
+    /// `neuropilot/{name}/pong`.
+    pub pong: String,
+    /// `neuropilot-plant/{name}`.
+    pub plant_node: String,
+}
+
+macro_rules! field {
+    ($t:ty, $f:ident, $ty:literal, $count:expr) => {{
+        let v: $t = <$t>::ZERO;
+        FieldLayout {
+            name: stringify!($f),
+            offset: std::mem::offset_of!($t, $f),
+            size: std::mem::size_of_val(&v.$f),
+            ty: $ty,
+            count: $count,
+        }
+    }};
+}
+
+/// The wire layout of this build.
+pub fn layout() -> WireLayout {
+    let mut payloads = std::collections::BTreeMap::new();
+    payloads.insert(
+        "PlantState",
+        PayloadLayout {
+            // SAFETY: reading the name has no precondition; the layout promise it stands for
+            // is what this export lets another language's definition be checked against
+            type_name: unsafe { <PlantState as ZeroCopySend>::type_name() },
+            size: std::mem::size_of::<PlantState>(),
+            align: std::mem::align_of::<PlantState>(),
+            fields: vec![
+                field!(PlantState, seq, "u64", 1),
+                field!(PlantState, timestamp_ns, "u64", 1),
+                field!(PlantState, time, "f64", 1),
+                field!(PlantState, round_trip_ns, "u64", 1),
+                field!(PlantState, pid, "u32", 1),
+                field!(PlantState, dim, "u32", 1),
+                field!(PlantState, controls, "u32", 1),
+                field!(PlantState, status, "u32", 1),
+                field!(PlantState, state, "f64", MAX_DIM),
+            ],
+        },
+    );
+    payloads.insert(
+        "ControlMsg",
+        PayloadLayout {
+            // SAFETY: reading the name has no precondition; the layout promise it stands for
+            // is what this export lets another language's definition be checked against
+            type_name: unsafe { <ControlMsg as ZeroCopySend>::type_name() },
+            size: std::mem::size_of::<ControlMsg>(),
+            align: std::mem::align_of::<ControlMsg>(),
+            fields: vec![
+                field!(ControlMsg, seq, "u64", 1),
+                field!(ControlMsg, timestamp_ns, "u64", 1),
+                field!(ControlMsg, tick_ns, "u64", 1),
+                field!(ControlMsg, dim, "u32", 1),
+                field!(ControlMsg, flags, "u32", 1),
+                field!(ControlMsg, control, "f64", MAX_CONTROLS),
+            ],
+        },
+    );
+    let t = ServiceNames::template();
+    WireLayout {
+        payloads,
+        services: ServiceNamesJson {
+            state: t.state,
+            control: t.control,
+            to_plant: t.to_plant,
+            from_plant: t.from_plant,
+            ping: t.ping,
+            pong: t.pong,
+            plant_node: t.plant_node,
+        },
+        pubsub: PUBSUB,
+        event: EVENT,
+        events: serde_json::json!({
+            "to_plant": {"control": EVENT_CONTROL, "ping": EVENT_PING},
+            "from_plant": {"state": EVENT_STATE, "pong": EVENT_PONG},
+        }),
+        status: serde_json::json!({
+            "heartbeat": status::HEARTBEAT,
+            "holding": status::HOLDING,
+            "stopping": status::STOPPING,
+        }),
+        flags: serde_json::json!({"reached": flags::REACHED, "reset": flags::RESET}),
+        limits: serde_json::json!({
+            "max_dim": MAX_DIM,
+            "max_controls": MAX_CONTROLS,
+            "max_name_len": MAX_NAME_LEN,
+        }),
+        name_rule: "1 to max_name_len characters of A-Z a-z 0-9 _ - ., not starting with . or -",
+        plant_defaults: serde_json::json!({
+            "heartbeat_ms": DEFAULT_HEARTBEAT.as_millis() as u64,
+            "controller_timeout_ms": DEFAULT_CONTROLLER_TIMEOUT.as_millis() as u64,
+        }),
     }
 }
 
@@ -289,12 +528,12 @@ pub fn pubsub<T: ZeroCopySend + std::fmt::Debug + 'static>(
     retry(&format!("opening service {name}"), || {
         node.service_builder(&sn)
             .publish_subscribe::<T>()
-            .enable_safe_overflow(true)
-            .subscriber_max_buffer_size(4)
-            .history_size(0)
-            .max_publishers(4)
-            .max_subscribers(8)
-            .max_nodes(16)
+            .enable_safe_overflow(PUBSUB.enable_safe_overflow)
+            .subscriber_max_buffer_size(PUBSUB.subscriber_max_buffer_size)
+            .history_size(PUBSUB.history_size)
+            .max_publishers(PUBSUB.max_publishers)
+            .max_subscribers(PUBSUB.max_subscribers)
+            .max_nodes(PUBSUB.max_nodes)
             .open_or_create()
     })
 }
@@ -308,10 +547,10 @@ pub fn event(
     retry(&format!("opening service {name}"), || {
         node.service_builder(&sn)
             .event()
-            .max_notifiers(8)
-            .max_listeners(8)
-            .max_nodes(16)
-            .event_id_max_value(8)
+            .max_notifiers(EVENT.max_notifiers)
+            .max_listeners(EVENT.max_listeners)
+            .max_nodes(EVENT.max_nodes)
+            .event_id_max_value(EVENT.event_id_max_value)
             .open_or_create()
     })
 }
@@ -452,6 +691,39 @@ mod tests {
                 "{bad:?}"
             );
         }
+    }
+
+    #[test]
+    fn the_exported_layout_covers_every_byte_of_each_payload() {
+        let l = layout();
+        for (name, p) in &l.payloads {
+            // fields in order, without gaps or overlap, up to the payload's size
+            let mut at = 0;
+            for f in &p.fields {
+                assert_eq!(f.offset, at, "{name}.{}", f.name);
+                assert_eq!(
+                    f.size,
+                    8 * f.count.max(1) / if f.ty == "u32" { 2 } else { 1 }
+                );
+                at += f.size;
+            }
+            assert_eq!(at, p.size, "{name}");
+        }
+        assert_eq!(
+            l.payloads["PlantState"].type_name,
+            "neuropilot.shm.PlantState.v1"
+        );
+        assert_eq!(
+            l.payloads["ControlMsg"].type_name,
+            "neuropilot.shm.ControlMsg.v1"
+        );
+        assert_eq!(l.services.state, "neuropilot/{name}/state");
+        let named = ServiceNames::new("p1").unwrap();
+        assert_eq!(l.services.to_plant.replace("{name}", "p1"), named.to_plant);
+        assert_eq!(
+            l.services.plant_node.replace("{name}", "p1"),
+            named.plant_node
+        );
     }
 
     #[test]

@@ -9,7 +9,8 @@
 
 The generated stubs ship inside the package (``neuropilot_client._proto``), made from
 ``proto/neuropilot/v1/controller.proto`` by ``generate_stubs.py`` of the repository; importing
-the package needs grpcio and protobuf, not grpcio-tools.
+the package needs grpcio and protobuf, not grpcio-tools. ``ShmPlant`` (a plant simulator served
+over shared memory) needs the ``sim`` extra, imported only when a plant starts.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ from ._proto.neuropilot.v1 import controller_pb2_grpc as pb2_grpc
 from .client import Client, DriveResult
 from .maps import world_from_movingai, world_from_ros
 from .plants import RotationPlant
+from .shm import ShmPlant
 
 __all__ = [
     "Client",
     "DriveResult",
     "RotationPlant",
+    "ShmPlant",
     "pb2",
     "pb2_grpc",
     "stubs",
