@@ -341,10 +341,7 @@ impl Learner {
                 let mom = &self.moments[id * len..(id + 1) * len];
                 let cuv = DMatrix::from_row_slice(m, n, &mom[..m * n]);
                 let cvv = DMatrix::from_row_slice(n, n, &mom[m * n..]);
-                // a ridge of 1e-9 of the trace keeps a barely-trained connection finite
-                let ridge = 1e-9 * cvv.trace().max(1e-300);
-                let reg = cvv + DMatrix::identity(n, n) * ridge;
-                let Some(inv) = reg.try_inverse() else {
+                let Some(inv) = truncated_inverse(cvv) else {
                     return false;
                 };
                 let u = cuv * inv * nalgebra::DVector::from_column_slice(g);
@@ -510,6 +507,32 @@ fn top_gate(inter: &InterneuronOutputs) -> Option<f64> {
         .map(|x| x.weight * x.flow.max(0.0))
         .fold(0.0, f64::max);
     (top > 0.0).then_some(top)
+}
+
+/// Eigenvalues of a connection's movement moments `C_vv` below this fraction of the largest are
+/// directions its movements have barely explored: the fit leaves them out.
+pub const MIN_EIGEN_FRACTION: f64 = 1e-2;
+
+/// The pseudo-inverse of the symmetric moments `c` over the directions the movements explored
+/// (eigenvalues at least [`MIN_EIGEN_FRACTION`] of the largest); `None` when there are none.
+/// Inverting a direction seen in a sample or two amplifies their noise without bound: measured
+/// on a physics plant with an ill-conditioned gain, such connections had commands hundreds of
+/// times too long, and one of them was enough to throw the plant out of its box.
+fn truncated_inverse(c: DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let n = c.nrows();
+    let eig = c.symmetric_eigen();
+    let top = eig.eigenvalues.iter().cloned().fold(0.0, f64::max);
+    if !(top > 0.0 && top.is_finite()) {
+        return None;
+    }
+    let mut inv = DMatrix::zeros(n, n);
+    for (k, &l) in eig.eigenvalues.iter().enumerate() {
+        if l >= MIN_EIGEN_FRACTION * top {
+            let e = eig.eigenvectors.column(k);
+            inv += e * e.transpose() / l;
+        }
+    }
+    Some(inv)
 }
 
 /// The angle in degrees between two vectors; 90° when either is zero (no direction to agree with).
@@ -1505,16 +1528,26 @@ mod tests {
     }
 
     #[test]
-    fn a_connection_seen_moving_one_way_gets_the_least_squares_command_through_a_small_ridge() {
-        // one movement (0.01, 0) under the control 1: the moments are singular; the ridge of
-        // 1e-9 of their trace makes the command 0.01 / (1e-4 (1 + 1e-9)) along g = (1, 0)
+    fn a_connection_seen_moving_one_way_gets_the_least_squares_command_in_that_direction() {
+        // one movement (0.01, 0) under the control 1: the moments are singular; over the one
+        // direction explored the fit is exact, 0.01 / 1e-4 along g = (1, 0)
         let l = lattice();
         let mut learner = new_learner(&l, 1, Rule::Regression, RM0);
         let id = id_of(&l, 4, 5);
         learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.0], &[0.01, 0.0]);
         let u = learner.commands(&l).get(id)[0];
-        let want = 100.0 / (1.0 + 1e-9);
-        assert!((u - want).abs() < 1e-10, "{u} vs {want}");
+        assert!((u - 100.0).abs() < 1e-9, "{u}");
+        // a second movement, almost along the first but for a sliver across, under a control a
+        // tenth larger: inverting the sliver's direction would read that tenth as 1000 per unit
+        // across (a command of 400 along (1, 0.3)); it is left out instead
+        learner.observe(&outputs(&l, &[(4, 5, 1.0, 1.0)]), &[1.1], &[0.01, 1e-4]);
+        let mut out = [0.0; 1];
+        l.for_each_connection_vector(&mut |i, g| {
+            if i == id {
+                assert!(learner.command_of(id, &[g[0], 0.3], &mut out));
+            }
+        });
+        assert!(out[0] > 90.0 && out[0] < 120.0, "{}", out[0]);
     }
 
     #[test]

@@ -64,6 +64,24 @@ print(json.dumps({
     assert not got["top_level_neuropilot"]
 
 
+def test_imports_and_makes_a_plant_without_the_sim_extra(tmp_path):
+    code = """
+import sys
+for m in ("iceoryx2", "numpy", "mujoco", "matplotlib"):
+    sys.modules[m] = None  # as if the sim extra were not installed
+import neuropilot_client
+from neuropilot_client import ShmPlant
+plant = ShmPlant("no-extra", lambda q, u, dt: q, dim=2, controls=2, dt=0.01, initial=[0, 0])
+try:
+    plant.run()
+except ImportError as e:
+    print("import error:", e)
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "import error:" in out.stdout and "sim" in out.stdout, out.stdout
+
+
 def test_installed_stubs_are_the_committed_ones():
     committed = CLIENT / "neuropilot_client" / "_proto"
     installed = PACKAGE / "_proto"

@@ -24,13 +24,13 @@ BOX_UPPER = (2.7, 2.5, 2.5)
 #: ``COUPLING[k] · q``, its force ``KV[k] (u_k − COUPLING[k] · q̇)``. The steady joint velocity
 #: is ``inv(COUPLING) u``.
 COUPLING = (
-    (0.6, -2.0, 0.26),
-    (-0.33, 3.9, -0.27),
-    (0.3, -1.9, 0.5),
+    (0.377, -0.063, -0.163),
+    (-0.07, 0.316, 0.155),
+    (0.142, -0.12, 0.354),
 )
 #: Velocity-servo gains (N m s / rad per tendon unit): high enough that the joint velocities
-#: settle within about 20 ms, well inside one babbling movement.
-KV = (800.0, 200.0, 800.0)
+#: settle within about 10 ms, well inside one babbling movement.
+KV = (1500.0, 1500.0, 1500.0)
 ARM_GEOMS = ("link1", "link2", "link3")
 OBSTACLE_GEOMS = ("post1", "post2")
 
@@ -73,7 +73,7 @@ class Arm:
         self._arm = set(self.arm_ids)
         self.contact_steps = 0
         self.mj_steps = 0
-        # a second model for clearance queries: the same geometry, margins on the links
+        # a second model for geometry queries, so that they never disturb the simulation
         self._probe_model = mujoco.MjModel.from_xml_string(model_xml())
         self._probe = mujoco.MjData(self._probe_model)
 
@@ -116,25 +116,17 @@ class Arm:
 
     def touches(self, q: Sequence[float], margins: Optional[Sequence[float]] = None) -> bool:
         """True when the arm at ``q`` touches a post, or comes closer than ``margins[k]`` to one
-        with link k (MuJoCo's collision detection with the links' geom margins)."""
+        with link k: MuJoCo's signed distance between the geoms (``mj_geomDistance``, its
+        collision machinery) after forward kinematics."""
         m, d = self._probe_model, self._probe
         margins = margins or (0.0, 0.0, 0.0)
-        for gid, mg in zip(self.arm_ids, margins):
-            m.geom_margin[gid] = mg
         d.qpos[:] = q
         self.mj.mj_kinematics(m, d)
-        self.mj.mj_collision(m, d)
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = c.geom1, c.geom2
-            if g1 in self._arm and g2 in self._obstacles:
-                link = self.arm_ids.index(g1)
-            elif g2 in self._arm and g1 in self._obstacles:
-                link = self.arm_ids.index(g2)
-            else:
-                continue
-            if c.dist < margins[link]:
-                return True
+        for gid, mg in zip(self.arm_ids, margins):
+            for ob in self.obstacle_ids:
+                # distmax bounds the search: anything farther than the margin is "far"
+                if self.mj.mj_geomDistance(m, d, gid, ob, mg + 0.01, None) < mg:
+                    return True
         return False
 
     def link_points(self, q: Sequence[float]) -> np.ndarray:
