@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 #: The documented full run's babbling samples.
-FULL_SAMPLES = 12000
+FULL_SAMPLES = 20000
 
 
 def _plant_process(conn, name: str, start, substeps: int) -> None:
@@ -361,7 +361,7 @@ def _pictures(out: Path, arm, blocked, cells, runs, baseline) -> None:
     if len(idx):
         ax.scatter(
             [c[0][i] for i in idx[:, 0]], [c[1][j] for j in idx[:, 1]], [c[2][k] for k in idx[:, 2]],
-            s=2, c="#c8553d", alpha=0.06, depthshade=False,
+            s=2, c="#c8553d", alpha=0.12, depthshade=False,
         )
     for run in runs:
         pts = np.array(run["path"])
