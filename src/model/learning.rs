@@ -509,15 +509,17 @@ fn top_gate(inter: &InterneuronOutputs) -> Option<f64> {
     (top > 0.0).then_some(top)
 }
 
-/// Eigenvalues of a connection's movement moments `C_vv` below this fraction of the largest are
-/// directions its movements have barely explored: the fit leaves them out.
-pub const MIN_EIGEN_FRACTION: f64 = 1e-2;
+/// Eigen-directions of a connection's movement moments `C_vv` below this fraction of the largest
+/// are left out of its fit: directions in which its movements reached less than 1 % of their
+/// extent along the best-explored one. A plant whose gain is a hundred times weaker in some
+/// direction still has it fitted.
+pub const MIN_EIGEN_FRACTION: f64 = 1e-4;
 
 /// The pseudo-inverse of the symmetric moments `c` over the directions the movements explored
 /// (eigenvalues at least [`MIN_EIGEN_FRACTION`] of the largest); `None` when there are none.
 /// Inverting a direction seen in a sample or two amplifies their noise without bound: measured
-/// on a physics plant with an ill-conditioned gain, such connections had commands hundreds of
-/// times too long, and one of them was enough to throw the plant out of its box.
+/// on a physics plant, such connections had commands thousands of times too long, and one was
+/// enough to throw the plant out of its box.
 fn truncated_inverse(c: DMatrix<f64>) -> Option<DMatrix<f64>> {
     let n = c.nrows();
     let eig = c.symmetric_eigen();
