@@ -221,6 +221,7 @@ pub async fn learn_rpc(cells: u32, samples: u64, seed: u64) -> Result<Value, App
                     "error_mean": p.error_mean,
                     "error_max": p.error_max,
                     "speed_field_deg": p.speed_field_deg,
+                    "observed_error_deg": p.observed_error_deg,
                 }),
             );
         }
