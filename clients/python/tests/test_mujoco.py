@@ -94,7 +94,7 @@ def test_most_straight_segments_between_free_configurations_collide(arm):
 def test_the_example_learns_the_arm_and_drives_it_without_contact(neuropilot_bin, tmp_path):
     """The example command, small: fewer samples, five targets, from a scratch directory."""
     out = tmp_path / "out"
-    samples = os.environ.get("NEUROPILOT_ARM_SAMPLES", "8000")
+    samples = os.environ.get("NEUROPILOT_ARM_SAMPLES", "12000")
     proc = subprocess.run(
         [
             sys.executable, "-m", "neuropilot_client.examples.mujoco_arm",
