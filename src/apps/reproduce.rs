@@ -26,7 +26,7 @@ use crate::apps::plot::{self, Heat, Panel, Series};
 use crate::formats::table::Table;
 use crate::formats::weights::rule_name;
 use crate::model::closed_loop::{
-    dist, drive, Controller, ControllerConfig, DriveOptions, Outcome, Trajectory,
+    dist, drive, Controller, ControllerConfig, DriveOptions, FieldMode, Outcome, Trajectory,
 };
 use crate::model::coding::CoarseCoder;
 use crate::model::control::{CommandConnections, CommandTable, PrewiredCommands};
@@ -220,15 +220,19 @@ impl Training<'_> {
     }
 }
 
+/// A controller of `preset` following `field` (Figs. 4–6 show the paper's dipole field under
+/// both presets; the completeness trials drive the preset's default field).
 fn controller(
     lattice: &Lattice,
     obstacles: Vec<Obstacle>,
     commands: Arc<dyn CommandConnections>,
     preset: Preset,
+    field: FieldMode,
 ) -> Result<Controller, ModelError> {
     let obs = Obstacles::new(lattice.lower(), lattice.upper(), obstacles)?;
     let config = ControllerConfig {
         relax: relax_opts(),
+        field,
         ..preset.controller_config()
     };
     Controller::new(Arc::new(lattice.clone()), obs, commands, config)
@@ -554,7 +558,7 @@ fn experiments(
     let mut csv4 = Table::new(&["case", "x", "y", "vx", "vy", "angle_to_target_deg"]);
     let mut fig4 = serde_json::Map::new();
     for (name, plant, cmds) in cases {
-        let mut ctl = controller(&lattice, vec![], cmds.clone(), preset)?;
+        let mut ctl = controller(&lattice, vec![], cmds.clone(), preset, FieldMode::Dipole)?;
         let v = speed_field(&mut ctl, plant.as_ref(), &points, &corner_lo)?;
         let angles = angles_to_target(&points, &v);
         let vw = speed_field(&mut ctl, plant.as_ref(), &whole, &corner_lo)?;
@@ -621,7 +625,13 @@ fn experiments(
     )?;
 
     // --- Fig. 5 and 6: the learned controller on the nonlinear plant, corner to corner ----------
-    let mut ctl = controller(&lattice, vec![], nonlinear_learned.clone(), preset)?;
+    let mut ctl = controller(
+        &lattice,
+        vec![],
+        nonlinear_learned.clone(),
+        preset,
+        FieldMode::Dipole,
+    )?;
     let traj = drive(
         &mut ctl,
         nonlinear.as_ref(),
@@ -1051,7 +1061,13 @@ pub fn completeness_trials(
     let mut number = 0;
     while number < trials {
         let obstacles = random_boxes(&mut rng);
-        let mut ctl = controller(lattice, obstacles.clone(), commands.clone(), preset)?;
+        let mut ctl = controller(
+            lattice,
+            obstacles.clone(),
+            commands.clone(),
+            preset,
+            preset.default_field(),
+        )?;
         let free = |rng: &mut Rng, ctl: &Controller| loop {
             let q = [rng.range(0.03, 0.97), rng.range(0.03, 0.97)];
             let slot = ctl.free_space().slot(lattice.nearest(&q));

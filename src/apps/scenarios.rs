@@ -404,8 +404,15 @@ pub fn plot_results(
     std::fs::create_dir_all(dir).map_err(|e| fail(e.to_string()))?;
     let plan = world.plan().map_err(|e| fail(e.to_string()))?;
     let lattice = &plan.lattice;
-    let mask = crate::model::closed_loop::free_mask(lattice, &plan.obstacles, 0.0, plan.clearance)
-        .map_err(|e| fail(e.to_string()))?;
+    let mask = crate::model::closed_loop::free_layout(
+        lattice,
+        &plan.obstacles,
+        0.0,
+        plan.clearance,
+        plan.settings.field.coverage(),
+    )
+    .map_err(|e| fail(e.to_string()))?
+    .mask;
     let occupied: Vec<f64> = (0..lattice.len())
         .map(|i| {
             let c = lattice.centre_vec(i);

@@ -60,6 +60,27 @@ pub enum What {
         #[arg(long)]
         server: Option<String>,
     },
+    /// Random worlds of 3–10 boxes and 0–3 balls in the unit square, cube or 6-cube through the
+    /// gRPC API (holonomic plant, every controller setting default, Euler steps of a quarter
+    /// spacing), paths against a fine-grid optimum; prints `{"scenarios", "reached",
+    /// "collisions", "stalled", "median", "p90", "tick_p50_us"}`.
+    Worlds {
+        /// Dimension: 2, 3 or 6.
+        #[arg(long, default_value_t = 2)]
+        dim: usize,
+        /// Worlds drawn (four start–target pairs each).
+        #[arg(long, default_value_t = 12)]
+        worlds: usize,
+        /// Seed of the generator.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Also print every scenario not reached, under `failures`.
+        #[arg(long)]
+        failures: bool,
+        /// A running `neuropilot serve` (default: one in this process on a free port).
+        #[arg(long)]
+        server: Option<String>,
+    },
     /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
     /// plant processes killed) next to well-behaved clients; the server's threads, memory and
     /// descriptors before and after, and health's p99 meanwhile.
@@ -174,6 +195,26 @@ pub fn run(what: What) -> Result<()> {
             &super::block_on(bench::maps::run(&maps, limit, server.as_deref()))?
                 .with_context(|| format!("benchmarking the maps of {}", maps.display()))?,
         ),
+        What::Worlds {
+            dim,
+            worlds,
+            seed,
+            failures,
+            server,
+        } => {
+            let (mut figures, runs) = super::block_on(bench::worlds::run(
+                dim,
+                worlds,
+                seed,
+                server.as_deref(),
+            ))?
+            .with_context(|| format!("benchmarking {worlds} worlds in {dim}-D"))?;
+            if failures {
+                let bad: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
+                figures["failures"] = serde_json::to_value(bad)?;
+            }
+            print(&figures)
+        }
         What::Soak {
             sessions,
             seconds,

@@ -365,7 +365,7 @@ impl Controller for ControllerService {
             .registry
             .compute(move || {
                 let (obstacles, clearance) = spec::update(&world, &s, &limits)?;
-                World::build(&s.net.disc, obstacles, clearance).map_err(ServiceError::from)
+                World::build(&s.net.disc, obstacles, clearance, s.field).map_err(ServiceError::from)
             })
             .await??;
         session.set_world(new).await.map_err(|e| self.finish(e))?;
@@ -472,6 +472,7 @@ impl Controller for ControllerService {
             .check_pair(
                 &session.net.disc,
                 &session.net.coder,
+                session.field,
                 "state",
                 &req.state,
                 &req.target,

@@ -247,15 +247,14 @@ pub fn plant(
     Ok(plant)
 }
 
-/// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`];
-/// `grid` says whether the world has an occupancy grid (the default field is then `descent`).
+/// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`] and
+/// the field of the preset ([`Preset::default_field`]) whatever the world.
 pub fn controller(
     spec: Option<&proto::ControllerSpec>,
     disc: &dyn Discretization,
     plant: &Arc<dyn Plant>,
     weights: &dyn WeightsStore,
     config: &ServiceConfig,
-    grid: bool,
 ) -> Result<ControllerSettings, ServiceError> {
     let default = proto::ControllerSpec::default();
     let spec = spec.unwrap_or(&default);
@@ -348,8 +347,7 @@ pub fn controller(
         .into());
     }
     let field = match spec.field.as_str() {
-        "" if grid && preset.descent_on_grids() => FieldMode::Descent,
-        "" => FieldMode::Dipole,
+        "" => preset.default_field(),
         other => FieldMode::from_name(other).ok_or_else(|| {
             ModelError::invalid(
                 "controller.field",
@@ -437,7 +435,6 @@ pub fn plan(
         &plant,
         weights,
         config,
-        has_grid(world),
     )?;
     // a world that leaves its clearance unset gets the preset's
     let clearance = self::clearance(world)?.or(settings.preset.default_clearance());

@@ -4,7 +4,7 @@
 //! |---|---|
 //! | malformed spec, wrong dimension, NaN/inf, outside the box, inside an obstacle, bad map | INVALID_ARGUMENT |
 //! | unknown session | NOT_FOUND |
-//! | no path between start and target; LEARNED without (loadable, fitting) weights | FAILED_PRECONDITION |
+//! | no path between start and target (or only through a passage the lattice does not keep); LEARNED without (loadable, fitting) weights | FAILED_PRECONDITION |
 //! | limits: sessions, neurons per session, total memory, streams, samples, steps | RESOURCE_EXHAUSTED |
 //! | a drive stalled or collided; the session closed while streaming | ABORTED |
 //! | a drive ran out of steps | DEADLINE_EXCEEDED |
@@ -26,7 +26,9 @@ pub fn code(e: &ServiceError) -> Code {
             | ModelError::OutsideBox { .. }
             | ModelError::InObstacle { .. }
             | ModelError::Map { .. } => Code::InvalidArgument,
-            ModelError::NoPath { .. } | ModelError::WeightsMismatch(_) => Code::FailedPrecondition,
+            ModelError::NoPath { .. }
+            | ModelError::Passage { .. }
+            | ModelError::WeightsMismatch(_) => Code::FailedPrecondition,
             ModelError::NotConverged { .. } | ModelError::Io { .. } => Code::Internal,
         },
         ServiceError::InvalidRequest(_) => Code::InvalidArgument,

@@ -19,7 +19,7 @@ use super::grid::Discretization;
 #[allow(unused_imports)]
 use super::interneuron::Guard;
 use super::interneuron::{InterneuronOutputs, ReadSettings, Reading, Rectification};
-use super::obstacles::Obstacles;
+use super::obstacles::{Coverage, Layout, Obstacles};
 use super::plant::{rk4_step, Plant};
 use super::relax::{RelaxOptions, SolveStats};
 use std::sync::Arc;
@@ -109,13 +109,39 @@ impl Default for ControllerConfig {
 }
 
 /// The active mask of `obstacles` on `disc` for an obstacle `threshold` and a `clearance` (state
-/// units; `None` = half a spacing along each axis), keeping free space connected.
+/// units; `None` = half a spacing along each axis), keeping free space connected, with the
+/// prudent coverage (see [`free_layout`]).
 pub fn free_mask(
     disc: &dyn Discretization,
     obstacles: &Obstacles,
     threshold: f64,
     clearance: Option<f64>,
 ) -> Result<Vec<bool>, ModelError> {
+    Ok(free_layout(disc, obstacles, threshold, clearance, Coverage::Prudent)?.mask)
+}
+
+/// The free space of `obstacles` on `disc` for `field` (its [`FieldMode::coverage`]), an obstacle
+/// `threshold` and a `clearance`.
+pub fn free_space(
+    disc: &dyn Discretization,
+    obstacles: &Obstacles,
+    threshold: f64,
+    clearance: Option<f64>,
+    field: FieldMode,
+) -> Result<FreeSpace, ModelError> {
+    let layout = free_layout(disc, obstacles, threshold, clearance, field.coverage())?;
+    FreeSpace::with_layout(disc, &layout)
+}
+
+/// How the neurons of `disc` cover `obstacles` ([`Obstacles::layout`]) for an obstacle
+/// `threshold` and a `clearance` (state units; `None` = half a spacing along each axis).
+pub fn free_layout(
+    disc: &dyn Discretization,
+    obstacles: &Obstacles,
+    threshold: f64,
+    clearance: Option<f64>,
+    coverage: Coverage,
+) -> Result<Layout, ModelError> {
     if !(threshold.is_finite() && (0.0..1.0).contains(&threshold)) {
         return Err(ModelError::invalid(
             "obstacle threshold",
@@ -135,7 +161,7 @@ pub fn free_mask(
             vec![c; disc.dim()]
         }
     };
-    Ok(obstacles.clearance_mask(disc, threshold, &widen))
+    Ok(obstacles.layout(disc, threshold, &widen, coverage))
 }
 
 /// What one tick produced.
@@ -216,13 +242,13 @@ impl Controller {
         commands: Arc<dyn CommandConnections>,
         config: ControllerConfig,
     ) -> Result<Self, ModelError> {
-        let mask = free_mask(
+        let space = Arc::new(free_space(
             disc.as_ref(),
             &obstacles,
             config.obstacle_threshold,
             config.clearance,
-        )?;
-        let space = Arc::new(FreeSpace::new(disc.as_ref(), &mask)?);
+            config.field,
+        )?);
         let (speed, tolerance) =
             speed_and_tolerance(disc.as_ref(), config.speed, config.tolerance)?;
         let layer = DiscretizingLayer::new(
@@ -312,22 +338,19 @@ impl Controller {
     /// Replaces the obstacles (nonstationary environments): the next tick uses the new layout.
     pub fn set_obstacles(&mut self, obstacles: Obstacles) -> Result<(), ModelError> {
         let disc = self.layer.discretization().clone();
-        let mask = free_mask(
+        let new = free_space(
             disc.as_ref(),
             &obstacles,
             self.config.obstacle_threshold,
             self.config.clearance,
+            self.config.field,
         )?;
         let old = self.layer.free_space();
-        let same = mask
-            .iter()
-            .enumerate()
-            .all(|(i, &m)| m == old.slot(i).is_some());
         // the same free space keeps its generation, and so the solver's factor or hierarchy
-        let space = if same {
+        let space = if new.same_layout(old) {
             old.clone()
         } else {
-            Arc::new(FreeSpace::new(disc.as_ref(), &mask)?)
+            Arc::new(new)
         };
         self.layer.set_world(space, Arc::new(obstacles));
         Ok(())

@@ -229,7 +229,13 @@ impl DiscretizingLayer {
         if result.is_err() && new_target {
             self.forget_target();
         }
-        result
+        match result {
+            // the world may join them through a passage too narrow for the lattice: say which
+            Err(e @ ModelError::NoPath { .. }) if new_target => Err(self
+                .passage(state, target)
+                .unwrap_or(e)),
+            other => other,
+        }
     }
 
     fn code_and_relax(
@@ -295,6 +301,20 @@ impl DiscretizingLayer {
             },
         };
         self.finish(state, target, solve)
+    }
+
+    /// The passage too narrow for the lattice through which the world joins `state` and
+    /// `target`, which lie in different components of the free space
+    /// ([`super::passage::diagnose`]); `None` when the world does not join them either.
+    pub fn passage(&self, state: &[f64], target: &[f64]) -> Option<ModelError> {
+        super::passage::diagnose(
+            self.disc.as_ref(),
+            &self.space,
+            &self.obstacles,
+            self.field.coverage(),
+            state,
+            target,
+        )
     }
 
     /// The guard and the distances, after the field is in place.

@@ -61,6 +61,19 @@ pub enum ModelError {
         /// Component of the target.
         target_component: usize,
     },
+    /// Start and target are connected in the world, but only through a passage this lattice does
+    /// not keep open ([`crate::model::passage`]).
+    #[error("no path on this lattice: the target is connected to the plant only through a passage near {near:?} (between {between}) that the lattice of cells {cells:?} does not keep open; cells {keep:?} would keep it")]
+    Passage {
+        /// A point of the passage.
+        near: Vec<f64>,
+        /// The obstacles nearest to it, as the request names them.
+        between: String,
+        /// The lattice's cells per axis.
+        cells: Vec<usize>,
+        /// Cells per axis of a lattice that keeps the passage open.
+        keep: Vec<usize>,
+    },
     /// A relaxation did not reach its residual within its iteration budget.
     #[error("solver {solver} did not converge: relative residual {residual:e} after {iterations} iterations (asked for {tolerance:e})")]
     NotConverged {

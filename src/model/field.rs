@@ -11,6 +11,7 @@ use super::coding::{Blob, CoarseCoder};
 use super::error::ModelError;
 use super::freespace::FreeSpace;
 use super::grid::Discretization;
+use super::obstacles::Coverage;
 use super::relax::{RelaxOptions, Relaxation, SolveStats};
 
 /// Start and target coded on one free space, and the external flow between them.
@@ -101,6 +102,17 @@ pub enum FieldMode {
 }
 
 impl FieldMode {
+    /// How the lattice covers obstacles for this field: the descent reading steers through
+    /// partly covered cells along their centre lines, so it keeps them
+    /// ([`Coverage::Connected`]); the blob readings need wholly free cells
+    /// ([`Coverage::Prudent`]).
+    pub fn coverage(self) -> Coverage {
+        match self {
+            FieldMode::Descent => Coverage::Connected,
+            FieldMode::Dipole | FieldMode::Target => Coverage::Prudent,
+        }
+    }
+
     /// The name used on the wire and the command line.
     pub fn name(self) -> &'static str {
         match self {

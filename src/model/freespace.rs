@@ -25,16 +25,68 @@ pub struct FreeSpace {
     adjacency: Vec<u32>,
     component: Vec<u32>,
     component_sizes: Vec<usize>,
+    /// Per slot: true when the neuron's cell is partly covered by an obstacle (empty when none
+    /// is); the descent reading steers through such a cell along its centre lines only.
+    partial: Vec<bool>,
+}
+
+/// How a lattice's neurons cover a world: which are active, which of those are partly covered,
+/// and which connections between active neurons are cut (a step along them would cut through an
+/// obstacle).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Layout {
+    /// Active neurons.
+    pub mask: Vec<bool>,
+    /// Neurons whose cell is partly covered (empty = none).
+    pub partial: Vec<bool>,
+    /// Cut connections `(i, j)` with `i < j`, sorted.
+    pub cut: Vec<(u32, u32)>,
+}
+
+impl Layout {
+    /// Every neuron of `mask` active, none partly covered, nothing cut.
+    pub fn plain(mask: Vec<bool>) -> Self {
+        Layout {
+            mask,
+            partial: vec![],
+            cut: vec![],
+        }
+    }
+
+    /// True when the connection between neurons `i` and `j` is not cut (whether or not they are
+    /// active).
+    pub fn linked(&self, i: usize, j: usize) -> bool {
+        let key = (i.min(j) as u32, i.max(j) as u32);
+        self.cut.binary_search(&key).is_err()
+    }
+
+    /// True when neuron `i` is partly covered.
+    pub fn is_partial(&self, i: usize) -> bool {
+        self.partial.get(i).copied().unwrap_or(false)
+    }
 }
 
 impl FreeSpace {
     /// Builds F from the neurons whose `mask` entry is true.
     pub fn new(disc: &dyn Discretization, mask: &[bool]) -> Result<Self, ModelError> {
-        if mask.len() != disc.len() {
+        FreeSpace::with_layout(disc, &Layout::plain(mask.to_vec()))
+    }
+
+    /// Builds F from a [`Layout`]: its active neurons, joined by every neighbour connection that
+    /// the layout does not cut.
+    pub fn with_layout(disc: &dyn Discretization, layout: &Layout) -> Result<Self, ModelError> {
+        let mask = &layout.mask;
+        if mask.len() != disc.len()
+            || !(layout.partial.is_empty() || layout.partial.len() == disc.len())
+        {
             return Err(ModelError::Dimension {
                 what: "active mask".into(),
                 expected: disc.len(),
-                got: mask.len(),
+                got: if mask.len() != disc.len() {
+                    mask.len()
+                } else {
+                    layout.partial.len()
+                },
             });
         }
         let mut slot = vec![INACTIVE; disc.len()];
@@ -54,7 +106,7 @@ impl FreeSpace {
         let mut adjacency = Vec::with_capacity(active.len() * disc.max_neighbours());
         for &i in &active {
             disc.for_each_neighbour(i as usize, &mut |j| {
-                if slot[j] != INACTIVE {
+                if slot[j] != INACTIVE && (layout.cut.is_empty() || layout.linked(i as usize, j)) {
                     adjacency.push(slot[j]);
                 }
             });
@@ -64,6 +116,11 @@ impl FreeSpace {
             offsets.push(adjacency.len() as u32);
         }
         adjacency.shrink_to_fit();
+        let partial = if layout.partial.iter().any(|p| *p) {
+            active.iter().map(|&i| layout.partial[i as usize]).collect()
+        } else {
+            vec![]
+        };
         let mut fs = FreeSpace {
             generation: GENERATION.fetch_add(1, Ordering::Relaxed),
             neurons: disc.len(),
@@ -73,6 +130,7 @@ impl FreeSpace {
             adjacency,
             component: vec![],
             component_sizes: vec![],
+            partial,
         };
         fs.label_components();
         Ok(fs)
@@ -142,6 +200,18 @@ impl FreeSpace {
     pub fn neighbours(&self, a: usize) -> &[u32] {
         &self.adjacency[self.offsets[a] as usize..self.offsets[a + 1] as usize]
     }
+    /// True when active slots `a` and `b` are connected (neighbours whose connection is not cut).
+    pub fn linked(&self, a: usize, b: usize) -> bool {
+        self.neighbours(a).contains(&(b as u32))
+    }
+    /// True when the cell of active slot `a` is partly covered by an obstacle.
+    pub fn is_partial(&self, a: usize) -> bool {
+        self.partial.get(a).copied().unwrap_or(false)
+    }
+    /// True when some active neuron's cell is partly covered.
+    pub fn has_partial(&self) -> bool {
+        !self.partial.is_empty()
+    }
     /// Degree (number of active neighbours) of slot `a`.
     pub fn degree(&self, a: usize) -> usize {
         (self.offsets[a + 1] - self.offsets[a]) as usize
@@ -207,6 +277,14 @@ impl FreeSpace {
         }
     }
 
+    /// True when `other` has the same active neurons, connections and partly covered cells.
+    pub fn same_layout(&self, other: &FreeSpace) -> bool {
+        self.active == other.active
+            && self.offsets == other.offsets
+            && self.adjacency == other.adjacency
+            && self.partial == other.partial
+    }
+
     /// Bytes held by this structure (for the memory figures).
     pub fn heap_bytes(&self) -> usize {
         4 * (self.active.len()
@@ -215,6 +293,7 @@ impl FreeSpace {
             + self.adjacency.len()
             + self.component.len())
             + 8 * self.component_sizes.len()
+            + self.partial.len()
     }
 }
 

@@ -8,6 +8,11 @@ use super::coding::Blob;
 use super::freespace::FreeSpace;
 use super::grid::{dist, Discretization};
 
+/// How far off a centre line (in spacings, along every other axis) the descent reading lets a
+/// plant in or next to a partly covered cell set out along it: half the clear tube about the line
+/// ([`super::obstacles::TUBE`]), so the plant stays inside the tube.
+pub const ALIGN: f64 = 0.5 * super::obstacles::TUBE;
+
 /// The output of one interneuron around the plant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Interneuron {
@@ -466,6 +471,15 @@ impl InterneuronOutputs {
     /// neuron `sink` after finitely many cells; there it is steered at the target itself. A plant
     /// outside its home's cell (in a silent neuron's cell) is steered at the home's centre first.
     ///
+    /// A cell partly covered by an obstacle ([`FreeSpace::is_partial`]) is passed along its centre
+    /// lines only, since only the tubes about them are known to be clear
+    /// ([`super::obstacles::Coverage::Connected`]): when H or the strongest candidate is partly
+    /// covered, no other candidate joins, and the plant is steered at the candidate's centre once
+    /// it is within [`ALIGN`] spacings of the line from H's centre to it, and before that at H's
+    /// centre (H partly covered) or at the middle of the face between the two (H wholly free).
+    /// Cut connections are never candidates, and the blend joins wholly free cells only. At a
+    /// partly covered target neuron the plant goes by its centre to the target.
+    ///
     /// The displacement `P − q` is carried by one interneuron per axis on H's connection along
     /// that axis (the command connections turn it into a control like any flow); `planned` is
     /// that displacement.
@@ -490,60 +504,91 @@ impl InterneuronOutputs {
         let ch = disc.centre_vec(home);
         let axes = axis_connections(disc, home);
         let inside = (0..n).all(|a| (q[a] - ch[a]).abs() <= 0.5 * h[a] * (1.0 + 1e-9));
+        // within ALIGN spacings of the home's centre line along `axis` (of its centre: None)
+        let aligned = |axis: Option<usize>| {
+            (0..n)
+                .filter(|&b| Some(b) != axis)
+                .all(|b| (q[b] - ch[b]).abs() <= ALIGN * h[b] * (1.0 + 1e-9))
+        };
+        let partial = space.is_partial(hs);
         let goal: Vec<f64> = if hs == sink {
-            target.to_vec()
+            // through a partly covered cell by its centre
+            if partial && !aligned(None) {
+                ch.clone()
+            } else {
+                target.to_vec()
+            }
         } else if !inside {
             ch.clone()
         } else {
             let sh = sigma[hs];
-            // the best downhill interneuron along each axis: (flow, axis, side)
-            let mut cand: Vec<(f64, usize, usize)> = Vec::new();
+            // the best downhill interneuron along each axis: (flow, axis, side, slot)
+            let mut cand: Vec<(f64, usize, usize, usize)> = Vec::new();
             for (a, conns) in axes.iter().enumerate() {
-                let mut best: Option<(f64, usize, usize)> = None;
+                let mut best: Option<(f64, usize, usize, usize)> = None;
                 for (side, c) in conns.iter().enumerate() {
                     let Some((j, _)) = c else { continue };
                     let Some(b) = space.slot(*j) else { continue };
+                    if !space.linked(hs, b) {
+                        continue; // a step along it would cut through an obstacle
+                    }
                     let flow = (sh - sigma[b]) / h[a];
                     if flow > 0.0 && best.is_none_or(|x| flow > x.0) {
-                        best = Some((flow, a, side));
+                        best = Some((flow, a, side, b));
                     }
                 }
                 cand.extend(best);
             }
             cand.sort_by(|x, y| y.0.total_cmp(&x.0));
-            let mut joined: Vec<(f64, usize, usize)> = Vec::new();
-            let mut p = vec![0.0; n];
-            for c in cand {
-                // at most 2^12 cells to check per tick
-                if joined.len() >= 12 {
-                    break;
-                }
-                let ok = (0..1usize << joined.len()).all(|subset| {
-                    p.copy_from_slice(&ch);
-                    let (_, a, side) = c;
-                    p[a] += if side == 1 { h[a] } else { -h[a] };
-                    for (k, &(_, b, s)) in joined.iter().enumerate() {
-                        if subset & (1 << k) != 0 {
-                            p[b] += if s == 1 { h[b] } else { -h[b] };
-                        }
-                    }
-                    lower_active_cell(disc, space, sigma, &p, sh)
-                });
-                if ok {
-                    joined.push(c);
-                }
-            }
-            if joined.is_empty() {
+            let Some(&(_, a0, side0, b0)) = cand.first() else {
                 // no lower neighbour: a rest point short of the target
                 self.stalled = true;
                 return;
+            };
+            let step = |a: usize, side: usize| if side == 1 { h[a] } else { -h[a] };
+            if partial || space.is_partial(b0) {
+                // a partly covered cell is passed along its centre lines: first onto the line
+                // (at the home's centre, or at the middle of the face when the home is wholly
+                // free), then straight along it to the next centre
+                let mut g = ch.clone();
+                if aligned(Some(a0)) {
+                    g[a0] += step(a0, side0);
+                } else if !partial {
+                    g[a0] += 0.5 * step(a0, side0);
+                }
+                g
+            } else {
+                let mut joined: Vec<(f64, usize, usize)> = Vec::new();
+                let mut p = vec![0.0; n];
+                for (f, a, side, _) in cand {
+                    // at most 2^12 cells to check per tick
+                    if joined.len() >= 12 {
+                        break;
+                    }
+                    let ok = (0..1usize << joined.len()).all(|subset| {
+                        p.copy_from_slice(&ch);
+                        p[a] += step(a, side);
+                        for (k, &(_, b, s)) in joined.iter().enumerate() {
+                            if subset & (1 << k) != 0 {
+                                p[b] += step(b, s);
+                            }
+                        }
+                        lower_whole_cell(disc, space, sigma, &p, sh)
+                    });
+                    if ok {
+                        joined.push((f, a, side));
+                    }
+                }
+                let Some(&(fmax, _, _)) = joined.first() else {
+                    self.stalled = true; // not reached: the strongest candidate is whole and lower
+                    return;
+                };
+                let mut g = ch.clone();
+                for &(f, a, side) in &joined {
+                    g[a] += (f / fmax) * step(a, side);
+                }
+                g
             }
-            let fmax = joined[0].0;
-            let mut g = ch.clone();
-            for &(f, a, side) in &joined {
-                g[a] += (f / fmax) * if side == 1 { h[a] } else { -h[a] };
-            }
-            g
         };
         let mut reach2 = 0.0;
         let ci = &ch;
@@ -580,8 +625,8 @@ impl InterneuronOutputs {
     }
 }
 
-/// True when the neuron whose centre is `p` exists, is active and is lower than `than`.
-fn lower_active_cell(
+/// True when the neuron whose centre is `p` exists, is active, wholly free and lower than `than`.
+fn lower_whole_cell(
     disc: &dyn Discretization,
     space: &FreeSpace,
     sigma: &[f64],
@@ -595,7 +640,9 @@ fn lower_active_cell(
     let j = disc.nearest(p);
     let cj = disc.centre_vec(j);
     let same = (0..p.len()).all(|a| (cj[a] - p[a]).abs() <= 1e-6 * h[a]);
-    same && space.slot(j).is_some_and(|b| sigma[b] < than)
+    same && space
+        .slot(j)
+        .is_some_and(|b| sigma[b] < than && !space.is_partial(b))
 }
 
 #[cfg(test)]
@@ -1257,7 +1304,7 @@ mod tests {
     }
 
     #[test]
-    fn a_lower_active_cell_is_an_active_neuron_centred_on_the_point_inside_the_box_and_lower() {
+    fn a_lower_whole_cell_is_an_active_neuron_centred_on_the_point_inside_the_box_and_lower() {
         // neurons on the box's faces and one outside it, spacing 100
         let d = crate::model::grid::GraphDiscretization::new(
             2,
@@ -1270,7 +1317,7 @@ mod tests {
         .unwrap();
         let f = FreeSpace::new(&d, &[true; 4]).unwrap();
         let s = [1.0, 1.0, 1.0, 5.0];
-        let lower = |p: &[f64], than: f64| lower_active_cell(&d, &f, &s, p, than);
+        let lower = |p: &[f64], than: f64| lower_whole_cell(&d, &f, &s, p, than);
         // on the lower and the upper face of the box: inside
         assert!(lower(&[0.0, 0.0], 2.0));
         assert!(lower(&[200.0, 0.0], 2.0));
@@ -1286,6 +1333,6 @@ mod tests {
         // a silent neuron is not a lower cell
         let silent = FreeSpace::new(&d, &[false, true, true, true]).unwrap();
         let s = [1.0, 1.0, 5.0];
-        assert!(!lower_active_cell(&d, &silent, &s, &[0.0, 0.0], 9.0));
+        assert!(!lower_whole_cell(&d, &silent, &s, &[0.0, 0.0], 9.0));
     }
 }

@@ -4,7 +4,7 @@
 //! |---|---|
 //! | discretizing neurons, neighbour graph, geometry vectors (Sec. 2.1, 3.1) | [`grid`] |
 //! | coarse coding, start/target activities (Sec. 3.1) | [`coding`] |
-//! | obstacles, inactive neurons (Sec. 3.1) | [`obstacles`], [`freespace`] |
+//! | obstacles, inactive neurons (Sec. 3.1); passages a lattice does not keep | [`obstacles`], [`freespace`], [`passage`] |
 //! | the discretizing layer: coding, field, guard, one tick (Sec. 3.1, 3.3) | [`discretizing`] |
 //! | external flow, equilibrium (Eq. 4) | [`field`], [`relax`] |
 //! | interneurons, activity flow, planned speed (Eq. 5–8) | [`interneuron`] |
@@ -26,6 +26,7 @@ pub mod grid;
 pub mod interneuron;
 pub mod learning;
 pub mod obstacles;
+pub mod passage;
 pub mod plant;
 pub mod preset;
 pub mod relax;

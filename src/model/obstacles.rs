@@ -9,7 +9,29 @@
 //! (Moving AI, ROS map_server) is [`crate::formats::maps`]'s business.
 
 use super::error::{check_vector, ModelError};
+pub use super::freespace::Layout;
 use super::grid::Discretization;
+
+/// Half-width, in spacings, of the box about a partly covered neuron's centre and of the tube
+/// about a connection's centre line that [`Coverage::Connected`] needs clear: twice the distance
+/// off a centre line at which the descent reading lets a plant set out along it, so a plant
+/// steered along the line never comes nearer an obstacle than an eighth of a spacing.
+pub const TUBE: f64 = 0.125;
+
+/// How a lattice's neurons cover the obstacles of a world.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Coverage {
+    /// The paper's prudence: a neuron whose cell an obstacle touches is silent, so the cells of
+    /// active neurons are wholly free (the blob readings of the dipole and target fields need
+    /// it).
+    #[default]
+    Prudent,
+    /// A partly covered neuron stays active where its centre is clear and is silent only where
+    /// every step from it would cut through an obstacle; a connection along which a step would
+    /// is cut. Narrow passages between obstacles stay open when the lattice resolves them; the
+    /// descent reading steers through partly covered cells along their centre lines.
+    Connected,
+}
 
 /// An n-D occupancy array over the whole box: one flag per cell, axis 0 varying fastest.
 #[derive(Debug, Clone, PartialEq)]
@@ -250,47 +272,128 @@ impl Obstacles {
     }
 
     /// The active mask with a clearance (`widen[a]` state units along axis a) that never changes
-    /// the connectivity of free space.
-    ///
-    /// A neuron is *blocked* when its own cell's obstacle activity is above `threshold`; blocked
-    /// neurons are always silent. A free neuron whose cell widened by `clearance` on every side
-    /// is above the threshold lies in the *clearance band*; band neurons fall silent one at a
-    /// time, nearest the obstacles first, but only while the silencing keeps free space as
-    /// connected as it was: a band neuron stays active when it has no active neighbour, when its
-    /// active neighbours are not connected to each other through active neurons next to it, or
-    /// when a silent band neighbour would lose its last active neighbour. So a corridor narrower than twice the clearance keeps a line of active neurons
-    /// (the ones farthest from its walls), every free neuron keeps an active neighbour or stays
-    /// active itself, and two free cells connected in the map stay connected through active
-    /// neurons; only wide passages get the full clearance.
+    /// the connectivity of free space, with the prudent coverage: see [`Obstacles::layout`].
     pub fn clearance_mask(
         &self,
         disc: &dyn Discretization,
         threshold: f64,
         widen: &[f64],
     ) -> Vec<bool> {
+        self.layout(disc, threshold, widen, Coverage::Prudent).mask
+    }
+
+    /// How the neurons of `disc` cover these obstacles, with a clearance (`widen[a]` state units
+    /// along axis a) that never changes the connectivity of free space.
+    ///
+    /// A neuron is *free* when its own cell's obstacle activity is not above `threshold`. With
+    /// [`Coverage::Connected`] a neuron whose cell is partly covered is free too when a box of
+    /// [`TUBE`] spacings about its centre is clear; its connection to a neighbour is cut when the
+    /// tube of [`TUBE`] spacings about the segment between their centres is not, and it is silent
+    /// when every connection is cut. Other neurons are silent.
+    ///
+    /// A free neuron whose cell widened by `clearance` on every side is above the threshold lies
+    /// in the *clearance band*; band neurons fall silent one at a time, nearest the obstacles
+    /// first, but only while the silencing keeps free space as connected as it was: a band neuron
+    /// stays active when it has no active neighbour, when its active neighbours are not connected
+    /// to each other through active neurons next to it, or when a silent band neighbour would lose
+    /// its last active neighbour. So a corridor narrower than twice the clearance keeps a line of
+    /// active neurons (the ones farthest from its walls), every free neuron keeps an active
+    /// neighbour or stays active itself, and two free cells connected in the map stay connected
+    /// through active neurons; only wide passages get the full clearance.
+    pub fn layout(
+        &self,
+        disc: &dyn Discretization,
+        threshold: f64,
+        widen: &[f64],
+        coverage: Coverage,
+    ) -> Layout {
         let zero = vec![0.0; disc.dim()];
-        let hard: Vec<bool> = self
-            .activity_widened(disc, &zero)
-            .iter()
-            .map(|a| *a <= threshold)
-            .collect();
-        if widen.iter().all(|w| *w <= 0.0) || self.items.is_empty() {
-            return hard;
+        let activity = self.activity_widened(disc, &zero);
+        let mut layout = Layout::plain(activity.iter().map(|a| *a <= threshold).collect());
+        if coverage == Coverage::Connected && !self.items.is_empty() {
+            self.keep_partly_covered(disc, &activity, threshold, &mut layout);
         }
+        if widen.iter().all(|w| *w <= 0.0) || self.items.is_empty() {
+            return layout;
+        }
+        let free = layout.mask.clone();
         let soft = self.activity_widened(disc, widen);
         // the band, most covered (nearest the obstacles) first
         let mut band: Vec<usize> = (0..disc.len())
-            .filter(|&i| hard[i] && soft[i] > threshold)
+            .filter(|&i| free[i] && soft[i] > threshold)
             .collect();
         band.sort_by(|&a, &b| soft[b].total_cmp(&soft[a]).then(a.cmp(&b)));
-        let mut mask = hard.clone();
         for i in band {
-            if silencing_keeps_connectivity(disc, &hard, &mask, i) {
-                mask[i] = false;
+            if silencing_keeps_connectivity(disc, &free, &layout, i) {
+                layout.mask[i] = false;
             }
         }
-        mask
+        layout
     }
+
+    /// [`Coverage::Connected`]: activates the partly covered neurons whose centre is clear and
+    /// cuts their connections whose tube is not.
+    fn keep_partly_covered(
+        &self,
+        disc: &dyn Discretization,
+        activity: &[f64],
+        threshold: f64,
+        layout: &mut Layout,
+    ) {
+        let n = disc.dim();
+        let h = disc.spacing().to_vec();
+        let tube: Vec<f64> = h.iter().map(|x| 2.0 * TUBE * x).collect();
+        let mut c = vec![0.0; n];
+        let mut partial = vec![false; disc.len()];
+        for i in 0..disc.len() {
+            if activity[i] > threshold && activity[i] < 1.0 {
+                disc.centre(i, &mut c);
+                partial[i] = self.clear(&c, &tube);
+            }
+        }
+        if !partial.iter().any(|p| *p) {
+            return;
+        }
+        let mut cut = Vec::new();
+        let (mut cj, mut mid, mut size) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        for i in 0..disc.len() {
+            if !partial[i] {
+                continue;
+            }
+            disc.centre(i, &mut c);
+            let mut linked = 0;
+            disc.for_each_neighbour(i, &mut |j| {
+                if !(layout.mask[j] || partial[j]) {
+                    return;
+                }
+                disc.centre(j, &mut cj);
+                for a in 0..n {
+                    mid[a] = 0.5 * (c[a] + cj[a]);
+                    size[a] = (cj[a] - c[a]).abs() + tube[a];
+                }
+                if self.clear(&mid, &size) {
+                    linked += 1;
+                } else if i < j || !partial[j] {
+                    cut.push((i.min(j) as u32, i.max(j) as u32));
+                }
+            });
+            // a neuron every step from which would cut an obstacle is no help to anyone
+            partial[i] = linked > 0;
+        }
+        cut.sort_unstable();
+        cut.dedup();
+        for (i, p) in partial.iter().enumerate() {
+            layout.mask[i] |= *p;
+        }
+        layout.partial = partial;
+        layout.cut = cut;
+    }
+
+    /// True when no obstacle overlaps the box of widths `size` about `c`.
+    fn clear(&self, c: &[f64], size: &[f64]) -> bool {
+        self.items.iter().all(|o| self.coverage(o, c, size) == 0.0)
+    }
+
     fn coverage(&self, o: &Obstacle, c: &[f64], h: &[f64]) -> f64 {
         match o {
             Obstacle::Box { lower, upper } => (0..c.len())
@@ -367,20 +470,24 @@ impl Obstacles {
     }
 }
 
-/// True when neuron `i` (active in `mask`) can fall silent without changing how free space is
-/// connected (see [`Obstacles::clearance_mask`]).
+/// True when neuron `i` (active in `layout`) can fall silent without changing how free space is
+/// connected (see [`Obstacles::layout`]); `free` marks the neurons active before the clearance.
 fn silencing_keeps_connectivity(
     disc: &dyn Discretization,
-    hard: &[bool],
-    mask: &[bool],
+    free: &[bool],
+    layout: &Layout,
     i: usize,
 ) -> bool {
+    let mask = &layout.mask;
     let mut nbrs = Vec::new();
     let mut silent_free = Vec::new();
     disc.for_each_neighbour(i, &mut |j| {
+        if !layout.linked(i, j) {
+            return;
+        }
         if mask[j] {
             nbrs.push(j);
-        } else if hard[j] {
+        } else if free[j] {
             silent_free.push(j);
         }
     });
@@ -390,7 +497,7 @@ fn silencing_keeps_connectivity(
     // a silent free neighbour must keep an active neighbour besides i
     for &k in &silent_free {
         let mut other = false;
-        disc.for_each_neighbour(k, &mut |j| other |= j != i && mask[j]);
+        disc.for_each_neighbour(k, &mut |j| other |= j != i && mask[j] && layout.linked(k, j));
         if !other {
             return false;
         }
@@ -410,7 +517,7 @@ fn silencing_keeps_connectivity(
     while let Some(v) = stack.pop() {
         let mut next = Vec::new();
         disc.for_each_neighbour(v, &mut |j| {
-            if j != i && mask[j] && !seen.contains(&j) {
+            if j != i && mask[j] && layout.linked(v, j) && !seen.contains(&j) {
                 next.push(j);
             }
         });

@@ -4,7 +4,8 @@
 //! |---|---|---|
 //! | wall guard and its withdrawal ([`super::interneuron::Guard`]) | off | on |
 //! | clearance from obstacles when a world leaves it unset | 0 | half a spacing |
-//! | field of an occupancy-grid world | the dipole `I = s/s − t/t` (Sec. 3.1) | the descent field |
+//! | field of every world (boxes, balls, occupancy grids, none) | the dipole `I = s/s − t/t` (Sec. 3.1) | the descent field |
+//! | coverage of obstacles by the lattice | prudent: a touched cell is silent | connected: a partly covered cell is silent only where a step would cut an obstacle |
 //! | learning rule | [`Rule::Hebbian`], Robbins–Monro per interneuron | [`Rule::Regression`] |
 //!
 //! Where the paper is silent both presets make the same documented choices: signed interneuron
@@ -12,7 +13,7 @@
 //! works equally well without), the tracked speed of [`super::closed_loop`] (question 4) and the
 //! commands' length (see [`super::learning`]). Explicit settings win over a preset.
 
-use super::closed_loop::ControllerConfig;
+use super::closed_loop::{ControllerConfig, FieldMode};
 use super::error::ModelError;
 use super::learning::{LearnConfig, Rule, Schedule};
 
@@ -20,7 +21,7 @@ use super::learning::{LearnConfig, Rule, Schedule};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Preset {
-    /// Today's defaults: wall guard, obstacle margin, the descent field on grids, regression.
+    /// Today's defaults: wall guard, obstacle margin, the descent field, regression.
     #[default]
     Engineered,
     /// The paper where it is explicit: no guard or withdrawal, no margin, the dipole field,
@@ -65,9 +66,14 @@ impl Preset {
         }
     }
 
-    /// Whether an occupancy-grid world defaults to the descent field (else the dipole).
-    pub fn descent_on_grids(self) -> bool {
-        self == Preset::Engineered
+    /// The field a session follows when it asks for none, whatever its world: the descent field
+    /// (which reaches every target of the start's component, and brings the lattice coverage
+    /// that keeps narrow passages open) or the paper's dipole.
+    pub fn default_field(self) -> FieldMode {
+        match self {
+            Preset::Engineered => FieldMode::Descent,
+            Preset::Paper => FieldMode::Dipole,
+        }
     }
 
     /// The learning rule when none is asked for.
@@ -78,11 +84,12 @@ impl Preset {
         }
     }
 
-    /// The controller's settings of this preset (a dipole field, as for a world without a grid).
+    /// The controller's settings of this preset (its default field).
     pub fn controller_config(self) -> ControllerConfig {
         ControllerConfig {
             wall_guard: self.wall_guard(),
             clearance: self.default_clearance(),
+            field: self.default_field(),
             ..ControllerConfig::default()
         }
     }
@@ -117,11 +124,19 @@ mod tests {
         let paper = Preset::Paper.controller_config();
         assert!(!paper.wall_guard);
         assert_eq!(paper.clearance, Some(0.0));
+        assert_eq!(paper.field, FieldMode::Dipole);
         assert_eq!(Preset::Paper.learn_config(3).rule, Rule::Hebbian);
         let eng = Preset::Engineered.controller_config();
         assert!(eng.wall_guard);
         assert_eq!(eng.clearance, None);
-        assert_eq!(eng, ControllerConfig::default());
+        assert_eq!(eng.field, FieldMode::Descent);
+        assert_eq!(
+            eng,
+            ControllerConfig {
+                field: FieldMode::Descent,
+                ..ControllerConfig::default()
+            }
+        );
         assert_eq!(Preset::Engineered.learn_config(1), LearnConfig::default());
     }
 }

@@ -62,6 +62,7 @@ impl DrivePlan {
         session.world().check_pair(
             &session.net.disc,
             &session.net.coder,
+            session.field,
             "start",
             &start,
             &target,

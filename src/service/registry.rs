@@ -222,7 +222,7 @@ impl Registry {
         let (world, layer) = self
             .layers()
             .spawn_blocking(move || {
-                let world = World::build(&d, obstacles, clearance)?;
+                let world = World::build(&d, obstacles, clearance, layer_settings.field)?;
                 let mut layer = DiscretizingLayer::new(
                     d,
                     world.space.clone(),

@@ -9,7 +9,7 @@ use crate::layers::commands::CommandCell;
 use crate::layers::discretizing::{DiscretizingHandle, DiscretizingMsg, LentLayers};
 use crate::layers::TickReply;
 use crate::model::babbling::Network;
-use crate::model::closed_loop::{free_mask, ControllerConfig, FieldMode, SpeedProfile};
+use crate::model::closed_loop::{free_space, ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
@@ -33,16 +33,16 @@ pub struct World {
 
 impl World {
     /// Builds the free space of `obstacles` on `disc` (CPU: one pass over all neurons), with the
-    /// library controller's default obstacle threshold and the world's `clearance` (state units;
-    /// `None` = half a spacing).
+    /// library controller's default obstacle threshold, the world's `clearance` (state units;
+    /// `None` = half a spacing) and the coverage of the session's `field`.
     pub fn build(
         disc: &Lattice,
         obstacles: Obstacles,
         clearance: Option<f64>,
+        field: FieldMode,
     ) -> Result<Self, ModelError> {
         let c = ControllerConfig::default();
-        let mask = free_mask(disc, &obstacles, c.obstacle_threshold, clearance)?;
-        let space = FreeSpace::new(disc, &mask)?;
+        let space = free_space(disc, &obstacles, c.obstacle_threshold, clearance, field)?;
         Ok(World {
             obstacles: Arc::new(obstacles),
             space: Arc::new(space),
@@ -61,11 +61,14 @@ impl World {
         Ok(())
     }
 
-    /// Checks a start/target pair, including that they are connected in free space.
+    /// Checks a start/target pair, including that they are connected in free space (else, when
+    /// the world joins them through a passage the lattice of `field`'s coverage does not keep,
+    /// says which).
     pub fn check_pair(
         &self,
         disc: &Lattice,
         coder: &CoarseCoder,
+        field: FieldMode,
         start_what: &str,
         start: &[f64],
         target: &[f64],
@@ -76,6 +79,17 @@ impl World {
         coder.code(disc, &self.space, start_what, start, &mut s)?;
         coder.code(disc, &self.space, "target", target, &mut t)?;
         if s.component != t.component {
+            let passage = crate::model::passage::diagnose(
+                disc,
+                &self.space,
+                &self.obstacles,
+                field.coverage(),
+                start,
+                target,
+            );
+            if let Some(e) = passage {
+                return Err(e);
+            }
             return Err(ModelError::NoPath {
                 start_what: start_what.into(),
                 start_component: s.component,

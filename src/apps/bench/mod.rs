@@ -6,6 +6,8 @@
 //! - [`tracing`](mod@tracing): what telemetry costs in that loop (`bench tracing`);
 //! - [`shm`]: plant in the loop over shared memory (`bench shm`);
 //! - [`maps`]: every Moving AI map of a directory through the gRPC API (`bench maps`);
+//! - [`worlds`]: random worlds of boxes and balls in 2, 3 or 6 dimensions through the gRPC API,
+//!   against a fine-grid optimum (`bench worlds`);
 //! - [`soak`]: hostile and faulty clients against well-behaved ones, and what the server's
 //!   threads, memory and descriptors do meanwhile (`bench soak`).
 //!
@@ -17,3 +19,4 @@ pub mod shm;
 pub mod soak;
 pub mod solve;
 pub mod tracing;
+pub mod worlds;
