@@ -463,11 +463,13 @@ impl InterneuronOutputs {
     /// stepped along any subset of the joined axes) is active and lower than H, so the plant
     /// never cuts the corner of a silent cell and every cell it can enter is lower. With flows
     /// `f_a` of the joined axes and `f_max` the strongest, the plant is steered at the point
-    /// `P = c_H + Σ_a (f_a / f_max) g_a`: from H's centre the direction of the flow-weighted
-    /// gradient, and always inside a lower neighbour's cell, half a spacing past H's face. The
-    /// segment from the plant to P lies in the box of active cells, so a step that does not
-    /// overshoot P stays in free space; the tracked speed is bounded by [`Self::reach`] so that
-    /// it cannot. Each cell the plant enters is lower than the last, so it reaches the target's
+    /// `P = q + Σ_a (f_a / f_max) g_a`: along the flow-weighted gradient from wherever the plant
+    /// is in H (steering from H's centre instead pulls the plant back towards the centre line at
+    /// every cell, and was measured to make paths 2–3 % longer). The plant lies in H's cell and P
+    /// at most one spacing further along the joined axes only, so the segment from the plant to P
+    /// lies in the box of joined cells, and a step that does not overshoot P stays in free
+    /// space; the tracked speed is bounded by [`Self::reach`] so that it cannot. Each cell the
+    /// plant enters is lower than the last, so it reaches the target's
     /// neuron `sink` after finitely many cells; there it is steered at the target itself. A plant
     /// outside its home's cell (in a silent neuron's cell) is steered at the home's centre first.
     ///
@@ -583,7 +585,9 @@ impl InterneuronOutputs {
                     self.stalled = true; // not reached: the strongest candidate is whole and lower
                     return;
                 };
-                let mut g = ch.clone();
+                // from the plant itself, so that it follows the flow-weighted gradient rather
+                // than being pulled back towards H's centre line at every cell
+                let mut g = q.to_vec();
                 for &(f, a, side) in &joined {
                     g[a] += (f / fmax) * step(a, side);
                 }
@@ -712,13 +716,13 @@ mod tests {
     }
 
     #[test]
-    fn descent_blends_the_lower_neighbours_into_a_point_past_the_face() {
+    fn descent_blends_the_lower_neighbours_along_the_flow_weighted_gradient() {
         // from the centre (1, 1) = neuron 4: east (5) falls by 2, north (7) by 1, the corner (8)
         // lowest; the sink elsewhere (neuron 8)
         let q = [1.5, 1.5];
         let (_, _, _, out) = descend(&[], &FALLING, &q, &[2.5, 2.5], 8);
         assert!(!out.stalled);
-        // P = c_H + (f_e / f_max) e_x + (f_n / f_max) e_y = (2.5, 2.0): the steps are 1 spacing
+        // P = q + (f_e / f_max) e_x + (f_n / f_max) e_y = (2.5, 2.0): the steps are 1 spacing
         assert!((out.planned[0] - 1.0).abs() < 1e-12, "{:?}", out.planned);
         assert!((out.planned[1] - 0.5).abs() < 1e-12, "{:?}", out.planned);
         assert_eq!(out.reach, Some((1.25f64).sqrt()));
@@ -730,10 +734,10 @@ mod tests {
         // head between them across the silent cell's corner; it takes the stronger one alone
         let (l, f, s, mut out) = descend(&[8], &FALLING, &[1.5, 1.5], &[2.5, 0.5], 2);
         assert_eq!(out.planned, vec![1.0, 0.0]);
-        // off the centre line the plant is steered back to it on the way: at the neighbour's
-        // centre line half a spacing past the face
+        // off the centre line the plant keeps its offset: one spacing east of where it is, which
+        // stays in the row of H and its east neighbour
         out.compute_descent(&l, &f, &s, &[1.2, 1.8], &[2.5, 0.5], f.slot(2).unwrap());
-        assert!((out.planned[0] - 1.3).abs() < 1e-12 && (out.planned[1] + 0.3).abs() < 1e-12);
+        assert!((out.planned[0] - 1.0).abs() < 1e-12 && out.planned[1] == 0.0);
     }
 
     #[test]
@@ -1171,16 +1175,16 @@ mod tests {
         // 0.9 north of the centre is still inside 4's cell (half a spacing is 1 along y)
         let q = [0.75, 3.9];
         out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
-        // P = c_H + (2/2)·0.5 e_x + (1/2)·2 e_y = (1.25, 4)
-        assert_planned(&out, [0.5, 0.1]);
+        // P = q + (2/2)·0.5 e_x + (1/2)·2 e_y, wherever q is in the cell
+        assert_planned(&out, [0.5, 1.0]);
         let q = [0.75, 3.5];
         out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
-        assert_planned(&out, [0.5, 0.5]);
+        assert_planned(&out, [0.5, 1.0]);
         // each unit's flow is the displacement over its connection's length
         let flows: Vec<(u32, f64)> = out.units.iter().map(|u| (u.to, u.flow)).collect();
         assert_eq!(flows.len(), 2);
         assert!(flows[0].0 == 5 && close(flows[0].1, 0.5 / 0.5), "{flows:?}");
-        assert!(flows[1].0 == 7 && close(flows[1].1, 0.5 / 2.0), "{flows:?}");
+        assert!(flows[1].0 == 7 && close(flows[1].1, 1.0 / 2.0), "{flows:?}");
     }
 
     #[test]
@@ -1191,8 +1195,8 @@ mod tests {
         // (1, 1.5) lies on the face between 3 and 4 and belongs to 4
         assert_eq!(l.nearest(&[1.0, 1.5]), 4);
         out.compute_descent(&l, &f, &s, &[1.0, 1.5], &[2.5, 2.5], f.slot(8).unwrap());
-        // steered at P = (2.5, 2.0), not at 4's centre
-        assert_planned(&out, [1.5, 0.5]);
+        // steered along the flow-weighted gradient, not at 4's centre
+        assert_planned(&out, [1.0, 0.5]);
     }
 
     #[test]
