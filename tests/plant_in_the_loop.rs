@@ -5,7 +5,7 @@
 
 mod common;
 
-use neuropilot::model::closed_loop::{drive, Controller, ControllerConfig, DriveOptions, Outcome};
+use neuropilot::model::closed_loop::{drive, Controller, DriveOptions, Outcome};
 use neuropilot::model::control::PrewiredCommands;
 use neuropilot::model::grid::{Discretization, Lattice};
 use neuropilot::model::obstacles::Obstacles;
@@ -93,7 +93,8 @@ fn controller() -> Controller {
         l,
         obs,
         Arc::new(PrewiredCommands::new(plant())),
-        ControllerConfig::default(),
+        // the service's defaults are the engineered preset's
+        neuropilot::model::preset::Preset::Engineered.controller_config(),
     )
     .unwrap()
 }

@@ -13,6 +13,7 @@ use neuropilot::model::control::{CommandTable, PrewiredCommands};
 use neuropilot::model::grid::Lattice;
 use neuropilot::model::obstacles::Obstacles;
 use neuropilot::model::plant::{rk4_step, Plant, RotationPlant};
+use neuropilot::model::preset::Preset;
 use neuropilot::service::{MemoryWeights, NoWeights, ServiceConfig};
 use std::f64::consts::FRAC_PI_2;
 use std::future::Future;
@@ -188,11 +189,12 @@ async fn every_rpc_and_the_paper_closed_loop() {
     // StreamControl: the server's ticks are exactly the library's Controller ticks
     let disc = Arc::new(Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[32, 32], false).unwrap());
     let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    // the service's defaults are the engineered preset's
     let mut lib = Controller::new(
         disc.clone(),
         Obstacles::none(disc.as_ref()),
         Arc::new(PrewiredCommands::new(plant.clone())),
-        ControllerConfig::default(),
+        Preset::Engineered.controller_config(),
     )
     .unwrap();
     let mut s = Stream::open(&mut c).await;
@@ -861,9 +863,15 @@ async fn presets_choose_the_defaults_and_explicit_fields_win() {
     balls.obstacles = vec![ball([0.5, 0.5], 0.1)];
     // (world, preset, field) → (preset, field, clearance) in use
     let cases: Vec<(proto::CreateSessionRequest, &str, &str, f64)> = vec![
-        (with(balls.clone(), "", ""), "engineered", "dipole", 0.05),
+        (with(balls.clone(), "", ""), "engineered", "descent", 0.05),
         (
             with(balls.clone(), "engineered", ""),
+            "engineered",
+            "descent",
+            0.05,
+        ),
+        (
+            with(balls.clone(), "engineered", "dipole"),
             "engineered",
             "dipole",
             0.05,
