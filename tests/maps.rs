@@ -367,3 +367,239 @@ async fn a_3d_occupancy_grid_is_driven_by_the_server_and_by_a_client() {
     assert!(steps.iter().all(|s| !blocked(&s.state)));
     server.shutdown().await.unwrap();
 }
+
+// ---- worlds of boxes and balls ------------------------------------------------------------------
+
+use neuropilot::apps::bench::worlds::{self, segment_hits};
+use neuropilot::model::obstacles::Obstacle;
+
+/// The generator's seed of the CI worlds (fixed before the default field changed).
+const WORLDS_SEED: u64 = 1;
+
+fn ratios(runs: &[worlds::Run]) -> (f64, f64) {
+    let mut r: Vec<f64> = runs.iter().map(|r| r.ratio).collect();
+    r.sort_by(f64::total_cmp);
+    let at = |p: f64| r[((r.len() - 1) as f64 * p).round() as usize];
+    (at(0.5), at(0.9))
+}
+
+/// `bench worlds`' generator, through the gRPC API with every setting default: 12 worlds in 2-D
+/// and 4 in 3-D, 4 start–target pairs each, the client's Euler steps of a quarter spacing, every
+/// step checked exactly against the boxes and balls, paths against the fine-grid optimum. With
+/// the dipole field (the old default) 45 of the 48 2-D scenarios were reached (3 stalled), p90
+/// 1.30.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn random_box_and_ball_worlds_are_reached_on_near_shortest_paths_by_default() {
+    let (server, _) = common::start_default().await;
+    for (dim, count) in [(2, 12), (3, 4)] {
+        let mut runs = Vec::new();
+        for (i, w) in worlds::worlds(dim, count, WORLDS_SEED)
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            runs.extend(worlds::drive_world(&server.url(), i, w).await.unwrap());
+        }
+        assert_eq!(runs.len(), 4 * count);
+        let failed: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
+        assert!(failed.is_empty(), "{dim}-D: {failed:?}");
+        let (median, p90) = ratios(&runs);
+        assert!(median <= 1.00 && p90 <= 1.10, "{dim}-D: median {median}, p90 {p90}");
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// A session of the holonomic plant in the unit square with `obstacles` on `cells`², the
+/// controller's settings default but for `speed` and `tolerance` (0 = default) and `field`.
+fn box_world(
+    cells: u32,
+    obstacles: &[Obstacle],
+    clearance: Option<f64>,
+    field: &str,
+) -> proto::CreateSessionRequest {
+    let w = worlds::World {
+        dim: 2,
+        cells: cells as usize,
+        obstacles: obstacles.to_vec(),
+        pairs: vec![],
+        optimum: vec![],
+    };
+    let mut req = w.request();
+    req.world.as_mut().unwrap().clearance = clearance;
+    req.controller = Some(proto::ControllerSpec {
+        field: field.into(),
+        ..Default::default()
+    });
+    req
+}
+
+/// Drives `req`'s session from `start` to `target` with Euler steps `dt` (speed and tolerance
+/// as `req` sets them); the run, checked exactly against `obstacles` step by step.
+async fn drive_checked(
+    client: &mut Client,
+    req: proto::CreateSessionRequest,
+    start: &[f64],
+    target: &[f64],
+    dt: f64,
+    max_steps: usize,
+) -> Result<ClosedLoop, ClientError> {
+    let obstacles: Vec<Obstacle> = req
+        .world
+        .as_ref()
+        .unwrap()
+        .obstacles
+        .iter()
+        .map(|o| match o.shape.as_ref().unwrap() {
+            proto::obstacle::Shape::Box(b) => Obstacle::cuboid(&b.lower, &b.upper),
+            proto::obstacle::Shape::Ball(b) => Obstacle::ball(&b.center, b.radius),
+        })
+        .collect();
+    let info = client.create_session(req).await?;
+    let run = client
+        .drive(&info.session_id, start, target, euler, dt, max_steps)
+        .await?;
+    for w in run.states.windows(2) {
+        assert!(
+            !segment_hits(&obstacles, &w[0], &w[1]),
+            "the step {:?} -> {:?} cuts an obstacle",
+            w[0],
+            w[1]
+        );
+    }
+    Ok(run)
+}
+
+/// One box [0.35, 0.65]² between (0.9, 0.9) and (0.1, 0.1): the plant must leave the diagonal,
+/// where the dipole field (the old default) came to rest and never arrived.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_box_on_the_diagonal_is_passed_at_every_resolution() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let block = [Obstacle::cuboid(&[0.35, 0.35], &[0.65, 0.65])];
+    for cells in [20, 40, 64] {
+        let mut req = box_world(cells, &block, None, "");
+        req.controller = Some(proto::ControllerSpec {
+            speed: 0.5,
+            tolerance: 0.03,
+            ..Default::default()
+        });
+        let run = drive_checked(&mut client, req, &[0.9, 0.9], &[0.1, 0.1], 0.01, 3_000)
+            .await
+            .unwrap();
+        assert_eq!(run.end, LoopEnd::Reached, "{cells}²");
+        // around the box by a corner, the default clearance of half a spacing away: at most
+        // 15 % over the shortest way, 2 √(0.25² + 0.55²)
+        let shortest = 2.0 * (0.25f64.powi(2) + 0.55f64.powi(2)).sqrt();
+        assert!(run.path_length() < 1.15 * shortest, "{cells}²: {}", run.path_length());
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// A wall across the unit square at x ∈ [0.46, 0.54] (off the lattice's faces) with a gap of
+/// `width` spacings of 20 cells, its lower side 0.3 spacing above a lattice line.
+fn wall_with_gap(width: f64) -> Vec<Obstacle> {
+    let h = 1.0 / 20.0;
+    let lo = 9.3 * h;
+    vec![
+        Obstacle::cuboid(&[0.46, 0.0], &[0.54, lo]),
+        Obstacle::cuboid(&[0.46, lo + width * h], &[0.54, 1.0]),
+    ]
+}
+
+/// Passages 1, 2 and 3 spacings wide between two boxes, not lined up with the lattice, stay open
+/// under every clearance; with the prudent coverage of the dipole field (the old default) the
+/// one a spacing wide is closed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passages_one_two_and_three_cells_wide_stay_open_at_every_clearance() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let (start, target) = ([0.1, 0.8], [0.9, 0.2]);
+    for width in [1.0, 2.0, 3.0] {
+        for clearance in [None, Some(0.0), Some(0.025), Some(0.05), Some(0.1)] {
+            let req = box_world(20, &wall_with_gap(width), clearance, "");
+            // Euler steps of a quarter spacing at the default speed 1
+            let run = drive_checked(&mut client, req, &start, &target, 0.0125, 4_000)
+                .await
+                .unwrap_or_else(|e| panic!("width {width}, clearance {clearance:?}: {e}"));
+            assert_eq!(
+                run.end,
+                LoopEnd::Reached,
+                "width {width}, clearance {clearance:?}"
+            );
+            // through the gap
+            assert!(run
+                .states
+                .iter()
+                .any(|q| (0.46..=0.54).contains(&q[0])));
+        }
+    }
+    let req = box_world(20, &wall_with_gap(1.0), None, "dipole");
+    let e = drive_checked(&mut client, req, &start, &target, 0.0125, 100)
+        .await
+        .unwrap_err();
+    assert!(matches!(e, ClientError::Status(s) if s.code() == Code::FailedPrecondition));
+    server.shutdown().await.unwrap();
+}
+
+/// A gap a quarter of a spacing wide, its upper side 0.05 spacing above a neuron's centre: the
+/// lattice cannot keep it, and the first tick at a target
+/// behind it is refused with the passage and the cells that keep it; a session with those cells
+/// reaches the target. A target on the start's side of the same world is reached: the gap the
+/// path does not need refuses nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_passage_the_lattice_cannot_keep_is_named_with_the_cells_that_keep_it() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let wall = wall_with_gap(0.25);
+    let (start, behind, beside) = ([0.1, 0.8], [0.9, 0.2], [0.2, 0.1]);
+    let run = drive_checked(
+        &mut client,
+        box_world(20, &wall, None, ""),
+        &start,
+        &beside,
+        0.0125,
+        4_000,
+    )
+    .await
+    .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached);
+    let e = drive_checked(
+        &mut client,
+        box_world(20, &wall, None, ""),
+        &start,
+        &behind,
+        0.0125,
+        100,
+    )
+    .await
+    .unwrap_err();
+    let ClientError::Status(s) = e else {
+        panic!("{e}")
+    };
+    assert_eq!(s.code(), Code::FailedPrecondition, "{s:?}");
+    let msg = s.message();
+    assert!(
+        msg.contains("passage") && msg.contains("world.obstacles[0]"),
+        "{msg}"
+    );
+    // the cells it names, e.g. "cells [60, 60] would keep it"
+    let keep: u32 = msg
+        .split("cells [")
+        .nth(2)
+        .and_then(|t| t.split(',').next())
+        .and_then(|k| k.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no cells in {msg}"));
+    assert!(keep > 20 && keep % 20 == 0, "{msg}");
+    let run = drive_checked(
+        &mut client,
+        box_world(keep, &wall, None, ""),
+        &start,
+        &behind,
+        0.25 / keep as f64,
+        20_000,
+    )
+    .await
+    .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached, "{msg}");
+    server.shutdown().await.unwrap();
+}

@@ -780,3 +780,41 @@ fn reproduce_quick_writes_every_figure_and_the_summary() {
     assert_eq!(s["completeness"]["reached"], s["completeness"]["trials"]);
     let _ = std::fs::remove_dir_all(out);
 }
+
+/// `reproduce`'s completeness run as `neuropilot reproduce` makes it (20 × 20 lattice, seed 1,
+/// 20 random box maps, the nonlinear plant with α_max = π/2 and prewired commands), with the
+/// engineered preset: every trial reached, none stalled or out of steps, and no step (the
+/// straight segment between two consecutive states, checked exactly) entering a box. With the
+/// dipole field it reached 19 of 20 (one trial oscillated).
+#[test]
+fn reproduce_completeness_reaches_every_target_with_the_engineered_preset() {
+    use neuropilot::apps::bench::worlds::segment_hits;
+    use neuropilot::apps::reproduce::{completeness_trials, ReproduceConfig};
+    let cfg = ReproduceConfig::full(1);
+    let l = Lattice::unit(2, cfg.cells).unwrap();
+    let plant: Arc<dyn Plant> = Arc::new(RotationPlant::new(FRAC_PI_2).unwrap());
+    let commands: Arc<dyn CommandConnections> = Arc::new(PrewiredCommands::new(plant.clone()));
+    let mut outcomes = Vec::new();
+    completeness_trials(
+        &l,
+        cfg.seed,
+        cfg.trials,
+        plant.as_ref(),
+        &commands,
+        Preset::Engineered,
+        &mut |trial| {
+            let hits = trial
+                .trajectory
+                .states
+                .windows(2)
+                .any(|w| segment_hits(trial.obstacles, &w[0], &w[1]));
+            outcomes.push((trial.number, trial.trajectory.outcome, hits));
+        },
+    )
+    .unwrap();
+    assert_eq!(outcomes.len(), 20);
+    for (number, outcome, hits) in &outcomes {
+        assert_eq!(*outcome, Some(Outcome::Reached), "trial {number}");
+        assert!(!hits, "trial {number} cut through a box");
+    }
+}
