@@ -404,7 +404,10 @@ async fn random_box_and_ball_worlds_are_reached_on_near_shortest_paths_by_defaul
         let failed: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
         assert!(failed.is_empty(), "{dim}-D: {failed:?}");
         let (median, p90) = ratios(&runs);
-        assert!(median <= 1.00 && p90 <= 1.10, "{dim}-D: median {median}, p90 {p90}");
+        assert!(
+            median <= 1.00 && p90 <= 1.10,
+            "{dim}-D: median {median}, p90 {p90}"
+        );
     }
     server.shutdown().await.unwrap();
 }
@@ -490,7 +493,11 @@ async fn one_box_on_the_diagonal_is_passed_at_every_resolution() {
         // around the box by a corner, the default clearance of half a spacing away: at most
         // 15 % over the shortest way, 2 √(0.25² + 0.55²)
         let shortest = 2.0 * (0.25f64.powi(2) + 0.55f64.powi(2)).sqrt();
-        assert!(run.path_length() < 1.15 * shortest, "{cells}²: {}", run.path_length());
+        assert!(
+            run.path_length() < 1.15 * shortest,
+            "{cells}²: {}",
+            run.path_length()
+        );
     }
     server.shutdown().await.unwrap();
 }
@@ -527,10 +534,7 @@ async fn passages_one_two_and_three_cells_wide_stay_open_at_every_clearance() {
                 "width {width}, clearance {clearance:?}"
             );
             // through the gap
-            assert!(run
-                .states
-                .iter()
-                .any(|q| (0.46..=0.54).contains(&q[0])));
+            assert!(run.states.iter().any(|q| (0.46..=0.54).contains(&q[0])));
         }
     }
     let req = box_world(20, &wall_with_gap(1.0), None, "dipole");
@@ -601,5 +605,34 @@ async fn a_passage_the_lattice_cannot_keep_is_named_with_the_cells_that_keep_it(
     .await
     .unwrap();
     assert_eq!(run.end, LoopEnd::Reached, "{msg}");
+    server.shutdown().await.unwrap();
+}
+
+/// Many more worlds, and 6-D ones (8⁶ neurons: tens of seconds in a dev build), as `bench worlds`
+/// draws them: every scenario reached without a collision in every dimension, the bounds on path
+/// length in 2-D and 3-D (figures in docs/worlds.md).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "about a minute in a dev build: run by hand"]
+async fn many_random_worlds_in_two_three_and_six_dimensions() {
+    let (server, _) = common::start_default().await;
+    for (dim, count) in [(2, 50), (3, 20), (6, 8)] {
+        let mut runs = Vec::new();
+        for (i, w) in worlds::worlds(dim, count, WORLDS_SEED)
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            runs.extend(worlds::drive_world(&server.url(), i, w).await.unwrap());
+        }
+        let failed: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
+        assert!(failed.is_empty(), "{dim}-D: {failed:?}");
+        if dim <= 3 {
+            let (median, p90) = ratios(&runs);
+            assert!(
+                median <= 1.00 && p90 <= 1.10,
+                "{dim}-D: median {median}, p90 {p90}"
+            );
+        }
+    }
     server.shutdown().await.unwrap();
 }

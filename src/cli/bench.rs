@@ -202,13 +202,9 @@ pub fn run(what: What) -> Result<()> {
             failures,
             server,
         } => {
-            let (mut figures, runs) = super::block_on(bench::worlds::run(
-                dim,
-                worlds,
-                seed,
-                server.as_deref(),
-            ))?
-            .with_context(|| format!("benchmarking {worlds} worlds in {dim}-D"))?;
+            let (mut figures, runs) =
+                super::block_on(bench::worlds::run(dim, worlds, seed, server.as_deref()))?
+                    .with_context(|| format!("benchmarking {worlds} worlds in {dim}-D"))?;
             if failures {
                 let bad: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
                 figures["failures"] = serde_json::to_value(bad)?;

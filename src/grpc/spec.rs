@@ -429,13 +429,7 @@ pub fn plan(
             config.limits.max_total_memory_bytes
         )));
     }
-    let settings = self::controller(
-        req.controller.as_ref(),
-        &lattice,
-        &plant,
-        weights,
-        config,
-    )?;
+    let settings = self::controller(req.controller.as_ref(), &lattice, &plant, weights, config)?;
     // a world that leaves its clearance unset gets the preset's
     let clearance = self::clearance(world)?.or(settings.preset.default_clearance());
     let obstacles = self::obstacles(world, &lattice, &config.limits)?;

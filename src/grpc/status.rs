@@ -26,9 +26,9 @@ pub fn code(e: &ServiceError) -> Code {
             | ModelError::OutsideBox { .. }
             | ModelError::InObstacle { .. }
             | ModelError::Map { .. } => Code::InvalidArgument,
-            ModelError::NoPath { .. }
-            | ModelError::Passage { .. }
-            | ModelError::WeightsMismatch(_) => Code::FailedPrecondition,
+            ModelError::NoPath { .. } | ModelError::Passage(_) | ModelError::WeightsMismatch(_) => {
+                Code::FailedPrecondition
+            }
             ModelError::NotConverged { .. } | ModelError::Io { .. } => Code::Internal,
         },
         ServiceError::InvalidRequest(_) => Code::InvalidArgument,

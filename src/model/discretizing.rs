@@ -231,9 +231,9 @@ impl DiscretizingLayer {
         }
         match result {
             // the world may join them through a passage too narrow for the lattice: say which
-            Err(e @ ModelError::NoPath { .. }) if new_target => Err(self
-                .passage(state, target)
-                .unwrap_or(e)),
+            Err(e @ ModelError::NoPath { .. }) if new_target => {
+                Err(self.passage(state, target).unwrap_or(e))
+            }
             other => other,
         }
     }

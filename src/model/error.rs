@@ -63,17 +63,8 @@ pub enum ModelError {
     },
     /// Start and target are connected in the world, but only through a passage this lattice does
     /// not keep open ([`crate::model::passage`]).
-    #[error("no path on this lattice: the target is connected to the plant only through a passage near {near:?} (between {between}) that the lattice of cells {cells:?} does not keep open; cells {keep:?} would keep it")]
-    Passage {
-        /// A point of the passage.
-        near: Vec<f64>,
-        /// The obstacles nearest to it, as the request names them.
-        between: String,
-        /// The lattice's cells per axis.
-        cells: Vec<usize>,
-        /// Cells per axis of a lattice that keeps the passage open.
-        keep: Vec<usize>,
-    },
+    #[error("no path on this lattice: the target is connected to the plant only through a passage near {:?} (between {}) that the lattice of cells {:?} does not keep open; cells {:?} would keep it", .0.near, .0.between, .0.cells, .0.keep)]
+    Passage(Box<Passage>),
     /// A relaxation did not reach its residual within its iteration budget.
     #[error("solver {solver} did not converge: relative residual {residual:e} after {iterations} iterations (asked for {tolerance:e})")]
     NotConverged {
@@ -105,6 +96,20 @@ pub enum ModelError {
         /// The operating system's message.
         why: String,
     },
+}
+
+/// A passage the lattice does not keep ([`ModelError::Passage`]; boxed, so that every result of
+/// the model stays small).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Passage {
+    /// A point of the passage.
+    pub near: Vec<f64>,
+    /// The obstacles nearest to it, as the request names them.
+    pub between: String,
+    /// The lattice's cells per axis.
+    pub cells: Vec<usize>,
+    /// Cells per axis of a lattice that keeps the passage open.
+    pub keep: Vec<usize>,
 }
 
 impl ModelError {

@@ -497,7 +497,9 @@ fn silencing_keeps_connectivity(
     // a silent free neighbour must keep an active neighbour besides i
     for &k in &silent_free {
         let mut other = false;
-        disc.for_each_neighbour(k, &mut |j| other |= j != i && mask[j] && layout.linked(k, j));
+        disc.for_each_neighbour(k, &mut |j| {
+            other |= j != i && mask[j] && layout.linked(k, j)
+        });
         if !other {
             return false;
         }
@@ -569,6 +571,63 @@ mod tests {
                 let mut active = false;
                 l.for_each_neighbour(i, &mut |j| active |= clear[j]);
                 assert!(active, "neuron {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn connected_coverage_keeps_a_passage_one_spacing_wide_and_cuts_only_unsafe_steps() {
+        use crate::model::freespace::FreeSpace;
+        // 10 × 10 over the unit square; a wall at x ∈ [0.42, 0.58] with a gap y ∈ [0.43, 0.53]
+        // (one spacing, off the lattice lines): the column of centres x = 0.45, 0.55 lies in
+        // the wall, the row y = 0.45 in the gap, 0.02 from its lower side
+        let l = Lattice::unit(2, 10).unwrap();
+        let obs = Obstacles::new(
+            l.lower(),
+            l.upper(),
+            vec![
+                Obstacle::cuboid(&[0.42, 0.0], &[0.58, 0.43]),
+                Obstacle::cuboid(&[0.42, 0.53], &[0.58, 1.0]),
+            ],
+        )
+        .unwrap();
+        let prudent = obs.layout(&l, 0.0, &[0.0, 0.0], Coverage::Prudent);
+        let f = FreeSpace::with_layout(&l, &prudent).unwrap();
+        assert_eq!(
+            f.component_count(),
+            2,
+            "the prudent coverage closes the gap"
+        );
+        for clearance in [0.0, 0.05, 0.1, 0.3] {
+            let layout = obs.layout(&l, 0.0, &[clearance; 2], Coverage::Connected);
+            let f = FreeSpace::with_layout(&l, &layout).unwrap();
+            assert_eq!(f.component_count(), 1, "clearance {clearance}");
+            // the gap's neurons are partly covered and active
+            for x in [4, 5] {
+                let i = l.index(&[x, 4]);
+                assert!(layout.mask[i] && layout.is_partial(i), "({x}, 4)");
+            }
+        }
+        let layout = obs.layout(&l, 0.0, &[0.0, 0.0], Coverage::Connected);
+        // a step from the gap up or down would cross the wall: cut; along the gap: kept
+        let (a, up, east) = (l.index(&[4, 4]), l.index(&[4, 5]), l.index(&[5, 4]));
+        assert!(!layout.mask[up] || !layout.linked(a, up));
+        assert!(layout.linked(a, east));
+        // every kept connection's tube misses the obstacles (checked here with the exact
+        // segment between the centres, which the tube contains)
+        let f = FreeSpace::with_layout(&l, &layout).unwrap();
+        for s in 0..f.len() {
+            for &t in f.neighbours(s) {
+                let (p, q) = (
+                    l.centre_vec(f.neuron(s)),
+                    l.centre_vec(f.neuron(t as usize)),
+                );
+                for k in 0..=20 {
+                    let x: Vec<f64> = (0..2)
+                        .map(|d| p[d] + (q[d] - p[d]) * k as f64 / 20.0)
+                        .collect();
+                    assert!(!obs.contains(&x), "{p:?} -> {q:?}");
+                }
             }
         }
     }

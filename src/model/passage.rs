@@ -9,7 +9,7 @@
 //! plant to the target names where the passage is: where it leaves the plant's component of the
 //! coarse lattice.
 
-use super::error::ModelError;
+use super::error::{ModelError, Passage};
 use super::freespace::FreeSpace;
 use super::grid::{Discretization, Lattice};
 use super::interneuron::home;
@@ -79,9 +79,7 @@ pub fn diagnose(
         let mut near = fine.centre_vec(fs.neuron(t));
         for &a in &path {
             fine.centre(fs.neuron(a), &mut c);
-            let coarse = disc
-                .nearest(&c)
-                .min(disc.len() - 1);
+            let coarse = disc.nearest(&c).min(disc.len() - 1);
             let inside = space
                 .slot(coarse)
                 .is_some_and(|b| Some(space.component(b)) == start_component);
@@ -90,12 +88,12 @@ pub fn diagnose(
                 break;
             }
         }
-        return Some(ModelError::Passage {
+        return Some(ModelError::Passage(Box::new(Passage {
             near: near.iter().map(|x| (x * 1e4).round() / 1e4).collect(),
             between: nearest_obstacles(obstacles, &near),
             cells: cells.clone(),
             keep: fine_cells,
-        });
+        })));
     }
     None
 }
@@ -177,14 +175,20 @@ mod tests {
         let fs = FreeSpace::with_layout(&l, &layout).unwrap();
         assert_eq!(fs.component_count(), 2);
         let e = diagnose(&l, &fs, &obs, Coverage::Connected, &[0.1, 0.5], &[0.9, 0.5]).unwrap();
-        let ModelError::Passage {
-            near, between, keep, ..
-        } = &e
-        else {
+        let ModelError::Passage(p) = &e else {
             panic!("{e}");
         };
+        let Passage {
+            near,
+            between,
+            keep,
+            ..
+        } = p.as_ref();
         assert!(keep.iter().all(|&k| k % 10 == 0 && k > 10), "{e}");
-        assert!((near[1] - 0.525).abs() < 0.1 && (near[0] - 0.5).abs() < 0.1, "{e}");
+        assert!(
+            (near[1] - 0.525).abs() < 0.1 && (near[0] - 0.5).abs() < 0.1,
+            "{e}"
+        );
         assert!(between.contains("[0]") && between.contains("[1]"), "{e}");
         // the lattice it names does keep the passage
         let fine = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], keep, false).unwrap();
@@ -199,6 +203,14 @@ mod tests {
         let closed = Obstacles::new(l.lower(), l.upper(), vec![wall(0.0, 1.0)]).unwrap();
         let layout = closed.layout(&l, 0.0, &[0.0, 0.0], Coverage::Connected);
         let fs = FreeSpace::with_layout(&l, &layout).unwrap();
-        assert!(diagnose(&l, &fs, &closed, Coverage::Connected, &[0.1, 0.5], &[0.9, 0.5]).is_none());
+        assert!(diagnose(
+            &l,
+            &fs,
+            &closed,
+            Coverage::Connected,
+            &[0.1, 0.5],
+            &[0.9, 0.5]
+        )
+        .is_none());
     }
 }

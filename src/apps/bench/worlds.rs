@@ -149,7 +149,11 @@ pub fn segment_hits(obstacles: &[Obstacle], a: &[f64], b: &[f64]) -> bool {
                 dd += d * d;
                 t += (center[k] - a[k]) * d;
             }
-            let t = if dd > 0.0 { (t / dd).clamp(0.0, 1.0) } else { 0.0 };
+            let t = if dd > 0.0 {
+                (t / dd).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
             let near: f64 = (0..a.len())
                 .map(|k| (a[k] + t * (b[k] - a[k]) - center[k]).powi(2))
                 .sum();
@@ -311,7 +315,13 @@ impl<'a> FineGrid<'a> {
 
 /// The fine-grid optimum from `s` to `t` among `obstacles` for a lattice of `cells` per axis
 /// (see the module's documentation), or `None` when the grid does not join them.
-pub fn optimum(dim: usize, cells: usize, obstacles: &[Obstacle], s: &[f64], t: &[f64]) -> Option<f64> {
+pub fn optimum(
+    dim: usize,
+    cells: usize,
+    obstacles: &[Obstacle],
+    s: &[f64],
+    t: &[f64],
+) -> Option<f64> {
     FineGrid::new(dim, cells, obstacles).shortest(s, t)
 }
 
@@ -427,7 +437,10 @@ pub async fn drive_world_with(
     let mut runs = Vec::new();
     for (pair, ((s, t), opt)) in world.pairs.iter().zip(&world.optimum).enumerate() {
         let budget = (20.0 * opt / dt) as usize + 2_000;
-        let run = match client.drive(&info.session_id, s, t, euler, dt, budget).await {
+        let run = match client
+            .drive(&info.session_id, s, t, euler, dt, budget)
+            .await
+        {
             Ok(run) => {
                 let collided = run
                     .states
@@ -557,7 +570,10 @@ mod tests {
         let obs = [Obstacle::cuboid(&[0.3, 0.3], &[0.7, 0.7])];
         let opt = optimum(2, 20, &obs, &[0.5, 0.1], &[0.5, 0.9]).unwrap();
         let exact = 2.0 * (0.08f64).sqrt() + 0.4;
-        assert!(opt >= exact - 1e-9 && opt < exact * 1.02, "{opt} vs {exact}");
+        assert!(
+            opt >= exact - 1e-9 && opt < exact * 1.02,
+            "{opt} vs {exact}"
+        );
         // a straight line when nothing is in the way
         let opt = optimum(2, 20, &obs, &[0.1, 0.1], &[0.9, 0.1]).unwrap();
         assert!((opt - 0.8).abs() < 1e-12);
