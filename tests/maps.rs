@@ -636,3 +636,86 @@ async fn many_random_worlds_in_two_three_and_six_dimensions() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// A mixed world (an occupancy grid with a box and a ball on it) and a 1-D world of intervals,
+/// every setting default: both take the descent field and are reached without a step through an
+/// obstacle (the grid checked cell by cell, boxes and balls exactly).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mixed_and_one_dimensional_worlds_are_reached_by_default() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    // 16 × 16 cells over [0, 16]²: a wall at x = 8 with a door at y = 8, a box and a ball
+    let mut rows = vec!["........#......."; 16];
+    rows[8] = "................";
+    let g = grid(&rows);
+    let mut world = world_from_grid(&g, &[0.0, 0.0], &[16.0, 16.0]);
+    let solids = [
+        Obstacle::cuboid(&[2.3, 3.1], &[5.6, 6.2]),
+        Obstacle::ball(&[11.5, 11.0], 2.2),
+    ];
+    world.obstacles = worlds::World {
+        dim: 2,
+        cells: 16,
+        obstacles: solids.to_vec(),
+        pairs: vec![],
+        optimum: vec![],
+    }
+    .request()
+    .world
+    .unwrap()
+    .obstacles;
+    world.cells = vec![32, 32];
+    let info = client
+        .create_session(holonomic(world, 1.0, 0.0))
+        .await
+        .unwrap();
+    assert_eq!(info.field, "descent");
+    let run = euler_drive(
+        &mut client,
+        &info.session_id,
+        &[1.0, 1.0],
+        &[14.5, 14.5],
+        20_000,
+    )
+    .await
+    .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached);
+    for w in run.states.windows(2) {
+        assert!(!segment_hits(&solids, &w[0], &w[1]), "{w:?}");
+        assert!(!step_collides(&g, &w[0], &w[1]), "{w:?}");
+    }
+    // 1-D: [0, 1] on 40 cells, an interval (a box) and a ball: between them the target is
+    // reached; past either there is no path, and the answer names no passage
+    let line = [
+        Obstacle::cuboid(&[0.2], &[0.31]),
+        Obstacle::ball(&[0.7], 0.05),
+    ];
+    let w = worlds::World {
+        dim: 1,
+        cells: 40,
+        obstacles: line.to_vec(),
+        pairs: vec![],
+        optimum: vec![],
+    };
+    let info = client.create_session(w.request()).await.unwrap();
+    assert_eq!(info.field, "descent");
+    for (start, target) in [(0.35, 0.64), (0.62, 0.33), (0.05, 0.19)] {
+        let run = client
+            .drive(&info.session_id, &[start], &[target], euler, 0.00625, 1_000)
+            .await
+            .unwrap();
+        assert_eq!(run.end, LoopEnd::Reached, "{start} -> {target}");
+        for w in run.states.windows(2) {
+            assert!(!segment_hits(&line, &w[0], &w[1]), "{w:?}");
+        }
+    }
+    let e = client
+        .drive(&info.session_id, &[0.55], &[0.95], euler, 0.00625, 1_000)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Status(s) if s.code() == Code::FailedPrecondition && !s.message().contains("passage")),
+        "{e}"
+    );
+    server.shutdown().await.unwrap();
+}
