@@ -3,7 +3,8 @@
 //! passage too narrow for this lattice, and which lattice would keep it.
 //!
 //! The world is looked at through finer lattices over the same box (2, 3, … times the cells along
-//! every axis, as long as they stay within [`MAX_FINE_NEURONS`]), with the same coverage rule and
+//! every axis, as long as they stay within [`MAX_FINE_NEURONS`] and all of them together within
+//! [`MAX_CHECKS`] obstacle tests), with the same coverage rule and
 //! no clearance (a clearance never changes how free space is connected). The first one on which
 //! plant and target are connected names the `cells` that keep the passage, and its path from the
 //! plant to the target names where the passage is: where it leaves the plant's component of the
@@ -21,6 +22,10 @@ pub const MAX_FINE_NEURONS: usize = 1 << 20;
 
 /// Refinement factors tried, at most.
 pub const MAX_FACTOR: usize = 8;
+
+/// The most obstacle tests (neurons × obstacles, over every finer lattice tried) one diagnosis
+/// may make: it runs on a target's first tick, so its cost is bounded like a request's.
+pub const MAX_CHECKS: u64 = 1 << 26;
 
 /// The cells of `disc` when it is a lattice over its box (`None` for an irregular
 /// discretization, which has no finer lattice of its kind).
@@ -51,12 +56,15 @@ pub fn diagnose(
         .and_then(|i| space.slot(i))
         .map(|a| space.component(a));
     let zero = vec![0.0; n];
+    let mut checks: u64 = 0;
     for k in 2..=MAX_FACTOR {
         let fine_cells: Vec<usize> = cells.iter().map(|c| c * k).collect();
         let neurons = fine_cells
             .iter()
             .try_fold(1usize, |acc, &c| acc.checked_mul(c))?;
-        if neurons > MAX_FINE_NEURONS {
+        checks =
+            checks.saturating_add((neurons as u64).saturating_mul(obstacles.items().len() as u64));
+        if neurons > MAX_FINE_NEURONS || checks > MAX_CHECKS {
             return None;
         }
         let fine = Lattice::new(disc.lower(), disc.upper(), &fine_cells, false).ok()?;
