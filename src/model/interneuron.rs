@@ -741,6 +741,39 @@ mod tests {
     }
 
     #[test]
+    fn descent_passes_a_partly_covered_cell_along_its_centre_line_and_never_a_cut_connection() {
+        use crate::model::freespace::Layout;
+        // east of the home neuron 4 the neighbour 5 is partly covered; 4–7 is cut
+        let l = Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap();
+        let mut partial = vec![false; 9];
+        partial[5] = true;
+        let layout = Layout {
+            mask: vec![true; 9],
+            partial,
+            cut: vec![(4, 7)],
+        };
+        let f = FreeSpace::with_layout(&l, &layout).unwrap();
+        assert!(f.is_partial(f.slot(5).unwrap()) && !f.linked(4, 7));
+        let s = sigma_of(&l, &f, &FALLING);
+        let mut out = InterneuronOutputs::default();
+        let sink = f.slot(8).unwrap();
+        // off the line 4–5 by 0.3: to the middle of the face (2, 1.5) first, not into 5 yet, and
+        // north (7, lower than 4) is not joined: its connection is cut
+        out.compute_descent(&l, &f, &s, &[1.3, 1.8], &[2.5, 2.5], sink);
+        assert!((out.planned[0] - 0.7).abs() < 1e-12 && (out.planned[1] + 0.3).abs() < 1e-12);
+        // within ALIGN of the line: at 5's centre
+        let q = [1.7, 1.5 + 0.5 * ALIGN];
+        out.compute_descent(&l, &f, &s, &q, &[2.5, 2.5], sink);
+        assert!((q[0] + out.planned[0] - 2.5).abs() < 1e-12);
+        assert!((q[1] + out.planned[1] - 1.5).abs() < 1e-12);
+        // in 5 (partly covered), off its centre: to the centre before turning north to 8
+        out.compute_descent(&l, &f, &s, &[2.3, 1.5], &[2.5, 2.5], sink);
+        assert!((out.planned[0] - 0.2).abs() < 1e-12 && out.planned[1].abs() < 1e-12);
+        out.compute_descent(&l, &f, &s, &[2.5, 1.5], &[2.5, 2.5], sink);
+        assert!(out.planned[0].abs() < 1e-12 && (out.planned[1] - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
     fn descent_heads_for_the_target_on_its_neuron_and_stalls_only_at_a_false_minimum() {
         // on the sink's neuron: straight at the target
         let (l, f, _, mut out) = descend(&[], &FALLING, &[2.2, 2.9], &[2.6, 2.5], 8);
