@@ -367,3 +367,355 @@ async fn a_3d_occupancy_grid_is_driven_by_the_server_and_by_a_client() {
     assert!(steps.iter().all(|s| !blocked(&s.state)));
     server.shutdown().await.unwrap();
 }
+
+// ---- worlds of boxes and balls ------------------------------------------------------------------
+
+use neuropilot::apps::bench::worlds::{self, segment_hits};
+use neuropilot::model::obstacles::Obstacle;
+
+/// The generator's seed of the CI worlds (fixed before the default field changed).
+const WORLDS_SEED: u64 = 1;
+
+fn ratios(runs: &[worlds::Run]) -> (f64, f64) {
+    let mut r: Vec<f64> = runs.iter().map(|r| r.ratio).collect();
+    r.sort_by(f64::total_cmp);
+    let at = |p: f64| r[((r.len() - 1) as f64 * p).round() as usize];
+    (at(0.5), at(0.9))
+}
+
+/// `bench worlds`' generator, through the gRPC API with every setting default: 12 worlds in 2-D
+/// and 4 in 3-D, 4 start–target pairs each, the client's Euler steps of a quarter spacing, every
+/// step checked exactly against the boxes and balls, paths against the fine-grid optimum. With
+/// the dipole field (the old default) 45 of the 48 2-D scenarios were reached (3 stalled), p90
+/// 1.30.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn random_box_and_ball_worlds_are_reached_on_near_shortest_paths_by_default() {
+    let (server, _) = common::start_default().await;
+    for (dim, count) in [(2, 12), (3, 4)] {
+        let mut runs = Vec::new();
+        for (i, w) in worlds::worlds(dim, count, WORLDS_SEED)
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            runs.extend(worlds::drive_world(&server.url(), i, w).await.unwrap());
+        }
+        assert_eq!(runs.len(), 4 * count);
+        let failed: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
+        assert!(failed.is_empty(), "{dim}-D: {failed:?}");
+        let (median, p90) = ratios(&runs);
+        assert!(
+            median <= 1.00 && p90 <= 1.10,
+            "{dim}-D: median {median}, p90 {p90}"
+        );
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// A session of the holonomic plant in the unit square with `obstacles` on `cells`², the
+/// controller's settings default but for `speed` and `tolerance` (0 = default) and `field`.
+fn box_world(
+    cells: u32,
+    obstacles: &[Obstacle],
+    clearance: Option<f64>,
+    field: &str,
+) -> proto::CreateSessionRequest {
+    let w = worlds::World {
+        dim: 2,
+        cells: cells as usize,
+        obstacles: obstacles.to_vec(),
+        pairs: vec![],
+        optimum: vec![],
+    };
+    let mut req = w.request();
+    req.world.as_mut().unwrap().clearance = clearance;
+    req.controller = Some(proto::ControllerSpec {
+        field: field.into(),
+        ..Default::default()
+    });
+    req
+}
+
+/// Drives `req`'s session from `start` to `target` with Euler steps `dt` (speed and tolerance
+/// as `req` sets them); the run, checked exactly against `obstacles` step by step.
+async fn drive_checked(
+    client: &mut Client,
+    req: proto::CreateSessionRequest,
+    start: &[f64],
+    target: &[f64],
+    dt: f64,
+    max_steps: usize,
+) -> Result<ClosedLoop, ClientError> {
+    let obstacles: Vec<Obstacle> = req
+        .world
+        .as_ref()
+        .unwrap()
+        .obstacles
+        .iter()
+        .map(|o| match o.shape.as_ref().unwrap() {
+            proto::obstacle::Shape::Box(b) => Obstacle::cuboid(&b.lower, &b.upper),
+            proto::obstacle::Shape::Ball(b) => Obstacle::ball(&b.center, b.radius),
+        })
+        .collect();
+    let info = client.create_session(req).await?;
+    let run = client
+        .drive(&info.session_id, start, target, euler, dt, max_steps)
+        .await?;
+    for w in run.states.windows(2) {
+        assert!(
+            !segment_hits(&obstacles, &w[0], &w[1]),
+            "the step {:?} -> {:?} cuts an obstacle",
+            w[0],
+            w[1]
+        );
+    }
+    Ok(run)
+}
+
+/// One box [0.35, 0.65]² between (0.9, 0.9) and (0.1, 0.1): the plant must leave the diagonal,
+/// where the dipole field (the old default) came to rest and never arrived.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_box_on_the_diagonal_is_passed_at_every_resolution() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let block = [Obstacle::cuboid(&[0.35, 0.35], &[0.65, 0.65])];
+    for cells in [20, 40, 64] {
+        let mut req = box_world(cells, &block, None, "");
+        req.controller = Some(proto::ControllerSpec {
+            speed: 0.5,
+            tolerance: 0.03,
+            ..Default::default()
+        });
+        let run = drive_checked(&mut client, req, &[0.9, 0.9], &[0.1, 0.1], 0.01, 3_000)
+            .await
+            .unwrap();
+        assert_eq!(run.end, LoopEnd::Reached, "{cells}²");
+        // around the box by a corner, the default clearance of half a spacing away: at most
+        // 15 % over the shortest way, 2 √(0.25² + 0.55²)
+        let shortest = 2.0 * (0.25f64.powi(2) + 0.55f64.powi(2)).sqrt();
+        assert!(
+            run.path_length() < 1.15 * shortest,
+            "{cells}²: {}",
+            run.path_length()
+        );
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// A wall across the unit square at x ∈ [0.46, 0.54] (off the lattice's faces) with a gap of
+/// `width` spacings of 20 cells, its lower side 0.3 spacing above a lattice line.
+fn wall_with_gap(width: f64) -> Vec<Obstacle> {
+    let h = 1.0 / 20.0;
+    let lo = 9.3 * h;
+    vec![
+        Obstacle::cuboid(&[0.46, 0.0], &[0.54, lo]),
+        Obstacle::cuboid(&[0.46, lo + width * h], &[0.54, 1.0]),
+    ]
+}
+
+/// Passages 1, 2 and 3 spacings wide between two boxes, not lined up with the lattice, stay open
+/// under every clearance; with the prudent coverage of the dipole field (the old default) the
+/// one a spacing wide is closed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passages_one_two_and_three_cells_wide_stay_open_at_every_clearance() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let (start, target) = ([0.1, 0.8], [0.9, 0.2]);
+    for width in [1.0, 2.0, 3.0] {
+        for clearance in [None, Some(0.0), Some(0.025), Some(0.05), Some(0.1)] {
+            let req = box_world(20, &wall_with_gap(width), clearance, "");
+            // Euler steps of a quarter spacing at the default speed 1
+            let run = drive_checked(&mut client, req, &start, &target, 0.0125, 4_000)
+                .await
+                .unwrap_or_else(|e| panic!("width {width}, clearance {clearance:?}: {e}"));
+            assert_eq!(
+                run.end,
+                LoopEnd::Reached,
+                "width {width}, clearance {clearance:?}"
+            );
+            // through the gap
+            assert!(run.states.iter().any(|q| (0.46..=0.54).contains(&q[0])));
+        }
+    }
+    let req = box_world(20, &wall_with_gap(1.0), None, "dipole");
+    let e = drive_checked(&mut client, req, &start, &target, 0.0125, 100)
+        .await
+        .unwrap_err();
+    assert!(matches!(e, ClientError::Status(s) if s.code() == Code::FailedPrecondition));
+    server.shutdown().await.unwrap();
+}
+
+/// A gap a quarter of a spacing wide, its upper side 0.05 spacing above a neuron's centre: the
+/// lattice cannot keep it, and the first tick at a target
+/// behind it is refused with the passage and the cells that keep it; a session with those cells
+/// reaches the target. A target on the start's side of the same world is reached: the gap the
+/// path does not need refuses nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_passage_the_lattice_cannot_keep_is_named_with_the_cells_that_keep_it() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    let wall = wall_with_gap(0.25);
+    let (start, behind, beside) = ([0.1, 0.8], [0.9, 0.2], [0.2, 0.1]);
+    let run = drive_checked(
+        &mut client,
+        box_world(20, &wall, None, ""),
+        &start,
+        &beside,
+        0.0125,
+        4_000,
+    )
+    .await
+    .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached);
+    let e = drive_checked(
+        &mut client,
+        box_world(20, &wall, None, ""),
+        &start,
+        &behind,
+        0.0125,
+        100,
+    )
+    .await
+    .unwrap_err();
+    let ClientError::Status(s) = e else {
+        panic!("{e}")
+    };
+    assert_eq!(s.code(), Code::FailedPrecondition, "{s:?}");
+    let msg = s.message();
+    assert!(
+        msg.contains("passage") && msg.contains("world.obstacles[0]"),
+        "{msg}"
+    );
+    // the cells it names, e.g. "cells [60, 60] would keep it"
+    let keep: u32 = msg
+        .split("cells [")
+        .nth(2)
+        .and_then(|t| t.split(',').next())
+        .and_then(|k| k.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no cells in {msg}"));
+    assert!(keep > 20 && keep % 20 == 0, "{msg}");
+    let run = drive_checked(
+        &mut client,
+        box_world(keep, &wall, None, ""),
+        &start,
+        &behind,
+        0.25 / keep as f64,
+        20_000,
+    )
+    .await
+    .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached, "{msg}");
+    server.shutdown().await.unwrap();
+}
+
+/// Many more worlds, and 6-D ones (8⁶ neurons: tens of seconds in a dev build), as `bench worlds`
+/// draws them: every scenario reached without a collision in every dimension, the bounds on path
+/// length in 2-D and 3-D (figures in docs/worlds.md).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "about a minute in a dev build: run by hand"]
+async fn many_random_worlds_in_two_three_and_six_dimensions() {
+    let (server, _) = common::start_default().await;
+    for (dim, count) in [(2, 50), (3, 20), (6, 8)] {
+        let mut runs = Vec::new();
+        for (i, w) in worlds::worlds(dim, count, WORLDS_SEED)
+            .unwrap()
+            .iter()
+            .enumerate()
+        {
+            runs.extend(worlds::drive_world(&server.url(), i, w).await.unwrap());
+        }
+        let failed: Vec<_> = runs.iter().filter(|r| r.outcome != "reached").collect();
+        assert!(failed.is_empty(), "{dim}-D: {failed:?}");
+        if dim <= 3 {
+            let (median, p90) = ratios(&runs);
+            assert!(
+                median <= 1.00 && p90 <= 1.10,
+                "{dim}-D: median {median}, p90 {p90}"
+            );
+        }
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// A mixed world (an occupancy grid with a box and a ball on it) and a 1-D world of intervals,
+/// every setting default: both take the descent field and are reached without a step through an
+/// obstacle (the grid checked cell by cell, boxes and balls exactly).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mixed_and_one_dimensional_worlds_are_reached_by_default() {
+    let (server, _) = common::start_default().await;
+    let mut client = Client::connect(&server.url()).await.unwrap();
+    // 16 × 16 cells over [0, 16]²: a wall at x = 8 with a door at y = 8, a box and a ball
+    let mut rows = vec!["........#......."; 16];
+    rows[8] = "................";
+    let g = grid(&rows);
+    let mut world = world_from_grid(&g, &[0.0, 0.0], &[16.0, 16.0]);
+    let solids = [
+        Obstacle::cuboid(&[2.3, 3.1], &[5.6, 6.2]),
+        Obstacle::ball(&[11.5, 11.0], 2.2),
+    ];
+    world.obstacles = worlds::World {
+        dim: 2,
+        cells: 16,
+        obstacles: solids.to_vec(),
+        pairs: vec![],
+        optimum: vec![],
+    }
+    .request()
+    .world
+    .unwrap()
+    .obstacles;
+    world.cells = vec![32, 32];
+    let info = client
+        .create_session(holonomic(world, 1.0, 0.0))
+        .await
+        .unwrap();
+    assert_eq!(info.field, "descent");
+    let run = euler_drive(
+        &mut client,
+        &info.session_id,
+        &[1.0, 1.0],
+        &[14.5, 14.5],
+        20_000,
+    )
+    .await
+    .unwrap();
+    assert_eq!(run.end, LoopEnd::Reached);
+    for w in run.states.windows(2) {
+        assert!(!segment_hits(&solids, &w[0], &w[1]), "{w:?}");
+        assert!(!step_collides(&g, &w[0], &w[1]), "{w:?}");
+    }
+    // 1-D: [0, 1] on 40 cells, an interval (a box) and a ball: between them the target is
+    // reached; past either there is no path, and the answer names no passage
+    let line = [
+        Obstacle::cuboid(&[0.2], &[0.31]),
+        Obstacle::ball(&[0.7], 0.05),
+    ];
+    let w = worlds::World {
+        dim: 1,
+        cells: 40,
+        obstacles: line.to_vec(),
+        pairs: vec![],
+        optimum: vec![],
+    };
+    let info = client.create_session(w.request()).await.unwrap();
+    assert_eq!(info.field, "descent");
+    for (start, target) in [(0.35, 0.64), (0.62, 0.33), (0.05, 0.19)] {
+        let run = client
+            .drive(&info.session_id, &[start], &[target], euler, 0.00625, 1_000)
+            .await
+            .unwrap();
+        assert_eq!(run.end, LoopEnd::Reached, "{start} -> {target}");
+        for w in run.states.windows(2) {
+            assert!(!segment_hits(&line, &w[0], &w[1]), "{w:?}");
+        }
+    }
+    let e = client
+        .drive(&info.session_id, &[0.55], &[0.95], euler, 0.00625, 1_000)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, ClientError::Status(s) if s.code() == Code::FailedPrecondition && !s.message().contains("passage")),
+        "{e}"
+    );
+    server.shutdown().await.unwrap();
+}

@@ -8,6 +8,11 @@ use super::coding::Blob;
 use super::freespace::FreeSpace;
 use super::grid::{dist, Discretization};
 
+/// How far off a centre line (in spacings, along every other axis) the descent reading lets a
+/// plant in or next to a partly covered cell set out along it: half the clear tube about the line
+/// ([`super::obstacles::TUBE`]), so the plant stays inside the tube.
+pub const ALIGN: f64 = 0.5 * super::obstacles::TUBE;
+
 /// The output of one interneuron around the plant.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Interneuron {
@@ -458,13 +463,24 @@ impl InterneuronOutputs {
     /// stepped along any subset of the joined axes) is active and lower than H, so the plant
     /// never cuts the corner of a silent cell and every cell it can enter is lower. With flows
     /// `f_a` of the joined axes and `f_max` the strongest, the plant is steered at the point
-    /// `P = c_H + Σ_a (f_a / f_max) g_a`: from H's centre the direction of the flow-weighted
-    /// gradient, and always inside a lower neighbour's cell, half a spacing past H's face. The
-    /// segment from the plant to P lies in the box of active cells, so a step that does not
-    /// overshoot P stays in free space; the tracked speed is bounded by [`Self::reach`] so that
-    /// it cannot. Each cell the plant enters is lower than the last, so it reaches the target's
+    /// `P = q + Σ_a (f_a / f_max) g_a`: along the flow-weighted gradient from wherever the plant
+    /// is in H (steering from H's centre instead pulls the plant back towards the centre line at
+    /// every cell, and was measured to make paths 2–3 % longer). The plant lies in H's cell and P
+    /// at most one spacing further along the joined axes only, so the segment from the plant to P
+    /// lies in the box of joined cells, and a step that does not overshoot P stays in free
+    /// space; the tracked speed is bounded by [`Self::reach`] so that it cannot. Each cell the
+    /// plant enters is lower than the last, so it reaches the target's
     /// neuron `sink` after finitely many cells; there it is steered at the target itself. A plant
     /// outside its home's cell (in a silent neuron's cell) is steered at the home's centre first.
+    ///
+    /// A cell partly covered by an obstacle ([`FreeSpace::is_partial`]) is passed along its centre
+    /// lines only, since only the tubes about them are known to be clear
+    /// ([`super::obstacles::Coverage::Connected`]): when H or the strongest candidate is partly
+    /// covered, no other candidate joins, and the plant is steered at the candidate's centre once
+    /// it is within [`ALIGN`] spacings of the line from H's centre to it, and before that at H's
+    /// centre (H partly covered) or at the middle of the face between the two (H wholly free).
+    /// Cut connections are never candidates, and the blend joins wholly free cells only. At a
+    /// partly covered target neuron the plant goes by its centre to the target.
     ///
     /// The displacement `P − q` is carried by one interneuron per axis on H's connection along
     /// that axis (the command connections turn it into a control like any flow); `planned` is
@@ -490,60 +506,93 @@ impl InterneuronOutputs {
         let ch = disc.centre_vec(home);
         let axes = axis_connections(disc, home);
         let inside = (0..n).all(|a| (q[a] - ch[a]).abs() <= 0.5 * h[a] * (1.0 + 1e-9));
+        // within ALIGN spacings of the home's centre line along `axis` (of its centre: None)
+        let aligned = |axis: Option<usize>| {
+            (0..n)
+                .filter(|&b| Some(b) != axis)
+                .all(|b| (q[b] - ch[b]).abs() <= ALIGN * h[b] * (1.0 + 1e-9))
+        };
+        let partial = space.is_partial(hs);
         let goal: Vec<f64> = if hs == sink {
-            target.to_vec()
+            // through a partly covered cell by its centre
+            if partial && !aligned(None) {
+                ch.clone()
+            } else {
+                target.to_vec()
+            }
         } else if !inside {
             ch.clone()
         } else {
             let sh = sigma[hs];
-            // the best downhill interneuron along each axis: (flow, axis, side)
-            let mut cand: Vec<(f64, usize, usize)> = Vec::new();
+            // the best downhill interneuron along each axis: (flow, axis, side, slot)
+            let mut cand: Vec<(f64, usize, usize, usize)> = Vec::new();
             for (a, conns) in axes.iter().enumerate() {
-                let mut best: Option<(f64, usize, usize)> = None;
+                let mut best: Option<(f64, usize, usize, usize)> = None;
                 for (side, c) in conns.iter().enumerate() {
                     let Some((j, _)) = c else { continue };
                     let Some(b) = space.slot(*j) else { continue };
+                    if !space.linked(hs, b) {
+                        continue; // a step along it would cut through an obstacle
+                    }
                     let flow = (sh - sigma[b]) / h[a];
                     if flow > 0.0 && best.is_none_or(|x| flow > x.0) {
-                        best = Some((flow, a, side));
+                        best = Some((flow, a, side, b));
                     }
                 }
                 cand.extend(best);
             }
             cand.sort_by(|x, y| y.0.total_cmp(&x.0));
-            let mut joined: Vec<(f64, usize, usize)> = Vec::new();
-            let mut p = vec![0.0; n];
-            for c in cand {
-                // at most 2^12 cells to check per tick
-                if joined.len() >= 12 {
-                    break;
-                }
-                let ok = (0..1usize << joined.len()).all(|subset| {
-                    p.copy_from_slice(&ch);
-                    let (_, a, side) = c;
-                    p[a] += if side == 1 { h[a] } else { -h[a] };
-                    for (k, &(_, b, s)) in joined.iter().enumerate() {
-                        if subset & (1 << k) != 0 {
-                            p[b] += if s == 1 { h[b] } else { -h[b] };
-                        }
-                    }
-                    lower_active_cell(disc, space, sigma, &p, sh)
-                });
-                if ok {
-                    joined.push(c);
-                }
-            }
-            if joined.is_empty() {
+            let Some(&(_, a0, side0, b0)) = cand.first() else {
                 // no lower neighbour: a rest point short of the target
                 self.stalled = true;
                 return;
+            };
+            let step = |a: usize, side: usize| if side == 1 { h[a] } else { -h[a] };
+            if partial || space.is_partial(b0) {
+                // a partly covered cell is passed along its centre lines: first onto the line
+                // (at the home's centre, or at the middle of the face when the home is wholly
+                // free), then straight along it to the next centre
+                let mut g = ch.clone();
+                if aligned(Some(a0)) {
+                    g[a0] += step(a0, side0);
+                } else if !partial {
+                    g[a0] += 0.5 * step(a0, side0);
+                }
+                g
+            } else {
+                let mut joined: Vec<(f64, usize, usize)> = Vec::new();
+                let mut p = vec![0.0; n];
+                for (f, a, side, _) in cand {
+                    // at most 2^12 cells to check per tick
+                    if joined.len() >= 12 {
+                        break;
+                    }
+                    let ok = (0..1usize << joined.len()).all(|subset| {
+                        p.copy_from_slice(&ch);
+                        p[a] += step(a, side);
+                        for (k, &(_, b, s)) in joined.iter().enumerate() {
+                            if subset & (1 << k) != 0 {
+                                p[b] += step(b, s);
+                            }
+                        }
+                        lower_whole_cell(disc, space, sigma, &p, sh)
+                    });
+                    if ok {
+                        joined.push((f, a, side));
+                    }
+                }
+                let Some(&(fmax, _, _)) = joined.first() else {
+                    self.stalled = true; // not reached: the strongest candidate is whole and lower
+                    return;
+                };
+                // from the plant itself, so that it follows the flow-weighted gradient rather
+                // than being pulled back towards H's centre line at every cell
+                let mut g = q.to_vec();
+                for &(f, a, side) in &joined {
+                    g[a] += (f / fmax) * step(a, side);
+                }
+                g
             }
-            let fmax = joined[0].0;
-            let mut g = ch.clone();
-            for &(f, a, side) in &joined {
-                g[a] += (f / fmax) * if side == 1 { h[a] } else { -h[a] };
-            }
-            g
         };
         let mut reach2 = 0.0;
         let ci = &ch;
@@ -580,8 +629,8 @@ impl InterneuronOutputs {
     }
 }
 
-/// True when the neuron whose centre is `p` exists, is active and is lower than `than`.
-fn lower_active_cell(
+/// True when the neuron whose centre is `p` exists, is active, wholly free and lower than `than`.
+fn lower_whole_cell(
     disc: &dyn Discretization,
     space: &FreeSpace,
     sigma: &[f64],
@@ -595,7 +644,9 @@ fn lower_active_cell(
     let j = disc.nearest(p);
     let cj = disc.centre_vec(j);
     let same = (0..p.len()).all(|a| (cj[a] - p[a]).abs() <= 1e-6 * h[a]);
-    same && space.slot(j).is_some_and(|b| sigma[b] < than)
+    same && space
+        .slot(j)
+        .is_some_and(|b| sigma[b] < than && !space.is_partial(b))
 }
 
 #[cfg(test)]
@@ -665,13 +716,13 @@ mod tests {
     }
 
     #[test]
-    fn descent_blends_the_lower_neighbours_into_a_point_past_the_face() {
+    fn descent_blends_the_lower_neighbours_along_the_flow_weighted_gradient() {
         // from the centre (1, 1) = neuron 4: east (5) falls by 2, north (7) by 1, the corner (8)
         // lowest; the sink elsewhere (neuron 8)
         let q = [1.5, 1.5];
         let (_, _, _, out) = descend(&[], &FALLING, &q, &[2.5, 2.5], 8);
         assert!(!out.stalled);
-        // P = c_H + (f_e / f_max) e_x + (f_n / f_max) e_y = (2.5, 2.0): the steps are 1 spacing
+        // P = q + (f_e / f_max) e_x + (f_n / f_max) e_y = (2.5, 2.0): the steps are 1 spacing
         assert!((out.planned[0] - 1.0).abs() < 1e-12, "{:?}", out.planned);
         assert!((out.planned[1] - 0.5).abs() < 1e-12, "{:?}", out.planned);
         assert_eq!(out.reach, Some((1.25f64).sqrt()));
@@ -683,10 +734,43 @@ mod tests {
         // head between them across the silent cell's corner; it takes the stronger one alone
         let (l, f, s, mut out) = descend(&[8], &FALLING, &[1.5, 1.5], &[2.5, 0.5], 2);
         assert_eq!(out.planned, vec![1.0, 0.0]);
-        // off the centre line the plant is steered back to it on the way: at the neighbour's
-        // centre line half a spacing past the face
+        // off the centre line the plant keeps its offset: one spacing east of where it is, which
+        // stays in the row of H and its east neighbour
         out.compute_descent(&l, &f, &s, &[1.2, 1.8], &[2.5, 0.5], f.slot(2).unwrap());
-        assert!((out.planned[0] - 1.3).abs() < 1e-12 && (out.planned[1] + 0.3).abs() < 1e-12);
+        assert!((out.planned[0] - 1.0).abs() < 1e-12 && out.planned[1] == 0.0);
+    }
+
+    #[test]
+    fn descent_passes_a_partly_covered_cell_along_its_centre_line_and_never_a_cut_connection() {
+        use crate::model::freespace::Layout;
+        // east of the home neuron 4 the neighbour 5 is partly covered; 4–7 is cut
+        let l = Lattice::new(&[0.0, 0.0], &[3.0, 3.0], &[3, 3], false).unwrap();
+        let mut partial = vec![false; 9];
+        partial[5] = true;
+        let layout = Layout {
+            mask: vec![true; 9],
+            partial,
+            cut: vec![(4, 7)],
+        };
+        let f = FreeSpace::with_layout(&l, &layout).unwrap();
+        assert!(f.is_partial(f.slot(5).unwrap()) && !f.linked(4, 7));
+        let s = sigma_of(&l, &f, &FALLING);
+        let mut out = InterneuronOutputs::default();
+        let sink = f.slot(8).unwrap();
+        // off the line 4–5 by 0.3: to the middle of the face (2, 1.5) first, not into 5 yet, and
+        // north (7, lower than 4) is not joined: its connection is cut
+        out.compute_descent(&l, &f, &s, &[1.3, 1.8], &[2.5, 2.5], sink);
+        assert!((out.planned[0] - 0.7).abs() < 1e-12 && (out.planned[1] + 0.3).abs() < 1e-12);
+        // within ALIGN of the line: at 5's centre
+        let q = [1.7, 1.5 + 0.5 * ALIGN];
+        out.compute_descent(&l, &f, &s, &q, &[2.5, 2.5], sink);
+        assert!((q[0] + out.planned[0] - 2.5).abs() < 1e-12);
+        assert!((q[1] + out.planned[1] - 1.5).abs() < 1e-12);
+        // in 5 (partly covered), off its centre: to the centre before turning north to 8
+        out.compute_descent(&l, &f, &s, &[2.3, 1.5], &[2.5, 2.5], sink);
+        assert!((out.planned[0] - 0.2).abs() < 1e-12 && out.planned[1].abs() < 1e-12);
+        out.compute_descent(&l, &f, &s, &[2.5, 1.5], &[2.5, 2.5], sink);
+        assert!(out.planned[0].abs() < 1e-12 && (out.planned[1] - 1.0).abs() < 1e-12);
     }
 
     #[test]
@@ -1124,16 +1208,16 @@ mod tests {
         // 0.9 north of the centre is still inside 4's cell (half a spacing is 1 along y)
         let q = [0.75, 3.9];
         out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
-        // P = c_H + (2/2)·0.5 e_x + (1/2)·2 e_y = (1.25, 4)
-        assert_planned(&out, [0.5, 0.1]);
+        // P = q + (2/2)·0.5 e_x + (1/2)·2 e_y, wherever q is in the cell
+        assert_planned(&out, [0.5, 1.0]);
         let q = [0.75, 3.5];
         out.compute_descent(&l, &f, &s, &q, &[1.25, 5.0], f.slot(8).unwrap());
-        assert_planned(&out, [0.5, 0.5]);
+        assert_planned(&out, [0.5, 1.0]);
         // each unit's flow is the displacement over its connection's length
         let flows: Vec<(u32, f64)> = out.units.iter().map(|u| (u.to, u.flow)).collect();
         assert_eq!(flows.len(), 2);
         assert!(flows[0].0 == 5 && close(flows[0].1, 0.5 / 0.5), "{flows:?}");
-        assert!(flows[1].0 == 7 && close(flows[1].1, 0.5 / 2.0), "{flows:?}");
+        assert!(flows[1].0 == 7 && close(flows[1].1, 1.0 / 2.0), "{flows:?}");
     }
 
     #[test]
@@ -1144,8 +1228,8 @@ mod tests {
         // (1, 1.5) lies on the face between 3 and 4 and belongs to 4
         assert_eq!(l.nearest(&[1.0, 1.5]), 4);
         out.compute_descent(&l, &f, &s, &[1.0, 1.5], &[2.5, 2.5], f.slot(8).unwrap());
-        // steered at P = (2.5, 2.0), not at 4's centre
-        assert_planned(&out, [1.5, 0.5]);
+        // steered along the flow-weighted gradient, not at 4's centre
+        assert_planned(&out, [1.0, 0.5]);
     }
 
     #[test]
@@ -1257,7 +1341,7 @@ mod tests {
     }
 
     #[test]
-    fn a_lower_active_cell_is_an_active_neuron_centred_on_the_point_inside_the_box_and_lower() {
+    fn a_lower_whole_cell_is_an_active_neuron_centred_on_the_point_inside_the_box_and_lower() {
         // neurons on the box's faces and one outside it, spacing 100
         let d = crate::model::grid::GraphDiscretization::new(
             2,
@@ -1270,7 +1354,7 @@ mod tests {
         .unwrap();
         let f = FreeSpace::new(&d, &[true; 4]).unwrap();
         let s = [1.0, 1.0, 1.0, 5.0];
-        let lower = |p: &[f64], than: f64| lower_active_cell(&d, &f, &s, p, than);
+        let lower = |p: &[f64], than: f64| lower_whole_cell(&d, &f, &s, p, than);
         // on the lower and the upper face of the box: inside
         assert!(lower(&[0.0, 0.0], 2.0));
         assert!(lower(&[200.0, 0.0], 2.0));
@@ -1286,6 +1370,6 @@ mod tests {
         // a silent neuron is not a lower cell
         let silent = FreeSpace::new(&d, &[false, true, true, true]).unwrap();
         let s = [1.0, 1.0, 5.0];
-        assert!(!lower_active_cell(&d, &silent, &s, &[0.0, 0.0], 9.0));
+        assert!(!lower_whole_cell(&d, &silent, &s, &[0.0, 0.0], 9.0));
     }
 }
