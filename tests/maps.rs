@@ -586,6 +586,17 @@ async fn a_passage_the_lattice_cannot_keep_is_named_with_the_cells_that_keep_it(
         msg.contains("passage") && msg.contains("world.obstacles[0]"),
         "{msg}"
     );
+    // it is placed at the gap, x in the wall [0.46, 0.54], y about 0.47
+    let near: Vec<f64> = msg
+        .split("near [")
+        .nth(1)
+        .and_then(|t| t.split(']').next())
+        .map(|t| t.split(',').filter_map(|x| x.trim().parse().ok()).collect())
+        .unwrap_or_default();
+    assert!(
+        near.len() == 2 && (0.4..=0.6).contains(&near[0]) && (near[1] - 0.47).abs() < 0.05,
+        "{msg}"
+    );
     // the cells it names, e.g. "cells [60, 60] would keep it"
     let keep: u32 = msg
         .split("cells [")

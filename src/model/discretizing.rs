@@ -309,7 +309,6 @@ impl DiscretizingLayer {
     pub fn passage(&self, state: &[f64], target: &[f64]) -> Option<ModelError> {
         super::passage::diagnose(
             self.disc.as_ref(),
-            &self.space,
             &self.obstacles,
             self.field.coverage(),
             state,

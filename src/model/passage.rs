@@ -39,12 +39,11 @@ fn lattice_cells(disc: &dyn Discretization) -> Option<Vec<usize>> {
     (len == disc.len() && cells.iter().all(|&k| k > 0)).then_some(cells)
 }
 
-/// Where `state` and `target` (checked points of `disc`'s box, in different components of
-/// `space`) are joined in the world: a [`ModelError::Passage`] naming the passage and the cells
+/// Where `state` and `target` (checked points of `disc`'s box, in different components of its
+/// free space) are joined in the world: a [`ModelError::Passage`] naming the passage and the cells
 /// that keep it, or `None` when no finer lattice within the limits joins them.
 pub fn diagnose(
     disc: &dyn Discretization,
-    space: &FreeSpace,
     obstacles: &Obstacles,
     coverage: Coverage,
     state: &[f64],
@@ -52,9 +51,7 @@ pub fn diagnose(
 ) -> Option<ModelError> {
     let cells = lattice_cells(disc)?;
     let n = disc.dim();
-    let start_component = home(disc, space, state)
-        .and_then(|i| space.slot(i))
-        .map(|a| space.component(a));
+    let mut bare: Option<(Option<FreeSpace>, Option<usize>)> = None;
     let zero = vec![0.0; n];
     let mut checks: u64 = 0;
     for k in 2..=MAX_FACTOR {
@@ -82,18 +79,35 @@ pub fn diagnose(
             continue;
         }
         let path = shortest(&fs, s, t);
-        // the first point of the fine path outside the plant's coarse component
+        // where the fine path crosses from the plant's component of the coarse lattice (without
+        // a clearance, whose band would hide where the walls are) into another: halfway between
+        // its last point in the first and its first point in the second (points in silent coarse
+        // cells, the passage itself, belong to neither)
+        let (bare, bare_start) = bare.get_or_insert_with(|| {
+            let fs0 =
+                FreeSpace::with_layout(disc, &obstacles.layout(disc, 0.0, &zero, coverage)).ok();
+            let start = fs0.as_ref().and_then(|f| {
+                home(disc, f, state)
+                    .and_then(|i| f.slot(i))
+                    .map(|a| f.component(a))
+            });
+            (fs0, start)
+        });
         let mut c = vec![0.0; n];
+        let mut last = fine.centre_vec(fs.neuron(s));
         let mut near = fine.centre_vec(fs.neuron(t));
-        for &a in &path {
-            fine.centre(fs.neuron(a), &mut c);
-            let coarse = disc.nearest(&c).min(disc.len() - 1);
-            let inside = space
-                .slot(coarse)
-                .is_some_and(|b| Some(space.component(b)) == start_component);
-            if !inside {
-                near = c.clone();
-                break;
+        if let Some(bare) = bare.as_ref() {
+            for &a in &path {
+                fine.centre(fs.neuron(a), &mut c);
+                let coarse = disc.nearest(&c).min(disc.len() - 1);
+                match bare.slot(coarse).map(|b| bare.component(b)) {
+                    Some(comp) if Some(comp) == *bare_start => last.copy_from_slice(&c),
+                    Some(_) => {
+                        near = (0..n).map(|d| 0.5 * (last[d] + c[d])).collect();
+                        break;
+                    }
+                    None => {}
+                }
             }
         }
         return Some(ModelError::Passage(Box::new(Passage {
@@ -182,7 +196,7 @@ mod tests {
         let layout = obs.layout(&l, 0.0, &[0.0, 0.0], Coverage::Connected);
         let fs = FreeSpace::with_layout(&l, &layout).unwrap();
         assert_eq!(fs.component_count(), 2);
-        let e = diagnose(&l, &fs, &obs, Coverage::Connected, &[0.1, 0.5], &[0.9, 0.5]).unwrap();
+        let e = diagnose(&l, &obs, Coverage::Connected, &[0.1, 0.5], &[0.9, 0.5]).unwrap();
         let ModelError::Passage(p) = &e else {
             panic!("{e}");
         };
@@ -210,15 +224,12 @@ mod tests {
         // a wall without a slit: no passage at any resolution
         let closed = Obstacles::new(l.lower(), l.upper(), vec![wall(0.0, 1.0)]).unwrap();
         let layout = closed.layout(&l, 0.0, &[0.0, 0.0], Coverage::Connected);
-        let fs = FreeSpace::with_layout(&l, &layout).unwrap();
-        assert!(diagnose(
-            &l,
-            &fs,
-            &closed,
-            Coverage::Connected,
-            &[0.1, 0.5],
-            &[0.9, 0.5]
-        )
-        .is_none());
+        assert_eq!(
+            FreeSpace::with_layout(&l, &layout)
+                .unwrap()
+                .component_count(),
+            2
+        );
+        assert!(diagnose(&l, &closed, Coverage::Connected, &[0.1, 0.5], &[0.9, 0.5]).is_none());
     }
 }

@@ -81,7 +81,6 @@ impl World {
         if s.component != t.component {
             let passage = crate::model::passage::diagnose(
                 disc,
-                &self.space,
                 &self.obstacles,
                 field.coverage(),
                 start,
