@@ -501,7 +501,13 @@ mod through_the_service {
         let e0 = info(&mut c, &rot.session_id).await.command_error.unwrap();
         let corners = [[0.15, 0.15], [0.85, 0.85], [0.15, 0.85], [0.85, 0.15]];
         let mut q = [0.5, 0.5];
-        for k in 0..16 {
+        // movements are offered to the adaptation without ever blocking the loop (dropped when it
+        // lags), so a loaded machine adapts from fewer of them per drive: drive until enough were
+        // adapted (bounded), and judge the error by what was learned, not by the drive count
+        for k in 0..64 {
+            if k >= 16 && info(&mut c, &rot.session_id).await.adapted_movements >= 700 {
+                break;
+            }
             let target = corners[k % 4];
             let mut s = common::drive(
                 &mut c,
