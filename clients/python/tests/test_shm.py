@@ -122,38 +122,70 @@ class Watcher:
             s.delete()
 
 
+BUSY_PLANT = """
+import sys, time
+from neuropilot_client import ShmPlant
+name = sys.argv[1]
+with ShmPlant(name, lambda q, u, dt: q, dim=2, controls=4, dt=0.01, initial=[0.3, 0.4]) as p:
+    print("ready", flush=True)
+    sys.stdin.readline()
+    # the program computes in Python for 0.6 s while its plant serves on a thread
+    t_end = time.monotonic() + 0.6
+    x = 0
+    while time.monotonic() < t_end:
+        x += sum(i * i for i in range(1000))
+    print("placed", p.place([0.7, 0.2]), flush=True)
+    sys.stdin.readline()
+print(repr(p.report), flush=True)
+"""
+
+
 def test_heartbeats_keep_coming_while_the_program_computes_and_place_publishes_the_next_step(plant_name):
-    plant = NumpyRotationPlant()
-    with ShmPlant(plant_name, plant.step, dim=2, controls=4, dt=0.01, initial=[0.3, 0.4]) as p:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", BUSY_PLANT, plant_name], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
         watch = Watcher(plant_name)
-        # the program busy in Python for half a second: the plant's thread keeps publishing
-        t_end = time.monotonic() + 0.5
-        x = 0
-        while time.monotonic() < t_end:
-            x += sum(i * i for i in range(1000))
+        proc.stdin.write("go\n")
+        proc.stdin.flush()
+        # a reader of its own, so that polling never waits on the plant process's output
+        lines = []
+        reader = threading.Thread(target=lambda: lines.append(proc.stdout.readline()))
+        reader.start()
+        while reader.is_alive():
+            watch.poll()
+            time.sleep(0.002)  # polling pace: the subscriber buffers 4 states, heartbeats are 10 ms apart
+        t_placed = time.monotonic()
+        while time.monotonic() < t_placed + 0.05:
+            watch.poll()
+            time.sleep(0.002)
+        proc.stdin.write("stop\n")
+        proc.stdin.flush()
+        report = eval(proc.stdout.readline())  # noqa: S307 - our own child's repr of a dict
+        proc.wait(timeout=30)
         states = watch.poll()
-        placed = p.place([0.7, 0.2])
-        time.sleep(0.05)
-        states = watch.poll()
-    report = p.report
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert lines[0].startswith("placed [0.7, 0.2]"), lines
     beats = [s for s in states if s.status & shm.HEARTBEAT]
-    assert len(beats) >= 5, len(beats)
+    assert len(beats) >= 30, len(beats)
     stamps = [s.timestamp_ns for s in states]
     gaps_ms = [(b - a) / 1e6 for a, b in zip(stamps, stamps[1:])]
     assert max(gaps_ms) <= 50.0, max(gaps_ms)
     # a plant nobody commands holds still: its heartbeats say HOLDING once the timeout passed
     assert all(s.status & shm.HOLDING for s in beats if (s.timestamp_ns - stamps[0]) > 0.3e9)
     # place: seq + 1, time unchanged, the placed state; then heartbeats repeat it
-    assert placed == [0.7, 0.2]
     after = [s for s in states if list(s.state[:2]) == [0.7, 0.2]]
     first = after[0]
     before = states[states.index(first) - 1]
     assert first.seq == before.seq + 1 and first.time == before.time and not first.status & shm.HEARTBEAT
-    assert first.pid == os.getpid() and first.dim == 2 and first.controls == 4
+    assert first.pid == proc.pid and first.dim == 2 and first.controls == 4
     assert report["placements"] == 1 and report["steps"] == 0 and report["exit"] == "signal"
-    assert report["heartbeats"] >= 5
-    # the last word is STOPPING (the watcher's node is still there to hear it)
-    assert watch.poll()[-1].status & shm.STOPPING
+    assert report["heartbeats"] >= 30
+    # the last word is STOPPING
+    assert states[-1].status & shm.STOPPING
 
 
 def test_a_second_plant_of_the_same_name_is_refused(plant_name):

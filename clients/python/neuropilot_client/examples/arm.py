@@ -24,9 +24,9 @@ BOX_UPPER = (2.7, 2.5, 2.5)
 #: ``COUPLING[k] · q``, its force ``KV[k] (u_k − COUPLING[k] · q̇)``. The steady joint velocity
 #: is ``inv(COUPLING) u``.
 COUPLING = (
-    (0.377, -0.063, -0.163),
-    (-0.07, 0.316, 0.155),
-    (0.142, -0.12, 0.354),
+    (0.3784, -0.0622, -0.1659),
+    (-0.0778, 0.3142, 0.1711),
+    (0.1452, -0.1198, 0.3473),
 )
 #: Velocity-servo gains (N m s / rad per tendon unit): high enough that the joint velocities
 #: settle within about 10 ms, well inside one babbling movement.

@@ -7,7 +7,7 @@
      Actuation: three velocity servos, each on a fixed tendon that mixes the three joints
      (coefficients C, rows below), force = kv (u - C qdot). With no other forces the steady
      joint velocities are qdot = C^-1 u: C^-1 is the matrix from commands to steady joint
-     velocities, with gains 2.5, 0.4 and 3.0 on its diagonal and off-diagonal entries of at least
+     velocities, with gains 2.5, 3.0 and 2.2 on its diagonal and off-diagonal entries of at least
      0.3 times the diagonal entry of their row. None of this reaches the service: its plant model
      is the identity. tests/test_mujoco.py measures the matrix on the physics.
 
