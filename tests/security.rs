@@ -10,12 +10,27 @@ use neuropilot::service::config::Security;
 use neuropilot::service::{NoWeights, ServiceConfig};
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
+use tokio::io::AsyncReadExt;
+use tokio::net::TcpStream;
 use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
 use tonic::Code;
 
 fn tls_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/tls")
 }
+
+/// TLS with the test certificates, no token, every other setting default.
+fn tls_security() -> Security {
+    Security {
+        tls_cert: Some(tls_dir().join("server.pem")),
+        tls_key: Some(tls_dir().join("server.key")),
+        ..Default::default()
+    }
+}
+
+/// A bound on waits that must end (a hang guard, not a timing claim).
+const ENDS: Duration = Duration::from_secs(30);
 
 fn read(name: &str) -> Vec<u8> {
     std::fs::read(tls_dir().join(name)).unwrap()
@@ -35,6 +50,10 @@ async fn start(security: Security, dashboard: bool) -> RunningServer {
     if dashboard {
         config.telemetry.dashboard = Some("127.0.0.1:0".parse().unwrap());
     }
+    start_config(config).await
+}
+
+async fn start_config(config: ServiceConfig) -> RunningServer {
     RunningServer::start("127.0.0.1:0".parse().unwrap(), config, Arc::new(NoWeights))
         .await
         .expect("server starts")
@@ -62,10 +81,8 @@ fn url(server: &RunningServer) -> String {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn over_tls_every_rpc_but_health_needs_the_token() {
     let sec = Security {
-        tls_cert: Some(tls_dir().join("server.pem")),
-        tls_key: Some(tls_dir().join("server.key")),
-        tls_client_ca: None,
         auth_token_file: Some(token_file("s3cret-token")),
+        ..tls_security()
     };
     let server = start(sec, false).await;
     let with = |token: Option<&str>| ClientOptions {
@@ -129,10 +146,8 @@ async fn over_tls_every_rpc_but_health_needs_the_token() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mutual_tls_wants_a_client_certificate_signed_by_the_ca() {
     let sec = Security {
-        tls_cert: Some(tls_dir().join("server.pem")),
-        tls_key: Some(tls_dir().join("server.key")),
         tls_client_ca: Some(tls_dir().join("ca.pem")),
-        auth_token_file: None,
+        ..tls_security()
     };
     let server = start(sec, false).await;
     let mut opts = ClientOptions {
@@ -218,4 +233,406 @@ async fn reflection_answers_in_v1_and_v1alpha() {
         "{names:?}"
     );
     server.shutdown().await.unwrap();
+}
+
+/// Waits until the server closes `s`: a read gives end of file or an error (bytes it sends
+/// first, such as a TLS alert, are passed over). Panics when that does not happen within
+/// [`ENDS`].
+async fn closed_by_server(s: &mut TcpStream, what: &str) {
+    let mut buf = [0u8; 512];
+    let closed = async {
+        loop {
+            match s.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(_) => continue,
+            }
+        }
+    };
+    tokio::time::timeout(ENDS, closed)
+        .await
+        .unwrap_or_else(|_| panic!("{what}: the server kept the connection open"));
+}
+
+/// True while the server has neither sent anything on `s` nor closed it.
+fn still_open(s: &TcpStream) -> bool {
+    let mut buf = [0u8; 1];
+    matches!(s.try_read(&mut buf), Err(e) if e.kind() == std::io::ErrorKind::WouldBlock)
+}
+
+/// A TLS channel to `server` trusting the test CA.
+async fn tls_channel(server: &RunningServer) -> Result<tonic::transport::Channel, String> {
+    Endpoint::from_shared(url(server))
+        .unwrap()
+        .tls_config(ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read("ca.pem"))))
+        .unwrap()
+        .connect()
+        .await
+        .map_err(|e| format!("{e:?}"))
+}
+
+/// Health over a new TLS connection answers SERVING.
+async fn health_over_new_connection(
+    server: &RunningServer,
+) -> Result<tonic::transport::Channel, String> {
+    let channel = tls_channel(server).await?;
+    let status = tonic_health::pb::health_client::HealthClient::new(channel.clone())
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .map_err(|e| format!("{e:?}"))?
+        .into_inner()
+        .status;
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    Ok(channel)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_that_does_not_finish_its_handshake_is_closed() {
+    // TLS: a client that connects and sends nothing; the same for a plaintext server, where the
+    // handshake is the client's first bytes
+    for tls in [true, false] {
+        let mut security = if tls {
+            tls_security()
+        } else {
+            Security::default()
+        };
+        security.handshake_timeout_ms = 200;
+        let server = start(security, false).await;
+        let mut silent = TcpStream::connect(server.addr).await.unwrap();
+        closed_by_server(&mut silent, &format!("a silent client, tls {tls}")).await;
+        // a client that does its handshake is served all the same
+        let mut c = Client::connect_with(
+            &format!("http://127.0.0.1:{}", server.addr.port()),
+            &ClientOptions {
+                root_cert: tls.then(|| read("ca.pem")),
+                ..Default::default()
+            },
+        )
+        .await
+        .unwrap();
+        let info = c.create_session(request()).await.unwrap();
+        assert_eq!(code(c.close(&info.session_id).await), Code::Ok);
+        server.shutdown().await.unwrap();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_the_connection_cap_handshakes_are_dropped_first() {
+    let mut config = ServiceConfig {
+        security: Security {
+            // long: every close below is the cap's doing, not the timeout's
+            handshake_timeout_ms: 600_000,
+            ..tls_security()
+        },
+        ..Default::default()
+    };
+    config.limits.max_connections = 4;
+    let server = start_config(config).await;
+    // four connections that never start their handshake fill the cap
+    let mut silent = vec![];
+    for _ in 0..4 {
+        silent.push(TcpStream::connect(server.addr).await.unwrap());
+    }
+    // a real client still gets health: the oldest silent connection made room for it
+    let first = health_over_new_connection(&server)
+        .await
+        .expect("a client at the cap of silent connections");
+    closed_by_server(&mut silent[0], "the oldest silent connection").await;
+    for (i, s) in silent.iter().enumerate().skip(1) {
+        assert!(still_open(s), "silent connection {i} was closed too");
+    }
+    // three more established connections take the whole cap: the silent ones all make room
+    let mut clients = vec![first];
+    for _ in 0..3 {
+        clients.push(health_over_new_connection(&server).await.unwrap());
+    }
+    for (i, s) in silent.iter_mut().enumerate().skip(1) {
+        closed_by_server(s, &format!("silent connection {i}")).await;
+    }
+    // established connections are never dropped for a newcomer: it is refused
+    assert!(
+        health_over_new_connection(&server).await.is_err(),
+        "a fifth connection over a cap of four"
+    );
+    for c in &clients {
+        common::assert_serving(c.clone(), "").await;
+    }
+    // a connection that ends gives its place back
+    drop(clients.pop());
+    let deadline = tokio::time::Instant::now() + ENDS;
+    loop {
+        if health_over_new_connection(&server).await.is_ok() {
+            break;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the closed connection's place was never given back"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hundreds_of_idle_handshakes_do_not_keep_a_client_from_health() {
+    let server = start(tls_security(), false).await;
+    let mut idle = vec![];
+    for _ in 0..300 {
+        idle.push(TcpStream::connect(server.addr).await.unwrap());
+    }
+    health_over_new_connection(&server)
+        .await
+        .expect("health past 300 idle handshakes");
+    drop(idle);
+    server.shutdown().await.unwrap();
+}
+
+/// A raw client whose requests carry `authorization: <header>` as given.
+fn with_authorization(
+    channel: tonic::transport::Channel,
+    header: Option<&'static str>,
+) -> neuropilot::grpc::proto::controller_client::ControllerClient<
+    tonic::service::interceptor::InterceptedService<
+        tonic::transport::Channel,
+        impl tonic::service::Interceptor,
+    >,
+> {
+    neuropilot::grpc::proto::controller_client::ControllerClient::with_interceptor(
+        channel,
+        move |mut req: tonic::Request<()>| {
+            if let Some(h) = header {
+                req.metadata_mut()
+                    .insert("authorization", h.parse().unwrap());
+            }
+            Ok(req)
+        },
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_bearer_scheme_is_matched_in_any_case() {
+    let sec = Security {
+        auth_token_file: Some(token_file("case-token")),
+        ..Default::default()
+    };
+    let server = start(sec, false).await;
+    let channel = Endpoint::from_shared(server.url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let list = neuropilot::grpc::proto::ListSessionsRequest {};
+    for header in [
+        "Bearer case-token",
+        "bearer case-token",
+        "BEARER case-token",
+        "bEaReR   case-token",
+    ] {
+        let r = with_authorization(channel.clone(), Some(header))
+            .list_sessions(list)
+            .await;
+        assert!(r.is_ok(), "{header:?}: {r:?}");
+    }
+    for header in [
+        "Bearer Case-Token",
+        "Bearercase-token",
+        "Basic case-token",
+        "case-token",
+    ] {
+        let r = with_authorization(channel.clone(), Some(header))
+            .list_sessions(list)
+            .await;
+        assert_eq!(r.unwrap_err().code(), Code::Unauthenticated, "{header:?}");
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[test]
+fn a_token_no_client_can_send_is_refused_at_start() {
+    let dir = std::env::temp_dir().join(format!("np-token-chars-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let check = |name: &str, bytes: &[u8]| {
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).unwrap();
+        neuropilot::grpc::security::token(&Security {
+            auth_token_file: Some(path),
+            ..Default::default()
+        })
+    };
+    // visible ASCII, surrounding whitespace trimmed: accepted as it is
+    let ok = check("ok", b"\n  A-z0-9._~+/=!#$%&'*^`|:;<>?@[]{}\"\\(),  \n").unwrap();
+    assert_eq!(
+        ok.as_deref(),
+        Some("A-z0-9._~+/=!#$%&'*^`|:;<>?@[]{}\"\\(),")
+    );
+    // what a metadata value cannot carry, or carries ambiguously, is an error at start
+    for (name, bytes) in [
+        ("space", &b"two words"[..]),
+        ("tab", b"two\twords"),
+        ("control", b"to\x01ken"),
+        ("delete", b"to\x7fken"),
+        ("non-ascii", "tök".as_bytes()),
+        ("not-utf8", b"\xff\xfeab"),
+        ("long", &[b'a'; 4097][..]),
+    ] {
+        let e = check(name, bytes).expect_err(name);
+        assert!(!e.to_string().is_empty());
+    }
+    assert!(check("max", &[b'a'; 4096]).is_ok());
+}
+
+/// The reflection services' list over `channel`, with `authorization` as given.
+async fn reflection_list(
+    channel: tonic::transport::Channel,
+    header: Option<&'static str>,
+    alpha: bool,
+) -> Result<(), tonic::Status> {
+    use tokio_stream::StreamExt;
+    let auth = move |mut req: tonic::Request<()>| {
+        if let Some(h) = header {
+            req.metadata_mut()
+                .insert("authorization", h.parse().unwrap());
+        }
+        Ok(req)
+    };
+    if alpha {
+        use tonic_reflection::pb::v1alpha::{
+            server_reflection_client::ServerReflectionClient,
+            server_reflection_request::MessageRequest, ServerReflectionRequest,
+        };
+        let ask = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut replies = ServerReflectionClient::with_interceptor(channel, auth)
+            .server_reflection_info(tokio_stream::iter(vec![ask]))
+            .await?
+            .into_inner();
+        replies.next().await.expect("a reply")?;
+    } else {
+        use tonic_reflection::pb::v1::{
+            server_reflection_client::ServerReflectionClient,
+            server_reflection_request::MessageRequest, ServerReflectionRequest,
+        };
+        let ask = ServerReflectionRequest {
+            host: String::new(),
+            message_request: Some(MessageRequest::ListServices(String::new())),
+        };
+        let mut replies = ServerReflectionClient::with_interceptor(channel, auth)
+            .server_reflection_info(tokio_stream::iter(vec![ask]))
+            .await?
+            .into_inner();
+        replies.next().await.expect("a reply")?;
+    }
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_needs_the_token() {
+    let sec = Security {
+        auth_token_file: Some(token_file("reflect")),
+        ..Default::default()
+    };
+    let server = start(sec, false).await;
+    let channel = Endpoint::from_shared(server.url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    for alpha in [false, true] {
+        for header in [None, Some("Bearer wrong")] {
+            let e = reflection_list(channel.clone(), header, alpha)
+                .await
+                .expect_err("reflection without the token");
+            assert_eq!(e.code(), Code::Unauthenticated, "alpha {alpha}, {header:?}");
+        }
+        reflection_list(channel.clone(), Some("Bearer reflect"), alpha)
+            .await
+            .unwrap();
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// Runs `neuropilot serve` with `args` until it says where it serves (Ok, and it is then
+/// stopped) or exits (Err with its stderr).
+#[cfg(unix)]
+fn serve_outcome(args: &[&str]) -> Result<(), String> {
+    use std::io::BufRead;
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+        .arg("serve")
+        .args(args)
+        .env("RUST_LOG", "neuropilot=info")
+        .stderr(Stdio::piped())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut seen = String::new();
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains("neuropilot serving") {
+                let _ = tx.send(Ok(()));
+                return;
+            }
+            seen.push_str(&line);
+            seen.push('\n');
+        }
+        let _ = tx.send(Err(seen));
+    });
+    let outcome = rx.recv_timeout(ENDS).expect("serve starts or exits");
+    if outcome.is_ok() {
+        let _ = child.kill();
+    }
+    let _ = child.wait();
+    outcome
+}
+
+#[cfg(unix)]
+#[test]
+fn serve_refuses_a_plaintext_token_beyond_loopback() {
+    let token = token_file("plain-token");
+    let token = token.to_str().unwrap();
+    for listen in ["0.0.0.0:0", "[::]:0"] {
+        let e = serve_outcome(&["--listen", listen, "--auth-token-file", token]).expect_err(listen);
+        assert!(e.contains("--allow-plaintext-token"), "{listen}: {e}");
+        serve_outcome(&[
+            "--listen",
+            listen,
+            "--auth-token-file",
+            token,
+            "--allow-plaintext-token",
+        ])
+        .unwrap_or_else(|e| panic!("{listen} with --allow-plaintext-token: {e}"));
+    }
+    // on loopback, with TLS, or without a token: served
+    for args in [
+        &["--listen", "127.0.0.1:0", "--auth-token-file", token][..],
+        &["--listen", "127.0.0.2:0", "--auth-token-file", token],
+        &["--listen", "[::1]:0", "--auth-token-file", token],
+        &["--listen", "0.0.0.0:0"],
+    ] {
+        serve_outcome(args).unwrap_or_else(|e| panic!("{args:?}: {e}"));
+    }
+    let cert = tls_dir().join("server.pem");
+    let key = tls_dir().join("server.key");
+    serve_outcome(&[
+        "--listen",
+        "0.0.0.0:0",
+        "--auth-token-file",
+        token,
+        "--tls-cert",
+        cert.to_str().unwrap(),
+        "--tls-key",
+        key.to_str().unwrap(),
+    ])
+    .unwrap();
 }

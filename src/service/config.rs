@@ -20,6 +20,7 @@
 //! max_request_bytes = 16777216            # gRPC message size limits, both ways
 //! max_reply_bytes = 67108864
 //! max_streams_per_connection = 4096       # HTTP/2 concurrent streams per connection
+//! max_connections = 1024                  # open connections; at the cap handshakes go first
 //!
 //! [defaults]
 //! solver = "auto"
@@ -41,6 +42,7 @@
 //! tls_key = "server.key"           # PEM private key
 //! tls_client_ca = "ca.pem"         # PEM CA: clients must present a certificate it signed (mTLS)
 //! auth_token_file = "token"        # every RPC but grpc.health.v1 needs `authorization: Bearer <token>`
+//! handshake_timeout_ms = 10000     # a connection's TLS handshake (or first bytes) within this
 //!
 //! [telemetry]                      # all off by default; see `crate::telemetry`
 //! log_format = "text"              # or "json"
@@ -95,6 +97,10 @@ pub struct Limits {
     pub max_reply_bytes: usize,
     /// Concurrent HTTP/2 streams on one connection (a fleet client multiplexes many).
     pub max_streams_per_connection: u32,
+    /// Open connections to the gRPC port, in their handshake or established. At the cap, a
+    /// connection still in its handshake is dropped (the oldest first) to make room for a new
+    /// one; with none in a handshake, the new connection is closed at once.
+    pub max_connections: usize,
 }
 
 impl Default for Limits {
@@ -118,6 +124,7 @@ impl Default for Limits {
             max_request_bytes: 16 << 20,
             max_reply_bytes: 64 << 20,
             max_streams_per_connection: 4096,
+            max_connections: 1024,
         }
     }
 }
@@ -200,7 +207,7 @@ pub struct ServiceConfig {
 }
 
 /// The `[security]` table: TLS and the bearer token (all unset by default).
-#[derive(Debug, Clone, PartialEq, Default, Deserialize, Serialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Security {
     /// PEM certificate chain of the server (TLS, with `tls_key`).
@@ -211,6 +218,21 @@ pub struct Security {
     pub tls_client_ca: Option<std::path::PathBuf>,
     /// A file holding the one bearer token (its content, surrounding whitespace trimmed).
     pub auth_token_file: Option<std::path::PathBuf>,
+    /// How long a new connection may take to finish its TLS handshake (without TLS: to send its
+    /// first bytes) before it is closed.
+    pub handshake_timeout_ms: u64,
+}
+
+impl Default for Security {
+    fn default() -> Self {
+        Security {
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            auth_token_file: None,
+            handshake_timeout_ms: 10_000,
+        }
+    }
 }
 
 /// Why a configuration was refused.
