@@ -33,6 +33,10 @@ pub struct Args {
     /// (`authorization: Bearer <token>`).
     #[arg(long, value_name = "FILE")]
     auth_token_file: Option<PathBuf>,
+    /// Serve a bearer token without TLS on an address other hosts reach (anything but
+    /// 127.0.0.0/8 and ::1), where it travels in clear: refused without this flag.
+    #[arg(long)]
+    allow_plaintext_token: bool,
     #[command(flatten)]
     telemetry: TelemetryArgs,
 }
@@ -70,6 +74,11 @@ pub fn run(a: Args) -> Result<()> {
         .map_err(|e| anyhow!(e))
         .context("the security flags")?;
     let listen = a.listen;
+    neuropilot::grpc::security::check_plaintext_token(
+        listen,
+        &config.security,
+        a.allow_plaintext_token,
+    )?;
     super::block_on(async move {
         let _guard =
             neuropilot::telemetry::init(&config.telemetry).context("starting telemetry")?;

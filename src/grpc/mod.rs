@@ -4,7 +4,9 @@
 //! - [`proto`]: the generated `neuropilot.v1` messages, client and server;
 //! - [`spec`]: requests into the service's plans, with every check the model does not do;
 //! - [`server`]: the `Controller` implementation (a thin layer of conversions);
-//! - [`status`]: the one place where errors become gRPC status codes.
+//! - [`status`]: the one place where errors become gRPC status codes;
+//! - [`security`]: TLS settings and the bearer token, read and checked at start;
+//! - [`transport`]: the port's connections: handshakes with a timeout, the connection cap.
 //!
 //! [`serve`] runs the server until its shutdown future resolves; then every stream ends with
 //! UNAVAILABLE, every session closes, and the call returns.
@@ -13,6 +15,7 @@ pub mod security;
 pub mod server;
 pub mod spec;
 pub mod status;
+pub mod transport;
 
 /// The generated `neuropilot.v1` protocol.
 #[allow(missing_docs, clippy::all)]
@@ -189,17 +192,24 @@ pub async fn serve_bound(
     }
 
     tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
-    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     let limits = registry.config.limits.clone();
+    let incoming = transport::incoming(
+        listener,
+        transport::Admission {
+            tls,
+            handshake_timeout: Duration::from_millis(registry.config.security.handshake_timeout_ms),
+            max_connections: limits.max_connections,
+        },
+        token.clone(),
+    );
     // a silent peer is noticed within keepalive interval + timeout, and its streams end then;
     // concurrency is bounded per connection, high enough for a fleet client's many streams
+    // TLS is done by `transport` (with its handshake timeout and the connection cap), so tonic
+    // sees established connections only
     let mut builder = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(20)))
         .http2_keepalive_timeout(Some(Duration::from_secs(10)))
         .max_concurrent_streams(Some(limits.max_streams_per_connection));
-    if let Some(tls) = tls {
-        builder = builder.tls_config(tls)?;
-    }
     use tonic::service::interceptor::InterceptedService;
     let serving = builder
         .add_service(health_service)

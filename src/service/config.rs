@@ -91,6 +91,7 @@ pub struct Limits {
     pub max_weights_bytes: u64,
     /// Characters of a name (weights, `save_as`, shared-memory plant).
     pub max_name_length: usize,
+
     /// Bytes of one request message (gRPC decoding limit).
     pub max_request_bytes: usize,
     /// Bytes of one reply message (gRPC encoding limit).
@@ -285,6 +286,12 @@ impl ServiceConfig {
         }
         if sec.tls_client_ca.is_some() && sec.tls_cert.is_none() {
             return Err("security: tls_client_ca needs tls_cert and tls_key".into());
+        }
+        if sec.handshake_timeout_ms == 0 {
+            return Err("security.handshake_timeout_ms must be at least 1".into());
+        }
+        if self.limits.max_connections == 0 {
+            return Err("limits.max_connections must be at least 1".into());
         }
         if self.runtime.channel_capacity == 0 {
             return Err("runtime.channel_capacity must be at least 1".into());
