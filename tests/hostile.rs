@@ -1011,6 +1011,7 @@ async fn two_learns_with_one_name_agree_with_the_file() {
         samples: 300,
         seed,
         save_as: "shared".into(),
+        overwrite: true,
         ..Default::default()
     };
     let (mut ca, mut cb) = (h.client.clone(), h.client.clone());
@@ -1097,7 +1098,9 @@ fn babbling_distrusts_a_broken_clock() {
 }
 
 /// SIGTERM ends `neuropilot serve` within `runtime.shutdown_grace_ms` even while a client holds
-/// a stream it stopped reading; a client that still reads gets UNAVAILABLE.
+/// a stream it stopped reading; a client that still reads gets UNAVAILABLE; a running Learn with
+/// `save_as` saves what it learned (and says so) before its stream ends UNAVAILABLE; then the
+/// process exits.
 #[cfg(unix)]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_ends_the_server_whatever_the_clients_do() {
@@ -1105,10 +1108,14 @@ async fn sigterm_ends_the_server_whatever_the_clients_do() {
     use std::process::{Command, Stdio};
     let dir = temp_dir("sigterm");
     let cfg = dir.join("serve.toml");
-    std::fs::write(&cfg, "[runtime]\nshutdown_grace_ms = 1000\n").unwrap();
+    std::fs::write(&cfg, "[runtime]\nshutdown_grace_ms = 2000\n").unwrap();
+    let weights = dir.join("weights");
+    std::fs::create_dir_all(&weights).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_neuropilot"))
         .args(["serve", "--listen", "127.0.0.1:0", "--config"])
         .arg(&cfg)
+        .arg("--weights")
+        .arg(&weights)
         .env("RUST_LOG", "neuropilot=info")
         .stderr(Stdio::piped())
         .stdout(Stdio::null())
@@ -1147,6 +1154,22 @@ async fn sigterm_ends_the_server_whatever_the_clients_do() {
     let _unread = c.stream_control(ReceiverStream::new(rx)).await.unwrap();
     let (tx2, mut reading) = common::open_control(&mut c, good_tick(&id, 0), 2).await;
     reading.message().await.unwrap().expect("a first reply");
+    // a long Learn that saves, on a session of its own, past its first report
+    let learner = common::create(&mut c, good_session()).await.session_id;
+    let mut learning = common::learn(
+        &mut c,
+        proto::LearnRequest {
+            session_id: learner,
+            samples: 50_000_000,
+            report_every: 200,
+            seed: 3,
+            save_as: "at-sigterm".into(),
+            ..Default::default()
+        },
+    )
+    .await;
+    let first = learning.message().await.unwrap().expect("a first report");
+    assert_eq!(first.samples_done, 200);
     let pid = child.id().to_string();
     assert!(Command::new("kill")
         .args(["-TERM", &pid])
@@ -1161,6 +1184,25 @@ async fn sigterm_ends_the_server_whatever_the_clients_do() {
         Ok(None) => {}
         Ok(Some(r)) => panic!("a reply after SIGTERM: {r:?}"),
     }
+    // the Learn's last message names the save, then its stream ends UNAVAILABLE
+    let mut last = first;
+    let learn_end = tokio::time::timeout(ENDS, async {
+        loop {
+            match learning.message().await {
+                Ok(Some(p)) => last = p,
+                Ok(None) => return None,
+                Err(e) => return Some(e),
+            }
+        }
+    })
+    .await
+    .expect("the Learn's stream ends");
+    assert!(last.done && last.saved_as == "at-sigterm", "{last:?}");
+    assert_eq!(
+        learn_end.map(|e| e.code()),
+        Some(Code::Unavailable),
+        "the Learn's stream"
+    );
     let (done_tx, done_rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
         let _ = done_tx.send(child.wait());
@@ -1170,6 +1212,10 @@ async fn sigterm_ends_the_server_whatever_the_clients_do() {
         .expect("the process ends")
         .unwrap();
     assert!(status.success(), "{status}");
+    // what was saved is on disk, whole
+    let saved =
+        neuropilot::formats::weights::read(&weights.join("at-sigterm.safetensors")).unwrap();
+    assert!(saved.meta.samples >= 200, "{}", saved.meta.samples);
     drop((tx, tx2));
 }
 

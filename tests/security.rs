@@ -636,3 +636,81 @@ fn serve_refuses_a_plaintext_token_beyond_loopback() {
     ])
     .unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn start_fails_when_the_security_material_cannot_be_used() {
+    let dir = std::env::temp_dir().join(format!("np-bad-material-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let not_pem = dir.join("not.pem");
+    std::fs::write(&not_pem, "not a certificate\n").unwrap();
+    let unsendable = dir.join("token");
+    std::fs::write(&unsendable, "tök\n").unwrap();
+    let missing = dir.join("missing");
+    let cases = [
+        (
+            "a missing certificate",
+            Security {
+                tls_cert: Some(missing.clone()),
+                ..tls_security()
+            },
+        ),
+        (
+            "a certificate file without a certificate",
+            Security {
+                tls_cert: Some(not_pem.clone()),
+                ..tls_security()
+            },
+        ),
+        (
+            "a key file without a key",
+            Security {
+                tls_key: Some(not_pem.clone()),
+                ..tls_security()
+            },
+        ),
+        (
+            "a key that is not the certificate's",
+            Security {
+                tls_key: Some(tls_dir().join("client.key")),
+                ..tls_security()
+            },
+        ),
+        (
+            "a client CA file without a certificate",
+            Security {
+                tls_client_ca: Some(not_pem.clone()),
+                ..tls_security()
+            },
+        ),
+        (
+            "a missing token file",
+            Security {
+                auth_token_file: Some(missing.clone()),
+                ..Default::default()
+            },
+        ),
+        (
+            "a token no client can send",
+            Security {
+                auth_token_file: Some(unsendable.clone()),
+                ..Default::default()
+            },
+        ),
+    ];
+    for (what, security) in cases {
+        let mut config = ServiceConfig {
+            security,
+            ..Default::default()
+        };
+        config.telemetry.dashboard = Some("127.0.0.1:0".parse().unwrap());
+        match RunningServer::start("127.0.0.1:0".parse().unwrap(), config, Arc::new(NoWeights))
+            .await
+        {
+            Ok(s) => {
+                let _ = s.shutdown().await;
+                panic!("{what}: the server started");
+            }
+            Err(e) => assert!(!e.to_string().is_empty(), "{what}"),
+        }
+    }
+}

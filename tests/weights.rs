@@ -345,25 +345,59 @@ mod through_the_service {
         (dir, server, c)
     }
 
+    fn learn_request(id: &str, samples: u64, save_as: &str) -> proto::LearnRequest {
+        proto::LearnRequest {
+            session_id: id.into(),
+            samples,
+            seed: 5,
+            save_as: save_as.into(),
+            report_every: samples / 4,
+            ..Default::default()
+        }
+    }
+
     async fn learn(
         c: &mut Client,
         id: &str,
         samples: u64,
         save_as: &str,
     ) -> Vec<proto::LearnProgress> {
-        let mut s = common::learn(
-            c,
-            proto::LearnRequest {
-                session_id: id.into(),
-                samples,
-                seed: 5,
-                save_as: save_as.into(),
-                report_every: samples / 4,
-                ..Default::default()
-            },
-        )
-        .await;
+        let mut s = common::learn(c, learn_request(id, samples, save_as)).await;
         common::progress(&mut s).await
+    }
+
+    /// [`learn`] replacing the weights saved under `save_as`.
+    async fn relearn(
+        c: &mut Client,
+        id: &str,
+        samples: u64,
+        save_as: &str,
+    ) -> Vec<proto::LearnProgress> {
+        let req = proto::LearnRequest {
+            overwrite: true,
+            ..learn_request(id, samples, save_as)
+        };
+        let mut s = common::learn(c, req).await;
+        common::progress(&mut s).await
+    }
+
+    /// Every message of `s` up to its end, and the status it ended with (None: OK), within 60 s.
+    async fn messages_and_end(
+        s: &mut tonic::Streaming<proto::LearnProgress>,
+    ) -> (Vec<proto::LearnProgress>, Option<tonic::Status>) {
+        let mut all = vec![];
+        let end = tokio::time::timeout(std::time::Duration::from_secs(60), async {
+            loop {
+                match s.message().await {
+                    Ok(Some(p)) => all.push(p),
+                    Ok(None) => return None,
+                    Err(e) => return Some(e),
+                }
+            }
+        })
+        .await
+        .expect("the stream ends");
+        (all, end)
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -415,7 +449,7 @@ mod through_the_service {
         assert_eq!(b.commands, "learned:shared");
         let before = info(&mut c, &b.session_id).await;
         // a second learning run on session a publishes version 2: b follows at its next tick
-        let p = learn(&mut c, &a.session_id, 400, "shared").await;
+        let p = relearn(&mut c, &a.session_id, 400, "shared").await;
         assert_eq!(p.last().unwrap().version, 2);
         let mut s = common::drive(
             &mut c,
@@ -487,6 +521,115 @@ mod through_the_service {
         );
         let i = info(&mut c, &a.session_id).await;
         assert_eq!(i.commands, "learned:partial");
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn closing_a_session_saves_its_running_learn() {
+        let (dir, server, mut c) = start_in("service-close-save").await;
+        let a = common::create(&mut c, session(10, true, "", false)).await;
+        let mut s = common::learn(
+            &mut c,
+            proto::LearnRequest {
+                session_id: a.session_id.clone(),
+                samples: 1_000_000,
+                seed: 1,
+                save_as: "at-close".into(),
+                report_every: 200,
+                ..Default::default()
+            },
+        )
+        .await;
+        let first = s.message().await.unwrap().unwrap();
+        assert_eq!(first.samples_done, 200);
+        c.close_session(proto::SessionRef {
+            session_id: a.session_id.clone(),
+        })
+        .await
+        .unwrap();
+        // the run stops at a sample boundary, saves, says so, and the stream ends ABORTED
+        let (messages, end) = messages_and_end(&mut s).await;
+        let last = messages.last().expect("a final message");
+        assert!(last.done && last.saved_as == "at-close", "{last:?}");
+        assert!(last.save_error.is_empty(), "{last:?}");
+        assert_eq!(end.map(|e| e.code()), Some(Code::Aborted));
+        let w = weights::read(&dir.join("at-close.safetensors")).unwrap();
+        assert!(
+            w.meta.samples >= 200 && w.meta.samples < 1_000_000,
+            "{}",
+            w.meta.samples
+        );
+        // the saved weights serve a new session by name
+        let b = common::create(&mut c, session(10, true, "at-close", false)).await;
+        assert_eq!(b.commands, "learned:at-close");
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn save_as_keeps_existing_weights_unless_asked_to_overwrite() {
+        let (dir, server, mut c) = start_in("service-overwrite").await;
+        let a = common::create(&mut c, session(10, true, "", false)).await;
+        let p = learn(&mut c, &a.session_id, 400, "kept").await;
+        assert_eq!(p.last().unwrap().version, 1);
+        let path = dir.join("kept.safetensors");
+        let before = std::fs::read(&path).unwrap();
+        // a name that exists: refused before any work, the file untouched
+        let e = c
+            .learn(proto::LearnRequest {
+                seed: 9,
+                ..learn_request(&a.session_id, 400, "kept")
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::AlreadyExists, "{e:?}");
+        assert!(
+            e.message().contains("kept") && e.message().contains("overwrite"),
+            "{}",
+            e.message()
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), before);
+        // a file put there by hand counts as existing too
+        std::fs::copy(&path, dir.join("by-hand.safetensors")).unwrap();
+        let e = c
+            .learn(learn_request(&a.session_id, 400, "by-hand"))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::AlreadyExists, "{e:?}");
+        // asked to: replaced, published as version 2
+        let p = relearn(&mut c, &a.session_id, 800, "kept").await;
+        let last = p.last().unwrap();
+        assert!(last.saved_as == "kept" && last.version == 2, "{last:?}");
+        assert_eq!(weights::read(&path).unwrap().meta.samples, 800);
+        server.shutdown().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_number_of_weights_names_is_bounded() {
+        let dir = scratch("service-names");
+        let mut config = ServiceConfig::default();
+        config.limits.max_weights_names = 2;
+        let (server, mut c) =
+            common::start(config, Arc::new(WeightsDir::open(&dir).unwrap())).await;
+        let a = common::create(&mut c, session(10, true, "", false)).await;
+        for name in ["one", "two"] {
+            let p = learn(&mut c, &a.session_id, 200, name).await;
+            assert_eq!(p.last().unwrap().saved_as, name);
+        }
+        // a third name: refused before any work, naming the limit
+        let e = c
+            .learn(learn_request(&a.session_id, 200, "three"))
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        assert!(e.message().contains("max_weights_names"), "{}", e.message());
+        assert!(!dir.join("three.safetensors").exists());
+        // replacing a name adds none
+        let p = relearn(&mut c, &a.session_id, 200, "two").await;
+        assert_eq!(p.last().unwrap().version, 2);
+        // a name removed from the directory gives its place back
+        std::fs::remove_file(dir.join("one.safetensors")).unwrap();
+        let p = learn(&mut c, &a.session_id, 200, "three").await;
+        assert_eq!(p.last().unwrap().saved_as, "three");
         server.shutdown().await.unwrap();
     }
 

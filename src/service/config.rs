@@ -17,6 +17,7 @@
 //! max_learn_work_per_report = 4294967296  # samples per report x work per sample + the report
 //! max_weights_bytes = 1073741824
 //! max_name_length = 128
+//! max_weights_names = 1024                # names in the weights store; past it a new save_as is refused
 //! max_request_bytes = 16777216            # gRPC message size limits, both ways
 //! max_reply_bytes = 67108864
 //! max_streams_per_connection = 4096       # HTTP/2 concurrent streams per connection
@@ -91,7 +92,9 @@ pub struct Limits {
     pub max_weights_bytes: u64,
     /// Characters of a name (weights, `save_as`, shared-memory plant).
     pub max_name_length: usize,
-
+    /// Names of learned weights a store holds (files in the weights directory and weights
+    /// published); a save under a new name past it is RESOURCE_EXHAUSTED.
+    pub max_weights_names: usize,
     /// Bytes of one request message (gRPC decoding limit).
     pub max_request_bytes: usize,
     /// Bytes of one reply message (gRPC encoding limit).
@@ -122,6 +125,7 @@ impl Default for Limits {
             max_learn_work_per_report: 1 << 32,
             max_weights_bytes: 1 << 30,
             max_name_length: 128,
+            max_weights_names: 1024,
             max_request_bytes: 16 << 20,
             max_reply_bytes: 64 << 20,
             max_streams_per_connection: 4096,
