@@ -117,6 +117,20 @@ pub enum WeightsError {
         /// The store's limit.
         max: u64,
     },
+    /// Weights of that name exist and the save was not asked to replace them.
+    #[error("weights called {name:?} exist already")]
+    Exists {
+        /// The name.
+        name: String,
+    },
+    /// A save under a new name when the store already holds as many names as it may.
+    #[error("the store holds {count} names of weights, as many as it may ({max})")]
+    TooManyNames {
+        /// Names held now.
+        count: usize,
+        /// The most it may hold.
+        max: usize,
+    },
     /// A weights name that is not a plain file stem.
     #[error("invalid weights name {name:?}: use letters, digits, '_', '-' and '.', not starting with '.', at most 255 characters")]
     BadName {
@@ -740,7 +754,28 @@ impl PendingSave {
     pub fn commit(mut self) -> Result<(), WeightsError> {
         std::fs::rename(&self.tmp, &self.dest).map_err(io(&self.dest))?;
         self.done = true;
-        let dir = parent(&self.dest);
+        Self::sync_dir(&self.dest)
+    }
+
+    /// Puts the temporary file in place only if nothing is at the destination (atomically, by a
+    /// hard link, so another process saving the same name at once cannot be overwritten either):
+    /// [`WeightsError::Exists`] when something is.
+    pub fn commit_new(self, name: &str) -> Result<(), WeightsError> {
+        match std::fs::hard_link(&self.tmp, &self.dest) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                return Err(WeightsError::Exists {
+                    name: name.to_string(),
+                })
+            }
+            Err(e) => return Err(io(&self.dest)(e)),
+        }
+        // the temporary name goes when `self` drops; the file stays under its destination
+        Self::sync_dir(&self.dest)
+    }
+
+    fn sync_dir(dest: &Path) -> Result<(), WeightsError> {
+        let dir = parent(dest);
         // directories cannot be opened for syncing everywhere; where they can, a failure is real
         if let Ok(d) = File::open(&dir) {
             d.sync_all().map_err(io(&dir))?;
@@ -871,8 +906,13 @@ impl WeightsDir {
     }
 
     /// The names present: stems of `*.safetensors` files (temporaries and hidden files skipped)
-    /// and weights published but not yet on disk, sorted.
+    /// and the names sessions still follow, sorted. A name whose file was removed is forgotten
+    /// once no session follows it.
     pub fn names(&self) -> Vec<String> {
+        {
+            let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
+            slots.retain(|name, slot| Arc::strong_count(slot) > 1 || self.path_of(name).exists());
+        }
         let mut out: Vec<String> = std::fs::read_dir(&self.dir)
             .into_iter()
             .flatten()
@@ -945,6 +985,59 @@ impl WeightsDir {
     /// Saves `w` as `name` atomically, then publishes it to every reader of the name; returns
     /// the new version. If the save fails, nothing is published and the old file stays.
     pub fn publish(&self, name: &str, w: Weights) -> Result<u64, WeightsError> {
+        self.publish_with(name, w, true, usize::MAX)
+    }
+
+    /// True when `name` holds weights: a file, or weights sessions follow.
+    pub fn exists(&self, name: &str) -> bool {
+        self.path_of(name).exists()
+            || self
+                .slots
+                .read()
+                .unwrap_or_else(|e| e.into_inner())
+                .get(name)
+                .is_some_and(|slot| Arc::strong_count(slot) > 1)
+    }
+
+    /// Whether a save under `name` may go ahead: [`WeightsError::Exists`] when the name holds
+    /// weights and `overwrite` is false, [`WeightsError::TooManyNames`] when it is a new name
+    /// and the store holds `max_names` already.
+    pub fn check_save(
+        &self,
+        name: &str,
+        overwrite: bool,
+        max_names: usize,
+    ) -> Result<(), WeightsError> {
+        check_name(name)?;
+        if self.exists(name) {
+            return if overwrite {
+                Ok(())
+            } else {
+                Err(WeightsError::Exists {
+                    name: name.to_string(),
+                })
+            };
+        }
+        let count = self.names().len();
+        if count >= max_names {
+            return Err(WeightsError::TooManyNames {
+                count,
+                max: max_names,
+            });
+        }
+        Ok(())
+    }
+
+    /// [`WeightsDir::publish`] under the rules of [`WeightsDir::check_save`], checked again
+    /// under the store's publishing lock (another save may have come first), and without
+    /// `overwrite` put in place only where no file is (atomically).
+    pub fn publish_with(
+        &self,
+        name: &str,
+        w: Weights,
+        overwrite: bool,
+        max_names: usize,
+    ) -> Result<u64, WeightsError> {
         check_name(name)?;
         let bytes = 8 * (w.commands.values.len() + w.mass.as_ref().map_or(0, |m| m.len())) as u64;
         if bytes > self.max_bytes {
@@ -955,7 +1048,13 @@ impl WeightsDir {
             });
         }
         let _publishing = self.publishing.lock().unwrap_or_else(|e| e.into_inner());
-        save(&self.path_of(name), &w)?;
+        self.check_save(name, overwrite, max_names)?;
+        let pending = PendingSave::write(&self.path_of(name), &w)?;
+        if overwrite {
+            pending.commit()?;
+        } else {
+            pending.commit_new(name)?;
+        }
         let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
         match slots.get(name) {
             Some(s) => Ok(s.replace(w)),

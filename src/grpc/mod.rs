@@ -77,15 +77,19 @@ pub async fn serve(
     serve_with(listener, config, Arc::new(NoWeights), shutdown).await
 }
 
-/// [`serve`] with a store of learned weights.
+/// [`serve`] with a store of learned weights. The TLS and token files are read and checked
+/// before anything else starts.
 pub async fn serve_with(
     listener: TcpListener,
     config: ServiceConfig,
     weights: Arc<dyn WeightsStore>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let material = security::Material::load(&config.security)?;
     let http = HttpListeners::bind(&config.telemetry).await?;
-    serve_bound(listener, http, config, weights, shutdown).await
+    prepare(listener, http, config, weights, material, shutdown)
+        .await?
+        .await
 }
 
 /// [`serve_with`] with the telemetry listeners (`config.telemetry.metrics` / `dashboard`)
@@ -97,6 +101,23 @@ pub async fn serve_bound(
     weights: Arc<dyn WeightsStore>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
+    let material = security::Material::load(&config.security)?;
+    prepare(listener, http, config, weights, material, shutdown)
+        .await?
+        .await
+}
+
+/// Everything that can keep the server from serving (the registry and its runtime, reflection,
+/// the telemetry servers), done before it is declared started; what it returns serves until
+/// `shutdown`.
+async fn prepare(
+    listener: TcpListener,
+    http: HttpListeners,
+    config: ServiceConfig,
+    weights: Arc<dyn WeightsStore>,
+    material: security::Material,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<impl Future<Output = Result<(), ServeError>> + Send, ServeError> {
     let addr = listener.local_addr()?;
     let token = CancellationToken::new();
     let registry = Arc::new(
@@ -117,9 +138,12 @@ pub async fn serve_bound(
         .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
-    let tls = security::tls(&registry.config.security)?;
+    let security::Material {
+        tls,
+        token: bearer_token,
+    } = material;
     let bearer = security::Bearer {
-        token: security::token(&registry.config.security)?,
+        token: bearer_token,
     };
     let authorize: Option<crate::telemetry::dashboard::Authorize> = bearer.token.clone().map(|t| {
         Arc::new(move |h: Option<&str>| security::bearer_matches(h, &t))
@@ -191,57 +215,80 @@ pub async fn serve_bound(
         });
     }
 
-    tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
-    let limits = registry.config.limits.clone();
-    let incoming = transport::incoming(
-        listener,
-        transport::Admission {
-            tls,
-            handshake_timeout: Duration::from_millis(registry.config.security.handshake_timeout_ms),
-            max_connections: limits.max_connections,
-        },
-        token.clone(),
-    );
-    // a silent peer is noticed within keepalive interval + timeout, and its streams end then;
-    // concurrency is bounded per connection, high enough for a fleet client's many streams
-    // TLS is done by `transport` (with its handshake timeout and the connection cap), so tonic
-    // sees established connections only
-    let mut builder = tonic::transport::Server::builder()
-        .http2_keepalive_interval(Some(Duration::from_secs(20)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(10)))
-        .max_concurrent_streams(Some(limits.max_streams_per_connection));
-    use tonic::service::interceptor::InterceptedService;
-    let serving = builder
-        .add_service(health_service)
-        .add_service(InterceptedService::new(reflection_v1, bearer.clone()))
-        .add_service(InterceptedService::new(reflection_v1alpha, bearer.clone()))
-        .add_service(InterceptedService::new(
-            ControllerServer::new(service)
-                .max_decoding_message_size(limits.max_request_bytes)
-                .max_encoding_message_size(limits.max_reply_bytes),
-            bearer.clone(),
-        ))
-        .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned());
-    // after the shutdown signal, streams get `shutdown_grace_ms` to end; then the server stops
-    // whatever its clients do
-    let deadline = {
-        let token = token.clone();
-        async move {
-            token.cancelled().await;
-            tokio::time::sleep(grace).await;
+    Ok(async move {
+        tracing::info!(%addr, "neuropilot serving neuropilot.v1.Controller");
+        let limits = registry.config.limits.clone();
+        let incoming = transport::incoming(
+            listener,
+            transport::Admission {
+                tls,
+                handshake_timeout: Duration::from_millis(
+                    registry.config.security.handshake_timeout_ms,
+                ),
+                max_connections: limits.max_connections,
+            },
+            token.clone(),
+        );
+        // a silent peer is noticed within keepalive interval + timeout, and its streams end then;
+        // concurrency is bounded per connection, high enough for a fleet client's many streams
+        // TLS is done by `transport` (with its handshake timeout and the connection cap), so tonic
+        // sees established connections only
+        let mut builder = tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(Duration::from_secs(20)))
+            .http2_keepalive_timeout(Some(Duration::from_secs(10)))
+            .max_concurrent_streams(Some(limits.max_streams_per_connection));
+        use tonic::service::interceptor::InterceptedService;
+        let serving = builder
+            .add_service(health_service)
+            .add_service(InterceptedService::new(reflection_v1, bearer.clone()))
+            .add_service(InterceptedService::new(reflection_v1alpha, bearer.clone()))
+            .add_service(InterceptedService::new(
+                ControllerServer::new(service)
+                    .max_decoding_message_size(limits.max_request_bytes)
+                    .max_encoding_message_size(limits.max_reply_bytes),
+                bearer.clone(),
+            ))
+            .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned());
+        // after the shutdown signal, streams get `shutdown_grace_ms` to end; then the server stops
+        // whatever its clients do
+        let signalled = Arc::new(std::sync::OnceLock::new());
+        let deadline = {
+            let (token, signalled) = (token.clone(), signalled.clone());
+            async move {
+                token.cancelled().await;
+                let _ = signalled.set(tokio::time::Instant::now());
+                tokio::time::sleep(grace).await;
+            }
+        };
+        let result = tokio::select! {
+            r = serving => r,
+            _ = deadline => {
+                tracing::warn!(?grace, "streams did not end within the grace period; stopping anyway");
+                Ok(())
+            }
+        };
+        token.cancel();
+        registry.close_all();
+        // jobs whose clients left may still be saving what they learned: they get what is left of
+        // the grace period (from the signal), no more
+        registry.jobs.close();
+        let end = signalled
+            .get()
+            .copied()
+            .unwrap_or_else(tokio::time::Instant::now)
+            + grace;
+        if tokio::time::timeout_at(end, registry.jobs.wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                jobs = registry.jobs.len(),
+                "jobs still running after the grace period; stopping anyway"
+            );
         }
-    };
-    let result = tokio::select! {
-        r = serving => r,
-        _ = deadline => {
-            tracing::warn!(?grace, "streams did not end within the grace period; stopping anyway");
-            Ok(())
-        }
-    };
-    token.cancel();
-    registry.close_all();
-    tracing::info!(%addr, "server stopped");
-    result.map_err(ServeError::from)
+        tracing::info!(%addr, "server stopped");
+        result.map_err(ServeError::from)
+    })
 }
 
 /// A server running in the background (tests, benches, embedding).
@@ -264,20 +311,28 @@ impl RunningServer {
         Self::start(addr, ServiceConfig::default(), Arc::new(NoWeights)).await
     }
 
-    /// Binds `addr` (port 0 = any free port) and serves in a background task.
+    /// Binds `addr` (port 0 = any free port) and serves in a background task. Fails, having
+    /// started nothing that goes on, when the server could not serve: unusable TLS or token
+    /// files (read first), an address or telemetry port that cannot be bound, a registry that
+    /// cannot start.
     pub async fn start(
         addr: SocketAddr,
         config: ServiceConfig,
         weights: Arc<dyn WeightsStore>,
     ) -> Result<Self, ServeError> {
+        // the security files first, then the listeners, then everything else that can fail:
+        // an Ok here is a server that serves
+        let material = security::Material::load(&config.security)?;
         let listener = TcpListener::bind(addr).await?;
         let addr = listener.local_addr()?;
         let http = HttpListeners::bind(&config.telemetry).await?;
         let (metrics_addr, dashboard_addr) = (http.metrics_addr(), http.dashboard_addr());
         let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-        let join = tokio::spawn(serve_bound(listener, http, config, weights, async move {
+        let serving = prepare(listener, http, config, weights, material, async move {
             let _ = rx.await;
-        }));
+        })
+        .await?;
+        let join = tokio::spawn(serving);
         Ok(RunningServer {
             addr,
             metrics_addr,

@@ -172,6 +172,25 @@ pub fn token(s: &Security) -> Result<Option<Arc<str>>, SecurityError> {
     Ok(Some(text.into()))
 }
 
+/// The security material of a server, read and checked: its TLS settings and its token.
+#[derive(Debug, Clone, Default)]
+pub struct Material {
+    /// TLS, when the server has a certificate.
+    pub tls: Option<Arc<rustls::ServerConfig>>,
+    /// The bearer token requests must carry.
+    pub token: Option<Arc<str>>,
+}
+
+impl Material {
+    /// Reads and checks every file `s` names ([`tls`], [`token`]).
+    pub fn load(s: &Security) -> Result<Self, SecurityError> {
+        Ok(Material {
+            tls: tls(s)?,
+            token: token(s)?,
+        })
+    }
+}
+
 /// True when other hosts can reach `ip`: anything but 127.0.0.0/8 and ::1 (and ::1's IPv4-mapped
 /// form of 127.0.0.0/8); the unspecified addresses 0.0.0.0 and :: listen on every interface.
 pub fn reachable_from_other_hosts(ip: IpAddr) -> bool {

@@ -440,6 +440,18 @@ impl Controller for ControllerService {
             )
             .into());
         }
+        if let Some(name) = plan.save_as.clone() {
+            // refused before any work: an existing name without overwrite, a new name past the
+            // store's bound (the store may read its directory: off the async workers)
+            let rules = crate::service::SaveRules {
+                overwrite: plan.overwrite,
+                max_names: limits.max_weights_names,
+            };
+            let store = self.registry.weights.clone();
+            self.registry
+                .compute(move || store.check_save(&name, rules))
+                .await??;
+        }
         let source = plan.shm_plant.clone().map(|name| {
             crate::shm::attach::babbling_source(
                 name,

@@ -505,6 +505,7 @@ pub fn learn_plan(
             seed: req.seed,
         },
         save_as: (!req.save_as.is_empty()).then(|| req.save_as.clone()),
+        overwrite: req.overwrite,
         shm_plant: (!req.shm_plant.is_empty()).then(|| req.shm_plant.clone()),
         report_every_asked: req.report_every != 0,
         speed_field: true,

@@ -5,7 +5,8 @@
 //! | malformed spec, wrong dimension, NaN/inf, outside the box, inside an obstacle, bad map | INVALID_ARGUMENT |
 //! | unknown session | NOT_FOUND |
 //! | no path between start and target (or only through a passage the lattice does not keep); LEARNED without (loadable, fitting) weights | FAILED_PRECONDITION |
-//! | limits: sessions, neurons per session, total memory, streams, samples, steps | RESOURCE_EXHAUSTED |
+//! | limits: sessions, neurons per session, total memory, streams, samples, steps, weights names | RESOURCE_EXHAUSTED |
+//! | `save_as` names existing weights and the request does not ask to overwrite them | ALREADY_EXISTS |
 //! | a drive stalled or collided; the session closed while streaming | ABORTED |
 //! | a drive ran out of steps | DEADLINE_EXCEEDED |
 //! | the server is shutting down; a shared-memory plant died, went silent, stopped, is absent or busy | UNAVAILABLE |
@@ -35,6 +36,7 @@ pub fn code(e: &ServiceError) -> Code {
         ServiceError::SessionNotFound(_) => Code::NotFound,
         ServiceError::Limit(_) => Code::ResourceExhausted,
         ServiceError::NoWeights(_) => Code::FailedPrecondition,
+        ServiceError::AlreadyExists(_) => Code::AlreadyExists,
         ServiceError::SessionClosed(_) | ServiceError::DriveAborted(_) => Code::Aborted,
         ServiceError::ShuttingDown | ServiceError::PlantUnavailable(_) => Code::Unavailable,
         ServiceError::OutOfSteps(_) => Code::DeadlineExceeded,

@@ -20,6 +20,9 @@ pub enum ServiceError {
     /// A configured limit would be exceeded.
     #[error("resource exhausted: {0}")]
     Limit(String),
+    /// What the request would create exists already (weights under a `save_as` name).
+    #[error("already exists: {0}")]
+    AlreadyExists(String),
     /// LEARNED commands without usable weights.
     #[error("learned weights unavailable: {0}")]
     NoWeights(String),

@@ -10,6 +10,7 @@ use super::config::Limits;
 use super::error::ServiceError;
 use super::registry::Registry;
 use super::session::Session;
+use super::weights::SaveRules;
 use crate::model::babbling::{babble_reporting, report_work, sample_work, LearnProgress, Truth};
 use crate::model::grid::Discretization;
 use crate::model::learning::{LearnConfig, Learner, Movement};
@@ -35,6 +36,8 @@ pub struct LearnPlan {
     pub config: LearnConfig,
     /// Name to save under.
     pub save_as: Option<String>,
+    /// Whether the save may replace weights already saved under `save_as`.
+    pub overwrite: bool,
     /// The plant process babbled against, if not the model (for the weights' description).
     pub shm_plant: Option<String>,
     /// Whether `report_every` was asked for (else it is lowered to fit the work limit).
@@ -219,6 +222,8 @@ where
     F: FnMut(LearnReport) -> Fut,
     Fut: Future<Output = bool>,
 {
+    // counted until it has saved, so that a server stopping waits (within its grace) for it
+    let _job = registry.jobs.token();
     // the learner's tables count against the server's memory while the job runs
     let _reservation = registry.reserve_bytes(Learner::bytes_for(
         session.net.disc.as_ref(),
@@ -239,6 +244,9 @@ where
     }
     tracing::info!(session = %session.id, samples = plan.samples, shm_plant = ?plan.shm_plant, "learning started");
     let mut client_gone = false;
+    // the session closed (CloseSession, or the server stopping) under a run that saves: it
+    // stops, saves what it learned, then ends with the session's error
+    let mut closed = false;
     let mut progress_open = true;
     let mut gone = std::pin::pin!(gone);
     let learned = loop {
@@ -263,9 +271,13 @@ where
                 client_gone = true;
                 cancel.store(true, Ordering::Release);
             }
-            _ = session.cancel.cancelled() => {
+            _ = session.cancel.cancelled(), if !closed => {
                 cancel.store(true, Ordering::Release);
-                return Err(ServiceError::SessionClosed(session.id.clone()));
+                if plan.save_as.is_none() {
+                    return Err(ServiceError::SessionClosed(session.id.clone()));
+                }
+                // the thread stops at its next sample; its result is saved below
+                closed = true;
             }
         }
     };
@@ -312,7 +324,14 @@ where
             let _saving = lock.lock().await;
             let store = registry.weights.clone();
             let n = name.clone();
-            match registry.compute(move || store.publish(&n, w)).await? {
+            let rules = SaveRules {
+                overwrite: plan.overwrite,
+                max_names: registry.config.limits.max_weights_names,
+            };
+            match registry
+                .compute(move || store.publish(&n, w, rules))
+                .await?
+            {
                 Ok(version) => {
                     session
                         .commands
@@ -343,9 +362,12 @@ where
                 .map_err(mismatch)?;
         }
     }
-    tracing::info!(session = %session.id, samples = learned.learner.samples(), cancelled = client_gone, saved_as = ?last.saved, "learning ended");
+    tracing::info!(session = %session.id, samples = learned.learner.samples(), cancelled = client_gone, closed, saved_as = ?last.saved, "learning ended");
     if !client_gone {
         emit(last).await;
+    }
+    if closed {
+        return Err(ServiceError::SessionClosed(session.id.clone()));
     }
     Ok(())
 }

@@ -28,4 +28,4 @@ pub mod weights;
 pub use config::ServiceConfig;
 pub use error::ServiceError;
 pub use registry::Registry;
-pub use weights::{MemoryWeights, NoWeights, WeightsStore};
+pub use weights::{MemoryWeights, NoWeights, SaveRules, WeightsStore};

@@ -69,6 +69,9 @@ pub struct Registry {
     pub shutdown: CancellationToken,
     /// What the dashboard shows (disabled unless `telemetry.dashboard` is set).
     pub hub: Arc<Hub>,
+    /// Jobs that must finish before the process exits (a Learn, through its save): a server
+    /// stopping waits for them within its grace period.
+    pub jobs: tokio_util::task::TaskTracker,
     /// The runtime the sessions' layer actors run on (see [`crate::layers`]).
     layers: Option<tokio::runtime::Runtime>,
     save_locks: DashMap<String, Arc<tokio::sync::Mutex<()>>>,
@@ -118,6 +121,7 @@ impl Registry {
             config,
             weights,
             shutdown,
+            jobs: tokio_util::task::TaskTracker::new(),
             layers: Some(layers),
             save_locks: DashMap::new(),
             next_id: AtomicU64::new(1),

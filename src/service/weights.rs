@@ -40,18 +40,56 @@ pub trait WeightsStore: Send + Sync {
         false
     }
 
+    /// Whether a save under `name` may go ahead under `rules`, asked before a Learn starts:
+    /// [`ServiceError::AlreadyExists`] when the name holds weights and the rules do not
+    /// overwrite, [`ServiceError::Limit`] when it is a new name past `rules.max_names`.
+    fn check_save(&self, _name: &str, _rules: SaveRules) -> Result<(), ServiceError> {
+        Ok(())
+    }
+
     /// Saves `weights` under `name` (atomically) and publishes them to the sessions following
-    /// the name; returns the new version.
+    /// the name, under `rules` (checked again as the save happens); returns the new version.
     fn publish(
         &self,
         name: &str,
         _weights: crate::formats::weights::Weights,
+        _rules: SaveRules,
     ) -> Result<u64, ServiceError> {
         Err(ServiceError::NoWeights(format!(
             "cannot save weights {name:?}: this server keeps no weights directory \
              (start it with `neuropilot serve --weights DIR`)"
         )))
     }
+}
+
+/// What a save may do to the names a store holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SaveRules {
+    /// Replace weights already saved under the name.
+    pub overwrite: bool,
+    /// Names the store may hold at most (`limits.max_weights_names`).
+    pub max_names: usize,
+}
+
+impl SaveRules {
+    /// Replace anything, no bound on names (the command-line tools').
+    pub const ANY: SaveRules = SaveRules {
+        overwrite: true,
+        max_names: usize::MAX,
+    };
+}
+
+fn exists_error(name: &str) -> ServiceError {
+    ServiceError::AlreadyExists(format!(
+        "weights called {name:?} exist already; set overwrite to replace them"
+    ))
+}
+
+fn too_many_names(count: usize, max: usize) -> ServiceError {
+    ServiceError::Limit(format!(
+        "the weights store holds {count} names; limits.max_weights_names allows {max}: \
+         overwrite an existing name or remove one"
+    ))
 }
 
 /// No learned weights at all.
@@ -127,12 +165,43 @@ impl WeightsStore for MemoryWeights {
         true
     }
 
+    fn check_save(&self, name: &str, rules: SaveRules) -> Result<(), ServiceError> {
+        if self.tables.contains_key(name) {
+            return if rules.overwrite {
+                Ok(())
+            } else {
+                Err(exists_error(name))
+            };
+        }
+        let count = self.tables.len();
+        if count >= rules.max_names {
+            return Err(too_many_names(count, rules.max_names));
+        }
+        Ok(())
+    }
+
     fn publish(
         &self,
         name: &str,
         weights: crate::formats::weights::Weights,
+        rules: SaveRules,
     ) -> Result<u64, ServiceError> {
-        self.tables.insert(name.to_string(), weights.commands);
+        // checked again under the map's lock of this name, so two saves cannot both pass
+        let count = self.tables.len();
+        match self.tables.entry(name.to_string()) {
+            dashmap::Entry::Occupied(mut e) => {
+                if !rules.overwrite {
+                    return Err(exists_error(name));
+                }
+                e.insert(weights.commands);
+            }
+            dashmap::Entry::Vacant(e) => {
+                if count >= rules.max_names {
+                    return Err(too_many_names(count, rules.max_names));
+                }
+                e.insert(weights.commands);
+            }
+        }
         Ok(1)
     }
 }
@@ -165,17 +234,42 @@ impl WeightsStore for crate::formats::weights::WeightsDir {
         self.slot(name).ok().map(|s| s as Arc<dyn SharedCommands>)
     }
 
+    fn check_save(&self, name: &str, rules: SaveRules) -> Result<(), ServiceError> {
+        crate::formats::weights::WeightsDir::check_save(
+            self,
+            name,
+            rules.overwrite,
+            rules.max_names,
+        )
+        .map_err(|e| save_error(name, e))
+    }
+
     fn publish(
         &self,
         name: &str,
         weights: crate::formats::weights::Weights,
+        rules: SaveRules,
     ) -> Result<u64, ServiceError> {
-        crate::formats::weights::WeightsDir::publish(self, name, weights).map_err(|e| match e {
-            crate::formats::weights::WeightsError::TooLarge { .. } => {
-                ServiceError::Limit(format!("saving weights {name:?}: {e}"))
-            }
-            e => ServiceError::NoWeights(format!("saving weights {name:?}: {e}")),
-        })
+        crate::formats::weights::WeightsDir::publish_with(
+            self,
+            name,
+            weights,
+            rules.overwrite,
+            rules.max_names,
+        )
+        .map_err(|e| save_error(name, e))
+    }
+}
+
+fn save_error(name: &str, e: crate::formats::weights::WeightsError) -> ServiceError {
+    use crate::formats::weights::WeightsError;
+    match e {
+        WeightsError::Exists { .. } => exists_error(name),
+        WeightsError::TooManyNames { count, max } => too_many_names(count, max),
+        WeightsError::TooLarge { .. } => {
+            ServiceError::Limit(format!("saving weights {name:?}: {e}"))
+        }
+        e => ServiceError::NoWeights(format!("saving weights {name:?}: {e}")),
     }
 }
 
@@ -218,7 +312,7 @@ mod tests {
     fn without_a_store_nothing_loads_or_saves() {
         let s = NoWeights;
         assert!(!s.can_publish());
-        let e = s.publish("w", zeros(&need(2))).unwrap_err();
+        let e = s.publish("w", zeros(&need(2)), SaveRules::ANY).unwrap_err();
         assert!(e.to_string().contains("--weights DIR"), "{e}");
         let e = s.load("w", &need(2)).err().unwrap();
         assert!(e.to_string().contains("\"w\""), "{e}");
@@ -230,7 +324,7 @@ mod tests {
         let s = MemoryWeights::new();
         assert!(s.can_publish());
         assert!(s.load("w", &need(2)).is_err());
-        assert_eq!(s.publish("w", zeros(&need(2))).unwrap(), 1);
+        assert_eq!(s.publish("w", zeros(&need(2)), SaveRules::ANY).unwrap(), 1);
         let t = s.load("w", &need(2)).unwrap();
         assert_eq!(t.controls(), 2);
         s.insert("a", CommandTable::zeros(16 * 4, 2));
@@ -240,5 +334,39 @@ mod tests {
         // the table fits the lattice but not a plant of three controls
         let e = s.load("w", &need(3)).err().unwrap();
         assert!(e.to_string().contains("needs 64 x 3"), "{e}");
+    }
+
+    #[test]
+    fn memory_weights_keep_names_unless_told_and_bound_their_number() {
+        let s = MemoryWeights::new();
+        let keep = SaveRules {
+            overwrite: false,
+            max_names: 2,
+        };
+        assert_eq!(s.check_save("a", keep), Ok(()));
+        s.publish("a", zeros(&need(2)), keep).unwrap();
+        for e in [
+            s.check_save("a", keep).unwrap_err(),
+            s.publish("a", zeros(&need(2)), keep).unwrap_err(),
+        ] {
+            assert!(matches!(e, ServiceError::AlreadyExists(_)), "{e}");
+        }
+        s.publish("b", zeros(&need(2)), keep).unwrap();
+        for e in [
+            s.check_save("c", keep).unwrap_err(),
+            s.publish("c", zeros(&need(2)), keep).unwrap_err(),
+        ] {
+            assert!(
+                matches!(&e, ServiceError::Limit(m) if m.contains("max_weights_names")),
+                "{e}"
+            );
+        }
+        let replace = SaveRules {
+            overwrite: true,
+            ..keep
+        };
+        assert_eq!(s.check_save("a", replace), Ok(()));
+        s.publish("a", zeros(&need(2)), replace).unwrap();
+        assert_eq!(s.names(), ["a", "b"]);
     }
 }

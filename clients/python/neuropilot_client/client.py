@@ -203,7 +203,7 @@ class Client:
 
     def learn(self, session_id: str, samples: int, *, timeout: Optional[float] = None, **options) -> Iterator[Any]:
         """``Learn`` with ``LearnRequest(session_id, samples, **options)`` (``seed``, ``save_as``,
-        ``report_every``, ``schedule``, ...): yields each ``LearnProgress``; the last has
+        ``overwrite``, ``report_every``, ``schedule``, ...): yields each ``LearnProgress``; the last has
         ``done = True``. Closing the iterator early cancels the call (the server keeps the
         weights learned so far)."""
         request = pb2.LearnRequest(session_id=session_id, samples=samples, **options)
