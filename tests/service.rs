@@ -934,3 +934,163 @@ async fn presets_choose_the_defaults_and_explicit_fields_win() {
     assert_ne!(learned[0], learned[2], "{learned:?}");
     server.shutdown().await.unwrap();
 }
+
+/// The container build and the Kubernetes manifests in `deploy/` agree with the server: the
+/// port and the command line its CLI accepts, the gRPC health probes it answers, a termination
+/// grace period that covers the configured shutdown grace. (No container runtime or cluster
+/// here: the files are parsed and checked.)
+mod deploy {
+    use neuropilot::service::ServiceConfig;
+    use yaml_rust2::{Yaml, YamlLoader};
+
+    fn repo(path: &str) -> String {
+        std::fs::read_to_string(format!("{}/{path}", env!("CARGO_MANIFEST_DIR")))
+            .unwrap_or_else(|e| panic!("{path}: {e}"))
+    }
+
+    fn serve_help() -> String {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+            .args(["serve", "--help"])
+            .output()
+            .expect("neuropilot serve --help");
+        assert!(out.status.success());
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    /// The port of `serve --listen`'s default address.
+    fn default_port(help: &str) -> i64 {
+        let at = help
+            .find("[default: 127.0.0.1:")
+            .expect("a default listen address");
+        let rest = &help[at + "[default: 127.0.0.1:".len()..];
+        rest[..rest.find(']').unwrap()].parse().unwrap()
+    }
+
+    fn strs(y: &Yaml) -> Vec<String> {
+        y.as_vec()
+            .expect("a list")
+            .iter()
+            .map(|v| v.as_str().expect("a string").to_string())
+            .collect()
+    }
+
+    /// Every `--flag` of `args` is one `serve` knows.
+    fn flags_known(args: &[String], help: &str) {
+        for a in args.iter().filter(|a| a.starts_with("--")) {
+            assert!(help.contains(&format!("{a} ")), "serve has no {a}");
+        }
+    }
+
+    #[test]
+    fn the_manifests_and_the_container_build_agree_with_the_server() {
+        let help = serve_help();
+        let port = default_port(&help);
+        let docs = YamlLoader::load_from_str(&repo("deploy/kubernetes/neuropilot.yaml")).unwrap();
+        let kind = |k: &str| {
+            docs.iter()
+                .find(|d| d["kind"].as_str() == Some(k))
+                .unwrap_or_else(|| panic!("no {k}"))
+        };
+
+        // the configuration the pods get parses, and its grace is what the pod's covers
+        let toml = kind("ConfigMap")["data"]["serve.toml"].as_str().unwrap();
+        let config = ServiceConfig::from_toml(toml).expect("the ConfigMap's serve.toml");
+        let image_config = ServiceConfig::from_toml(&repo("deploy/serve.toml")).unwrap();
+        assert_eq!(
+            config, image_config,
+            "the image's serve.toml is the ConfigMap's"
+        );
+        let grace_ms = config.runtime.shutdown_grace_ms;
+        assert!(grace_ms >= ServiceConfig::default().runtime.shutdown_grace_ms);
+
+        let pod = &kind("Deployment")["spec"]["template"]["spec"];
+        let period_s = pod["terminationGracePeriodSeconds"].as_i64().unwrap();
+        assert!(
+            period_s * 1000 > grace_ms as i64,
+            "terminationGracePeriodSeconds {period_s} s does not cover shutdown_grace_ms {grace_ms}"
+        );
+        assert_eq!(pod["securityContext"]["runAsNonRoot"].as_bool(), Some(true));
+        let c = &pod["containers"][0];
+        let args = strs(&c["args"]);
+        assert_eq!(args[0], "serve");
+        let listen = args.iter().position(|a| a == "--listen").unwrap();
+        assert_eq!(args[listen + 1], format!("0.0.0.0:{port}"));
+        flags_known(&args, &help);
+        // a token beyond loopback comes with TLS here (or the explicit flag)
+        if args.iter().any(|a| a == "--auth-token-file") {
+            assert!(
+                args.iter().any(|a| a == "--tls-cert")
+                    || args.iter().any(|a| a == "--allow-plaintext-token")
+            );
+        }
+        assert_eq!(c["ports"][0]["containerPort"].as_i64(), Some(port));
+        let ready = &c["readinessProbe"]["grpc"];
+        assert_eq!(ready["port"].as_i64(), Some(port));
+        assert_eq!(ready["service"].as_str(), Some("neuropilot.v1.Controller"));
+        let live = &c["livenessProbe"]["grpc"];
+        assert_eq!(live["port"].as_i64(), Some(port));
+        assert!(
+            live["service"].is_badvalue() || live["service"].as_str() == Some(""),
+            "liveness asks for the empty service name, SERVING while the server drains"
+        );
+        // the weights directory is one volume every replica shares
+        let weights_dir = &args[args.iter().position(|a| a == "--weights").unwrap() + 1];
+        let mount = c["volumeMounts"]
+            .as_vec()
+            .unwrap()
+            .iter()
+            .find(|m| m["mountPath"].as_str() == Some(weights_dir))
+            .expect("the weights directory is mounted");
+        let volume = pod["volumes"]
+            .as_vec()
+            .unwrap()
+            .iter()
+            .find(|v| v["name"] == mount["name"])
+            .unwrap();
+        let claim = volume["persistentVolumeClaim"]["claimName"]
+            .as_str()
+            .unwrap();
+        let pvc = kind("PersistentVolumeClaim");
+        assert_eq!(pvc["metadata"]["name"].as_str(), Some(claim));
+        assert_eq!(strs(&pvc["spec"]["accessModes"]), ["ReadWriteMany"]);
+
+        // a headless Service for client-side balancing, on the port
+        let svc = &kind("Service")["spec"];
+        assert_eq!(svc["clusterIP"].as_str(), Some("None"));
+        assert_eq!(svc["ports"][0]["port"].as_i64(), Some(port));
+
+        // the container build: multi-stage, a non-root user, the same command line as the pods
+        // but for the Secrets' TLS and token files
+        let dockerfile = repo("deploy/Dockerfile");
+        let lines: Vec<&str> = dockerfile.lines().map(str::trim).collect();
+        assert!(lines.iter().filter(|l| l.starts_with("FROM ")).count() >= 2);
+        assert!(lines.iter().any(|l| l.contains("cargo build --release")));
+        let user = lines
+            .iter()
+            .rev()
+            .find_map(|l| l.strip_prefix("USER "))
+            .unwrap();
+        assert!(
+            !user.starts_with("root") && !user.starts_with("0"),
+            "USER {user}"
+        );
+        assert!(lines.contains(&format!("EXPOSE {port}").as_str()));
+        let cmd = lines.iter().find_map(|l| l.strip_prefix("CMD ")).unwrap();
+        let cmd: Vec<String> = serde_json::from_str(cmd).unwrap();
+        flags_known(&cmd, &help);
+        let secrets = ["--tls-cert", "--tls-key", "--auth-token-file"];
+        let mut pod_args = vec![];
+        let mut skip = false;
+        for a in &args {
+            if std::mem::take(&mut skip) {
+                continue;
+            }
+            if secrets.contains(&a.as_str()) {
+                skip = true;
+                continue;
+            }
+            pod_args.push(a.clone());
+        }
+        assert_eq!(cmd, pod_args);
+    }
+}
