@@ -1094,3 +1094,132 @@ mod deploy {
         assert_eq!(cmd, pod_args);
     }
 }
+
+/// Told to stop, the server drains, step by step in this order: the Controller's health says
+/// NOT_SERVING at once while the server as a whole stays SERVING (what a readiness and a liveness
+/// probe ask); new sessions are refused UNAVAILABLE; a running stream goes on and every reply says
+/// `draining`; a running Learn with `save_as` stops in time to save, says so, and ends
+/// UNAVAILABLE; the stream still running when the grace is over ends UNAVAILABLE, not before; the
+/// server stops. (The timeouts are hang guards; the only time measured is a lower bound.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopping_server_drains_in_order() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let grace = Duration::from_millis(1500);
+    let mut config = ServiceConfig::default();
+    config.runtime.shutdown_grace_ms = grace.as_millis() as u64;
+    let weights = Arc::new(MemoryWeights::new());
+    let (server, mut c) = start(config, weights.clone()).await;
+    let channel = Channel::from_shared(server.url())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let a = common::create(&mut c, create_req(world(16), rotation())).await;
+    let b = common::create(&mut c, create_req(world(12), rotation())).await;
+    let mut s = Stream::open(&mut c).await;
+    let first = s
+        .ask(tick(&a.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]))
+        .await
+        .unwrap();
+    assert!(!first.draining);
+    let mut learning = common::learn(
+        &mut c,
+        proto::LearnRequest {
+            session_id: b.session_id.clone(),
+            samples: 50_000_000,
+            report_every: 100,
+            seed: 1,
+            save_as: "drained".into(),
+            ..Default::default()
+        },
+    )
+    .await;
+    assert_eq!(learning.message().await.unwrap().unwrap().samples_done, 100);
+
+    let signalled = std::time::Instant::now();
+    let stopping = tokio::spawn(server.shutdown());
+    let status = |h: &mut tonic_health::pb::health_client::HealthClient<Channel>, service: &str| {
+        let mut h = h.clone();
+        let service = service.to_string();
+        async move {
+            h.check(tonic_health::pb::HealthCheckRequest { service })
+                .await
+                .unwrap()
+                .into_inner()
+                .status
+        }
+    };
+    // 1. out of rotation: the Controller NOT_SERVING (bounded wait for the signal to land)
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while status(&mut health, "neuropilot.v1.Controller").await != ServingStatus::NotServing as i32
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the Controller never went NOT_SERVING"
+        );
+        tokio::task::yield_now().await;
+    }
+    assert_eq!(status(&mut health, "").await, ServingStatus::Serving as i32);
+    // 2. no new sessions
+    let e = c
+        .create_session(create_req(world(8), rotation()))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unavailable, "{e:?}");
+    // 3. the running stream goes on, draining; 4. the Learn saves and ends UNAVAILABLE first;
+    // 5. then the stream ends UNAVAILABLE, once the grace is over
+    let learn_end = tokio::spawn(async move {
+        let mut last = None;
+        let end = loop {
+            match learning.message().await {
+                Ok(Some(p)) => last = Some(p),
+                Ok(None) => break None,
+                Err(e) => break Some(e),
+            }
+        };
+        (last, end, std::time::Instant::now())
+    });
+    let mut q = [0.9, 0.9];
+    let mut draining_replies = 0;
+    let stream_end = loop {
+        match tokio::time::timeout(Duration::from_secs(30), s.ask(tick("", 1, &q, &[]))).await {
+            Ok(Ok(r)) => {
+                assert!(r.draining, "a reply after the drain began says so");
+                draining_replies += 1;
+                // stay near the start: the stream must still be running at the end of the grace
+                q = if q[0] > 0.85 { [0.8, 0.8] } else { [0.9, 0.9] };
+            }
+            Ok(Err(e)) => break e,
+            Err(_) => panic!("the stream never ended"),
+        }
+    };
+    let ended = std::time::Instant::now();
+    assert_eq!(stream_end.code(), Code::Unavailable, "{stream_end:?}");
+    assert!(draining_replies > 0);
+    assert!(
+        ended - signalled >= grace,
+        "the stream ended {:?} after the signal",
+        ended - signalled
+    );
+    let (last, end, learn_ended) = tokio::time::timeout(Duration::from_secs(30), learn_end)
+        .await
+        .expect("the Learn's stream ends")
+        .unwrap();
+    let last = last.expect("a last message");
+    assert!(last.done && last.saved_as == "drained", "{last:?}");
+    assert_eq!(end.map(|e| e.code()), Some(Code::Unavailable));
+    assert!(
+        learn_ended <= ended,
+        "the Learn saved and ended before the grace was over"
+    );
+    assert!(
+        weights.names().contains(&"drained".to_string()),
+        "the weights were saved"
+    );
+    tokio::time::timeout(Duration::from_secs(30), stopping)
+        .await
+        .expect("the server stops")
+        .unwrap()
+        .unwrap();
+}

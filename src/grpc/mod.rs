@@ -156,18 +156,44 @@ async fn prepare(
     )?;
     let grace = Duration::from_millis(registry.config.runtime.shutdown_grace_ms);
 
-    // the caller's signal cancels the token: streams end with UNAVAILABLE, then tonic drains
+    // the caller's signal starts the drain: the Controller's health goes NOT_SERVING at once (a
+    // readiness probe takes the replica out of rotation), new sessions are refused, the running
+    // streams go on with replies that say `draining` so that their clients move them elsewhere;
+    // Learns that save wind up in time to save; when nothing runs any more, or the grace is
+    // over, the token is cancelled: what still streams ends UNAVAILABLE, then tonic stops
+    let drain_started = Arc::new(std::sync::OnceLock::new());
     {
         let token = token.clone();
         let health = health.clone();
+        let registry = registry.clone();
+        let drain_started = drain_started.clone();
         tokio::spawn(async move {
             tokio::select! {
                 _ = shutdown => {}
                 _ = token.cancelled() => {}
             }
+            let started = tokio::time::Instant::now();
+            let _ = drain_started.set(started);
             health
                 .set_not_serving::<ControllerServer<server::ControllerService>>()
                 .await;
+            registry.draining.cancel();
+            tracing::info!(?grace, "draining: new sessions refused, running streams go on until they end or the grace is over");
+            let wind_up_at = started + grace.saturating_sub(save_reserve(grace));
+            let end_at = started + grace;
+            let mut poll = tokio::time::interval(DRAIN_POLL);
+            poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep_until(wind_up_at), if !registry.wind_up.is_cancelled() => {
+                        registry.wind_up.cancel();
+                    }
+                    _ = tokio::time::sleep_until(end_at) => break,
+                    _ = poll.tick() => if !registry.busy() { break },
+                    _ = token.cancelled() => break,
+                }
+            }
+            registry.wind_up.cancel();
             tracing::info!("shutting down: ending streams and closing sessions");
             token.cancel();
         });
@@ -249,15 +275,14 @@ async fn prepare(
                 bearer.clone(),
             ))
             .serve_with_incoming_shutdown(incoming, token.clone().cancelled_owned());
-        // after the shutdown signal, streams get `shutdown_grace_ms` to end; then the server stops
-        // whatever its clients do
-        let signalled = Arc::new(std::sync::OnceLock::new());
+        // the drain ends by cancelling the token (streams end UNAVAILABLE); a connection that
+        // does not close after that gets `STOP_AFTER_DRAIN`, then the server stops whatever its
+        // clients do
         let deadline = {
-            let (token, signalled) = (token.clone(), signalled.clone());
+            let token = token.clone();
             async move {
                 token.cancelled().await;
-                let _ = signalled.set(tokio::time::Instant::now());
-                tokio::time::sleep(grace).await;
+                tokio::time::sleep(STOP_AFTER_DRAIN).await;
             }
         };
         let result = tokio::select! {
@@ -272,11 +297,12 @@ async fn prepare(
         // jobs whose clients left may still be saving what they learned: they get what is left of
         // the grace period (from the signal), no more
         registry.jobs.close();
-        let end = signalled
+        let end = drain_started
             .get()
             .copied()
             .unwrap_or_else(tokio::time::Instant::now)
-            + grace;
+            + grace
+            + STOP_AFTER_DRAIN;
         if tokio::time::timeout_at(end, registry.jobs.wait())
             .await
             .is_err()
@@ -289,6 +315,17 @@ async fn prepare(
         tracing::info!(%addr, "server stopped");
         result.map_err(ServeError::from)
     })
+}
+
+/// How often a draining server looks whether anything still runs.
+const DRAIN_POLL: Duration = Duration::from_millis(20);
+/// After the drain, how long connections get to close before the server stops anyway.
+const STOP_AFTER_DRAIN: Duration = Duration::from_secs(2);
+
+/// The part of the grace period kept for the saves of Learns that wind up: a quarter of it, at
+/// most two seconds (a save is one weights file written, synced and renamed).
+fn save_reserve(grace: Duration) -> Duration {
+    (grace / 4).min(Duration::from_secs(2))
 }
 
 /// A server running in the background (tests, benches, embedding).

@@ -79,9 +79,10 @@ impl ControllerService {
     }
 }
 
-/// The wire form of a tick's answer.
-pub fn reply_to_proto(r: TickReply) -> proto::ControlReply {
+/// The wire form of a tick's answer; `draining` when the server is draining.
+pub fn reply_to_proto(r: TickReply, draining: bool) -> proto::ControlReply {
     proto::ControlReply {
+        draining,
         seq: r.seq,
         control: r.control,
         planned_velocity: r.planned_velocity,
@@ -101,13 +102,13 @@ pub fn reply_to_proto(r: TickReply) -> proto::ControlReply {
     }
 }
 
-/// The wire form of a drive step.
-pub fn step_to_proto(s: DriveStep) -> proto::DriveStep {
+/// The wire form of a drive step; `draining` when the server is draining.
+pub fn step_to_proto(s: DriveStep, draining: bool) -> proto::DriveStep {
     proto::DriveStep {
         step: s.step,
         time: s.time,
         state: s.state,
-        reply: Some(reply_to_proto(s.reply)),
+        reply: Some(reply_to_proto(s.reply, draining)),
         shm_round_trip_ns: s.shm_round_trip_ns,
         shm_published_ns: s.shm_published_ns,
     }
@@ -222,7 +223,8 @@ impl ControllerService {
                 r = tick => r?,
                 _ = tx.closed() => return Ok(()),
             };
-            if !send_or_cancel(tx, reply_to_proto(reply), &session).await? {
+            let reply = reply_to_proto(reply, self.registry.draining.is_cancelled());
+            if !send_or_cancel(tx, reply, &session).await? {
                 return Ok(()); // the client went away
             }
             let next = tokio::select! {
@@ -277,9 +279,10 @@ impl ControllerService {
                 crate::shm::BridgeConfig::from_runtime(&this.registry.config.runtime),
                 |batch: Vec<DriveStep>| {
                     let out = out.clone();
+                    let draining = this.registry.draining.is_cancelled();
                     async move {
                         for s in batch {
-                            if out.send(Ok(step_to_proto(s))).await.is_err() {
+                            if out.send(Ok(step_to_proto(s, draining))).await.is_err() {
                                 return false;
                             }
                         }
@@ -409,14 +412,16 @@ impl Controller for ControllerService {
             self.registry.config.defaults.stall_window,
         )?;
         let guard = session.start_stream(self.registry.config.limits.max_streams_per_session)?;
-        Ok(self.spawn_stream(move |_, tx| async move {
+        Ok(self.spawn_stream(move |this, tx| async move {
             let _guard = guard;
             tracing::info!(session = %session.id, max_steps = plan.max_steps, "drive started");
             let s = session.clone();
             let out = tx.clone();
+            let draining = this.registry.draining.clone();
             let r = crate::service::drive::run(session, plan, |step| {
                 let (out, s) = (out.clone(), s.clone());
-                async move { send_or_cancel(&out, step_to_proto(step), &s).await }
+                let step = step_to_proto(step, draining.is_cancelled());
+                async move { send_or_cancel(&out, step, &s).await }
             });
             let r = tokio::select! {
                 r = r => r,

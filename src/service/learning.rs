@@ -247,6 +247,9 @@ where
     // the session closed (CloseSession, or the server stopping) under a run that saves: it
     // stops, saves what it learned, then ends with the session's error
     let mut closed = false;
+    // a draining server winds up the runs that save, early enough for their saves to end
+    // within the grace period: they stop babbling, save, report it and end UNAVAILABLE
+    let mut wound_up = false;
     let mut progress_open = true;
     let mut gone = std::pin::pin!(gone);
     let learned = loop {
@@ -270,6 +273,11 @@ where
                 // cancelled: stop at the next sample boundary, keep what was learned
                 client_gone = true;
                 cancel.store(true, Ordering::Release);
+            }
+            _ = registry.wind_up.cancelled(), if plan.save_as.is_some() && !wound_up => {
+                tracing::info!(session = %session.id, "the server is draining: learning stops to save");
+                cancel.store(true, Ordering::Release);
+                wound_up = true;
             }
             _ = session.cancel.cancelled(), if !closed => {
                 cancel.store(true, Ordering::Release);
@@ -368,6 +376,10 @@ where
     }
     if closed {
         return Err(ServiceError::SessionClosed(session.id.clone()));
+    }
+    if wound_up {
+        // cut short by the server stopping: the client has the save, and learns why it ended
+        return Err(ServiceError::ShuttingDown);
     }
     Ok(())
 }

@@ -67,6 +67,12 @@ pub struct Registry {
     pub weights: Arc<dyn WeightsStore>,
     /// Cancelled at server shutdown.
     pub shutdown: CancellationToken,
+    /// Cancelled when the server starts draining (told to stop): new sessions are refused, the
+    /// running streams go on, their replies say `draining`, until `shutdown`.
+    pub draining: CancellationToken,
+    /// Cancelled when a draining server's Learn jobs that save must stop babbling, so that
+    /// their saves end within the grace period.
+    pub wind_up: CancellationToken,
     /// What the dashboard shows (disabled unless `telemetry.dashboard` is set).
     pub hub: Arc<Hub>,
     /// Jobs that must finish before the process exits (a Learn, through its save): a server
@@ -123,6 +129,8 @@ impl Registry {
             shutdown,
             jobs: tokio_util::task::TaskTracker::new(),
             layers: Some(layers),
+            draining: CancellationToken::new(),
+            wind_up: CancellationToken::new(),
             save_locks: DashMap::new(),
             next_id: AtomicU64::new(1),
             seed,
@@ -202,7 +210,7 @@ impl Registry {
     /// Creates a session from `plan` (the CPU-heavy parts on the layers runtime) and registers
     /// it.
     pub async fn create(self: &Arc<Self>, plan: SessionPlan) -> Result<Arc<Session>, ServiceError> {
-        if self.shutdown.is_cancelled() {
+        if self.shutdown.is_cancelled() || self.draining.is_cancelled() {
             return Err(ServiceError::ShuttingDown);
         }
         let reservation = self.reserve(plan.estimated_bytes())?;
@@ -425,6 +433,12 @@ impl Registry {
     /// True when no session is open.
     pub fn is_empty(&self) -> bool {
         self.sessions.is_empty()
+    }
+
+    /// True while a stream of some session or a job (a Learn) runs: what a draining server
+    /// waits for.
+    pub fn busy(&self) -> bool {
+        !self.jobs.is_empty() || self.sessions.iter().any(|s| s.streams() > 0)
     }
 
     /// Estimated bytes held by all sessions (including ones closed but still finishing a stream).
