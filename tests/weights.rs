@@ -187,6 +187,52 @@ fn the_registry_shares_and_publishes() {
 }
 
 #[test]
+fn replicas_sharing_a_directory_serve_each_others_saves() {
+    // two stores on one directory, as two replicas of the server
+    let dir = scratch("replicas");
+    learn_to_file(
+        &options(&dir.join("arm.safetensors"), 8, 200, 1),
+        &mut |_| {},
+    )
+    .unwrap();
+    let (a, b) = (
+        WeightsDir::open(&dir).unwrap(),
+        WeightsDir::open(&dir).unwrap(),
+    );
+    let on_b = b.slot("arm").unwrap();
+    let (v1, first) = on_b.current();
+    assert_eq!(first.meta.samples, 200);
+    // replica A saves new weights under the name: B reads the file again when asked for it
+    let mut newer = weights::read(&dir.join("arm.safetensors")).unwrap();
+    newer.meta.samples = 777;
+    Arc::make_mut(&mut newer.commands)
+        .values
+        .iter_mut()
+        .for_each(|x| *x *= 2.0);
+    a.publish("arm", newer).unwrap();
+    let again = b.slot("arm").unwrap();
+    assert!(
+        Arc::ptr_eq(&on_b, &again),
+        "the same slot, which B's sessions follow"
+    );
+    let (v2, now) = again.current();
+    assert_eq!((v2, now.meta.samples), (v1 + 1, 777));
+    assert_eq!(
+        now.commands.values[..],
+        weights::read(&a.path_of("arm")).unwrap().commands.values[..]
+    );
+    // asked again with nothing changed, nothing is read again
+    assert_eq!(b.slot("arm").unwrap().current().0, v2);
+    // and B's own save is not mistaken for a change by another replica
+    let mut own = weights::read(&dir.join("arm.safetensors")).unwrap();
+    own.meta.samples = 888;
+    let v3 = b.publish("arm", own).unwrap();
+    assert_eq!(b.slot("arm").unwrap().current().0, v3);
+    // both count the directory's files as the names they hold
+    assert_eq!(a.names(), b.names());
+}
+
+#[test]
 fn learned_weights_from_a_file_drive_the_rotation_plant_like_the_prewired_ones() {
     let k = 12;
     let dir = scratch("drive");

@@ -821,6 +821,30 @@ pub fn check_name(name: &str) -> Result<(), WeightsError> {
     }
 }
 
+/// What tells one version of a file from the next: an atomic save renames a new file over the
+/// old one, so its inode changes even when its size and modification time do not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FileStamp {
+    inode: u64,
+    len: u64,
+    modified: Option<std::time::SystemTime>,
+}
+
+impl FileStamp {
+    fn of(path: &Path) -> Option<FileStamp> {
+        let md = std::fs::metadata(path).ok()?;
+        #[cfg(unix)]
+        let inode = std::os::unix::fs::MetadataExt::ino(&md);
+        #[cfg(not(unix))]
+        let inode = 0;
+        Some(FileStamp {
+            inode,
+            len: md.len(),
+            modified: md.modified().ok(),
+        })
+    }
+}
+
 /// One name's current weights, swappable: readers take a snapshot `Arc`, writers replace it.
 #[derive(Debug)]
 pub struct WeightsSlot {
@@ -865,6 +889,9 @@ impl WeightsSlot {
 pub struct WeightsDir {
     dir: PathBuf,
     slots: RwLock<HashMap<String, Arc<WeightsSlot>>>,
+    /// The file each slot was last read from or saved to: another process sharing the directory
+    /// (a replica) may save over it, which [`WeightsDir::slot`] notices by the stamp.
+    stamps: std::sync::Mutex<HashMap<String, FileStamp>>,
     max_bytes: u64,
     /// Held from a save through its publish, so that the files and the slots agree.
     publishing: std::sync::Mutex<()>,
@@ -884,6 +911,7 @@ impl WeightsDir {
         Ok(WeightsDir {
             dir,
             slots: RwLock::new(HashMap::new()),
+            stamps: std::sync::Mutex::new(HashMap::new()),
             max_bytes: u64::MAX,
             publishing: std::sync::Mutex::new(()),
         })
@@ -932,18 +960,34 @@ impl WeightsDir {
         out
     }
 
-    /// The slot of `name`, reading its file on first use.
+    /// The slot of `name`, reading its file on first use, and again when the file changed since
+    /// (another process sharing the directory saved over it): the slot then holds the file's
+    /// weights under a new version, which the sessions that follow it take up.
     pub fn slot(&self, name: &str) -> Result<Arc<WeightsSlot>, WeightsError> {
         check_name(name)?;
-        if let Some(s) = self
+        let path = self.path_of(name);
+        let cached = self
             .slots
             .read()
             .unwrap_or_else(|e| e.into_inner())
             .get(name)
-        {
-            return Ok(s.clone());
+            .cloned();
+        if let Some(s) = cached {
+            let now = FileStamp::of(&path);
+            let known = self.stamp(name);
+            if now.is_some() && now != known {
+                let _publishing = self.publishing.lock().unwrap_or_else(|e| e.into_inner());
+                // a save of ours may have landed meanwhile: look again under the lock
+                let now = FileStamp::of(&path);
+                if now.is_some() && now != self.stamp(name) {
+                    let w = read_at_most(&path, self.max_bytes)?;
+                    s.replace(w);
+                    self.set_stamp(name, now);
+                }
+            }
+            return Ok(s);
         }
-        let path = self.path_of(name);
+        let stamp = FileStamp::of(&path);
         let w = match read_at_most(&path, self.max_bytes) {
             Ok(w) => w,
             Err(WeightsError::Io { source, .. })
@@ -959,10 +1003,30 @@ impl WeightsDir {
         };
         // read outside the lock; if another reader won the race, keep its slot
         let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
-        Ok(slots
+        let slot = slots
             .entry(name.to_string())
-            .or_insert_with(|| Arc::new(WeightsSlot::new(w)))
-            .clone())
+            .or_insert_with(|| {
+                self.set_stamp(name, stamp);
+                Arc::new(WeightsSlot::new(w))
+            })
+            .clone();
+        Ok(slot)
+    }
+
+    fn stamp(&self, name: &str) -> Option<FileStamp> {
+        self.stamps
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(name)
+            .copied()
+    }
+
+    fn set_stamp(&self, name: &str, stamp: Option<FileStamp>) {
+        let mut stamps = self.stamps.lock().unwrap_or_else(|e| e.into_inner());
+        match stamp {
+            Some(s) => stamps.insert(name.to_string(), s),
+            None => stamps.remove(name),
+        };
     }
 
     /// The weights called `name`, checked against `spec`.
@@ -1055,6 +1119,7 @@ impl WeightsDir {
         } else {
             pending.commit_new(name)?;
         }
+        self.set_stamp(name, FileStamp::of(&self.path_of(name)));
         let mut slots = self.slots.write().unwrap_or_else(|e| e.into_inner());
         match slots.get(name) {
             Some(s) => Ok(s.replace(w)),
