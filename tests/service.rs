@@ -981,6 +981,43 @@ mod deploy {
         }
     }
 
+    /// The proxy's session affinity hashes the header the clients send, its health checks ask
+    /// the service the clients' health checks ask, and it reaches the headless Service's pods on
+    /// the server's port with no timeout on long streams.
+    #[test]
+    fn the_proxy_routes_a_session_on_the_header_the_clients_send() {
+        use neuropilot::client::{CONTROLLER, SESSION_KEY_HEADER};
+        let port = default_port(&serve_help());
+        let envoy = &YamlLoader::load_from_str(&repo("deploy/envoy/envoy.yaml")).unwrap()[0];
+        let k8s = YamlLoader::load_from_str(&repo("deploy/kubernetes/neuropilot.yaml")).unwrap();
+        let service = k8s
+            .iter()
+            .find(|d| d["kind"].as_str() == Some("Service"))
+            .unwrap();
+        let hcm = &envoy["static_resources"]["listeners"][0]["filter_chains"][0]["filters"][0]
+            ["typed_config"];
+        assert_eq!(hcm["stream_idle_timeout"].as_str(), Some("0s"));
+        let route = &hcm["route_config"]["virtual_hosts"][0]["routes"][0]["route"];
+        assert_eq!(route["timeout"].as_str(), Some("0s"));
+        assert_eq!(
+            route["hash_policy"][0]["header"]["header_name"].as_str(),
+            Some(SESSION_KEY_HEADER)
+        );
+        let cluster = &envoy["static_resources"]["clusters"][0];
+        assert_eq!(route["cluster"], cluster["name"]);
+        assert!(["RING_HASH", "MAGLEV"].contains(&cluster["lb_policy"].as_str().unwrap()));
+        assert_eq!(
+            cluster["health_checks"][0]["grpc_health_check"]["service_name"].as_str(),
+            Some(CONTROLLER)
+        );
+        let at = &cluster["load_assignment"]["endpoints"][0]["lb_endpoints"][0]["endpoint"]
+            ["address"]["socket_address"];
+        assert_eq!(at["port_value"].as_i64(), Some(port));
+        let host = at["address"].as_str().unwrap();
+        assert_eq!(host.split('.').next(), service["metadata"]["name"].as_str());
+        assert_eq!(service["spec"]["clusterIP"].as_str(), Some("None"));
+    }
+
     #[test]
     fn the_manifests_and_the_container_build_agree_with_the_server() {
         let help = serve_help();
@@ -1222,4 +1259,160 @@ async fn a_stopping_server_drains_in_order() {
         .expect("the server stops")
         .unwrap()
         .unwrap();
+}
+
+/// Two `neuropilot serve` replicas sharing a weights directory and a client of both: the
+/// replica serving a drive is stopped after it has answered a tick (SIGKILL, then SIGTERM, which
+/// drains), and the drive still reaches its target on the other, carrying on from its last state
+/// (no jump back to the start); a learned session created again elsewhere loads the same weights
+/// and gives the same controls.
+mod replicas {
+    use super::*;
+    use common::ServeProcess;
+    use neuropilot::client::{Client as Replicated, LoopEnd};
+
+    fn weights_dir(tag: &str) -> std::path::PathBuf {
+        let d =
+            std::env::temp_dir().join(format!("neuropilot-replicas-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        d
+    }
+
+    async fn serving(replicas: &[ServeProcess], session: &str) -> usize {
+        for (i, r) in replicas.iter().enumerate() {
+            let mut c = Client::connect(r.url.clone()).await.unwrap();
+            if c.get_session(proto::SessionRef {
+                session_id: session.into(),
+            })
+            .await
+            .is_ok()
+            {
+                return i;
+            }
+        }
+        panic!("no replica has session {session}");
+    }
+
+    async fn fail_over(signal: i32, learned: bool) {
+        let dir = weights_dir(&format!("{signal}-{learned}"));
+        let cfg = dir.join("serve.toml");
+        std::fs::write(&cfg, "[runtime]\nshutdown_grace_ms = 3000\n").unwrap();
+        let args = |d: &std::path::Path| -> Vec<std::ffi::OsString> {
+            vec![
+                "--weights".into(),
+                d.join("w").into(),
+                "--config".into(),
+                cfg.clone().into(),
+            ]
+        };
+        std::fs::create_dir_all(dir.join("w")).unwrap();
+        let a = args(&dir);
+        let a: Vec<&std::ffi::OsStr> = a.iter().map(|s| s.as_os_str()).collect();
+        let replicas = [ServeProcess::start(&a), ServeProcess::start(&a)];
+        let urls: Vec<&str> = replicas.iter().map(|r| r.url.as_str()).collect();
+        let mut client = Replicated::connect_any(&urls).await.unwrap();
+        let mut req = create_req(world(16), rotation());
+        if learned {
+            // weights saved by one replica into the shared directory
+            let mut first = Client::connect(replicas[0].url.clone()).await.unwrap();
+            let s = common::create(&mut first, req.clone()).await;
+            let progress = common::progress(
+                &mut common::learn(
+                    &mut first,
+                    proto::LearnRequest {
+                        session_id: s.session_id,
+                        samples: 1500,
+                        seed: 2,
+                        save_as: "shared".into(),
+                        ..Default::default()
+                    },
+                )
+                .await,
+            )
+            .await;
+            assert_eq!(progress.last().unwrap().saved_as, "shared");
+            req = common::learned("shared", req);
+        }
+        let info = client.create_session(req.clone()).await.unwrap();
+        let home = serving(&replicas, &info.session_id).await;
+        // the controls both replicas give a learned session at one state: the same weights
+        if learned {
+            let mut controls = vec![];
+            for r in &replicas {
+                let mut c = Client::connect(r.url.clone()).await.unwrap();
+                let s = common::create(&mut c, req.clone()).await;
+                assert_eq!(s.commands, "learned:shared");
+                let (_tx, mut rx) = common::open_control(
+                    &mut c,
+                    tick(&s.session_id, 0, &[0.8, 0.7], &[0.1, 0.1]),
+                    1,
+                )
+                .await;
+                controls.push(rx.message().await.unwrap().unwrap().control);
+            }
+            assert_eq!(controls[0], controls[1]);
+        }
+        let plant = RotationPlant::new(FRAC_PI_2).unwrap();
+        let mut steps = 0;
+        let mut stopped = false;
+        let run = client
+            .drive(
+                &info.session_id,
+                &[0.9, 0.9],
+                &[0.1, 0.1],
+                |q, u, dt| {
+                    steps += 1;
+                    if steps == 5 && !stopped {
+                        replicas[home].signal(signal);
+                        stopped = true;
+                    }
+                    let mut next = vec![0.0; 2];
+                    rk4_step(&plant, q, u, dt, &mut next);
+                    next
+                },
+                0.01,
+                5000,
+            )
+            .await
+            .unwrap();
+        assert_eq!(run.end, LoopEnd::Reached, "{} steps", run.states.len());
+        assert!(run.failovers >= 1, "{}", run.failovers);
+        // carried on: no step of the path jumps (a restart from the start would)
+        let jump = run
+            .states
+            .windows(2)
+            .map(|w| neuropilot::model::closed_loop::dist(&w[0], &w[1]))
+            .fold(0.0, f64::max);
+        assert!(jump < 0.05, "a step of {jump}");
+        // the client follows the session to where it lives now: another session, elsewhere
+        let moved = client.close(&info.session_id).await.unwrap();
+        assert_ne!(moved.session_id, info.session_id);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A replica that drains under a drive still answers: the client makes the session on the
+    /// other replica meanwhile (primed with a tick) and switches once it is ready, so the drive
+    /// does not wait for the re-creation (`bench failover`'s in-process replicas, small map).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_draining_replica_hands_its_drive_over_once_the_session_is_ready_elsewhere() {
+        let map =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/maps/arena.map");
+        let r = neuropilot::apps::bench::failover::run(&map, 2, 20, 500.0)
+            .await
+            .unwrap();
+        assert_eq!(r["reached"], 2, "{r}");
+        assert_eq!(r["failovers"], 2, "{r}");
+        assert_eq!(r["prepared"], 2, "{r}");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_drive_moves_to_another_replica_when_its_replica_is_killed() {
+        fail_over(libc::SIGKILL, false).await;
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_learned_session_moves_to_another_replica_when_its_replica_drains() {
+        fail_over(libc::SIGTERM, true).await;
+    }
 }

@@ -228,8 +228,20 @@ fn replicas_sharing_a_directory_serve_each_others_saves() {
     own.meta.samples = 888;
     let v3 = b.publish("arm", own).unwrap();
     assert_eq!(b.slot("arm").unwrap().current().0, v3);
-    // both count the directory's files as the names they hold
+    // both count the directory's files as the names they hold: a new name one saves counts
+    // against the other's limits.max_weights_names
+    a.publish(
+        "other",
+        weights::read(&dir.join("arm.safetensors")).unwrap(),
+    )
+    .unwrap();
     assert_eq!(a.names(), b.names());
+    assert_eq!(b.names(), ["arm", "other"]);
+    assert!(matches!(
+        b.check_save("third", false, 2),
+        Err(weights::WeightsError::TooManyNames { count: 2, max: 2 })
+    ));
+    assert!(b.check_save("third", false, 3).is_ok());
 }
 
 #[test]

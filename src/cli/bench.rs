@@ -81,6 +81,24 @@ pub enum What {
         #[arg(long)]
         server: Option<String>,
     },
+    /// A drive whose replica drains under it, on two in-process replicas: what re-creating
+    /// the session on the other one costs the client (the map's longest scenario, `bench
+    /// maps`' session); prints medians over the rounds.
+    Failover {
+        /// A Moving AI map with its scenario file beside it.
+        #[arg(long)]
+        map: PathBuf,
+        /// Rounds, each with two fresh replicas.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        /// Ticks before the serving replica is told to stop.
+        #[arg(long, default_value_t = 20)]
+        at: usize,
+        /// Ticks per second of the client (0 = as fast as it goes; a fast drive may end on the
+        /// draining replica before the session is ready elsewhere).
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
+    },
     /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
     /// plant processes killed) next to well-behaved clients; the server's threads, memory and
     /// descriptors before and after, and health's p99 meanwhile.
@@ -194,6 +212,15 @@ pub fn run(what: What) -> Result<()> {
         } => print(
             &super::block_on(bench::maps::run(&maps, limit, server.as_deref()))?
                 .with_context(|| format!("benchmarking the maps of {}", maps.display()))?,
+        ),
+        What::Failover {
+            map,
+            rounds,
+            at,
+            rate,
+        } => print(
+            &super::block_on(bench::failover::run(&map, rounds, at, rate))?
+                .with_context(|| format!("the fail-over bench on {}", map.display()))?,
         ),
         What::Worlds {
             dim,

@@ -197,3 +197,71 @@ pub fn mean_speed_field_angle(
     }
     sum / 64.0
 }
+
+/// A `neuropilot serve` process on a free loopback port (killed when dropped).
+pub struct ServeProcess {
+    /// The process.
+    pub child: std::process::Child,
+    /// `http://ADDR` it serves on.
+    pub url: String,
+}
+
+impl ServeProcess {
+    /// Starts `neuropilot serve --listen 127.0.0.1:0` with `args`, and waits (bounded) for the
+    /// log line that says where it serves.
+    pub fn start(args: &[&std::ffi::OsStr]) -> ServeProcess {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+            .args(["serve", "--listen", "127.0.0.1:0"])
+            .args(args)
+            .env("RUST_LOG", "neuropilot=info")
+            .stderr(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .expect("neuropilot serve starts");
+        let stderr = child.stderr.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        // the reader keeps draining the log, so the server never blocks on a full pipe
+        std::thread::spawn(move || {
+            let mut sent = false;
+            let echo = std::env::var_os("NEUROPILOT_TEST_LOG").is_some();
+            for line in std::io::BufReader::new(stderr)
+                .lines()
+                .map_while(Result::ok)
+            {
+                if echo {
+                    eprintln!("[serve] {line}");
+                }
+                if !sent && line.contains("neuropilot serving") {
+                    if let Some(a) = line
+                        .split_whitespace()
+                        .find_map(|w| w.strip_prefix("addr="))
+                    {
+                        let _ = tx.send(a.to_string());
+                        sent = true;
+                    }
+                }
+            }
+        });
+        let addr = rx
+            .recv_timeout(std::time::Duration::from_secs(60))
+            .expect("the server says where it serves");
+        ServeProcess {
+            child,
+            url: format!("http://{addr}"),
+        }
+    }
+
+    /// Sends the process `signal` (e.g. `libc::SIGKILL`).
+    pub fn signal(&self, signal: i32) {
+        // SAFETY: kill only sends a signal to our own child's pid
+        unsafe { libc::kill(self.child.id() as i32, signal) };
+    }
+}
+
+impl Drop for ServeProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

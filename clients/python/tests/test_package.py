@@ -16,6 +16,8 @@ from pathlib import Path
 
 import grpc
 import pytest
+from grpc_health.v1 import health as health_lib
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 import neuropilot_client
 from neuropilot_client import Client, pb2, pb2_grpc
@@ -93,12 +95,18 @@ def test_installed_stubs_are_the_committed_ones():
 
 class Recorder(pb2_grpc.ControllerServicer):
     """A stand-in server: records each call's metadata and requests. StreamControl moves along
-    axis 0: reached once state[0] >= 3, stalled at once when the target is [-1]."""
+    axis 0: reached once state[0] >= 3, stalled at once when the target is [-1]; with
+    ``drain_from`` its replies say ``draining`` from that seq on. Sessions are named ``sid``."""
 
-    def __init__(self):
+    def __init__(self, sid="s1", drain_from=None, reach=3.0):
         self.calls: list[tuple[str, dict]] = []
         self.requests: list = []
         self.lock = threading.Lock()
+        self.sid = sid
+        self.drain_from = drain_from
+        self.reach = reach
+        self.streamed = threading.Event()  # a StreamControl request came
+        self.closed = threading.Event()  # a CloseSession came
 
     def _record(self, name, context):
         with self.lock:
@@ -106,10 +114,11 @@ class Recorder(pb2_grpc.ControllerServicer):
 
     def CreateSession(self, request, context):
         self._record("CreateSession", context)
-        return pb2.SessionInfo(session_id="s1", dimensions=1, controls=1)
+        return pb2.SessionInfo(session_id=self.sid, dimensions=1, controls=1)
 
     def CloseSession(self, request, context):
         self._record("CloseSession", context)
+        self.closed.set()
         return pb2.SessionInfo(session_id=request.session_id)
 
     def StreamControl(self, request_iterator, context):
@@ -117,12 +126,14 @@ class Recorder(pb2_grpc.ControllerServicer):
         target = None
         for request in request_iterator:
             self.requests.append(request)
+            self.streamed.set()
             if request.target:
                 target = list(request.target)
-            reached = request.state[0] >= 3
+            reached = request.state[0] >= self.reach
+            draining = self.drain_from is not None and request.seq >= self.drain_from
             yield pb2.ControlReply(seq=request.seq, control=[1.0], reached=reached,
-                                   distance_to_target=max(0.0, 3 - request.state[0]),
-                                   stalled=target == [-1.0])
+                                   distance_to_target=max(0.0, self.reach - request.state[0]),
+                                   stalled=target == [-1.0], draining=draining)
 
     def Learn(self, request, context):
         self._record("Learn", context)
@@ -131,10 +142,13 @@ class Recorder(pb2_grpc.ControllerServicer):
                                     samples_total=request.samples, done=k == 3)
 
 
-def serve(port_setup):
-    recorder = Recorder()
+def serve(port_setup, recorder=None):
+    recorder = recorder or Recorder()
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
     pb2_grpc.add_ControllerServicer_to_server(recorder, server)
+    health = health_lib.HealthServicer()
+    health.set("neuropilot.v1.Controller", health_pb2.HealthCheckResponse.SERVING)
+    health_pb2_grpc.add_HealthServicer_to_server(health, server)
     port = port_setup(server)
     server.start()
     return server, port, recorder
@@ -190,6 +204,66 @@ def test_token_is_sent_as_bearer_metadata_on_every_kind_of_call(fake):
     with Client(addr) as client:
         client.create_session(pb2.WorldSpec(), pb2.PlantSpec())
     assert "authorization" not in recorder.calls[0][1]
+
+
+def test_every_call_of_a_session_carries_one_x_session_id_from_its_creation_on(fake):
+    addr, recorder = fake
+    with Client(addr) as client:
+        info = client.create_session(pb2.WorldSpec(), pb2.PlantSpec())
+        client.drive(info.session_id, [0.0], [1.0], step, 1.0, 10)
+        list(client.learn(info.session_id, 100))
+        client.close(info.session_id)
+        client.create_session(pb2.WorldSpec(), pb2.PlantSpec())
+    names = [name for name, _ in recorder.calls]
+    assert names == ["CreateSession", "StreamControl", "Learn", "CloseSession", "CreateSession"]
+    keys = [md.get("x-session-id") for _, md in recorder.calls]
+    # made by the client before CreateSession (a proxy must route the creation too), the same on
+    # every call of the session, another for another session
+    assert keys[0] is not None and len(keys[0]) == 32 and int(keys[0], 16) >= 0, keys
+    assert keys[:4] == [keys[0]] * 4 and keys[4] != keys[0], keys
+
+
+def test_a_draining_reply_moves_the_drive_to_the_other_replica_from_its_last_state():
+    """A says ``draining`` from seq 2 on: the client creates the session on B and primes it with
+    one tick while A still answers, then carries on on B from the last state, and closes A's."""
+    a, b = Recorder("a1", drain_from=2, reach=30), Recorder("b1", reach=30)
+    servers = [serve(lambda s: s.add_insecure_port("127.0.0.1:0"), r) for r in (a, b)]
+
+    def slow_until_b_is_primed(q, u, dt):
+        if len(a.requests) > 3:  # A's reply to seq 2 said draining; a step later B is primed
+            assert b.streamed.wait(timeout=10)  # hang guard
+        return step(q, u, dt)
+
+    try:
+        with Client([f"127.0.0.1:{port}" for _, port, _ in servers]) as client:
+            client.wait_ready(timeout=30)
+            info = client.create_session(pb2.WorldSpec(), pb2.PlantSpec())
+            assert info.session_id == "a1"  # the first healthy replica in turn
+            run = client.drive("a1", [0.0], [30.0], slow_until_b_is_primed, 0.5, 100)
+            assert run.reached and run.failovers == 1
+            n = len(a.requests)
+            assert n >= 3 and [r.seq for r in a.requests] == list(range(n))
+            prime, *driven = b.requests
+            # the prime: B's session, the target, a state A was sent
+            assert prime.session_id == "b1" and list(prime.target) == [30.0]
+            assert list(prime.state) in [list(r.state) for r in a.requests]
+            # then the drive, from the first state A did not answer, once, in order
+            assert [r.seq for r in driven] == list(range(n, 61))
+            assert driven[0].session_id == "b1" and list(driven[0].target) == [30.0]
+            assert list(driven[0].state) == [0.5 * n]
+            assert run.states == [[0.5 * k] for k in range(61)]
+            assert [r.seq for r in run.replies] == list(range(61))
+            assert a.closed.wait(timeout=10)  # the session left on A is closed
+            # the client's id still finds the session, on B
+            assert client.close("a1").session_id == "b1"
+        assert [n for n, _ in b.calls] == ["CreateSession", "StreamControl", "StreamControl", "CloseSession"]
+        assert [n for n, _ in a.calls] == ["CreateSession", "StreamControl", "CloseSession"]
+        # one key for the session on both replicas, from its creation to its close
+        keys = {md.get("x-session-id") for _, md in a.calls + b.calls}
+        assert len(keys) == 1 and None not in keys, keys
+    finally:
+        for server, _, _ in servers:
+            server.stop(grace=None)
 
 
 def test_root_cert_makes_a_tls_channel(tmp_path):

@@ -8,11 +8,14 @@
 //! - [`maps`]: every Moving AI map of a directory through the gRPC API (`bench maps`);
 //! - [`worlds`]: random worlds of boxes and balls in 2, 3 or 6 dimensions through the gRPC API,
 //!   against a fine-grid optimum (`bench worlds`);
+//! - [`failover`]: what a session costs when its replica drains under a drive and the client
+//!   moves it to another (`bench failover`);
 //! - [`soak`]: hostile and faulty clients against well-behaved ones, and what the server's
 //!   threads, memory and descriptors do meanwhile (`bench soak`).
 //!
 //! The learning curves (`bench learn`) are in [`crate::apps::learn`].
 
+pub mod failover;
 pub mod grpc;
 pub mod maps;
 pub mod shm;
