@@ -1416,3 +1416,98 @@ mod replicas {
         fail_over(libc::SIGTERM, true).await;
     }
 }
+
+/// The pools a request waits in are bounded and refuse at once past their bound: Learn jobs on
+/// the server and on one session, and the compute threads' queue.
+mod pools {
+    use super::*;
+
+    fn learn_req(session: &str, samples: u64) -> proto::LearnRequest {
+        proto::LearnRequest {
+            session_id: session.into(),
+            samples,
+            seed: 1,
+            report_every: 50,
+            ..Default::default()
+        }
+    }
+
+    /// The status a Learn stream ends with at once (`None`: it runs, and sends progress).
+    async fn first(s: &mut tonic::Streaming<proto::LearnProgress>) -> Option<tonic::Status> {
+        s.message().await.err()
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn learn_jobs_are_bounded_on_the_server_and_on_each_session() {
+        let mut config = ServiceConfig::default();
+        config.limits.max_learn_jobs = 2;
+        config.limits.max_learn_jobs_per_session = 1;
+        let (_server, mut c) = start(config, Arc::new(NoWeights)).await;
+        let mut ids = vec![];
+        for _ in 0..3 {
+            ids.push(
+                common::create(&mut c, create_req(world(8), rotation()))
+                    .await
+                    .session_id,
+            );
+        }
+        // a long job on the first session: it runs (it reports)
+        let mut long = common::learn(&mut c, learn_req(&ids[0], 50_000_000)).await;
+        assert!(first(&mut long).await.is_none());
+        // a second on the same session: the session's bound
+        let mut again = common::learn(&mut c, learn_req(&ids[0], 100)).await;
+        let s = first(&mut again).await.expect("refused");
+        assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+        assert!(
+            s.message().contains("limits.max_learn_jobs_per_session"),
+            "{s:?}"
+        );
+        // a short one on the second session runs to its end, and gives its place back
+        let done =
+            common::progress(&mut common::learn(&mut c, learn_req(&ids[1], 200)).await).await;
+        assert!(done.last().unwrap().done);
+        // two running (the long one and another long one): a third is over the server's bound
+        let mut second = common::learn(&mut c, learn_req(&ids[1], 50_000_000)).await;
+        assert!(first(&mut second).await.is_none());
+        let mut third = common::learn(&mut c, learn_req(&ids[2], 100)).await;
+        let s = first(&mut third).await.expect("refused");
+        assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+        assert!(
+            s.message().contains("limits.max_learn_jobs allows 2"),
+            "{s:?}"
+        );
+        // the sessions' other requests are served meanwhile
+        common::info(&mut c, &ids[2]).await;
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn past_the_compute_queue_a_request_is_refused_at_once() {
+        let mut config = ServiceConfig::default();
+        config.runtime.compute_threads = 1;
+        config.runtime.compute_queue = 0;
+        let (server, _c) = start(config, Arc::new(NoWeights)).await;
+        // builds of a 512² map, at once: one runs, the others find the one thread busy
+        let map = common::maps_dir().join("maze512-32-0.map");
+        let req = neuropilot::apps::bench::maps::request(&map).unwrap();
+        let mut calls = tokio::task::JoinSet::new();
+        for _ in 0..4 {
+            let (url, req) = (server.url(), req.clone());
+            calls.spawn(async move {
+                let mut c = Client::connect(url).await.unwrap();
+                c.create_session(req).await.map(|r| r.into_inner())
+            });
+        }
+        let (mut made, mut refused) = (0, 0);
+        while let Some(r) = calls.join_next().await {
+            match r.unwrap() {
+                Ok(_) => made += 1,
+                Err(s) => {
+                    assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+                    assert!(s.message().contains("runtime.compute_queue"), "{s:?}");
+                    refused += 1;
+                }
+            }
+        }
+        assert!(made >= 1 && refused >= 1, "{made} made, {refused} refused");
+    }
+}

@@ -22,6 +22,8 @@
 //! max_reply_bytes = 67108864
 //! max_streams_per_connection = 4096       # HTTP/2 concurrent streams per connection
 //! max_connections = 1024                  # open connections; at the cap handshakes go first
+//! max_learn_jobs = 0                      # Learns running at once (0 = the cores)
+//! max_learn_jobs_per_session = 2          # Learns running at once on one session
 //!
 //! [defaults]
 //! solver = "auto"
@@ -37,6 +39,8 @@
 //! shm_liveness_ms = 50             # dead-process check interval
 //! shm_attach_timeout_ms = 3000
 //! shutdown_grace_ms = 5000         # SIGTERM: the process ends within this, whatever clients do
+//! compute_threads = 0              # request checks, world builds, fields at once (0 = the cores)
+//! compute_queue = 64               # waiting for them; past it RESOURCE_EXHAUSTED
 //!
 //! [security]                       # all unset by default: plaintext, no token
 //! tls_cert = "server.pem"          # PEM certificate chain; with tls_key: TLS (rustls)
@@ -105,6 +109,11 @@ pub struct Limits {
     /// connection still in its handshake is dropped (the oldest first) to make room for a new
     /// one; with none in a handshake, the new connection is closed at once.
     pub max_connections: usize,
+    /// Learn jobs running at once on the server (0 = the cores): each keeps a thread busy for
+    /// its whole run. Past it a Learn is RESOURCE_EXHAUSTED at once.
+    pub max_learn_jobs: usize,
+    /// Learn jobs running at once on one session.
+    pub max_learn_jobs_per_session: usize,
 }
 
 impl Default for Limits {
@@ -130,6 +139,8 @@ impl Default for Limits {
             max_reply_bytes: 64 << 20,
             max_streams_per_connection: 4096,
             max_connections: 1024,
+            max_learn_jobs: 0,
+            max_learn_jobs_per_session: 2,
         }
     }
 }
@@ -180,6 +191,11 @@ pub struct Runtime {
     pub shm_attach_timeout_ms: u64,
     /// After a shutdown signal, how long streams get to end before the server stops anyway.
     pub shutdown_grace_ms: u64,
+    /// Threads for request checks, world builds, solver set-ups and fields, at once (0 = the
+    /// cores).
+    pub compute_threads: usize,
+    /// Requests waiting for a compute thread; past it a request is RESOURCE_EXHAUSTED at once.
+    pub compute_queue: usize,
 }
 
 impl Default for Runtime {
@@ -191,7 +207,18 @@ impl Default for Runtime {
             shm_liveness_ms: 50,
             shm_attach_timeout_ms: 3000,
             shutdown_grace_ms: 5000,
+            compute_threads: 0,
+            compute_queue: 64,
         }
+    }
+}
+
+/// `n`, or the machine's cores when `n` is 0 (the settings whose default is "the cores").
+pub fn or_cores(n: usize) -> usize {
+    if n > 0 {
+        n
+    } else {
+        std::thread::available_parallelism().map_or(2, |c| c.get())
     }
 }
 

@@ -137,6 +137,8 @@ impl Drop for StopOnDrop {
 struct Learned {
     learner: Learner,
     last: Option<LearnProgress>,
+    /// The learned command table, built on the job's thread (not on an async worker).
+    table: Arc<crate::model::control::CommandTable>,
 }
 
 fn babble(
@@ -203,7 +205,12 @@ fn babble(
         // asked before every sample, so a cancelled run stops within one sample
         &|| cancel.load(Ordering::Acquire),
     )?;
-    Ok(Learned { learner, last })
+    let table = Arc::new(learner.commands(session.net.disc.as_ref()));
+    Ok(Learned {
+        learner,
+        last,
+        table,
+    })
 }
 
 /// Runs a checked plan: babbles (from `source` when given, else the plant model), hands each
@@ -222,6 +229,9 @@ where
     F: FnMut(LearnReport) -> Fut,
     Fut: Future<Output = bool>,
 {
+    // a place among the server's and the session's running jobs, before anything else: the
+    // job's thread gives it back when it ends
+    let slot = registry.learn_slot(&session)?;
     // counted until it has saved, so that a server stopping waits (within its grace) for it
     let _job = registry.jobs.token();
     // the learner's tables count against the server's memory while the job runs
@@ -239,6 +249,8 @@ where
         let (session, plan, cancel) = (session.clone(), plan.clone(), cancel.clone());
         registry.spawn_blocking(move || {
             let r = babble(&session, &plan, source, &cancel, &ptx);
+            // the job's places are free before anyone hears it ended
+            drop(slot);
             let _ = done_tx.send(r);
         });
     }
@@ -291,7 +303,7 @@ where
     };
     // every sample seen is in the learner: these are the last consistent weights
     let disc = session.net.disc.clone();
-    let table = Arc::new(learned.learner.commands(disc.as_ref()));
+    let table = learned.table.clone();
     let mut last = LearnReport {
         progress: learned.last.clone().unwrap_or(LearnProgress {
             samples_done: 0,

@@ -83,6 +83,37 @@ pub struct Registry {
     save_locks: DashMap<String, Arc<tokio::sync::Mutex<()>>>,
     next_id: AtomicU64,
     seed: u64,
+    /// Compute threads (`runtime.compute_threads`): a permit per running computation.
+    compute_slots: Arc<tokio::sync::Semaphore>,
+    /// Computations admitted (running or waiting for a permit); bounded by the threads plus
+    /// `runtime.compute_queue`.
+    compute_admitted: Arc<AtomicUsize>,
+    compute_threads: usize,
+    /// Learn jobs (`limits.max_learn_jobs`): a permit per running job.
+    learn_slots: Arc<tokio::sync::Semaphore>,
+    learn_jobs_max: usize,
+}
+
+/// A place in a counter, given back on drop (where the work it stands for really ends).
+struct Counted(Arc<AtomicUsize>);
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+/// A running Learn job's places: one of the server's and one of its session's, given back when
+/// the job's thread ends.
+pub struct LearnSlot {
+    _server: tokio::sync::OwnedSemaphorePermit,
+    session: Arc<AtomicU32>,
+}
+
+impl Drop for LearnSlot {
+    fn drop(&mut self) {
+        self.session.fetch_sub(1, Ordering::AcqRel);
+    }
 }
 
 impl Drop for Registry {
@@ -116,6 +147,8 @@ impl Registry {
             .map(|d| d.as_nanos() as u64)
             .unwrap_or(0)
             ^ (std::process::id() as u64) << 32;
+        let compute_threads = super::config::or_cores(config.runtime.compute_threads);
+        let learn_jobs_max = super::config::or_cores(config.limits.max_learn_jobs);
         let hub = Arc::new(Hub::new(
             config.telemetry.dashboard.is_some(),
             config.telemetry.dashboard_path_points,
@@ -134,6 +167,11 @@ impl Registry {
             save_locks: DashMap::new(),
             next_id: AtomicU64::new(1),
             seed,
+            compute_slots: Arc::new(tokio::sync::Semaphore::new(compute_threads)),
+            compute_admitted: Arc::new(AtomicUsize::new(0)),
+            compute_threads,
+            learn_slots: Arc::new(tokio::sync::Semaphore::new(learn_jobs_max)),
+            learn_jobs_max,
         })
     }
 
@@ -231,9 +269,11 @@ impl Registry {
             relax: settings.relax,
             solver: settings.solver.clone(),
         };
-        let (world, layer) = self
-            .layers()
-            .spawn_blocking(move || {
+        // the reservation goes with the build: it is given back when the build really ends,
+        // not when the client stops waiting for it
+        let (world, layer, reservation) = self
+            .compute(move || {
+                let reservation = reservation;
                 let world = World::build(&d, obstacles, clearance, layer_settings.field)?;
                 let mut layer = DiscretizingLayer::new(
                     d,
@@ -244,10 +284,9 @@ impl Registry {
                 )?;
                 // per-layout work (a factorization, a hierarchy) now, so that its memory is counted
                 layer.prepare()?;
-                Ok::<_, ModelError>((world, layer))
+                Ok::<_, ModelError>((world, layer, reservation))
             })
-            .await
-            .map_err(|e| ServiceError::Internal(format!("building the free space: {e}")))??;
+            .await??;
         let mut reservation = reservation;
         self.grow(&mut reservation, layer.solver_bytes() as u64)?;
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
@@ -314,6 +353,7 @@ impl Registry {
             pipeline,
             cancel: self.shutdown.child_token(),
             streams: AtomicU32::new(0),
+            learn_jobs: Arc::new(AtomicU32::new(0)),
             last_used: AtomicU64::new(0),
             born: Instant::now(),
             reservation,
@@ -340,15 +380,68 @@ impl Registry {
     }
 
     /// Runs CPU-heavy work off every async worker (on the layers runtime's blocking pool, so
-    /// that neither gRPC nor the sessions' actors wait for it) and waits for it.
+    /// that neither gRPC nor the sessions' actors wait for it) and waits for it. At most
+    /// `runtime.compute_threads` run at once and `runtime.compute_queue` wait; past that the
+    /// request is RESOURCE_EXHAUSTED at once. Work still waiting when the caller goes away
+    /// never starts; work that started holds its place until it ends.
     pub async fn compute<T: Send + 'static>(
         &self,
         work: impl FnOnce() -> T + Send + 'static,
     ) -> Result<T, ServiceError> {
+        let admitted = self.compute_admitted.fetch_add(1, Ordering::AcqRel);
+        let place = Counted(self.compute_admitted.clone());
+        let queue = self.config.runtime.compute_queue;
+        if admitted >= self.compute_threads + queue {
+            return Err(ServiceError::Limit(format!(
+                "the server's compute threads are busy: runtime.compute_threads = {} run and \
+                 runtime.compute_queue = {queue} wait; try again later",
+                self.compute_threads
+            )));
+        }
+        let permit = self
+            .compute_slots
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| ServiceError::ShuttingDown)?;
         self.layers()
-            .spawn_blocking(work)
+            .spawn_blocking(move || {
+                let _held = (permit, place);
+                work()
+            })
             .await
             .map_err(|e| ServiceError::Internal(format!("a computation failed: {e}")))
+    }
+
+    /// A place for a Learn job on `session`, or RESOURCE_EXHAUSTED naming the limit when the
+    /// server (`limits.max_learn_jobs`) or the session (`limits.max_learn_jobs_per_session`)
+    /// runs as many as it may. The job's thread holds it until it ends.
+    pub fn learn_slot(&self, session: &Session) -> Result<LearnSlot, ServiceError> {
+        let per_session = self.config.limits.max_learn_jobs_per_session;
+        let before = session.learn_jobs.fetch_add(1, Ordering::AcqRel);
+        // from here on the slot gives the session's place back however this ends
+        let server = match self.learn_slots.clone().try_acquire_owned() {
+            Ok(p) => p,
+            Err(_) => {
+                session.learn_jobs.fetch_sub(1, Ordering::AcqRel);
+                return Err(ServiceError::Limit(format!(
+                    "{} Learn jobs run on this server; limits.max_learn_jobs allows {}",
+                    self.learn_jobs_max, self.learn_jobs_max
+                )));
+            }
+        };
+        let slot = LearnSlot {
+            _server: server,
+            session: session.learn_jobs.clone(),
+        };
+        if before as usize >= per_session {
+            return Err(ServiceError::Limit(format!(
+                "{before} Learn jobs run on session {}; limits.max_learn_jobs_per_session allows \
+                 {per_session}",
+                session.id
+            )));
+        }
+        Ok(slot)
     }
 
     /// [`Registry::compute`] for work that can stop early: `work` gets a token that is

@@ -125,6 +125,8 @@ pub struct Session {
     /// Cancelled when the session closes (a child of the server's token).
     pub cancel: CancellationToken,
     pub(crate) streams: AtomicU32,
+    /// Learn jobs running on it (`limits.max_learn_jobs_per_session`).
+    pub(crate) learn_jobs: Arc<AtomicU32>,
     pub(crate) last_used: AtomicU64,
     pub(crate) born: Instant,
     pub(crate) reservation: Reservation,
