@@ -88,6 +88,10 @@ struct Tally {
     unexpected: AtomicU64,
     actions: AtomicU64,
     plants_killed: AtomicU64,
+    /// `neuropilot plant` processes that could not be started (their chaos action is skipped).
+    plant_spawn_failures: AtomicU64,
+    /// Learns refused at the server's or the session's job bound (`limits.max_learn_jobs…`).
+    learns_refused: AtomicU64,
     first_errors: Mutex<Vec<String>>,
 }
 
@@ -351,6 +355,10 @@ async fn chaos_once(c: &mut Client, rng: &mut Rng, plants: bool, k: u64, tally: 
                         match s.message().await {
                             Ok(Some(_)) => continue,
                             Err(e) if e.code() == Code::InvalidArgument => break,
+                            Err(e) if e.code() == Code::ResourceExhausted => {
+                                tally.learns_refused.fetch_add(1, Ordering::Relaxed);
+                                break;
+                            }
                             other => {
                                 tally.unexpected(format!("amplitude 1e9: {:?}", other.map(|_| ())));
                                 break;
@@ -377,7 +385,11 @@ async fn chaos_once(c: &mut Client, rng: &mut Rng, plants: bool, k: u64, tally: 
         // a plant process killed mid-drive: the drive ends with UNAVAILABLE
         _ => {
             let name = format!("soak-{}-{k}", std::process::id());
-            if let Some(plant) = spawn_plant(&name) {
+            let plant = spawn_plant(&name);
+            if plant.is_none() {
+                tally.plant_spawn_failures.fetch_add(1, Ordering::Relaxed);
+            }
+            if let Some(plant) = plant {
                 let req = proto::DriveRequest {
                     session_id: id.clone(),
                     target: vec![0.15, 0.15],
@@ -520,13 +532,27 @@ async fn cancels(
         let (started, t0) = match tally.expect("canceller Learn", r, &[]) {
             Some(s) => {
                 let mut s = s.into_inner();
-                let ok = matches!(s.message().await, Ok(Some(_)));
-                (ok, Instant::now())
+                match s.message().await {
+                    Ok(Some(_)) => (Some(true), Instant::now()),
+                    // the job bounds were reached by the chaos: not a fault, try again
+                    Err(e) if e.code() == Code::ResourceExhausted => {
+                        tally.learns_refused.fetch_add(1, Ordering::Relaxed);
+                        (None, Instant::now())
+                    }
+                    _ => (Some(false), Instant::now()),
+                }
             }
-            None => (false, Instant::now()),
+            None => (Some(false), Instant::now()),
         };
         drop(raw);
         drop(own);
+        let Some(started) = started else {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+                _ = stop.cancelled() => {}
+            }
+            continue;
+        };
         if !started {
             tally.unexpected("the canceller's work ended before it was cancelled".into());
             continue;
@@ -624,6 +650,8 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
     let warm = Instant::now() + Duration::from_secs_f64(warmup.min(o.seconds));
     load(&url, sessions, drivers, warm, o, &tally).await?;
     let warm_errors = tally.unexpected.load(Ordering::Relaxed);
+    // every counter below is of the measured run only
+    let tally = Arc::new(Tally::default());
     let start = match stats() {
         Some(s) => settle(pid, s, Duration::from_secs(5)).await,
         None => None,
@@ -672,6 +700,8 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
         "cancels": cancelled.len(),
         "chaos_actions": tally.actions.load(Ordering::Relaxed),
         "plants_killed": tally.plants_killed.load(Ordering::Relaxed),
+        "plant_spawn_failures": tally.plant_spawn_failures.load(Ordering::Relaxed),
+        "learns_refused": tally.learns_refused.load(Ordering::Relaxed),
         "errors_during_warmup": warm_errors,
         "warmup_seconds": warmup,
         "first_errors": first,
