@@ -43,6 +43,7 @@ fn main() {
         let relax = RelaxOptions {
             tolerance: 1e-6,
             max_iterations: 100_000,
+            max_work: 0,
         };
         let mut babbler =
             Babbler::new(&lattice, &space, &obstacles, plant.as_ref(), &mut solver).relaxing(relax);

@@ -372,6 +372,7 @@ fn learn(
     let mut b = Babbler::new(&l, &space, &obstacles, plant, &mut solver).relaxing(RelaxOptions {
         tolerance: 1e-6,
         max_iterations: 10_000,
+        max_work: 0,
     });
     let cfg = LearnConfig {
         rule,

@@ -1511,3 +1511,63 @@ mod pools {
         assert!(made >= 1 && refused >= 1, "{made} made, {refused} refused");
     }
 }
+
+/// A relaxation's work is bounded: an iterative solver forced on a lattice it cannot relax
+/// within `limits.max_relax_work` ends the request with RESOURCE_EXHAUSTED naming the limit
+/// (never INTERNAL, never a tick of tens of seconds); the auto solver on the same world is served.
+mod relax_work {
+    use super::*;
+
+    fn forced(solver: &str) -> proto::CreateSessionRequest {
+        proto::CreateSessionRequest {
+            controller: Some(proto::ControllerSpec {
+                solver: solver.into(),
+                // relaxed by the chosen solver at every tick
+                field: "dipole".into(),
+                ..Default::default()
+            }),
+            ..create_req(world(96), rotation())
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_solve_past_its_work_budget_is_resource_exhausted() {
+        let mut config = ServiceConfig::default();
+        // 96² neurons: 113 sweeps or iterations, short of what recurrent or cg needs here (cg
+        // takes 242 from a cold start)
+        config.limits.max_relax_work = 1 << 20;
+        let (_server, mut c) = start(config, Arc::new(NoWeights)).await;
+        for solver in ["recurrent", "cg"] {
+            let s = common::create(&mut c, forced(solver)).await;
+            let (_tx, mut rx) =
+                common::open_control(&mut c, tick(&s.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]), 1)
+                    .await;
+            let e = rx.message().await.expect_err("refused");
+            assert_eq!(e.code(), Code::ResourceExhausted, "{solver}: {e:?}");
+            assert!(
+                e.message().contains("limits.max_relax_work"),
+                "{solver}: {e:?}"
+            );
+            // GetField relaxes too: the same bound
+            let f = c
+                .get_field(proto::FieldRequest {
+                    session_id: s.session_id.clone(),
+                    state: vec![0.9, 0.9],
+                    target: vec![0.1, 0.1],
+                    samples_per_axis: 4,
+                })
+                .await
+                .expect_err("refused");
+            assert_eq!(f.code(), Code::ResourceExhausted, "{solver}: {f:?}");
+            assert!(
+                f.message().contains("limits.max_relax_work"),
+                "{solver}: {f:?}"
+            );
+        }
+        // the default solver relaxes the same world within the bound
+        let s = common::create(&mut c, create_req(world(96), rotation())).await;
+        let (_tx, mut rx) =
+            common::open_control(&mut c, tick(&s.session_id, 0, &[0.9, 0.9], &[0.1, 0.1]), 1).await;
+        assert!(rx.message().await.unwrap().is_some());
+    }
+}

@@ -120,6 +120,7 @@ fn relax() -> RelaxOptions {
     RelaxOptions {
         tolerance: 1e-6,
         max_iterations: 100_000,
+        max_work: 0,
     }
 }
 

@@ -138,6 +138,7 @@ fn relax_opts() -> RelaxOptions {
     RelaxOptions {
         tolerance: 1e-8,
         max_iterations: 100_000,
+        max_work: 0,
     }
 }
 
@@ -188,6 +189,7 @@ impl Training<'_> {
             Babbler::new(lattice, space, &obstacles, plant, &mut solver).relaxing(RelaxOptions {
                 tolerance: 1e-6,
                 max_iterations: 100_000,
+                max_work: 0,
             });
         let mut learner = Learner::new(lattice, plant.controls(), cfg.rule, cfg.schedule)?;
         let mut rng = Rng::new(cfg.seed);

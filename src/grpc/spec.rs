@@ -389,6 +389,7 @@ pub fn controller(
         relax: RelaxOptions {
             tolerance: config.defaults.relax_tolerance,
             max_iterations: config.defaults.relax_max_iterations,
+            max_work: config.limits.max_relax_work,
         },
         preset,
     })

@@ -5,7 +5,7 @@
 //! | malformed spec, wrong dimension, NaN/inf, outside the box, inside an obstacle, bad map | INVALID_ARGUMENT |
 //! | unknown session | NOT_FOUND |
 //! | no path between start and target (or only through a passage the lattice does not keep); LEARNED without (loadable, fitting) weights | FAILED_PRECONDITION |
-//! | limits: sessions, neurons per session, total memory, streams, samples, steps, weights names | RESOURCE_EXHAUSTED |
+//! | limits: sessions, neurons per session, total memory, streams, samples, steps, weights names, a relaxation's work, the pools | RESOURCE_EXHAUSTED |
 //! | `save_as` names existing weights and the request does not ask to overwrite them | ALREADY_EXISTS |
 //! | a drive stalled or collided; the session closed while streaming | ABORTED |
 //! | a drive ran out of steps | DEADLINE_EXCEEDED |
@@ -30,6 +30,7 @@ pub fn code(e: &ServiceError) -> Code {
             ModelError::NoPath { .. } | ModelError::Passage(_) | ModelError::WeightsMismatch(_) => {
                 Code::FailedPrecondition
             }
+            ModelError::RelaxWork { .. } => Code::ResourceExhausted,
             ModelError::NotConverged { .. } | ModelError::Io { .. } => Code::Internal,
         },
         ServiceError::InvalidRequest(_) => Code::InvalidArgument,

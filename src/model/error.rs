@@ -77,6 +77,21 @@ pub enum ModelError {
         /// Residual asked for.
         tolerance: f64,
     },
+    /// An iterative relaxation used its whole work budget (iterations × neurons) before
+    /// reaching its residual.
+    #[error("solver {solver} used its whole work budget before converging: {iterations} iterations on {neurons} neurons reach limits.max_relax_work = {max_work} (residual {residual:e}); the auto solver, or a coarser lattice, stays within it")]
+    RelaxWork {
+        /// Solver name.
+        solver: String,
+        /// Iterations spent.
+        iterations: usize,
+        /// Neurons of the solve.
+        neurons: usize,
+        /// The budget (iterations × neurons).
+        max_work: u64,
+        /// Residual reached.
+        residual: f64,
+    },
     /// A map file or occupancy array is malformed.
     #[error("malformed map {source_name}: {why}")]
     Map {

@@ -229,6 +229,7 @@ mod tests {
         let opts = RelaxOptions {
             tolerance: 1e-10,
             max_iterations: 10_000,
+            max_work: 0,
         };
         equilibrium(
             &mut ConjugateGradient::default(),

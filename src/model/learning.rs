@@ -1166,6 +1166,7 @@ mod tests {
             .relaxing(RelaxOptions {
                 tolerance: 1e-8,
                 max_iterations: 10_000,
+                max_work: 0,
             })
         }
     }

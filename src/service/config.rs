@@ -22,6 +22,7 @@
 //! max_reply_bytes = 67108864
 //! max_streams_per_connection = 4096       # HTTP/2 concurrent streams per connection
 //! max_connections = 1024                  # open connections; at the cap handshakes go first
+//! max_relax_work = 134217728             # one relaxation: iterations x neurons (about a second)
 //! max_learn_jobs = 0                      # Learns running at once (0 = the cores)
 //! max_learn_jobs_per_session = 2          # Learns running at once on one session
 //!
@@ -109,6 +110,10 @@ pub struct Limits {
     /// connection still in its handshake is dropped (the oldest first) to make room for a new
     /// one; with none in a handshake, the new connection is closed at once.
     pub max_connections: usize,
+    /// Work of one relaxation, iterations × active neurons (the iterative solvers: recurrent,
+    /// cg, multigrid): about a second of one core. A solve that would go past it ends its
+    /// request with RESOURCE_EXHAUSTED.
+    pub max_relax_work: u64,
     /// Learn jobs running at once on the server (0 = the cores): each keeps a thread busy for
     /// its whole run. Past it a Learn is RESOURCE_EXHAUSTED at once.
     pub max_learn_jobs: usize,
@@ -139,6 +144,7 @@ impl Default for Limits {
             max_reply_bytes: 64 << 20,
             max_streams_per_connection: 4096,
             max_connections: 1024,
+            max_relax_work: 1 << 27,
             max_learn_jobs: 0,
             max_learn_jobs_per_session: 2,
         }

@@ -151,6 +151,7 @@ pub fn run_solve(cfg: &SolveBench) -> Result<SolveReport, ModelError> {
     let opts = RelaxOptions {
         tolerance: cfg.tolerance,
         max_iterations: cfg.max_iterations,
+        max_work: 0,
     };
     let coder = CoarseCoder::default();
     let mut flow = ExternalFlow::default();

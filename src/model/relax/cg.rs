@@ -33,6 +33,7 @@ impl Relaxation for ConjugateGradient {
         space.zero_mean(&mut self.r);
         self.p.copy_from_slice(&self.r);
         let mut rr: f64 = self.r.iter().map(|x| x * x).sum();
+        let cap = opts.iteration_cap(n);
         let mut it = 0;
         loop {
             let res = rr.sqrt() / bnorm;
@@ -42,8 +43,8 @@ impl Relaxation for ConjugateGradient {
                 let true_res = super::relative_residual(space, rhs, sigma);
                 return Ok(SolveStats::new(self.name(), it, true_res));
             }
-            if it >= opts.max_iterations {
-                return Err(opts.not_converged(self.name(), it, res));
+            if it >= cap {
+                return Err(opts.out_of_budget(self.name(), it, res, n));
             }
             space.laplacian_apply(&self.p, &mut self.q);
             let pq: f64 = self.p.iter().zip(&self.q).map(|(a, b)| a * b).sum();

@@ -425,6 +425,7 @@ mod tests {
         let opts = RelaxOptions {
             tolerance: 1e-11,
             max_iterations: 100_000,
+            max_work: 0,
         };
         let mut supernodal = 0;
         for (seed, dim, k) in [(21, 2, 90), (22, 3, 16), (23, 4, 9)] {

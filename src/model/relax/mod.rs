@@ -51,6 +51,9 @@ pub struct RelaxOptions {
     /// Iterations (sweeps for the recurrent dynamics) before giving up with
     /// [`ModelError::NotConverged`].
     pub max_iterations: usize,
+    /// Work of one solve, iterations × neurons (0 = no bound): an iterative solve that would
+    /// go past it stops with [`ModelError::RelaxWork`].
+    pub max_work: u64,
 }
 
 impl Default for RelaxOptions {
@@ -58,11 +61,45 @@ impl Default for RelaxOptions {
         RelaxOptions {
             tolerance: 1e-8,
             max_iterations: 100_000,
+            max_work: 0,
         }
     }
 }
 
 impl RelaxOptions {
+    /// The iterations a solve on `n` neurons may take: `max_iterations`, and within
+    /// `max_work` (at least one).
+    pub fn iteration_cap(&self, n: usize) -> usize {
+        if self.max_work == 0 {
+            return self.max_iterations;
+        }
+        let by_work = (self.max_work / n.max(1) as u64).max(1);
+        self.max_iterations
+            .min(usize::try_from(by_work).unwrap_or(usize::MAX))
+    }
+
+    /// The error of an iterative solve on `n` neurons stopped at its cap after `iterations`:
+    /// [`ModelError::RelaxWork`] when the work bound set the cap, else not converged.
+    pub(crate) fn out_of_budget(
+        &self,
+        solver: &str,
+        iterations: usize,
+        residual: f64,
+        n: usize,
+    ) -> ModelError {
+        if self.iteration_cap(n) < self.max_iterations {
+            ModelError::RelaxWork {
+                solver: solver.into(),
+                iterations,
+                neurons: n,
+                max_work: self.max_work,
+                residual,
+            }
+        } else {
+            self.not_converged(solver, iterations, residual)
+        }
+    }
+
     /// The error of `solver` stopping at `residual` after `iterations`, short of the tolerance.
     pub(crate) fn not_converged(
         &self,
@@ -328,6 +365,7 @@ pub(crate) mod tests {
             let opts = RelaxOptions {
                 tolerance: 1e-10,
                 max_iterations: 2_000_000,
+                max_work: 0,
             };
             let mut a = vec![0.0; f.len()];
             let mut b = vec![0.0; f.len()];
@@ -362,6 +400,7 @@ pub(crate) mod tests {
         let opts = RelaxOptions {
             tolerance: 1e-10,
             max_iterations: 3_000_000,
+            max_work: 0,
         };
         let cases = [(1, 60), (2, 24), (3, 9), (4, 5), (5, 4), (6, 3)];
         for (dim, k) in cases {
@@ -490,6 +529,7 @@ pub(crate) mod tests {
         let opts = RelaxOptions {
             tolerance: 1e-10,
             max_iterations: 500,
+            max_work: 0,
         };
         let mut reference = vec![0.0; f.len()];
         Direct::default()
@@ -568,6 +608,7 @@ pub(crate) mod tests {
                 &RelaxOptions {
                     tolerance: 1e-12,
                     max_iterations: 50,
+                    max_work: 0,
                 },
             )
             .unwrap_err();

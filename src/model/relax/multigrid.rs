@@ -615,6 +615,8 @@ fn pcg<F: FineLevel>(
 ) -> Result<SolveStats, ModelError> {
     let Work { r, z, p, q } = w;
     let threads = fine.threads();
+    let n = sigma.len();
+    let cap = opts.iteration_cap(n);
     let not_converged =
         |iterations, residual| opts.not_converged("multigrid", iterations, residual);
     let mut it = 0;
@@ -631,9 +633,10 @@ fn pcg<F: FineLevel>(
         p.copy_from_slice(z);
         loop {
             // a breakdown (rz or pq not positive, or NaN) ends the solve with the residual reached
-            if it >= opts.max_iterations
-                || rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
-            {
+            if it >= cap {
+                return Err(opts.out_of_budget("multigrid", it, res, n));
+            }
+            if rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                 return Err(not_converged(it, res));
             }
             let pq = fine.apply(p, q);

@@ -28,6 +28,7 @@ impl Relaxation for Recurrent {
         self.scratch.resize(n, 0.0);
         let offsets = space.offsets();
         let adj = space.adjacency();
+        let cap = opts.iteration_cap(n);
         let mut sweeps = 0;
         loop {
             // residual r = rhs - Lσ, then σ += h r
@@ -42,15 +43,15 @@ impl Relaxation for Recurrent {
                 space.zero_mean(sigma);
                 return Ok(SolveStats::new(self.name(), sweeps, res));
             }
-            if sweeps >= opts.max_iterations {
-                return Err(opts.not_converged(self.name(), sweeps, res));
+            if sweeps >= cap {
+                return Err(opts.out_of_budget(self.name(), sweeps, res, n));
             }
             for (s, r) in sigma.iter_mut().zip(&self.scratch) {
                 *s += h * r;
             }
             sweeps += 1;
             // the remaining sweeps of this block skip the residual norm
-            for _ in 1..CHECK_EVERY.min(opts.max_iterations - sweeps + 1) {
+            for _ in 1..CHECK_EVERY.min(cap - sweeps + 1) {
                 for a in 0..n {
                     self.scratch[a] = residual_at(offsets, adj, rhs, sigma, a);
                 }
