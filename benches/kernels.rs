@@ -32,6 +32,7 @@ fn ticks(c: &mut Criterion) {
     let opts = RelaxOptions {
         tolerance: 1e-8,
         max_iterations: 10_000_000,
+        max_work: 0,
     };
     for (cells, solvers) in [
         (vec![32, 32], vec!["recurrent", "cg", "direct", "multigrid"]),
