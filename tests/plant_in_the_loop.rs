@@ -105,6 +105,7 @@ fn cfg() -> BridgeConfig {
         liveness_interval: Duration::from_millis(40),
         attach_timeout: Duration::from_secs(10),
         channel_capacity: 4096,
+        max_control_norm: neuropilot::shm::link::DEFAULT_MAX_CONTROL_NORM,
     }
 }
 
@@ -680,4 +681,55 @@ fn a_handler_stuck_in_a_call_shows_as_a_wedged_link() {
     }
     release_tx.send(()).unwrap();
     drop(link);
+}
+
+/// Every control sent to a plant has its norm bounded: a controller asking for a huge control
+/// sends one scaled down to `max_control_norm`, in the same direction, counted; one within the
+/// bound goes out unchanged.
+#[test]
+fn controls_sent_to_a_plant_are_scaled_down_to_the_norm_bound() {
+    let name = unique("bound");
+    let _proc = PlantProc::spawn(&name, &START, &[]);
+    let bridge = BridgeConfig {
+        max_control_norm: 2.0,
+        ..cfg()
+    };
+    let mut k = 0;
+    let handler = move |_: &wire::PlantState| {
+        k += 1;
+        // odd states get a control 50 times too long, even ones one inside the bound
+        let control = if k % 2 == 1 {
+            vec![60.0, 0.0, 80.0, 0.0]
+        } else {
+            vec![0.3, 0.0, 0.4, 0.0]
+        };
+        Ok(neuropilot::shm::Reply {
+            control,
+            reached: false,
+            finish: k == 6,
+            distance: 1.0,
+            layers_ns: [0; 3],
+        })
+    };
+    let mut link = PlantLink::attach_with_handler(&name, bridge, handler).unwrap();
+    let mut sent = vec![];
+    loop {
+        match link.blocking_recv_timeout(Duration::from_secs(30)) {
+            Ok(Some(LinkEvent::Step(s))) => sent.push(s.control.control().to_vec()),
+            Ok(Some(LinkEvent::Finished { .. })) => break,
+            other => panic!("expected steps, got {other:?}"),
+        }
+    }
+    assert_eq!(sent.len(), 6);
+    for (i, u) in sent.iter().enumerate() {
+        if i % 2 == 0 {
+            assert!(
+                (u[0] - 1.2).abs() < 1e-12 && (u[2] - 1.6).abs() < 1e-12,
+                "{u:?}"
+            );
+        } else {
+            assert_eq!(u, &vec![0.3, 0.0, 0.4, 0.0]);
+        }
+    }
+    assert_eq!(link.bounded_controls(), 3);
 }

@@ -39,6 +39,7 @@
 //! shm_fault_timeout_ms = 500       # shared-memory plant silent this long: UNAVAILABLE
 //! shm_liveness_ms = 50             # dead-process check interval
 //! shm_attach_timeout_ms = 3000
+//! shm_max_control_norm = 1000.0   # a longer control to a plant is scaled down to it (counted)
 //! shutdown_grace_ms = 5000         # SIGTERM: the process ends within this, whatever clients do
 //! compute_threads = 0              # request checks, world builds, fields at once (0 = the cores)
 //! compute_queue = 64               # waiting for them; past it RESOURCE_EXHAUSTED
@@ -179,6 +180,11 @@ impl Default for Defaults {
     }
 }
 
+/// The default bound on a control's norm sent to a shared-memory plant
+/// (`runtime.shm_max_control_norm`): far above the babbling amplitudes and the speeds the
+/// documented runs command.
+pub const DEFAULT_SHM_MAX_CONTROL_NORM: f64 = 1000.0;
+
 /// Runtime knobs.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(default, deny_unknown_fields)]
@@ -195,6 +201,9 @@ pub struct Runtime {
     pub shm_liveness_ms: u64,
     /// How long attaching waits for a plant's first state.
     pub shm_attach_timeout_ms: u64,
+    /// Largest norm of a control sent to a shared-memory plant: a longer one is scaled down to
+    /// it and counted (never refused).
+    pub shm_max_control_norm: f64,
     /// After a shutdown signal, how long streams get to end before the server stops anyway.
     pub shutdown_grace_ms: u64,
     /// Threads for request checks, world builds, solver set-ups and fields, at once (0 = the
@@ -212,6 +221,7 @@ impl Default for Runtime {
             shm_fault_timeout_ms: 500,
             shm_liveness_ms: 50,
             shm_attach_timeout_ms: 3000,
+            shm_max_control_norm: DEFAULT_SHM_MAX_CONTROL_NORM,
             shutdown_grace_ms: 5000,
             compute_threads: 0,
             compute_queue: 64,

@@ -44,6 +44,16 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 
+/// The default bound on a control's norm (`runtime.shm_max_control_norm`).
+pub const DEFAULT_MAX_CONTROL_NORM: f64 = crate::service::config::DEFAULT_SHM_MAX_CONTROL_NORM;
+
+/// `control` scaled down to norm `max` when it is longer (`None`: it is within the bound).
+pub fn bound_control(control: &[f64], max: f64) -> Option<Vec<f64>> {
+    let norm = control.iter().map(|u| u * u).sum::<f64>().sqrt();
+    // a non-finite control is refused where the message is made, not scaled
+    (norm.is_finite() && norm > max).then(|| control.iter().map(|u| u * (max / norm)).collect())
+}
+
 /// Settings of a link.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BridgeConfig {
@@ -55,6 +65,10 @@ pub struct BridgeConfig {
     pub attach_timeout: Duration,
     /// Capacity of the bounded channels.
     pub channel_capacity: usize,
+    /// Largest Euclidean norm of a control sent to the plant: a larger one is scaled down to
+    /// it (and counted, [`PlantLink::bounded_controls`]), so no controller error can command a
+    /// real actuator without bound.
+    pub max_control_norm: f64,
 }
 
 impl BridgeConfig {
@@ -65,6 +79,7 @@ impl BridgeConfig {
             liveness_interval: Duration::from_millis(r.shm_liveness_ms),
             attach_timeout: Duration::from_millis(r.shm_attach_timeout_ms),
             channel_capacity: 64,
+            max_control_norm: r.shm_max_control_norm,
         }
     }
 }
@@ -76,6 +91,7 @@ impl Default for BridgeConfig {
             liveness_interval: Duration::from_millis(50),
             attach_timeout: Duration::from_secs(3),
             channel_capacity: 1024,
+            max_control_norm: DEFAULT_MAX_CONTROL_NORM,
         }
     }
 }
@@ -92,11 +108,13 @@ impl BridgeConfig {
         if self.liveness_interval.is_zero()
             || self.fault_timeout < self.liveness_interval
             || self.channel_capacity == 0
+            || self.max_control_norm.is_nan()
+            || self.max_control_norm <= 0.0
         {
             return Err(ShmError::Invalid {
                 what: "bridge config".into(),
                 reason: format!(
-                    "{self:?}: need 0 < liveness interval ≤ fault timeout and a channel capacity"
+                    "{self:?}: need 0 < liveness interval ≤ fault timeout, a channel capacity and a positive control bound"
                 ),
             });
         }
@@ -241,6 +259,8 @@ struct Shared {
     closed: AtomicBool,
     dropped: AtomicU64,
     sent: AtomicU64,
+    /// Controls scaled down to the norm bound.
+    bounded: AtomicU64,
     /// [`wire::monotonic_ns`] when the receiving thread last came round its loop (0: not yet).
     alive_ns: AtomicU64,
 }
@@ -255,6 +275,7 @@ pub struct ControlSender {
     name: String,
     controls: usize,
     dim: usize,
+    max_control_norm: f64,
     tx: std_mpsc::SyncSender<TxMsg>,
     shared: Arc<Shared>,
 }
@@ -312,6 +333,11 @@ impl ControlSender {
                 got: control.len(),
             });
         }
+        let scaled = bound_control(control, self.max_control_norm);
+        if scaled.is_some() {
+            self.shared.bounded.fetch_add(1, Ordering::Relaxed);
+        }
+        let control = scaled.as_deref().unwrap_or(control);
         self.queue(ControlMsg::new(seq, control, flag_bits, tick_ns)?)
     }
 }
@@ -420,6 +446,7 @@ impl PlantLink {
                 name: name.to_string(),
                 controls: info.controls,
                 dim: info.dim,
+                max_control_norm: cfg.max_control_norm,
                 tx: ctl_tx,
                 shared: shared.clone(),
             });
@@ -486,6 +513,11 @@ impl PlantLink {
         self.shared.dropped.load(Ordering::Relaxed)
     }
 
+    /// Controls scaled down to `max_control_norm` before they were sent.
+    pub fn bounded_controls(&self) -> u64 {
+        self.shared.bounded.load(Ordering::Relaxed)
+    }
+
     /// Control vectors sent to the plant so far.
     pub fn controls_sent(&self) -> u64 {
         self.shared.sent.load(Ordering::Relaxed)
@@ -494,6 +526,10 @@ impl PlantLink {
 
 impl Drop for PlantLink {
     fn drop(&mut self) {
+        let bounded = self.bounded_controls();
+        if bounded > 0 {
+            tracing::warn!(plant = %self.info.name, bounded, "controls scaled down to runtime.shm_max_control_norm");
+        }
         self.shared.stop.store(true, Ordering::Release);
         self.shared.closed.store(true, Ordering::Release);
         self.events.close();
@@ -674,7 +710,12 @@ fn rx_thread(
                         }));
                     }
                     let bits = if reply.reached { flags::REACHED } else { 0 };
-                    let msg = match ControlMsg::new(s.seq, &reply.control, bits, handler_ns) {
+                    let scaled = bound_control(&reply.control, cfg.max_control_norm);
+                    if scaled.is_some() {
+                        shared.bounded.fetch_add(1, Ordering::Relaxed);
+                    }
+                    let control = scaled.as_deref().unwrap_or(&reply.control);
+                    let msg = match ControlMsg::new(s.seq, control, bits, handler_ns) {
                         Ok(m) => m,
                         Err(e) => return end(fault(e)),
                     };
