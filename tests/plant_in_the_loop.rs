@@ -733,3 +733,37 @@ fn controls_sent_to_a_plant_are_scaled_down_to_the_norm_bound() {
     }
     assert_eq!(link.bounded_controls(), 3);
 }
+
+/// However many controllers attach to one plant at the same moment, exactly one commands it:
+/// the control service takes one publisher, so the check cannot be raced.
+#[test]
+fn controllers_attaching_at_once_get_one_commanding_link() {
+    let name = unique("race");
+    let _proc = PlantProc::spawn(&name, &START, &[]);
+    drop(PlantLink::observe(&name, cfg()).unwrap()); // the plant is up
+    for _round in 0..3 {
+        let gate = Arc::new(std::sync::Barrier::new(6));
+        let tries: Vec<_> = (0..6)
+            .map(|_| {
+                let (name, gate) = (name.clone(), gate.clone());
+                std::thread::spawn(move || {
+                    gate.wait();
+                    PlantLink::attach(&name, cfg())
+                })
+            })
+            .collect();
+        let results: Vec<_> = tries.into_iter().map(|t| t.join().unwrap()).collect();
+        let commanding = results.iter().filter(|r| r.is_ok()).count();
+        assert_eq!(
+            commanding,
+            1,
+            "{:?}",
+            results.iter().map(|r| r.as_ref().err()).collect::<Vec<_>>()
+        );
+        for r in &results {
+            if let Err(e) = r {
+                assert!(matches!(e, ShmError::PlantBusy { .. }), "{e:?}");
+            }
+        }
+    }
+}

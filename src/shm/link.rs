@@ -436,12 +436,27 @@ impl PlantLink {
         if forward {
             let names = names.clone();
             let shared2 = shared.clone();
+            let (tx_ready, tx_ready_rx) = std_mpsc::sync_channel::<Result<(), ShmError>>(1);
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("shm-tx-{name}"))
-                    .spawn(move || tx_thread(names, cfg, shared2, ctl_rx))
+                    .spawn(move || tx_thread(names, cfg, shared2, ctl_rx, tx_ready))
                     .map_err(|e| wire::ipc_err("spawning the bridge thread", e))?,
             );
+            // the control publisher is made there: another controller holding the plant is
+            // PlantBusy here, not a link that closes later
+            let made = tx_ready_rx
+                .recv_timeout(cfg.attach_timeout + cfg.liveness_interval)
+                .unwrap_or_else(|_| {
+                    Err(ShmError::LinkClosed {
+                        name: name.to_string(),
+                    })
+                });
+            if let Err(e) = made {
+                shared.stop.store(true, Ordering::Release);
+                shared.closed.store(true, Ordering::Release);
+                return Err(e);
+            }
             sender = Some(ControlSender {
                 name: name.to_string(),
                 controls: info.controls,
@@ -563,9 +578,11 @@ fn rx_thread(
     let setup = (|| {
         let node = wire::create_node(&format!("neuropilot-link/{}", names.plant), false)?;
         if commanding {
-            // one commanding link per plant; a killed server's stale publisher does not count
+            // one commanding link per plant (the control service takes one publisher); a killed
+            // server's stale publisher does not count
             node.try_cleanup_dead_nodes();
             let control = wire::pubsub::<ControlMsg>(&node, &names.control)?;
+            // a quick refusal when another holds it; the publisher's creation below decides
             if control.dynamic_config().number_of_publishers() > 0 {
                 return Err(ShmError::PlantBusy {
                     name: names.plant.clone(),
@@ -576,7 +593,7 @@ fn rx_thread(
         let listener = wire::listener(&node, &names.from_plant)?;
         let ports = match handler.is_some() {
             true => Some((
-                wire::publisher::<ControlMsg>(&node, &names.control)?,
+                wire::control_publisher(&node, &names.control, &names.plant)?,
                 wire::notifier(&node, &names.to_plant)?,
             )),
             false => None,
@@ -786,16 +803,24 @@ fn tx_thread(
     cfg: BridgeConfig,
     shared: Arc<Shared>,
     rx: std_mpsc::Receiver<TxMsg>,
+    ready: std_mpsc::SyncSender<Result<(), ShmError>>,
 ) {
     let ports = (|| {
         let node = wire::create_node(&format!("neuropilot-link-tx/{}", names.plant), false)?;
-        let publisher = wire::publisher::<ControlMsg>(&node, &names.control)?;
+        let publisher = wire::control_publisher(&node, &names.control, &names.plant)?;
         let notifier = wire::notifier(&node, &names.to_plant)?;
         Ok::<_, ShmError>((node, publisher, notifier))
     })();
-    let Ok((_node, publisher, notifier)) = ports else {
-        shared.closed.store(true, Ordering::Release);
-        return;
+    let (_node, publisher, notifier) = match ports {
+        Ok(p) => {
+            let _ = ready.send(Ok(()));
+            p
+        }
+        Err(e) => {
+            shared.closed.store(true, Ordering::Release);
+            let _ = ready.send(Err(e));
+            return;
+        }
     };
     loop {
         match rx.recv_timeout(cfg.liveness_interval) {

@@ -282,6 +282,14 @@ pub const PUBSUB: PubSubSettings = PubSubSettings {
     max_nodes: 16,
 };
 
+/// The settings of the control service: [`PUBSUB`] with one publisher at most, so that a plant
+/// gets at most one commanding controller, enforced by iceoryx2 itself when the second
+/// publisher is made (no check-then-create race).
+pub const CONTROL_PUBSUB: PubSubSettings = PubSubSettings {
+    max_publishers: 1,
+    ..PUBSUB
+};
+
 /// Settings of every event service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct EventSettings {
@@ -342,6 +350,8 @@ pub struct WireLayout {
     pub services: ServiceNamesJson,
     /// Publish-subscribe settings.
     pub pubsub: PubSubSettings,
+    /// The control service's publish-subscribe settings.
+    pub control_pubsub: PubSubSettings,
     /// Event settings.
     pub event: EventSettings,
     /// Event ids, per event service.
@@ -445,6 +455,7 @@ pub fn layout() -> WireLayout {
             plant_node: t.plant_node,
         },
         pubsub: PUBSUB,
+        control_pubsub: CONTROL_PUBSUB,
         event: EVENT,
         events: serde_json::json!({
             "to_plant": {"control": EVENT_CONTROL, "ping": EVENT_PING},
@@ -519,23 +530,49 @@ fn retry<T, E: std::fmt::Debug>(
     Err(ipc_err(what, last))
 }
 
-/// A publish-subscribe service of `T` with the settings both sides use.
+/// A publish-subscribe service of `T` with the settings both sides use ([`CONTROL_PUBSUB`] for
+/// `ControlMsg`, the control service; [`PUBSUB`] for the others).
 pub fn pubsub<T: ZeroCopySend + std::fmt::Debug + 'static>(
     node: &Node<Ipc>,
     name: &str,
 ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, ShmError> {
     let sn = service_name(name)?;
+    let settings = if std::any::TypeId::of::<T>() == std::any::TypeId::of::<ControlMsg>() {
+        CONTROL_PUBSUB
+    } else {
+        PUBSUB
+    };
     retry(&format!("opening service {name}"), || {
         node.service_builder(&sn)
             .publish_subscribe::<T>()
-            .enable_safe_overflow(PUBSUB.enable_safe_overflow)
-            .subscriber_max_buffer_size(PUBSUB.subscriber_max_buffer_size)
-            .history_size(PUBSUB.history_size)
-            .max_publishers(PUBSUB.max_publishers)
-            .max_subscribers(PUBSUB.max_subscribers)
-            .max_nodes(PUBSUB.max_nodes)
+            .enable_safe_overflow(settings.enable_safe_overflow)
+            .subscriber_max_buffer_size(settings.subscriber_max_buffer_size)
+            .history_size(settings.history_size)
+            .max_publishers(settings.max_publishers)
+            .max_subscribers(settings.max_subscribers)
+            .max_nodes(settings.max_nodes)
             .open_or_create()
     })
+}
+
+/// The control publisher of plant `plant` on service `name`: [`ShmError::PlantBusy`] when
+/// another controller holds it (the service takes one publisher; iceoryx2 refuses a second).
+pub fn control_publisher(
+    node: &Node<Ipc>,
+    name: &str,
+    plant: &str,
+) -> Result<Publisher<Ipc, ControlMsg, ()>, ShmError> {
+    pubsub::<ControlMsg>(node, name)?
+        .publisher_builder()
+        .create()
+        .map_err(|e| match e {
+            iceoryx2::port::publisher::PublisherCreateError::ExceedsMaxSupportedPublishers => {
+                ShmError::PlantBusy {
+                    name: plant.to_string(),
+                }
+            }
+            e => ipc_err(format!("publisher on {name}"), e),
+        })
 }
 
 /// An event service with the settings both sides use.

@@ -63,6 +63,9 @@ PUBSUB = {
     "max_subscribers": 8,
     "max_nodes": 16,
 }
+#: The control service's settings: one publisher at most, so a plant has one commanding
+#: controller (iceoryx2 refuses a second publisher).
+CONTROL_PUBSUB = {**PUBSUB, "max_publishers": 1}
 #: Settings every event service is opened with.
 EVENT = {
     "max_notifiers": 8,
@@ -393,14 +396,15 @@ class ShmPlant:
             raise PlantAlreadyRunning(f"a plant named {self.name!r} is already running (pid {others[0]})")
 
         def pubsub(service, payload):
+            settings = CONTROL_PUBSUB if payload is ControlMsg else PUBSUB
             b = node.service_builder(iox2.ServiceName.new(service)).publish_subscribe(payload)
             b = (
-                b.enable_safe_overflow(PUBSUB["enable_safe_overflow"])
-                .subscriber_max_buffer_size(PUBSUB["subscriber_max_buffer_size"])
-                .history_size(PUBSUB["history_size"])
-                .max_publishers(PUBSUB["max_publishers"])
-                .max_subscribers(PUBSUB["max_subscribers"])
-                .max_nodes(PUBSUB["max_nodes"])
+                b.enable_safe_overflow(settings["enable_safe_overflow"])
+                .subscriber_max_buffer_size(settings["subscriber_max_buffer_size"])
+                .history_size(settings["history_size"])
+                .max_publishers(settings["max_publishers"])
+                .max_subscribers(settings["max_subscribers"])
+                .max_nodes(settings["max_nodes"])
             )
             return _retry(f"opening service {service}", b.open_or_create)
 

@@ -72,6 +72,7 @@ def test_the_python_layouts_are_the_rust_ones(neuropilot_bin):
             assert (get_type_name(element), count) == (f["type"], f["count"]), (name, fname)
     assert {k: v.replace("{name}", "p1") for k, v in w["services"].items()} == shm.service_names("p1")
     assert w["pubsub"] == shm.PUBSUB
+    assert w["control_pubsub"] == shm.CONTROL_PUBSUB
     assert w["event"] == shm.EVENT
     assert w["events"] == {
         "to_plant": {"control": shm.EVENT_CONTROL, "ping": shm.EVENT_PING},
