@@ -767,3 +767,74 @@ fn controllers_attaching_at_once_get_one_commanding_link() {
         }
     }
 }
+
+/// A plant that got the control for its state but publishes only heartbeats of that state ends
+/// the link with `PlantStalled` (UNAVAILABLE in the service) after the fault timeout, though it
+/// is alive and never silent; a plant that heartbeats while it waits for a slow controller is not
+/// at fault, and its drive goes on.
+#[test]
+fn a_plant_that_heartbeats_but_never_advances_is_stalled_and_a_waiting_one_is_not() {
+    use neuropilot::shm::wire::{PlantState, ServiceNames};
+    let name = unique("stalled");
+    let names = ServiceNames::new(&name).unwrap();
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // a fake plant in this process: its first state, then heartbeats of it every 10 ms, whatever
+    // control comes
+    let fake = {
+        let (names, stop) = (names.clone(), stop.clone());
+        std::thread::spawn(move || {
+            let node = wire::create_node(&names.plant_node, false).unwrap();
+            let state = wire::publisher::<PlantState>(&node, &names.state).unwrap();
+            let wake = wire::notifier(&node, &names.from_plant).unwrap();
+            let _control = wire::subscriber::<wire::ControlMsg>(&node, &names.control).unwrap();
+            let mut msg = PlantState {
+                pid: std::process::id(),
+                dim: 2,
+                controls: 4,
+                ..PlantState::ZERO
+            };
+            msg.state[..2].copy_from_slice(&START);
+            while !stop.load(Ordering::Acquire) {
+                msg.timestamp_ns = wire::monotonic_ns();
+                wire::send(&state, &wake, wire::EVENT_STATE, msg).unwrap();
+                msg.status = status::HEARTBEAT;
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        })
+    };
+    let handler = ControllerHandler::new(controller(), &TARGET)
+        .unwrap()
+        .keep_going();
+    let t0 = Instant::now();
+    let mut link = PlantLink::attach_with_handler(&name, cfg(), handler).unwrap();
+    let end = loop {
+        match link.blocking_recv_timeout(Duration::from_secs(30)) {
+            Ok(Some(LinkEvent::Step(s))) => assert_eq!(s.state.seq, 0, "one state, answered once"),
+            Ok(Some(LinkEvent::Fault(e))) => break e,
+            other => panic!("expected a fault, got {other:?}"),
+        }
+    };
+    assert!(
+        matches!(end, ShmError::PlantStalled { seq: 0, .. }),
+        "{end:?}"
+    );
+    assert!(end.is_unavailable());
+    assert!(t0.elapsed() >= cfg().fault_timeout);
+    stop.store(true, Ordering::Release);
+    fake.join().unwrap();
+
+    // a real plant whose controller takes longer than the fault timeout over its first state
+    let name = unique("waiting");
+    let _proc = PlantProc::spawn(&name, &START, &["--exit-when-reached"]);
+    let mut inner = ControllerHandler::new(controller(), &TARGET).unwrap();
+    let mut first = true;
+    let slow = move |s: &wire::PlantState| {
+        if std::mem::take(&mut first) {
+            std::thread::sleep(cfg().fault_timeout + Duration::from_millis(200));
+        }
+        neuropilot::shm::ControlHandler::on_state(&mut inner, s)
+    };
+    let mut link = PlantLink::attach_with_handler(&name, cfg(), slow).unwrap();
+    let (_, _, reached) = run_to_finish(&mut link, Duration::from_secs(60));
+    assert!(reached);
+}

@@ -117,6 +117,21 @@ pub enum ShmError {
         /// How long it was stuck when given up.
         waited: Duration,
     },
+    /// The plant was sent a control for its latest state but published only heartbeats of
+    /// that state for longer than the bound: it does not advance.
+    #[error("plant {name:?} (pid {pid}) got the control for its state {seq} but published no new state for {waited:?} (bound {bound:?}), only heartbeats")]
+    PlantStalled {
+        /// The plant's name.
+        name: String,
+        /// Its process id.
+        pid: u32,
+        /// The state answered.
+        seq: u64,
+        /// How long since the control was sent.
+        waited: Duration,
+        /// The configured fault timeout.
+        bound: Duration,
+    },
     /// The controller failed on a state.
     #[error("controller: {0}")]
     Controller(String),
@@ -135,6 +150,7 @@ impl ShmError {
                 | ShmError::PlantBusy { .. }
                 | ShmError::PlantDied { .. }
                 | ShmError::PlantSilent { .. }
+                | ShmError::PlantStalled { .. }
                 | ShmError::PlantStopped { .. }
                 | ShmError::PlantReplaced { .. }
                 | ShmError::LinkClosed { .. }

@@ -616,6 +616,10 @@ fn rx_thread(
     let mut last_seen = Instant::now();
     let mut last_check = Instant::now();
     let mut last_answered: Option<u64> = None;
+    // when the control answering `last_answered` went out, and the newest state's sequence
+    // number: a plant that was answered but publishes only heartbeats of that state is stalled
+    let mut answered_at = Instant::now();
+    let mut newest: Option<u64> = None;
     let mut last_forwarded: Option<u64> = None;
     let mut steps = 0u64;
     let fault = |f: ShmError| Some(LinkEvent::Fault(f));
@@ -711,6 +715,7 @@ fn rx_thread(
             continue;
         };
         if let Some(s) = pending {
+            newest = Some(s.seq);
             if let (Some(h), Some((publisher, notifier))) = (handler.as_mut(), ports.as_ref()) {
                 if last_answered != Some(s.seq) {
                     let t0 = Instant::now();
@@ -740,6 +745,7 @@ fn rx_thread(
                         return end(fault(e));
                     }
                     last_answered = Some(s.seq);
+                    answered_at = Instant::now();
                     steps += 1;
                     shared.sent.fetch_add(1, Ordering::Relaxed);
                     let rec = StepRecord {
@@ -785,6 +791,20 @@ fn rx_thread(
                     }))
                 }
                 Err(e) => return end(fault(e)),
+            }
+        }
+        // answered, and nothing newer since: a plant waiting for a slow controller has a newer
+        // state unanswered, so it is never taken for a stalled one
+        if handler.is_some() && newest.is_some() && newest == last_answered {
+            let waited = now.saturating_duration_since(answered_at);
+            if waited >= cfg.fault_timeout {
+                return end(fault(ShmError::PlantStalled {
+                    name: names.plant.clone(),
+                    pid: i.pid,
+                    seq: newest.unwrap_or_default(),
+                    waited,
+                    bound: cfg.fault_timeout,
+                }));
             }
         }
         if silent >= cfg.fault_timeout {
