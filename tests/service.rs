@@ -68,7 +68,8 @@ impl Stream {
     }
 
     async fn ask(&mut self, req: ControlRequest) -> Result<proto::ControlReply, tonic::Status> {
-        self.tx.send(req).await.expect("request sent");
+        // a stream the server has ended takes no more requests: its status is what comes next
+        let _ = self.tx.send(req).await;
         match self.rx.next().await {
             Some(r) => r,
             None => Err(tonic::Status::unknown("stream ended without status")),

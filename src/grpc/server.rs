@@ -487,16 +487,6 @@ impl Controller for ControllerService {
         let req = request.into_inner();
         let session = self.registry.get(&req.session_id)?;
         let world = session.world();
-        world
-            .check_pair(
-                &session.net.disc,
-                &session.net.coder,
-                session.field,
-                "state",
-                &req.state,
-                &req.target,
-            )
-            .map_err(ServiceError::from)?;
         let k = req.samples_per_axis as usize;
         let samples = (k as u64).saturating_pow(session.net.disc.dim() as u32);
         let limits = &self.registry.config.limits;
@@ -521,6 +511,16 @@ impl Controller for ControllerService {
         let f = self
             .registry
             .compute_cancellable(move |cancel| {
+                // coding the state and the target visits their receptive fields: not on a gRPC
+                // worker
+                world.check_pair(
+                    &session.net.disc,
+                    &session.net.coder,
+                    session.field,
+                    "state",
+                    &req.state,
+                    &req.target,
+                )?;
                 crate::service::field::compute(
                     &session,
                     &world,
