@@ -1282,6 +1282,168 @@ mod fuzz {
             prop_assert!(t0.elapsed() < Duration::from_secs(20), "a check took {:?}", t0.elapsed());
         }
     }
+
+    /// Requests that mostly pass the first checks, so that the world build, the solver's set-up
+    /// and a first relaxation run: each is created on a real server and ticked once, and gets a
+    /// session or a typed refusal (never INTERNAL or UNKNOWN), and the server serves on.
+    mod past_the_checks {
+        use super::*;
+
+        fn request() -> impl Strategy<Value = (proto::CreateSessionRequest, Vec<f64>, Vec<f64>)> {
+            (1usize..=4).prop_flat_map(|dim| {
+                let most = [64u32, 28, 10, 5][dim - 1];
+                (
+                    proptest::collection::vec(2u32..=most, dim),
+                    proptest::collection::vec(-5.0f64..5.0, dim),
+                    proptest::collection::vec(0.2f64..4.0, dim),
+                    proptest::collection::vec(
+                        (
+                            proptest::collection::vec(0.0f64..1.0, dim),
+                            0.0f64..0.4,
+                            any::<bool>(),
+                        ),
+                        0..5,
+                    ),
+                    proptest::option::of(0.0f64..0.3),
+                    prop_oneof![
+                        Just(""),
+                        Just("auto"),
+                        Just("cg"),
+                        Just("recurrent"),
+                        Just("direct"),
+                        Just("multigrid")
+                    ],
+                    prop_oneof![Just(""), Just("descent"), Just("dipole"), Just("target")],
+                    prop_oneof![Just(""), Just("paper")],
+                    (
+                        proptest::collection::vec(0.0f64..1.0, dim),
+                        proptest::collection::vec(0.0f64..1.0, dim),
+                    ),
+                )
+                    .prop_map(
+                        move |(
+                            cells,
+                            lower,
+                            width,
+                            obstacles,
+                            clearance,
+                            solver,
+                            field,
+                            preset,
+                            (s, t),
+                        )| {
+                            let upper: Vec<f64> =
+                                lower.iter().zip(&width).map(|(l, w)| l + w).collect();
+                            let at = |u: &[f64]| -> Vec<f64> {
+                                u.iter()
+                                    .enumerate()
+                                    .map(|(i, x)| lower[i] + x * width[i])
+                                    .collect()
+                            };
+                            let obstacles = obstacles
+                                .iter()
+                                .map(|(c, r, is_ball)| {
+                                    let c = at(c);
+                                    let r = r * width.iter().cloned().fold(f64::INFINITY, f64::min);
+                                    if *is_ball {
+                                        neuropilot::client::ball(&c, r)
+                                    } else {
+                                        let lo: Vec<f64> = c.iter().map(|x| x - r).collect();
+                                        let hi: Vec<f64> = c.iter().map(|x| x + r).collect();
+                                        neuropilot::client::boxed(&lo, &hi)
+                                    }
+                                })
+                                .collect();
+                            let mut w = world(&lower, &upper, &cells, obstacles);
+                            w.clearance = clearance.map(|c| c * width[0]);
+                            let f: Vec<f64> = (0..dim * dim)
+                                .map(|k| if k % (dim + 1) == 0 { 1.0 } else { 0.0 })
+                                .collect();
+                            let req = proto::CreateSessionRequest {
+                                world: Some(w),
+                                plant: Some(proto::PlantSpec {
+                                    kind: Some(plant_spec::Kind::Linear(proto::LinearPlant {
+                                        controls: dim as u32,
+                                        f,
+                                    })),
+                                }),
+                                controller: Some(proto::ControllerSpec {
+                                    solver: solver.into(),
+                                    field: field.into(),
+                                    preset: preset.into(),
+                                    ..Default::default()
+                                }),
+                            };
+                            (req, at(&s), at(&t))
+                        },
+                    )
+            })
+        }
+
+        fn typed(code: Code) -> bool {
+            matches!(
+                code,
+                Code::InvalidArgument | Code::ResourceExhausted | Code::FailedPrecondition
+            )
+        }
+
+        #[test]
+        fn requests_that_pass_the_checks_are_built_and_relaxed_or_refused_with_a_type() {
+            let rt = tokio::runtime::Runtime::new().unwrap();
+            let (server, client) = rt.block_on(common::start_default());
+            let (made, ticked) = (std::cell::Cell::new(0), std::cell::Cell::new(0));
+            let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig {
+                cases: 48,
+                ..ProptestConfig::default()
+            });
+            runner
+                .run(&request(), |(req, start, target)| {
+                    rt.block_on(async {
+                        let mut c = client.clone();
+                        let info = match c.create_session(req.clone()).await {
+                            Ok(i) => i.into_inner(),
+                            Err(e) => {
+                                prop_assert!(typed(e.code()), "CreateSession {req:?}: {e:?}");
+                                return Ok(());
+                            }
+                        };
+                        made.set(made.get() + 1);
+                        let (_tx, mut rx) = common::open_control(
+                            &mut c,
+                            common::tick(&info.session_id, 0, &start, &target),
+                            1,
+                        )
+                        .await;
+                        match rx.message().await {
+                            Ok(_) => ticked.set(ticked.get() + 1),
+                            Err(e) => prop_assert!(typed(e.code()), "tick {req:?}: {e:?}"),
+                        }
+                        let _ = c
+                            .close_session(proto::SessionRef {
+                                session_id: info.session_id,
+                            })
+                            .await;
+                        Ok(())
+                    })
+                })
+                .unwrap();
+            // the generators reach the build: most requests make a session, and many a tick
+            assert!(made.get() >= 24, "{} of 48 made a session", made.get());
+            assert!(ticked.get() >= 12, "{} of 48 ticked", ticked.get());
+            rt.block_on(async {
+                common::assert_serving(
+                    tonic::transport::Channel::from_shared(server.url())
+                        .unwrap()
+                        .connect()
+                        .await
+                        .unwrap(),
+                    "",
+                )
+                .await;
+                server.shutdown().await.unwrap();
+            });
+        }
+    }
 }
 
 /// A `neuropilot serve` of another build on a free port, restarted when a case has killed it.

@@ -10,7 +10,7 @@
 //! | a drive stalled or collided; the session closed while streaming | ABORTED |
 //! | a drive ran out of steps | DEADLINE_EXCEEDED |
 //! | the server is shutting down; a shared-memory plant died, went silent, stopped, is absent or busy | UNAVAILABLE |
-//! | a relaxation that did not converge, I/O, a broken pipeline | INTERNAL |
+//! | a relaxation that broke down numerically, I/O, a broken pipeline | INTERNAL |
 //! | the client stopped waiting | CANCELLED |
 
 use crate::model::ModelError;

@@ -77,9 +77,9 @@ pub enum ModelError {
         /// Residual asked for.
         tolerance: f64,
     },
-    /// An iterative relaxation used its whole work budget (iterations × neurons) before
-    /// reaching its residual.
-    #[error("solver {solver} used its whole work budget before converging: {iterations} iterations on {neurons} neurons reach limits.max_relax_work = {max_work} (residual {residual:e}); the auto solver, or a coarser lattice, stays within it")]
+    /// An iterative relaxation used its whole budget (iterations, or iterations × neurons)
+    /// before reaching its residual.
+    #[error("solver {solver} used its whole budget before converging: {iterations} iterations on {neurons} neurons (limits.max_relax_work = {max_work} iterations x neurons, 0 = none; defaults.relax_max_iterations = {max_iterations}), residual {residual:e}; the auto solver, or a coarser lattice, stays within it")]
     RelaxWork {
         /// Solver name.
         solver: String,
@@ -89,6 +89,8 @@ pub enum ModelError {
         neurons: usize,
         /// The budget (iterations × neurons).
         max_work: u64,
+        /// The iteration budget.
+        max_iterations: usize,
         /// Residual reached.
         residual: f64,
     },

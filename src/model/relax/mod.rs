@@ -49,7 +49,7 @@ pub struct RelaxOptions {
     /// Relative residual `‖I − Lσ‖₂ / ‖I‖₂` to reach.
     pub tolerance: f64,
     /// Iterations (sweeps for the recurrent dynamics) before giving up with
-    /// [`ModelError::NotConverged`].
+    /// [`ModelError::RelaxWork`].
     pub max_iterations: usize,
     /// Work of one solve, iterations × neurons (0 = no bound): an iterative solve that would
     /// go past it stops with [`ModelError::RelaxWork`].
@@ -78,8 +78,9 @@ impl RelaxOptions {
             .min(usize::try_from(by_work).unwrap_or(usize::MAX))
     }
 
-    /// The error of an iterative solve on `n` neurons stopped at its cap after `iterations`:
-    /// [`ModelError::RelaxWork`] when the work bound set the cap, else not converged.
+    /// The error of an iterative solve on `n` neurons stopped at its cap
+    /// ([`RelaxOptions::iteration_cap`]) after `iterations`: a budget used up
+    /// ([`ModelError::RelaxWork`]), not a numerical failure.
     pub(crate) fn out_of_budget(
         &self,
         solver: &str,
@@ -87,16 +88,13 @@ impl RelaxOptions {
         residual: f64,
         n: usize,
     ) -> ModelError {
-        if self.iteration_cap(n) < self.max_iterations {
-            ModelError::RelaxWork {
-                solver: solver.into(),
-                iterations,
-                neurons: n,
-                max_work: self.max_work,
-                residual,
-            }
-        } else {
-            self.not_converged(solver, iterations, residual)
+        ModelError::RelaxWork {
+            solver: solver.into(),
+            iterations,
+            neurons: n,
+            max_work: self.max_work,
+            max_iterations: self.max_iterations,
+            residual,
         }
     }
 
@@ -612,6 +610,45 @@ pub(crate) mod tests {
                 },
             )
             .unwrap_err();
-        assert!(matches!(e, ModelError::NotConverged { .. }));
+        assert!(
+            matches!(e, ModelError::RelaxWork { iterations: 50, .. }),
+            "{e:?}"
+        );
+    }
+
+    #[test]
+    fn the_work_bound_caps_the_iterations_by_the_neurons() {
+        let (f, rhs) = random_problem(5, 2, 20);
+        let n = f.len();
+        let opts = RelaxOptions {
+            tolerance: 1e-12,
+            max_iterations: 1_000_000,
+            max_work: 30 * n as u64,
+        };
+        assert_eq!(opts.iteration_cap(n), 30);
+        let mut s = vec![0.0; n];
+        let e = Recurrent::default()
+            .relax(&f, &rhs, &mut s, &opts)
+            .unwrap_err();
+        assert!(
+            matches!(e, ModelError::RelaxWork { iterations: 30, .. }),
+            "{e:?}"
+        );
+        let mut s = vec![0.0; n];
+        let e = ConjugateGradient::default()
+            .relax(
+                &f,
+                &rhs,
+                &mut s,
+                &RelaxOptions {
+                    max_work: 3 * n as u64,
+                    ..opts
+                },
+            )
+            .unwrap_err();
+        assert!(
+            matches!(e, ModelError::RelaxWork { iterations: 3, .. }),
+            "{e:?}"
+        );
     }
 }
