@@ -838,3 +838,57 @@ fn a_plant_that_heartbeats_but_never_advances_is_stalled_and_a_waiting_one_is_no
     let (_, _, reached) = run_to_finish(&mut link, Duration::from_secs(60));
     assert!(reached);
 }
+
+/// iceoryx2's files live in a directory private to the user: `NEUROPILOT_SHM_DIR` moves it (for
+/// the server, `neuropilot plant` and the Python plant alike), a directory others may write is
+/// made private, and one of another user is refused with a word on the setting.
+#[test]
+fn the_shared_memory_directory_is_private_to_its_user() {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let dir = std::env::temp_dir().join(format!("np-shm-dir-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let plant = |name: &str| {
+        Command::new(env!("CARGO_BIN_EXE_neuropilot"))
+            .args([
+                "plant",
+                "--name",
+                name,
+                "--start",
+                "0.5,0.5",
+                "--rate",
+                "200",
+                "--max-steps",
+                "10",
+            ])
+            .env(wire::SHM_DIR_ENV, &dir)
+            .output()
+            .unwrap()
+    };
+    let out = plant(&unique("private"));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let meta = std::fs::metadata(&dir).unwrap();
+    assert_eq!(meta.mode() & 0o777, 0o700, "made private");
+    assert!(
+        dir.join("services").is_dir() && dir.join("nodes").is_dir(),
+        "iceoryx2's files are there"
+    );
+    // a directory of another user (only root can make one here)
+    // SAFETY: geteuid has no preconditions
+    if unsafe { libc::geteuid() } == 0 {
+        std::os::unix::fs::chown(&dir, Some(65534), Some(65534)).unwrap();
+        let out = plant(&unique("foreign"));
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(wire::SHM_DIR_ENV) && err.contains("not a directory of this user"),
+            "{err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

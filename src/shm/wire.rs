@@ -366,6 +366,9 @@ pub struct WireLayout {
     pub name_rule: &'static str,
     /// A plant process's defaults: `heartbeat_ms`, `controller_timeout_ms`.
     pub plant_defaults: serde_json::Value,
+    /// Where iceoryx2's files and segments go ([`iox_config`]): `dir_env`, `dir_default` and
+    /// `prefix`, `{uid}` standing for the effective user id.
+    pub iceoryx2: serde_json::Value,
 }
 
 /// [`ServiceNames`] as JSON.
@@ -477,6 +480,12 @@ pub fn layout() -> WireLayout {
             "heartbeat_ms": DEFAULT_HEARTBEAT.as_millis() as u64,
             "controller_timeout_ms": DEFAULT_CONTROLLER_TIMEOUT.as_millis() as u64,
         }),
+        iceoryx2: serde_json::json!({
+            "dir_env": SHM_DIR_ENV,
+            "dir_default": "/tmp/neuropilot-{uid}",
+            "dir_mode": 0o700,
+            "prefix": "iox2_np{uid}_",
+        }),
     }
 }
 
@@ -490,6 +499,74 @@ pub(crate) fn ipc_err(what: impl Into<String>, e: impl std::fmt::Debug) -> ShmEr
     }
 }
 
+/// The environment variable that names the directory of iceoryx2's files, for the server,
+/// `neuropilot plant` and the Python `ShmPlant` alike (see [`shm_dir`]).
+pub const SHM_DIR_ENV: &str = "NEUROPILOT_SHM_DIR";
+
+/// The directory of iceoryx2's files (nodes, services): `$NEUROPILOT_SHM_DIR`, else
+/// `/tmp/neuropilot-<uid>`, private to the user (mode 0700), so no other user can plant a
+/// service or a node where this one looks.
+pub fn shm_dir() -> std::path::PathBuf {
+    match std::env::var_os(SHM_DIR_ENV) {
+        Some(d) if !d.is_empty() => std::path::PathBuf::from(d),
+        // SAFETY: geteuid has no preconditions and cannot fail
+        _ => std::path::PathBuf::from(format!("/tmp/neuropilot-{}", unsafe { libc::geteuid() })),
+    }
+}
+
+/// The prefix of this user's shared-memory segments (`/dev/shm/iox2_np<uid>_…`): two users'
+/// plants of one name never meet.
+pub fn shm_prefix() -> String {
+    // SAFETY: as above
+    format!("iox2_np{}_", unsafe { libc::geteuid() })
+}
+
+/// The iceoryx2 configuration of every node here: its files in [`shm_dir`] (made private when
+/// absent, tightened to 0700 when this user owns it, refused when another user does) and its
+/// segments under [`shm_prefix`]. Made once per process.
+pub fn iox_config() -> Result<&'static Config, ShmError> {
+    static CONFIG: std::sync::OnceLock<Result<Config, String>> = std::sync::OnceLock::new();
+    CONFIG
+        .get_or_init(|| {
+            use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+            let dir = shm_dir();
+            let show = dir.display().to_string();
+            std::fs::DirBuilder::new()
+                .recursive(true)
+                .mode(0o700)
+                .create(&dir)
+                .map_err(|e| format!("{show}: {e}"))?;
+            let meta = std::fs::metadata(&dir).map_err(|e| format!("{show}: {e}"))?;
+            // SAFETY: as above
+            let me = unsafe { libc::geteuid() };
+            if !meta.is_dir() || meta.uid() != me {
+                return Err(format!(
+                    "{show} is not a directory of this user (uid {me}); set {SHM_DIR_ENV} to one"
+                ));
+            }
+            if meta.mode() & 0o077 != 0 {
+                std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))
+                    .map_err(|e| format!("{show}: making it private: {e}"))?;
+            }
+            let mut root = show.clone();
+            if !root.ends_with('/') {
+                root.push('/');
+            }
+            let mut config = Config::global_config().clone();
+            config
+                .global
+                .set_root_path(&Path::new(root.as_bytes()).map_err(|e| format!("{show}: {e:?}"))?);
+            config.global.prefix = FileName::new(shm_prefix().as_bytes())
+                .map_err(|e| format!("segment prefix: {e:?}"))?;
+            Ok(config)
+        })
+        .as_ref()
+        .map_err(|why| ShmError::Invalid {
+            what: "shared-memory directory".into(),
+            reason: why.clone(),
+        })
+}
+
 /// An iceoryx2 node. `handle_signals = false` leaves SIGINT/SIGTERM to the host process (the
 /// server); the plant process lets iceoryx2 catch them and exits cleanly.
 pub fn create_node(name: &str, handle_signals: bool) -> Result<Node<Ipc>, ShmError> {
@@ -499,6 +576,7 @@ pub fn create_node(name: &str, handle_signals: bool) -> Result<Node<Ipc>, ShmErr
     QUIET.call_once(|| iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error));
     let node_name = NodeName::new(name).map_err(|e| ipc_err(format!("node name {name:?}"), e))?;
     NodeBuilder::new()
+        .config(iox_config()?)
         .name(&node_name)
         .signal_handling_mode(if handle_signals {
             SignalHandlingMode::HandleTerminationRequests
@@ -666,7 +744,7 @@ pub fn node_liveness(
     remove_stale: bool,
 ) -> Result<NodeLiveness, ShmError> {
     let mut found = NodeLiveness::Gone;
-    Node::<Ipc>::list(Config::global_config(), |state| {
+    Node::<Ipc>::list(iox_config()?, |state| {
         match state {
             NodeState::Alive(view) => {
                 if let Some(d) = view.details() {
@@ -699,7 +777,7 @@ pub fn node_liveness(
 /// Process ids of live nodes called `node_name`.
 pub fn live_nodes_named(node_name: &str) -> Result<Vec<u32>, ShmError> {
     let mut pids = vec![];
-    Node::<Ipc>::list(Config::global_config(), |state| {
+    Node::<Ipc>::list(iox_config()?, |state| {
         if let NodeState::Alive(view) = state {
             if let Some(d) = view.details() {
                 if d.name().as_str() == node_name {

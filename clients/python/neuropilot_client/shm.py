@@ -384,6 +384,7 @@ class ShmPlant:
         names = self.names
         node = (
             iox2.NodeBuilder.new()
+            .config(iceoryx2_config(iox2))
             .name(iox2.NodeName.new(names["plant_node"]))
             .signal_handling_mode(iox2.SignalHandlingMode.Disabled)
             .create(iox2.ServiceType.Ipc)
@@ -645,10 +646,51 @@ def _retry(what: str, f):
     raise RuntimeError(f"{what}: {last!r}")
 
 
+#: The environment variable naming the directory of iceoryx2's files, for the server,
+#: ``neuropilot plant`` and ``ShmPlant`` alike.
+SHM_DIR_ENV = "NEUROPILOT_SHM_DIR"
+
+
+def shm_dir() -> str:
+    """iceoryx2's directory: ``$NEUROPILOT_SHM_DIR``, else ``/tmp/neuropilot-<uid>`` (the
+    server's rule)."""
+    return os.environ.get(SHM_DIR_ENV) or f"/tmp/neuropilot-{os.geteuid()}"
+
+
+def shm_prefix() -> str:
+    """The prefix of this user's shared-memory segments (the server's rule)."""
+    return f"iox2_np{os.geteuid()}_"
+
+
+_CONFIG = None
+
+
+def iceoryx2_config(iox2=None):
+    """The iceoryx2 configuration the server uses too: files in ``shm_dir()`` (made private,
+    mode 0700, when absent or this user's; refused when another user owns it), segments under
+    ``shm_prefix()``."""
+    global _CONFIG
+    if _CONFIG is not None:
+        return _CONFIG
+    iox2 = iox2 or _iox2()
+    d = shm_dir()
+    os.makedirs(d, mode=0o700, exist_ok=True)
+    st = os.stat(d)
+    if st.st_uid != os.geteuid() or not os.path.isdir(d):
+        raise PermissionError(f"{d} is not a directory of this user (uid {os.geteuid()}); set {SHM_DIR_ENV} to one")
+    if st.st_mode & 0o077:
+        os.chmod(d, 0o700)
+    cfg = iox2.config.default()
+    cfg.global_cfg.root_path = iox2.Path.new(d if d.endswith("/") else d + "/")
+    cfg.global_cfg.prefix = iox2.FileName.new(shm_prefix())
+    _CONFIG = cfg
+    return cfg
+
+
 def _live_nodes_named(iox2, node_name: str) -> list:
     """Process ids of the live iceoryx2 nodes called ``node_name``."""
     pids = []
-    for state in iox2.Node.list(iox2.ServiceType.Ipc, iox2.config.global_config()):
+    for state in iox2.Node.list(iox2.ServiceType.Ipc, iceoryx2_config(iox2)):
         if not isinstance(state, iox2.NodeState.Alive):
             continue
         details = state[0].details

@@ -85,6 +85,12 @@ def test_the_python_layouts_are_the_rust_ones(neuropilot_bin):
         "max_controls": shm.MAX_CONTROLS,
         "max_name_len": shm.MAX_NAME_LEN,
     }
+    uid = str(os.geteuid())
+    assert w["iceoryx2"]["dir_env"] == shm.SHM_DIR_ENV
+    assert w["iceoryx2"]["dir_mode"] == 0o700
+    if not os.environ.get(shm.SHM_DIR_ENV):
+        assert w["iceoryx2"]["dir_default"].replace("{uid}", uid) == shm.shm_dir()
+    assert w["iceoryx2"]["prefix"].replace("{uid}", uid) == shm.shm_prefix()
     assert w["plant_defaults"] == {
         "heartbeat_ms": round(shm.DEFAULT_HEARTBEAT * 1000),
         "controller_timeout_ms": round(shm.DEFAULT_CONTROLLER_TIMEOUT * 1000),
@@ -106,7 +112,7 @@ class Watcher:
         import iceoryx2 as iox2
 
         self.iox2 = iox2
-        self.node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
+        self.node = iox2.NodeBuilder.new().config(shm.iceoryx2_config(iox2)).create(iox2.ServiceType.Ipc)
         names = shm.service_names(name)
         b = self.node.service_builder(iox2.ServiceName.new(names["state"])).publish_subscribe(shm.PlantState)
         for k, v in shm.PUBSUB.items():
