@@ -11,10 +11,8 @@ use super::maps::{maps_in, request, BenchError, DT, SPEED};
 use crate::apps::scenarios::parse_scen;
 use crate::client::{Client, LoopEnd};
 use crate::grpc::RunningServer;
-use crate::service::{NoWeights, ServiceConfig};
 use serde_json::{json, Value};
 use std::path::Path;
-use std::sync::Arc;
 use std::time::Instant;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -61,13 +59,9 @@ pub async fn run(map: &Path, rounds: usize, at: usize, rate: f64) -> Result<Valu
         let mut servers = Vec::new();
         for _ in 0..2 {
             servers.push(Some(
-                RunningServer::start(
-                    ([127, 0, 0, 1], 0).into(),
-                    ServiceConfig::default(),
-                    Arc::new(NoWeights),
-                )
-                .await
-                .map_err(|e| BenchError::Serve(e.to_string()))?,
+                RunningServer::start_local()
+                    .await
+                    .map_err(|e| BenchError::Serve(e.to_string()))?,
             ));
         }
         let urls: Vec<String> = servers.iter().flatten().map(|s| s.url()).collect();
