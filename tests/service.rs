@@ -1572,3 +1572,56 @@ mod relax_work {
         assert!(rx.message().await.unwrap().is_some());
     }
 }
+
+/// Every request's work counted from its fields before any of it is done.
+mod cost_model {
+    use super::*;
+
+    /// A 512² occupancy grid (a wall a sixteenth thick across three quarters of the middle)
+    /// under a lattice of `cells`².
+    fn grid_world(cells: u32) -> proto::WorldSpec {
+        let k = 512usize;
+        let mut occupied = vec![0u8; k * k];
+        for y in k / 2 - 16..k / 2 + 16 {
+            for x in 0..k * 3 / 4 {
+                occupied[y * k + x] = 1;
+            }
+        }
+        proto::WorldSpec {
+            lower: vec![0.0, 0.0],
+            upper: vec![1.0, 1.0],
+            cells: vec![cells, cells],
+            occupancy: Some(proto::OccupancyGrid {
+                shape: vec![k as u32, k as u32],
+                occupied,
+            }),
+            ..Default::default()
+        }
+    }
+
+    /// An occupancy grid's coverage is counted in `limits.max_obstacle_checks` (per neuron,
+    /// the grid cells of its window or the prefix counts that replace them), so a grid request
+    /// past the limit is refused naming it, and one within it is built.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_grid_world_is_counted_in_the_obstacle_tests() {
+        let mut config = ServiceConfig::default();
+        // 64² neurons over 512² grid cells: a window spans 9 x 9 cells, 16 prefix counts
+        // replace them, three passes: 48 tests per neuron, 196 608 in all; 32²: 49 152
+        config.limits.max_obstacle_checks = 100_000;
+        let (_server, mut c) = start(config, Arc::new(NoWeights)).await;
+        let e = c
+            .create_session(create_req(grid_world(64), rotation()))
+            .await
+            .expect_err("refused");
+        assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+        assert!(
+            e.message().contains("limits.max_obstacle_checks")
+                && e.message().contains("occupancy grid"),
+            "{e:?}"
+        );
+        let open = c.list_sessions(proto::ListSessionsRequest {}).await.unwrap();
+        assert!(open.into_inner().sessions.is_empty(), "nothing was built");
+        let s = common::create(&mut c, create_req(grid_world(32), rotation())).await;
+        assert!(s.active_neurons > 0 && s.active_neurons < 32 * 32, "{s:?}");
+    }
+}
