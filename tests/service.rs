@@ -1619,7 +1619,10 @@ mod cost_model {
                 && e.message().contains("occupancy grid"),
             "{e:?}"
         );
-        let open = c.list_sessions(proto::ListSessionsRequest {}).await.unwrap();
+        let open = c
+            .list_sessions(proto::ListSessionsRequest {})
+            .await
+            .unwrap();
         assert!(open.into_inner().sessions.is_empty(), "nothing was built");
         let s = common::create(&mut c, create_req(grid_world(32), rotation())).await;
         assert!(s.active_neurons > 0 && s.active_neurons < 32 * 32, "{s:?}");

@@ -141,11 +141,41 @@ pub fn check_name_length(what: &str, name: &str, limits: &Limits) -> Result<(), 
     Ok(())
 }
 
-/// The obstacles of a world on `disc`'s box, within `limits` (their number, and the obstacle
-/// tests of building the world: obstacles × neurons).
+/// The obstacle tests of one neuron's coverage of an occupancy grid of `shape` on `disc` with
+/// `clearance` (resolved: `None` = half a spacing): the grid cells its widest window spans, or
+/// the `4^n` prefix counts that replace them when that is fewer
+/// ([`crate::model::obstacles::OccupancyGrid::covered`]), for each of the world build's three
+/// passes (the cells, the cells widened by the clearance, the tubes of partly covered cells).
+pub fn grid_tests_per_neuron(
+    disc: &dyn Discretization,
+    shape: &[usize],
+    clearance: Option<f64>,
+) -> u64 {
+    let n = disc.dim();
+    let mut window_cells: u64 = 1;
+    for a in 0..n.min(shape.len()) {
+        let h = disc.spacing()[a];
+        let widen = clearance.unwrap_or(0.5 * h).max(0.0);
+        let gh = (disc.upper()[a] - disc.lower()[a]) / shape[a].max(1) as f64;
+        let span = ((h + 2.0 * widen) / gh).ceil();
+        let cells = if span.is_finite() {
+            (span as u64).saturating_add(1).min(shape[a] as u64)
+        } else {
+            shape[a] as u64
+        };
+        window_cells = window_cells.saturating_mul(cells.max(1));
+    }
+    let prefix = 1u64 << (2 * n.min(31));
+    3 * window_cells.min(prefix)
+}
+
+/// The obstacles of a world on `disc`'s box, within `limits`: their number, and the obstacle
+/// tests of building the world with `clearance` (resolved), obstacles × neurons with a grid
+/// counted by [`grid_tests_per_neuron`].
 pub fn obstacles(
     world: &proto::WorldSpec,
     disc: &dyn Discretization,
+    clearance: Option<f64>,
     limits: &Limits,
 ) -> Result<Obstacles, ServiceError> {
     let count = world.obstacles.len();
@@ -155,11 +185,25 @@ pub fn obstacles(
             limits.max_obstacles
         )));
     }
-    let checks = (count as u64).saturating_mul(disc.len() as u64);
+    let grid = grid_shape(world)
+        .map(|shape| {
+            let shape: Vec<usize> = shape.iter().map(|&k| k as usize).collect();
+            grid_tests_per_neuron(disc, &shape, clearance)
+        })
+        .unwrap_or(0);
+    let checks = (count as u64)
+        .saturating_add(grid)
+        .saturating_mul(disc.len() as u64);
     if checks > limits.max_obstacle_checks {
         return Err(ServiceError::Limit(format!(
-            "world.obstacles: {count} obstacles on {} neurons are {checks} obstacle tests; this \
-             server allows {} (use an occupancy grid for many obstacles)",
+            "world.obstacles: {count} obstacles{} on {} neurons are {checks} obstacle tests; \
+             this server allows {} (limits.max_obstacle_checks; use an occupancy grid for many \
+             obstacles)",
+            if grid > 0 {
+                format!(" and an occupancy grid ({grid} tests per neuron)")
+            } else {
+                String::new()
+            },
             disc.len(),
             limits.max_obstacle_checks
         )));
@@ -412,14 +456,17 @@ pub fn plan(
     let plant = self::plant(req.plant.as_ref(), lattice.dim(), &config.limits)?;
     // the memory the session's tables need, before any is allocated (weights loading included)
     let spec = req.controller.clone().unwrap_or_default();
-    let bytes = estimate_session_bytes(lattice.len(), lattice.max_neighbours()).saturating_add(
-        estimate_tables_bytes(
+    let bytes = estimate_session_bytes(lattice.len(), lattice.max_neighbours())
+        .saturating_add(estimate_tables_bytes(
             &lattice,
             plant.controls(),
             spec.commands == proto::CommandSource::Learned as i32,
             spec.adapt,
-        ),
-    );
+        ))
+        .saturating_add(grid_shape(world).map_or(0, |shape| {
+            let shape: Vec<usize> = shape.iter().map(|&k| k as usize).collect();
+            OccupancyGrid::bytes_for(&shape)
+        }));
     if bytes > config.limits.max_total_memory_bytes {
         return Err(ServiceError::Limit(format!(
             "this session needs about {bytes} bytes ({} neurons, {} controls{}); this server \
@@ -433,7 +480,7 @@ pub fn plan(
     let settings = self::controller(req.controller.as_ref(), &lattice, &plant, weights, config)?;
     // a world that leaves its clearance unset gets the preset's
     let clearance = self::clearance(world)?.or(settings.preset.default_clearance());
-    let obstacles = self::obstacles(world, &lattice, &config.limits)?;
+    let obstacles = self::obstacles(world, &lattice, clearance, &config.limits)?;
     Ok(SessionPlan {
         lattice,
         coder,
@@ -532,7 +579,11 @@ pub fn update(
              session's (see SessionInfo)",
         ));
     }
-    let obstacles = obstacles(world, disc, limits)?;
+    let clearance = match world.clearance {
+        Some(_) => clearance(world)?,
+        None => session.clearance,
+    };
+    let obstacles = obstacles(world, disc, clearance, limits)?;
     let shape = grid_shape_of(&obstacles);
     if let (Some(new), Some(old)) = (&shape, &session.grid_shape) {
         if new != old {
@@ -541,9 +592,5 @@ pub fn update(
             )));
         }
     }
-    let clearance = match world.clearance {
-        Some(_) => clearance(world)?,
-        None => session.clearance,
-    };
     Ok((obstacles, clearance))
 }

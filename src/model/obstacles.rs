@@ -38,6 +38,10 @@ pub enum Coverage {
 pub struct OccupancyGrid {
     shape: Vec<usize>,
     occupied: Vec<bool>,
+    /// Prefix counts over a grid one larger along each axis: entry `i` counts the occupied cells
+    /// with every coordinate below `i`'s, so the covered volume of any box costs `4^n` lookups
+    /// however many cells it spans ([`OccupancyGrid::covered`]).
+    prefix: Vec<u32>,
 }
 
 impl OccupancyGrid {
@@ -60,7 +64,189 @@ impl OccupancyGrid {
                 occupied.len()
             )));
         }
-        Ok(OccupancyGrid { shape, occupied })
+        if shape.len() > 16 {
+            return Err(bad(format!("shape {shape:?} has more than 16 axes")));
+        }
+        let prefix = prefix_counts(&shape, &occupied)
+            .ok_or_else(|| bad(format!("shape {shape:?} has too many cells to count")))?;
+        Ok(OccupancyGrid {
+            shape,
+            occupied,
+            prefix,
+        })
+    }
+
+    /// Bytes a grid of `cells` cells with `axes` axes holds (flags and prefix counts).
+    pub fn bytes_for(shape: &[usize]) -> u64 {
+        let cells = shape.iter().fold(1u64, |a, &k| a.saturating_mul(k as u64));
+        let ext = shape
+            .iter()
+            .fold(1u64, |a, &k| a.saturating_mul(k as u64 + 1));
+        cells.saturating_add(ext.saturating_mul(4))
+    }
+
+    /// The occupied volume, in cells, of the box `t0..t1` in grid coordinates (cell `k` spans
+    /// `k..k+1` along each axis; parts outside the grid count as free): `0` exactly when no
+    /// occupied cell overlaps the box by more than a rounding sliver. The cost is the lesser of
+    /// the cells the box spans and `4^n` (prefix counts, inclusion–exclusion of the piecewise
+    /// multilinear occupied volume), so it does not grow with the box.
+    pub fn covered(&self, t0: &[f64], t1: &[f64]) -> f64 {
+        let Some(span) = self.span(t0, t1) else {
+            return 0.0;
+        };
+        let n = self.shape.len();
+        if span.cells <= 1u64 << (2 * n.min(31)) {
+            self.covered_cell_by_cell(&span)
+        } else {
+            self.covered_by_prefix(&span)
+        }
+    }
+
+    /// The box `t0..t1` clamped to the grid, its ends within a rounding sliver of a cell face
+    /// snapped to it; `None` when nothing of it is left.
+    fn span(&self, t0: &[f64], t1: &[f64]) -> Option<Span> {
+        let n = self.shape.len();
+        let mut s = Span {
+            t0: [0.0; 16],
+            t1: [0.0; 16],
+            lo: [0; 16],
+            hi: [0; 16],
+            cells: 1,
+        };
+        for a in 0..n {
+            let k = self.shape[a] as f64;
+            let snap = |t: f64| {
+                let t = t.clamp(0.0, k);
+                if (t - t.round()).abs() < 1e-9 {
+                    t.round()
+                } else {
+                    t
+                }
+            };
+            (s.t0[a], s.t1[a]) = (snap(t0[a]), snap(t1[a]));
+            if s.t1[a] <= s.t0[a] {
+                return None;
+            }
+            s.lo[a] = (s.t0[a].floor() as usize).min(self.shape[a] - 1);
+            s.hi[a] =
+                ((s.t1[a].ceil() as usize).saturating_sub(1)).clamp(s.lo[a], self.shape[a] - 1);
+            s.cells = s.cells.saturating_mul((s.hi[a] - s.lo[a] + 1) as u64);
+        }
+        Some(s)
+    }
+
+    /// [`OccupancyGrid::covered`] by the prefix counts.
+    fn covered_by_prefix(&self, span: &Span) -> f64 {
+        let n = self.shape.len();
+        let (a0, a1) = (&span.t0, &span.t1);
+        // the whole cells the box touches: none occupied is exactly zero, all is the volume
+        let count = self.count_in(&span.lo[..n], &span.hi[..n]);
+        if count == 0 {
+            return 0.0;
+        }
+        if count == span.cells {
+            return (0..n).map(|a| a1[a] - a0[a]).product();
+        }
+        // V(t) = prefix-count volume of 0..t is multilinear within each cell, so V at a point is
+        // the interpolation of the prefix counts at its cell's corners; the box's volume is
+        // inclusion–exclusion of V over its corners: per axis up to four (index, weight) terms
+        let mut terms = [[(0usize, 0.0f64); 4]; 16];
+        let mut counts = [0usize; 16];
+        for a in 0..n {
+            let mut m = 0;
+            for (t, sign) in [(a1[a], 1.0), (a0[a], -1.0)] {
+                let i = (t.floor() as usize).min(self.shape[a] - 1);
+                let f = t - i as f64;
+                for (idx, w) in [(i, 1.0 - f), (i + 1, f)] {
+                    if w != 0.0 {
+                        terms[a][m] = (idx, sign * w);
+                        m += 1;
+                    }
+                }
+            }
+            counts[a] = m;
+        }
+        let mut strides = [0usize; 16];
+        let mut stride = 1;
+        for a in 0..n {
+            strides[a] = stride;
+            stride *= self.shape[a] + 1;
+        }
+        let mut pick = [0usize; 16];
+        let mut total = 0.0;
+        loop {
+            let (mut idx, mut w) = (0, 1.0);
+            for a in 0..n {
+                let (i, wa) = terms[a][pick[a]];
+                idx += i * strides[a];
+                w *= wa;
+            }
+            total += w * f64::from(self.prefix[idx]);
+            let mut a = 0;
+            loop {
+                if a == n {
+                    return total.max(0.0);
+                }
+                pick[a] += 1;
+                if pick[a] < counts[a] {
+                    break;
+                }
+                pick[a] = 0;
+                a += 1;
+            }
+        }
+    }
+
+    /// Occupied cells with index in `lo..=hi` along every axis (inclusion–exclusion of the
+    /// prefix counts, exact).
+    fn count_in(&self, lo: &[usize], hi: &[usize]) -> u64 {
+        let n = lo.len();
+        let mut total: i64 = 0;
+        for corner in 0..1usize << n {
+            let (mut idx, mut stride, mut neg) = (0, 1, false);
+            for a in 0..n {
+                let upper = corner >> a & 1 == 1;
+                idx += stride * if upper { hi[a] + 1 } else { lo[a] };
+                neg ^= !upper;
+                stride *= self.shape[a] + 1;
+            }
+            let v = i64::from(self.prefix[idx]);
+            total += if neg { -v } else { v };
+        }
+        total.max(0) as u64
+    }
+
+    /// [`OccupancyGrid::covered`] by visiting every cell of `lo..=hi` (the cheaper way for a
+    /// box spanning few cells).
+    fn covered_cell_by_cell(&self, span: &Span) -> f64 {
+        let n = self.shape.len();
+        let (t0, t1, lo, hi) = (&span.t0, &span.t1, &span.lo, &span.hi);
+        let mut k = [0usize; 16];
+        k[..n].copy_from_slice(&lo[..n]);
+        let mut total = 0.0;
+        loop {
+            if self.flag(&k[..n]) {
+                let mut f = 1.0;
+                for a in 0..n {
+                    let l = t0[a].max(k[a] as f64);
+                    let u = t1[a].min(k[a] as f64 + 1.0);
+                    f *= (u - l).max(0.0);
+                }
+                total += f;
+            }
+            let mut a = 0;
+            loop {
+                if a == n {
+                    return total;
+                }
+                if k[a] < hi[a] {
+                    k[a] += 1;
+                    break;
+                }
+                k[a] = lo[a];
+                a += 1;
+            }
+        }
     }
 
     /// From bytes, nonzero = obstacle (the gRPC `OccupancyGrid` layout).
@@ -92,6 +278,16 @@ impl OccupancyGrid {
         }
         self.occupied[i]
     }
+}
+
+/// A box in grid coordinates, clamped and snapped ([`OccupancyGrid::covered`]): its ends, the
+/// index range of the cells it touches per axis, and their number.
+struct Span {
+    t0: [f64; 16],
+    t1: [f64; 16],
+    lo: [usize; 16],
+    hi: [usize; 16],
+    cells: u64,
 }
 
 /// One obstacle in state space.
@@ -427,47 +623,68 @@ impl Obstacles {
             }
             Obstacle::Grid(g) => {
                 let n = c.len();
-                let mut lo = [0usize; 16];
-                let mut hi = [0usize; 16];
-                let mut gh = [0.0f64; 16];
+                let mut t0 = [0.0f64; 16];
+                let mut t1 = [0.0f64; 16];
+                let mut scale = 1.0;
                 for a in 0..n {
-                    gh[a] = (self.upper[a] - self.lower[a]) / g.shape[a] as f64;
-                    let t0 = (c[a] - h[a] / 2.0 - self.lower[a]) / gh[a];
-                    let t1 = (c[a] + h[a] / 2.0 - self.lower[a]) / gh[a];
-                    lo[a] = (t0.floor().max(0.0) as usize).min(g.shape[a] - 1);
-                    hi[a] = ((t1.ceil() as usize).saturating_sub(1)).clamp(lo[a], g.shape[a] - 1);
+                    let gh = (self.upper[a] - self.lower[a]) / g.shape[a] as f64;
+                    t0[a] = (c[a] - h[a] / 2.0 - self.lower[a]) / gh;
+                    t1[a] = (c[a] + h[a] / 2.0 - self.lower[a]) / gh;
+                    scale *= gh / h[a];
                 }
-                let mut total = 0.0;
-                let mut k = lo;
-                loop {
-                    if g.flag(&k[..n]) {
-                        let mut f = 1.0;
-                        for a in 0..n {
-                            let cell_lo = self.lower[a] + k[a] as f64 * gh[a];
-                            let l = (c[a] - h[a] / 2.0).max(cell_lo);
-                            let u = (c[a] + h[a] / 2.0).min(cell_lo + gh[a]);
-                            let part = (u - l) / h[a];
-                            // a sliver from rounding at a shared cell face is no overlap
-                            f *= if part > 1e-9 { part } else { 0.0 };
-                        }
-                        total += f;
-                    }
-                    let mut a = 0;
-                    loop {
-                        if a == n {
-                            return total.min(1.0);
-                        }
-                        if k[a] < hi[a] {
-                            k[a] += 1;
-                            break;
-                        }
-                        k[a] = lo[a];
-                        a += 1;
-                    }
+                // the covered volume in cells, as a fraction of the window's
+                let f = g.covered(&t0[..n], &t1[..n]) * scale;
+                if f > 1e-9 {
+                    f.min(1.0)
+                } else {
+                    0.0
                 }
             }
         }
     }
+}
+
+/// The prefix counts of [`OccupancyGrid`]: `None` when they do not fit in `u32`.
+fn prefix_counts(shape: &[usize], occupied: &[bool]) -> Option<Vec<u32>> {
+    if occupied.len() >= u32::MAX as usize {
+        return None;
+    }
+    let ext: Vec<usize> = shape.iter().map(|k| k + 1).collect();
+    let len = ext.iter().try_fold(1usize, |a, &k| a.checked_mul(k))?;
+    let mut p = Vec::new();
+    p.try_reserve_exact(len).ok()?;
+    p.resize(len, 0u32);
+    // each occupied cell at its index shifted by one along every axis
+    let n = shape.len();
+    let mut k = vec![0usize; n];
+    for &o in occupied {
+        if o {
+            let (mut idx, mut stride) = (0, 1);
+            for a in 0..n {
+                idx += (k[a] + 1) * stride;
+                stride *= ext[a];
+            }
+            p[idx] = 1;
+        }
+        for a in 0..n {
+            k[a] += 1;
+            if k[a] < shape[a] {
+                break;
+            }
+            k[a] = 0;
+        }
+    }
+    // running sums along each axis in turn
+    let mut stride = 1;
+    for a in 0..n {
+        for i in 0..len {
+            if (i / stride) % ext[a] != 0 {
+                p[i] += p[i - stride];
+            }
+        }
+        stride *= ext[a];
+    }
+    Some(p)
 }
 
 /// True when neuron `i` (active in `layout`) can fall silent without changing how free space is
@@ -655,5 +872,88 @@ mod tests {
             vec![Obstacle::ball(&[0.0, 0.0], f64::NAN)]
         )
         .is_err());
+    }
+}
+
+#[cfg(test)]
+mod grid_coverage {
+    use super::*;
+    use crate::model::rng::Rng;
+
+    fn random_grid(rng: &mut Rng, shape: Vec<usize>, p: f64) -> OccupancyGrid {
+        let len = shape.iter().product();
+        let occ = (0..len).map(|_| rng.uniform() < p).collect();
+        OccupancyGrid::new(shape, occ).unwrap()
+    }
+
+    /// The prefix counts give the covered volume the cell-by-cell sum gives, for boxes of any
+    /// size, position and overhang, on random grids in 1 to 4 dimensions (both ways are
+    /// called; `covered` alone picks one).
+    #[test]
+    fn prefix_counts_and_the_cell_by_cell_sum_agree() {
+        let mut rng = Rng::new(17);
+        for case in 0..400 {
+            let n = 1 + case % 4;
+            let shape: Vec<usize> = (0..n).map(|_| 1 + rng.below(9)).collect();
+            let g = random_grid(&mut rng, shape.clone(), [0.0, 0.3, 0.9, 1.0][case % 4]);
+            let mut t0 = vec![0.0; n];
+            let mut t1 = vec![0.0; n];
+            for a in 0..n {
+                let k = shape[a] as f64;
+                // some ends on cell faces, some a rounding sliver off one, some outside
+                let end = |rng: &mut Rng| match rng.below(4) {
+                    0 => rng.below(shape[a] + 1) as f64,
+                    1 => rng.below(shape[a] + 1) as f64 + 1e-12,
+                    _ => rng.uniform() * (k + 2.0) - 1.0,
+                };
+                let (x, y) = (end(&mut rng), end(&mut rng));
+                (t0[a], t1[a]) = (x.min(y), x.max(y) + 1e-3);
+            }
+            let fast = prefix_volume(&g, &t0, &t1);
+            let slow = slow_volume(&g, &t0, &t1);
+            assert!(
+                (fast - slow).abs() <= 1e-9 * (1.0 + slow),
+                "{shape:?} {t0:?}..{t1:?}: prefix {fast} cell by cell {slow}"
+            );
+            let picked = g.covered(&t0, &t1);
+            assert!((picked - slow).abs() <= 1e-9 * (1.0 + slow));
+            assert_eq!(
+                picked == 0.0,
+                slow <= 1e-9,
+                "zero exactly when nothing overlaps"
+            );
+        }
+    }
+
+    /// A grid-independent reference: the overlap of the box with every occupied cell.
+    fn slow_volume(g: &OccupancyGrid, t0: &[f64], t1: &[f64]) -> f64 {
+        let n = g.shape().len();
+        let mut total = 0.0;
+        let mut k = vec![0usize; n];
+        for &o in g.occupied() {
+            if o {
+                let mut f = 1.0;
+                for a in 0..n {
+                    let l = t0[a].clamp(0.0, g.shape()[a] as f64).max(k[a] as f64);
+                    let u = t1[a].clamp(0.0, g.shape()[a] as f64).min(k[a] as f64 + 1.0);
+                    let part = u - l;
+                    f *= if part > 1e-9 { part } else { 0.0 };
+                }
+                total += f;
+            }
+            for a in 0..n {
+                k[a] += 1;
+                if k[a] < g.shape()[a] {
+                    break;
+                }
+                k[a] = 0;
+            }
+        }
+        total
+    }
+
+    /// The prefix-count way alone, whatever the box's size.
+    fn prefix_volume(g: &OccupancyGrid, t0: &[f64], t1: &[f64]) -> f64 {
+        g.span(t0, t1).map_or(0.0, |s| g.covered_by_prefix(&s))
     }
 }

@@ -100,16 +100,20 @@ pub struct SessionPlan {
 }
 
 impl SessionPlan {
-    /// Estimated bytes of the session this plan makes (everything but the solver's set-up).
+    /// Estimated bytes of the session this plan makes (its occupancy grid included; everything
+    /// but the solver's set-up).
     pub fn estimated_bytes(&self) -> u64 {
-        estimate_session_bytes(self.lattice.len(), self.lattice.max_neighbours()).saturating_add(
-            estimate_tables_bytes(
+        estimate_session_bytes(self.lattice.len(), self.lattice.max_neighbours())
+            .saturating_add(estimate_tables_bytes(
                 &self.lattice,
                 self.plant.controls(),
                 self.settings.commands.table_ids().is_some(),
                 self.settings.adapt.is_some(),
-            ),
-        )
+            ))
+            .saturating_add(
+                grid_shape_of(&self.obstacles)
+                    .map_or(0, |s| crate::model::obstacles::OccupancyGrid::bytes_for(&s)),
+            )
     }
 
     /// The library controller's configuration for this plan (its preset's wall guard, signed
