@@ -366,11 +366,22 @@ impl Controller for ControllerService {
             .world
             .ok_or_else(|| ServiceError::invalid("world is required"))?;
         let (s, limits) = (session.clone(), self.registry.config.limits.clone());
+        // the new world's per-layout work is made here, counted against the limits, so that no
+        // tick makes it inline; a client that goes away stops the build at its next check
+        let reserved = self.registry.reserve_bytes(0)?;
         let new = self
             .registry
-            .compute(move || {
+            .compute_cancellable(move |cancel| {
                 let (obstacles, clearance) = spec::update(&world, &s, &limits)?;
-                World::build(&s.net.disc, obstacles, clearance, s.field).map_err(ServiceError::from)
+                World::build(
+                    &s.net.disc,
+                    obstacles,
+                    clearance,
+                    s.field,
+                    &s.net.solver,
+                    &|| cancel.is_cancelled(),
+                    reserved,
+                )
             })
             .await??;
         session.set_world(new).await.map_err(|e| self.finish(e))?;
@@ -527,7 +538,7 @@ impl Controller for ControllerService {
                     &req.state,
                     &req.target,
                     k,
-                    &|| cancel.is_cancelled(),
+                    Arc::new(move || cancel.is_cancelled()),
                 )
             })
             .await??;
@@ -573,9 +584,14 @@ impl Observatory for RegistryView {
             let f = self
                 .0
                 .compute_cancellable(move |cancel| {
-                    crate::service::field::compute(&s, &world, &state, &target, 0, &|| {
-                        cancel.is_cancelled()
-                    })
+                    crate::service::field::compute(
+                        &s,
+                        &world,
+                        &state,
+                        &target,
+                        0,
+                        Arc::new(move || cancel.is_cancelled()),
+                    )
                 })
                 .await??;
             Ok(FieldView {

@@ -30,7 +30,10 @@ pub fn code(e: &ServiceError) -> Code {
             ModelError::NoPath { .. } | ModelError::Passage(_) | ModelError::WeightsMismatch(_) => {
                 Code::FailedPrecondition
             }
-            ModelError::RelaxWork { .. } => Code::ResourceExhausted,
+            ModelError::RelaxWork { .. } | ModelError::SetupMemory { .. } => {
+                Code::ResourceExhausted
+            }
+            ModelError::Cancelled(_) => Code::Cancelled,
             ModelError::NotConverged { .. } | ModelError::Io { .. } => Code::Internal,
         },
         ServiceError::InvalidRequest(_) => Code::InvalidArgument,

@@ -11,13 +11,13 @@
 
 use super::commands::CommandCell;
 use crate::model::babbling::Network;
+use crate::model::discretizing::Prepared;
 use crate::model::field::ExternalFlow;
 use crate::model::freespace::FreeSpace;
-use crate::model::grid::Discretization;
 use crate::model::interneuron::InterneuronOutputs;
 use crate::model::learning::{Learner, Movement, Rule, Schedule};
 use crate::model::obstacles::Obstacles;
-use crate::model::relax::{solver_by_name, Relaxation};
+use crate::model::relax::Relaxation;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use tokio::sync::mpsc;
@@ -42,6 +42,8 @@ pub struct Observed {
     pub space: Arc<FreeSpace>,
     /// Obstacles at the time.
     pub obstacles: Arc<Obstacles>,
+    /// The world's per-layout work for `space` (shared with the session's ticks).
+    pub prepared: Arc<Prepared>,
 }
 
 /// Counters of an adaptation actor (refreshes show as the session's commands version).
@@ -121,7 +123,6 @@ impl Adaptation {
             mut learner,
             stats,
         } = self;
-        let n = init.net.disc.dim();
         let mut flow = ExternalFlow::default();
         let mut sigma = Vec::new();
         let mut inter = InterneuronOutputs::default();
@@ -130,12 +131,12 @@ impl Adaptation {
         let (base_source, _) = init.commands.describe();
         let source = format!("{base_source}+adapting");
         while let Some(obs) = rx.recv().await {
-            // one solver per free-space layout (its factorization or hierarchy is per layout)
+            // the world's solver, sharing its factorization or hierarchy, per layout
             let stale = solver
                 .as_ref()
                 .is_none_or(|(s, _)| !Arc::ptr_eq(s, &obs.space));
             if stale {
-                match solver_by_name(&init.net.solver, &obs.space, n) {
+                match obs.prepared.relaxation(&obs.space, &|| false) {
                     Ok(s) => solver = Some((obs.space.clone(), s)),
                     Err(e) => {
                         tracing::warn!(session = %init.session, error = %e, "adaptation: no solver");

@@ -6,7 +6,7 @@ use super::control::{self, ControlSettings};
 use super::interneuron::{self, BlobActivity, FieldValues, InterneuronHandle, InterneuronSettings};
 use super::{elapsed_ns, LayerTx, ReplyTx, Routed, TickData, TickError, TickReply};
 use crate::model::closed_loop::FieldMode;
-use crate::model::discretizing::DiscretizingLayer;
+use crate::model::discretizing::{DiscretizingLayer, Prepared};
 use crate::model::freespace::FreeSpace;
 use crate::model::obstacles::Obstacles;
 use std::collections::VecDeque;
@@ -36,6 +36,8 @@ pub enum DiscretizingMsg {
         space: Arc<FreeSpace>,
         /// The obstacles.
         obstacles: Arc<Obstacles>,
+        /// The world's per-layout work, made for `space`.
+        prepared: Arc<Prepared>,
         /// Acknowledged once in force.
         done: oneshot::Sender<()>,
     },
@@ -74,7 +76,7 @@ pub fn stage(
         Err(_) => {
             // forget whatever the failed tick left half done
             let (space, obstacles) = (layer.free_space().clone(), layer.obstacles().clone());
-            layer.set_world(space, obstacles);
+            layer.set_world(space, obstacles, None);
             return Err(TickError::Failed("discretizing"));
         }
     };
@@ -220,11 +222,12 @@ impl Discretizing {
                 DiscretizingMsg::SetWorld {
                     space,
                     obstacles,
+                    prepared,
                     done,
                 } => {
                     // while lent, the borrower takes the session's world itself at its next tick
                     if let Some(layer) = self.layer.as_mut() {
-                        layer.set_world(space, obstacles);
+                        layer.set_world(space, obstacles, Some(&prepared));
                         tracing::debug!(session = %self.session, active = layer.free_space().len(), "world updated");
                     }
                     let _ = done.send(());

@@ -352,7 +352,7 @@ impl Controller {
         } else {
             Arc::new(new)
         };
-        self.layer.set_world(space, Arc::new(obstacles));
+        self.layer.set_world(space, Arc::new(obstacles), None);
         Ok(())
     }
 

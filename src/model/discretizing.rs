@@ -7,14 +7,134 @@
 
 use super::coding::{Blob, CoarseCoder};
 use super::error::ModelError;
-use super::field::{equilibrium, target_rhs, ExternalFlow, FieldMode};
+use super::field::{target_rhs, ExternalFlow, FieldMode};
 use super::freespace::FreeSpace;
 use super::grid::Discretization;
 use super::interneuron::{home, Guard};
 use super::obstacles::Obstacles;
 use super::relax::screened::Screened;
-use super::relax::{auto_solver_name, solver_by_name, RelaxOptions, Relaxation, SolveStats};
-use std::sync::Arc;
+use super::relax::{auto_solver_name, solver_by_name, RelaxOptions, Relaxation, Setup, SolveStats};
+use std::sync::{Arc, Mutex};
+
+/// A memory budget for the parts of a [`Prepared`] made later (an `Err` names what refused).
+pub type Budget = Box<dyn Fn(u64) -> Result<(), String> + Send + Sync>;
+
+/// The per-layout work of one world's relaxation, made once and shared read-only by every
+/// reader of the world (its ticks, fields, learning runs and adaptation), each solving with
+/// scratch of its own: the descent field's screened factor where the layout takes one, else
+/// the solver's factor or hierarchy. The solver a reader of a descent world relaxes other fields
+/// with (learning) is made on first use, within the world's budget, and then shared too.
+pub struct Prepared {
+    generation: u64,
+    solver: Mutex<Box<dyn Relaxation>>,
+    screened: Option<Mutex<Screened>>,
+    budget: Budget,
+}
+
+impl std::fmt::Debug for Prepared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Prepared")
+            .field("generation", &self.generation)
+            .field("bytes", &self.heap_bytes())
+            .finish_non_exhaustive()
+    }
+}
+
+/// True when a layer of `field` on `space` relaxes with the screened solver.
+fn takes_screened(field: FieldMode, space: &FreeSpace, dim: usize) -> bool {
+    field == FieldMode::Descent && auto_solver_name(space.len(), dim) == "direct"
+}
+
+impl Prepared {
+    /// Makes the per-layout work of `space` (a lattice of `dim` axes) for a layer of `field`
+    /// relaxing with the solver `solver`, within `setup`; `budget` is asked for what is made
+    /// later.
+    pub fn new(
+        space: &FreeSpace,
+        dim: usize,
+        field: FieldMode,
+        solver: &str,
+        setup: &Setup<'_>,
+        budget: Budget,
+    ) -> Result<Self, ModelError> {
+        let mut relaxation = solver_by_name(solver, space, dim)?;
+        let screened = if takes_screened(field, space, dim) {
+            let mut s = Screened::default();
+            s.prepare_within(space, setup)?;
+            Some(Mutex::new(s))
+        } else {
+            relaxation.prepare_within(space, setup)?;
+            None
+        };
+        Ok(Prepared {
+            generation: space.generation(),
+            solver: Mutex::new(relaxation),
+            screened,
+            budget,
+        })
+    }
+
+    /// The layout it is made for ([`FreeSpace::generation`]).
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// A solver sharing the per-layout work, made for `space` now (within the world's budget,
+    /// stopping when `cancelled()` says so) if it is not yet.
+    pub fn relaxation(
+        &self,
+        space: &FreeSpace,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<Box<dyn Relaxation>, ModelError> {
+        let mut template = self.solver.lock().unwrap_or_else(|e| e.into_inner());
+        if !template.is_prepared_for(space) {
+            template.prepare_within(space, &Setup::new(cancelled, &*self.budget))?;
+        }
+        Ok(template.share())
+    }
+
+    /// A solver sharing whatever per-layout work is made (what a layer holds: it relaxes with
+    /// it only where the layout is prepared for it).
+    fn solver_share(&self) -> Box<dyn Relaxation> {
+        self.solver
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .share()
+    }
+
+    /// A screened solver sharing the factor, where the layout takes one.
+    fn screened_share(&self) -> Option<Screened> {
+        self.screened
+            .as_ref()
+            .map(|s| s.lock().unwrap_or_else(|e| e.into_inner()).share())
+    }
+
+    /// The identity of the per-layout work a tick relaxes with (see
+    /// [`Relaxation::setup_id`]).
+    pub fn setup_id(&self) -> Option<usize> {
+        match &self.screened {
+            Some(s) => s.lock().unwrap_or_else(|e| e.into_inner()).setup_id(),
+            None => self
+                .solver
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .setup_id(),
+        }
+    }
+
+    /// Bytes held by the per-layout work.
+    pub fn heap_bytes(&self) -> usize {
+        let solver = self
+            .solver
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .heap_bytes();
+        let screened = self.screened.as_ref().map_or(0, |s| {
+            s.lock().unwrap_or_else(|e| e.into_inner()).heap_bytes()
+        });
+        solver + screened
+    }
+}
 
 /// What one tick of the discretizing layer passes on besides the blob and the field.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,7 +173,12 @@ pub struct DiscretizingLayer {
     /// Descent field: the screened solver, where the layout takes a factorization.
     screened: Option<Screened>,
     geodesic: Option<Vec<f64>>,
+    /// Whether the layer's work is still wanted (asked inside its relaxations).
+    cancelled: Cancelled,
 }
+
+/// A question whether some work is still wanted, asked inside long loops.
+pub type Cancelled = Arc<dyn Fn() -> bool + Send + Sync>;
 
 impl std::fmt::Debug for DiscretizingLayer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -80,20 +205,22 @@ pub struct LayerSettings {
 }
 
 impl DiscretizingLayer {
-    /// A layer over `space` among `obstacles`; `prepared` is a solver already set up for `space`
-    /// (None = make one from the settings' name).
+    /// A layer over `space` among `obstacles`; `prepared` is the world's per-layout work, made
+    /// for `space` with the settings' field and solver (None = the layer makes its own on its
+    /// first tick).
     pub fn new(
         disc: Arc<dyn Discretization>,
         space: Arc<FreeSpace>,
         obstacles: Arc<Obstacles>,
         settings: LayerSettings,
-        prepared: Option<Box<dyn Relaxation>>,
+        prepared: Option<&Prepared>,
     ) -> Result<Self, ModelError> {
         let solver = match prepared {
-            Some(s) => s,
+            Some(p) => p.solver_share(),
             None => solver_by_name(&settings.solver, &space, disc.dim())?,
         };
-        Ok(DiscretizingLayer {
+        let screened = prepared.and_then(|p| p.screened_share());
+        let layer = DiscretizingLayer {
             disc,
             space,
             obstacles,
@@ -110,16 +237,24 @@ impl DiscretizingLayer {
             sink: None,
             screened: None,
             geodesic: None,
-        }
-        .with_screened())
+            cancelled: Arc::new(|| false),
+        };
+        let mut layer = layer;
+        layer.set_screened(screened);
+        Ok(layer)
     }
 
-    /// The descent field's screened solver, when the layout is one the direct solver takes.
-    fn with_screened(mut self) -> Self {
-        self.screened = (self.field == FieldMode::Descent
-            && auto_solver_name(self.space.len(), self.disc.dim()) == "direct")
-            .then(Screened::default);
-        self
+    /// The descent field's screened solver (`shared`, or a new one), when the layout is one the
+    /// direct solver takes.
+    fn set_screened(&mut self, shared: Option<Screened>) {
+        self.screened = takes_screened(self.field, &self.space, self.disc.dim())
+            .then(|| shared.unwrap_or_default());
+    }
+
+    /// Asks `cancelled` inside every relaxation from now on: a relaxation it stops ends its tick
+    /// with [`ModelError::Cancelled`].
+    pub fn set_cancelled(&mut self, cancelled: Cancelled) {
+        self.cancelled = cancelled;
     }
 
     /// Makes the per-layout work (the solver's, or the screened factor) now.
@@ -127,6 +262,15 @@ impl DiscretizingLayer {
         match self.screened.as_mut() {
             Some(s) => s.prepare(&self.space),
             None => self.solver.prepare(&self.space),
+        }
+    }
+
+    /// The identity of the per-layout work the layer's ticks relax with (see
+    /// [`Relaxation::setup_id`]).
+    pub fn setup_id(&self) -> Option<usize> {
+        match &self.screened {
+            Some(s) => s.setup_id(),
+            None => self.solver.setup_id(),
         }
     }
 
@@ -176,24 +320,30 @@ impl DiscretizingLayer {
         self.target.as_deref()
     }
 
-    /// Replaces obstacles and free space (same neurons); the next tick codes and relaxes anew.
-    pub fn set_world(&mut self, space: Arc<FreeSpace>, obstacles: Arc<Obstacles>) {
-        if space.generation() != self.space.generation() {
-            // the name was checked when the layer was made; `auto` may choose anew
-            if let Ok(s) = solver_by_name(&self.solver_name, &space, self.disc.dim()) {
-                self.solver = s;
-            }
+    /// Replaces obstacles and free space (same neurons), with the world's per-layout work made
+    /// for `space` (`None`: the layer makes its own on its next tick); the next tick codes and
+    /// relaxes anew.
+    pub fn set_world(
+        &mut self,
+        space: Arc<FreeSpace>,
+        obstacles: Arc<Obstacles>,
+        prepared: Option<&Prepared>,
+    ) {
+        let new_layout = space.generation() != self.space.generation();
+        if new_layout {
+            self.solver = match prepared {
+                Some(p) => p.solver_share(),
+                // the name was checked when the layer was made; `auto` may choose anew
+                None => solver_by_name(&self.solver_name, &space, self.disc.dim())
+                    .unwrap_or_else(|_| self.solver.share()),
+            };
             self.sigma = Arc::new(Vec::new()); // the warm start lives on other slots
         }
         self.space = space;
         self.obstacles = obstacles;
         self.forget_target();
-        let direct = auto_solver_name(self.space.len(), self.disc.dim()) == "direct";
-        if self.field == FieldMode::Descent && direct {
-            // it makes the new layout's factor on its next solve
-            self.screened.get_or_insert_with(Screened::default);
-        } else {
-            self.screened = None;
+        if new_layout {
+            self.set_screened(prepared.and_then(|p| p.screened_share()));
         }
     }
 
@@ -259,12 +409,17 @@ impl DiscretizingLayer {
         let solve = match self.field {
             FieldMode::Dipole => {
                 let sigma = Arc::make_mut(&mut self.sigma);
-                equilibrium(
-                    self.solver.as_mut(),
+                if sigma.len() != n_active {
+                    sigma.clear();
+                    sigma.resize(n_active, 0.0);
+                }
+                let cancelled = self.cancelled.clone();
+                self.solver.relax_cancellable(
                     &self.space,
-                    &self.flow,
+                    &self.flow.rhs,
                     sigma,
                     &self.relax,
+                    &*cancelled,
                 )?
             }
             FieldMode::Target | FieldMode::Descent => match self.fixed {
@@ -291,9 +446,14 @@ impl DiscretizingLayer {
                         point_sink_rhs(&self.space, sink)
                     };
                     let mut sigma = vec![0.0; n_active];
-                    let s = self
-                        .solver
-                        .relax(&self.space, &rhs, &mut sigma, &self.relax)?;
+                    let cancelled = self.cancelled.clone();
+                    let s = self.solver.relax_cancellable(
+                        &self.space,
+                        &rhs,
+                        &mut sigma,
+                        &self.relax,
+                        &*cancelled,
+                    )?;
                     self.sigma = Arc::new(sigma);
                     self.fixed = Some(s);
                     s
@@ -383,4 +543,169 @@ pub fn point_sink_rhs(space: &FreeSpace, sink: usize) -> Vec<f64> {
         .collect();
     rhs[sink] -= 1.0;
     rhs
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::closed_loop::free_space;
+    use crate::model::coding::CoarseCoder;
+    use crate::model::grid::Lattice;
+    use crate::model::obstacles::Obstacle;
+    use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+
+    /// A 40² lattice with a box across part of the middle.
+    fn world(field: FieldMode) -> (Arc<Lattice>, Arc<FreeSpace>, Arc<Obstacles>) {
+        let l = Lattice::unit(2, 40).unwrap();
+        let obstacles = Obstacles::new(
+            l.lower(),
+            l.upper(),
+            vec![Obstacle::cuboid(&[0.0, 0.45], &[0.7, 0.55])],
+        )
+        .unwrap();
+        let space = free_space(&l, &obstacles, 0.0, None, field).unwrap();
+        (Arc::new(l), Arc::new(space), Arc::new(obstacles))
+    }
+
+    fn settings(field: FieldMode, solver: &str) -> LayerSettings {
+        LayerSettings {
+            coder: CoarseCoder::default(),
+            field,
+            wall_guard: false,
+            relax: RelaxOptions::default(),
+            solver: solver.into(),
+        }
+    }
+
+    fn prepared(space: &FreeSpace, field: FieldMode, solver: &str) -> Prepared {
+        crate::model::relax::unlimited(|setup| {
+            Prepared::new(space, 2, field, solver, setup, Box::new(|_| Ok(())))
+        })
+        .unwrap()
+    }
+
+    /// Layers made from one world's prepared work relax with it (one factor or hierarchy, no
+    /// set-up of their own) and get the field a layer with its own set-up gets.
+    #[test]
+    fn layers_of_one_world_share_its_prepared_solver() {
+        let (state, target) = ([0.2, 0.9], [0.2, 0.1]);
+        for (field, solver) in [
+            (FieldMode::Dipole, "direct"),
+            (FieldMode::Dipole, "multigrid"),
+            (FieldMode::Target, "direct"),
+            (FieldMode::Descent, "auto"),
+        ] {
+            let (l, space, obstacles) = world(field);
+            let p = prepared(&space, field, solver);
+            let id = p.setup_id();
+            assert!(id.is_some(), "{field:?} {solver}: prepared");
+            let layer = |prepared: Option<&Prepared>| {
+                DiscretizingLayer::new(
+                    l.clone(),
+                    space.clone(),
+                    obstacles.clone(),
+                    settings(field, solver),
+                    prepared,
+                )
+                .unwrap()
+            };
+            let (mut a, mut b, mut own) = (layer(Some(&p)), layer(Some(&p)), layer(None));
+            for x in [&mut a, &mut b, &mut own] {
+                x.tick(&state, &target).unwrap();
+            }
+            assert_eq!(a.setup_id(), id, "{field:?} {solver}");
+            assert_eq!(b.setup_id(), id, "{field:?} {solver}");
+            assert!(own.setup_id().is_some() && own.setup_id() != id);
+            let d = crate::model::relax::tests::max_diff(a.sigma(), own.sigma());
+            let range = crate::model::relax::tests::range(own.sigma());
+            assert!(d <= 1e-8 * range, "{field:?} {solver}: {d} / {range}");
+            // a learning run's solver shares it too (made on first use for a descent world)
+            let r = p.relaxation(&space, &|| false).unwrap();
+            if field != FieldMode::Descent {
+                assert_eq!(r.setup_id(), id);
+            }
+            assert_eq!(
+                p.relaxation(&space, &|| false).unwrap().setup_id(),
+                r.setup_id()
+            );
+        }
+    }
+
+    /// The memory a set-up asks for covers what it then holds, and it is asked before the
+    /// numeric work: a budget that refuses ends the set-up with `SetupMemory`.
+    #[test]
+    fn a_set_up_asks_for_its_memory_before_making_it() {
+        for (field, solver) in [
+            (FieldMode::Dipole, "direct"),
+            (FieldMode::Dipole, "multigrid"),
+            (FieldMode::Descent, "auto"),
+        ] {
+            let (_, space, _) = world(field);
+            let asked = AtomicU64::new(0);
+            let reserve = |b: u64| {
+                asked.fetch_add(b, Ordering::Relaxed);
+                Ok(())
+            };
+            let p = Prepared::new(
+                &space,
+                2,
+                field,
+                solver,
+                &Setup::new(&|| false, &reserve),
+                Box::new(|_| Ok(())),
+            )
+            .unwrap();
+            let asked = asked.load(Ordering::Relaxed);
+            let held = p.heap_bytes() as u64;
+            assert!(
+                asked >= held && held > 0,
+                "{field:?} {solver}: asked {asked}, holds {held}"
+            );
+            let refuse = |_: u64| Err("no room".to_string());
+            let e = Prepared::new(
+                &space,
+                2,
+                field,
+                solver,
+                &Setup::new(&|| false, &refuse),
+                Box::new(|_| Ok(())),
+            )
+            .unwrap_err();
+            assert!(matches!(e, ModelError::SetupMemory { .. }), "{e:?}");
+        }
+    }
+
+    /// A relaxation that is no longer wanted stops inside its loop, and a set-up between its
+    /// steps.
+    #[test]
+    fn cancelled_work_stops_inside_its_loops() {
+        let (l, space, obstacles) = world(FieldMode::Dipole);
+        for solver in ["cg", "recurrent", "multigrid"] {
+            let mut layer = DiscretizingLayer::new(
+                l.clone(),
+                space.clone(),
+                obstacles.clone(),
+                settings(FieldMode::Dipole, solver),
+                None,
+            )
+            .unwrap();
+            let asked = Arc::new(AtomicUsize::new(0));
+            let seen = asked.clone();
+            // wanted for the first few questions only
+            layer.set_cancelled(Arc::new(move || seen.fetch_add(1, Ordering::Relaxed) >= 2));
+            let e = layer.tick(&[0.2, 0.9], &[0.2, 0.1]).unwrap_err();
+            assert!(matches!(e, ModelError::Cancelled(_)), "{solver}: {e:?}");
+            assert!(asked.load(Ordering::Relaxed) >= 3, "{solver}");
+        }
+        let e = Prepared::new(
+            &space,
+            2,
+            FieldMode::Dipole,
+            "direct",
+            &Setup::new(&|| true, &|_| Ok(())),
+            Box::new(|_| Ok(())),
+        )
+        .unwrap_err();
+        assert!(matches!(e, ModelError::Cancelled(_)), "{e:?}");
+    }
 }

@@ -94,6 +94,22 @@ pub enum ModelError {
         /// Residual reached.
         residual: f64,
     },
+    /// A solver's set-up (a factorization, a hierarchy) would take more memory than the
+    /// budget it runs within allows: found after the symbolic analysis, before the numeric
+    /// work.
+    #[error("the {solver} solver's set-up needs {bytes} bytes; {why} (limits.max_total_memory_bytes): a coarser lattice or the auto solver stays within it")]
+    SetupMemory {
+        /// Solver name.
+        solver: String,
+        /// Bytes the set-up needs.
+        bytes: u64,
+        /// What refused them.
+        why: String,
+    },
+    /// The work was stopped because its result is no longer wanted (its request was cancelled,
+    /// its session closed).
+    #[error("stopped: the {0} is no longer wanted")]
+    Cancelled(String),
     /// A map file or occupancy array is malformed.
     #[error("malformed map {source_name}: {why}")]
     Map {

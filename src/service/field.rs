@@ -5,7 +5,7 @@
 use super::error::ServiceError;
 use super::session::{Session, World};
 use crate::model::closed_loop::{tracked_control, ControllerConfig};
-use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
+use crate::model::discretizing::{Cancelled, DiscretizingLayer, LayerSettings};
 use crate::model::field::full_field;
 use crate::model::field::EquilibriumMap;
 use crate::model::grid::Discretization;
@@ -26,7 +26,7 @@ pub struct FieldPicture {
 
 /// The field of `session` in `world` for `state` and `target`, with planned velocities at the
 /// cell centres of a `k^n` grid of sample points (none for `k = 0`). `stop` is asked before the
-/// relaxation and before every sample point: true ends the work with
+/// relaxation, inside it and before every sample point: true ends the work with
 /// [`ServiceError::Cancelled`].
 pub fn compute(
     session: &Session,
@@ -34,7 +34,7 @@ pub fn compute(
     state: &[f64],
     target: &[f64],
     k: usize,
-    stop: &dyn Fn() -> bool,
+    stop: Cancelled,
 ) -> Result<FieldPicture, ServiceError> {
     let cancelled = || ServiceError::Cancelled("GetField".into());
     if stop() {
@@ -54,8 +54,9 @@ pub fn compute(
             relax: session.net.relax,
             solver: session.net.solver.clone(),
         },
-        None,
+        Some(&world.prepared),
     )?;
+    layer.set_cancelled(stop.clone());
     layer.tick(state, target)?;
     let activity = full_field(&world.space, layer.sigma());
     let active = activity.iter().map(|a| !a.is_nan()).collect();

@@ -14,7 +14,6 @@ use super::weights::SaveRules;
 use crate::model::babbling::{babble_reporting, report_work, sample_work, LearnProgress, Truth};
 use crate::model::grid::Discretization;
 use crate::model::learning::{LearnConfig, Learner, Movement};
-use crate::model::relax::solver_by_name;
 use crate::model::rng::Rng;
 use std::future::Future;
 use std::ops::ControlFlow;
@@ -150,7 +149,11 @@ fn babble(
 ) -> Result<Learned, ServiceError> {
     let world = session.world();
     let disc = session.net.disc.clone();
-    let mut solver = solver_by_name(&session.net.solver, &world.space, disc.dim())?;
+    // the world's prepared solver (made now, within the world's budget, for a descent world
+    // whose ticks use the screened one)
+    let mut solver = world
+        .prepared
+        .relaxation(&world.space, &|| cancel.load(Ordering::Relaxed))?;
     let mut learner = Learner::new(
         disc.as_ref(),
         session.net.plant.controls(),

@@ -17,7 +17,6 @@ use crate::model::babbling::Network;
 use crate::model::closed_loop::ControllerConfig;
 use crate::model::discretizing::{DiscretizingLayer, LayerSettings};
 use crate::model::grid::Discretization;
-use crate::model::ModelError;
 use crate::telemetry::hub::Hub;
 use dashmap::DashMap;
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
@@ -37,14 +36,30 @@ pub struct Usage {
 pub struct Reservation {
     usage: Arc<Usage>,
     bytes: u64,
-    /// Whether it holds a session's place too (else only bytes, for a job).
+    /// Whether it holds a session's place too (else only bytes, for a job or a world).
     session: bool,
+    /// `limits.max_total_memory_bytes`, for growing.
+    max: u64,
 }
 
 impl Reservation {
     /// The bytes reserved.
     pub fn bytes(&self) -> u64 {
         self.bytes
+    }
+
+    /// Reserves `extra` bytes more; an `Err` says how much is in use against the limit (the
+    /// bytes stay counted until the reservation is dropped either way).
+    pub fn grow(&mut self, extra: u64) -> Result<(), String> {
+        let before = self.usage.bytes.fetch_add(extra, Ordering::AcqRel);
+        self.bytes += extra;
+        if before.saturating_add(extra) > self.max {
+            return Err(format!(
+                "{before} of {} bytes are in use on this server",
+                self.max
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -187,6 +202,7 @@ impl Registry {
             usage: self.usage.clone(),
             bytes,
             session: true,
+            max: limits.max_total_memory_bytes,
         };
         if before >= limits.max_sessions {
             return Err(ServiceError::Limit(format!(
@@ -207,12 +223,13 @@ impl Registry {
     /// RESOURCE_EXHAUSTED past `max_total_memory_bytes`.
     pub fn reserve_bytes(&self, bytes: u64) -> Result<Reservation, ServiceError> {
         let before = self.usage.bytes.fetch_add(bytes, Ordering::AcqRel);
+        let max = self.config.limits.max_total_memory_bytes;
         let r = Reservation {
             usage: self.usage.clone(),
             bytes,
             session: false,
+            max,
         };
-        let max = self.config.limits.max_total_memory_bytes;
         if before.saturating_add(bytes) > max {
             return Err(ServiceError::Limit(format!(
                 "this job needs about {bytes} bytes; {before} of {max} are in use"
@@ -231,18 +248,6 @@ impl Registry {
             .or_default()
             .value()
             .clone()
-    }
-
-    fn grow(&self, r: &mut Reservation, extra: u64) -> Result<(), ServiceError> {
-        let before = self.usage.bytes.fetch_add(extra, Ordering::AcqRel);
-        r.bytes += extra;
-        let max = self.config.limits.max_total_memory_bytes;
-        if before + extra > max {
-            return Err(ServiceError::Limit(format!(
-                "this session's solver needs {extra} more bytes; {before} of {max} are in use"
-            )));
-        }
-        Ok(())
     }
 
     /// Creates a session from `plan` (the CPU-heavy parts on the layers runtime) and registers
@@ -269,26 +274,33 @@ impl Registry {
             relax: settings.relax,
             solver: settings.solver.clone(),
         };
-        // the reservation goes with the build: it is given back when the build really ends,
-        // not when the client stops waiting for it
-        let (world, layer, reservation) = self
-            .compute(move || {
+        let world_bytes = self.reserve_bytes(0)?;
+        let solver = settings.solver.clone();
+        // the reservations go with the build: they are given back when the build really ends,
+        // not when the client stops waiting for it; a build whose client has gone stops at its
+        // next check (between its steps, inside the solver's set-up)
+        let (world, mut layer, reservation) = self
+            .compute_cancellable(move |cancel| {
                 let reservation = reservation;
-                let world = World::build(&d, obstacles, clearance, layer_settings.field)?;
-                let mut layer = DiscretizingLayer::new(
+                let world = World::build(
+                    &d,
+                    obstacles,
+                    clearance,
+                    layer_settings.field,
+                    &solver,
+                    &|| cancel.is_cancelled(),
+                    world_bytes,
+                )?;
+                let layer = DiscretizingLayer::new(
                     d,
                     world.space.clone(),
                     world.obstacles.clone(),
                     layer_settings,
-                    None,
+                    Some(&world.prepared),
                 )?;
-                // per-layout work (a factorization, a hierarchy) now, so that its memory is counted
-                layer.prepare()?;
-                Ok::<_, ModelError>((world, layer, reservation))
+                Ok::<_, ServiceError>((world, layer, reservation))
             })
             .await??;
-        let mut reservation = reservation;
-        self.grow(&mut reservation, layer.solver_bytes() as u64)?;
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
         let cap = self.config.runtime.channel_capacity;
@@ -320,6 +332,9 @@ impl Registry {
             None => None,
         };
         let defaults = ControllerConfig::default();
+        let cancel = self.shutdown.child_token();
+        let stop = cancel.clone();
+        layer.set_cancelled(Arc::new(move || stop.is_cancelled()));
         let pipeline = DiscretizingHandle::spawn(
             self.layers(),
             LayersInit {
@@ -351,7 +366,7 @@ impl Registry {
             adapter,
             world: RwLock::new(world),
             pipeline,
-            cancel: self.shutdown.child_token(),
+            cancel,
             streams: AtomicU32::new(0),
             learn_jobs: Arc::new(AtomicU32::new(0)),
             last_used: AtomicU64::new(0),

@@ -11,42 +11,87 @@ use crate::layers::TickReply;
 use crate::model::babbling::Network;
 use crate::model::closed_loop::{free_space, ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
+use crate::model::discretizing::Prepared;
 use crate::model::freespace::FreeSpace;
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::obstacles::Obstacles;
+use crate::model::relax::Setup;
 use crate::model::ModelError;
 use crate::telemetry::hub::{Hub, TickRecord};
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
-use std::sync::{Arc, RwLock};
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::Instant;
 use tokio::sync::oneshot;
 use tokio_util::sync::CancellationToken;
 
-/// A session's current obstacles and free space.
+/// A session's current obstacles, free space and the per-layout work of its relaxation.
 #[derive(Debug, Clone)]
 pub struct World {
     /// Obstacles.
     pub obstacles: Arc<Obstacles>,
     /// Free space.
     pub space: Arc<FreeSpace>,
+    /// The relaxation's per-layout work, shared by every reader of this world.
+    pub prepared: Arc<Prepared>,
+    /// The bytes reserved for the per-layout work, given back when the last holder of this
+    /// world goes.
+    reserved: Arc<Mutex<Reservation>>,
 }
 
 impl World {
     /// Builds the free space of `obstacles` on `disc` (CPU: one pass over all neurons), with the
     /// library controller's default obstacle threshold, the world's `clearance` (state units;
-    /// `None` = half a spacing) and the coverage of the session's `field`.
+    /// `None` = half a spacing) and the coverage of the session's `field`, and the per-layout
+    /// work of `solver` for it. The work's memory is asked of `reserved` as it is sized (a
+    /// factor's right after its symbolic analysis), and the build stops at its next check once
+    /// `cancelled()` says so.
     pub fn build(
         disc: &Lattice,
         obstacles: Obstacles,
         clearance: Option<f64>,
         field: FieldMode,
-    ) -> Result<Self, ModelError> {
+        solver: &str,
+        cancelled: &dyn Fn() -> bool,
+        reserved: Reservation,
+    ) -> Result<Self, ServiceError> {
         let c = ControllerConfig::default();
+        let stopped = || ServiceError::Model(ModelError::Cancelled("world build".into()));
+        if cancelled() {
+            return Err(stopped());
+        }
         let space = free_space(disc, &obstacles, c.obstacle_threshold, clearance, field)?;
+        let reserved = Arc::new(Mutex::new(reserved));
+        let grow = {
+            let r = reserved.clone();
+            move |bytes| r.lock().unwrap_or_else(|e| e.into_inner()).grow(bytes)
+        };
+        let later = grow.clone();
+        let setup = Setup::new(cancelled, &grow);
+        let prepared = Prepared::new(&space, disc.dim(), field, solver, &setup, Box::new(later))?;
+        // what the set-up holds beyond what it asked for (work vectors, rounding of the estimates)
+        let real = prepared.heap_bytes() as u64;
+        let asked = reserved.lock().unwrap_or_else(|e| e.into_inner()).bytes();
+        if real > asked {
+            grow(real - asked).map_err(|why| ModelError::SetupMemory {
+                solver: solver.into(),
+                bytes: real,
+                why,
+            })?;
+        }
         Ok(World {
             obstacles: Arc::new(obstacles),
             space: Arc::new(space),
+            prepared: Arc::new(prepared),
+            reserved,
         })
+    }
+
+    /// Bytes reserved for the world's per-layout work.
+    pub fn bytes(&self) -> u64 {
+        self.reserved
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .bytes()
     }
 
     /// Checks a point: dimension, finite, in the box, not in an obstacle.
@@ -200,9 +245,10 @@ impl Session {
         Ok(guard)
     }
 
-    /// Bytes reserved for this session (its estimated memory).
+    /// Bytes reserved for this session (its estimated memory, its world's per-layout work
+    /// included).
     pub fn memory_bytes(&self) -> u64 {
-        self.reservation.bytes()
+        self.reservation.bytes() + self.world().bytes()
     }
 
     /// Where the command connections in use come from (`"+adapting"` while online adaptation
@@ -245,6 +291,7 @@ impl Session {
             },
             space: w.space,
             obstacles: w.obstacles,
+            prepared: w.prepared,
         });
     }
 
@@ -273,7 +320,8 @@ impl Session {
         }
         let world = self.world();
         if lent.layer_mut().free_space().generation() != world.space.generation() {
-            lent.layer_mut().set_world(world.space, world.obstacles);
+            lent.layer_mut()
+                .set_world(world.space, world.obstacles, Some(&world.prepared));
         }
         let t0 = Instant::now();
         let seen = self.hub.enabled().then(|| (state.clone(), target.clone()));
@@ -342,6 +390,7 @@ impl Session {
             .send(DiscretizingMsg::SetWorld {
                 space: world.space,
                 obstacles: world.obstacles,
+                prepared: world.prepared,
                 done,
             })
             .await?;

@@ -17,7 +17,12 @@ impl Relaxation for ConjugateGradient {
         "cg"
     }
 
+    fn share(&self) -> Box<dyn Relaxation> {
+        Box::new(ConjugateGradient::default())
+    }
+
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
+        let cancelled = system.cancelled();
         let (space, rhs, sigma, opts, bnorm) = system.parts();
         let n = space.len();
         self.r.resize(n, 0.0);
@@ -46,6 +51,7 @@ impl Relaxation for ConjugateGradient {
             if it >= cap {
                 return Err(opts.out_of_budget(self.name(), it, res, n));
             }
+            super::stop_if_cancelled(cancelled, self.name(), it)?;
             space.laplacian_apply(&self.p, &mut self.q);
             let pq: f64 = self.p.iter().zip(&self.q).map(|(a, b)| a * b).sum();
             if pq <= 0.0 {

@@ -14,7 +14,7 @@
 //! are taken if rounding ever leaves it above the tolerance.
 
 use super::graph::{components, residual, Laplacian};
-use super::{Relaxation, Solve, SolveStats};
+use super::{Relaxation, Setup, Solve, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
 use faer::dyn_stack::{MemBuffer, MemStack};
@@ -24,6 +24,7 @@ use faer::sparse::linalg::cholesky::{
 };
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
 use faer::{Conj, MatMut, Par, Side, Spec};
+use std::sync::Arc;
 
 const GROUNDED: u32 = u32::MAX;
 
@@ -38,8 +39,28 @@ pub(crate) struct GroundedCholesky {
     m: usize,
     symbolic: SymbolicCholesky<u32>,
     values: Vec<f64>,
-    buf: MemBuffer,
+}
+
+/// The scratch of solves with a [`GroundedCholesky`] (one per solver that shares the factor).
+#[derive(Default)]
+pub(crate) struct CholScratch {
     x: Vec<f64>,
+    buf: Option<MemBuffer>,
+}
+
+impl std::fmt::Debug for CholScratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CholScratch")
+            .field("x", &self.x.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl CholScratch {
+    /// Bytes held.
+    pub fn heap_bytes(&self) -> usize {
+        8 * self.x.capacity() + self.buf.as_ref().map_or(0, |_| 4096)
+    }
 }
 
 impl std::fmt::Debug for GroundedCholesky {
@@ -53,14 +74,18 @@ impl std::fmt::Debug for GroundedCholesky {
 }
 
 impl GroundedCholesky {
-    /// Factors `a`, grounding the first node of each component.
-    pub fn new<A: Laplacian>(a: &A) -> Result<Self, ModelError> {
-        GroundedCholesky::with_shift(a, 0.0)
-    }
-
-    /// Factors `a + shift·I`; with a positive shift the matrix is positive definite and no node
-    /// is grounded.
-    pub fn with_shift<A: Laplacian>(a: &A, shift: f64) -> Result<Self, ModelError> {
+    /// Factors `a + shift·I` (with a positive shift the matrix is positive definite and no node
+    /// is grounded; with none, the first node of each component is) within `setup`: the factor's values, indices and scratch are asked
+    /// for (as `solver`'s) right after the symbolic analysis sizes them, before the numeric
+    /// factorization allocates or computes anything, and the set-up is asked whether it is still
+    /// wanted between the steps.
+    pub fn within<A: Laplacian>(
+        a: &A,
+        shift: f64,
+        setup: &Setup<'_>,
+        solver: &str,
+    ) -> Result<Self, ModelError> {
+        setup.check()?;
         let n = a.n();
         let (comp, count) = components(a);
         // a positive shift: every node is in the reduced system
@@ -118,14 +143,22 @@ impl GroundedCholesky {
             Default::default(),
         )
         .map_err(too_big)?;
+        let par = Par::Seq;
+        let params: Spec<LltParams, f64> = Default::default();
+        let numeric_scratch = symbolic
+            .factorize_numeric_llt_scratch::<f64>(par, params)
+            .size_bytes();
+        let symbolic_bytes = 4 * (col_ptr.len() + row_idx.len()) as u64 + 8 * vals.len() as u64;
+        setup.reserve(
+            solver,
+            8 * symbolic.len_val() as u64 + numeric_scratch as u64 + symbolic_bytes + 12 * n as u64,
+        )?;
         let mut values = Vec::new();
         values
             .try_reserve_exact(symbolic.len_val())
             .map_err(|_| ModelError::invalid("direct solver", "out of memory for the factor"))?;
         values.resize(symbolic.len_val(), 0.0);
         let mat = SparseColMatRef::new(sym, &vals);
-        let par = Par::Seq;
-        let params: Spec<LltParams, f64> = Default::default();
         let mut fbuf =
             MemBuffer::try_new(symbolic.factorize_numeric_llt_scratch::<f64>(par, params))
                 .map_err(|_| {
@@ -148,8 +181,6 @@ impl GroundedCholesky {
                 )
             })?;
         drop(fbuf);
-        let buf = MemBuffer::try_new(symbolic.solve_in_place_scratch::<f64>(1, par))
-            .map_err(|_| ModelError::invalid("direct solver", "out of memory for the scratch"))?;
         let mut node_of_reduced = vec![0u32; m];
         for (i, &r) in reduced.iter().enumerate() {
             if r != GROUNDED {
@@ -172,8 +203,6 @@ impl GroundedCholesky {
             m,
             symbolic,
             values,
-            buf,
-            x: vec![0.0; m],
         })
     }
 
@@ -197,14 +226,15 @@ impl GroundedCholesky {
     /// Laplacian), and the forward solve skips every supernode whose part of the right-hand side
     /// is still zero: the external flow is two small blobs, so most of the elimination tree
     /// below the separators is never touched on the way down.
-    pub fn solve(&mut self, b: &[f64], x: &mut [f64]) {
+    pub fn solve(&self, b: &[f64], x: &mut [f64], scratch: &mut CholScratch) {
         debug_assert_eq!(b.len(), self.n);
+        scratch.x.resize(self.m, 0.0);
         let faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(sym) =
             self.symbolic.raw()
         else {
-            return self.solve_faer(b, x);
+            return self.solve_faer(b, x, scratch);
         };
-        let xp = &mut self.x;
+        let xp = &mut scratch.x;
         for (v, &i) in xp.iter_mut().zip(&self.order) {
             *v = b[i as usize];
         }
@@ -284,31 +314,35 @@ impl GroundedCholesky {
     }
 
     /// The same solve through faer's own kernels (simplicial factors: small systems).
-    fn solve_faer(&mut self, b: &[f64], x: &mut [f64]) {
+    fn solve_faer(&self, b: &[f64], x: &mut [f64], scratch: &mut CholScratch) {
         for (i, &r) in self.reduced.iter().enumerate() {
             if r != GROUNDED {
-                self.x[r as usize] = b[i];
+                scratch.x[r as usize] = b[i];
             }
         }
         if self.m > 0 {
-            let rhs = MatMut::from_column_major_slice_mut(&mut self.x, self.m, 1);
+            let buf = scratch.buf.get_or_insert_with(|| {
+                // small: a simplicial factor's solve needs a vector or two
+                MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(1, Par::Seq))
+            });
+            let rhs = MatMut::from_column_major_slice_mut(&mut scratch.x, self.m, 1);
             LltRef::<u32, f64>::new(&self.symbolic, &self.values).solve_in_place_with_conj(
                 Conj::No,
                 rhs,
                 Par::Seq,
-                MemStack::new(&mut self.buf),
+                MemStack::new(buf),
             );
         }
         for (i, &r) in self.reduced.iter().enumerate() {
             x[i] = if r == GROUNDED {
                 0.0
             } else {
-                self.x[r as usize]
+                scratch.x[r as usize]
             };
         }
     }
 
-    /// Bytes held (factor values and indices, maps, scratch).
+    /// Bytes held (factor values and indices, maps; the scratch is its solvers').
     pub fn heap_bytes(&self) -> usize {
         let idx = match self.symbolic.raw() {
             faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Simplicial(s) => {
@@ -325,16 +359,16 @@ impl GroundedCholesky {
             + idx
             + 8 * self.m // permutation
             + 4 * (self.reduced.capacity() + self.order.capacity())
-            + 8 * self.x.capacity()
-            + self.symbolic.solve_in_place_scratch::<f64>(1, Par::Seq).size_bytes()
     }
 }
 
-/// The sparse direct solver, caching its factorization per layout.
+/// The sparse direct solver, caching its factorization per layout (shared with the solvers
+/// [`Relaxation::share`] makes).
 #[derive(Debug, Default)]
 pub struct Direct {
     generation: u64,
-    factor: Option<GroundedCholesky>,
+    factor: Option<Arc<GroundedCholesky>>,
+    scratch: CholScratch,
     r: Vec<f64>,
     d: Vec<f64>,
     factorizations: usize,
@@ -344,7 +378,8 @@ pub struct Direct {
 const MAX_REFINEMENTS: usize = 3;
 
 impl Direct {
-    /// How many factorizations this solver has made (one per layout it has seen).
+    /// How many factorizations this solver has made (one per layout it has seen; a shared
+    /// factor counts for the solver that made it).
     pub fn factorizations(&self) -> usize {
         self.factorizations
     }
@@ -367,11 +402,11 @@ impl Relaxation for Direct {
 
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
         let (space, rhs, sigma, opts, bnorm) = system.parts();
-        let factor = self.factor.as_mut().expect("prepared");
+        let factor = self.factor.as_ref().expect("prepared");
         let n = space.len();
         self.r.resize(n, 0.0);
         self.d.resize(n, 0.0);
-        factor.solve(rhs, sigma);
+        factor.solve(rhs, sigma, &mut self.scratch);
         let mut it = 1;
         loop {
             let res = residual(space, rhs, sigma, &mut self.r).sqrt() / bnorm;
@@ -384,7 +419,7 @@ impl Relaxation for Direct {
             }
             // iterative refinement: the residual is consistent up to rounding; project it
             space.zero_mean(&mut self.r);
-            factor.solve(&self.r, &mut self.d);
+            factor.solve(&self.r, &mut self.d, &mut self.scratch);
             for (s, d) in sigma.iter_mut().zip(&self.d) {
                 *s += d;
             }
@@ -392,14 +427,32 @@ impl Relaxation for Direct {
         }
     }
 
-    fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        if self.factor.is_none() || self.generation != space.generation() {
+    fn prepare_within(&mut self, space: &FreeSpace, setup: &Setup<'_>) -> Result<(), ModelError> {
+        if !self.is_prepared_for(space) {
             self.factor = None; // free the old factor before making the new one
-            self.factor = Some(GroundedCholesky::new(space)?);
+            self.factor = Some(Arc::new(GroundedCholesky::within(
+                space, 0.0, setup, "direct",
+            )?));
             self.generation = space.generation();
             self.factorizations += 1;
         }
         Ok(())
+    }
+
+    fn is_prepared_for(&self, space: &FreeSpace) -> bool {
+        self.factor.is_some() && self.generation == space.generation()
+    }
+
+    fn setup_id(&self) -> Option<usize> {
+        self.factor.as_ref().map(|f| Arc::as_ptr(f) as usize)
+    }
+
+    fn share(&self) -> Box<dyn Relaxation> {
+        Box::new(Direct {
+            generation: self.generation,
+            factor: self.factor.clone(),
+            ..Default::default()
+        })
     }
 
     fn describe(&self) -> String {
@@ -408,6 +461,7 @@ impl Relaxation for Direct {
 
     fn heap_bytes(&self) -> usize {
         self.factor.as_ref().map_or(0, |f| f.heap_bytes())
+            + self.scratch.heap_bytes()
             + 8 * (self.r.capacity() + self.d.capacity())
     }
 }

@@ -136,7 +136,56 @@ impl SolveStats {
     }
 }
 
+/// What a solver's set-up runs within: a question whether its result is still wanted (asked
+/// between its steps: the levels of a hierarchy, the symbolic and the numeric factorization) and
+/// a memory budget asked for the bytes of each large part before it is allocated (a factor's
+/// values are asked for right after the symbolic analysis, which sizes them).
+pub struct Setup<'a> {
+    cancelled: &'a dyn Fn() -> bool,
+    reserve: &'a dyn Fn(u64) -> Result<(), String>,
+}
+
+impl<'a> Setup<'a> {
+    /// A set-up that stops when `cancelled()` says so and asks `reserve(bytes)` for its memory
+    /// (an `Err` names what refused it).
+    pub fn new(
+        cancelled: &'a dyn Fn() -> bool,
+        reserve: &'a dyn Fn(u64) -> Result<(), String>,
+    ) -> Self {
+        Setup { cancelled, reserve }
+    }
+
+    /// Stops with [`ModelError::Cancelled`] when the set-up is no longer wanted.
+    pub fn check(&self) -> Result<(), ModelError> {
+        if (self.cancelled)() {
+            return Err(ModelError::Cancelled("solver set-up".into()));
+        }
+        Ok(())
+    }
+
+    /// Asks for `bytes` of `solver`'s set-up ([`ModelError::SetupMemory`] when refused), after
+    /// checking that it is still wanted.
+    pub fn reserve(&self, solver: &str, bytes: u64) -> Result<(), ModelError> {
+        self.check()?;
+        (self.reserve)(bytes).map_err(|why| ModelError::SetupMemory {
+            solver: solver.into(),
+            bytes,
+            why,
+        })
+    }
+}
+
+/// A set-up with no budget that is always wanted.
+pub fn unlimited<R>(f: impl FnOnce(&Setup<'_>) -> R) -> R {
+    f(&Setup::new(&|| false, &|_| Ok(())))
+}
+
 /// A way to relax spreading activation to its equilibrium.
+///
+/// A solver's per-layout work (a factor, a hierarchy) is immutable once made and shared:
+/// [`share`](Self::share) gives another solver of the same kind and settings that holds the same
+/// per-layout work (behind an `Arc`) and scratch of its own, so that every reader of one world
+/// (the ticks, fields, learning runs, adaptation) solves with one prepared set-up.
 pub trait Relaxation: Send {
     /// The solver's name (`recurrent`, `cg`, `direct`, `multigrid`, ...).
     fn name(&self) -> &'static str;
@@ -152,18 +201,32 @@ pub trait Relaxation: Send {
         sigma: &mut [f64],
         opts: &RelaxOptions,
     ) -> Result<SolveStats, ModelError> {
+        self.relax_cancellable(space, rhs, sigma, opts, &|| false)
+    }
+
+    /// [`relax`](Self::relax) that stops with [`ModelError::Cancelled`] once `cancelled()` says
+    /// so: iterative solvers ask it every few iterations, a set-up between its steps.
+    fn relax_cancellable(
+        &mut self,
+        space: &FreeSpace,
+        rhs: &[f64],
+        sigma: &mut [f64],
+        opts: &RelaxOptions,
+        cancelled: &dyn Fn() -> bool,
+    ) -> Result<SolveStats, ModelError> {
         let bnorm = check_rhs(space, rhs, sigma)?;
         if bnorm == 0.0 {
             sigma.fill(0.0);
             return Ok(SolveStats::new(self.name(), 0, 0.0));
         }
-        self.prepare(space)?;
+        self.prepare_within(space, &Setup::new(cancelled, &|_| Ok(())))?;
         self.solve(Solve {
             space,
             rhs,
             sigma,
             opts,
             bnorm,
+            cancelled,
         })
     }
 
@@ -174,8 +237,29 @@ pub trait Relaxation: Send {
     /// Does the per-layout work (factorization, hierarchy) for `space` unless it is done for
     /// `space`'s generation. [`relax`](Self::relax) calls it before every solve; calling it ahead
     /// lets the set-up be timed apart. Solvers without such work do nothing.
-    fn prepare(&mut self, _space: &FreeSpace) -> Result<(), ModelError> {
+    fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
+        unlimited(|setup| self.prepare_within(space, setup))
+    }
+
+    /// [`prepare`](Self::prepare) within a memory budget and stopping when no longer wanted.
+    fn prepare_within(&mut self, _space: &FreeSpace, _setup: &Setup<'_>) -> Result<(), ModelError> {
         Ok(())
+    }
+
+    /// True when the per-layout work for `space`'s generation is made (always, for a solver
+    /// without any).
+    fn is_prepared_for(&self, _space: &FreeSpace) -> bool {
+        true
+    }
+
+    /// A solver of the same kind and settings holding the same per-layout work (shared, not
+    /// copied) and scratch of its own.
+    fn share(&self) -> Box<dyn Relaxation>;
+
+    /// The identity of the per-layout work this solver holds (equal for solvers that share it;
+    /// `None` before it is made, or for a solver without any).
+    fn setup_id(&self) -> Option<usize> {
+        None
     }
 
     /// A one-line description of the per-layout structure (factor size, levels), for reports.
@@ -192,7 +276,6 @@ pub trait Relaxation: Send {
 /// A checked system `L σ = rhs` for [`Relaxation::solve`], made only by
 /// [`Relaxation::relax`] (the fields are private), so that a solver can rely on its checks and
 /// on its layout being prepared.
-#[derive(Debug)]
 pub struct Solve<'a> {
     /// The free space whose Laplacian L is.
     space: &'a FreeSpace,
@@ -204,7 +287,21 @@ pub struct Solve<'a> {
     opts: &'a RelaxOptions,
     /// `‖rhs‖₂`.
     bnorm: f64,
+    /// Whether the solve is still wanted.
+    cancelled: &'a dyn Fn() -> bool,
 }
+
+impl std::fmt::Debug for Solve<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Solve")
+            .field("neurons", &self.rhs.len())
+            .field("bnorm", &self.bnorm)
+            .finish_non_exhaustive()
+    }
+}
+
+/// How often (in iterations) an iterative solver asks whether its solve is still wanted.
+pub const CANCEL_EVERY: usize = 4;
 
 impl<'a> Solve<'a> {
     /// The parts: space, right-hand side, solution, options and `‖rhs‖₂`.
@@ -219,6 +316,24 @@ impl<'a> Solve<'a> {
     ) {
         (self.space, self.rhs, self.sigma, self.opts, self.bnorm)
     }
+
+    /// The question whether the solve is still wanted (ask it every [`CANCEL_EVERY`]
+    /// iterations; stop with [`ModelError::Cancelled`]).
+    pub fn cancelled(&self) -> &'a dyn Fn() -> bool {
+        self.cancelled
+    }
+}
+
+/// [`ModelError::Cancelled`] for an iterative solve at `iteration` when it is no longer wanted.
+pub(crate) fn stop_if_cancelled(
+    cancelled: &dyn Fn() -> bool,
+    solver: &str,
+    iteration: usize,
+) -> Result<(), ModelError> {
+    if iteration % CANCEL_EVERY == 0 && cancelled() {
+        return Err(ModelError::Cancelled(format!("{solver} relaxation")));
+    }
+    Ok(())
 }
 
 /// Checks lengths and that `rhs` sums to zero on every component (else there is no equilibrium:

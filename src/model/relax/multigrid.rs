@@ -49,13 +49,14 @@
 //! has to remove the change the moved source made. Iterations and the true final residual are
 //! reported in [`SolveStats`].
 
-use super::direct::GroundedCholesky;
+use super::direct::{CholScratch, GroundedCholesky};
 use super::graph::{apply, residual, Laplacian, WeightedGraph};
 use super::par;
 use super::stencil::Stencil;
-use super::{RelaxOptions, Relaxation, Solve, SolveStats};
+use super::{RelaxOptions, Relaxation, Setup, Solve, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
+use std::sync::Arc;
 
 const FREE: u32 = u32::MAX;
 
@@ -207,9 +208,24 @@ struct CoarseLevel {
     a: WeightedGraph,
     /// Map of this level's nodes to the next level's (empty on the coarsest).
     agg: Vec<u32>,
+}
+
+/// One coarse level's vectors in a V-cycle (a solver's own, beside the shared hierarchy).
+#[derive(Debug, Default)]
+struct LevelWork {
     b: Vec<f64>,
     x: Vec<f64>,
     r: Vec<f64>,
+}
+
+impl LevelWork {
+    fn sized(n: usize) -> Self {
+        LevelWork {
+            b: vec![0.0; n],
+            x: vec![0.0; n],
+            r: vec![0.0; n],
+        }
+    }
 }
 
 /// The per-layout hierarchy.
@@ -238,39 +254,36 @@ struct Cycle {
     threads: usize,
 }
 
-/// The levels below the one a V-cycle smooths: the coarse ones in order, the exact solve at the
-/// bottom, and the cycle's settings.
+/// The levels below the one a V-cycle smooths: the coarse ones in order with their vectors, the
+/// exact solve at the bottom with its scratch, and the cycle's settings.
 struct Below<'a> {
-    levels: &'a mut [CoarseLevel],
-    bottom: &'a mut GroundedCholesky,
+    levels: &'a [CoarseLevel],
+    work: &'a mut [LevelWork],
+    bottom: &'a GroundedCholesky,
+    scratch: &'a mut CholScratch,
     cyc: Cycle,
 }
 
 impl<'a> Below<'a> {
-    fn new(levels: &'a mut [CoarseLevel], bottom: &'a mut GroundedCholesky, cyc: Cycle) -> Self {
-        Below {
-            levels,
-            bottom,
-            cyc,
-        }
-    }
-
     /// The coarse-grid correction: `restrict` writes the restricted residual into the next
     /// level's right-hand side; that level is solved (exactly at the bottom, else by a V-cycle of
     /// its own) and its solution returned for the prolongation.
     fn correct(self, restrict: impl FnOnce(&mut [f64])) -> &'a [f64] {
-        let (next, rest) = self.levels.split_first_mut().expect("a coarse level");
-        let CoarseLevel { a, agg, b, x, r } = next;
+        let (next, rest) = self.levels.split_first().expect("a coarse level");
+        let (w, rest_work) = self.work.split_first_mut().expect("its vectors");
+        let LevelWork { b, x, r } = w;
         restrict(b);
         if rest.is_empty() {
-            self.bottom.solve(b, x);
+            self.bottom.solve(b, x, self.scratch);
         } else {
             let below = Below {
                 levels: rest,
+                work: rest_work,
                 bottom: self.bottom,
+                scratch: self.scratch,
                 cyc: self.cyc,
             };
-            vcycle(&*a, agg, b, x, r, below);
+            vcycle(&next.a, &next.agg, b, x, r, below);
         }
         x
     }
@@ -353,6 +366,7 @@ fn vcycle_stencil(
 }
 
 impl Hierarchy {
+    #[allow(clippy::too_many_arguments)]
     fn build(
         space: &FreeSpace,
         coarsest: usize,
@@ -360,13 +374,14 @@ impl Hierarchy {
         matrix_free: bool,
         red_black: bool,
         box_aggregation: bool,
+        setup: &Setup<'_>,
     ) -> Result<Self, ModelError> {
         if space.len() <= coarsest {
             return Ok(Hierarchy {
                 generation: space.generation(),
                 fine_agg: Vec::new(),
                 coarse: Vec::new(),
-                bottom: GroundedCholesky::new(space)?,
+                bottom: GroundedCholesky::within(space, 0.0, setup, "multigrid")?,
                 stencil: None,
                 stencil_agg: Vec::new(),
             });
@@ -381,14 +396,14 @@ impl Hierarchy {
         } else {
             None
         };
+        setup.reserve(
+            "multigrid",
+            stencil.as_ref().map_or(0, |s| s.heap_bytes() as u64) + 4 * space.len() as u64,
+        )?;
         let (fine_agg, nc) = boxes.unwrap_or_else(|| aggregate(space, theta));
-        let mut coarse = vec![CoarseLevel {
-            a: coarsen(space, &fine_agg, nc),
-            agg: Vec::new(),
-            b: vec![0.0; nc],
-            x: vec![0.0; nc],
-            r: vec![0.0; nc],
-        }];
+        let a = coarsen(space, &fine_agg, nc);
+        setup.reserve("multigrid", a.heap_bytes() as u64 + 24 * nc as u64)?;
+        let mut coarse = vec![CoarseLevel { a, agg: Vec::new() }];
         let mut prev_n = space.len();
         loop {
             let levels = coarse.len();
@@ -402,17 +417,17 @@ impl Hierarchy {
                 break;
             }
             let a = coarsen(&last.a, &agg, nc);
+            setup.reserve("multigrid", a.heap_bytes() as u64 + 24 * nc as u64)?;
             last.agg = agg;
             prev_n = n;
-            coarse.push(CoarseLevel {
-                a,
-                agg: Vec::new(),
-                b: vec![0.0; nc],
-                x: vec![0.0; nc],
-                r: vec![0.0; nc],
-            });
+            coarse.push(CoarseLevel { a, agg: Vec::new() });
         }
-        let bottom = GroundedCholesky::new(&coarse.last().expect("one level").a)?;
+        let bottom = GroundedCholesky::within(
+            &coarse.last().expect("one level").a,
+            0.0,
+            setup,
+            "multigrid",
+        )?;
         let stencil_agg = stencil
             .as_ref()
             .map_or(Vec::new(), |st| st.aggregates_by_neuron(space, &fine_agg));
@@ -426,20 +441,37 @@ impl Hierarchy {
         })
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn precondition(
-        &mut self,
+        &self,
         space: &FreeSpace,
         r: &[f64],
         z: &mut [f64],
         t: &mut [f64],
         c: Cycle,
+        work: &mut [LevelWork],
+        scratch: &mut CholScratch,
     ) {
         if self.coarse.is_empty() {
-            self.bottom.solve(r, z);
+            self.bottom.solve(r, z, scratch);
         } else {
-            let below = Below::new(&mut self.coarse, &mut self.bottom, c);
+            let below = Below {
+                levels: &self.coarse,
+                work,
+                bottom: &self.bottom,
+                scratch,
+                cyc: c,
+            };
             vcycle(space, &self.fine_agg, r, z, t, below);
         }
+    }
+
+    /// Fresh vectors for every coarse level.
+    fn work(&self) -> Vec<LevelWork> {
+        self.coarse
+            .iter()
+            .map(|l| LevelWork::sized(l.a.n()))
+            .collect()
     }
 
     fn heap_bytes(&self) -> usize {
@@ -447,11 +479,7 @@ impl Hierarchy {
             + self
                 .coarse
                 .iter()
-                .map(|l| {
-                    l.a.heap_bytes()
-                        + 4 * l.agg.capacity()
-                        + 8 * (l.b.capacity() + l.x.capacity() + l.r.capacity())
-                })
+                .map(|l| l.a.heap_bytes() + 4 * l.agg.capacity())
                 .sum::<usize>()
             + self.bottom.heap_bytes()
             + self.stencil.as_ref().map_or(0, |s| s.heap_bytes())
@@ -462,7 +490,10 @@ impl Hierarchy {
 /// Algebraic-multigrid-preconditioned conjugate gradients (see the module docs).
 #[derive(Debug)]
 pub struct Multigrid {
-    hierarchy: Option<Hierarchy>,
+    hierarchy: Option<Arc<Hierarchy>>,
+    /// The coarse levels' vectors and the bottom solve's scratch, this solver's own.
+    levels: Vec<LevelWork>,
+    bottom_scratch: CholScratch,
     /// Gauss–Seidel sweeps before and after each coarse correction.
     pub sweeps: usize,
     /// Scale of the coarse-grid correction (in `[1, 2)`). 1.7 by default: warm ticks from
@@ -512,6 +543,8 @@ impl Default for Multigrid {
     fn default() -> Self {
         Multigrid {
             hierarchy: None,
+            levels: Vec::new(),
+            bottom_scratch: CholScratch::default(),
             sweeps: 1,
             over_correction: 1.7,
             coarsest: DEFAULT_COARSEST,
@@ -604,6 +637,7 @@ struct Work<'a> {
 /// Preconditioned conjugate gradients on `fine` from the warm start `sigma`, `precondition(r, z,
 /// scratch)` applying the V-cycle and returning `r · z`. Returns (iterations, true relative
 /// residual) or the failure.
+#[allow(clippy::too_many_arguments)]
 fn pcg<F: FineLevel>(
     fine: &F,
     rhs: &[f64],
@@ -611,6 +645,7 @@ fn pcg<F: FineLevel>(
     bnorm: f64,
     opts: &RelaxOptions,
     w: Work<'_>,
+    cancelled: &dyn Fn() -> bool,
     mut precondition: impl FnMut(&[f64], &mut [f64], &mut [f64]) -> f64,
 ) -> Result<SolveStats, ModelError> {
     let Work { r, z, p, q } = w;
@@ -636,6 +671,7 @@ fn pcg<F: FineLevel>(
             if it >= cap {
                 return Err(opts.out_of_budget("multigrid", it, res, n));
             }
+            super::stop_if_cancelled(cancelled, "multigrid", it)?;
             if rz.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                 return Err(not_converged(it, res));
             }
@@ -674,14 +710,25 @@ impl Relaxation for Multigrid {
     }
 
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
-        let (space, rhs, sigma, opts, bnorm) = system.parts();
         let cyc = Cycle {
             sweeps: self.sweeps.max(1),
             alpha: self.over_correction,
             red_black: self.red_black,
             threads: self.threads.max(1),
         };
-        let h = self.hierarchy.as_mut().expect("prepared");
+        let cancelled = system.cancelled();
+        let (space, rhs, sigma, opts, bnorm) = system.parts();
+        let h = self.hierarchy.as_deref().expect("prepared");
+        if self.levels.len() != h.coarse.len()
+            || self
+                .levels
+                .iter()
+                .zip(&h.coarse)
+                .any(|(w, l)| w.b.len() != l.a.n())
+        {
+            self.levels = h.work();
+        }
+        let (levels, bottom_scratch) = (&mut self.levels, &mut self.bottom_scratch);
         let stencil = h.stencil.as_ref().filter(|_| !h.coarse.is_empty());
         let n = stencil.map_or(space.len(), |s| s.vec_len());
         let new_layout = self.work_generation != space.generation();
@@ -700,8 +747,8 @@ impl Relaxation for Multigrid {
             q: &mut self.q,
         };
         let Some(st) = stencil else {
-            return pcg(space, rhs, sigma, bnorm, opts, w, |r, z, t| {
-                h.precondition(space, r, z, t, cyc);
+            return pcg(space, rhs, sigma, bnorm, opts, w, cancelled, |r, z, t| {
+                h.precondition(space, r, z, t, cyc, levels, bottom_scratch);
                 r.iter().zip(z.iter()).map(|(a, b)| a * b).sum()
             });
         };
@@ -711,7 +758,7 @@ impl Relaxation for Multigrid {
         }
         st.scatter(space, rhs, &mut self.full_rhs);
         st.scatter(space, sigma, &mut self.full_sigma);
-        let (agg, coarse, bottom) = (&h.stencil_agg, &mut h.coarse, &mut h.bottom);
+        let (agg, coarse, bottom) = (&h.stencil_agg, &h.coarse, &h.bottom);
         let out = pcg(
             &OnStencil(st, space, cyc.threads),
             &self.full_rhs,
@@ -719,8 +766,15 @@ impl Relaxation for Multigrid {
             bnorm,
             opts,
             w,
+            cancelled,
             |r, z, t| {
-                let below = Below::new(&mut coarse[..], &mut *bottom, cyc);
+                let below = Below {
+                    levels: coarse,
+                    work: &mut levels[..],
+                    bottom,
+                    scratch: &mut *bottom_scratch,
+                    cyc,
+                };
                 vcycle_stencil(st, agg, r, z, t, below)
             },
         );
@@ -728,24 +782,57 @@ impl Relaxation for Multigrid {
         out
     }
 
-    fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        if self
-            .hierarchy
-            .as_ref()
-            .is_none_or(|h| h.generation != space.generation())
-        {
+    fn prepare_within(&mut self, space: &FreeSpace, setup: &Setup<'_>) -> Result<(), ModelError> {
+        if !self.is_prepared_for(space) {
             self.hierarchy = None;
-            self.hierarchy = Some(Hierarchy::build(
+            let h = Hierarchy::build(
                 space,
                 self.coarsest.max(1),
                 self.strength,
                 self.matrix_free,
                 self.red_black,
                 self.box_aggregation,
-            )?);
+                setup,
+            )?;
+            self.levels = h.work();
+            self.hierarchy = Some(Arc::new(h));
             self.setups += 1;
         }
         Ok(())
+    }
+
+    fn is_prepared_for(&self, space: &FreeSpace) -> bool {
+        self.hierarchy
+            .as_ref()
+            .is_some_and(|h| h.generation == space.generation())
+    }
+
+    fn setup_id(&self) -> Option<usize> {
+        self.hierarchy.as_ref().map(|h| Arc::as_ptr(h) as usize)
+    }
+
+    fn share(&self) -> Box<dyn Relaxation> {
+        Box::new(Multigrid {
+            hierarchy: self.hierarchy.clone(),
+            levels: self.hierarchy.as_ref().map_or(Vec::new(), |h| h.work()),
+            bottom_scratch: CholScratch::default(),
+            sweeps: self.sweeps,
+            over_correction: self.over_correction,
+            coarsest: self.coarsest,
+            strength: self.strength,
+            r: Vec::new(),
+            z: Vec::new(),
+            p: Vec::new(),
+            q: Vec::new(),
+            full_rhs: Vec::new(),
+            full_sigma: Vec::new(),
+            work_generation: 0,
+            setups: 0,
+            matrix_free: self.matrix_free,
+            red_black: self.red_black,
+            threads: self.threads,
+            box_aggregation: self.box_aggregation,
+        })
     }
 
     fn describe(&self) -> String {
@@ -771,6 +858,12 @@ impl Relaxation for Multigrid {
 
     fn heap_bytes(&self) -> usize {
         self.hierarchy.as_ref().map_or(0, |h| h.heap_bytes())
+            + self
+                .levels
+                .iter()
+                .map(|l| 8 * (l.b.capacity() + l.x.capacity() + l.r.capacity()))
+                .sum::<usize>()
+            + self.bottom_scratch.heap_bytes()
             + 8 * (self.r.capacity()
                 + self.z.capacity()
                 + self.p.capacity()
@@ -819,7 +912,8 @@ mod tests {
         eprintln!("gs from zero + residual {t:?}");
         let mut m = Multigrid::default();
         m.prepare(f).unwrap();
-        let h = m.hierarchy.as_mut().unwrap();
+        let h = m.hierarchy.clone().unwrap();
+        let (mut work, mut scratch) = (h.work(), CholScratch::default());
         let mut t2 = vec![0.0; n];
         let c = Cycle {
             sweeps: 1,
@@ -828,7 +922,7 @@ mod tests {
             threads: 1,
         };
         let t = min_of(10, || {
-            h.precondition(f, &x, &mut z, &mut t2, c);
+            h.precondition(f, &x, &mut z, &mut t2, c, &mut work, &mut scratch);
         });
         eprintln!("vcycle {t:?}");
         let st = Stencil::detect(f, true).unwrap();
@@ -870,48 +964,59 @@ mod tests {
         });
         eprintln!("xpby {t:?}");
         let t = min_of(10, || {
-            st.upper_restrict(&h.stencil_agg, &xf, &mut h.coarse[0].b);
+            st.upper_restrict(&h.stencil_agg, &xf, &mut work[0].b);
         });
         eprintln!("stencil upper + restrict {t:?}");
         let t = min_of(10, || {
-            st.gs_forward_from_zero_restrict(&bf, &mut xf, &h.stencil_agg, &mut h.coarse[0].b);
+            st.gs_forward_from_zero_restrict(&bf, &mut xf, &h.stencil_agg, &mut work[0].b);
         });
         eprintln!("stencil gs from zero + upper + restrict {t:?}");
         let t = min_of(10, || {
-            st.prolong_add(&h.stencil_agg, 1.7, &h.coarse[0].x, &mut yf);
+            st.prolong_add(&h.stencil_agg, 1.7, &work[0].x, &mut yf);
         });
         eprintln!("stencil prolong {t:?}");
         let mut zf = vec![0.0; nf];
         let mut tf = vec![0.0; nf];
+        fn below<'a>(
+            h: &'a Hierarchy,
+            work: &'a mut [LevelWork],
+            scratch: &'a mut CholScratch,
+            from: usize,
+            cyc: Cycle,
+        ) -> Below<'a> {
+            Below {
+                levels: &h.coarse[from..],
+                work,
+                bottom: &h.bottom,
+                scratch,
+                cyc,
+            }
+        }
         let t = min_of(10, || {
-            let below = Below::new(&mut h.coarse, &mut h.bottom, c);
-            vcycle_stencil(&st, &h.stencil_agg, &xf, &mut zf, &mut tf, below);
+            let b = below(&h, &mut work, &mut scratch, 0, c);
+            vcycle_stencil(&st, &h.stencil_agg, &xf, &mut zf, &mut tf, b);
         });
         eprintln!("stencil vcycle {t:?}");
-        let (l1, rest) = h.coarse.split_first_mut().unwrap();
+        let l1 = &h.coarse[0];
+        let (w1, rest) = work.split_first_mut().unwrap();
         let t = min_of(10, || {
-            let below = Below::new(rest, &mut h.bottom, c);
-            vcycle(&l1.a, &l1.agg, &l1.b, &mut l1.x, &mut l1.r, below);
+            let b = below(&h, rest, &mut scratch, 1, c);
+            vcycle(&l1.a, &l1.agg, &w1.b, &mut w1.x, &mut w1.r, b);
         });
         eprintln!("coarse vcycle {t:?}");
         let t = min_of(10, || {
-            gs_forward(&l1.a, &l1.b, &mut l1.x);
+            gs_forward(&l1.a, &w1.b, &mut w1.x);
         });
         eprintln!("level-1 gs {t:?}");
         let t = min_of(10, || {
-            l1.a.gs_forward_from_zero_residual(&l1.b, &mut l1.x, &mut l1.r);
+            l1.a.gs_forward_from_zero_residual(&w1.b, &mut w1.x, &mut w1.r);
         });
         eprintln!("level-1 gs from zero + residual {t:?}");
-        let (l2, rest2) = rest.split_first_mut().unwrap();
+        let l2 = &h.coarse[1];
+        let (w2, rest2) = rest.split_first_mut().unwrap();
         let t = min_of(10, || {
-            vcycle(
-                &l2.a,
-                &l2.agg,
-                &l2.b,
-                &mut l2.x,
-                &mut l2.r,
-                Below::new(rest2, &mut h.bottom, c),
-            );
+            let b = below(&h, rest2, &mut scratch, 2, c);
+            vcycle(&l2.a, &l2.agg, &w2.b, &mut w2.x, &mut w2.r, b);
         });
         eprintln!("level-2 vcycle {t:?}");
     }

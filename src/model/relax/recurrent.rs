@@ -21,7 +21,12 @@ impl Relaxation for Recurrent {
         "recurrent"
     }
 
+    fn share(&self) -> Box<dyn Relaxation> {
+        Box::new(Recurrent::default())
+    }
+
     fn solve(&mut self, system: Solve<'_>) -> Result<SolveStats, ModelError> {
+        let cancelled = system.cancelled();
         let (space, rhs, sigma, opts, bnorm) = system.parts();
         let n = space.len();
         let h = 0.9 / space.max_degree().max(1) as f64;
@@ -46,6 +51,8 @@ impl Relaxation for Recurrent {
             if sweeps >= cap {
                 return Err(opts.out_of_budget(self.name(), sweeps, res, n));
             }
+            // asked once per block of sweeps (a multiple of the check interval)
+            super::stop_if_cancelled(cancelled, self.name(), 0)?;
             for (s, r) in sigma.iter_mut().zip(&self.scratch) {
                 *s += h * r;
             }

@@ -29,10 +29,11 @@
 //! factor is made once per layout and level (most targets of a map share a level), so a new
 //! target usually costs a breadth-first pass and two triangular solves.
 
-use super::direct::GroundedCholesky;
-use super::SolveStats;
+use super::direct::{CholScratch, GroundedCholesky};
+use super::{Setup, SolveStats};
 use crate::model::error::ModelError;
 use crate::model::freespace::FreeSpace;
+use std::sync::Arc;
 
 /// Largest decay of the field per neuron on a free run, `ln(φ_i / φ_{i+1})`.
 pub const DECAY_PER_NEURON: f64 = 0.8;
@@ -41,13 +42,15 @@ pub const DECAY_PER_NEURON: f64 = 0.8;
 /// (φ stays above about `1e-260`, far from underflow).
 pub const MAX_DECAY: f64 = 600.0;
 
-/// The screened solver: a Cholesky factor of `L + λ` per layout and decay level.
+/// The screened solver: a Cholesky factor of `L + λ` per layout and decay level (shared with
+/// the solvers [`Screened::share`] makes).
 #[derive(Default)]
 pub struct Screened {
     generation: u64,
     /// The decay level of the factor: the decay per neuron is `DECAY_PER_NEURON / 2^level`.
     level: u32,
-    factor: Option<GroundedCholesky>,
+    factor: Option<Arc<GroundedCholesky>>,
+    scratch: CholScratch,
     lambda: f64,
     rhs: Vec<f64>,
     depth: Vec<u32>,
@@ -90,16 +93,56 @@ impl Screened {
     /// `MAX_DECAY / DECAY_PER_NEURON` connections of the rest of its component) unless a factor
     /// for this layout is made already.
     pub fn prepare(&mut self, space: &FreeSpace) -> Result<(), ModelError> {
-        if self.factor.is_none() || self.generation != space.generation() {
-            self.factor_for(space, 0)?;
+        super::unlimited(|setup| self.prepare_within(space, setup))
+    }
+
+    /// [`Screened::prepare`] within a memory budget, stopping when no longer wanted.
+    pub fn prepare_within(
+        &mut self,
+        space: &FreeSpace,
+        setup: &Setup<'_>,
+    ) -> Result<(), ModelError> {
+        if !self.is_prepared_for(space) {
+            self.factor_for(space, 0, setup)?;
         }
         Ok(())
     }
 
-    fn factor_for(&mut self, space: &FreeSpace, level: u32) -> Result<(), ModelError> {
+    /// True when a factor for `space`'s layout is made.
+    pub fn is_prepared_for(&self, space: &FreeSpace) -> bool {
+        self.factor.is_some() && self.generation == space.generation()
+    }
+
+    /// The identity of the factor (equal for solvers that share it; `None` before one is made).
+    pub fn setup_id(&self) -> Option<usize> {
+        self.factor.as_ref().map(|f| Arc::as_ptr(f) as usize)
+    }
+
+    /// A screened solver holding the same factor (shared) and scratch of its own.
+    pub fn share(&self) -> Screened {
+        Screened {
+            generation: self.generation,
+            level: self.level,
+            factor: self.factor.clone(),
+            lambda: self.lambda,
+            ..Default::default()
+        }
+    }
+
+    fn factor_for(
+        &mut self,
+        space: &FreeSpace,
+        level: u32,
+        setup: &Setup<'_>,
+    ) -> Result<(), ModelError> {
         self.factor = None; // free the old factor before making the new one
         self.lambda = leak_rate(level);
-        self.factor = Some(GroundedCholesky::with_shift(space, self.lambda)?);
+        self.factor = Some(Arc::new(GroundedCholesky::within(
+            space,
+            self.lambda,
+            setup,
+            "screened",
+        )?));
         self.generation = space.generation();
         self.level = level;
         self.factorizations += 1;
@@ -146,16 +189,16 @@ impl Screened {
         sigma: &mut Vec<f64>,
     ) -> Result<SolveStats, ModelError> {
         let level = level_for(self.eccentricity(space, sink));
-        if self.factor.is_none() || self.generation != space.generation() || self.level != level {
-            self.factor_for(space, level)?;
+        if !self.is_prepared_for(space) || self.level != level {
+            super::unlimited(|setup| self.factor_for(space, level, setup))?;
         }
-        let factor = self.factor.as_mut().expect("factored");
+        let factor = self.factor.as_deref().expect("factored");
         self.rhs.clear();
         self.rhs.resize(space.len(), 0.0);
         self.rhs[sink] = 1.0;
         sigma.clear();
         sigma.resize(space.len(), 0.0);
-        factor.solve(&self.rhs, sigma);
+        factor.solve(&self.rhs, sigma, &mut self.scratch);
         let top = sigma[sink];
         if !(top.is_finite() && top > 0.0) {
             return Err(ModelError::invalid(
@@ -189,6 +232,7 @@ impl Screened {
     /// Bytes held.
     pub fn heap_bytes(&self) -> usize {
         self.factor.as_ref().map_or(0, |f| f.heap_bytes())
+            + self.scratch.heap_bytes()
             + 8 * self.rhs.capacity()
             + 4 * self.depth.capacity()
     }
