@@ -1628,3 +1628,83 @@ mod cost_model {
         assert!(s.active_neurons > 0 && s.active_neurons < 32 * 32, "{s:?}");
     }
 }
+
+/// Sessions share the layers' threads fairly.
+mod fairness {
+    use super::*;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+    fn dipole(cells: u32, solver: &str) -> proto::CreateSessionRequest {
+        proto::CreateSessionRequest {
+            controller: Some(proto::ControllerSpec {
+                solver: solver.into(),
+                // relaxed at every tick
+                field: "dipole".into(),
+                ..Default::default()
+            }),
+            ..create_req(world(cells), rotation())
+        }
+    }
+
+    /// On one layers thread, a session whose four streams keep long ticks queued never holds
+    /// another session's tick back by more than one of its own: between a short session's
+    /// request and its reply the long session finishes at most one tick (two, counting one
+    /// reply still in flight to the client).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_long_tick_holds_back_another_session_by_one_tick_at_most() {
+        let mut config = ServiceConfig::default();
+        config.runtime.layer_threads = 1;
+        let (_server, mut c) = start(config, Arc::new(NoWeights)).await;
+        let long = common::create(&mut c, dipole(128, "cg")).await.session_id;
+        let short = common::create(&mut c, dipole(8, "direct")).await.session_id;
+        let done = Arc::new(AtomicU64::new(0));
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut streams = Vec::new();
+        for k in 0..4u64 {
+            let (mut c, long, done, stop) = (c.clone(), long.clone(), done.clone(), stop.clone());
+            streams.push(tokio::spawn(async move {
+                // two states in turn, so that every tick relaxes anew
+                let state = |i: u64| if (i + k) % 2 == 0 { [0.9, 0.9] } else { [0.6, 0.9] };
+                let (tx, mut rx) =
+                    common::open_control(&mut c, tick(&long, 0, &state(0), &[0.1, 0.1]), 1).await;
+                let mut i = 0;
+                while rx.message().await.unwrap().is_some() {
+                    done.fetch_add(1, Ordering::SeqCst);
+                    if stop.load(Ordering::SeqCst) {
+                        break;
+                    }
+                    i += 1;
+                    if tx.send(tick("", i, &state(i), &[0.1, 0.1])).await.is_err() {
+                        break;
+                    }
+                }
+            }));
+        }
+        // the long session is busy before the short one starts
+        while done.load(Ordering::SeqCst) < 8 {
+            tokio::task::yield_now().await;
+        }
+        let (tx, mut rx) =
+            common::open_control(&mut c, tick(&short, 0, &[0.9, 0.9], &[0.1, 0.1]), 1).await;
+        let mut before = done.load(Ordering::SeqCst);
+        let mut held_back = Vec::new();
+        for i in 1..=20u64 {
+            rx.message().await.unwrap().expect("a reply");
+            held_back.push(done.load(Ordering::SeqCst) - before);
+            before = done.load(Ordering::SeqCst);
+            tx.send(tick("", i, &[0.9, 0.9 - 0.01 * i as f64], &[0.1, 0.1]))
+                .await
+                .unwrap();
+        }
+        stop.store(true, Ordering::SeqCst);
+        drop(tx);
+        for s in streams {
+            s.await.unwrap();
+        }
+        let worst = *held_back.iter().max().unwrap();
+        assert!(
+            worst <= 2,
+            "long ticks finished while a short tick waited: {held_back:?}"
+        );
+    }
+}

@@ -156,16 +156,13 @@ fn elapsed_ns(since: Instant) -> u64 {
     since.elapsed().as_nanos().min(u64::MAX as u128) as u64
 }
 
-/// The server's layers runtime: one worker per core (at least two), threads named `layers`.
-pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
-    let workers = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(2)
-        .max(2);
+/// The server's layers runtime: `workers` workers (`runtime.layer_threads`), threads named
+/// `layers`.
+pub fn runtime(workers: usize) -> std::io::Result<tokio::runtime::Runtime> {
     // the blocking pool runs relaxation set-ups, fields and babbling: bounded, and its idle
     // threads go soon, so a burst of requests leaves no threads behind
     tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(workers)
+        .worker_threads(workers.max(1))
         .max_blocking_threads(256)
         .thread_keep_alive(std::time::Duration::from_secs(2))
         .thread_name("layers")

@@ -43,6 +43,7 @@
 //! shutdown_grace_ms = 5000         # SIGTERM: the process ends within this, whatever clients do
 //! compute_threads = 0              # request checks, world builds, fields at once (0 = the cores)
 //! compute_queue = 64               # waiting for them; past it RESOURCE_EXHAUSTED
+//! layer_threads = 0                # threads running every session's layers (0 = the cores)
 //!
 //! [security]                       # all unset by default: plaintext, no token
 //! tls_cert = "server.pem"          # PEM certificate chain; with tls_key: TLS (rustls)
@@ -211,6 +212,9 @@ pub struct Runtime {
     pub compute_threads: usize,
     /// Requests waiting for a compute thread; past it a request is RESOURCE_EXHAUSTED at once.
     pub compute_queue: usize,
+    /// Threads that run every session's layer actors (0 = the cores): the sessions share them,
+    /// so OS threads do not grow with the sessions.
+    pub layer_threads: usize,
 }
 
 impl Default for Runtime {
@@ -225,6 +229,7 @@ impl Default for Runtime {
             shutdown_grace_ms: 5000,
             compute_threads: 0,
             compute_queue: 64,
+            layer_threads: 0,
         }
     }
 }

@@ -155,7 +155,7 @@ impl Registry {
         weights: Arc<dyn WeightsStore>,
         shutdown: CancellationToken,
     ) -> Result<Self, ServiceError> {
-        let layers = crate::layers::runtime()
+        let layers = crate::layers::runtime(super::config::or_cores(config.runtime.layer_threads))
             .map_err(|e| ServiceError::Internal(format!("cannot start the layers runtime: {e}")))?;
         let seed = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
