@@ -1664,7 +1664,13 @@ mod fairness {
             let (mut c, long, done, stop) = (c.clone(), long.clone(), done.clone(), stop.clone());
             streams.push(tokio::spawn(async move {
                 // two states in turn, so that every tick relaxes anew
-                let state = |i: u64| if (i + k) % 2 == 0 { [0.9, 0.9] } else { [0.6, 0.9] };
+                let state = |i: u64| {
+                    if (i + k) % 2 == 0 {
+                        [0.9, 0.9]
+                    } else {
+                        [0.6, 0.9]
+                    }
+                };
                 let (tx, mut rx) =
                     common::open_control(&mut c, tick(&long, 0, &state(0), &[0.1, 0.1]), 1).await;
                 let mut i = 0;

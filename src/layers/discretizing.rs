@@ -218,6 +218,10 @@ impl Discretizing {
                             let _ = reply.send(Err(e));
                         }
                     }
+                    // fairness: the session's next queued tick goes behind every other
+                    // session's ready work (a queue that is never empty would otherwise keep
+                    // this worker until the cooperative budget runs out)
+                    tokio::task::yield_now().await;
                 }
                 DiscretizingMsg::SetWorld {
                     space,
