@@ -1511,6 +1511,40 @@ mod pools {
         }
         assert!(made >= 1 && refused >= 1, "{made} made, {refused} refused");
     }
+
+    /// A request past a limit its sizes decide is refused naming that limit even while every
+    /// compute thread is busy and the queue full: it never waits for one, nor takes one from a
+    /// request that needs it.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_request_past_a_limit_is_refused_without_a_compute_thread() {
+        let mut config = ServiceConfig::default();
+        config.runtime.compute_threads = 1;
+        config.runtime.compute_queue = 0;
+        let (server, mut c) = start(config, Arc::new(NoWeights)).await;
+        let map = common::maps_dir().join("maze512-32-0.map");
+        let req = neuropilot::apps::bench::maps::request(&map).unwrap();
+        let url = server.url();
+        let build = tokio::spawn(async move {
+            let mut c = Client::connect(url).await.unwrap();
+            c.create_session(req).await.map(|r| r.into_inner())
+        });
+        let huge = create_req(world(4096), rotation());
+        let mut attempts = 0;
+        while !build.is_finished() {
+            attempts += 1;
+            let s = c.create_session(huge.clone()).await.expect_err("refused");
+            assert_eq!(s.code(), Code::ResourceExhausted, "{s:?}");
+            assert!(
+                s.message().contains("neurons") && !s.message().contains("compute"),
+                "attempt {attempts}: {s:?}"
+            );
+        }
+        let made = build.await.unwrap();
+        assert!(
+            made.is_ok(),
+            "the build beside {attempts} refusals: {made:?}"
+        );
+    }
 }
 
 /// A relaxation's work is bounded: an iterative solver forced on a lattice it cannot relax
