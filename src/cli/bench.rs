@@ -99,6 +99,18 @@ pub enum What {
         #[arg(long, default_value_t = 100.0)]
         rate: f64,
     },
+    /// Health checks and a small session's ticks on a quiet server, then beside heavy requests
+    /// of every class the limits count (long ticks on four streams, Learns, large GetFields,
+    /// 512² grid builds, builds given up after 50 ms, requests past a limit, idle
+    /// connections); prints both phases' percentiles and the refusals' latency.
+    Contention {
+        /// Seconds of each phase.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        /// A running `neuropilot serve` (default: one in this process on a free port).
+        #[arg(long)]
+        server: Option<String>,
+    },
     /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
     /// plant processes killed) next to well-behaved clients; the server's threads, memory and
     /// descriptors before and after, and health's p99 meanwhile.
@@ -238,6 +250,10 @@ pub fn run(what: What) -> Result<()> {
             }
             print(&figures)
         }
+        What::Contention { seconds, server } => print(
+            &super::block_on(bench::contention::run(seconds, server.as_deref()))?
+                .context("the contention bench")?,
+        ),
         What::Soak {
             sessions,
             seconds,

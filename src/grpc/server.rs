@@ -304,6 +304,8 @@ impl Controller for ControllerService {
         request: Request<proto::CreateSessionRequest>,
     ) -> Reply<proto::SessionInfo> {
         let req = request.into_inner();
+        // what the request's sizes alone decide is refused here, at once
+        spec::screen(&req, &self.registry.config)?;
         // checking can load a weights file: off the async workers too
         let registry = self.registry.clone();
         let plan = self

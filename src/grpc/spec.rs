@@ -169,15 +169,26 @@ pub fn grid_tests_per_neuron(
     3 * window_cells.min(prefix)
 }
 
-/// The obstacles of a world on `disc`'s box, within `limits`: their number, and the obstacle
-/// tests of building the world with `clearance` (resolved), obstacles × neurons with a grid
-/// counted by [`grid_tests_per_neuron`].
+/// The obstacles of a world on `disc`'s box, within `limits` ([`obstacle_work`]).
 pub fn obstacles(
     world: &proto::WorldSpec,
     disc: &dyn Discretization,
     clearance: Option<f64>,
     limits: &Limits,
 ) -> Result<Obstacles, ServiceError> {
+    obstacle_work(world, disc, clearance, limits)?;
+    build_obstacles(world, disc)
+}
+
+/// The obstacles' number and the obstacle tests of building the world with `clearance`
+/// (resolved) against `limits`: obstacles × neurons, a grid counted by
+/// [`grid_tests_per_neuron`].
+pub fn obstacle_work(
+    world: &proto::WorldSpec,
+    disc: &dyn Discretization,
+    clearance: Option<f64>,
+    limits: &Limits,
+) -> Result<(), ServiceError> {
     let count = world.obstacles.len();
     if count > limits.max_obstacles {
         return Err(ServiceError::Limit(format!(
@@ -208,6 +219,13 @@ pub fn obstacles(
             limits.max_obstacle_checks
         )));
     }
+    Ok(())
+}
+
+fn build_obstacles(
+    world: &proto::WorldSpec,
+    disc: &dyn Discretization,
+) -> Result<Obstacles, ServiceError> {
     let mut items = Vec::with_capacity(world.obstacles.len() + 1);
     for (i, o) in world.obstacles.iter().enumerate() {
         match &o.shape {
@@ -437,6 +455,43 @@ pub fn controller(
         },
         preset,
     })
+}
+
+/// The limits of `req` that its sizes alone decide — neurons, receptive fields, obstacles and
+/// their tests, a lower bound of the memory — checked in microseconds on the caller's thread,
+/// so that a request past one is refused before it waits for a compute thread. [`plan`] checks
+/// them all again, exactly (this one assumes the least the request could cost: no clearance
+/// beyond what it sets, one control).
+pub fn screen(
+    req: &proto::CreateSessionRequest,
+    config: &ServiceConfig,
+) -> Result<(), ServiceError> {
+    let Some(world) = req.world.as_ref() else {
+        return Ok(()); // plan says what is missing
+    };
+    let limits = &config.limits;
+    let lattice = self::lattice(world, limits)?;
+    self::coder(world, &lattice, limits)?;
+    let clearance = self::clearance(world)?.or(Some(0.0));
+    obstacle_work(world, &lattice, clearance, limits)?;
+    let spec = req.controller.clone().unwrap_or_default();
+    let bytes = estimate_session_bytes(lattice.len(), lattice.max_neighbours()).saturating_add(
+        estimate_tables_bytes(
+            &lattice,
+            1,
+            spec.commands == proto::CommandSource::Learned as i32,
+            spec.adapt,
+        ),
+    );
+    if bytes > limits.max_total_memory_bytes {
+        return Err(ServiceError::Limit(format!(
+            "this session needs at least {bytes} bytes ({} neurons); this server allows {} in \
+             all (limits.max_total_memory_bytes)",
+            lattice.len(),
+            limits.max_total_memory_bytes
+        )));
+    }
+    Ok(())
 }
 
 /// Checks and builds the parts of `req` (the lattice first, so that a world too large for

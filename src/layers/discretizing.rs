@@ -130,7 +130,32 @@ pub struct LayersInit {
     pub control: ControlSettings,
     /// Capacity of every channel between the layers.
     pub capacity: usize,
+    /// Where the session's long ticks run.
+    pub long_ticks: LongTicks,
 }
+
+/// Where long ticks run: the layers runtime's blocking threads, as many at once as the runtime
+/// has workers. A session whose last discretizing stage took longer than [`LONG_TICK`] runs its
+/// next one there, so that long relaxations never occupy the workers that run every session's
+/// short ticks (which then wait for the processor, not for another session's tick).
+#[derive(Debug, Clone)]
+pub struct LongTicks {
+    rt: tokio::runtime::Handle,
+    slots: Arc<tokio::sync::Semaphore>,
+}
+
+impl LongTicks {
+    /// Long ticks on `rt`'s blocking threads, `at_once` of them at a time.
+    pub fn new(rt: tokio::runtime::Handle, at_once: usize) -> Self {
+        LongTicks {
+            rt,
+            slots: Arc::new(tokio::sync::Semaphore::new(at_once.max(1))),
+        }
+    }
+}
+
+/// A discretizing stage longer than this sends the session's next tick to [`LongTicks`].
+pub const LONG_TICK: std::time::Duration = std::time::Duration::from_millis(2);
 
 impl DiscretizingHandle {
     /// Spawns the session's three layer actors on `rt` (the server's layers runtime).
@@ -145,6 +170,8 @@ impl DiscretizingHandle {
             interneuron: init.interneuron,
             control: init.control,
             next,
+            long_ticks: init.long_ticks,
+            last: std::time::Duration::ZERO,
         };
         rt.spawn(actor.run(rx));
         DiscretizingHandle { tx }
@@ -171,9 +198,46 @@ struct Discretizing {
     interneuron: InterneuronSettings,
     control: ControlSettings,
     next: InterneuronHandle,
+    long_ticks: LongTicks,
+    /// How long the last discretizing stage took.
+    last: std::time::Duration,
 }
 
 impl Discretizing {
+    /// Stage 1 of a tick, on this worker or, after a long one, on the long-tick threads.
+    /// `None` when the runtime is shutting down.
+    async fn stage(
+        &mut self,
+        seq: u64,
+        state: Vec<f64>,
+        target: Vec<f64>,
+        span: &tracing::Span,
+    ) -> Option<Result<BlobActivity, TickError>> {
+        let t0 = Instant::now();
+        let out = if self.last > LONG_TICK {
+            let permit = self.long_ticks.slots.clone().acquire_owned().await.ok()?;
+            let mut layer = self.layer.take().expect("not lent while ticking");
+            let (session, span) = (self.session.clone(), span.clone());
+            let (layer, out) = self
+                .long_ticks
+                .rt
+                .spawn_blocking(move || {
+                    let _held = permit;
+                    let out = stage(&mut layer, &session, seq, state, target, &span);
+                    (layer, out)
+                })
+                .await
+                .ok()?;
+            self.layer = Some(layer);
+            out
+        } else {
+            let layer = self.layer.as_mut().expect("checked");
+            stage(layer, &self.session, seq, state, target, span)
+        };
+        self.last = t0.elapsed();
+        Some(out)
+    }
+
     async fn run(mut self, mut rx: mpsc::Receiver<DiscretizingMsg>) {
         tracing::debug!(session = %self.session, "discretizing layer started");
         // ticks that arrived while the layer was lent, in order
@@ -206,8 +270,10 @@ impl Discretizing {
                     reply,
                     span,
                 } => {
-                    let layer = self.layer.as_mut().expect("checked");
-                    match stage(layer, &self.session, seq, state, target, &span) {
+                    let Some(staged) = self.stage(seq, state, target, &span).await else {
+                        break; // the runtime is shutting down
+                    };
+                    match staged {
                         Ok(msg) => {
                             if self.next.send(Routed { msg, reply }).await.is_err() {
                                 break; // the pipeline is shutting down

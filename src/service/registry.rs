@@ -107,6 +107,8 @@ pub struct Registry {
     /// Learn jobs (`limits.max_learn_jobs`): a permit per running job.
     learn_slots: Arc<tokio::sync::Semaphore>,
     learn_jobs_max: usize,
+    /// Where the sessions' long ticks run.
+    long_ticks: crate::layers::discretizing::LongTicks,
 }
 
 /// A place in a counter, given back on drop (where the work it stands for really ends).
@@ -155,7 +157,8 @@ impl Registry {
         weights: Arc<dyn WeightsStore>,
         shutdown: CancellationToken,
     ) -> Result<Self, ServiceError> {
-        let layers = crate::layers::runtime(super::config::or_cores(config.runtime.layer_threads))
+        let layer_threads = super::config::or_cores(config.runtime.layer_threads);
+        let layers = crate::layers::runtime(layer_threads)
             .map_err(|e| ServiceError::Internal(format!("cannot start the layers runtime: {e}")))?;
         let seed = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -164,6 +167,8 @@ impl Registry {
             ^ (std::process::id() as u64) << 32;
         let compute_threads = super::config::or_cores(config.runtime.compute_threads);
         let learn_jobs_max = super::config::or_cores(config.limits.max_learn_jobs);
+        let long_ticks =
+            crate::layers::discretizing::LongTicks::new(layers.handle().clone(), layer_threads);
         let hub = Arc::new(Hub::new(
             config.telemetry.dashboard.is_some(),
             config.telemetry.dashboard_path_points,
@@ -187,6 +192,7 @@ impl Registry {
             compute_threads,
             learn_slots: Arc::new(tokio::sync::Semaphore::new(learn_jobs_max)),
             learn_jobs_max,
+            long_ticks,
         })
     }
 
@@ -351,6 +357,7 @@ impl Registry {
                     tolerance: settings.tolerance,
                 },
                 capacity: cap,
+                long_ticks: self.long_ticks.clone(),
             },
         );
         let session = Arc::new(Session {

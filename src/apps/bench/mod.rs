@@ -10,11 +10,14 @@
 //!   against a fine-grid optimum (`bench worlds`);
 //! - [`failover`]: what a session costs when its replica drains under a drive and the client
 //!   moves it to another (`bench failover`);
+//! - [`contention`]: health and a small session's ticks on a quiet server and beside heavy
+//!   requests of every class the limits count (`bench contention`);
 //! - [`soak`]: hostile and faulty clients against well-behaved ones, and what the server's
 //!   threads, memory and descriptors do meanwhile (`bench soak`).
 //!
 //! The learning curves (`bench learn`) are in [`crate::apps::learn`].
 
+pub mod contention;
 pub mod failover;
 pub mod grpc;
 pub mod maps;
