@@ -606,3 +606,67 @@ mod tests {
         assert!(reg.is_empty());
     }
 }
+
+#[cfg(test)]
+mod lent {
+    use super::*;
+    use crate::service::weights::NoWeights;
+
+    /// Ticks that arrive while a session's layers are lent (to a shared-memory drive) wait, at
+    /// most `runtime.channel_capacity` of them; the next are refused at once, and the waiting ones
+    /// are answered once the layers come back.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn ticks_waiting_for_lent_layers_are_bounded() {
+        let mut config = ServiceConfig::default();
+        config.runtime.channel_capacity = 2;
+        let reg =
+            Arc::new(Registry::new(config, Arc::new(NoWeights), CancellationToken::new()).unwrap());
+        let lattice = crate::model::grid::Lattice::unit(2, 8).unwrap();
+        let obstacles = crate::model::obstacles::Obstacles::none(&lattice);
+        let plant = Arc::new(crate::model::plant::LinearPlant::paper());
+        let s = reg
+            .create(SessionPlan::prewired(lattice, plant, obstacles).unwrap())
+            .await
+            .unwrap();
+        let lease = s.lend_layers().await.expect("lent");
+        let (tx, mut rx) = tokio::sync::mpsc::channel(64);
+        for seq in 0..12 {
+            let (s, tx) = (s.clone(), tx.clone());
+            tokio::spawn(async move {
+                let _ = tx
+                    .send(s.tick(seq, vec![0.8, 0.8], vec![0.2, 0.2]).await)
+                    .await;
+            });
+        }
+        drop(tx);
+        let guard = std::time::Duration::from_secs(20);
+        let mut refused = 0;
+        while refused < 4 {
+            let r = tokio::time::timeout(guard, rx.recv())
+                .await
+                .expect("refusals come while the layers are lent")
+                .expect("a reply");
+            match r {
+                Err(ServiceError::Limit(m)) => {
+                    assert!(m.contains("runtime.channel_capacity"), "{m}");
+                    refused += 1;
+                }
+                other => panic!("while lent: {other:?}"),
+            }
+        }
+        drop(lease);
+        let mut answered = 0;
+        while let Some(r) = tokio::time::timeout(guard, rx.recv())
+            .await
+            .expect("hang guard")
+        {
+            match r {
+                Ok(_) => answered += 1,
+                Err(ServiceError::Limit(_)) => refused += 1,
+                Err(e) => panic!("{e:?}"),
+            }
+        }
+        assert_eq!(answered + refused, 12);
+        assert!(answered >= 2, "the waiting ticks are answered: {answered}");
+    }
+}
