@@ -172,6 +172,7 @@ impl DiscretizingHandle {
             next,
             long_ticks: init.long_ticks,
             last: std::time::Duration::ZERO,
+            capacity: init.capacity,
         };
         rt.spawn(actor.run(rx));
         DiscretizingHandle { tx }
@@ -201,6 +202,8 @@ struct Discretizing {
     long_ticks: LongTicks,
     /// How long the last discretizing stage took.
     last: std::time::Duration,
+    /// At most this many ticks wait while the layer is lent.
+    capacity: usize,
 }
 
 impl Discretizing {
@@ -262,6 +265,13 @@ impl Discretizing {
             };
             let Some(msg) = msg else { break };
             match msg {
+                DiscretizingMsg::Tick { reply, .. }
+                    if self.layer.is_none() && waiting.len() >= self.capacity =>
+                {
+                    // a borrower that never gives the layer back must not make its session's
+                    // other streams a queue without bound
+                    let _ = reply.send(Err(TickError::Busy(self.capacity)));
+                }
                 DiscretizingMsg::Tick { .. } if self.layer.is_none() => waiting.push_back(msg),
                 DiscretizingMsg::Tick {
                     seq,

@@ -73,6 +73,13 @@ pub enum TickError {
     /// A layer has stopped (the session is closing).
     #[error("the {0} layer has stopped")]
     Stopped(&'static str),
+    /// The session's layers are lent to a shared-memory drive and this many ticks already wait
+    /// for them.
+    #[error(
+        "{0} ticks already wait for this session's layers, lent to a shared-memory drive \
+         (runtime.channel_capacity)"
+    )]
+    Busy(usize),
 }
 
 /// The sending end of a layer actor's queue.

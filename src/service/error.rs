@@ -60,6 +60,7 @@ impl From<TickError> for ServiceError {
     fn from(e: TickError) -> Self {
         match e {
             TickError::Model(m) => ServiceError::Model(m),
+            e @ TickError::Busy(_) => ServiceError::Limit(e.to_string()),
             e => ServiceError::Internal(e.to_string()),
         }
     }
