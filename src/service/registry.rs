@@ -670,3 +670,74 @@ mod lent {
         assert!(answered >= 2, "the waiting ticks are answered: {answered}");
     }
 }
+
+#[cfg(test)]
+mod stopping {
+    use super::*;
+    use crate::model::closed_loop::FieldMode;
+    use crate::model::obstacles::{Obstacle, Obstacles};
+    use crate::service::weights::NoWeights;
+
+    /// A world build asks whether it is still wanted all through its obstacle layout, not only
+    /// between its steps: on a 256² lattice with a few hundred boxes (a pass of the neurons is
+    /// 65 536 neurons × 400 tests) it asks at least once every 256 neurons of a pass, and once
+    /// told to stop it ends with CANCELLED at that check.
+    #[test]
+    fn a_world_build_is_asked_all_through_its_layout() {
+        let reg = Registry::new(
+            ServiceConfig::default(),
+            Arc::new(NoWeights),
+            CancellationToken::new(),
+        )
+        .unwrap();
+        let lattice = crate::model::grid::Lattice::unit(2, 256).unwrap();
+        let boxes: Vec<Obstacle> = (0..400)
+            .map(|k| {
+                let (x, y) = ((k % 20) as f64 / 20.0, (k / 20) as f64 / 20.0);
+                Obstacle::cuboid(&[x + 0.01, y + 0.01], &[x + 0.02, y + 0.02])
+            })
+            .collect();
+        let obstacles = Obstacles::new(&[0.0, 0.0], &[1.0, 1.0], boxes).unwrap();
+        let asked = AtomicUsize::new(0);
+        let never = || {
+            asked.fetch_add(1, Ordering::Relaxed);
+            false
+        };
+        let world = World::build(
+            &lattice,
+            obstacles.clone(),
+            None,
+            FieldMode::Dipole,
+            "multigrid",
+            &never,
+            reg.reserve_bytes(0).unwrap(),
+        );
+        assert!(world.is_ok());
+        let passes = 2; // the plain coverage and the clearance's
+        let at_least = passes * lattice.len() / 256;
+        let n = asked.load(Ordering::Relaxed);
+        assert!(n >= at_least, "asked {n} times, want at least {at_least}");
+
+        // stop at the tenth question: the build asks nothing more and is cancelled
+        let asked = AtomicUsize::new(0);
+        let tenth = || asked.fetch_add(1, Ordering::Relaxed) + 1 >= 10;
+        let world = World::build(
+            &lattice,
+            obstacles,
+            None,
+            FieldMode::Dipole,
+            "multigrid",
+            &tenth,
+            reg.reserve_bytes(0).unwrap(),
+        );
+        assert!(
+            matches!(
+                world,
+                Err(ServiceError::Model(crate::model::ModelError::Cancelled(_)))
+            ),
+            "{:?}",
+            world.err()
+        );
+        assert_eq!(asked.load(Ordering::Relaxed), 10);
+    }
+}
