@@ -129,7 +129,21 @@ pub fn free_space(
     clearance: Option<f64>,
     field: FieldMode,
 ) -> Result<FreeSpace, ModelError> {
-    let layout = free_layout(disc, obstacles, threshold, clearance, field.coverage())?;
+    free_space_stoppable(disc, obstacles, threshold, clearance, field, &|| false)
+}
+
+/// [`free_space`], stopping with [`ModelError::Cancelled`] at its next check once `stop()` says
+/// so.
+pub fn free_space_stoppable(
+    disc: &dyn Discretization,
+    obstacles: &Obstacles,
+    threshold: f64,
+    clearance: Option<f64>,
+    field: FieldMode,
+    stop: &dyn Fn() -> bool,
+) -> Result<FreeSpace, ModelError> {
+    let coverage = field.coverage();
+    let layout = free_layout_stoppable(disc, obstacles, threshold, clearance, coverage, stop)?;
     FreeSpace::with_layout(disc, &layout)
 }
 
@@ -141,6 +155,19 @@ pub fn free_layout(
     threshold: f64,
     clearance: Option<f64>,
     coverage: Coverage,
+) -> Result<Layout, ModelError> {
+    free_layout_stoppable(disc, obstacles, threshold, clearance, coverage, &|| false)
+}
+
+/// [`free_layout`], stopping with [`ModelError::Cancelled`] at its next check once `stop()` says
+/// so ([`Obstacles::layout_stoppable`]).
+pub fn free_layout_stoppable(
+    disc: &dyn Discretization,
+    obstacles: &Obstacles,
+    threshold: f64,
+    clearance: Option<f64>,
+    coverage: Coverage,
+    stop: &dyn Fn() -> bool,
 ) -> Result<Layout, ModelError> {
     if !(threshold.is_finite() && (0.0..1.0).contains(&threshold)) {
         return Err(ModelError::invalid(
@@ -161,7 +188,7 @@ pub fn free_layout(
             vec![c; disc.dim()]
         }
     };
-    Ok(obstacles.layout(disc, threshold, &widen, coverage))
+    obstacles.layout_stoppable(disc, threshold, &widen, coverage, stop)
 }
 
 /// What one tick produced.

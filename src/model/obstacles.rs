@@ -439,6 +439,18 @@ impl Obstacles {
     /// Obstacle activity of each neuron over its cell widened by `widen[a]` (state units) on both
     /// sides along axis a.
     pub fn activity_widened(&self, disc: &dyn Discretization, widen: &[f64]) -> Vec<f64> {
+        self.activity_stoppable(disc, widen, &never)
+            .expect("never stopped")
+    }
+
+    /// [`Obstacles::activity_widened`], asking `stop` every [`STOP_EVERY`] neurons and ending with
+    /// [`ModelError::Cancelled`] once it says so.
+    fn activity_stoppable(
+        &self,
+        disc: &dyn Discretization,
+        widen: &[f64],
+        stop: &dyn Fn() -> bool,
+    ) -> Result<Vec<f64>, ModelError> {
         let n = disc.dim();
         let h: Vec<f64> = disc
             .spacing()
@@ -450,11 +462,13 @@ impl Obstacles {
         let mut c = vec![0.0; n];
         (0..disc.len())
             .map(|i| {
+                stop_at(i, stop)?;
                 disc.centre(i, &mut c);
-                self.items
+                Ok(self
+                    .items
                     .iter()
                     .map(|o| self.coverage(o, &c, h))
-                    .fold(0.0, f64::max)
+                    .fold(0.0, f64::max))
             })
             .collect()
     }
@@ -503,28 +517,44 @@ impl Obstacles {
         widen: &[f64],
         coverage: Coverage,
     ) -> Layout {
+        self.layout_stoppable(disc, threshold, widen, coverage, &never)
+            .expect("never stopped")
+    }
+
+    /// [`Obstacles::layout`], asking `stop` every [`STOP_EVERY`] neurons of each of its passes
+    /// and ending with [`ModelError::Cancelled`] once it says so (a world build whose client has
+    /// gone).
+    pub fn layout_stoppable(
+        &self,
+        disc: &dyn Discretization,
+        threshold: f64,
+        widen: &[f64],
+        coverage: Coverage,
+        stop: &dyn Fn() -> bool,
+    ) -> Result<Layout, ModelError> {
         let zero = vec![0.0; disc.dim()];
-        let activity = self.activity_widened(disc, &zero);
+        let activity = self.activity_stoppable(disc, &zero, stop)?;
         let mut layout = Layout::plain(activity.iter().map(|a| *a <= threshold).collect());
         if coverage == Coverage::Connected && !self.items.is_empty() {
-            self.keep_partly_covered(disc, &activity, threshold, &mut layout);
+            self.keep_partly_covered(disc, &activity, threshold, &mut layout, stop)?;
         }
         if widen.iter().all(|w| *w <= 0.0) || self.items.is_empty() {
-            return layout;
+            return Ok(layout);
         }
         let free = layout.mask.clone();
-        let soft = self.activity_widened(disc, widen);
+        let soft = self.activity_stoppable(disc, widen, stop)?;
         // the band, most covered (nearest the obstacles) first
         let mut band: Vec<usize> = (0..disc.len())
             .filter(|&i| free[i] && soft[i] > threshold)
             .collect();
         band.sort_by(|&a, &b| soft[b].total_cmp(&soft[a]).then(a.cmp(&b)));
-        for i in band {
+        for (k, i) in band.into_iter().enumerate() {
+            stop_at(k, stop)?;
             if silencing_keeps_connectivity(disc, &free, &layout, i) {
                 layout.mask[i] = false;
             }
         }
-        layout
+        Ok(layout)
     }
 
     /// [`Coverage::Connected`]: activates the partly covered neurons whose centre is clear and
@@ -535,24 +565,27 @@ impl Obstacles {
         activity: &[f64],
         threshold: f64,
         layout: &mut Layout,
-    ) {
+        stop: &dyn Fn() -> bool,
+    ) -> Result<(), ModelError> {
         let n = disc.dim();
         let h = disc.spacing().to_vec();
         let tube: Vec<f64> = h.iter().map(|x| 2.0 * TUBE * x).collect();
         let mut c = vec![0.0; n];
         let mut partial = vec![false; disc.len()];
         for i in 0..disc.len() {
+            stop_at(i, stop)?;
             if activity[i] > threshold && activity[i] < 1.0 {
                 disc.centre(i, &mut c);
                 partial[i] = self.clear(&c, &tube);
             }
         }
         if !partial.iter().any(|p| *p) {
-            return;
+            return Ok(());
         }
         let mut cut = Vec::new();
         let (mut cj, mut mid, mut size) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         for i in 0..disc.len() {
+            stop_at(i, stop)?;
             if !partial[i] {
                 continue;
             }
@@ -583,6 +616,7 @@ impl Obstacles {
         }
         layout.partial = partial;
         layout.cut = cut;
+        Ok(())
     }
 
     /// True when no obstacle overlaps the box of widths `size` about `c`.
@@ -689,6 +723,22 @@ fn prefix_counts(shape: &[usize], occupied: &[bool]) -> Option<Vec<u32>> {
 
 /// True when neuron `i` (active in `layout`) can fall silent without changing how free space is
 /// connected (see [`Obstacles::layout`]); `free` marks the neurons active before the clearance.
+/// A pass over the neurons asks whether its work is still wanted once every this many neurons:
+/// with the obstacle tests a request may ask for per neuron, well under 100 ms of work.
+pub const STOP_EVERY: usize = 256;
+
+fn never() -> bool {
+    false
+}
+
+/// `Err(Cancelled)` when the `i`-th step of a pass is a multiple of [`STOP_EVERY`] and `stop()`.
+fn stop_at(i: usize, stop: &dyn Fn() -> bool) -> Result<(), ModelError> {
+    if i % STOP_EVERY == 0 && stop() {
+        return Err(ModelError::Cancelled("obstacle layout".into()));
+    }
+    Ok(())
+}
+
 fn silencing_keeps_connectivity(
     disc: &dyn Discretization,
     free: &[bool],

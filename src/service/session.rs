@@ -9,7 +9,7 @@ use crate::layers::commands::CommandCell;
 use crate::layers::discretizing::{DiscretizingHandle, DiscretizingMsg, LentLayers};
 use crate::layers::TickReply;
 use crate::model::babbling::Network;
-use crate::model::closed_loop::{free_space, ControllerConfig, FieldMode, SpeedProfile};
+use crate::model::closed_loop::{free_space_stoppable, ControllerConfig, FieldMode, SpeedProfile};
 use crate::model::coding::{Blob, CoarseCoder};
 use crate::model::discretizing::Prepared;
 use crate::model::freespace::FreeSpace;
@@ -59,7 +59,8 @@ impl World {
         if cancelled() {
             return Err(stopped());
         }
-        let space = free_space(disc, &obstacles, c.obstacle_threshold, clearance, field)?;
+        let threshold = c.obstacle_threshold;
+        let space = free_space_stoppable(disc, &obstacles, threshold, clearance, field, cancelled)?;
         let reserved = Arc::new(Mutex::new(reserved));
         let grow = {
             let r = reserved.clone();
