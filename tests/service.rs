@@ -1748,3 +1748,43 @@ mod fairness {
         );
     }
 }
+
+/// Sessions with equal worlds share one (one `world_id`, its bytes in `world_bytes`); UpdateWorld
+/// gives a session a world of its own and leaves the others on the old one.
+#[tokio::test]
+async fn equal_worlds_share_one_id_until_one_is_updated() {
+    let (_server, mut c) = common::start_default().await;
+    let mut w = world(24);
+    w.obstacles = vec![ball([0.5, 0.5], 0.2)];
+    let a = common::create(&mut c, create_req(w.clone(), linear())).await;
+    let b = common::create(&mut c, create_req(w.clone(), linear())).await;
+    assert!(!a.world_id.is_empty());
+    assert_eq!(a.world_id, b.world_id);
+    assert_eq!(a.world_bytes, b.world_bytes);
+    assert!(a.world_bytes > 0);
+    let mut other = w.clone();
+    other.obstacles = vec![ball([0.5, 0.5], 0.1)];
+    let o = common::create(&mut c, create_req(other, linear())).await;
+    assert_ne!(o.world_id, a.world_id);
+
+    let upd = c
+        .update_world(proto::UpdateWorldRequest {
+            session_id: a.session_id.clone(),
+            world: Some(proto::WorldSpec {
+                obstacles: vec![ball([0.3, 0.3], 0.1)],
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_ne!(upd.world_id, a.world_id);
+    assert_ne!(upd.world_id, o.world_id);
+    let b_now = common::info(&mut c, &b.session_id).await;
+    assert_eq!(
+        b_now.world_id, b.world_id,
+        "the other session keeps its world"
+    );
+    assert_eq!(b_now.active_neurons, b.active_neurons);
+    assert_ne!(upd.active_neurons, b_now.active_neurons);
+}

@@ -110,6 +110,14 @@ pub enum What {
         /// A running `neuropilot serve` (default: one in this process on a free port).
         #[arg(long)]
         server: Option<String>,
+        /// The process id of `--server`, to report its resident memory.
+        #[arg(long, requires = "server")]
+        server_pid: Option<u32>,
+        /// `limits.max_total_memory_bytes` of the server in this process (default: the
+        /// default); with `--server`, the limit that server was given, to report beside its
+        /// memory.
+        #[arg(long)]
+        max_total_memory_bytes: Option<u64>,
     },
     /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
     /// plant processes killed) next to well-behaved clients; the server's threads, memory and
@@ -250,10 +258,22 @@ pub fn run(what: What) -> Result<()> {
             }
             print(&figures)
         }
-        What::Contention { seconds, server } => print(
-            &super::block_on(bench::contention::run(seconds, server.as_deref()))?
-                .context("the contention bench")?,
-        ),
+        What::Contention {
+            seconds,
+            server,
+            server_pid,
+            max_total_memory_bytes,
+        } => {
+            let target = bench::contention::Target {
+                server,
+                server_pid,
+                max_total_memory_bytes,
+            };
+            print(
+                &super::block_on(bench::contention::run(seconds, &target))?
+                    .context("the contention bench")?,
+            )
+        }
         What::Soak {
             sessions,
             seconds,

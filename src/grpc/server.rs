@@ -9,6 +9,7 @@ use crate::model::grid::Discretization;
 use crate::model::learning::command_error;
 use crate::service::drive::{DrivePlan, DriveStep};
 use crate::service::learning::LearnReport;
+use crate::service::plan::estimate_world_of;
 use crate::service::session::{Session, World};
 use crate::service::stream::ControlStream;
 use crate::service::{Registry, ServiceError};
@@ -153,6 +154,8 @@ pub fn session_info(s: &Session) -> proto::SessionInfo {
         cells: s.net.disc.cells().iter().map(|&k| k as u32).collect(),
         active_streams: s.streams(),
         memory_bytes: s.memory_bytes(),
+        world_id: w.id.to_string(),
+        world_bytes: w.bytes(),
         plant: s.net.plant.describe(),
         field: s.field.name().into(),
         preset: s.preset.name().into(),
@@ -370,14 +373,21 @@ impl Controller for ControllerService {
         let (s, limits) = (session.clone(), self.registry.config.limits.clone());
         // the new world's per-layout work is made here, counted against the limits, so that no
         // tick makes it inline; a client that goes away stops the build at its next check
+        // the new world is the session's own (a shared world stays as it is for the others)
         let reserved = self.registry.reserve_bytes(0)?;
+        let id = self.registry.worlds.new_id(0);
         let new = self
             .registry
             .compute_cancellable(move |cancel| {
                 let (obstacles, clearance) = spec::update(&world, &s, &limits)?;
+                let mut reserved = reserved;
+                reserved
+                    .grow(estimate_world_of(&s.net.disc, &obstacles))
+                    .map_err(|why| ServiceError::Limit(format!("the new world: {why}")))?;
                 World::build(
+                    (id, None),
                     &s.net.disc,
-                    obstacles,
+                    Arc::new(obstacles),
                     clearance,
                     s.field,
                     &s.net.solver,
@@ -386,6 +396,7 @@ impl Controller for ControllerService {
                 )
             })
             .await??;
+        self.registry.worlds.register(&new);
         session.set_world(new).await.map_err(|e| self.finish(e))?;
         tracing::info!(session = %session.id, active = session.world().space.len(), "world updated");
         Ok(Response::new(session_info(&session)))

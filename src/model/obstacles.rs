@@ -401,6 +401,16 @@ impl Obstacles {
         &self.items
     }
 
+    /// The box's lower corner.
+    pub fn lower(&self) -> &[f64] {
+        &self.lower
+    }
+
+    /// The box's upper corner.
+    pub fn upper(&self) -> &[f64] {
+        &self.upper
+    }
+
     /// True when `q` lies inside an obstacle (the exact geometry, used for collision checks).
     pub fn contains(&self, q: &[f64]) -> bool {
         self.items.iter().any(|o| match o {

@@ -10,6 +10,7 @@
 //! - [`drive`]: the server-side closed loop with the plant model (RK4);
 //! - [`field`]: the equilibrium and planned speeds for a state (`GetField`);
 //! - [`learning`]: the babbling job (`Learn`);
+//! - [`worlds`]: worlds shared by the sessions whose built worlds are equal;
 //! - [`weights`]: learned weights for LEARNED sessions (a `--weights DIR` store);
 //! - [`config`]: limits and defaults (TOML);
 //! - [`error`]: everything a request can fail with.
@@ -24,6 +25,7 @@ pub mod registry;
 pub mod session;
 pub mod stream;
 pub mod weights;
+pub mod worlds;
 
 pub use config::ServiceConfig;
 pub use error::ServiceError;

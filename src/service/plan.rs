@@ -19,9 +19,30 @@ use std::sync::Arc;
 /// space (slots, CSR adjacency, components), the field and the solver's vectors, the obstacle mask.
 /// The solver's own set-up (a factorization) is measured once it is made and added then.
 pub fn estimate_session_bytes(neurons: usize, max_neighbours: usize) -> u64 {
+    estimate_own_bytes(neurons).saturating_add(estimate_world_bytes(neurons, max_neighbours))
+}
+
+/// Of [`estimate_session_bytes`], what the session's world holds (shared by the sessions of an
+/// equal world): the free space (slots, CSR adjacency, components) and the obstacle mask.
+pub fn estimate_world_bytes(neurons: usize, max_neighbours: usize) -> u64 {
+    let per_neuron = 4 * (4 + max_neighbours as u64) + 1;
+    per_neuron.saturating_mul(neurons as u64)
+}
+
+/// What the world of `obstacles` on `lattice` holds ([`estimate_world_bytes`] and the occupancy
+/// grid's flags and prefix counts), before its solver's set-up.
+pub fn estimate_world_of(lattice: &Lattice, obstacles: &Obstacles) -> u64 {
+    estimate_world_bytes(lattice.len(), lattice.max_neighbours()).saturating_add(
+        grid_shape_of(obstacles)
+            .map_or(0, |s| crate::model::obstacles::OccupancyGrid::bytes_for(&s)),
+    )
+}
+
+/// Of [`estimate_session_bytes`], what a session holds of its own: the field and the solver's
+/// vectors.
+pub fn estimate_own_bytes(neurons: usize) -> u64 {
     const FIXED: u64 = 64 * 1024;
-    let per_neuron = 4 * (4 + max_neighbours as u64) + 8 * 8 + 1;
-    FIXED.saturating_add(per_neuron.saturating_mul(neurons as u64))
+    FIXED.saturating_add(64u64.saturating_mul(neurons as u64))
 }
 
 /// What a session's tables take besides its lattice, for `controls` on `disc`: the plant's gain,
@@ -103,17 +124,25 @@ impl SessionPlan {
     /// Estimated bytes of the session this plan makes (its occupancy grid included; everything
     /// but the solver's set-up).
     pub fn estimated_bytes(&self) -> u64 {
-        estimate_session_bytes(self.lattice.len(), self.lattice.max_neighbours())
-            .saturating_add(estimate_tables_bytes(
-                &self.lattice,
-                self.plant.controls(),
-                self.settings.commands.table_ids().is_some(),
-                self.settings.adapt.is_some(),
-            ))
-            .saturating_add(
-                grid_shape_of(&self.obstacles)
-                    .map_or(0, |s| crate::model::obstacles::OccupancyGrid::bytes_for(&s)),
-            )
+        self.estimated_own_bytes()
+            .saturating_add(self.estimated_world_bytes())
+    }
+
+    /// Of [`SessionPlan::estimated_bytes`], what the world holds: its free space, obstacle mask
+    /// and occupancy grid (once for all sessions of an equal world).
+    pub fn estimated_world_bytes(&self) -> u64 {
+        estimate_world_of(&self.lattice, &self.obstacles)
+    }
+
+    /// Of [`SessionPlan::estimated_bytes`], what the session holds of its own: its field and
+    /// solver vectors and its tables.
+    pub fn estimated_own_bytes(&self) -> u64 {
+        estimate_own_bytes(self.lattice.len()).saturating_add(estimate_tables_bytes(
+            &self.lattice,
+            self.plant.controls(),
+            self.settings.commands.table_ids().is_some(),
+            self.settings.adapt.is_some(),
+        ))
     }
 
     /// The library controller's configuration for this plan (its preset's wall guard, signed

@@ -8,6 +8,7 @@ use super::error::ServiceError;
 use super::plan::{grid_shape_of, SessionPlan};
 use super::session::{Session, World};
 use super::weights::WeightsStore;
+use super::worlds::{WorldInputs, WorldKey, Worlds};
 use crate::layers::adaptation::{AdaptationHandle, AdaptationInit};
 use crate::layers::commands::CommandCell;
 use crate::layers::control::ControlSettings;
@@ -107,6 +108,8 @@ pub struct Registry {
     /// Learn jobs (`limits.max_learn_jobs`): a permit per running job.
     learn_slots: Arc<tokio::sync::Semaphore>,
     learn_jobs_max: usize,
+    /// The worlds the sessions hold, shared where equal.
+    pub worlds: Worlds,
     /// Where the sessions' long ticks run.
     long_ticks: crate::layers::discretizing::LongTicks,
 }
@@ -193,6 +196,7 @@ impl Registry {
             learn_slots: Arc::new(tokio::sync::Semaphore::new(learn_jobs_max)),
             learn_jobs_max,
             long_ticks,
+            worlds: Worlds::default(),
         })
     }
 
@@ -262,17 +266,13 @@ impl Registry {
         if self.shutdown.is_cancelled() || self.draining.is_cancelled() {
             return Err(ServiceError::ShuttingDown);
         }
-        let reservation = self.reserve(plan.estimated_bytes())?;
+        let reservation = self.reserve(plan.estimated_own_bytes())?;
+        let world_estimate = plan.estimated_world_bytes();
         let disc = Arc::new(plan.lattice);
-        let (coder, plant, settings, clearance, obstacles) = (
-            plan.coder,
-            plan.plant,
-            plan.settings,
-            plan.clearance,
-            plan.obstacles,
-        );
+        let (coder, plant, settings, clearance) =
+            (plan.coder, plan.plant, plan.settings, plan.clearance);
+        let obstacles = Arc::new(plan.obstacles);
         let grid_shape = grid_shape_of(&obstacles);
-        let d = disc.clone();
         let layer_settings = LayerSettings {
             coder,
             field: settings.field,
@@ -280,33 +280,64 @@ impl Registry {
             relax: settings.relax,
             solver: settings.solver.clone(),
         };
-        let world_bytes = self.reserve_bytes(0)?;
-        let solver = settings.solver.clone();
-        // the reservations go with the build: they are given back when the build really ends,
-        // not when the client stops waiting for it; a build whose client has gone stops at its
-        // next check (between its steps, inside the solver's set-up)
-        let (world, mut layer, reservation) = self
-            .compute_cancellable(move |cancel| {
-                let reservation = reservation;
-                let world = World::build(
-                    &d,
-                    obstacles,
-                    clearance,
-                    layer_settings.field,
-                    &solver,
-                    &|| cancel.is_cancelled(),
-                    world_bytes,
-                )?;
-                let layer = DiscretizingLayer::new(
+        let key = WorldKey::of(WorldInputs {
+            lattice: &disc,
+            obstacles: &obstacles,
+            clearance,
+            threshold: ControllerConfig::default().obstacle_threshold,
+            field: settings.field,
+            solver: &settings.solver,
+            relax: settings.relax,
+        });
+        // an equal world already built is shared; else it is built here, once however many
+        // sessions ask for it at the same time. The reservations go with the build: they are
+        // given back when the build really ends, not when the client stops waiting for it; a
+        // build whose client has gone stops at its next check (between its steps, inside the
+        // obstacle layout and the solver's set-up)
+        let found = self
+            .worlds
+            .get_or_build(key, |id, key| {
+                let (d, obstacles, solver) =
+                    (disc.clone(), obstacles.clone(), settings.solver.clone());
+                let field = settings.field;
+                async move {
+                    let world_bytes = self.reserve_bytes(world_estimate)?;
+                    self.compute_cancellable(move |cancel| {
+                        World::build(
+                            (id, Some(key)),
+                            &d,
+                            obstacles,
+                            clearance,
+                            field,
+                            &solver,
+                            &|| cancel.is_cancelled(),
+                            world_bytes,
+                        )
+                    })
+                    .await?
+                }
+            })
+            .await?;
+        let world = found.world;
+        let make_layer = {
+            let (d, world, layer_settings) = (disc.clone(), world.clone(), layer_settings.clone());
+            move || {
+                DiscretizingLayer::new(
                     d,
                     world.space.clone(),
                     world.obstacles.clone(),
                     layer_settings,
                     Some(&world.prepared),
-                )?;
-                Ok::<_, ServiceError>((world, layer, reservation))
-            })
-            .await??;
+                )
+            }
+        };
+        // a world just built: the layer's own vectors on the compute thread too; a shared one
+        // has everything prepared, and a layer of it only takes its scratch
+        let mut layer = if found.built {
+            self.compute(make_layer).await??
+        } else {
+            make_layer()?
+        };
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
         let cap = self.config.runtime.channel_capacity;
@@ -704,8 +735,9 @@ mod stopping {
             false
         };
         let world = World::build(
+            ("w".into(), None),
             &lattice,
-            obstacles.clone(),
+            Arc::new(obstacles.clone()),
             None,
             FieldMode::Dipole,
             "multigrid",
@@ -722,8 +754,9 @@ mod stopping {
         let asked = AtomicUsize::new(0);
         let tenth = || asked.fetch_add(1, Ordering::Relaxed) + 1 >= 10;
         let world = World::build(
+            ("w".into(), None),
             &lattice,
-            obstacles,
+            Arc::new(obstacles),
             None,
             FieldMode::Dipole,
             "multigrid",
@@ -739,5 +772,98 @@ mod stopping {
             world.err()
         );
         assert_eq!(asked.load(Ordering::Relaxed), 10);
+    }
+}
+
+#[cfg(test)]
+mod shared {
+    use super::*;
+    use crate::model::grid::Lattice;
+    use crate::model::obstacles::{Obstacle, Obstacles};
+    use crate::service::weights::NoWeights;
+
+    fn plan(boxes: usize, clearance: Option<f64>) -> SessionPlan {
+        let lattice = Lattice::unit(2, 24).unwrap();
+        let items = (0..boxes)
+            .map(|k| {
+                let x = 0.2 + 0.15 * k as f64;
+                Obstacle::cuboid(&[x, 0.3], &[x + 0.05, 0.7])
+            })
+            .collect();
+        let obstacles = Obstacles::new(&[0.0, 0.0], &[1.0, 1.0], items).unwrap();
+        let plant = Arc::new(crate::model::plant::LinearPlant::paper());
+        let mut p = SessionPlan::prewired(lattice, plant, obstacles).unwrap();
+        p.clearance = clearance;
+        p
+    }
+
+    fn registry() -> Arc<Registry> {
+        Arc::new(
+            Registry::new(
+                ServiceConfig::default(),
+                Arc::new(NoWeights),
+                CancellationToken::new(),
+            )
+            .unwrap(),
+        )
+    }
+
+    /// Sessions whose built worlds are equal share one: one id, its memory counted once (the
+    /// second session adds only its own state), and it goes when its last session does.
+    #[tokio::test]
+    async fn equal_worlds_are_built_once_and_counted_once() {
+        let reg = registry();
+        let a = reg.create(plan(3, None)).await.unwrap();
+        let after_one = reg.memory_bytes();
+        assert!(a.world_bytes() > 0 && a.memory_bytes() > 0);
+        assert_eq!(after_one, a.memory_bytes() + a.world_bytes());
+        // the default clearance is half a spacing: asking for it is the same world
+        let half = 0.5 * a.net.disc.spacing()[0];
+        let b = reg.create(plan(3, Some(half))).await.unwrap();
+        assert_eq!(a.world().id, b.world().id);
+        assert!(Arc::ptr_eq(&a.world().space, &b.world().space));
+        assert_eq!(reg.memory_bytes(), after_one + b.memory_bytes());
+        // another world: its own id and memory
+        let c = reg.create(plan(2, None)).await.unwrap();
+        assert_ne!(c.world().id, a.world().id);
+        assert_eq!(
+            reg.memory_bytes(),
+            after_one + b.memory_bytes() + c.memory_bytes() + c.world_bytes()
+        );
+        // the shared world answers both sessions alike
+        let ra = a.tick(0, vec![0.1, 0.5], vec![0.9, 0.5]).await.unwrap();
+        let rb = b.tick(0, vec![0.1, 0.5], vec![0.9, 0.5]).await.unwrap();
+        assert_eq!(ra.control, rb.control);
+        let world = a.world().downgrade();
+        for s in [a, b, c] {
+            let id = s.id.clone();
+            drop(s);
+            drop(reg.close(&id, "test").unwrap());
+        }
+        assert!(!world.alive(), "the world goes with its last session");
+        assert_eq!(reg.memory_bytes(), 0);
+    }
+
+    /// Sessions asking for an equal world at the same time wait for one build.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn concurrent_requests_for_one_world_build_it_once() {
+        let reg = registry();
+        let asks: Vec<_> = (0..8)
+            .map(|_| {
+                let reg = reg.clone();
+                tokio::spawn(async move { reg.create(plan(3, None)).await })
+            })
+            .collect();
+        let mut ids = Vec::new();
+        let mut sessions = Vec::new();
+        for a in asks {
+            let s = a.await.unwrap().unwrap();
+            ids.push(s.world().id.clone());
+            sessions.push(s);
+        }
+        ids.dedup();
+        assert_eq!(ids.len(), 1, "{ids:?}");
+        let own: u64 = sessions.iter().map(|s| s.memory_bytes()).sum();
+        assert_eq!(reg.memory_bytes(), own + sessions[0].world_bytes());
     }
 }

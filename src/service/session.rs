@@ -4,6 +4,7 @@
 
 use super::error::ServiceError;
 use super::registry::Reservation;
+use super::worlds::WorldKey;
 use crate::layers::adaptation::{AdaptationHandle, Observed};
 use crate::layers::commands::CommandCell;
 use crate::layers::discretizing::{DiscretizingHandle, DiscretizingMsg, LentLayers};
@@ -24,9 +25,15 @@ use std::time::Instant;
 use tokio::sync::oneshot;
 use tokio_util::sync::CancellationToken;
 
-/// A session's current obstacles, free space and the per-layout work of its relaxation.
+/// A session's current obstacles, free space and the per-layout work of its relaxation: one
+/// world may be shared by every session whose built world would be equal
+/// ([`super::worlds`]).
 #[derive(Debug, Clone)]
 pub struct World {
+    /// Names the world (`SessionInfo.world_id`).
+    pub id: Arc<str>,
+    /// What it was built from, when it may be shared (`None`: a session's own).
+    pub key: Option<Arc<WorldKey>>,
     /// Obstacles.
     pub obstacles: Arc<Obstacles>,
     /// Free space.
@@ -38,6 +45,36 @@ pub struct World {
     reserved: Arc<Mutex<Reservation>>,
 }
 
+/// A world held weakly (by the registry's index of worlds).
+#[derive(Debug, Clone)]
+pub struct WeakWorld {
+    id: Arc<str>,
+    key: Option<Arc<WorldKey>>,
+    obstacles: std::sync::Weak<Obstacles>,
+    space: std::sync::Weak<FreeSpace>,
+    prepared: std::sync::Weak<Prepared>,
+    reserved: std::sync::Weak<Mutex<Reservation>>,
+}
+
+impl WeakWorld {
+    /// The world, while someone holds it.
+    pub fn upgrade(&self) -> Option<World> {
+        Some(World {
+            id: self.id.clone(),
+            key: self.key.clone(),
+            obstacles: self.obstacles.upgrade()?,
+            space: self.space.upgrade()?,
+            prepared: self.prepared.upgrade()?,
+            reserved: self.reserved.upgrade()?,
+        })
+    }
+
+    /// True while someone holds the world.
+    pub fn alive(&self) -> bool {
+        self.reserved.strong_count() > 0
+    }
+}
+
 impl World {
     /// Builds the free space of `obstacles` on `disc` (CPU: one pass over all neurons), with the
     /// library controller's default obstacle threshold, the world's `clearance` (state units;
@@ -45,9 +82,11 @@ impl World {
     /// work of `solver` for it. The work's memory is asked of `reserved` as it is sized (a
     /// factor's right after its symbolic analysis), and the build stops at its next check once
     /// `cancelled()` says so.
+    #[allow(clippy::too_many_arguments)]
     pub fn build(
+        (id, key): (Arc<str>, Option<Arc<WorldKey>>),
         disc: &Lattice,
-        obstacles: Obstacles,
+        obstacles: Arc<Obstacles>,
         clearance: Option<f64>,
         field: FieldMode,
         solver: &str,
@@ -80,11 +119,25 @@ impl World {
             })?;
         }
         Ok(World {
-            obstacles: Arc::new(obstacles),
+            id,
+            key,
+            obstacles,
             space: Arc::new(space),
             prepared: Arc::new(prepared),
             reserved,
         })
+    }
+
+    /// A handle that does not keep the world alive.
+    pub fn downgrade(&self) -> WeakWorld {
+        WeakWorld {
+            id: self.id.clone(),
+            key: self.key.clone(),
+            obstacles: Arc::downgrade(&self.obstacles),
+            space: Arc::downgrade(&self.space),
+            prepared: Arc::downgrade(&self.prepared),
+            reserved: Arc::downgrade(&self.reserved),
+        }
     }
 
     /// Bytes reserved for the world's per-layout work.
@@ -246,10 +299,16 @@ impl Session {
         Ok(guard)
     }
 
-    /// Bytes reserved for this session (its estimated memory, its world's per-layout work
-    /// included).
+    /// Bytes reserved for this session's own state (its field and solver vectors, its tables;
+    /// not its world, see [`Session::world_bytes`]).
     pub fn memory_bytes(&self) -> u64 {
-        self.reservation.bytes() + self.world().bytes()
+        self.reservation.bytes()
+    }
+
+    /// Bytes reserved for the session's world (its free space, grid and prepared solver),
+    /// shared with every session on the same world.
+    pub fn world_bytes(&self) -> u64 {
+        self.world().bytes()
     }
 
     /// Where the command connections in use come from (`"+adapting"` while online adaptation

@@ -10,6 +10,8 @@ use crate::apps::AppError;
 use crate::client::{boxed, rotation_plant, session, world, Client};
 use crate::grpc::proto;
 use crate::grpc::RunningServer;
+use crate::service::config::ServiceConfig;
+use crate::service::weights::NoWeights;
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -372,28 +374,64 @@ async fn phase(url: &str, seconds: f64, loaded: bool) -> Result<Value, AppError>
     }))
 }
 
+/// Where the bench runs its load.
+#[derive(Debug, Clone, Default)]
+pub struct Target {
+    /// A running `neuropilot serve` (default: one in this process on a free port).
+    pub server: Option<String>,
+    /// The process id of `server`, whose resident memory is reported (default: this process's).
+    pub server_pid: Option<u32>,
+    /// `limits.max_total_memory_bytes` of the server in this process (default: the default).
+    pub max_total_memory_bytes: Option<u64>,
+}
+
 /// Runs the bench: a quiet phase and a loaded one of `seconds` each, on a server in this
-/// process with the default configuration (or `server`).
-pub async fn run(seconds: f64, server: Option<&str>) -> Result<Value, AppError> {
+/// process (or `target.server`). Reports the server's resident memory before and at its peak
+/// beside its memory limit: the limit counts what requests hold, and the rest is the process's
+/// own (code, runtimes, the allocator's free lists, and in process the bench's clients).
+pub async fn run(seconds: f64, target: &Target) -> Result<Value, AppError> {
+    let server = target.server.as_deref();
+    let mut config = ServiceConfig::default();
+    if let Some(max) = target.max_total_memory_bytes {
+        config.limits.max_total_memory_bytes = max;
+    }
+    let limit = match server {
+        None => Some(config.limits.max_total_memory_bytes),
+        Some(_) => target.max_total_memory_bytes,
+    };
     let (local, url) = match server {
         Some(a) if a.contains("://") => (None, a.to_string()),
         Some(a) => (None, format!("http://{a}")),
         None => {
-            let s = RunningServer::start_local().await?;
+            let addr = std::net::SocketAddr::from(([127, 0, 0, 1], 0));
+            let s = RunningServer::start(addr, config, Arc::new(NoWeights)).await?;
             let url = s.url();
             (Some(s), url)
         }
     };
+    let pid = if server.is_some() {
+        target.server_pid
+    } else {
+        None
+    };
+    let stats = || super::soak::process_stats(pid);
+    let start = stats();
     let quiet = phase(&url, seconds, false).await?;
     let loaded = phase(&url, seconds, true).await?;
+    let end = stats();
     if let Some(s) = local {
         s.shutdown().await?;
     }
+    let peak = end.map(|s| s.rss_peak);
     Ok(json!({
         "seconds": seconds,
         "server": server.unwrap_or("in-process"),
         "cores": std::thread::available_parallelism().map_or(0, |n| n.get()),
         "quiet": quiet,
         "loaded": loaded,
+        "max_total_memory_bytes": limit,
+        "rss_start_bytes": start.map(|s| s.rss),
+        "rss_peak_bytes": peak,
+        "rss_peak_over_limit_bytes": peak.zip(limit).map(|(p, l)| p as i64 - l as i64),
     }))
 }

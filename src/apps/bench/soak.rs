@@ -44,6 +44,8 @@ pub struct ProcessStats {
     pub threads: u64,
     /// Resident set, bytes.
     pub rss: u64,
+    /// The largest resident set the process has had (Linux `VmHWM`), bytes.
+    pub rss_peak: u64,
     /// Of it, anonymous memory (the heap, stacks), bytes.
     pub rss_anon: u64,
     /// Of it, shared memory mapped (the shared-memory links' segments), bytes.
@@ -75,6 +77,7 @@ pub fn process_stats(pid: Option<u32>) -> Option<ProcessStats> {
     Some(ProcessStats {
         threads: count("task")?,
         rss: kb("VmRSS:")? * 1024,
+        rss_peak: kb("VmHWM:").unwrap_or(0) * 1024,
         rss_anon: kb("RssAnon:").unwrap_or(0) * 1024,
         rss_shmem: kb("RssShmem:").unwrap_or(0) * 1024,
         fds: count("fd")?,
@@ -686,6 +689,7 @@ pub async fn run(o: &SoakOptions) -> Result<Value, AppError> {
         "threads_end": f(end, |s| s.threads),
         "rss_start": f(start, |s| s.rss),
         "rss_end": f(end, |s| s.rss),
+        "rss_peak": f(end, |s| s.rss_peak),
         "rss_anon_start": f(start, |s| s.rss_anon),
         "rss_anon_end": f(end, |s| s.rss_anon),
         "rss_shmem_start": f(start, |s| s.rss_shmem),
