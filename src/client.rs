@@ -226,6 +226,8 @@ pub struct Client {
     inner: RawClient,
     replicas: Vec<Replica>,
     sessions: std::collections::HashMap<String, Remembered>,
+    /// By world id: the last `WorldSpec` sent for it and the replica that holds it.
+    worlds: std::collections::HashMap<String, (proto::WorldSpec, usize)>,
     turn: usize,
 }
 
@@ -243,6 +245,7 @@ impl Client {
             inner: r.inner.clone(),
             replicas: vec![r],
             sessions: Default::default(),
+            worlds: Default::default(),
             turn: 0,
         })
     }
@@ -290,6 +293,7 @@ impl Client {
             inner: replicas[first].inner.clone(),
             replicas,
             sessions: Default::default(),
+            worlds: Default::default(),
             turn: first,
         })
     }
@@ -345,17 +349,39 @@ impl Client {
         self.replicas.iter().map(|r| r.url.as_str()).collect()
     }
 
-    /// Creates a session; with replicas, on the next healthy one in turn.
+    /// Creates a session; with replicas, on the next healthy one in turn. A request with
+    /// `world_ref` (a live world's `world_id` in place of `world`) goes to the replica that holds
+    /// that world, and the client remembers the last `WorldSpec` it sent for that id, so that a
+    /// session moved to another replica is made there from the spec itself.
     pub async fn create_session(
         &mut self,
         req: proto::CreateSessionRequest,
     ) -> Result<proto::SessionInfo, ClientError> {
         let key = session_key();
-        let (info, replica) = self.create_on_some(&req, &key, None).await?;
+        let held = (!req.world_ref.is_empty())
+            .then(|| self.worlds.get(&req.world_ref))
+            .flatten()
+            .cloned();
+        let (info, replica) = match &held {
+            Some((_, at)) if self.replicas.len() > 1 => {
+                create_in_order(self.replicas.clone(), vec![*at], &req, &key).await?
+            }
+            _ => self.create_on_some(&req, &key, None).await?,
+        };
+        let mut request = req;
+        if let Some(w) = &request.world {
+            self.worlds
+                .insert(info.world_id.clone(), (w.clone(), replica));
+        } else if let Some((spec, _)) = held {
+            // what makes the session again elsewhere: the spec, which every replica takes
+            request.world = Some(spec.clone());
+            request.world_ref.clear();
+            self.worlds.insert(info.world_id.clone(), (spec, replica));
+        }
         self.sessions.insert(
             info.session_id.clone(),
             Remembered {
-                request: req,
+                request,
                 replica,
                 server_id: info.session_id.clone(),
                 key,
@@ -519,7 +545,10 @@ impl Client {
         );
         let info = self.replicas[i].inner.update_world(req).await?.into_inner();
         if let Some(s) = self.sessions.get_mut(session_id) {
-            s.request.world = Some(world);
+            s.request.world = Some(world.clone());
+            // the session's new world has an id of its own, which world_ref may name
+            self.worlds
+                .insert(info.world_id.clone(), (world, s.replica));
         }
         Ok(info)
     }
@@ -848,6 +877,7 @@ pub fn paper_plant() -> proto::PlantSpec {
 /// A session request with the default controller.
 pub fn session(world: proto::WorldSpec, plant: proto::PlantSpec) -> proto::CreateSessionRequest {
     proto::CreateSessionRequest {
+        world_ref: String::new(),
         world: Some(world),
         plant: Some(plant),
         controller: None,

@@ -1273,6 +1273,7 @@ mod fuzz {
                 clearance,
             };
             let req = proto::CreateSessionRequest {
+                world_ref: String::new(),
                 world: Some(world),
                 plant: Some(proto::PlantSpec { kind: Some(plant_spec::Kind::Linear(proto::LinearPlant { controls, f })) }),
                 controller: Some(proto::ControllerSpec { speed, adapt, ..Default::default() }),
@@ -1360,6 +1361,7 @@ mod fuzz {
                                 .map(|k| if k % (dim + 1) == 0 { 1.0 } else { 0.0 })
                                 .collect();
                             let req = proto::CreateSessionRequest {
+                                world_ref: String::new(),
                                 world: Some(w),
                                 plant: Some(proto::PlantSpec {
                                     kind: Some(plant_spec::Kind::Linear(proto::LinearPlant {

@@ -86,6 +86,7 @@ fn session(g: &OccupancyGrid, clearance: Option<f64>) -> proto::CreateSessionReq
 /// A session of the planar holonomic plant in `world` at `speed`, done within `tolerance`.
 fn holonomic(world: proto::WorldSpec, speed: f64, tolerance: f64) -> proto::CreateSessionRequest {
     proto::CreateSessionRequest {
+        world_ref: String::new(),
         world: Some(world),
         plant: Some(holonomic_plant(2)),
         controller: Some(proto::ControllerSpec {
@@ -325,6 +326,7 @@ async fn a_3d_occupancy_grid_is_driven_by_the_server_and_by_a_client() {
     let world = world_from_grid(&g, &[0.0; 3], &[6.0; 3]);
     let info = client
         .create_session(proto::CreateSessionRequest {
+            world_ref: String::new(),
             world: Some(world),
             plant: Some(holonomic_plant(3)),
             controller: None,

@@ -1788,3 +1788,55 @@ async fn equal_worlds_share_one_id_until_one_is_updated() {
     assert_eq!(b_now.active_neurons, b.active_neurons);
     assert_ne!(upd.active_neurons, b_now.active_neurons);
 }
+
+/// `world_ref` stands for a live world's spec: a fleet sends its map once.
+#[tokio::test]
+async fn world_ref_names_a_live_world_in_place_of_its_spec() {
+    let (_server, mut c) = common::start_default().await;
+    let mut w = world(20);
+    w.obstacles = vec![ball([0.5, 0.5], 0.2)];
+    let a = common::create(&mut c, create_req(w.clone(), linear())).await;
+    let by_ref = |id: &str| proto::CreateSessionRequest {
+        world_ref: id.to_string(),
+        plant: Some(linear()),
+        ..Default::default()
+    };
+    let b = common::create(&mut c, by_ref(&a.world_id)).await;
+    assert_eq!(b.world_id, a.world_id);
+    assert_eq!(b.active_neurons, a.active_neurons);
+    assert_eq!(b.cells, a.cells);
+
+    // both at once, and an id no world has
+    let mut both = by_ref(&a.world_id);
+    both.world = Some(w.clone());
+    let e = c.create_session(both).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    let e = c.create_session(by_ref("w999-0")).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{e:?}");
+
+    // an updated world can be named too, and stands for the new obstacles
+    let upd = c
+        .update_world(proto::UpdateWorldRequest {
+            session_id: a.session_id.clone(),
+            world: Some(proto::WorldSpec {
+                obstacles: vec![ball([0.3, 0.7], 0.1)],
+                ..Default::default()
+            }),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let u = common::create(&mut c, by_ref(&upd.world_id)).await;
+    assert_eq!(u.world_id, upd.world_id);
+    assert_eq!(u.active_neurons, upd.active_neurons);
+
+    // once no session holds a world, its id names nothing
+    let old = b.world_id.clone();
+    c.close_session(proto::SessionRef {
+        session_id: b.session_id.clone(),
+    })
+    .await
+    .unwrap();
+    let e = c.create_session(by_ref(&old)).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound, "{e:?}");
+}

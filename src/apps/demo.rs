@@ -46,6 +46,7 @@ pub const OBSTACLE: ([f64; 2], [f64; 2]) = ([0.35, 0.35], [0.65, 0.65]);
 
 fn session_request(cells: usize) -> proto::CreateSessionRequest {
     proto::CreateSessionRequest {
+        world_ref: String::new(),
         world: Some(proto::WorldSpec {
             lower: vec![0.0, 0.0],
             upper: vec![1.0, 1.0],

@@ -152,6 +152,7 @@ impl MapWorld {
         world.receptive_field = setup.width;
         world.clearance = setup.clearance.map(|c| c * cell);
         let request = proto::CreateSessionRequest {
+            world_ref: String::new(),
             world: Some(world),
             plant: Some(setup.plant.clone()),
             controller: Some(proto::ControllerSpec {

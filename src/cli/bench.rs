@@ -119,6 +119,38 @@ pub enum What {
         #[arg(long)]
         max_total_memory_bytes: Option<u64>,
     },
+    /// Many sessions at once over gRPC (client-side holonomic plants on StreamControl), on one
+    /// shared world or each on a random world of its own, against a `neuropilot serve` child (or
+    /// `--server`); prints throughput, round-trip percentiles, the server's peak RSS and threads.
+    Fleet {
+        /// Sessions open at once.
+        #[arg(long, default_value_t = 100)]
+        sessions: usize,
+        /// Cells of every world's occupancy grid (and lattice), comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "64,64")]
+        cells: Vec<usize>,
+        /// Probability that a cell is blocked.
+        #[arg(long, default_value_t = 0.1)]
+        obstacles: f64,
+        /// Seed of the worlds (session i's is seed + i without --shared-world).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Every session on one world.
+        #[arg(long)]
+        shared_world: bool,
+        /// Ticks per session.
+        #[arg(long, default_value_t = 100)]
+        ticks: usize,
+        /// Ticks per second per session (default: as fast as replies come).
+        #[arg(long, default_value_t = 0.0)]
+        rate: f64,
+        /// A running `neuropilot serve` (default: a child process of this one).
+        #[arg(long)]
+        server: Option<String>,
+        /// The process id of `--server`, to sample its memory and threads.
+        #[arg(long, requires = "server")]
+        server_pid: Option<u32>,
+    },
     /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
     /// plant processes killed) next to well-behaved clients; the server's threads, memory and
     /// descriptors before and after, and health's p99 meanwhile.
@@ -273,6 +305,30 @@ pub fn run(what: What) -> Result<()> {
                 &super::block_on(bench::contention::run(seconds, &target))?
                     .context("the contention bench")?,
             )
+        }
+        What::Fleet {
+            sessions,
+            cells,
+            obstacles,
+            seed,
+            shared_world,
+            ticks,
+            rate,
+            server,
+            server_pid,
+        } => {
+            let o = bench::fleet::FleetOptions {
+                sessions,
+                cells,
+                obstacles,
+                seed,
+                shared_world,
+                ticks,
+                rate,
+                server,
+                server_pid,
+            };
+            print(&super::block_on(bench::fleet::run(&o))?.context("the fleet bench")?)
         }
         What::Soak {
             sessions,

@@ -9,8 +9,7 @@ use crate::model::grid::Discretization;
 use crate::model::learning::command_error;
 use crate::service::drive::{DrivePlan, DriveStep};
 use crate::service::learning::LearnReport;
-use crate::service::plan::estimate_world_of;
-use crate::service::session::{Session, World};
+use crate::service::session::Session;
 use crate::service::stream::ControlStream;
 use crate::service::{Registry, ServiceError};
 use crate::telemetry::dashboard::{FieldFuture, FieldView, Observatory, SessionSummary};
@@ -23,12 +22,42 @@ use tonic::{Request, Response, Status, Streaming};
 #[derive(Clone)]
 pub struct ControllerService {
     registry: Arc<Registry>,
+    /// The spec each live world was built from, by world id (what `world_ref` stands for).
+    world_specs: dashmap::DashMap<String, Arc<proto::WorldSpec>>,
 }
 
 impl ControllerService {
     /// The service over `registry`.
     pub fn new(registry: Arc<Registry>) -> Self {
-        ControllerService { registry }
+        ControllerService {
+            registry,
+            world_specs: Default::default(),
+        }
+    }
+
+    /// The spec of the live world `id` (`CreateSessionRequest.world_ref`).
+    fn world_spec(&self, id: &str) -> Result<Arc<proto::WorldSpec>, ServiceError> {
+        if self.registry.worlds.get(id).is_none() {
+            self.world_specs.remove(id);
+            return Err(ServiceError::WorldNotFound(id.to_string()));
+        }
+        self.world_specs
+            .get(id)
+            .map(|s| s.clone())
+            .ok_or_else(|| ServiceError::WorldNotFound(id.to_string()))
+    }
+
+    /// Remembers the spec world `id` was built from, forgetting now and then the specs of
+    /// worlds nobody holds any more.
+    fn remember_world(&self, id: &str, spec: impl FnOnce() -> proto::WorldSpec) {
+        if self.world_specs.contains_key(id) {
+            return;
+        }
+        self.world_specs.insert(id.to_string(), Arc::new(spec()));
+        if self.world_specs.len() % 64 == 0 {
+            let worlds = &self.registry.worlds;
+            self.world_specs.retain(|k, _| worlds.get(k).is_some());
+        }
     }
 
     /// The registry.
@@ -306,9 +335,19 @@ impl Controller for ControllerService {
         &self,
         request: Request<proto::CreateSessionRequest>,
     ) -> Reply<proto::SessionInfo> {
-        let req = request.into_inner();
+        let mut req = request.into_inner();
+        if !req.world_ref.is_empty() {
+            if req.world.is_some() {
+                return Err(ServiceError::invalid(
+                    "world and world_ref: give one (world_ref stands for a live world's spec)",
+                )
+                .into());
+            }
+            req.world = Some((*self.world_spec(&req.world_ref)?).clone());
+        }
         // what the request's sizes alone decide is refused here, at once
         spec::screen(&req, &self.registry.config)?;
+        let world = req.world.clone();
         // checking can load a weights file: off the async workers too
         let registry = self.registry.clone();
         let plan = self
@@ -316,6 +355,9 @@ impl Controller for ControllerService {
             .compute(move || spec::plan(&req, registry.weights.as_ref(), &registry.config))
             .await??;
         let s = self.registry.create(plan).await?;
+        if let Some(w) = world {
+            self.remember_world(&s.world().id, || w);
+        }
         Ok(Response::new(session_info(&s)))
     }
 
@@ -370,33 +412,44 @@ impl Controller for ControllerService {
         let world = req
             .world
             .ok_or_else(|| ServiceError::invalid("world is required"))?;
+        // the spec the new world stands for (`world_ref`): the old one's with the new obstacles
+        let base = self
+            .world_specs
+            .get(&*session.world().id)
+            .map(|s| s.clone());
+        let respec = base.map(|b| proto::WorldSpec {
+            obstacles: world.obstacles.clone(),
+            occupancy: world.occupancy.clone(),
+            clearance: world.clearance.or(b.clearance),
+            ..(*b).clone()
+        });
         let (s, limits) = (session.clone(), self.registry.config.limits.clone());
         // the new world's per-layout work is made here, counted against the limits, so that no
-        // tick makes it inline; a client that goes away stops the build at its next check
-        // the new world is the session's own (a shared world stays as it is for the others)
-        let reserved = self.registry.reserve_bytes(0)?;
-        let id = self.registry.worlds.new_id(0);
+        // tick makes it inline; a client that goes away stops the build at its next check.
+        // First the parsed obstacles (a grid's parsing and checks off the async workers); then the
+        // session's new world: an equal one already built, or a build of its own (the world the
+        // session leaves stays as it is for the sessions that share it)
+        let parsed = self
+            .registry
+            .compute(move || spec::update(&world, &s, &limits))
+            .await??;
+        let (obstacles, clearance) = (Arc::new(parsed.0), parsed.1);
+        let s = &session;
         let new = self
             .registry
-            .compute_cancellable(move |cancel| {
-                let (obstacles, clearance) = spec::update(&world, &s, &limits)?;
-                let mut reserved = reserved;
-                reserved
-                    .grow(estimate_world_of(&s.net.disc, &obstacles))
-                    .map_err(|why| ServiceError::Limit(format!("the new world: {why}")))?;
-                World::build(
-                    (id, None),
-                    &s.net.disc,
-                    Arc::new(obstacles),
-                    clearance,
-                    s.field,
-                    &s.net.solver,
-                    &|| cancel.is_cancelled(),
-                    reserved,
-                )
-            })
-            .await??;
-        self.registry.worlds.register(&new);
+            .world(
+                &s.net.disc,
+                &obstacles,
+                clearance,
+                s.field,
+                &s.net.solver,
+                s.net.relax,
+            )
+            .await?
+            .world;
+        if let Some(spec) = respec {
+            self.remember_world(&new.id, || spec);
+        }
         session.set_world(new).await.map_err(|e| self.finish(e))?;
         tracing::info!(session = %session.id, active = session.world().space.len(), "world updated");
         Ok(Response::new(session_info(&session)))

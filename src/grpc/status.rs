@@ -37,7 +37,7 @@ pub fn code(e: &ServiceError) -> Code {
             ModelError::NotConverged { .. } | ModelError::Io { .. } => Code::Internal,
         },
         ServiceError::InvalidRequest(_) => Code::InvalidArgument,
-        ServiceError::SessionNotFound(_) => Code::NotFound,
+        ServiceError::SessionNotFound(_) | ServiceError::WorldNotFound(_) => Code::NotFound,
         ServiceError::Limit(_) => Code::ResourceExhausted,
         ServiceError::NoWeights(_) => Code::FailedPrecondition,
         ServiceError::AlreadyExists(_) => Code::AlreadyExists,

@@ -2,7 +2,7 @@
 //!
 //! ```toml
 //! [limits]
-//! max_sessions = 256
+//! max_sessions = 16384
 //! max_neurons_per_session = 4194304
 //! max_total_memory_bytes = 4294967296
 //! max_streams_per_session = 64
@@ -126,7 +126,7 @@ pub struct Limits {
 impl Default for Limits {
     fn default() -> Self {
         Limits {
-            max_sessions: 256,
+            max_sessions: 16_384,
             max_neurons_per_session: 1 << 22,
             max_total_memory_bytes: 4 << 30,
             max_streams_per_session: 64,

@@ -17,6 +17,9 @@ pub enum ServiceError {
     /// No session with this id.
     #[error("session {0:?} not found")]
     SessionNotFound(String),
+    /// No live world has this id (`world_ref`: no session holds it any more).
+    #[error("no live world {0:?} (world_ref names the world_id of a world some session holds)")]
+    WorldNotFound(String),
     /// A configured limit would be exceeded.
     #[error("resource exhausted: {0}")]
     Limit(String),

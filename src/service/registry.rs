@@ -8,7 +8,7 @@ use super::error::ServiceError;
 use super::plan::{grid_shape_of, SessionPlan};
 use super::session::{Session, World};
 use super::weights::WeightsStore;
-use super::worlds::{WorldInputs, WorldKey, Worlds};
+use super::worlds::{Found, WorldInputs, WorldKey, Worlds};
 use crate::layers::adaptation::{AdaptationHandle, AdaptationInit};
 use crate::layers::commands::CommandCell;
 use crate::layers::control::ControlSettings;
@@ -267,7 +267,6 @@ impl Registry {
             return Err(ServiceError::ShuttingDown);
         }
         let reservation = self.reserve(plan.estimated_own_bytes())?;
-        let world_estimate = plan.estimated_world_bytes();
         let disc = Arc::new(plan.lattice);
         let (coder, plant, settings, clearance) =
             (plan.coder, plan.plant, plan.settings, plan.clearance);
@@ -280,43 +279,15 @@ impl Registry {
             relax: settings.relax,
             solver: settings.solver.clone(),
         };
-        let key = WorldKey::of(WorldInputs {
-            lattice: &disc,
-            obstacles: &obstacles,
-            clearance,
-            threshold: ControllerConfig::default().obstacle_threshold,
-            field: settings.field,
-            solver: &settings.solver,
-            relax: settings.relax,
-        });
-        // an equal world already built is shared; else it is built here, once however many
-        // sessions ask for it at the same time. The reservations go with the build: they are
-        // given back when the build really ends, not when the client stops waiting for it; a
-        // build whose client has gone stops at its next check (between its steps, inside the
-        // obstacle layout and the solver's set-up)
         let found = self
-            .worlds
-            .get_or_build(key, |id, key| {
-                let (d, obstacles, solver) =
-                    (disc.clone(), obstacles.clone(), settings.solver.clone());
-                let field = settings.field;
-                async move {
-                    let world_bytes = self.reserve_bytes(world_estimate)?;
-                    self.compute_cancellable(move |cancel| {
-                        World::build(
-                            (id, Some(key)),
-                            &d,
-                            obstacles,
-                            clearance,
-                            field,
-                            &solver,
-                            &|| cancel.is_cancelled(),
-                            world_bytes,
-                        )
-                    })
-                    .await?
-                }
-            })
+            .world(
+                &disc,
+                &obstacles,
+                clearance,
+                settings.field,
+                &settings.solver,
+                settings.relax,
+            )
             .await?;
         let world = found.world;
         let make_layer = {
@@ -425,6 +396,54 @@ impl Registry {
             "session created"
         );
         Ok(session)
+    }
+
+    /// The world of `obstacles` on `disc` for a session's settings: an equal world already
+    /// built is shared; else it is built here, once however many sessions ask for it at the same
+    /// time, its memory reserved (the estimate before, the solver's set-up part by part as it
+    /// is sized). The reservations go with the build: they are given back when the build really
+    /// ends, not when the client stops waiting for it; a build whose client has gone stops at
+    /// its next check (between its steps, inside the obstacle layout and the solver's set-up).
+    pub async fn world(
+        &self,
+        disc: &Arc<crate::model::grid::Lattice>,
+        obstacles: &Arc<crate::model::obstacles::Obstacles>,
+        clearance: Option<f64>,
+        field: crate::model::closed_loop::FieldMode,
+        solver: &str,
+        relax: crate::model::relax::RelaxOptions,
+    ) -> Result<Found, ServiceError> {
+        let key = WorldKey::of(WorldInputs {
+            lattice: disc,
+            obstacles,
+            clearance,
+            threshold: ControllerConfig::default().obstacle_threshold,
+            field,
+            solver,
+            relax,
+        });
+        let estimate = super::plan::estimate_world_of(disc, obstacles);
+        self.worlds
+            .get_or_build(key, |id, key| {
+                let (d, obstacles, solver) = (disc.clone(), obstacles.clone(), solver.to_string());
+                async move {
+                    let world_bytes = self.reserve_bytes(estimate)?;
+                    self.compute_cancellable(move |cancel| {
+                        World::build(
+                            (id, Some(key)),
+                            &d,
+                            obstacles,
+                            clearance,
+                            field,
+                            &solver,
+                            &|| cancel.is_cancelled(),
+                            world_bytes,
+                        )
+                    })
+                    .await?
+                }
+            })
+            .await
     }
 
     /// Runs long blocking work (a babbling run) on the layers runtime's blocking pool.

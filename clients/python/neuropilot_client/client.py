@@ -185,6 +185,9 @@ class Client:
         self.address = addresses[0]
         self._replicas = [_Replica(a, token, root_cert, options) for a in addresses]
         self._sessions: dict = {}
+        # world_id -> the last WorldSpec sent for it, and the replica that holds it
+        self._world_specs: dict = {}
+        self._world_replica: dict = {}
         self._turn = 0
         self._use(0)
 
@@ -222,16 +225,49 @@ class Client:
                 if not f.done():
                     f.cancel()
 
-    def create_session(self, world, plant, controller=None, *, timeout: Optional[float] = None):
+    def create_session(
+        self,
+        world=None,
+        plant=None,
+        controller=None,
+        *,
+        world_ref: Optional[str] = None,
+        timeout: Optional[float] = None,
+    ):
         """``CreateSession`` with the given ``WorldSpec``, ``PlantSpec`` and optional
         ``ControllerSpec``; returns the ``SessionInfo``. With several replicas, on the next
-        healthy one in turn (UNAVAILABLE when none takes it)."""
-        request = pb2.CreateSessionRequest(world=world, plant=plant)
+        healthy one in turn (UNAVAILABLE when none takes it).
+
+        ``world_ref`` in place of ``world`` names a live world by its ``SessionInfo.world_id``
+        (a fleet sends its map once): the session is made on the replica that holds that world,
+        and the client remembers the last ``WorldSpec`` it sent for that id, so that a session
+        moved to another replica is made there from the spec itself."""
+        if (world is None) == (world_ref is None):
+            raise ValueError("create_session: give world or world_ref (one of them)")
+        request = pb2.CreateSessionRequest(plant=plant)
+        if world is not None:
+            request.world.CopyFrom(world)
+        else:
+            request.world_ref = world_ref
         if controller is not None:
             request.controller.CopyFrom(controller)
         key = uuid.uuid4().hex
-        info, i = self._create(request, key, timeout=timeout)
-        self._sessions[info.session_id] = _Session(request, i, info.session_id, key)
+        if world_ref is not None and len(self._replicas) > 1 and world_ref in self._world_replica:
+            info, i = self._create_in([self._world_replica[world_ref]], request, key, timeout=timeout)
+        else:
+            info, i = self._create(request, key, timeout=timeout)
+        # what makes the session again elsewhere: the world's spec, which every replica takes
+        remembered = request
+        if world is not None:
+            self._world_specs[info.world_id] = world
+        elif world_ref in self._world_specs:
+            remembered = pb2.CreateSessionRequest()
+            remembered.CopyFrom(request)
+            remembered.world.CopyFrom(self._world_specs[world_ref])
+            remembered.ClearField("world_ref")
+            self._world_specs.setdefault(info.world_id, self._world_specs[world_ref])
+        self._world_replica[info.world_id] = i
+        self._sessions[info.session_id] = _Session(remembered, i, info.session_id, key)
         return info
 
     def _create(self, request, key: str, *, timeout=None, avoid: Optional[int] = None):
@@ -328,6 +364,9 @@ class Client:
         s = self._sessions.get(session_id)
         if s is not None:
             s.request.world.CopyFrom(world)
+            # the session's new world has an id of its own, which world_ref may name
+            self._world_specs[info.world_id] = s.request.world
+            self._world_replica[info.world_id] = s.replica
         return info
 
     def close(self, session_id: Optional[str] = None, *, timeout: Optional[float] = None):

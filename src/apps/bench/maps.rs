@@ -92,6 +92,7 @@ pub fn maps_in(dir: &Path) -> Result<Vec<(PathBuf, PathBuf)>, BenchError> {
 /// The session request of the bench for a map.
 pub fn request(map: &Path) -> Result<proto::CreateSessionRequest, BenchError> {
     Ok(proto::CreateSessionRequest {
+        world_ref: String::new(),
         world: Some(world_from_movingai(map)?),
         plant: Some(holonomic_plant(2)),
         controller: Some(proto::ControllerSpec {
@@ -240,6 +241,7 @@ pub async fn bench_map(
         "new_target_max_ms": percentile(&first_ticks, 1.0),
         "neurons": info.active_neurons,
         "memory_bytes": info.memory_bytes,
+        "world_bytes": info.world_bytes,
     });
     Ok((entry, runs))
 }

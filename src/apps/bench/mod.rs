@@ -12,6 +12,8 @@
 //!   moves it to another (`bench failover`);
 //! - [`contention`]: health and a small session's ticks on a quiet server and beside heavy
 //!   requests of every class the limits count (`bench contention`);
+//! - [`fleet`]: many sessions at once, on one shared world or each on its own, against a server
+//!   process whose memory and threads are sampled (`bench fleet`);
 //! - [`soak`]: hostile and faulty clients against well-behaved ones, and what the server's
 //!   threads, memory and descriptors do meanwhile (`bench soak`).
 //!
@@ -19,6 +21,7 @@
 
 pub mod contention;
 pub mod failover;
+pub mod fleet;
 pub mod grpc;
 pub mod maps;
 pub mod shm;

@@ -87,6 +87,7 @@ impl World {
             })
             .collect();
         proto::CreateSessionRequest {
+            world_ref: String::new(),
             world: Some(proto::WorldSpec {
                 lower: vec![0.0; self.dim],
                 upper: vec![1.0; self.dim],
