@@ -12,6 +12,7 @@
 //!         world: Some(world),
 //!         plant: Some(holonomic_plant(2)),
 //!         controller: Some(proto::ControllerSpec { speed: 4.0, tolerance: 0.5, ..Default::default() }),
+//!         ..Default::default()
 //!     })
 //!     .await?;
 //! // Euler steps of q' = u
