@@ -172,9 +172,66 @@ pub struct DiscretizingLayer {
     sink: Option<usize>,
     /// Descent field: the screened solver, where the layout takes a factorization.
     screened: Option<Screened>,
-    geodesic: Option<Vec<f64>>,
+    geodesic: Option<Arc<Vec<f64>>>,
     /// Whether the layer's work is still wanted (asked inside its relaxations).
     cancelled: Cancelled,
+    /// Where the world's layers share the fields they relax for a target.
+    fields: Option<Arc<dyn TargetFields>>,
+}
+
+/// A target's relaxed field and shortest-path distances, shared by the layers of one world that
+/// code the same target the same way (see [`TargetFields`]).
+#[derive(Debug)]
+pub struct TargetField {
+    /// The equilibrium, for the target and descent fields (`None` for the dipole field, whose
+    /// equilibrium depends on the state and is relaxed every tick).
+    pub sigma: Option<Arc<Vec<f64>>>,
+    /// How it was relaxed.
+    pub stats: Option<SolveStats>,
+    /// Descent field: the slot of the target's home neuron.
+    pub sink: Option<usize>,
+    /// Free-space path distances to the target, per slot (stall detection's progress).
+    pub geodesic: Arc<Vec<f64>>,
+}
+
+impl TargetField {
+    /// Bytes it holds.
+    pub fn heap_bytes(&self) -> usize {
+        8 * (self.sigma.as_ref().map_or(0, |s| s.len()) + self.geodesic.len()) + 128
+    }
+}
+
+/// Everything a target's field depends on besides the target: the layout (its generation),
+/// the field, the receptive fields, the relaxation settings and the solver.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct FieldKey {
+    generation: u64,
+    field: &'static str,
+    coder: [u64; 2],
+    relax: [u64; 3],
+    solver: String,
+    target: Vec<u64>,
+}
+
+impl FieldKey {
+    /// The layout it is for ([`FreeSpace::generation`]).
+    pub fn generation(&self) -> u64 {
+        self.generation
+    }
+
+    /// Bytes of the key.
+    pub fn heap_bytes(&self) -> usize {
+        8 * self.target.len() + self.solver.len() + 96
+    }
+}
+
+/// Where a layer finds the field another layer of its world relaxed for the same target, and
+/// leaves the fields it relaxes (a cache the service bounds by memory).
+pub trait TargetFields: Send + Sync {
+    /// The field of `key`, when some layer left it.
+    fn get(&self, key: &FieldKey) -> Option<Arc<TargetField>>;
+    /// Leaves `field` under `key`.
+    fn put(&self, key: FieldKey, field: Arc<TargetField>);
 }
 
 /// A question whether some work is still wanted, asked inside long loops.
@@ -238,6 +295,7 @@ impl DiscretizingLayer {
             screened: None,
             geodesic: None,
             cancelled: Arc::new(|| false),
+            fields: None,
         };
         let mut layer = layer;
         layer.set_screened(screened);
@@ -249,6 +307,12 @@ impl DiscretizingLayer {
     fn set_screened(&mut self, shared: Option<Screened>) {
         self.screened = takes_screened(self.field, &self.space, self.disc.dim())
             .then(|| shared.unwrap_or_default());
+    }
+
+    /// Shares the fields relaxed for a target through `fields` from now on: a target another
+    /// layer of the same world relaxed already is not relaxed again.
+    pub fn set_target_fields(&mut self, fields: Arc<dyn TargetFields>) {
+        self.fields = Some(fields);
     }
 
     /// Asks `cancelled` inside every relaxation from now on: a relaxation it stops ends its tick
@@ -394,6 +458,54 @@ impl DiscretizingLayer {
         target: &[f64],
         new_target: bool,
     ) -> Result<Coded, ModelError> {
+        let mut hit = false;
+        let coded = self.code_and_relax_once(state, target, new_target, &mut hit)?;
+        if new_target && !hit {
+            self.remember_target(target);
+        }
+        Ok(coded)
+    }
+
+    /// The key of the field this layer relaxes for `target` in [`TargetFields`].
+    fn field_key(&self, target: &[f64]) -> FieldKey {
+        FieldKey {
+            generation: self.space.generation(),
+            field: self.field.name(),
+            coder: [self.coder.width().to_bits(), self.coder.radius().to_bits()],
+            relax: [
+                self.relax.tolerance.to_bits(),
+                self.relax.max_iterations as u64,
+                self.relax.max_work,
+            ],
+            solver: self.solver_name.clone(),
+            target: target.iter().map(|x| x.to_bits()).collect(),
+        }
+    }
+
+    /// Leaves the field just relaxed for `target` where other layers of the world find it.
+    fn remember_target(&self, target: &[f64]) {
+        let (Some(fields), Some(geodesic)) = (&self.fields, &self.geodesic) else {
+            return;
+        };
+        let fixed = self.field != FieldMode::Dipole;
+        fields.put(
+            self.field_key(target),
+            Arc::new(TargetField {
+                sigma: fixed.then(|| self.sigma.clone()),
+                stats: if fixed { self.fixed } else { None },
+                sink: self.sink,
+                geodesic: geodesic.clone(),
+            }),
+        );
+    }
+
+    fn code_and_relax_once(
+        &mut self,
+        state: &[f64],
+        target: &[f64],
+        new_target: bool,
+        hit: &mut bool,
+    ) -> Result<Coded, ModelError> {
         let disc = self.disc.as_ref();
         self.flow.update(
             disc,
@@ -404,6 +516,28 @@ impl DiscretizingLayer {
         )?;
         if new_target {
             self.target = Some(target.to_vec());
+            // another layer of this world may have relaxed this target's field already
+            let found = self
+                .fields
+                .as_ref()
+                .and_then(|f| f.get(&self.field_key(target)));
+            if let Some(found) = found {
+                *hit = true;
+                self.geodesic = Some(found.geodesic.clone());
+                if let (Some(sigma), Some(stats)) = (&found.sigma, found.stats) {
+                    self.sigma = sigma.clone();
+                    self.fixed = Some(stats);
+                    self.sink = found.sink;
+                    return self.finish(
+                        state,
+                        target,
+                        SolveStats {
+                            iterations: 0,
+                            ..stats
+                        },
+                    );
+                }
+            }
         }
         let n_active = self.space.len();
         let solve = match self.field {
@@ -490,7 +624,12 @@ impl DiscretizingLayer {
             Guard::default()
         };
         let geo = self.geodesic.get_or_insert_with(|| {
-            super::closed_loop::geodesic(disc, &self.space, &self.flow.target.slots, target)
+            Arc::new(super::closed_loop::geodesic(
+                disc,
+                &self.space,
+                &self.flow.target.slots,
+                target,
+            ))
         });
         let mut c = vec![0.0; state.len()];
         let distance_to_go = self

@@ -25,6 +25,7 @@
 //! max_relax_work = 134217728             # one relaxation: iterations x neurons (about a second)
 //! max_learn_jobs = 0                      # Learns running at once (0 = the cores)
 //! max_learn_jobs_per_session = 2          # Learns running at once on one session
+//! max_field_cache_bytes = 268435456      # relaxed target fields shared by the sessions of a world
 //!
 //! [defaults]
 //! solver = "auto"
@@ -121,6 +122,9 @@ pub struct Limits {
     pub max_learn_jobs: usize,
     /// Learn jobs running at once on one session.
     pub max_learn_jobs_per_session: usize,
+    /// Bytes of relaxed target fields kept for the sessions of a world to share (least recently
+    /// used evicted first; counted in `max_total_memory_bytes`).
+    pub max_field_cache_bytes: u64,
 }
 
 impl Default for Limits {
@@ -149,6 +153,7 @@ impl Default for Limits {
             max_relax_work: 1 << 27,
             max_learn_jobs: 0,
             max_learn_jobs_per_session: 2,
+            max_field_cache_bytes: 256 << 20,
         }
     }
 }

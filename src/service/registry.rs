@@ -8,7 +8,7 @@ use super::error::ServiceError;
 use super::plan::{grid_shape_of, SessionPlan};
 use super::session::{Session, World};
 use super::weights::WeightsStore;
-use super::worlds::{Found, WorldInputs, WorldKey, Worlds};
+use super::worlds::{FieldCache, Found, WorldFields, WorldInputs, WorldKey, Worlds};
 use crate::layers::adaptation::{AdaptationHandle, AdaptationInit};
 use crate::layers::commands::CommandCell;
 use crate::layers::control::ControlSettings;
@@ -64,6 +64,15 @@ impl Reservation {
     }
 }
 
+impl Reservation {
+    /// Gives back `bytes` of it (at most what it holds).
+    pub fn shrink(&mut self, bytes: u64) {
+        let bytes = bytes.min(self.bytes);
+        self.usage.bytes.fetch_sub(bytes, Ordering::AcqRel);
+        self.bytes -= bytes;
+    }
+}
+
 impl Drop for Reservation {
     fn drop(&mut self) {
         if self.session {
@@ -110,6 +119,9 @@ pub struct Registry {
     learn_jobs_max: usize,
     /// The worlds the sessions hold, shared where equal.
     pub worlds: Worlds,
+    /// The fields relaxed for a target, shared by the sessions of a world
+    /// (`limits.max_field_cache_bytes`).
+    pub fields: Arc<FieldCache>,
     /// Where the sessions' long ticks run.
     long_ticks: crate::layers::discretizing::LongTicks,
 }
@@ -176,9 +188,19 @@ impl Registry {
             config.telemetry.dashboard.is_some(),
             config.telemetry.dashboard_path_points,
         ));
+        let usage = Arc::new(Usage::default());
+        let fields = Arc::new(FieldCache::new(
+            config.limits.max_field_cache_bytes,
+            Reservation {
+                usage: usage.clone(),
+                bytes: 0,
+                session: false,
+                max: config.limits.max_total_memory_bytes,
+            },
+        ));
         Ok(Registry {
             sessions: DashMap::new(),
-            usage: Arc::new(Usage::default()),
+            usage,
             hub,
             config,
             weights,
@@ -197,6 +219,7 @@ impl Registry {
             learn_jobs_max,
             long_ticks,
             worlds: Worlds::default(),
+            fields,
         })
     }
 
@@ -309,6 +332,7 @@ impl Registry {
         } else {
             make_layer()?
         };
+        layer.set_target_fields(self.fields.clone());
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
         let cap = self.config.runtime.channel_capacity;
@@ -428,19 +452,24 @@ impl Registry {
                 let (d, obstacles, solver) = (disc.clone(), obstacles.clone(), solver.to_string());
                 async move {
                     let world_bytes = self.reserve_bytes(estimate)?;
-                    self.compute_cancellable(move |cancel| {
-                        World::build(
-                            (id, Some(key)),
-                            &d,
-                            obstacles,
-                            clearance,
-                            field,
-                            &solver,
-                            &|| cancel.is_cancelled(),
-                            world_bytes,
-                        )
-                    })
-                    .await?
+                    let mut world = self
+                        .compute_cancellable(move |cancel| {
+                            World::build(
+                                (id, Some(key)),
+                                &d,
+                                obstacles,
+                                clearance,
+                                field,
+                                &solver,
+                                &|| cancel.is_cancelled(),
+                                world_bytes,
+                            )
+                        })
+                        .await??;
+                    let generation = world.space.generation();
+                    world.fields =
+                        Some(Arc::new(WorldFields::new(self.fields.clone(), generation)));
+                    Ok(world)
                 }
             })
             .await
@@ -884,5 +913,88 @@ mod shared {
         assert_eq!(ids.len(), 1, "{ids:?}");
         let own: u64 = sessions.iter().map(|s| s.memory_bytes()).sum();
         assert_eq!(reg.memory_bytes(), own + sessions[0].world_bytes());
+    }
+}
+
+#[cfg(test)]
+mod fields {
+    use super::*;
+    use crate::model::closed_loop::FieldMode;
+    use crate::model::grid::Lattice;
+    use crate::model::obstacles::{Obstacle, Obstacles};
+    use crate::service::weights::NoWeights;
+
+    fn plan(field: FieldMode) -> SessionPlan {
+        let lattice = Lattice::unit(2, 24).unwrap();
+        let wall = Obstacle::cuboid(&[0.45, 0.0], &[0.55, 0.7]);
+        let obstacles = Obstacles::new(&[0.0, 0.0], &[1.0, 1.0], vec![wall]).unwrap();
+        let plant = Arc::new(crate::model::plant::LinearPlant::paper());
+        let mut p = SessionPlan::prewired(lattice, plant, obstacles).unwrap();
+        p.settings.field = field;
+        p
+    }
+
+    fn registry(cache_bytes: u64) -> Arc<Registry> {
+        let mut config = ServiceConfig::default();
+        config.limits.max_field_cache_bytes = cache_bytes;
+        Arc::new(Registry::new(config, Arc::new(NoWeights), CancellationToken::new()).unwrap())
+    }
+
+    /// A target's field relaxed for one session serves another session of the same world: its
+    /// first tick relaxes nothing and its control is the same; another target is relaxed anew.
+    #[tokio::test]
+    async fn a_target_relaxed_once_serves_every_session_of_its_world() {
+        let reg = registry(256 << 20);
+        let (q, t) = (vec![0.2, 0.3], vec![0.8, 0.3]);
+        let a = reg.create(plan(FieldMode::Descent)).await.unwrap();
+        let ra = a.tick(0, q.clone(), t.clone()).await.unwrap();
+        assert!(
+            ra.solve.iterations > 0 || ra.solve.solver == "screened",
+            "{:?}",
+            ra.solve
+        );
+        let b = reg.create(plan(FieldMode::Descent)).await.unwrap();
+        assert_eq!(a.world().id, b.world().id);
+        let rb = b.tick(0, q.clone(), t.clone()).await.unwrap();
+        assert_eq!(rb.solve.iterations, 0, "{:?}", rb.solve);
+        assert_eq!(ra.control, rb.control);
+        assert_eq!(reg.fields.hits_and_misses().0, 1);
+        let (n, bytes) = reg.fields.usage();
+        assert_eq!(n, 1);
+        assert!(bytes > 0);
+        // another target: a field of its own
+        let rc = b.tick(1, q.clone(), vec![0.8, 0.8]).await.unwrap();
+        assert_eq!(reg.fields.usage().0, 2);
+        assert_ne!(rc.control, rb.control);
+        // the fields go with their world, and their memory with them
+        for s in [a, b] {
+            let id = s.id.clone();
+            drop(s);
+            drop(reg.close(&id, "test").unwrap());
+        }
+        assert_eq!(reg.fields.usage(), (0, 0));
+        assert_eq!(reg.memory_bytes(), 0);
+    }
+
+    /// The cache keeps at most its bytes, the least recently used field leaving first.
+    #[tokio::test]
+    async fn the_least_recently_used_field_leaves_first() {
+        // room for two fields of this world (a field and its path distances: 16 bytes a neuron)
+        let reg = registry(2 * (16 * 576 + 400));
+        let s = reg.create(plan(FieldMode::Descent)).await.unwrap();
+        let q = vec![0.2, 0.3];
+        let targets = [vec![0.8, 0.3], vec![0.8, 0.8], vec![0.2, 0.8]];
+        for (i, t) in targets.iter().enumerate() {
+            s.tick(i as u64, q.clone(), t.clone()).await.unwrap();
+        }
+        assert_eq!(reg.fields.usage().0, 2, "the first target's field left");
+        let other = reg.create(plan(FieldMode::Descent)).await.unwrap();
+        let (hits, misses) = reg.fields.hits_and_misses();
+        let r = other.tick(0, q.clone(), targets[2].clone()).await.unwrap();
+        assert_eq!(r.solve.iterations, 0);
+        assert_eq!(reg.fields.hits_and_misses(), (hits + 1, misses));
+        let r = other.tick(1, q.clone(), targets[0].clone()).await.unwrap();
+        assert!(r.solve.iterations > 0 || r.solve.solver == "screened");
+        assert_eq!(reg.fields.hits_and_misses(), (hits + 1, misses + 1));
     }
 }

@@ -34,6 +34,8 @@ pub struct World {
     pub id: Arc<str>,
     /// What it was built from, when it may be shared (`None`: a session's own).
     pub key: Option<Arc<WorldKey>>,
+    /// Its fields in the server's cache, forgotten when the world goes.
+    pub fields: Option<Arc<super::worlds::WorldFields>>,
     /// Obstacles.
     pub obstacles: Arc<Obstacles>,
     /// Free space.
@@ -50,6 +52,7 @@ pub struct World {
 pub struct WeakWorld {
     id: Arc<str>,
     key: Option<Arc<WorldKey>>,
+    fields: Option<std::sync::Weak<super::worlds::WorldFields>>,
     obstacles: std::sync::Weak<Obstacles>,
     space: std::sync::Weak<FreeSpace>,
     prepared: std::sync::Weak<Prepared>,
@@ -59,9 +62,14 @@ pub struct WeakWorld {
 impl WeakWorld {
     /// The world, while someone holds it.
     pub fn upgrade(&self) -> Option<World> {
+        let fields = match &self.fields {
+            Some(f) => Some(f.upgrade()?),
+            None => None,
+        };
         Some(World {
             id: self.id.clone(),
             key: self.key.clone(),
+            fields,
             obstacles: self.obstacles.upgrade()?,
             space: self.space.upgrade()?,
             prepared: self.prepared.upgrade()?,
@@ -121,6 +129,7 @@ impl World {
         Ok(World {
             id,
             key,
+            fields: None,
             obstacles,
             space: Arc::new(space),
             prepared: Arc::new(prepared),
@@ -133,6 +142,7 @@ impl World {
         WeakWorld {
             id: self.id.clone(),
             key: self.key.clone(),
+            fields: self.fields.as_ref().map(Arc::downgrade),
             obstacles: Arc::downgrade(&self.obstacles),
             space: Arc::downgrade(&self.space),
             prepared: Arc::downgrade(&self.prepared),

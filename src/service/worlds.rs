@@ -12,15 +12,18 @@
 //! it, and goes, with its memory reservation, when the last holder lets it go.
 
 use super::error::ServiceError;
+use super::registry::Reservation;
 use super::session::World;
 use crate::model::closed_loop::FieldMode;
+use crate::model::discretizing::{FieldKey, TargetField, TargetFields};
 use crate::model::grid::{Discretization, Lattice};
 use crate::model::obstacles::{Obstacle, Obstacles};
 use crate::model::relax::RelaxOptions;
 use dashmap::DashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::hash::{Hash, Hasher};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 /// Everything a built world depends on.
 #[derive(Debug, Clone, PartialEq)]
@@ -228,6 +231,161 @@ impl Worlds {
     /// True when no world is live.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+}
+
+/// The fields relaxed for a target, shared by the layers of a world that code it alike: a
+/// cache of at most `max` bytes (`limits.max_field_cache_bytes`), its bytes counted against
+/// `limits.max_total_memory_bytes` (a field the limit has no room for is not kept), the least
+/// recently used evicted first.
+pub struct FieldCache {
+    max: u64,
+    state: Mutex<Lru>,
+}
+
+#[derive(Default)]
+struct Lru {
+    fields: HashMap<FieldKey, (Arc<TargetField>, u64, u64)>,
+    /// Stamp of last use → key.
+    order: BTreeMap<u64, FieldKey>,
+    next: u64,
+    reserved: Option<Reservation>,
+    hits: u64,
+    misses: u64,
+}
+
+impl std::fmt::Debug for FieldCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (n, bytes) = self.usage();
+        f.debug_struct("FieldCache")
+            .field("fields", &n)
+            .field("bytes", &bytes)
+            .field("max", &self.max)
+            .finish()
+    }
+}
+
+impl FieldCache {
+    /// A cache of at most `max` bytes, counted in `reserved`.
+    pub fn new(max: u64, reserved: Reservation) -> Self {
+        FieldCache {
+            max,
+            state: Mutex::new(Lru {
+                reserved: Some(reserved),
+                ..Default::default()
+            }),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Lru> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Fields held and their bytes.
+    pub fn usage(&self) -> (usize, u64) {
+        let s = self.lock();
+        (s.fields.len(), s.reserved.as_ref().map_or(0, |r| r.bytes()))
+    }
+
+    /// Lookups that found a field, and that did not.
+    pub fn hits_and_misses(&self) -> (u64, u64) {
+        let s = self.lock();
+        (s.hits, s.misses)
+    }
+}
+
+impl FieldCache {
+    /// Forgets the fields of the layout `generation` (its world has gone).
+    pub fn forget(&self, generation: u64) {
+        let mut s = self.lock();
+        let gone: Vec<FieldKey> = s
+            .fields
+            .keys()
+            .filter(|k| k.generation() == generation)
+            .cloned()
+            .collect();
+        for k in gone {
+            if let Some((_, stamp, b)) = s.fields.remove(&k) {
+                s.order.remove(&stamp);
+                if let Some(r) = s.reserved.as_mut() {
+                    r.shrink(b);
+                }
+            }
+        }
+    }
+}
+
+/// Held by a world: when the world goes, its fields leave the cache.
+#[derive(Debug)]
+pub struct WorldFields {
+    cache: Arc<FieldCache>,
+    generation: u64,
+}
+
+impl WorldFields {
+    /// The fields of layout `generation` in `cache`.
+    pub fn new(cache: Arc<FieldCache>, generation: u64) -> Self {
+        WorldFields { cache, generation }
+    }
+}
+
+impl Drop for WorldFields {
+    fn drop(&mut self) {
+        self.cache.forget(self.generation);
+    }
+}
+
+impl TargetFields for FieldCache {
+    fn get(&self, key: &FieldKey) -> Option<Arc<TargetField>> {
+        let mut s = self.lock();
+        let stamp = s.next;
+        let Some((field, used, _)) = s.fields.get_mut(key) else {
+            s.misses += 1;
+            return None;
+        };
+        let (field, old) = (field.clone(), std::mem::replace(used, stamp));
+        s.next += 1;
+        s.hits += 1;
+        if let Some(k) = s.order.remove(&old) {
+            s.order.insert(stamp, k);
+        }
+        Some(field)
+    }
+
+    fn put(&self, key: FieldKey, field: Arc<TargetField>) {
+        let bytes = (field.heap_bytes() + key.heap_bytes()) as u64;
+        if bytes > self.max {
+            return;
+        }
+        let mut s = self.lock();
+        if s.fields.contains_key(&key) {
+            return;
+        }
+        // the least recently used go until it fits
+        let mut held = s.reserved.as_ref().map_or(0, |r| r.bytes());
+        while held + bytes > self.max {
+            let Some((_, k)) = s.order.pop_first() else {
+                break;
+            };
+            if let Some((_, _, b)) = s.fields.remove(&k) {
+                if let Some(r) = s.reserved.as_mut() {
+                    r.shrink(b);
+                }
+                held = held.saturating_sub(b);
+            }
+        }
+        let Some(r) = s.reserved.as_mut() else {
+            return;
+        };
+        if r.grow(bytes).is_err() {
+            // the server's memory limit has no room for it: not kept
+            r.shrink(bytes);
+            return;
+        }
+        let stamp = s.next;
+        s.next += 1;
+        s.order.insert(stamp, key.clone());
+        s.fields.insert(key, (field, stamp, bytes));
     }
 }
 
