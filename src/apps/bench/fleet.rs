@@ -177,7 +177,7 @@ async fn drive(
     info: proto::SessionInfo,
     ends: [Vec<f64>; 2],
     ticks: usize,
-    rate: f64,
+    (rate, phase): (f64, f64),
     start: Arc<tokio::sync::Barrier>,
 ) -> Result<(Vec<u32>, Instant, Instant), AppError> {
     // every drive waits here before anything can fail, so none waits for a drive that ended
@@ -200,8 +200,11 @@ async fn drive(
     let mut q = ends[0].clone();
     let mut leg = 0usize;
     let mut out = Vec::with_capacity(ticks);
+    // the sessions' ticks spread evenly over the period (a fleet's robots do not tick in step)
     let mut interval = (rate > 0.0).then(|| {
-        let mut i = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+        let period = Duration::from_secs_f64(1.0 / rate);
+        let offset = period.mul_f64(phase);
+        let mut i = tokio::time::interval_at(tokio::time::Instant::now() + offset, period);
         i.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         i
     });
@@ -369,7 +372,7 @@ pub async fn run(o: &FleetOptions) -> Result<Value, AppError> {
                 info.clone(),
                 ends.clone(),
                 o.ticks,
-                o.rate,
+                (o.rate, *i as f64 / made.len() as f64),
                 barrier.clone(),
             ))
         })
