@@ -128,6 +128,30 @@ def test_paper_preset_drives_the_rotation_plant_home(server):
         assert result.reached, result.final_distance
 
 
+def test_a_fleet_shares_one_world_named_by_world_ref(server):
+    """A fleet sends its map once: the first robot's session names its world, the others pass
+    ``world_ref``; all report one ``world_id`` and each drives home on it."""
+    addr, _ = server
+    world = pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[16, 16],
+                          obstacles=[pb2.Obstacle(ball=pb2.Ball(center=[0.5, 0.5], radius=0.15))])
+    plant = pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=1.5707963))
+    with Client(addr) as client:
+        with pytest.raises(ValueError):
+            client.create_session(plant=plant)
+        first = client.create_session(world, plant)
+        assert first.world_id and first.world_bytes > 0
+        others = [client.create_session(plant=plant, world_ref=first.world_id) for _ in range(3)]
+        assert {o.world_id for o in others} == {first.world_id}
+        for s, start in zip([first] + others, [[0.9, 0.9], [0.1, 0.9], [0.9, 0.1], [0.8, 0.8]]):
+            result = client.drive(s.session_id, start, [0.1, 0.1], RotationPlant().rk4, 0.01, 2000)
+            assert result.reached, result.final_distance
+        for s in [first] + others:
+            client.close(s.session_id)
+        with pytest.raises(grpc.RpcError) as e:
+            client.create_session(plant=plant, world_ref=first.world_id)
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+
+
 def test_moving_ai_map_scenarios_are_reached_through_stream_control(server):
     """world_from_movingai at the map's resolution (cells left to the server), a holonomic plant,
     the client's own Euler steps through Client.drive: every sampled scenario reached, no step
@@ -288,26 +312,3 @@ def test_learn_saves_weights_and_a_learned_session_drives_a_plant_process(tmp_pa
                 p.send_signal(signal.SIGTERM)
                 p.communicate(timeout=30)
 
-
-def test_a_fleet_shares_one_world_named_by_world_ref(server):
-    """A fleet sends its map once: the first robot's session names its world, the others pass
-    ``world_ref``; all report one ``world_id`` and each drives home on it."""
-    addr, _ = server
-    world = pb2.WorldSpec(lower=[0, 0], upper=[1, 1], cells=[16, 16],
-                          obstacles=[pb2.Obstacle(ball=pb2.Ball(center=[0.5, 0.5], radius=0.15))])
-    plant = pb2.PlantSpec(rotation=pb2.RotationPlant(alpha_max=1.5707963))
-    with Client(addr) as client:
-        with pytest.raises(ValueError):
-            client.create_session(plant=plant)
-        first = client.create_session(world, plant)
-        assert first.world_id and first.world_bytes > 0
-        others = [client.create_session(plant=plant, world_ref=first.world_id) for _ in range(3)]
-        assert {o.world_id for o in others} == {first.world_id}
-        for s, start in zip([first] + others, [[0.9, 0.9], [0.1, 0.9], [0.9, 0.1], [0.8, 0.8]]):
-            result = client.drive(s.session_id, start, [0.1, 0.1], RotationPlant().rk4, 0.01, 2000)
-            assert result.reached, result.final_distance
-        for s in [first] + others:
-            client.close(s.session_id)
-        with pytest.raises(grpc.RpcError) as e:
-            client.create_session(plant=plant, world_ref=first.world_id)
-        assert e.value.code() == grpc.StatusCode.NOT_FOUND
