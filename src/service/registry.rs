@@ -998,3 +998,106 @@ mod fields {
         assert_eq!(reg.fields.hits_and_misses(), (hits + 1, misses + 1));
     }
 }
+
+#[cfg(test)]
+mod shared_under_churn {
+    use super::*;
+    use crate::model::closed_loop::FieldMode;
+    use crate::model::grid::Lattice;
+    use crate::model::obstacles::{Obstacle, Obstacles};
+    use crate::service::weights::NoWeights;
+
+    fn plan(wall_top: f64) -> SessionPlan {
+        let lattice = Lattice::unit(2, 20).unwrap();
+        let wall = Obstacle::cuboid(&[0.45, 0.0], &[0.55, wall_top]);
+        let obstacles = Obstacles::new(&[0.0, 0.0], &[1.0, 1.0], vec![wall]).unwrap();
+        let plant = Arc::new(crate::model::plant::LinearPlant::paper());
+        let mut p = SessionPlan::prewired(lattice, plant, obstacles).unwrap();
+        p.settings.field = FieldMode::Descent;
+        p
+    }
+
+    fn registry() -> Arc<Registry> {
+        Arc::new(
+            Registry::new(
+                ServiceConfig::default(),
+                Arc::new(NoWeights),
+                CancellationToken::new(),
+            )
+            .unwrap(),
+        )
+    }
+
+    /// Sessions of one shared world tick while others of it are closed and made again and move
+    /// to other worlds and back: every reply equals the reply of a session of the same world on
+    /// a registry of its own (nothing shared), state by state.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn shared_worlds_answer_alike_while_their_sessions_come_and_go() {
+        let reg = registry();
+        let alone = registry();
+        let reference = alone.create(plan(0.7)).await.unwrap();
+        let states: Vec<Vec<f64>> = (0..40)
+            .map(|k| vec![0.1 + 0.02 * (k % 15) as f64, 0.1 + 0.021 * (k % 19) as f64])
+            .collect();
+        let targets = [vec![0.8, 0.2], vec![0.85, 0.75]];
+        let mut want = Vec::new();
+        for (k, q) in states.iter().enumerate() {
+            let t = &targets[k % 2];
+            let r = reference
+                .tick(k as u64, q.clone(), t.clone())
+                .await
+                .unwrap();
+            want.push(r.control);
+        }
+        let want = Arc::new(want);
+        let stop = CancellationToken::new();
+        // churn: sessions of the world closed and made again, one moved to another world and back
+        let churn = {
+            let (reg, stop) = (reg.clone(), stop.clone());
+            tokio::spawn(async move {
+                let mut rounds = 0;
+                while !stop.is_cancelled() || rounds < 10 {
+                    let s = reg.create(plan(0.7)).await.unwrap();
+                    s.tick(0, vec![0.2, 0.2], vec![0.8, 0.2]).await.unwrap();
+                    let (disc, obstacles) = (s.net.disc.clone(), Arc::new(plan(0.4).obstacles));
+                    let other = reg
+                        .world(&disc, &obstacles, None, s.field, &s.net.solver, s.net.relax)
+                        .await
+                        .unwrap()
+                        .world;
+                    s.set_world(other).await.unwrap();
+                    s.tick(1, vec![0.2, 0.2], vec![0.8, 0.2]).await.unwrap();
+                    let id = s.id.clone();
+                    drop(s);
+                    drop(reg.close(&id, "churn").unwrap());
+                    rounds += 1;
+                }
+                rounds
+            })
+        };
+        let tickers: Vec<_> = (0..3)
+            .map(|_| {
+                let (reg, states, want) = (reg.clone(), states.clone(), want.clone());
+                tokio::spawn(async move {
+                    let s = reg.create(plan(0.7)).await.unwrap();
+                    for round in 0..5 {
+                        for (k, q) in states.iter().enumerate() {
+                            let t = targets_of(k);
+                            let seq = (round * states.len() + k) as u64;
+                            let r = s.tick(seq, q.clone(), t).await.unwrap();
+                            assert_eq!(r.control, want[k], "round {round}, state {k}");
+                        }
+                    }
+                })
+            })
+            .collect();
+        fn targets_of(k: usize) -> Vec<f64> {
+            [vec![0.8, 0.2], vec![0.85, 0.75]][k % 2].clone()
+        }
+        for t in tickers {
+            t.await.unwrap();
+        }
+        stop.cancel();
+        assert!(churn.await.unwrap() >= 10);
+    }
+}
