@@ -47,17 +47,16 @@ impl ControllerService {
             .ok_or_else(|| ServiceError::WorldNotFound(id.to_string()))
     }
 
-    /// Remembers the spec world `id` was built from, forgetting now and then the specs of
-    /// worlds nobody holds any more.
+    /// Remembers the spec world `id` was built from, forgetting first the specs of worlds
+    /// nobody holds any more: so the specs kept are never more than those of the worlds alive
+    /// at the last new one (whose grids the memory limit counts).
     fn remember_world(&self, id: &str, spec: impl FnOnce() -> proto::WorldSpec) {
         if self.world_specs.contains_key(id) {
             return;
         }
+        let worlds = &self.registry.worlds;
+        self.world_specs.retain(|k, _| worlds.get(k).is_some());
         self.world_specs.insert(id.to_string(), Arc::new(spec()));
-        if self.world_specs.len() % 64 == 0 {
-            let worlds = &self.registry.worlds;
-            self.world_specs.retain(|k, _| worlds.get(k).is_some());
-        }
     }
 
     /// The registry.
