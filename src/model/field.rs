@@ -49,6 +49,18 @@ impl ExternalFlow {
         state: &[f64],
         target: Option<&[f64]>,
     ) -> Result<(), ModelError> {
+        // the rhs is zero but at the blobs' slots of the last update: zero those (a tick then
+        // costs the blobs, not a pass over every neuron), or size it anew for a new layout
+        if self.rhs.len() == space.len() {
+            for a in self.start.slots.iter().chain(&self.target.slots) {
+                if let Some(x) = self.rhs.get_mut(*a as usize) {
+                    *x = 0.0;
+                }
+            }
+        } else {
+            self.rhs.clear();
+            self.rhs.resize(space.len(), 0.0);
+        }
         if let Some(t) = target {
             coder.code(disc, space, "target", t, &mut self.target)?;
         }
@@ -60,8 +72,6 @@ impl ExternalFlow {
                 target_component: self.target.component,
             });
         }
-        self.rhs.clear();
-        self.rhs.resize(space.len(), 0.0);
         let (s, t) = (self.start.total(), self.target.total());
         for (a, v) in self.start.slots.iter().zip(&self.start.activity) {
             self.rhs[*a as usize] += v / s;
@@ -192,6 +202,35 @@ mod tests {
     use super::*;
     use crate::model::grid::Lattice;
     use crate::model::relax::ConjugateGradient;
+
+    /// Updating in place, state after state (new targets, a refused state between), gives the
+    /// flow a fresh build gives.
+    #[test]
+    fn an_updated_flow_equals_a_fresh_one() {
+        let mut mask = vec![true; 64];
+        mask[27] = false;
+        let (l, space) = setup(&mask);
+        let c = CoarseCoder::default();
+        let mut f = ExternalFlow::build(&l, &space, &c, &[0.1, 0.1], &[0.9, 0.9]).unwrap();
+        let steps: [(&[f64], Option<&[f64]>); 5] = [
+            (&[0.2, 0.15], None),
+            (&[0.5, 0.2], Some(&[0.1, 0.9])),
+            (&[7.0, 0.2], None), // outside the box: refused
+            (&[0.6, 0.3], None),
+            (&[0.3, 0.8], Some(&[0.9, 0.1])),
+        ];
+        let mut target = vec![0.9, 0.9];
+        for (q, t) in steps {
+            if let Some(t) = t {
+                target = t.to_vec();
+            }
+            if f.update(&l, &space, &c, q, t).is_err() {
+                continue;
+            }
+            let fresh = ExternalFlow::build(&l, &space, &c, q, &target).unwrap();
+            assert_eq!(f.rhs, fresh.rhs, "at {q:?}");
+        }
+    }
 
     fn setup(mask: &[bool]) -> (Lattice, FreeSpace) {
         let l = Lattice::new(&[0.0, 0.0], &[1.0, 1.0], &[8, 8], false).unwrap();
