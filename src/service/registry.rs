@@ -646,6 +646,11 @@ mod tests {
     use super::*;
     use crate::service::weights::NoWeights;
 
+    /// A registry of `config` with no weights store, for the tests of this file.
+    pub(super) fn registry_with(config: ServiceConfig) -> Arc<Registry> {
+        Arc::new(Registry::new(config, Arc::new(NoWeights), CancellationToken::new()).unwrap())
+    }
+
     fn plan() -> SessionPlan {
         let lattice = crate::model::grid::Lattice::unit(2, 8).unwrap();
         let obstacles = crate::model::obstacles::Obstacles::none(&lattice);
@@ -655,14 +660,7 @@ mod tests {
 
     #[tokio::test]
     async fn closing_frees_the_session_and_its_memory() {
-        let reg = Arc::new(
-            Registry::new(
-                ServiceConfig::default(),
-                Arc::new(NoWeights),
-                CancellationToken::new(),
-            )
-            .unwrap(),
-        );
+        let reg = registry_with(ServiceConfig::default());
         let s = reg.create(plan()).await.unwrap();
         assert!(reg.memory_bytes() > 0);
         let r = s.tick(0, vec![0.8, 0.8], vec![0.2, 0.2]).await.unwrap();
@@ -689,7 +687,6 @@ mod tests {
 #[cfg(test)]
 mod lent {
     use super::*;
-    use crate::service::weights::NoWeights;
 
     /// Ticks that arrive while a session's layers are lent (to a shared-memory drive) wait, at
     /// most `runtime.channel_capacity` of them; the next are refused at once, and the waiting ones
@@ -698,8 +695,7 @@ mod lent {
     async fn ticks_waiting_for_lent_layers_are_bounded() {
         let mut config = ServiceConfig::default();
         config.runtime.channel_capacity = 2;
-        let reg =
-            Arc::new(Registry::new(config, Arc::new(NoWeights), CancellationToken::new()).unwrap());
+        let reg = super::tests::registry_with(config);
         let lattice = crate::model::grid::Lattice::unit(2, 8).unwrap();
         let obstacles = crate::model::obstacles::Obstacles::none(&lattice);
         let plant = Arc::new(crate::model::plant::LinearPlant::paper());
@@ -755,7 +751,6 @@ mod stopping {
     use super::*;
     use crate::model::closed_loop::FieldMode;
     use crate::model::obstacles::{Obstacle, Obstacles};
-    use crate::service::weights::NoWeights;
 
     /// A world build asks whether it is still wanted all through its obstacle layout, not only
     /// between its steps: on a 256² lattice with a few hundred boxes (a pass of the neurons is
@@ -763,12 +758,7 @@ mod stopping {
     /// told to stop it ends with CANCELLED at that check.
     #[test]
     fn a_world_build_is_asked_all_through_its_layout() {
-        let reg = Registry::new(
-            ServiceConfig::default(),
-            Arc::new(NoWeights),
-            CancellationToken::new(),
-        )
-        .unwrap();
+        let reg = super::tests::registry_with(ServiceConfig::default());
         let lattice = crate::model::grid::Lattice::unit(2, 256).unwrap();
         let boxes: Vec<Obstacle> = (0..400)
             .map(|k| {
@@ -828,7 +818,6 @@ mod shared {
     use super::*;
     use crate::model::grid::Lattice;
     use crate::model::obstacles::{Obstacle, Obstacles};
-    use crate::service::weights::NoWeights;
 
     fn plan(boxes: usize, clearance: Option<f64>) -> SessionPlan {
         let lattice = Lattice::unit(2, 24).unwrap();
@@ -846,14 +835,7 @@ mod shared {
     }
 
     fn registry() -> Arc<Registry> {
-        Arc::new(
-            Registry::new(
-                ServiceConfig::default(),
-                Arc::new(NoWeights),
-                CancellationToken::new(),
-            )
-            .unwrap(),
-        )
+        super::tests::registry_with(ServiceConfig::default())
     }
 
     /// Sessions whose built worlds are equal share one: one id, its memory counted once (the
@@ -922,7 +904,6 @@ mod fields {
     use crate::model::closed_loop::FieldMode;
     use crate::model::grid::Lattice;
     use crate::model::obstacles::{Obstacle, Obstacles};
-    use crate::service::weights::NoWeights;
 
     fn plan(field: FieldMode) -> SessionPlan {
         let lattice = Lattice::unit(2, 24).unwrap();
@@ -937,7 +918,7 @@ mod fields {
     fn registry(cache_bytes: u64) -> Arc<Registry> {
         let mut config = ServiceConfig::default();
         config.limits.max_field_cache_bytes = cache_bytes;
-        Arc::new(Registry::new(config, Arc::new(NoWeights), CancellationToken::new()).unwrap())
+        super::tests::registry_with(config)
     }
 
     /// A target's field relaxed for one session serves another session of the same world: its
@@ -1005,7 +986,6 @@ mod shared_under_churn {
     use crate::model::closed_loop::FieldMode;
     use crate::model::grid::Lattice;
     use crate::model::obstacles::{Obstacle, Obstacles};
-    use crate::service::weights::NoWeights;
 
     fn plan(wall_top: f64) -> SessionPlan {
         let lattice = Lattice::unit(2, 20).unwrap();
@@ -1018,14 +998,7 @@ mod shared_under_churn {
     }
 
     fn registry() -> Arc<Registry> {
-        Arc::new(
-            Registry::new(
-                ServiceConfig::default(),
-                Arc::new(NoWeights),
-                CancellationToken::new(),
-            )
-            .unwrap(),
-        )
+        super::tests::registry_with(ServiceConfig::default())
     }
 
     /// Sessions of one shared world tick while others of it are closed and made again and move

@@ -222,16 +222,6 @@ impl Worlds {
             Err(_) => true,
         });
     }
-
-    /// Live worlds.
-    pub fn len(&self) -> usize {
-        self.by_id.iter().filter(|w| w.alive()).count()
-    }
-
-    /// True when no world is live.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
 }
 
 /// The fields relaxed for a target, shared by the layers of a world that code it alike: a
