@@ -863,6 +863,7 @@ pub fn rotation_plant(alpha_max: f64) -> proto::PlantSpec {
         kind: Some(proto::plant_spec::Kind::Rotation(proto::RotationPlant {
             alpha_max,
         })),
+        ..Default::default()
     }
 }
 
@@ -872,6 +873,7 @@ pub fn paper_plant() -> proto::PlantSpec {
         kind: Some(proto::plant_spec::Kind::Linear(
             proto::LinearPlant::default(),
         )),
+        ..Default::default()
     }
 }
 
@@ -927,5 +929,6 @@ pub fn holonomic_plant(n: usize) -> proto::PlantSpec {
             controls: n as u32,
             f,
         })),
+        ..Default::default()
     }
 }

@@ -164,6 +164,7 @@ fn linear(_n: usize, m: usize, f: Vec<f64>) -> proto::PlantSpec {
             controls: m as u32,
             f,
         })),
+        ..Default::default()
     }
 }
 
@@ -1275,7 +1276,7 @@ mod fuzz {
             let req = proto::CreateSessionRequest {
                 world_ref: String::new(),
                 world: Some(world),
-                plant: Some(proto::PlantSpec { kind: Some(plant_spec::Kind::Linear(proto::LinearPlant { controls, f })) }),
+                plant: Some(proto::PlantSpec { kind: Some(plant_spec::Kind::Linear(proto::LinearPlant { controls, f })), ..Default::default() }),
                 controller: Some(proto::ControllerSpec { speed, adapt, ..Default::default() }),
             };
             let t0 = std::time::Instant::now();
@@ -1368,6 +1369,7 @@ mod fuzz {
                                         controls: dim as u32,
                                         f,
                                     })),
+                                    ..Default::default()
                                 }),
                                 controller: Some(proto::ControllerSpec {
                                     solver: solver.into(),

@@ -262,6 +262,7 @@ fn moving_ai_scenarios_are_reached_without_entering_blocked_cells() {
         kind: Some(proto::plant_spec::Kind::Linear(
             proto::LinearPlant::default(),
         )),
+        ..Default::default()
     };
     // the service's defaults (one neuron per cell, descent field), and the blob reading of the
     // target field on a refined lattice with a clearance (3 neurons per cell, narrow fields)

@@ -63,6 +63,7 @@ fn session_request(cells: usize) -> proto::CreateSessionRequest {
             kind: Some(plant_spec::Kind::Rotation(proto::RotationPlant {
                 alpha_max: std::f64::consts::FRAC_PI_2,
             })),
+            ..Default::default()
         }),
         controller: None,
     }

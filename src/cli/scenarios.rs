@@ -78,7 +78,10 @@ pub fn run(a: Args) -> Result<()> {
         }),
     };
     let setup = scenarios::ScenarioSetup {
-        plant: proto::PlantSpec { kind: Some(plant) },
+        plant: proto::PlantSpec {
+            kind: Some(plant),
+            ..Default::default()
+        },
         refine: a.refine,
         field: a
             .field

@@ -184,6 +184,12 @@ pub fn session_info(s: &Session) -> proto::SessionInfo {
         memory_bytes: s.memory_bytes(),
         world_id: w.id.to_string(),
         world_bytes: w.bytes(),
+        fleet: s
+            .fleet
+            .as_ref()
+            .map(|m| m.fleet().to_string())
+            .unwrap_or_default(),
+        radius: s.radius,
         plant: s.net.plant.describe(),
         field: s.field.name().into(),
         preset: s.preset.name().into(),

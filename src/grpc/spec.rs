@@ -309,6 +309,61 @@ pub fn plant(
     Ok(plant)
 }
 
+/// The plant's radius (`plant.radius`, state units), checked: finite, not negative, and less
+/// than half the box's narrowest side (a robot that fits nowhere is a mistake).
+pub fn radius(
+    spec: Option<&proto::PlantSpec>,
+    disc: &dyn Discretization,
+) -> Result<f64, ServiceError> {
+    let r = spec.map_or(0.0, |p| p.radius);
+    let narrowest = disc
+        .lower()
+        .iter()
+        .zip(disc.upper())
+        .map(|(l, u)| u - l)
+        .fold(f64::INFINITY, f64::min);
+    if !(r.is_finite() && r >= 0.0 && r < 0.5 * narrowest) {
+        return Err(ModelError::invalid(
+            "plant.radius",
+            format!("{r} (must be 0 for a point, or positive and below half the box's narrowest side, {})", 0.5 * narrowest),
+        )
+        .into());
+    }
+    Ok(r)
+}
+
+/// A world's clearance (resolved: `None` = half a spacing) widened by a plant's radius: the
+/// robot's configuration space.
+pub fn with_radius(clearance: Option<f64>, radius: f64, disc: &dyn Discretization) -> Option<f64> {
+    if radius == 0.0 {
+        return clearance;
+    }
+    let half = 0.5 * disc.spacing().iter().cloned().fold(0.0, f64::max);
+    Some(clearance.unwrap_or(half) + radius)
+}
+
+/// The fleet a session joins (`controller.fleet`, "" = none), checked: a name within the
+/// server's length limit, and the descent field (the one the overlay relaxes).
+pub fn fleet(
+    spec: Option<&proto::ControllerSpec>,
+    field: FieldMode,
+    limits: &Limits,
+) -> Result<String, ServiceError> {
+    let name = spec.map_or("", |c| c.fleet.as_str());
+    check_name_length("controller.fleet", name, limits)?;
+    if !name.is_empty() && field != FieldMode::Descent {
+        return Err(ModelError::invalid(
+            "controller.fleet",
+            format!(
+                "{name:?} needs the descent field (controller.field = \"descent\"); this session's is {:?}",
+                field.name()
+            ),
+        )
+        .into());
+    }
+    Ok(name.to_string())
+}
+
 /// The controller settings, with the defaults of [`crate::model::closed_loop::Controller`] and
 /// the field of the preset ([`Preset::default_field`]) whatever the world.
 pub fn controller(
@@ -533,8 +588,14 @@ pub fn plan(
         )));
     }
     let settings = self::controller(req.controller.as_ref(), &lattice, &plant, weights, config)?;
-    // a world that leaves its clearance unset gets the preset's
-    let clearance = self::clearance(world)?.or(settings.preset.default_clearance());
+    let radius = self::radius(req.plant.as_ref(), &lattice)?;
+    let fleet = self::fleet(req.controller.as_ref(), settings.field, &config.limits)?;
+    // a world that leaves its clearance unset gets the preset's; the plant's radius inflates it
+    let clearance = with_radius(
+        self::clearance(world)?.or(settings.preset.default_clearance()),
+        radius,
+        &lattice,
+    );
     let obstacles = self::obstacles(world, &lattice, clearance, &config.limits)?;
     Ok(SessionPlan {
         lattice,
@@ -543,6 +604,8 @@ pub fn plan(
         settings,
         clearance,
         obstacles,
+        radius,
+        fleet,
     })
 }
 /// Checks a `LearnRequest` (INVALID_ARGUMENT naming the field otherwise); the session's own
@@ -634,8 +697,16 @@ pub fn update(
              session's (see SessionInfo)",
         ));
     }
+    if let Some(member) = &session.fleet {
+        return Err(ServiceError::FleetWorld(format!(
+            "session {:?} is a member of fleet {:?}, whose members share one world: UpdateWorld \
+             would take it out of that world (create the fleet's sessions anew on the new world)",
+            session.id,
+            member.fleet()
+        )));
+    }
     let clearance = match world.clearance {
-        Some(_) => clearance(world)?,
+        Some(_) => with_radius(clearance(world)?, session.radius, disc),
         None => session.clearance,
     };
     let obstacles = obstacles(world, disc, clearance, limits)?;

@@ -4,7 +4,7 @@
 //! |---|---|
 //! | malformed spec, wrong dimension, NaN/inf, outside the box, inside an obstacle, bad map | INVALID_ARGUMENT |
 //! | unknown session | NOT_FOUND |
-//! | no path between start and target (or only through a passage the lattice does not keep); LEARNED without (loadable, fitting) weights | FAILED_PRECONDITION |
+//! | no path between start and target (or only through a passage the lattice does not keep); LEARNED without (loadable, fitting) weights; a fleet member on another world than its fleet's, or re-worlded | FAILED_PRECONDITION |
 //! | limits: sessions, neurons per session, total memory, streams, samples, steps, weights names, a relaxation's work, the pools | RESOURCE_EXHAUSTED |
 //! | `save_as` names existing weights and the request does not ask to overwrite them | ALREADY_EXISTS |
 //! | a drive stalled or collided; the session closed while streaming | ABORTED |
@@ -39,7 +39,7 @@ pub fn code(e: &ServiceError) -> Code {
         ServiceError::InvalidRequest(_) => Code::InvalidArgument,
         ServiceError::SessionNotFound(_) | ServiceError::WorldNotFound(_) => Code::NotFound,
         ServiceError::Limit(_) => Code::ResourceExhausted,
-        ServiceError::NoWeights(_) => Code::FailedPrecondition,
+        ServiceError::NoWeights(_) | ServiceError::FleetWorld(_) => Code::FailedPrecondition,
         ServiceError::AlreadyExists(_) => Code::AlreadyExists,
         ServiceError::SessionClosed(_) | ServiceError::DriveAborted(_) => Code::Aborted,
         ServiceError::ShuttingDown | ServiceError::PlantUnavailable(_) => Code::Unavailable,

@@ -8,6 +8,7 @@
 use super::coding::{Blob, CoarseCoder};
 use super::error::ModelError;
 use super::field::{target_rhs, ExternalFlow, FieldMode};
+use super::fleet::Overlay;
 use super::freespace::FreeSpace;
 use super::grid::Discretization;
 use super::interneuron::{home, Guard};
@@ -177,6 +178,12 @@ pub struct DiscretizingLayer {
     cancelled: Cancelled,
     /// Where the world's layers share the fields they relax for a target.
     fields: Option<Arc<dyn TargetFields>>,
+    /// The leak of the current target's field equation (the screened field's λ; 0 otherwise).
+    lambda: f64,
+    /// A fleet member's overlay of the other members (descent field only).
+    overlay: Option<Overlay>,
+    /// This tick's field with the overlay's holes (None: the target's field as it is).
+    overlaid: Option<Arc<Vec<f64>>>,
 }
 
 /// A target's relaxed field and shortest-path distances, shared by the layers of one world that
@@ -192,6 +199,8 @@ pub struct TargetField {
     pub sink: Option<usize>,
     /// Free-space path distances to the target, per slot (stall detection's progress).
     pub geodesic: Arc<Vec<f64>>,
+    /// The leak of the field's equation (the screened field's λ; 0 otherwise).
+    pub lambda: f64,
 }
 
 impl TargetField {
@@ -296,6 +305,9 @@ impl DiscretizingLayer {
             geodesic: None,
             cancelled: Arc::new(|| false),
             fields: None,
+            lambda: 0.0,
+            overlay: None,
+            overlaid: None,
         };
         let mut layer = layer;
         layer.set_screened(screened);
@@ -313,6 +325,13 @@ impl DiscretizingLayer {
     /// layer of the same world relaxed already is not relaxed again.
     pub fn set_target_fields(&mut self, fields: Arc<dyn TargetFields>) {
         self.fields = Some(fields);
+    }
+
+    /// Makes this layer a fleet member's: from now on every tick records its state with the
+    /// fleet and relaxes the other members near it into its field as holes
+    /// ([`super::fleet`]; the descent field only, the others ignore it).
+    pub fn set_overlay(&mut self, overlay: Overlay) {
+        self.overlay = Some(overlay);
     }
 
     /// Asks `cancelled` inside every relaxation from now on: a relaxation it stops ends its tick
@@ -371,8 +390,14 @@ impl DiscretizingLayer {
         &self.flow.target
     }
     /// The equilibrium over the active slots (shared: the target and descent fields stay the
-    /// same from tick to tick, so readers may keep it).
+    /// same from tick to tick, so readers may keep it), with a fleet member's overlay of this
+    /// tick when it has one.
     pub fn sigma(&self) -> &Arc<Vec<f64>> {
+        self.overlaid.as_ref().unwrap_or(&self.sigma)
+    }
+
+    /// The target's field without this tick's overlay.
+    pub fn target_sigma(&self) -> &Arc<Vec<f64>> {
         &self.sigma
     }
     /// Descent field: the slot of the target's home neuron.
@@ -405,6 +430,7 @@ impl DiscretizingLayer {
         }
         self.space = space;
         self.obstacles = obstacles;
+        self.overlaid = None;
         self.forget_target();
         if new_layout {
             self.set_screened(prepared.and_then(|p| p.screened_share()));
@@ -439,7 +465,22 @@ impl DiscretizingLayer {
             self.forget_target();
             self.check_point("target", target)?;
         }
-        let result = self.code_and_relax(state, target, new_target);
+        self.overlaid = None;
+        let mut result = self.code_and_relax(state, target, new_target);
+        if result.is_ok() && self.field == FieldMode::Descent {
+            if let Some(overlay) = self.overlay.as_mut() {
+                match overlay.apply(
+                    self.disc.as_ref(),
+                    &self.space,
+                    &self.sigma,
+                    self.lambda,
+                    state,
+                ) {
+                    Ok(o) => self.overlaid = o.map(Arc::new),
+                    Err(e) => result = Err(e),
+                }
+            }
+        }
         if result.is_err() && new_target {
             self.forget_target();
         }
@@ -495,6 +536,7 @@ impl DiscretizingLayer {
                 stats: if fixed { self.fixed } else { None },
                 sink: self.sink,
                 geodesic: geodesic.clone(),
+                lambda: self.lambda,
             }),
         );
     }
@@ -528,6 +570,7 @@ impl DiscretizingLayer {
                     self.sigma = sigma.clone();
                     self.fixed = Some(stats);
                     self.sink = found.sink;
+                    self.lambda = found.lambda;
                     return self.finish(
                         state,
                         target,
@@ -573,6 +616,7 @@ impl DiscretizingLayer {
                             let screened = self.screened.as_mut().expect("checked");
                             let mut sigma = Vec::new();
                             let st = screened.solve(&self.space, sink, &mut sigma)?;
+                            self.lambda = screened.lambda();
                             self.sigma = Arc::new(sigma);
                             self.fixed = Some(st);
                             return self.finish(state, target, st);
@@ -581,6 +625,7 @@ impl DiscretizingLayer {
                     };
                     let mut sigma = vec![0.0; n_active];
                     let cancelled = self.cancelled.clone();
+                    self.lambda = 0.0;
                     let s = self.solver.relax_cancellable(
                         &self.space,
                         &rhs,

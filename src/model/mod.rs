@@ -12,6 +12,7 @@
 //! | Hebbian learning from motor babbling (Sec. 3.4), runs with progress | [`learning`], [`babbling`] |
 //! | plants, Eq. 1 and Eq. 17 | [`plant`] |
 //! | the closed loop (Sec. 3.3, Steps 1–4) | [`closed_loop`] |
+//! | obstacles that change online: a fleet's other robots in one robot's field (Sec. 3.1) | [`fleet`] |
 //! | the paper as printed, or the engineered defaults | [`preset`] |
 
 pub mod babbling;
@@ -21,6 +22,7 @@ pub mod control;
 pub mod discretizing;
 pub mod error;
 pub mod field;
+pub mod fleet;
 pub mod freespace;
 pub mod grid;
 pub mod interneuron;

@@ -20,6 +20,9 @@ pub enum ServiceError {
     /// No live world has this id (`world_ref`: no session holds it any more).
     #[error("no live world {0:?} (world_ref names the world_id of a world some session holds)")]
     WorldNotFound(String),
+    /// A fleet's members must share one world (CreateSession on another, UpdateWorld of one).
+    #[error("fleet: {0}")]
+    FleetWorld(String),
     /// A configured limit would be exceeded.
     #[error("resource exhausted: {0}")]
     Limit(String),

@@ -11,6 +11,7 @@
 //! - [`field`]: the equilibrium and planned speeds for a state (`GetField`);
 //! - [`learning`]: the babbling job (`Learn`);
 //! - [`worlds`]: worlds shared by the sessions whose built worlds are equal;
+//! - [`fleets`]: sessions that see each other as moving obstacles;
 //! - [`weights`]: learned weights for LEARNED sessions (a `--weights DIR` store);
 //! - [`config`]: limits and defaults (TOML);
 //! - [`error`]: everything a request can fail with.
@@ -19,6 +20,7 @@ pub mod config;
 pub mod drive;
 pub mod error;
 pub mod field;
+pub mod fleets;
 pub mod learning;
 pub mod plan;
 pub mod registry;

@@ -118,6 +118,10 @@ pub struct SessionPlan {
     pub clearance: Option<f64>,
     /// The obstacles.
     pub obstacles: Obstacles,
+    /// The plant's radius (state units; 0 = a point): in `clearance` already.
+    pub radius: f64,
+    /// The fleet the session joins ("" = none).
+    pub fleet: String,
 }
 
 impl SessionPlan {
@@ -191,6 +195,8 @@ impl SessionPlan {
             plant,
             clearance: None,
             obstacles,
+            radius: 0.0,
+            fleet: String::new(),
         })
     }
 }

@@ -122,6 +122,8 @@ pub struct Registry {
     /// The fields relaxed for a target, shared by the sessions of a world
     /// (`limits.max_field_cache_bytes`).
     pub fields: Arc<FieldCache>,
+    /// The fleets whose members avoid each other.
+    pub fleets: super::fleets::Fleets,
     /// Where the sessions' long ticks run.
     long_ticks: crate::layers::discretizing::LongTicks,
 }
@@ -220,6 +222,7 @@ impl Registry {
             long_ticks,
             worlds: Worlds::default(),
             fields,
+            fleets: Default::default(),
         })
     }
 
@@ -293,6 +296,7 @@ impl Registry {
         let disc = Arc::new(plan.lattice);
         let (coder, plant, settings, clearance) =
             (plan.coder, plan.plant, plan.settings, plan.clearance);
+        let (radius, fleet) = (plan.radius, plan.fleet);
         let obstacles = Arc::new(plan.obstacles);
         let grid_shape = grid_shape_of(&obstacles);
         let layer_settings = LayerSettings {
@@ -335,6 +339,13 @@ impl Registry {
         layer.set_target_fields(self.fields.clone());
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("s{n}-{:012x}", mix(self.seed ^ n) & 0xffff_ffff_ffff);
+        let fleet = if fleet.is_empty() {
+            None
+        } else {
+            let member = self.fleets.join(&fleet, &world.id, &id, radius)?;
+            layer.set_overlay(crate::model::fleet::Overlay::new(member.clone(), radius));
+            Some(member)
+        };
         let cap = self.config.runtime.channel_capacity;
         let commands = Arc::new(CommandCell::new(
             settings.commands,
@@ -394,6 +405,8 @@ impl Registry {
             field: settings.field,
             preset: settings.preset,
             clearance,
+            radius,
+            fleet,
             grid_shape,
             commands,
             adapter,
@@ -588,6 +601,9 @@ impl Registry {
             .remove(id)
             .ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))?;
         s.cancel.cancel();
+        if let Some(member) = &s.fleet {
+            member.leave();
+        }
         self.hub.remove(id);
         crate::telemetry::metrics::set_sessions(self.sessions.len());
         tracing::info!(session = %id, reason = why, "session closed");

@@ -222,6 +222,10 @@ pub struct Session {
     pub field: FieldMode,
     /// The world's clearance from obstacles (state units; `None` = half a spacing).
     pub clearance: Option<f64>,
+    /// The plant's radius (state units; 0 = a point), in `clearance` already.
+    pub radius: f64,
+    /// Its membership of a fleet, left when the session closes.
+    pub fleet: Option<Arc<super::fleets::FleetMember>>,
     /// The preset of the session's defaults (its wall guard, its default learning rule).
     pub preset: crate::model::preset::Preset,
     /// The shape of the world's occupancy grid, when it has one (UpdateWorld keeps it).

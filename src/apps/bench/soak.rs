@@ -378,6 +378,7 @@ async fn chaos_once(c: &mut Client, rng: &mut Rng, plants: bool, k: u64, tally: 
                         controls: 200_000,
                         f: vec![1.0; 200_000],
                     })),
+                    ..Default::default()
                 },
             );
             match raw.create_session(big).await {

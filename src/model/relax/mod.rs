@@ -180,6 +180,35 @@ pub fn unlimited<R>(f: impl FnOnce(&Setup<'_>) -> R) -> R {
     f(&Setup::new(&|| false, &|_| Ok(())))
 }
 
+/// Solves `(A + shift·I) x = b` exactly (a sparse Cholesky factor) for a small symmetric graph
+/// Laplacian `A` given by its rows (`offsets`, `cols`, unit weights) and its diagonal `diag`,
+/// which may exceed the row's degree (neighbours held fixed elsewhere). `A + shift·I` must be
+/// positive definite: every component has a row whose diagonal exceeds its degree, or
+/// `shift > 0`. The moving obstacles' window of a fleet ([`crate::model::fleet`]) is one such
+/// system: entries come out to their own relative precision, as for the screened field.
+pub(crate) fn solve_small(
+    offsets: Vec<u32>,
+    cols: Vec<u32>,
+    diag: Vec<f64>,
+    shift: f64,
+    b: &[f64],
+) -> Result<Vec<f64>, ModelError> {
+    let weights = vec![1.0f32; cols.len()];
+    let g = graph::WeightedGraph {
+        offsets,
+        cols,
+        weights,
+        diag,
+    };
+    // `within` grounds a node per component only without a shift: give it one, however small
+    let factor = unlimited(|setup| {
+        direct::GroundedCholesky::within(&g, shift.max(f64::MIN_POSITIVE), setup, "window")
+    })?;
+    let mut x = vec![0.0; b.len()];
+    factor.solve(b, &mut x, &mut direct::CholScratch::default());
+    Ok(x)
+}
+
 /// A way to relax spreading activation to its equilibrium.
 ///
 /// A solver's per-layout work (a factor, a hierarchy) is immutable once made and shared:
