@@ -150,6 +150,26 @@ pub enum What {
         /// The process id of `--server`, to sample its memory and threads.
         #[arg(long, requires = "server")]
         server_pid: Option<u32>,
+        /// Instead of the load: robots of one fleet that must avoid each other, `swap` (8
+        /// robots, opposite corners of an open 64² map) or `crossing` (two groups of 16 through
+        /// a junction of a 128² map); prints whether all reached and how close any two came.
+        #[arg(long)]
+        scenario: Option<String>,
+        /// The scenario's map side in cells (default: its full size).
+        #[arg(long)]
+        size: Option<usize>,
+        /// The scenario's robot radius in cells.
+        #[arg(long, default_value_t = 1.5)]
+        radius: f64,
+        /// Run the scenario with `fleet` unset (each robot as if alone).
+        #[arg(long)]
+        no_fleet: bool,
+        /// Where the scenario writes its paths (CSV) and picture (PNG).
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+        /// Rounds before the scenario gives up.
+        #[arg(long, default_value_t = 4000)]
+        max_rounds: usize,
     },
     /// Chaos (sessions created and closed, streams and learning cancelled, refused requests,
     /// plant processes killed) next to well-behaved clients; the server's threads, memory and
@@ -316,7 +336,29 @@ pub fn run(what: What) -> Result<()> {
             rate,
             server,
             server_pid,
+            scenario,
+            size,
+            radius,
+            no_fleet,
+            out,
+            max_rounds,
         } => {
+            if let Some(name) = scenario {
+                use bench::fleet_scenario::{Scenario, ScenarioOptions};
+                let scenario = Scenario::from_name(&name)
+                    .with_context(|| format!("--scenario {name:?}: swap or crossing"))?;
+                let o = ScenarioOptions {
+                    size: size.unwrap_or(scenario.full_size()),
+                    radius,
+                    fleet: !no_fleet,
+                    max_rounds,
+                    out,
+                    ..ScenarioOptions::new(scenario)
+                };
+                let v = super::block_on(bench::fleet_scenario::bench(server, o))?
+                    .context("the fleet scenario")?;
+                return print(&v);
+            }
             let o = bench::fleet::FleetOptions {
                 sessions,
                 cells,

@@ -3,18 +3,19 @@
 //! shares.
 //!
 //! **What a robot treats as an obstacle.** Every other member is a *hole*: the neurons whose
-//! centres lie within `Rb = r_i + r_j + s_i + s_j + d/2` of the member's latest state fall
-//! silent for this robot alone — `r` the radii, `s` each robot's last step (how far it moved
-//! between its last two ticks: the overlay assumes neither moves farther before the next one),
-//! `d` a cell's diagonal (a plant strays that far from the centres it steers by). The world's own
-//! obstacles are already inflated by the robot's radius (its clearance), so the field lives in
-//! the robot's configuration space.
+//! centres lie within `Rb = r_i + r_j + s_i + s_j + h/2` of the member's latest state fall
+//! silent for this robot alone — `r` the radii, `s` each robot's longest step between two of its
+//! ticks (the overlay assumes neither moves farther before the next one; the longest, not the
+//! last, so that a hole does not grow and shrink as a robot starts and stops), `h` the largest
+//! spacing (a plant strays about that far from the centre lines it steers along). The world's
+//! own obstacles are already inflated by the robot's radius (its clearance), so the field lives
+//! in the robot's configuration space.
 //!
-//! **Right of way.** Members are ordered (the service: by when they joined). A member with right
-//! of way over this robot is a capsule instead of a disc: its hole reaches `Rb` further along the
-//! direction it last moved, so the later robot steps out of the earlier one's way rather than
-//! both stepping aside into each other, and no two robots wait on each other for ever: the
-//! earliest robot of any jam sees only discs, which its field leads around.
+//! **Ties.** No robot ever waits for another: its field has no rest point short of its target
+//! (the minimum principle holds in the window as in the shared field), so where two robots
+//! block each other each is led around the other's hole, by the side on which its own field
+//! falls off faster, and exact ties go to the lattice's order of neighbours. In a crowd robots
+//! can still circle one another for a while (a livelock the scenarios measure, not a deadlock).
 //!
 //! **The overlay.** The shared target field stays as it is; around the robot, in a window of
 //! about twice the largest hole, the equilibrium is relaxed again with the holes as Neumann
@@ -38,18 +39,14 @@ pub struct Member {
     pub centre: Vec<f64>,
     /// Its radius (state units).
     pub radius: f64,
-    /// How far it moved between its last two ticks.
+    /// The longest step it has made between two of its ticks.
     pub step: f64,
-    /// The unit direction it last moved in (None: it did not move).
-    pub heading: Option<Vec<f64>>,
-    /// Whether it goes first where the two meet.
-    pub right_of_way: bool,
 }
 
 /// What one tick of a member sees of its fleet.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Seen {
-    /// How far this member moved since its previous tick.
+    /// The longest step this member has made between two of its ticks.
     pub step: f64,
     /// The other members that may matter here.
     pub others: Vec<Member>,
@@ -83,32 +80,15 @@ impl std::fmt::Debug for Overlay {
     }
 }
 
-/// A hole: the points within `reach` of the segment from `from` to `to`.
+/// A hole: the points within `reach` of a member's centre.
 struct Hole {
-    from: Vec<f64>,
-    to: Vec<f64>,
+    centre: Vec<f64>,
     reach: f64,
 }
 
 impl Hole {
     fn distance(&self, c: &[f64]) -> f64 {
-        let (mut dd, mut dc) = (0.0, 0.0);
-        for a in 0..c.len() {
-            let d = self.to[a] - self.from[a];
-            dd += d * d;
-            dc += d * (c[a] - self.from[a]);
-        }
-        let t = if dd > 0.0 {
-            (dc / dd).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        let mut s = 0.0;
-        for a in 0..c.len() {
-            let p = self.from[a] + t * (self.to[a] - self.from[a]);
-            s += (c[a] - p) * (c[a] - p);
-        }
-        s.sqrt()
+        dist(c, &self.centre)
     }
 
     /// How deep `c` lies in the hole, in (0, 1] (0 = outside).
@@ -162,13 +142,11 @@ impl Overlay {
         let n = disc.dim();
         let h = disc.spacing();
         let h_max = h.iter().cloned().fold(0.0, f64::max);
-        let half_diag = 0.5 * h.iter().map(|x| x * x).sum::<f64>().sqrt();
         let r = self.radius;
-        let base_reach = move |own: f64, rj: f64, sj: f64| r + rj + own + sj + half_diag;
+        let base_reach = move |own: f64, rj: f64, sj: f64| r + rj + own + sj + 0.5 * h_max;
         let seen = self.fleet.observe(state, &|own, c, rj, sj| {
-            let rb = base_reach(own, rj, sj);
-            // a hole, its look-ahead and the window around both (see `window` below)
-            dist(state, c) <= 6.0 * rb + 2.0 * h_max
+            // a hole and the window around it (see `window` below)
+            dist(state, c) <= 5.0 * base_reach(own, rj, sj) + 4.0 * h_max
         });
         if seen.others.is_empty() || base.len() != space.len() {
             return Ok(None);
@@ -179,24 +157,12 @@ impl Overlay {
             if m.centre.len() != n {
                 continue;
             }
-            let reach = base_reach(seen.step, m.radius, m.step);
-            let ahead = match (&m.heading, m.right_of_way) {
-                (Some(u), true) if u.len() == n => reach,
-                _ => 0.0,
-            };
-            let to: Vec<f64> = match &m.heading {
-                Some(u) if ahead > 0.0 => {
-                    m.centre.iter().zip(u).map(|(c, u)| c + ahead * u).collect()
-                }
-                _ => m.centre.clone(),
-            };
             let hole = Hole {
-                from: m.centre.clone(),
-                to,
-                reach,
+                centre: m.centre.clone(),
+                reach: base_reach(seen.step, m.radius, m.step),
             };
-            let w = 2.0 * (reach + ahead) + 2.0 * h_max;
-            if hole.distance(state) <= w + reach {
+            let w = 4.0 * hole.reach + 4.0 * h_max;
+            if hole.distance(state) <= w + hole.reach {
                 window = window.max(w);
                 holes.push(hole);
             }
@@ -364,7 +330,7 @@ mod tests {
     }
 
     fn open(k: usize) -> (Lattice, FreeSpace) {
-        let l = Lattice::new(&[0.0, 0.0], &[k as f64, k as f64], &[k, k], false).unwrap();
+        let l = Lattice::new(&[0.0, 0.0], &[k as f64, k as f64], &[k, k]).unwrap();
         let f = FreeSpace::all(&l).unwrap();
         (l, f)
     }
@@ -377,13 +343,11 @@ mod tests {
         (sigma, sink, s.lambda())
     }
 
-    fn member(c: &[f64], right_of_way: bool) -> Member {
+    fn member(c: &[f64]) -> Member {
         Member {
             centre: c.to_vec(),
             radius: 1.5,
             step: 0.0,
-            heading: None,
-            right_of_way,
         }
     }
 
@@ -408,7 +372,7 @@ mod tests {
         let target = [28.5, 16.5];
         let (base, sink, lambda) = screened_field(&l, &f, &target);
         let other = [16.5, 16.5];
-        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&other, false)])));
+        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&other)])));
         let mut ov = Overlay::new(fleet, 1.5);
         // without the overlay the robot drives straight through the member
         let mut q = vec![4.5, 16.5];
@@ -437,8 +401,8 @@ mod tests {
         let target = [20.5, 12.5];
         let (base, sink, lambda) = screened_field(&l, &f, &target);
         let fleet = Arc::new(Fixed(Mutex::new(vec![
-            member(&[12.5, 12.5], false),
-            member(&[13.5, 7.5], true),
+            member(&[12.5, 12.5]),
+            member(&[13.5, 7.5]),
         ])));
         let mut ov = Overlay::new(fleet, 1.5);
         let sigma = ov
@@ -466,7 +430,7 @@ mod tests {
         let target = [20.5, 12.5];
         let (base, sink, lambda) = screened_field(&l, &f, &target);
         let other = [12.5, 12.5];
-        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&other, false)])));
+        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&other)])));
         let mut ov = Overlay::new(fleet, 1.5);
         for q in [[11.5, 12.5], [13.2, 12.5], [12.5, 13.6], [11.8, 11.7]] {
             let sigma = ov.apply(&l, &f, &base, lambda, &q).unwrap().unwrap();
@@ -483,7 +447,7 @@ mod tests {
     fn far_members_leave_the_field_as_it_is() {
         let (l, f) = open(32);
         let (base, _, lambda) = screened_field(&l, &f, &[28.5, 16.5]);
-        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&[28.5, 28.5], false)])));
+        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&[28.5, 28.5])])));
         let mut ov = Overlay::new(fleet, 1.5);
         assert_eq!(ov.apply(&l, &f, &base, lambda, &[4.5, 4.5]).unwrap(), None);
     }
@@ -493,7 +457,7 @@ mod tests {
         let (l, f) = open(24);
         let (base, _, lambda) = screened_field(&l, &f, &[20.5, 12.5]);
         let other = [12.5, 12.5];
-        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&other, false)])));
+        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&other)])));
         let mut ov = Overlay::new(fleet, 1.5);
         let q = [6.5, 12.5];
         let sigma = ov.apply(&l, &f, &base, lambda, &q).unwrap().unwrap();

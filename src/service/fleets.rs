@@ -2,8 +2,7 @@
 //! obstacles ([`crate::model::fleet`]).
 //!
 //! A fleet is its members' latest states behind one lock, held only to record a state and copy
-//! the members near it. Members join in order, which is their right of way (the earlier goes
-//! first). A member's state is the state of its latest tick on any RPC (the discretizing layer
+//! the members near it. A member's state is the state of its latest tick on any RPC (the discretizing layer
 //! records it), and it stays an obstacle until its session closes; the fleet goes when its last
 //! member does. Every member is on the world the fleet was made with (the same `world_id`).
 
@@ -39,8 +38,8 @@ struct Record {
     radius: f64,
     session: String,
     state: Option<Vec<f64>>,
+    /// The longest step between two of its ticks.
     step: f64,
-    heading: Option<Vec<f64>>,
 }
 
 /// One session's membership: its view of the fleet (for its discretizing layer), left when the
@@ -149,10 +148,15 @@ impl FleetView for FleetMember {
             return Seen::default();
         };
         if let Some(prev) = &me.state {
-            let d: Vec<f64> = state.iter().zip(prev).map(|(a, b)| a - b).collect();
-            let step = d.iter().map(|x| x * x).sum::<f64>().sqrt();
-            me.step = step;
-            me.heading = (step > 0.0).then(|| d.iter().map(|x| x / step).collect());
+            let step = state
+                .iter()
+                .zip(prev)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+                .sqrt();
+            if step.is_finite() {
+                me.step = me.step.max(step);
+            }
         }
         me.state = Some(state.to_vec());
         let own = me.step;
@@ -160,14 +164,12 @@ impl FleetView for FleetMember {
             .members
             .iter()
             .filter(|(&k, _)| k != self.order)
-            .filter_map(|(&k, r)| {
+            .filter_map(|(_, r)| {
                 let c = r.state.as_ref()?;
                 near(own, c, r.radius, r.step).then(|| Member {
                     centre: c.clone(),
                     radius: r.radius,
                     step: r.step,
-                    heading: r.heading.clone(),
-                    right_of_way: k < self.order,
                 })
             })
             .collect();
@@ -194,16 +196,16 @@ mod tests {
         assert_eq!(seen.others.len(), 1);
         let m = &seen.others[0];
         assert_eq!(
-            (m.centre.clone(), m.radius, m.right_of_way),
-            (vec![1.0, 1.0], 0.5, true)
+            (m.centre.clone(), m.radius, m.step),
+            (vec![1.0, 1.0], 0.5, 0.0)
         );
-        // a moves: its step and heading follow
+        // a moves: its longest step follows, and stays when it stops
         a.observe(&[1.0, 2.0], &all);
         let m = b.observe(&[3.0, 1.0], &all).others[0].clone();
-        assert_eq!((m.step, m.heading), (1.0, Some(vec![0.0, 1.0])));
-        let seen = a.observe(&[1.0, 2.0], &all);
-        assert!(!seen.others[0].right_of_way, "the later member yields");
-        assert_eq!(seen.step, 0.0);
+        assert_eq!((m.centre, m.step), (vec![1.0, 2.0], 1.0));
+        let seen = a.observe(&[1.0, 2.5], &all);
+        assert_eq!(seen.step, 1.0);
+        assert_eq!(b.observe(&[3.0, 1.0], &all).others[0].step, 1.0);
         assert_eq!(fleets.members("f"), vec!["a".to_string(), "b".to_string()]);
         a.leave();
         assert!(b.observe(&[3.0, 1.0], &all).others.is_empty());

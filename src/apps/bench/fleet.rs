@@ -76,13 +76,13 @@ fn fleet_world(cells: &[usize], obstacles: f64, seed: u64) -> Result<FleetWorld,
 }
 
 /// A `neuropilot serve` child on a free loopback port.
-struct ServeChild {
+pub(crate) struct ServeChild {
     child: std::process::Child,
-    url: String,
+    pub(crate) url: String,
 }
 
 impl ServeChild {
-    fn start() -> Result<Self, AppError> {
+    pub(crate) fn start() -> Result<Self, AppError> {
         use std::io::BufRead;
         let exe = std::env::current_exe().map_err(|source| AppError::Io {
             what: "finding this program".into(),

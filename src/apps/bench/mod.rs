@@ -22,6 +22,7 @@
 pub mod contention;
 pub mod failover;
 pub mod fleet;
+pub mod fleet_scenario;
 pub mod grpc;
 pub mod maps;
 pub mod shm;
