@@ -1840,3 +1840,245 @@ async fn world_ref_names_a_live_world_in_place_of_its_spec() {
     let e = c.create_session(by_ref(&old)).await.unwrap_err();
     assert_eq!(e.code(), Code::NotFound, "{e:?}");
 }
+
+/// Fleets: sessions that name one fleet see each other as moving obstacles.
+mod fleets {
+    use super::*;
+    use neuropilot::apps::bench::fleet_scenario::{run, Scenario, ScenarioOptions};
+
+    /// An open `k × k` map over `[0, k]²`.
+    fn open(k: u32) -> proto::WorldSpec {
+        proto::WorldSpec {
+            lower: vec![0.0, 0.0],
+            upper: vec![f64::from(k), f64::from(k)],
+            cells: vec![k, k],
+            ..Default::default()
+        }
+    }
+
+    /// A fleet member of radius 1.5 on `world` (a holonomic plant: its control is its velocity).
+    fn member(world: proto::WorldSpec, fleet: &str) -> proto::CreateSessionRequest {
+        let mut req = neuropilot::client::session(world, neuropilot::client::holonomic_plant(2));
+        req.plant.as_mut().unwrap().radius = 1.5;
+        let mut spec = req.controller.clone().unwrap_or_default();
+        spec.fleet = fleet.into();
+        req.controller = Some(spec);
+        req
+    }
+
+    fn dist(a: &[f64], b: &[f64]) -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+
+    fn temp(name: &str) -> std::path::PathBuf {
+        std::env::temp_dir().join(format!("neuropilot-fleet-{}-{name}", std::process::id()))
+    }
+
+    #[tokio::test]
+    async fn members_need_one_world_and_the_descent_field_and_keep_their_world() {
+        let (_server, mut c) = common::start_default().await;
+        let a = common::create(&mut c, member(open(32), "f")).await;
+        assert_eq!((a.fleet.as_str(), a.radius), ("f", 1.5));
+        // the radius inflates the world's obstacles: clearance = half a spacing + radius
+        assert_eq!(a.clearance, 2.0);
+        let b = common::create(&mut c, member(open(32), "f")).await;
+        assert_eq!(b.world_id, a.world_id);
+        let e = c.create_session(member(open(16), "f")).await.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert!(e.message().contains(&a.world_id), "{}", e.message());
+        // another radius is another clearance, so another world
+        let mut r = member(open(32), "f");
+        r.plant.as_mut().unwrap().radius = 1.0;
+        let e = c.create_session(r).await.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        let mut d = member(open(32), "g");
+        d.controller.as_mut().unwrap().field = "dipole".into();
+        let e = c.create_session(d).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+        assert!(e.message().contains("controller.fleet"), "{}", e.message());
+        for bad in [-1.0, f64::NAN, f64::INFINITY, 16.0] {
+            let mut r = member(open(32), "h");
+            r.plant.as_mut().unwrap().radius = bad;
+            let e = c.create_session(r).await.unwrap_err();
+            assert_eq!(e.code(), Code::InvalidArgument, "radius {bad}: {e:?}");
+            assert!(e.message().contains("plant.radius"), "{}", e.message());
+        }
+        let e = c
+            .update_world(proto::UpdateWorldRequest {
+                session_id: a.session_id.clone(),
+                world: Some(proto::WorldSpec {
+                    obstacles: vec![ball([16.0, 16.0], 2.0)],
+                    ..Default::default()
+                }),
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert_eq!(
+            common::info(&mut c, &b.session_id).await.world_id,
+            a.world_id
+        );
+    }
+
+    /// Robot `id` ticked over StreamControl from `start` to `target`, its control integrated
+    /// here: its path.
+    async fn drive_past(
+        c: &mut Client,
+        id: &str,
+        start: [f64; 2],
+        target: [f64; 2],
+    ) -> (Vec<[f64; 2]>, bool) {
+        let (tx, mut replies) = common::open_control(c, tick(id, 0, &start, &target), 2).await;
+        let mut q = start;
+        let mut path = vec![q];
+        for seq in 1..600u64 {
+            let r = replies.message().await.unwrap().unwrap();
+            if r.reached {
+                return (path, true);
+            }
+            for a in 0..2 {
+                q[a] += r.control[a] / 3.0;
+            }
+            path.push(q);
+            tx.send(tick("", seq, &q, &[])).await.unwrap();
+        }
+        (path, false)
+    }
+
+    #[tokio::test]
+    async fn a_member_is_avoided_where_it_stands_until_its_session_closes() {
+        let (_server, mut c) = common::start_default().await;
+        let parked = common::create(&mut c, member(open(32), "f")).await;
+        let robot = common::create(&mut c, member(open(32), "f")).await;
+        let at = [16.5, 16.7];
+        // one tick makes the parked robot's state its latest, for good
+        let (_tx, mut r) =
+            common::open_control(&mut c, tick(&parked.session_id, 0, &at, &[28.5, 28.5]), 1).await;
+        r.message().await.unwrap().unwrap();
+        let (path, reached) =
+            drive_past(&mut c, &robot.session_id, [4.5, 16.5], [28.5, 16.5]).await;
+        assert!(reached, "ended at {:?}", path.last());
+        let closest = path
+            .iter()
+            .map(|q| dist(q, &at))
+            .fold(f64::INFINITY, f64::min);
+        assert!(closest >= 3.0, "came within {closest} of the parked robot");
+        // inside the parked robot's disc the robot still gets a control, and it leads away
+        let (_t2, mut r2) = common::open_control(
+            &mut c,
+            tick(&robot.session_id, 0, &[17.3, 16.7], &[28.5, 16.5]),
+            1,
+        )
+        .await;
+        let u = r2.message().await.unwrap().unwrap().control;
+        assert!(
+            u[0] > 0.0 && u.iter().any(|x| *x != 0.0),
+            "control {u:?} at 0.8 from the centre"
+        );
+        drop((_t2, r2));
+        // closed, it is no obstacle: the same drive goes straight through where it stood
+        c.close_session(proto::SessionRef {
+            session_id: parked.session_id.clone(),
+        })
+        .await
+        .unwrap();
+        let (path, reached) =
+            drive_past(&mut c, &robot.session_id, [4.5, 16.5], [28.5, 16.5]).await;
+        assert!(reached);
+        let closest = path
+            .iter()
+            .map(|q| dist(q, &at))
+            .fold(f64::INFINITY, f64::min);
+        assert!(closest < 1.0, "still avoided after the close: {closest}");
+    }
+
+    #[tokio::test]
+    async fn a_server_side_drive_avoids_a_member_too() {
+        let (_server, mut c) = common::start_default().await;
+        let parked = common::create(&mut c, member(open(32), "f")).await;
+        let robot = common::create(&mut c, member(open(32), "f")).await;
+        let at = [16.5, 16.2];
+        let (_tx, mut r) =
+            common::open_control(&mut c, tick(&parked.session_id, 0, &at, &[28.5, 28.5]), 1).await;
+        r.message().await.unwrap().unwrap();
+        let mut steps = common::drive(
+            &mut c,
+            common::drive_request(&robot.session_id, &[4.5, 16.5], &[28.5, 16.5]),
+        )
+        .await;
+        let mut closest = f64::INFINITY;
+        let mut last = None;
+        while let Some(s) = steps.message().await.unwrap() {
+            closest = closest.min(dist(&s.state, &at));
+            last = Some(s);
+        }
+        let last = last.unwrap();
+        assert!(last.reply.unwrap().reached, "ended at {:?}", last.state);
+        assert!(closest >= 3.0, "came within {closest} of the parked robot");
+    }
+
+    /// The swap at full size: 8 robots through the centre of an open 64² map.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn eight_robots_swap_corners_apart_and_only_the_fleet_keeps_them_apart() {
+        let (server, _c) = common::start_default().await;
+        let out = temp("swap");
+        let o = ScenarioOptions {
+            out: Some(out.clone()),
+            ..ScenarioOptions::new(Scenario::Swap)
+        };
+        let v = run(&server.url(), &o).await.unwrap();
+        assert_eq!(v["robots"], 8);
+        assert_eq!(v["all_reached"], true, "{v}");
+        assert_eq!(v["separation_violations"], 0, "{v}");
+        assert!(v["min_gap"].as_f64().unwrap() >= 0.0, "{v}");
+        for k in ["paths", "picture"] {
+            let p = std::path::PathBuf::from(v[k].as_str().unwrap());
+            assert!(std::fs::metadata(&p).unwrap().len() > 0, "{k} at {p:?}");
+        }
+        let unset = run(
+            &server.url(),
+            &ScenarioOptions {
+                fleet: false,
+                ..o.clone()
+            },
+        )
+        .await
+        .unwrap();
+        assert!(
+            unset["separation_violations"].as_u64().unwrap() > 0,
+            "{unset}"
+        );
+        let _ = std::fs::remove_dir_all(out);
+    }
+
+    /// The crossing on a 112² map (the bench's is 128²): two groups of 16 through a junction.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn two_groups_of_sixteen_cross_a_junction_apart_and_only_the_fleet_keeps_them_apart() {
+        let (server, _c) = common::start_default().await;
+        let o = ScenarioOptions {
+            size: 112,
+            ..ScenarioOptions::new(Scenario::Crossing)
+        };
+        let v = run(&server.url(), &o).await.unwrap();
+        assert_eq!(v["robots"], 32);
+        assert_eq!(v["all_reached"], true, "{v}");
+        assert_eq!(v["separation_violations"], 0, "{v}");
+        let unset = run(
+            &server.url(),
+            &ScenarioOptions {
+                fleet: false,
+                ..o.clone()
+            },
+        )
+        .await
+        .unwrap();
+        assert!(
+            unset["separation_violations"].as_u64().unwrap() > 0,
+            "{unset}"
+        );
+    }
+}
