@@ -152,6 +152,36 @@ def test_a_fleet_shares_one_world_named_by_world_ref(server):
         assert e.value.code() == grpc.StatusCode.NOT_FOUND
 
 
+def test_fleet_members_avoid_each_other(server):
+    """Two robots of one fleet (``ControllerSpec.fleet``, ``PlantSpec.radius``) on one open map:
+    one ticks once where it parks, the other drives past it and keeps the sum of their radii
+    clear; a member on another world is FAILED_PRECONDITION."""
+    addr, _ = server
+    world = pb2.WorldSpec(lower=[0, 0], upper=[32, 32], cells=[32, 32])
+    plant = pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1]), radius=1.5)
+    controller = pb2.ControllerSpec(fleet="py-fleet")
+
+    def euler(q, u, dt):
+        return [q[i] + dt * u[i] for i in range(2)]
+
+    with Client(addr) as client:
+        parked = client.create_session(world, plant, controller)
+        robot = client.create_session(plant=plant, controller=controller, world_ref=parked.world_id)
+        assert (robot.fleet, robot.radius, robot.world_id) == ("py-fleet", 1.5, parked.world_id)
+        at = [16.5, 16.7]
+        client.drive(parked.session_id, at, [28.5, 28.5], euler, 0.0, 1)
+        result = client.drive(robot.session_id, [4.5, 16.5], [28.5, 16.5], euler, 1 / 3, 600)
+        assert result.reached, result.final_distance
+        closest = min(((q[0] - at[0]) ** 2 + (q[1] - at[1]) ** 2) ** 0.5 for q in result.states)
+        assert closest >= 3.0, closest
+        other = pb2.WorldSpec(lower=[0, 0], upper=[32, 32], cells=[16, 16])
+        with pytest.raises(grpc.RpcError) as e:
+            client.create_session(other, plant, controller)
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        for s in (parked, robot):
+            client.close(s.session_id)
+
+
 def test_moving_ai_map_scenarios_are_reached_through_stream_control(server):
     """world_from_movingai at the map's resolution (cells left to the server), a holonomic plant,
     the client's own Euler steps through Client.drive: every sampled scenario reached, no step
