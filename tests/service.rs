@@ -1940,8 +1940,8 @@ mod fleets {
             if r.reached {
                 return (path, true);
             }
-            for a in 0..2 {
-                q[a] += r.control[a] / 3.0;
+            for (x, u) in q.iter_mut().zip(&r.control) {
+                *x += u / 3.0;
             }
             path.push(q);
             tx.send(tick("", seq, &q, &[])).await.unwrap();

@@ -52,11 +52,13 @@ pub struct Seen {
     pub others: Vec<Member>,
 }
 
+/// Which members matter to a tick: `near(own step, centre, radius, step)`.
+pub type Near<'a> = &'a dyn Fn(f64, &[f64], f64, f64) -> bool;
+
 /// A member's view of its fleet: where it records its latest state and finds the others'.
 pub trait FleetView: Send + Sync {
-    /// Records `state` as this member's latest and returns the other members for which
-    /// `near(own step, centre, radius, step)` holds.
-    fn observe(&self, state: &[f64], near: &dyn Fn(f64, &[f64], f64, f64) -> bool) -> Seen;
+    /// Records `state` as this member's latest and returns the other members `near` keeps.
+    fn observe(&self, state: &[f64], near: Near<'_>) -> Seen;
 }
 
 /// Largest window, in neurons: a window is shrunk to stay within it (higher dimensions).
@@ -317,7 +319,7 @@ mod tests {
     struct Fixed(Mutex<Vec<Member>>);
 
     impl FleetView for Fixed {
-        fn observe(&self, _: &[f64], near: &dyn Fn(f64, &[f64], f64, f64) -> bool) -> Seen {
+        fn observe(&self, _: &[f64], near: Near<'_>) -> Seen {
             let others = self.0.lock().unwrap().clone();
             Seen {
                 step: 0.0,
@@ -330,7 +332,7 @@ mod tests {
     }
 
     fn open(k: usize) -> (Lattice, FreeSpace) {
-        let l = Lattice::new(&[0.0, 0.0], &[k as f64, k as f64], &[k, k]).unwrap();
+        let l = Lattice::new(&[0.0, 0.0], &[k as f64, k as f64], &[k, k], false).unwrap();
         let f = FreeSpace::all(&l).unwrap();
         (l, f)
     }

@@ -7,7 +7,7 @@
 //! member does. Every member is on the world the fleet was made with (the same `world_id`).
 
 use super::error::ServiceError;
-use crate::model::fleet::{FleetView, Member, Seen};
+use crate::model::fleet::{FleetView, Member, Near, Seen};
 use dashmap::DashMap;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, Weak};
@@ -141,7 +141,7 @@ impl Drop for FleetMember {
 }
 
 impl FleetView for FleetMember {
-    fn observe(&self, state: &[f64], near: &dyn Fn(f64, &[f64], f64, f64) -> bool) -> Seen {
+    fn observe(&self, state: &[f64], near: Near<'_>) -> Seen {
         let mut inner = self.fleet.lock();
         // a member that has left records nothing (a tick still running as its session closed)
         let Some(me) = inner.members.get_mut(&self.order) else {
