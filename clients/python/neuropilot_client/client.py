@@ -142,6 +142,11 @@ class _Session:
     # its x-session-id: made here before CreateSession and sent with every call of the session
     # (its creation and re-creations too), so a proxy hashing on it routes them to one replica
     key: str
+    # its ControllerSpec.fleet ("" = none), and the last state and target a drive sent for it
+    # (where a fleet that moves makes it an obstacle again)
+    fleet: str = ""
+    state: Optional[list] = None
+    target: Optional[list] = None
 
 
 class Client:
@@ -162,7 +167,10 @@ class Client:
     on another healthy replica and primed with one tick while the draining one still answers,
     then the loop switches to it; when the replica becomes UNAVAILABLE, the same happens at once.
     Either way the loop carries on from the last state it saw (``DriveResult.failovers`` counts
-    the moves). With one address (a server, or a proxy in front of replicas) a session is made
+    the moves). The sessions of one fleet (``ControllerSpec.fleet``) live on one replica,
+    since they must see each other: the first decides where, and when one moves the others move
+    with it, each made again there and primed with one tick at the last state a drive sent for
+    it. With one address (a server, or a proxy in front of replicas) a session is made
     again through it. The helpers here (``drive``, ``learn``, ``update_world``, ``get_session``,
     ``close``) take the id ``create_session`` returned and follow the session wherever it moved.
     Every call of a session, its creation included, carries the metadata ``x-session-id``: a
@@ -188,6 +196,9 @@ class Client:
         # world_id -> the last WorldSpec sent for it, and the replica that holds it
         self._world_specs: dict = {}
         self._world_replica: dict = {}
+        # fleet name -> the replica its sessions live on (they must see each other)
+        self._fleet_replica: dict = {}
+        self._fleet_lock = threading.RLock()
         self._turn = 0
         self._use(0)
 
@@ -252,7 +263,15 @@ class Client:
         if controller is not None:
             request.controller.CopyFrom(controller)
         key = uuid.uuid4().hex
-        if world_ref is not None and len(self._replicas) > 1 and world_ref in self._world_replica:
+        fleet = request.controller.fleet
+        if fleet and len(self._replicas) > 1 and fleet in self._fleet_replica:
+            # a fleet's sessions live on one replica; one that stopped serving moves them all
+            with self._fleet_lock:
+                home = self._fleet_replica[fleet]
+                if not self._replicas[home].healthy():
+                    home = self._move_fleet(fleet, avoid=home)
+                info, i = self._create_in([home], request, key, timeout=timeout)
+        elif world_ref is not None and len(self._replicas) > 1 and world_ref in self._world_replica:
             info, i = self._create_in([self._world_replica[world_ref]], request, key, timeout=timeout)
         else:
             info, i = self._create(request, key, timeout=timeout)
@@ -267,7 +286,9 @@ class Client:
             remembered.ClearField("world_ref")
             self._world_specs.setdefault(info.world_id, self._world_specs[world_ref])
         self._world_replica[info.world_id] = i
-        self._sessions[info.session_id] = _Session(remembered, i, info.session_id, key)
+        self._sessions[info.session_id] = _Session(remembered, i, info.session_id, key, fleet)
+        if fleet:
+            self._fleet_replica[fleet] = i
         return info
 
     def _create(self, request, key: str, *, timeout=None, avoid: Optional[int] = None):
@@ -346,10 +367,55 @@ class Client:
         return self._replicas[s.replica].stub, s.server_id, _key(s.key)
 
     def _move(self, session_id: str) -> None:
-        """Creates session ``session_id`` again on another healthy replica."""
+        """Creates session ``session_id`` again on another healthy replica (a fleet's member: on
+        the replica its fleet moved to, if it has moved already)."""
         s = self._sessions[session_id]
-        info, i = self._create(s.request, s.key, avoid=s.replica)
+        order = self._fleet_order(s)
+        if order is not None:
+            info, i = self._create_in(order, s.request, s.key)
+        else:
+            info, i = self._create(s.request, s.key, avoid=s.replica)
         self._adopt(session_id, info, i, close_old=False)
+
+    def _fleet_order(self, s: _Session) -> Optional[list]:
+        """Where a moving fleet member goes: its fleet's replica when the fleet has moved there
+        already (and it serves), else None (the next healthy replica, which the fleet follows)."""
+        if not s.fleet:
+            return None
+        home = self._fleet_replica.get(s.fleet)
+        if home is None or home == s.replica or not self._replicas[home].healthy():
+            return None
+        return [home]
+
+    def _follow_fleet(self, session_id: str) -> None:
+        """Session ``session_id`` of a fleet has moved: every other session of its fleet moves to
+        the same replica, made again there and primed with one tick at the last state a drive
+        sent for it (so the robots see each other there as they did)."""
+        s = self._sessions[session_id]
+        if not s.fleet:
+            return
+        with self._fleet_lock:
+            self._fleet_replica[s.fleet] = s.replica
+            for other, t in list(self._sessions.items()):
+                if other == session_id or t.fleet != s.fleet or t.replica == s.replica:
+                    continue
+                if t.state is not None:
+                    info, i = self._prepare([s.replica], t.request, t.key, t.state, t.target)
+                else:
+                    info, i = self._create_in([s.replica], t.request, t.key)
+                # not closed on the old replica: a drive may still stream there, and switches
+                # over by itself at its next reply
+                self._adopt(other, info, i, close_old=False)
+
+    def _move_fleet(self, fleet: str, *, avoid: int) -> int:
+        """Moves every session of ``fleet`` to another healthy replica: its index."""
+        members = [sid for sid, t in self._sessions.items() if t.fleet == fleet]
+        if not members:
+            self._fleet_replica.pop(fleet, None)
+            return self._order(avoid)[0]
+        self._move(members[0])
+        self._follow_fleet(members[0])
+        return self._sessions[members[0]].replica
 
     def get_session(self, session_id: str, *, timeout: Optional[float] = None):
         """``GetSession`` of a session, wherever it lives now."""
@@ -421,6 +487,8 @@ class Client:
         try:
             while True:
                 stub, sid, md = self._where(session_id)
+                # the replica this stream is on (a fleet that moves may move the session meanwhile)
+                here = self._sessions[session_id].replica if movable else None
                 outbox: queue.Queue = queue.Queue()
 
                 def requests(outbox=outbox) -> Iterator[Any]:
@@ -433,6 +501,9 @@ class Client:
                 # a stream (the first, or one on the replica the session moved to) starts from
                 # the last state without a reply, with the session and the target
                 outbox.put(request(len(run.replies), run.states[-1], session_id=sid, target=target))
+                if movable:
+                    self._sessions[session_id].state = run.states[-1]
+                    self._sessions[session_id].target = target
                 call = stub.StreamControl(requests(), timeout=timeout, metadata=md)
                 move = False
                 try:
@@ -450,20 +521,25 @@ class Client:
                             return run
                         state = [float(x) for x in plant_step(run.states[-1], list(reply.control), dt)]
                         run.states.append(state)
+                        if movable and self._sessions[session_id].replica != here:
+                            move = True  # moved with its fleet: the next state goes there
+                            break
                         due = tried is None or time.monotonic() - tried >= _RETRY_PREPARE
                         if reply.draining and movable and pending is None and due and run.failovers < max_moves:
                             # the replica still answers: the session is made elsewhere meanwhile
                             # (again after a pause, if no replica took it: one may become ready)
                             tried = time.monotonic()
                             s = self._sessions[session_id]
-                            pending = helper.submit(self._prepare, self._order(s.replica), s.request,
-                                                    s.key, state, target)
+                            order = self._fleet_order(s) or self._order(s.replica)
+                            pending = helper.submit(self._prepare, order, s.request, s.key, state, target)
                         if pending is not None and pending.done():
                             if pending.exception() is None:
                                 move = True  # ready elsewhere: the next state goes there
                                 break
                             pending = None  # not made: the draining replica goes on
                         outbox.put(request(run.steps, state))
+                        if movable:
+                            self._sessions[session_id].state = state
                     else:
                         if not movable:
                             raise RuntimeError("the server ended the control stream early")
@@ -481,6 +557,14 @@ class Client:
                     return run
                 if run.failovers >= max_moves:
                     raise _NoReplica(f"session {session_id} moved {run.failovers} times without finishing")
+                if self._sessions[session_id].replica != here:
+                    # its fleet moved it already: the session made there is the one to go on with
+                    if pending is not None:
+                        key = self._sessions[session_id].key
+                        pending.add_done_callback(lambda f, key=key: self._close_unused(f, key))
+                        pending = None
+                    run.failovers += 1
+                    continue
                 prepared = None
                 if pending is not None:
                     # the replica went away (or the session is ready elsewhere): the prepared one
@@ -489,10 +573,12 @@ class Client:
                     except grpc.RpcError:
                         prepared = None
                     pending = None
-                if prepared is not None:
-                    self._adopt(session_id, *prepared, close_old=True)
-                else:
-                    self._move(session_id)
+                with self._fleet_lock:
+                    if prepared is not None:
+                        self._adopt(session_id, *prepared, close_old=True)
+                    else:
+                        self._move(session_id)
+                    self._follow_fleet(session_id)
                 run.failovers += 1
         finally:
             if helper is not None:

@@ -123,3 +123,41 @@ def test_a_learned_session_moves_to_another_replica_when_its_replica_drains(repl
     run = drive_through_a_stop(replicas, signal.SIGTERM, learned)
     # the replica that was stopped drained: some reply said so before the move
     assert any(r.draining for r in run.replies)
+
+
+def test_a_fleet_stays_on_one_replica_and_moves_together(replicas):
+    """Two robots of one fleet are made on one replica (the second from the world's spec, which
+    the turn between replicas would put on the other); when that replica is killed under one
+    robot's drive, the parked robot moves along, so the driving one still keeps clear of it."""
+    addresses = [a for a, _ in replicas]
+    world = pb2.WorldSpec(lower=[0, 0], upper=[32, 32], cells=[32, 32])
+    plant = pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1]), radius=1.5)
+    fleet = pb2.ControllerSpec(fleet="moving")
+
+    def euler(q, u, dt):
+        return [q[i] + dt * u[i] for i in range(2)]
+
+    with Client(addresses) as client:
+        client.wait_ready(timeout=30)
+        parked = client.create_session(world, plant, fleet)
+        robot = client.create_session(world, plant, fleet)
+        home = home_of(replicas, parked.session_id)
+        assert home_of(replicas, robot.session_id) == home
+        at = [16.5, 16.7]
+        client.drive(parked.session_id, at, [28.5, 28.5], euler, 0.0, 1, timeout=60)
+        steps = 0
+
+        def step(q, u, dt):
+            nonlocal steps
+            steps += 1
+            if steps == 5:
+                replicas[home][1].send_signal(signal.SIGKILL)
+            return euler(q, u, dt)
+
+        run = client.drive(robot.session_id, [4.5, 16.5], [28.5, 16.5], step, 1 / 3, 600, timeout=120)
+        assert run.reached, run.final_distance
+        assert run.failovers >= 1
+        closest = min(math.dist(q, at) for q in run.states)
+        assert closest >= 3.0, closest
+        moved = [client.get_session(s.session_id, timeout=10).session_id for s in (parked, robot)]
+        assert {home_of(replicas, m) for m in moved} == {1 - home}
