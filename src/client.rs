@@ -191,6 +191,11 @@ struct Remembered {
     /// the session (its creation and re-creations too), so a proxy hashing on it routes them all
     /// to one replica.
     key: String,
+    /// Its `ControllerSpec.fleet` ("" = none).
+    fleet: String,
+    /// The last state and target a drive sent for it (where a fleet that moves makes it an
+    /// obstacle again).
+    last: Option<(Vec<f64>, Vec<f64>)>,
 }
 
 /// A new session key: 128 random bits in hex.
@@ -221,7 +226,10 @@ fn session_key() -> String {
 /// at once. Either way the loop carries on from the last state ([`ClosedLoop::failovers`]). With
 /// one address (a server, or a proxy in front of replicas) a session is made again through it.
 /// Every call of a session, its creation included, carries the metadata `x-session-id`: a key
-/// the client makes per session, for an L7 proxy to route on.
+/// the client makes per session, for an L7 proxy to route on. The sessions of one fleet
+/// (`ControllerSpec.fleet`) live on one replica, since they must see each other: the first
+/// decides where, and when one moves the others move with it, each made again there and primed
+/// with one tick at the last state a drive sent for it.
 #[derive(Debug, Clone)]
 pub struct Client {
     inner: RawClient,
@@ -229,6 +237,8 @@ pub struct Client {
     sessions: std::collections::HashMap<String, Remembered>,
     /// By world id: the last `WorldSpec` sent for it and the replica that holds it.
     worlds: std::collections::HashMap<String, (proto::WorldSpec, usize)>,
+    /// By fleet name: the replica its sessions live on.
+    fleets: std::collections::HashMap<String, usize>,
     turn: usize,
 }
 
@@ -247,6 +257,7 @@ impl Client {
             replicas: vec![r],
             sessions: Default::default(),
             worlds: Default::default(),
+            fleets: Default::default(),
             turn: 0,
         })
     }
@@ -295,6 +306,7 @@ impl Client {
             replicas,
             sessions: Default::default(),
             worlds: Default::default(),
+            fleets: Default::default(),
             turn: first,
         })
     }
@@ -363,12 +375,27 @@ impl Client {
             .then(|| self.worlds.get(&req.world_ref))
             .flatten()
             .cloned();
-        let (info, replica) = match &held {
-            Some((_, at)) if self.replicas.len() > 1 => {
+        let fleet = req
+            .controller
+            .as_ref()
+            .map_or(String::new(), |c| c.fleet.clone());
+        let home = self.fleets.get(&fleet).copied();
+        let (info, replica) = match (&held, home) {
+            // a fleet's sessions live on one replica; one that stopped serving moves them all
+            (_, Some(mut at)) if self.replicas.len() > 1 && !fleet.is_empty() => {
+                if !self.replicas[at].healthy().await {
+                    at = self.move_fleet(&fleet, at).await?;
+                }
+                create_in_order(self.replicas.clone(), vec![at], &req, &key).await?
+            }
+            (Some((_, at)), _) if self.replicas.len() > 1 => {
                 create_in_order(self.replicas.clone(), vec![*at], &req, &key).await?
             }
             _ => self.create_on_some(&req, &key, None).await?,
         };
+        if !fleet.is_empty() {
+            self.fleets.insert(fleet.clone(), replica);
+        }
         let mut request = req;
         if let Some(w) = &request.world {
             self.worlds
@@ -386,9 +413,73 @@ impl Client {
                 replica,
                 server_id: info.session_id.clone(),
                 key,
+                fleet,
+                last: None,
             },
         );
         Ok(info)
+    }
+
+    /// Session `session_id` of a fleet has moved: every other session of its fleet moves to the
+    /// same replica, made again there and primed with one tick at the last state a drive sent
+    /// for it (so the robots see each other there as they did); what is left on the old replica
+    /// is closed in the background.
+    async fn follow_fleet(&mut self, session_id: &str) -> Result<(), ClientError> {
+        let Some(s) = self.sessions.get(session_id) else {
+            return Ok(());
+        };
+        if s.fleet.is_empty() {
+            return Ok(());
+        }
+        let (fleet, to) = (s.fleet.clone(), s.replica);
+        self.fleets.insert(fleet.clone(), to);
+        let others: Vec<(String, Remembered)> = self
+            .sessions
+            .iter()
+            .filter(|(id, t)| id.as_str() != session_id && t.fleet == fleet && t.replica != to)
+            .map(|(id, t)| (id.clone(), t.clone()))
+            .collect();
+        for (id, t) in others {
+            let (info, at) =
+                create_in_order(self.replicas.clone(), vec![to], &t.request, &t.key).await?;
+            if let Some((state, target)) = &t.last {
+                let prime = proto::ControlRequest {
+                    session_id: info.session_id.clone(),
+                    state: state.clone(),
+                    target: target.clone(),
+                    ..Default::default()
+                };
+                let mut inner = self.replicas[at].inner.clone();
+                let call = with_session(tokio_stream::once(prime), &t.key);
+                if let Ok(replies) = inner.stream_control(call).await {
+                    let _ = replies.into_inner().message().await;
+                }
+            }
+            let mut left = self.replicas[t.replica].inner.clone();
+            let (old, key) = (t.server_id.clone(), t.key.clone());
+            tokio::spawn(async move {
+                let r = with_session(proto::SessionRef { session_id: old }, &key);
+                let _ = left.close_session(r).await;
+            });
+            self.adopt(&id, info, at);
+        }
+        Ok(())
+    }
+
+    /// Moves every session of `fleet` off replica `from` to another healthy one: its index.
+    async fn move_fleet(&mut self, fleet: &str, from: usize) -> Result<usize, ClientError> {
+        let first = self
+            .sessions
+            .iter()
+            .find(|(_, t)| t.fleet == fleet)
+            .map(|(id, _)| id.clone());
+        let Some(first) = first else {
+            self.fleets.remove(fleet);
+            return Ok(self.order(Some(from))[0]);
+        };
+        self.move_session(&first).await?;
+        self.follow_fleet(&first).await?;
+        Ok(self.sessions[&first].replica)
     }
 
     /// Creates `req` on a replica, trying them in turn from the next one (`avoid` last):
@@ -458,6 +549,7 @@ impl Client {
     ) -> Result<ControlStream, ClientError> {
         let t0 = Instant::now();
         self.move_session(session_id).await?;
+        self.follow_fleet(session_id).await?;
         let stream = self.open_stream_at(session_id, step as u64).await?;
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         run.count_move(step, ms, ms, false);
@@ -511,6 +603,7 @@ impl Client {
             let _ = left.close_session(r).await;
         });
         self.adopt(session_id, info, to);
+        self.follow_fleet(session_id).await?;
         let stream = self.open_stream_at(session_id, step as u64).await?;
         run.count_move(
             step,
@@ -635,6 +728,9 @@ impl Client {
             // a stream's first request carries the target (the first stream's, or the one on
             // the replica the session moved to)
             let first = stream.seq == stream.first;
+            if let Some(s) = self.sessions.get_mut(session_id) {
+                s.last = Some((q.clone(), target.to_vec()));
+            }
             let reply = match stream.tick(&q, first.then_some(target), None).await {
                 Ok(r) => r,
                 // (NOT_FOUND: the replica no longer knows the session, restarted or, behind a

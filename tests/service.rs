@@ -1407,6 +1407,80 @@ mod replicas {
         assert_eq!(r["prepared"], 2, "{r}");
     }
 
+    /// Two robots of one fleet live on one replica (the second made from the world's spec, which
+    /// the turn between replicas would put on the other) and move together: the replica drains
+    /// under one robot's drive, and the parked robot, made again on the other replica at its
+    /// last state, is still avoided there.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_fleet_stays_on_one_replica_and_moves_together() {
+        let dir = weights_dir("fleet");
+        let cfg = dir.join("serve.toml");
+        std::fs::write(&cfg, "[runtime]\nshutdown_grace_ms = 3000\n").unwrap();
+        let a: Vec<&std::ffi::OsStr> = vec!["--config".as_ref(), cfg.as_os_str()];
+        let replicas = [ServeProcess::start(&a), ServeProcess::start(&a)];
+        let urls: Vec<&str> = replicas.iter().map(|r| r.url.as_str()).collect();
+        let mut client = Replicated::connect_any(&urls).await.unwrap();
+        let world = proto::WorldSpec {
+            lower: vec![0.0, 0.0],
+            upper: vec![32.0, 32.0],
+            cells: vec![32, 32],
+            ..Default::default()
+        };
+        let mut req = neuropilot::client::session(world, neuropilot::client::holonomic_plant(2));
+        req.plant.as_mut().unwrap().radius = 1.5;
+        req.controller = Some(proto::ControllerSpec {
+            fleet: "moving".into(),
+            ..Default::default()
+        });
+        let parked = client.create_session(req.clone()).await.unwrap();
+        let robot = client.create_session(req).await.unwrap();
+        let home = serving(&replicas, &parked.session_id).await;
+        assert_eq!(serving(&replicas, &robot.session_id).await, home);
+        let at = [16.5, 16.7];
+        let euler = |q: &[f64], u: &[f64], dt: f64| -> Vec<f64> {
+            q.iter().zip(u).map(|(x, u)| x + dt * u).collect()
+        };
+        client
+            .drive(&parked.session_id, &at, &[28.5, 28.5], euler, 0.0, 0)
+            .await
+            .unwrap();
+        let mut steps = 0;
+        let run = client
+            .drive(
+                &robot.session_id,
+                &[4.5, 16.5],
+                &[28.5, 16.5],
+                |q, u, dt| {
+                    steps += 1;
+                    if steps == 5 {
+                        replicas[home].signal(libc::SIGTERM);
+                    }
+                    euler(q, u, dt)
+                },
+                1.0 / 3.0,
+                600,
+            )
+            .await
+            .unwrap();
+        assert_eq!(run.end, LoopEnd::Reached);
+        assert!(run.failovers >= 1, "{}", run.failovers);
+        let closest = run
+            .states
+            .iter()
+            .map(|q| neuropilot::model::closed_loop::dist(q, &at))
+            .fold(f64::INFINITY, f64::min);
+        assert!(closest >= 3.0, "came within {closest} of the parked robot");
+        assert_eq!(
+            client.replica_of(&parked.session_id),
+            client.replica_of(&robot.session_id)
+        );
+        assert_eq!(
+            client.replica_of(&robot.session_id),
+            Some(replicas[1 - home].url.as_str())
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_drive_moves_to_another_replica_when_its_replica_is_killed() {
         fail_over(libc::SIGKILL, false).await;
