@@ -198,6 +198,39 @@ struct Remembered {
     last: Option<(Vec<f64>, Vec<f64>)>,
 }
 
+/// 64-bit FNV-1a: the same in every client (the Python one's too), so that clients agree on a
+/// fleet's replica and key.
+fn fnv1a(parts: &[&[u8]]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in parts.iter().flat_map(|p| p.iter()) {
+        h = (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// The `x-session-id` of every session of `fleet`: one key for the whole fleet, so that a proxy
+/// hashing on it routes the fleet to one replica (it depends on the name alone).
+pub fn fleet_key(fleet: &str) -> String {
+    format!(
+        "fleet-{:016x}{:016x}",
+        fnv1a(&[b"key-a:", fleet.as_bytes()]),
+        fnv1a(&[b"key-b:", fleet.as_bytes()])
+    )
+}
+
+/// Where `fleet` goes among replicas: the one of highest rank that serves (rendezvous hashing),
+/// so that clients with the same addresses put a fleet on the same replica, and move it to the
+/// same next one.
+pub fn fleet_rank(fleet: &str, address: &str) -> u64 {
+    // the address as `host:port`, with or without a scheme: the Python client's addresses
+    let bare = address
+        .strip_prefix("http://")
+        .or_else(|| address.strip_prefix("https://"))
+        .unwrap_or(address)
+        .trim_end_matches('/');
+    fnv1a(&[fleet.as_bytes(), b"\0", bare.as_bytes()])
+}
+
 /// A new session key: 128 random bits in hex.
 fn session_key() -> String {
     use std::hash::{BuildHasher, Hasher};
@@ -229,7 +262,10 @@ fn session_key() -> String {
 /// the client makes per session, for an L7 proxy to route on. The sessions of one fleet
 /// (`ControllerSpec.fleet`) live on one replica, since they must see each other: the first
 /// decides where, and when one moves the others move with it, each made again there and primed
-/// with one tick at the last state a drive sent for it.
+/// with one tick at the last state a drive sent for it. Clients with the same addresses agree on
+/// a fleet's replica (rendezvous hashing of the fleet's name over the addresses, [`fleet_rank`]),
+/// and every session of a fleet sends one `x-session-id` ([`fleet_key`]), so a fleet whose robots
+/// run separate clients, directly or through a proxy, lives on one replica too.
 #[derive(Debug, Clone)]
 pub struct Client {
     inner: RawClient,
@@ -370,32 +406,36 @@ impl Client {
         &mut self,
         req: proto::CreateSessionRequest,
     ) -> Result<proto::SessionInfo, ClientError> {
-        let key = session_key();
-        let held = (!req.world_ref.is_empty())
-            .then(|| self.worlds.get(&req.world_ref))
-            .flatten()
-            .cloned();
         let fleet = req
             .controller
             .as_ref()
             .map_or(String::new(), |c| c.fleet.clone());
-        let home = self.fleets.get(&fleet).copied();
-        let (info, replica) = match (&held, home) {
-            // a fleet's sessions live on one replica; one that stopped serving moves them all
-            (_, Some(mut at)) if self.replicas.len() > 1 && !fleet.is_empty() => {
-                if !self.replicas[at].healthy().await {
-                    at = self.move_fleet(&fleet, at).await?;
-                }
-                create_in_order(self.replicas.clone(), vec![at], &req, &key).await?
+        let key = if fleet.is_empty() {
+            session_key()
+        } else {
+            fleet_key(&fleet)
+        };
+        let held = (!req.world_ref.is_empty())
+            .then(|| self.worlds.get(&req.world_ref))
+            .flatten()
+            .cloned();
+        let (info, replica) = match &held {
+            // a fleet's sessions live on one replica, the same for every client (rendezvous
+            // hashing): the first of the fleet's order that serves
+            _ if self.replicas.len() > 1 && !fleet.is_empty() => {
+                let order = self.fleet_ranked(&fleet, None);
+                create_in_order(self.replicas.clone(), order, &req, &key).await?
             }
-            (Some((_, at)), _) if self.replicas.len() > 1 => {
+            Some((_, at)) if self.replicas.len() > 1 => {
                 create_in_order(self.replicas.clone(), vec![*at], &req, &key).await?
             }
             _ => self.create_on_some(&req, &key, None).await?,
         };
-        if !fleet.is_empty() {
-            self.fleets.insert(fleet.clone(), replica);
-        }
+        let moved = !fleet.is_empty()
+            && self
+                .fleets
+                .insert(fleet.clone(), replica)
+                .is_some_and(|was| was != replica);
         let mut request = req;
         if let Some(w) = &request.world {
             self.worlds
@@ -417,7 +457,27 @@ impl Client {
                 last: None,
             },
         );
+        if moved {
+            // the fleet's replica stopped serving: its other sessions here follow
+            self.follow_fleet(&info.session_id).await?;
+        }
         Ok(info)
+    }
+
+    /// The replicas in `fleet`'s order ([`fleet_rank`]), `avoid` last.
+    fn fleet_ranked(&self, fleet: &str, avoid: Option<usize>) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.replicas.len()).collect();
+        order.sort_by_key(|&i| {
+            (
+                std::cmp::Reverse(fleet_rank(fleet, &self.replicas[i].url)),
+                i,
+            )
+        });
+        if let Some(a) = avoid {
+            order.retain(|&i| i != a);
+            order.push(a);
+        }
+        order
     }
 
     /// Session `session_id` of a fleet has moved: every other session of its fleet moves to the
@@ -466,22 +526,6 @@ impl Client {
         Ok(())
     }
 
-    /// Moves every session of `fleet` off replica `from` to another healthy one: its index.
-    async fn move_fleet(&mut self, fleet: &str, from: usize) -> Result<usize, ClientError> {
-        let first = self
-            .sessions
-            .iter()
-            .find(|(_, t)| t.fleet == fleet)
-            .map(|(id, _)| id.clone());
-        let Some(first) = first else {
-            self.fleets.remove(fleet);
-            return Ok(self.order(Some(from))[0]);
-        };
-        self.move_session(&first).await?;
-        self.follow_fleet(&first).await?;
-        Ok(self.sessions[&first].replica)
-    }
-
     /// Creates `req` on a replica, trying them in turn from the next one (`avoid` last):
     /// the session and the replica's index.
     async fn create_on_some(
@@ -522,11 +566,17 @@ impl Client {
 
     /// Creates session `session_id` again on another healthy replica.
     async fn move_session(&mut self, session_id: &str) -> Result<(), ClientError> {
-        let (req, from, key) = match self.sessions.get(session_id) {
-            Some(s) => (s.request.clone(), s.replica, s.key.clone()),
+        let (req, from, key, fleet) = match self.sessions.get(session_id) {
+            Some(s) => (s.request.clone(), s.replica, s.key.clone(), s.fleet.clone()),
             None => return Err(ClientError::StreamEnded),
         };
-        let (info, to) = self.create_on_some(&req, &key, Some(from)).await?;
+        let (info, to) = if fleet.is_empty() || self.replicas.len() == 1 {
+            self.create_on_some(&req, &key, Some(from)).await?
+        } else {
+            // a fleet moves to the next replica of its order, as every client's does
+            let order = self.fleet_ranked(&fleet, Some(from));
+            create_in_order(self.replicas.clone(), order, &req, &key).await?
+        };
         self.adopt(session_id, info, to);
         Ok(())
     }
@@ -563,7 +613,11 @@ impl Client {
     fn prepare_move(&mut self, session_id: &str, state: &[f64], target: &[f64]) -> Option<Pending> {
         let s = self.sessions.get(session_id)?;
         let (req, from, key) = (s.request.clone(), s.replica, s.key.clone());
-        let order = self.order(Some(from));
+        let order = if s.fleet.is_empty() || self.replicas.len() == 1 {
+            self.order(Some(from))
+        } else {
+            self.fleet_ranked(&s.fleet.clone(), Some(from))
+        };
         let replicas = self.replicas.clone();
         let (state, target) = (state.to_vec(), target.to_vec());
         Some(tokio::spawn(async move {

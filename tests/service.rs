@@ -1407,6 +1407,25 @@ mod replicas {
         assert_eq!(r["prepared"], 2, "{r}");
     }
 
+    /// The fleet's key and rank are the Python client's too (the literals are its values), so
+    /// clients in either language put a fleet on one replica.
+    #[test]
+    fn fleet_keys_and_ranks_agree_with_the_python_client() {
+        use neuropilot::client::{fleet_key, fleet_rank};
+        assert_eq!(
+            fleet_key("warehouse-1"),
+            "fleet-a1a0b54987b8da9df8b6e9db8d95a1a0"
+        );
+        assert_eq!(
+            fleet_rank("warehouse-1", "10.0.0.1:50051"),
+            16301358098069676125
+        );
+        assert_eq!(
+            fleet_rank("warehouse-1", "http://10.0.0.1:50051"),
+            fleet_rank("warehouse-1", "10.0.0.1:50051")
+        );
+    }
+
     /// Two robots of one fleet live on one replica (the second made from the world's spec, which
     /// the turn between replicas would put on the other) and move together: the replica drains
     /// under one robot's drive, and the parked robot, made again on the other replica at its
@@ -1433,9 +1452,17 @@ mod replicas {
             ..Default::default()
         });
         let parked = client.create_session(req.clone()).await.unwrap();
-        let robot = client.create_session(req).await.unwrap();
+        let robot = client.create_session(req.clone()).await.unwrap();
         let home = serving(&replicas, &parked.session_id).await;
         assert_eq!(serving(&replicas, &robot.session_id).await, home);
+        // another client (another robot's process), its addresses in another order, agrees
+        let reversed: Vec<&str> = urls.iter().rev().copied().collect();
+        let mut other = Replicated::connect_any(&reversed).await.unwrap();
+        for _ in 0..2 {
+            let third = other.create_session(req.clone()).await.unwrap();
+            assert_eq!(serving(&replicas, &third.session_id).await, home);
+            other.close(&third.session_id).await.unwrap();
+        }
         let at = [16.5, 16.7];
         let euler = |q: &[f64], u: &[f64], dt: f64| -> Vec<f64> {
             q.iter().zip(u).map(|(x, u)| x + dt * u).collect()

@@ -126,6 +126,29 @@ CONTROLLER = "neuropilot.v1.Controller"
 _RETRY_PREPARE = 0.2
 
 
+def _fnv1a(data: bytes) -> int:
+    """64-bit FNV-1a: the same in every client, so that clients agree on a fleet's replica."""
+    h = 0xCBF29CE484222325
+    for b in data:
+        h = ((h ^ b) * 0x100000001B3) & 0xFFFFFFFFFFFFFFFF
+    return h
+
+
+def fleet_key(fleet: str) -> str:
+    """The ``x-session-id`` of every session of ``fleet``: one key for the whole fleet, so that a
+    proxy hashing on it routes the fleet to one replica (the clients agree on it: it depends on
+    the name alone)."""
+    name = fleet.encode()
+    return "fleet-%016x%016x" % (_fnv1a(b"key-a:" + name), _fnv1a(b"key-b:" + name))
+
+
+def fleet_rank(fleet: str, address: str) -> int:
+    """Where ``fleet`` goes among replicas: the one of highest rank that serves (rendezvous
+    hashing), so that clients with the same addresses put a fleet on the same replica, and move
+    it to the same next one."""
+    return _fnv1a(fleet.encode() + b"\0" + address.encode())
+
+
 def _key(key: str):
     """The metadata naming a session for a proxy's affinity."""
     return (("x-session-id", key),)
@@ -170,7 +193,10 @@ class Client:
     the moves). The sessions of one fleet (``ControllerSpec.fleet``) live on one replica,
     since they must see each other: the first decides where, and when one moves the others move
     with it, each made again there and primed with one tick at the last state a drive sent for
-    it. With one address (a server, or a proxy in front of replicas) a session is made
+    it. Clients with the same addresses agree on a fleet's replica (rendezvous hashing of the
+    fleet's name over the addresses, ``fleet_rank``), and every session of a fleet sends one
+    ``x-session-id`` (``fleet_key``), so a fleet whose robots run separate clients, directly or
+    through a proxy, lives on one replica too. With one address (a server, or a proxy in front of replicas) a session is made
     again through it. The helpers here (``drive``, ``learn``, ``update_world``, ``get_session``,
     ``close``) take the id ``create_session`` returned and follow the session wherever it moved.
     Every call of a session, its creation included, carries the metadata ``x-session-id``: a
@@ -262,15 +288,13 @@ class Client:
             request.world_ref = world_ref
         if controller is not None:
             request.controller.CopyFrom(controller)
-        key = uuid.uuid4().hex
         fleet = request.controller.fleet
-        if fleet and len(self._replicas) > 1 and fleet in self._fleet_replica:
-            # a fleet's sessions live on one replica; one that stopped serving moves them all
+        key = fleet_key(fleet) if fleet else uuid.uuid4().hex
+        if fleet and len(self._replicas) > 1:
+            # a fleet's sessions live on one replica, the same for every client (rendezvous
+            # hashing): the first of the fleet's order that serves
             with self._fleet_lock:
-                home = self._fleet_replica[fleet]
-                if not self._replicas[home].healthy():
-                    home = self._move_fleet(fleet, avoid=home)
-                info, i = self._create_in([home], request, key, timeout=timeout)
+                info, i = self._create_in(self._fleet_ranked(fleet), request, key, timeout=timeout)
         elif world_ref is not None and len(self._replicas) > 1 and world_ref in self._world_replica:
             info, i = self._create_in([self._world_replica[world_ref]], request, key, timeout=timeout)
         else:
@@ -288,8 +312,21 @@ class Client:
         self._world_replica[info.world_id] = i
         self._sessions[info.session_id] = _Session(remembered, i, info.session_id, key, fleet)
         if fleet:
-            self._fleet_replica[fleet] = i
+            with self._fleet_lock:
+                moved = self._fleet_replica.get(fleet, i) != i
+                self._fleet_replica[fleet] = i
+                if moved:
+                    # the fleet's replica stopped serving: its other sessions here follow
+                    self._follow_fleet(info.session_id)
         return info
+
+    def _fleet_ranked(self, fleet: str, avoid: Optional[int] = None) -> list:
+        """The replicas in ``fleet``'s order (``fleet_rank``), ``avoid`` last."""
+        order = sorted(range(len(self._replicas)),
+                       key=lambda i: (-fleet_rank(fleet, self._replicas[i].address), i))
+        if avoid is not None:
+            order = [i for i in order if i != avoid] + [avoid]
+        return order
 
     def _create(self, request, key: str, *, timeout=None, avoid: Optional[int] = None):
         """Creates ``request`` on a replica, trying them in turn from the next one (skipping
@@ -379,13 +416,13 @@ class Client:
 
     def _fleet_order(self, s: _Session) -> Optional[list]:
         """Where a moving fleet member goes: its fleet's replica when the fleet has moved there
-        already (and it serves), else None (the next healthy replica, which the fleet follows)."""
+        already (and it serves), else the next of the fleet's order; None for other sessions."""
         if not s.fleet:
             return None
         home = self._fleet_replica.get(s.fleet)
-        if home is None or home == s.replica or not self._replicas[home].healthy():
-            return None
-        return [home]
+        if home is not None and home != s.replica and self._replicas[home].healthy():
+            return [home]
+        return self._fleet_ranked(s.fleet, avoid=s.replica)
 
     def _follow_fleet(self, session_id: str) -> None:
         """Session ``session_id`` of a fleet has moved: every other session of its fleet moves to
@@ -406,16 +443,6 @@ class Client:
                 # not closed on the old replica: a drive may still stream there, and switches
                 # over by itself at its next reply
                 self._adopt(other, info, i, close_old=False)
-
-    def _move_fleet(self, fleet: str, *, avoid: int) -> int:
-        """Moves every session of ``fleet`` to another healthy replica: its index."""
-        members = [sid for sid, t in self._sessions.items() if t.fleet == fleet]
-        if not members:
-            self._fleet_replica.pop(fleet, None)
-            return self._order(avoid)[0]
-        self._move(members[0])
-        self._follow_fleet(members[0])
-        return self._sessions[members[0]].replica
 
     def get_session(self, session_id: str, *, timeout: Optional[float] = None):
         """``GetSession`` of a session, wherever it lives now."""

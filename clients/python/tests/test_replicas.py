@@ -143,6 +143,13 @@ def test_a_fleet_stays_on_one_replica_and_moves_together(replicas):
         robot = client.create_session(world, plant, fleet)
         home = home_of(replicas, parked.session_id)
         assert home_of(replicas, robot.session_id) == home
+        # another client (another robot's process), its addresses in another order, agrees
+        with Client(list(reversed(addresses))) as other:
+            other.wait_ready(timeout=30)
+            for _ in range(2):
+                third = other.create_session(world, plant, fleet)
+                assert home_of(replicas, third.session_id) == home
+                other.close(third.session_id)
         at = [16.5, 16.7]
         client.drive(parked.session_id, at, [28.5, 28.5], euler, 0.0, 1, timeout=60)
         steps = 0
@@ -161,3 +168,12 @@ def test_a_fleet_stays_on_one_replica_and_moves_together(replicas):
         assert closest >= 3.0, closest
         moved = [client.get_session(s.session_id, timeout=10).session_id for s in (parked, robot)]
         assert {home_of(replicas, m) for m in moved} == {1 - home}
+
+
+def test_fleet_keys_and_ranks_agree_with_the_rust_client():
+    """The literals are the Rust client's values (tests/service.rs): clients in either language
+    put a fleet on one replica and give its sessions one key."""
+    from neuropilot_client.client import fleet_key, fleet_rank
+
+    assert fleet_key("warehouse-1") == "fleet-a1a0b54987b8da9df8b6e9db8d95a1a0"
+    assert fleet_rank("warehouse-1", "10.0.0.1:50051") == 16301358098069676125
