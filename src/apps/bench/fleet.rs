@@ -378,12 +378,16 @@ pub async fn run(o: &FleetOptions) -> Result<Value, AppError> {
         })
         .collect();
     let mut all: Vec<u32> = Vec::with_capacity(o.sessions * o.ticks);
+    // each session's median round trip: fairness is how far apart they lie
+    let mut medians: Vec<u32> = Vec::with_capacity(o.sessions);
     let (mut first, mut last): (Option<Instant>, Option<Instant>) = (None, None);
     let mut failed = 0usize;
     let mut first_error = None;
     for d in drives {
         match d.await? {
-            Ok((lat, f, l)) => {
+            Ok((mut lat, f, l)) => {
+                lat.sort_unstable();
+                medians.extend(percentile(&lat, 0.5));
                 all.extend(lat);
                 first = Some(first.map_or(f, |x| x.min(f)));
                 last = Some(last.map_or(l, |x| x.max(l)));
@@ -409,6 +413,7 @@ pub async fn run(o: &FleetOptions) -> Result<Value, AppError> {
     drop(child);
 
     all.sort_unstable();
+    medians.sort_unstable();
     let wall = match (first, last) {
         (Some(f), Some(l)) => (l - f).as_secs_f64(),
         _ => 0.0,
@@ -435,6 +440,9 @@ pub async fn run(o: &FleetOptions) -> Result<Value, AppError> {
         "tick_p50_us": percentile(&all, 0.5),
         "tick_p99_us": percentile(&all, 0.99),
         "tick_max_us": percentile(&all, 1.0),
+        "session_p50_us_min": percentile(&medians, 0.0),
+        "session_p50_us_median": percentile(&medians, 0.5),
+        "session_p50_us_max": percentile(&medians, 1.0),
         "rss_bytes": measured.then_some(rss_peak),
         "rss_before_bytes": rss_before,
         "rss_bytes_per_session": per_session,
