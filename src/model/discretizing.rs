@@ -476,7 +476,7 @@ impl DiscretizingLayer {
                     self.lambda,
                     state,
                 ) {
-                    Ok(o) => self.overlaid = o.map(Arc::new),
+                    Ok(o) => self.overlaid = o,
                     Err(e) => result = Err(e),
                 }
             }

@@ -62,7 +62,7 @@ pub trait FleetView: Send + Sync {
 }
 
 /// Largest window, in neurons: a window is shrunk to stay within it (higher dimensions).
-pub const MAX_WINDOW: usize = 1 << 16;
+pub const MAX_WINDOW: usize = 1 << 14;
 
 /// One robot's overlay of the other members on its world's field.
 pub struct Overlay {
@@ -72,6 +72,12 @@ pub struct Overlay {
     stamp: Vec<u32>,
     index: Vec<u32>,
     tick: u32,
+    /// The overlaid field, the target field it was copied from, and the slots the last
+    /// overlay wrote: a tick puts those back and writes its window, instead of copying the
+    /// whole field.
+    out: Option<Arc<Vec<f64>>>,
+    out_base: Option<Arc<Vec<f64>>>,
+    touched: Vec<u32>,
 }
 
 impl std::fmt::Debug for Overlay {
@@ -121,6 +127,9 @@ impl Overlay {
             stamp: Vec::new(),
             index: Vec::new(),
             tick: 0,
+            out: None,
+            out_base: None,
+            touched: Vec::new(),
         }
     }
 
@@ -137,10 +146,10 @@ impl Overlay {
         &mut self,
         disc: &dyn Discretization,
         space: &FreeSpace,
-        base: &[f64],
+        base: &Arc<Vec<f64>>,
         lambda: f64,
         state: &[f64],
-    ) -> Result<Option<Vec<f64>>, ModelError> {
+    ) -> Result<Option<Arc<Vec<f64>>>, ModelError> {
         let n = disc.dim();
         let h = disc.spacing();
         let h_max = h.iter().cloned().fold(0.0, f64::max);
@@ -244,7 +253,21 @@ impl Overlay {
                 interior.push(k as u32);
             }
         }
-        let mut out = base.to_vec();
+        let reuse = self.out_base.as_ref().is_some_and(|b| Arc::ptr_eq(b, base))
+            && self.out.as_ref().is_some_and(|o| o.len() == base.len());
+        if !reuse {
+            self.out = Some(Arc::new(base.to_vec()));
+            self.out_base = Some(base.clone());
+            self.touched.clear();
+        }
+        let buf = self.out.as_mut().expect("made above");
+        // a copy only while a reader still holds the last tick's field
+        let out = Arc::make_mut(buf);
+        for &a in &self.touched {
+            out[a as usize] = base[a as usize];
+        }
+        self.touched.clear();
+        self.touched.extend_from_slice(&nodes);
         if !interior.is_empty() {
             // (D' + λ − A') x = b_base + (the border's fixed activity), over the interior
             let (mut offsets, mut cols, mut diag, mut rhs) = (
@@ -303,7 +326,7 @@ impl Overlay {
                 out[a as usize] = hi + span * (1.0 + depth[k]);
             }
         }
-        Ok(Some(out))
+        Ok(Some(buf.clone()))
     }
 }
 
@@ -337,12 +360,12 @@ mod tests {
         (l, f)
     }
 
-    fn screened_field(l: &Lattice, f: &FreeSpace, target: &[f64]) -> (Vec<f64>, usize, f64) {
+    fn screened_field(l: &Lattice, f: &FreeSpace, target: &[f64]) -> (Arc<Vec<f64>>, usize, f64) {
         let sink = f.slot(l.nearest(target)).unwrap();
         let mut s = Screened::default();
         let mut sigma = Vec::new();
         s.solve(f, sink, &mut sigma).unwrap();
-        (sigma, sink, s.lambda())
+        (Arc::new(sigma), sink, s.lambda())
     }
 
     fn member(c: &[f64]) -> Member {
@@ -385,6 +408,7 @@ mod tests {
             }
             let sigma = ov.apply(&l, &f, &base, lambda, &q).unwrap();
             let sigma = sigma.as_deref().unwrap_or(&base);
+            let sigma: &[f64] = sigma;
             let p = step(&l, &f, sigma, &q, &target, sink);
             let len = p.iter().map(|x| x * x).sum::<f64>().sqrt();
             let k = (0.3 / len).min(1.0);
@@ -411,7 +435,7 @@ mod tests {
             .apply(&l, &f, &base, lambda, &[8.5, 11.5])
             .unwrap()
             .unwrap();
-        assert_ne!(sigma, base);
+        assert_ne!(*sigma, *base);
         let hill = sigma.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         assert!(hill > 0.0, "holes are hills over the screened field (≤ 0)");
         for a in 0..f.len() {
@@ -492,7 +516,37 @@ mod tests {
         // and the holes changed the field there
         assert!(sigma
             .iter()
-            .zip(&base)
+            .zip(base.iter())
             .any(|(s, b)| s <= &0.0 && (s - b).abs() > 1e-3 * b.abs()));
+    }
+
+    #[test]
+    fn a_kept_overlay_equals_a_fresh_one_state_after_state() {
+        let (l, f) = open(32);
+        let (base, _, lambda) = screened_field(&l, &f, &[28.5, 16.5]);
+        let fleet = Arc::new(Fixed(Mutex::new(vec![member(&[16.5, 16.5])])));
+        let mut kept = Overlay::new(fleet.clone(), 1.5);
+        // the last tick's field held by a reader (as the interneuron layer may) on every other
+        let mut held = None;
+        let states = [
+            [10.5, 16.5],
+            [12.5, 14.5],
+            [4.5, 4.5],
+            [20.5, 18.5],
+            [16.5, 21.0],
+            [13.0, 16.0],
+        ];
+        for (k, q) in states.iter().enumerate() {
+            let a = kept.apply(&l, &f, &base, lambda, q).unwrap();
+            let b = Overlay::new(fleet.clone(), 1.5)
+                .apply(&l, &f, &base, lambda, q)
+                .unwrap();
+            assert_eq!(a.as_deref(), b.as_deref(), "at {q:?}");
+            if let Some(prev) = &held {
+                let prev: &Arc<Vec<f64>> = prev;
+                assert!(prev.iter().all(|v| v.is_finite()));
+            }
+            held = if k % 2 == 0 { a } else { None };
+        }
     }
 }
