@@ -2122,6 +2122,32 @@ mod fleets {
         assert!(closest >= 3.0, "came within {closest} of the parked robot");
     }
 
+    /// Runs `o` with the fleet and without: with it every one of `robots` reaches and no two
+    /// ever come closer than the sum of their radii; without it some do. The JSON of the run with
+    /// the fleet.
+    async fn apart_only_with_the_fleet(
+        url: &str,
+        o: &ScenarioOptions,
+        robots: usize,
+    ) -> serde_json::Value {
+        let v = run(url, o).await.unwrap();
+        assert_eq!(v["robots"], robots);
+        assert_eq!(v["all_reached"], true, "{v}");
+        assert_eq!(v["separation_violations"], 0, "{v}");
+        assert!(v["min_gap"].as_f64().unwrap() >= 0.0, "{v}");
+        let unset = ScenarioOptions {
+            fleet: false,
+            out: None,
+            ..o.clone()
+        };
+        let unset = run(url, &unset).await.unwrap();
+        assert!(
+            unset["separation_violations"].as_u64().unwrap() > 0,
+            "{unset}"
+        );
+        v
+    }
+
     /// The swap at full size: 8 robots through the centre of an open 64² map.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn eight_robots_swap_corners_apart_and_only_the_fleet_keeps_them_apart() {
@@ -2131,28 +2157,11 @@ mod fleets {
             out: Some(out.clone()),
             ..ScenarioOptions::new(Scenario::Swap)
         };
-        let v = run(&server.url(), &o).await.unwrap();
-        assert_eq!(v["robots"], 8);
-        assert_eq!(v["all_reached"], true, "{v}");
-        assert_eq!(v["separation_violations"], 0, "{v}");
-        assert!(v["min_gap"].as_f64().unwrap() >= 0.0, "{v}");
+        let v = apart_only_with_the_fleet(&server.url(), &o, 8).await;
         for k in ["paths", "picture"] {
             let p = std::path::PathBuf::from(v[k].as_str().unwrap());
             assert!(std::fs::metadata(&p).unwrap().len() > 0, "{k} at {p:?}");
         }
-        let unset = run(
-            &server.url(),
-            &ScenarioOptions {
-                fleet: false,
-                ..o.clone()
-            },
-        )
-        .await
-        .unwrap();
-        assert!(
-            unset["separation_violations"].as_u64().unwrap() > 0,
-            "{unset}"
-        );
         let _ = std::fs::remove_dir_all(out);
     }
 
@@ -2164,22 +2173,6 @@ mod fleets {
             size: 112,
             ..ScenarioOptions::new(Scenario::Crossing)
         };
-        let v = run(&server.url(), &o).await.unwrap();
-        assert_eq!(v["robots"], 32);
-        assert_eq!(v["all_reached"], true, "{v}");
-        assert_eq!(v["separation_violations"], 0, "{v}");
-        let unset = run(
-            &server.url(),
-            &ScenarioOptions {
-                fleet: false,
-                ..o.clone()
-            },
-        )
-        .await
-        .unwrap();
-        assert!(
-            unset["separation_violations"].as_u64().unwrap() > 0,
-            "{unset}"
-        );
+        apart_only_with_the_fleet(&server.url(), &o, 32).await;
     }
 }
