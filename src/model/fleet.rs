@@ -302,7 +302,10 @@ impl Overlay {
             for w in offsets.windows(2) {
                 cols[w[0] as usize..w[1] as usize].sort_unstable();
             }
-            let x = super::relax::solve_small(offsets, cols, diag, lambda, &rhs)?;
+            // without a leak, a pocket the holes close off has no fixed border: a leak far below
+            // the equation's own keeps its system regular (the robot in it cannot get out anyway)
+            let shift = if lambda > 0.0 { lambda } else { 1e-9 };
+            let x = super::relax::solve_small(offsets, cols, diag, shift, &rhs)?;
             for (&k, v) in interior.iter().zip(x) {
                 if v.is_finite() {
                     out[nodes[k as usize] as usize] = v;
@@ -548,5 +551,51 @@ mod tests {
             }
             held = if k % 2 == 0 { a } else { None };
         }
+    }
+
+    #[test]
+    fn the_uniform_source_descent_field_keeps_a_lower_neighbour_too() {
+        // the descent field of the iterative solvers (no leak, a uniform source), with a pocket
+        // the holes close off against the box's corner
+        let (l, f) = open(24);
+        let sink = f.slot(l.nearest(&[20.5, 12.5])).unwrap();
+        let rhs = crate::model::discretizing::point_sink_rhs(&f, sink);
+        let mut sigma = vec![0.0; f.len()];
+        let opts = crate::model::relax::RelaxOptions {
+            tolerance: 1e-12,
+            ..Default::default()
+        };
+        crate::model::relax::solver_by_name("cg", &f, 2)
+            .unwrap()
+            .relax(&f, &rhs, &mut sigma, &opts)
+            .unwrap();
+        let base = Arc::new(sigma);
+        let fleet = Arc::new(Fixed(Mutex::new(vec![
+            member(&[12.5, 12.5]),
+            member(&[4.5, 4.5]),
+            member(&[0.5, 8.5]),
+            member(&[8.5, 0.5]),
+        ])));
+        let mut ov = Overlay::new(fleet, 1.5);
+        let sigma = ov.apply(&l, &f, &base, 0.0, &[8.5, 11.5]).unwrap().unwrap();
+        assert!(sigma.iter().all(|v| v.is_finite()));
+        let hill = |a: usize| sigma[a] > base.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let pocket = |a: usize| {
+            let c = l.centre_vec(f.neuron(a));
+            c[0] < 5.0 && c[1] < 5.0
+        };
+        let mut checked = 0;
+        for a in 0..f.len() {
+            if a == sink || hill(a) || pocket(a) {
+                continue;
+            }
+            let lower = f
+                .neighbours(a)
+                .iter()
+                .any(|&b| sigma[b as usize] < sigma[a]);
+            assert!(lower, "slot {a} has no lower neighbour");
+            checked += 1;
+        }
+        assert!(checked > 400, "{checked}");
     }
 }
