@@ -1946,6 +1946,7 @@ async fn world_ref_names_a_live_world_in_place_of_its_spec() {
 mod fleets {
     use super::*;
     use neuropilot::apps::bench::fleet_scenario::{run, Scenario, ScenarioOptions};
+    use neuropilot::model::grid::dist;
 
     /// An open `k × k` map over `[0, k]²`.
     fn open(k: u32) -> proto::WorldSpec {
@@ -1965,14 +1966,6 @@ mod fleets {
         spec.fleet = fleet.into();
         req.controller = Some(spec);
         req
-    }
-
-    fn dist(a: &[f64], b: &[f64]) -> f64 {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).powi(2))
-            .sum::<f64>()
-            .sqrt()
     }
 
     fn temp(name: &str) -> std::path::PathBuf {

@@ -29,7 +29,7 @@
 
 use super::error::ModelError;
 use super::freespace::FreeSpace;
-use super::grid::Discretization;
+use super::grid::{dist, Discretization};
 use std::sync::Arc;
 
 /// Another member of the fleet as one robot sees it.
@@ -108,14 +108,6 @@ impl Hole {
             0.0
         }
     }
-}
-
-fn dist(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f64>()
-        .sqrt()
 }
 
 impl Overlay {
@@ -394,6 +386,21 @@ mod tests {
         out.planned.clone()
     }
 
+    /// Asserts that every slot but the `skip`ped ones has a neighbour lower in `sigma`: the
+    /// number checked.
+    fn lower_neighbours(f: &FreeSpace, sigma: &[f64], skip: impl Fn(usize) -> bool) -> usize {
+        let mut checked = 0;
+        for a in (0..f.len()).filter(|&a| !skip(a)) {
+            let lower = f
+                .neighbours(a)
+                .iter()
+                .any(|&b| sigma[b as usize] < sigma[a]);
+            assert!(lower, "slot {a} has no lower neighbour");
+            checked += 1;
+        }
+        checked
+    }
+
     #[test]
     fn a_member_in_the_way_is_walked_around_and_never_entered() {
         let (l, f) = open(32);
@@ -441,16 +448,7 @@ mod tests {
         assert_ne!(*sigma, *base);
         let hill = sigma.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
         assert!(hill > 0.0, "holes are hills over the screened field (≤ 0)");
-        for a in 0..f.len() {
-            if a == sink || sigma[a] > 0.0 {
-                continue;
-            }
-            let lower = f
-                .neighbours(a)
-                .iter()
-                .any(|&b| sigma[b as usize] < sigma[a]);
-            assert!(lower, "slot {a} has no lower neighbour");
-        }
+        lower_neighbours(&f, &sigma, |a| a == sink || sigma[a] > 0.0);
     }
 
     #[test]
@@ -584,18 +582,7 @@ mod tests {
             let c = l.centre_vec(f.neuron(a));
             c[0] < 5.0 && c[1] < 5.0
         };
-        let mut checked = 0;
-        for a in 0..f.len() {
-            if a == sink || hill(a) || pocket(a) {
-                continue;
-            }
-            let lower = f
-                .neighbours(a)
-                .iter()
-                .any(|&b| sigma[b as usize] < sigma[a]);
-            assert!(lower, "slot {a} has no lower neighbour");
-            checked += 1;
-        }
+        let checked = lower_neighbours(&f, &sigma, |a| a == sink || hill(a) || pocket(a));
         assert!(checked > 400, "{checked}");
     }
 }

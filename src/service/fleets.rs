@@ -148,12 +148,7 @@ impl FleetView for FleetMember {
             return Seen::default();
         };
         if let Some(prev) = &me.state {
-            let step = state
-                .iter()
-                .zip(prev)
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum::<f64>()
-                .sqrt();
+            let step = crate::model::grid::dist(state, prev);
             if step.is_finite() {
                 me.step = me.step.max(step);
             }

@@ -65,3 +65,18 @@ def serve(neuropilot_bin, tmp_path_factory):
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
+
+
+@pytest.fixture
+def fleet_robot():
+    """What the fleet tests drive: an open 32 x 32 map over [0, 32]^2, a holonomic plant of
+    radius 1.5 (its control is its velocity), and its Euler step."""
+    from neuropilot_client import pb2
+
+    world = pb2.WorldSpec(lower=[0, 0], upper=[32, 32], cells=[32, 32])
+    plant = pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1]), radius=1.5)
+
+    def euler(q, u, dt):
+        return [q[i] + dt * u[i] for i in range(2)]
+
+    return world, plant, euler

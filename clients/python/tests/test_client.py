@@ -152,17 +152,13 @@ def test_a_fleet_shares_one_world_named_by_world_ref(server):
         assert e.value.code() == grpc.StatusCode.NOT_FOUND
 
 
-def test_fleet_members_avoid_each_other(server):
+def test_fleet_members_avoid_each_other(server, fleet_robot):
     """Two robots of one fleet (``ControllerSpec.fleet``, ``PlantSpec.radius``) on one open map:
     one ticks once where it parks, the other drives past it and keeps the sum of their radii
     clear; a member on another world is FAILED_PRECONDITION."""
     addr, _ = server
-    world = pb2.WorldSpec(lower=[0, 0], upper=[32, 32], cells=[32, 32])
-    plant = pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1]), radius=1.5)
+    world, plant, euler = fleet_robot
     controller = pb2.ControllerSpec(fleet="py-fleet")
-
-    def euler(q, u, dt):
-        return [q[i] + dt * u[i] for i in range(2)]
 
     with Client(addr) as client:
         parked = client.create_session(world, plant, controller)

@@ -125,17 +125,13 @@ def test_a_learned_session_moves_to_another_replica_when_its_replica_drains(repl
     assert any(r.draining for r in run.replies)
 
 
-def test_a_fleet_stays_on_one_replica_and_moves_together(replicas):
+def test_a_fleet_stays_on_one_replica_and_moves_together(replicas, fleet_robot):
     """Two robots of one fleet are made on one replica (the second from the world's spec, which
     the turn between replicas would put on the other); when that replica is killed under one
     robot's drive, the parked robot moves along, so the driving one still keeps clear of it."""
     addresses = [a for a, _ in replicas]
-    world = pb2.WorldSpec(lower=[0, 0], upper=[32, 32], cells=[32, 32])
-    plant = pb2.PlantSpec(linear=pb2.LinearPlant(controls=2, f=[1, 0, 0, 1]), radius=1.5)
+    world, plant, euler = fleet_robot
     fleet = pb2.ControllerSpec(fleet="moving")
-
-    def euler(q, u, dt):
-        return [q[i] + dt * u[i] for i in range(2)]
 
     with Client(addresses) as client:
         client.wait_ready(timeout=30)

@@ -133,6 +133,22 @@ impl ServeChild {
     }
 }
 
+/// The URL of `server` (`host:port` or a URL), or of a `neuropilot serve` child started when
+/// none is given (kept alive as long as the returned child).
+pub(crate) fn server_or_child(
+    server: Option<&str>,
+) -> Result<(Option<ServeChild>, String), AppError> {
+    Ok(match server {
+        Some(a) if a.contains("://") => (None, a.to_string()),
+        Some(a) => (None, format!("http://{a}")),
+        None => {
+            let c = ServeChild::start()?;
+            let url = c.url.clone();
+            (Some(c), url)
+        }
+    })
+}
+
 impl Drop for ServeChild {
     fn drop(&mut self) {
         let _ = self.child.kill();
@@ -258,15 +274,10 @@ pub async fn run(o: &FleetOptions) -> Result<Value, AppError> {
     if o.sessions == 0 {
         return Err(AppError::Failed("--sessions must be at least 1".into()));
     }
-    let child = match &o.server {
-        Some(_) => None,
-        None => Some(ServeChild::start()?),
-    };
-    let (url, pid) = match (&o.server, &child) {
-        (Some(a), _) if a.contains("://") => (a.clone(), o.server_pid),
-        (Some(a), _) => (format!("http://{a}"), o.server_pid),
-        (None, Some(c)) => (c.url.clone(), Some(c.child.id())),
-        (None, None) => unreachable!("a child when no server is given"),
+    let (child, url) = server_or_child(o.server.as_deref())?;
+    let pid = match &child {
+        Some(c) => Some(c.child.id()),
+        None => o.server_pid,
     };
     // a separate server without its pid: nothing of it to sample
     let measured = o.server.is_none() || pid.is_some();

@@ -17,6 +17,7 @@
 use crate::apps::AppError;
 use crate::grpc::proto;
 use crate::grpc::proto::controller_client::ControllerClient;
+use crate::model::grid::dist;
 use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -162,16 +163,7 @@ pub fn layout(scenario: Scenario, size: usize) -> Layout {
 
 /// The bench: runs `o` against `server` (default: a `neuropilot serve` child of this process).
 pub async fn bench(server: Option<String>, o: ScenarioOptions) -> Result<Value, AppError> {
-    let child = match &server {
-        Some(_) => None,
-        None => Some(super::fleet::ServeChild::start()?),
-    };
-    let url = match (&server, &child) {
-        (Some(a), _) if a.contains("://") => a.clone(),
-        (Some(a), _) => format!("http://{a}"),
-        (None, Some(c)) => c.url.clone(),
-        (None, None) => unreachable!("a child when no server is given"),
-    };
+    let (_child, url) = super::fleet::server_or_child(server.as_deref())?;
     run(&url, &o).await
 }
 
@@ -286,7 +278,7 @@ pub async fn run(url: &str, o: &ScenarioOptions) -> Result<Value, AppError> {
                 if j == i {
                     continue;
                 }
-                let d = ((q[i][0] - q[j][0]).powi(2) + (q[i][1] - q[j][1]).powi(2)).sqrt();
+                let d = dist(&q[i], &q[j]);
                 let gap = d - 2.0 * o.radius;
                 if gap < 0.0 {
                     violations += 1;
@@ -317,11 +309,7 @@ pub async fn run(url: &str, o: &ScenarioOptions) -> Result<Value, AppError> {
     };
     let path_lengths: Vec<f64> = paths
         .iter()
-        .map(|p| {
-            p.windows(2)
-                .map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt())
-                .sum()
-        })
+        .map(|p| p.windows(2).map(|w| dist(&w[0], &w[1])).sum())
         .collect();
     Ok(json!({
         "scenario": o.scenario.name(),
@@ -340,7 +328,7 @@ pub async fn run(url: &str, o: &ScenarioOptions) -> Result<Value, AppError> {
         "tick_p99_us": pct(0.99),
         "wall_s": wall,
         "path_length_mean": path_lengths.iter().sum::<f64>() / n.max(1) as f64,
-        "straight_length_mean": lay.robots.iter().map(|(s, t)| ((t[0]-s[0]).powi(2) + (t[1]-s[1]).powi(2)).sqrt()).sum::<f64>() / n.max(1) as f64,
+        "straight_length_mean": lay.robots.iter().map(|(s, t)| dist(s, t)).sum::<f64>() / n.max(1) as f64,
         "paths": written.as_ref().map(|w| w.0.display().to_string()),
         "picture": written.as_ref().map(|w| w.1.display().to_string()),
     }))
